@@ -1,7 +1,6 @@
-"""File I/O shared by every reader and writer: checked input, atomic output.
+"""Atomic output shared by every writer (inputs.py reads user files).
 
-`read_input` reads a user's file or says in one line why it cannot. Every file the
-project writes appears complete or not at all:
+Every file the project writes appears complete or not at all:
 
 `atomic_output` writes one file through a temporary sibling and os.replace (atomic within a
 file system); `AtomicFileSet` publishes a group of files together, rolling back the ones
@@ -196,19 +195,6 @@ def _backup(path: Path) -> Path | None:
     except OSError:
         shutil.copy2(path, backup)
     return backup
-
-
-def read_input(path: str | os.PathLike, what: str = "file") -> bytes:
-    """The bytes of a user's input file, or a one-line UserError naming it."""
-    path = Path(path)
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such {what}") from None
-    except IsADirectoryError:
-        raise UserError(f"{path}: is a folder, not a {what}") from None
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read ({exc.strerror or exc})") from None
 
 
 def ensure_dir(path: str | os.PathLike) -> Path:

@@ -25,7 +25,9 @@ from typing import IO, Any
 
 import numpy as np
 
-from .atomic import AtomicFileSet, jsonable, read_input
+from .atomic import AtomicFileSet, jsonable
+from .flatyaml import NUMBER_RE, YamlEntry, dump_flat_yaml, parse_flat_yaml  # noqa: F401 (re-exported)
+from .inputs import read_input
 from .errors import UserError
 from .grid import GridSpec
 from .solvers.base import TRACE_COLUMNS
@@ -46,102 +48,6 @@ _PNG_MAX_SCALE = 16
 _PNG_MAX_PIXELS = 1 << 28  # an explicit scale must not turn a big grid into gigabytes
 
 
-# --------------------------------------------------------------------------- flat YAML
-
-@dataclass(frozen=True)
-class YamlEntry:
-    raw: str | list[str]  # a scalar's text (quotes removed) or the items of a [flow, list]
-    line: int
-    quoted: bool = False
-
-
-_KEY_RE = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*)[ \t]*:(?:[ \t]+(.*))?$")
-_NUMBER_RE = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
-_BARE_SAFE_RE = re.compile(r"^[A-Za-z0-9_./][A-Za-z0-9_./+-]*$")
-_DOUBLE_QUOTED_RE = re.compile(r'"((?:[^"\\]|\\.)*)"')
-_SINGLE_QUOTED_RE = re.compile(r"'((?:[^']|'')*)'")
-_COMMENT_RE = re.compile(r"(?:^|[ \t])#.*$")
-
-
-def _parse_scalar(text: str, where: str) -> tuple[str, bool, str]:
-    """(value, quoted, rest of the text after a quoted value)."""
-    if text[:1] == '"':
-        m = _DOUBLE_QUOTED_RE.match(text)
-        if not m:
-            raise UserError(f"{where}: unterminated quoted string {text}")
-        body = re.sub(r"\\(.)", lambda c: {"n": "\n", "t": "\t"}.get(c.group(1), c.group(1)), m.group(1))
-        return body, True, text[m.end():]
-    if text[:1] == "'":
-        m = _SINGLE_QUOTED_RE.match(text)
-        if not m:
-            raise UserError(f"{where}: unterminated quoted string {text}")
-        return m.group(1).replace("''", "'"), True, text[m.end():]
-    return _COMMENT_RE.sub("", text).strip(), False, ""
-
-
-def parse_flat_yaml(text: str, source: str = "<yaml>") -> dict[str, YamlEntry]:
-    """Parse the one-level `key: value` YAML of map_server files.
-
-    Values are scalars (quoted or not) or flow lists `[a, b, c]`; comments and `---`
-    are allowed. Nested mappings, block lists and duplicate keys are errors.
-    """
-    entries: dict[str, YamlEntry] = {}
-    for lineno, line in enumerate(text.lstrip("\ufeff").splitlines(), start=1):
-        where = f"{source}:{lineno}"
-        stripped = line.strip()
-        if not stripped or stripped.startswith("#") or stripped in ("---", "..."):
-            continue
-        if line[0] in " \t":
-            raise UserError(f"{where}: nested YAML is not supported in a map file: {stripped!r}")
-        m = _KEY_RE.match(line.rstrip())
-        if not m:
-            raise UserError(f"{where}: expected 'key: value', got {stripped!r}")
-        key, value = m.group(1), (m.group(2) or "").strip()
-        if key in entries:
-            raise UserError(f"{where}: duplicate key {key!r} (first on line {entries[key].line})")
-        if value.startswith("["):
-            value = _COMMENT_RE.sub("", value).strip()
-            if not value.endswith("]"):
-                raise UserError(f"{where}: unterminated list for {key!r}: {value}")
-            inner = value[1:-1].strip()
-            items = [_parse_scalar(s.strip(), where)[0] for s in inner.split(",")] if inner else []
-            entries[key] = YamlEntry(items, lineno)
-            continue
-        raw, quoted, rest = _parse_scalar(value, where)
-        if rest.strip() and not (rest[:1] in " \t" and rest.lstrip().startswith("#")):
-            raise UserError(f"{where}: unexpected text after the quoted value of {key!r}: {rest.strip()!r}")
-        entries[key] = YamlEntry(raw, lineno, quoted)
-    return entries
-
-
-def _yaml_scalar(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, np.integer)):
-        return str(int(value))
-    if isinstance(value, (float, np.floating)):
-        if not math.isfinite(value):
-            raise ValueError(f"cannot write non-finite number {value} to a map YAML")
-        return repr(float(value))
-    text = str(value)
-    if _BARE_SAFE_RE.match(text) and not _NUMBER_RE.match(text) and text.lower() not in (
-            "true", "false", "yes", "no", "null", "on", "off", "~"):
-        return text
-    escaped = text.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\t", "\\t")
-    return '"' + escaped + '"'
-
-
-def dump_flat_yaml(fields: dict[str, Any]) -> str:
-    """The inverse of `parse_flat_yaml` for scalars and lists of scalars."""
-    lines = []
-    for key, value in fields.items():
-        if isinstance(value, (list, tuple)):
-            lines.append(f"{key}: [{', '.join(_yaml_scalar(v) for v in value)}]")
-        else:
-            lines.append(f"{key}: {_yaml_scalar(value)}")
-    return "\n".join(lines) + "\n"
-
-
 def _field(entries: dict[str, YamlEntry], key: str, source: str, required: bool = True) -> YamlEntry | None:
     entry = entries.get(key)
     if entry is None and required:
@@ -153,7 +59,7 @@ def _number(entries: dict[str, YamlEntry], key: str, source: str, default: float
     entry = _field(entries, key, source, required=default is None)
     if entry is None:
         return float(default)
-    if isinstance(entry.raw, list) or entry.quoted or not _NUMBER_RE.match(entry.raw):
+    if isinstance(entry.raw, list) or entry.quoted or not NUMBER_RE.match(entry.raw):
         raise UserError(f"{source}:{entry.line}: field {key!r} must be a number, got {entry.raw!r}")
     return float(entry.raw)
 
@@ -161,7 +67,7 @@ def _number(entries: dict[str, YamlEntry], key: str, source: str, default: float
 def _number_list(entries: dict[str, YamlEntry], key: str, source: str, length: int) -> list[float]:
     entry = _field(entries, key, source)
     items = entry.raw
-    if not isinstance(items, list) or len(items) != length or not all(_NUMBER_RE.match(s) for s in items):
+    if not isinstance(items, list) or len(items) != length or not all(NUMBER_RE.match(s) for s in items):
         raise UserError(f"{source}:{entry.line}: field {key!r} must be a list of {length} numbers, got {items!r}")
     return [float(s) for s in items]
 

@@ -29,7 +29,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from slam_ogm import experiment
+from slam_ogm.tools import experiment
 from slam_ogm.config import MappingConfig
 from slam_ogm.datasets.simulated import simulate
 from slam_ogm.datasets.worlds import load_world

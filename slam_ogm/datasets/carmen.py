@@ -1,4 +1,4 @@
-"""CARMEN / Radish laser logs: read them into LaserScans, write simulated runs back as FLASER logs.
+"""CARMEN / Radish laser logs read into LaserScans (carmen_writer.py writes them).
 
 Message formats (one message per line, fields separated by blanks):
 
@@ -21,18 +21,16 @@ read here is moved to the laser.
 
 from __future__ import annotations
 
-import gzip
 import logging
 import math
 import os
-import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_output, read_input
+from ..inputs import read_input_maybe_gzip
 from ..errors import UserError
 from ..scans import LaserScans
 
@@ -55,7 +53,7 @@ _OFFSET_PARAMS = {"front": ("robot_frontlaser_offset", "robot_frontlaser_side_of
                             "robot_frontlaser_angular_offset"),
                   "rear": ("robot_rearlaser_offset", "robot_rearlaser_side_offset",
                            "robot_rearlaser_angular_offset")}
-# Written by write_carmen so that any beam geometry survives a round trip through FLASER.
+# Written by carmen_writer.write_carmen so that any beam geometry survives a round trip through FLASER.
 _START_ANGLE_PARAM = "slam_ogm_{laser}_laser_start_angle"
 _RESOLUTION_PARAM = "slam_ogm_{laser}_laser_angular_resolution"
 _WRITER_HOST = "slam_ogm"
@@ -203,7 +201,7 @@ def read_carmen(path: str | os.PathLike, *, strict: bool = False, max_range: flo
     _check_options(max_range, min_range, laser, angle_spacing, laser_offset)
     summary = CarmenSummary(path=str(path))
     problems = _Problems(path, strict, summary)
-    data, truncation = _read_log_bytes(path)
+    data, truncation = read_input_maybe_gzip(path, "log file")
     if b"\x00" in data[:65536]:
         raise UserError(f"{path}: binary data, not a CARMEN text log")
     lines = data.decode("latin-1").split("\n")
@@ -257,43 +255,6 @@ def _check_options(max_range: float | None, min_range: float, laser: str, angle_
         raise UserError(f"min_range must be a number >= 0, got {min_range}")
     if max_range is not None and min_range >= max_range:
         raise UserError(f"min_range ({min_range}) must be below max_range ({max_range})")
-
-
-def _read_log_bytes(path: Path) -> tuple[bytes, str | None]:
-    """The file's text bytes, gunzipped when it starts with the gzip magic; plus why it was cut short."""
-    raw = read_input(path, "log file")
-    if not raw:
-        raise UserError(f"{path}: empty file")
-    if raw[:2] != b"\x1f\x8b":
-        return raw, None
-    data, problem = _gunzip(raw)
-    if not data:
-        raise UserError(f"{path}: gzip file holds no data ({problem or 'empty stream'})")
-    return data, problem
-
-
-def _gunzip(raw: bytes) -> tuple[bytes, str | None]:
-    """Decompress every gzip member, keeping what came before any corruption or truncation."""
-    out: list[bytes] = []
-    rest = raw
-    chunk = 1 << 18
-    while rest:
-        inflater = zlib.decompressobj(wbits=16 + zlib.MAX_WBITS)
-        pos = 0
-        try:
-            # Feed in pieces so that the output before a corrupt byte is kept.
-            while pos < len(rest) and not inflater.eof:
-                out.append(inflater.decompress(rest[pos:pos + chunk]))
-                pos += chunk
-            out.append(inflater.flush())
-        except zlib.error as exc:
-            return b"".join(out), f"gzip data is corrupt ({exc})"
-        if not inflater.eof:
-            return b"".join(out), "gzip data is truncated"
-        rest = inflater.unused_data
-        if rest and rest[:2] != b"\x1f\x8b":
-            break  # trailing padding after the last member
-    return b"".join(out), None
 
 
 def _first_pass(lines: list[str], path: Path, problems: _Problems, summary: CarmenSummary,
@@ -658,51 +619,3 @@ def _log_name(path: Path) -> str:
         if name.endswith(suffix):
             name = name[: -len(suffix)]
     return name
-
-
-def write_carmen(path: str | os.PathLike, scans: LaserScans, *, odometry: np.ndarray | None = None) -> None:
-    """Write scans as a CARMEN FLASER log that read_carmen reads back to within 0.1 mm / 1e-8 rad.
-
-    The laser is written at the robot origin (offset 0), so the FLASER pose is the sensor
-    pose. `odometry` (T, 3) overrides scans.odometry; without either, the poses fill the
-    odometry fields. Ground truth, when present, goes into a TRUEPOS line before each scan.
-    The beam geometry is recorded in slam_ogm PARAMs, so any evenly spaced fan survives.
-    A path ending in .gz is gzip-compressed. The write is atomic.
-    """
-    n_scans, n_beams = scans.n_scans, scans.n_beams
-    angles = scans.angles
-    step = float((angles[-1] - angles[0]) / (n_beams - 1)) if n_beams > 1 else 0.0
-    if n_beams > 1 and np.max(np.abs(np.diff(angles) - step)) > 1e-9:
-        raise UserError(f"{path}: CARMEN logs need evenly spaced beams; these angles are not")
-    if odometry is None:
-        odometry = scans.odometry if scans.odometry is not None else scans.poses
-    odometry = np.asarray(odometry, dtype=np.float64)
-    if odometry.shape != (n_scans, 3) or not np.all(np.isfinite(odometry)):
-        raise UserError(f"{path}: odometry must be ({n_scans}, 3) finite poses, got shape {odometry.shape}")
-    stamps = scans.timestamps if scans.timestamps is not None else np.zeros(n_scans)
-
-    head = [f"# CARMEN log written by slam_ogm: {scans.name or 'scans'}, {n_scans} scans of {n_beams} beams",
-            "# message formats defined: PARAM TRUEPOS FLASER",
-            "# FLASER num_readings [range_readings] x y theta odom_x odom_y odom_theta "
-            "ipc_timestamp ipc_hostname logger_timestamp",
-            "PARAM robot_frontlaser_offset 0.0 nohost 0",
-            f"PARAM robot_front_laser_max {scans.max_range!r} nohost 0",
-            f"PARAM {_START_ANGLE_PARAM.format(laser='front')} {float(angles[0])!r} nohost 0",
-            f"PARAM {_RESOLUTION_PARAM.format(laser='front')} {step!r} nohost 0"]
-    ranges = np.where(scans.valid, scans.ranges.astype(np.float64), np.nan)
-    range_fmt = f"FLASER {n_beams} " + "%.4f " * n_beams
-    pose_fmt = "%.6f %.6f %.9f %.6f %.6f %.9f %.6f " + _WRITER_HOST + " %.6f"
-    true_fmt = "TRUEPOS %.6f %.6f %.9f %.6f %.6f %.9f %.6f " + _WRITER_HOST + " %.6f"
-    body = []
-    for t in range(n_scans):
-        p, o, ts = scans.poses[t], odometry[t], float(stamps[t])
-        if scans.truth is not None:
-            g = scans.truth[t]
-            body.append(true_fmt % (g[0], g[1], g[2], o[0], o[1], o[2], ts, ts))
-        body.append(range_fmt % tuple(ranges[t].tolist())
-                    + pose_fmt % (p[0], p[1], p[2], o[0], o[1], o[2], ts, ts))
-    data = ("\n".join(head + body) + "\n").encode("ascii")
-    if str(path).endswith(".gz"):
-        data = gzip.compress(data, compresslevel=6, mtime=0)
-    with atomic_output(path, "wb") as fh:
-        fh.write(data)

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_output, read_input
+from ..atomic import atomic_output
+from ..inputs import read_input
 from ..errors import UserError
 
 TRAJECTORY_FORMATS = ("tum", "xytheta")

@@ -251,11 +251,13 @@ def _check_size(size, where: str) -> tuple[float, float]:
 # ----------------------------------------------------------------------------------------------
 
 def stage_world_path(name: str) -> Path | None:
-    """../shared/data/stage/<name>.png beside the repository, if present (cave, hospital_section)."""
+    """stage/<name>.png under the data root, if present (cave, hospital_section)."""
+    from .locate import find_data
+
     if name not in STAGE_WORLDS:
         return None
-    path = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "stage" / f"{name}.png"
-    return path if path.is_file() else None
+    path = find_data("stage", f"{name}.png")
+    return path if path is not None and path.is_file() else None
 
 
 def load_world(path_or_name: str | Path, size: tuple[float, float] | None = None) -> World:

@@ -27,17 +27,17 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .config import MappingConfig
-from .errors import UserError
-from .atomic import atomic_output, ensure_dir, write_json
-from .mapio import save_map
-from .metrics import format_metrics_table, map_metrics
-from .models import SensorModel
-from .pipeline import build_graph, run_solver
-from .plots import UNKNOWN_GREY, MapPanel, map_image, plot_energy_traces, plot_map_panels, plot_primal_dual
+from ..config import MappingConfig
+from ..errors import UserError
+from ..atomic import atomic_output, ensure_dir, write_json
+from ..mapio import save_map
+from ..metrics import format_metrics_table, map_metrics
+from ..models import SensorModel
+from ..pipeline import build_graph, run_solver
+from ..plots import UNKNOWN_GREY, MapPanel, map_image, plot_energy_traces, plot_map_panels, plot_primal_dual
 from .progress import SolverProgress
-from .raytrace import RayGraph
-from .solvers.base import TRACE_COLUMNS, Result
+from ..raytrace import RayGraph
+from ..solvers.base import TRACE_COLUMNS, Result
 
 log = logging.getLogger(__name__)
 
@@ -104,16 +104,16 @@ class MethodRun:
 # ----------------------------------------------------------------------------------------------
 
 def shared_data_dir() -> Path:
-    """../shared/data beside the repository checkout (absent in a fresh clone)."""
-    import slam_ogm
+    """The reference-data root (see slam_ogm.datasets.locate); ../shared/data when there is none."""
+    from ..datasets.locate import candidate_roots, data_root
 
-    return Path(slam_ogm.__file__).resolve().parents[1].parent / "shared" / "data"
+    return data_root() or candidate_roots()[-1]
 
 
 def simulated_dataset(name: str, *, seconds: float, resolution: float, seed: int) -> Dataset:
     """The Stage bitmap (or the built-in stand-in) wandered for `seconds`, traced at `resolution`."""
-    from .datasets.simulated import simulate
-    from .datasets.worlds import load_world, stage_world_path
+    from ..datasets.simulated import simulate
+    from ..datasets.worlds import load_world, stage_world_path
 
     notes = []
     stage = stage_world_path(SIMULATED[name])
@@ -135,7 +135,7 @@ def simulated_dataset(name: str, *, seconds: float, resolution: float, seed: int
 
 def radish_dataset(name: str, *, resolution: float) -> Dataset | None:
     """A Radish corrected log with its logged (laser) poses held fixed; None when the log is absent."""
-    from .datasets.carmen import read_carmen
+    from ..datasets.carmen import read_carmen
 
     path = shared_data_dir() / "radish" / f"{RADISH_LOGS[name]}.log.gz"
     if not path.is_file():
@@ -205,7 +205,7 @@ def run_method(graph: RayGraph, config: MappingConfig, label: str | None = None)
 def warm_up(methods: list[str], seed: int) -> dict[str, str]:
     """Run every method once on a toy graph, so numba compiling (or loading its cache) is not charged
     to the first dataset's CPU time. Returns {method: error} for those that failed."""
-    from .tinygraph import graph_from_rays
+    from ..tinygraph import graph_from_rays
 
     toy = graph_from_rays([[0, 1, 2, 3], [4, 1, 5], [6, 2, 7, 3], [0, 5, 7]], 9, hit=[True, True, True, False])
     failed = {}
@@ -412,7 +412,7 @@ def _choose(requested: list[str] | None, default: tuple[str, ...] | list[str], k
 
 
 def _choose_methods(requested: list[str] | None, notes: list[str]) -> list[str]:
-    from .solvers import METHODS, available_methods
+    from ..solvers import METHODS, available_methods
 
     available = available_methods()
     if requested is None:

@@ -10,11 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from slam_ogm.datasets.carmen import CarmenLog, find_no_return_value, read_carmen, write_carmen
+from tests.data import require_data
+
+from slam_ogm.datasets.carmen import CarmenLog, find_no_return_value, read_carmen
+from slam_ogm.datasets.carmen_writer import write_carmen
 from slam_ogm.errors import UserError
 from slam_ogm.scans import LaserScans
 
-RADISH = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "radish"
 
 
 def random_scans(seed: int = 0, n_scans: int = 25, n_beams: int = 181, *, truth: bool = True,
@@ -350,9 +352,7 @@ RADISH_LOGS = {"intel": (910, 180, 81.83, 2.06), "aces": (440, 180, 50.0, 2.34),
 
 
 def radish_log(name: str, **kwargs) -> CarmenLog:
-    path = RADISH / f"{name}-corrected.log.gz"
-    if not path.exists():
-        pytest.skip(f"Radish log not found: {path} (shared/data is not beside this checkout)")
+    path = require_data("radish", f"{name}-corrected.log.gz")
     return read_carmen(path, progress=False, **kwargs)
 
 

@@ -14,14 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import MappingConfig
-from .atomic import atomic_output, ensure_dir, write_json
-from .mapio import save_map
-from .metrics import format_metrics_table, map_metrics
-from .pipeline import build_graph, run_solver
-from .plots import map_image, plot_map_rows
+from ..config import MappingConfig
+from ..atomic import atomic_output, ensure_dir, write_json
+from ..mapio import save_map
+from ..metrics import format_metrics_table, map_metrics
+from ..pipeline import build_graph, run_solver
+from ..plots import map_image, plot_map_rows
 from .progress import SolverProgress
-from .scans import LaserScans
+from ..scans import LaserScans
 
 
 @dataclass
@@ -37,8 +37,8 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
                 budget: float = 30.0, seed: int = 0, odometry: str = "auto", truth_world=None,
                 progress: bool = True) -> ScanToMapResult:
     """Estimate the trajectory of `scans`, map with `method` and the ISM, write everything to `out`."""
-    from .datasets.trajectory import write_trajectory
-    from .poses.estimate import evaluate_on_log
+    from ..datasets.trajectory import write_trajectory
+    from ..poses.estimate import evaluate_on_log
 
     out = Path(out)
     ensure_dir(out)
@@ -94,7 +94,7 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
 def _plot_trajectories(path, grid, maps, panels, reference, estimate, laser_odometry):
     import matplotlib.pyplot as plt
 
-    from .plots import save_figure
+    from ..plots import save_figure
 
     img = dict(panels).get(next((k for k in maps if k.endswith("_estimated") and not k.startswith("ism")),
                                 next(iter(maps))))

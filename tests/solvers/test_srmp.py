@@ -13,7 +13,7 @@ from slam_ogm.models import SensorModel
 from slam_ogm.solvers import get_solver, srmp
 from slam_ogm.tinygraph import graph_from_rays
 
-from .oracle import all_labellings, exact_minimum
+from tests.oracle import all_labellings, exact_minimum
 
 MODELS = {"pcsm": SensorModel("pcsm"), "gsm": SensorModel("gsm", sigma=0.7, gsm_free_energy=6.0)}
 

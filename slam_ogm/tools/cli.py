@@ -11,7 +11,7 @@ import math
 import sys
 from pathlib import Path
 
-from .errors import UserError
+from ..errors import UserError
 
 METHOD_CHOICES = ("ism", "mh", "mh-heat", "bp-sum", "bp-max", "dd", "srmp")
 
@@ -79,19 +79,6 @@ def add_solver_args(p, *, default_method="ism"):
                    help="trace free space this far for no-return beams; farther hits count as no return")
     p.add_argument("--max-cells", type=_positive(int), default=50_000_000, help="refuse larger grids (default 50 M)")
     p.add_argument("--margin", type=_nonneg_float, default=1.0, help="metres of grid around the data (default 1)")
-
-
-def mapping_config(args):
-    from .config import MappingConfig
-    from .models import SensorModel
-
-    options = {}
-    if getattr(args, "step", None) is not None:
-        options["alpha"] = args.step
-    return MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
-                         max_cells=args.max_cells, method=args.method,
-                         model=SensorModel(kind=args.model, sigma=args.sigma), max_iters=args.iters,
-                         max_seconds=args.seconds, seed=args.seed, gap_tol=args.gap, options=options)
 
 
 def build_parser() -> argparse.ArgumentParser:

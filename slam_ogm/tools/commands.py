@@ -5,19 +5,32 @@ from __future__ import annotations
 import math
 
 
-from .errors import UserError
+from ..errors import UserError
 from .progress import SolverProgress
 
 
+def mapping_config(args):
+    from ..config import MappingConfig
+    from ..models import SensorModel
+
+    options = {}
+    if getattr(args, "step", None) is not None:
+        options["alpha"] = args.step
+    return MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
+                         max_cells=args.max_cells, method=args.method,
+                         model=SensorModel(kind=args.model, sigma=args.sigma), max_iters=args.iters,
+                         max_seconds=args.seconds, seed=args.seed, gap_tol=args.gap, options=options)
+
+
 def load_world_arg(args_world, size):
-    from .datasets.worlds import load_world
+    from ..datasets.worlds import load_world
 
     return load_world(args_world, size=None if size is None else tuple(size))
 
 
 def cmd_simulate(args) -> int:
-    from .datasets.carmen import write_carmen
-    from .datasets.simulated import LaserConfig, simulate
+    from ..datasets.carmen_writer import write_carmen
+    from ..datasets.simulated import LaserConfig, simulate
 
     world = load_world_arg(args.world, args.world_size)
     scans = simulate(world, seconds=args.seconds, seed=args.seed, laser=LaserConfig(noise_sigma=args.noise))
@@ -29,7 +42,7 @@ def cmd_simulate(args) -> int:
 
 def load_scans(args):
     """The log's scans, with the poses that --poses asks for."""
-    from .datasets.carmen import read_carmen
+    from ..datasets.carmen import read_carmen
 
     log = read_carmen(args.log, strict=args.strict, max_range=args.max_range, laser_offset=args.laser_offset)
     scans = log.scans
@@ -38,7 +51,7 @@ def load_scans(args):
     if args.poses == "log":
         return scans
     if args.poses == "estimate":
-        from .poses.estimate import estimate_poses
+        from ..poses.estimate import estimate_poses
 
         if scans.odometry is not None and not scans.has_independent_odometry:
             raise UserError(f"{args.log}: its odometry fields repeat its (corrected) poses, so there is no "
@@ -48,7 +61,7 @@ def load_scans(args):
         print(f"estimated {scans.n_scans} poses with kiss-icp + gtsam "
               f"({est.n_loop_closures} loop closures)")
         return scans.with_poses(est.poses)
-    from .datasets.trajectory import read_trajectory
+    from ..datasets.trajectory import read_trajectory
 
     poses, _ = read_trajectory(args.poses, n_scans=scans.n_scans)
     return scans.with_poses(poses)
@@ -64,9 +77,8 @@ def summarise(result, graph, seconds: float) -> str:
 
 
 def cmd_map(args) -> int:
-    from .cli import mapping_config
-    from .mapio import grid_from_yaml, save_map
-    from .pipeline import build_graph, run_solver
+    from ..mapio import grid_from_yaml, save_map
+    from ..pipeline import build_graph, run_solver
 
     config = mapping_config(args)
     truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
@@ -77,7 +89,7 @@ def cmd_map(args) -> int:
         result = run_solver(graph, config, callback=bar.update)
     metrics = None
     if truth_world is not None:
-        from .metrics import map_metrics
+        from ..metrics import map_metrics
 
         metrics = map_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed)
     paths = save_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
@@ -94,12 +106,12 @@ def cmd_run(args) -> int:
 
     truth_world = None
     if args.log is None:
-        from .datasets.simulated import simulate
+        from ..datasets.simulated import simulate
 
         truth_world = load_world_arg(args.world, args.world_size)
         scans = simulate(truth_world, seconds=args.sim_seconds, seed=args.seed)
     else:
-        from .datasets.carmen import read_carmen
+        from ..datasets.carmen import read_carmen
 
         scans = read_carmen(args.log, laser_offset=args.laser_offset).scans
     scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
@@ -125,7 +137,7 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .atomic import ensure_dir, write_json
+    from ..atomic import ensure_dir, write_json
     from .bench import run_bench
 
     ensure_dir(args.json.parent)  # fail before the benchmark, not after it

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from slam_ogm.cli import main
+from slam_ogm.tools.cli import main
 
 
 def run(argv, capsys):
@@ -75,7 +75,7 @@ def test_user_errors_are_one_line_exit_2_and_leave_nothing(argv, message, sim_lo
 def test_garbage_log_is_a_clean_error(tmp_path):
     bad = tmp_path / "bad.log"
     bad.write_bytes(b"\x00\x01\x02 not a log\n")
-    proc = subprocess.run([sys.executable, "-m", "slam_ogm.cli", "map", str(bad), "--out", str(tmp_path / "m")],
+    proc = subprocess.run([sys.executable, "-m", "slam_ogm", "map", str(bad), "--out", str(tmp_path / "m")],
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import gtsam
 import numpy as np
 import pytest
+
+from tests.data import require_data
 
 from slam_ogm.datasets.simulated import simulate
 from slam_ogm.errors import UserError
@@ -18,7 +19,6 @@ from slam_ogm.se2 import integrate_motions, relative_motions, se2_between, se2_c
 from slam_ogm.poses.odometry import build_grid, icp_2d, translation_information, translation_observability
 from slam_ogm.scans import LaserScans
 
-RADISH = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "radish"
 
 
 def room_points(spacing: float = 0.05) -> np.ndarray:
@@ -204,9 +204,7 @@ def test_estimate_ignores_logged_poses_and_survives_empty_scans(cave_run):
 
 
 def test_key_frame_log_with_noisy_odometry():
-    path = RADISH / "intel-corrected.log.gz"
-    if not path.exists():
-        pytest.skip(f"Radish log not found: {path} (shared/data is not beside this checkout)")
+    path = require_data("radish", "intel-corrected.log.gz")
     from slam_ogm.datasets.carmen import read_carmen
     scans = read_carmen(path, progress=False).scans.subset(slice(0, 200))
     ev = evaluate_on_log(scans, 0)

@@ -7,18 +7,18 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .config import MappingConfig
-from .atomic import atomic_output, ensure_dir, write_json
-from .mapio import save_map
-from .metrics import format_metrics_table, map_metrics
-from .pipeline import build_graph, run_solver
-from .plots import map_image, plot_map_rows
+from ..config import MappingConfig
+from ..atomic import atomic_output, ensure_dir, write_json
+from ..mapio import save_map
+from ..metrics import format_metrics_table, map_metrics
+from ..pipeline import build_graph, run_solver
+from ..plots import map_image, plot_map_rows
 from .progress import SolverProgress
-from .solvers import available_methods
+from ..solvers import available_methods
 
 def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.0, resolution: float = 0.05,
              seed: int = 0) -> dict:
-    from .datasets.simulated import simulate
+    from ..datasets.simulated import simulate
 
     out = Path(out)
     ensure_dir(out)

@@ -14,17 +14,17 @@ import time
 
 import numpy as np
 
-from .config import MappingConfig
-from .errors import UserError
-from .grid import GridSpec
-from .raytrace import trace_rays
-from .solvers.ism import ism_logodds
+from ..config import MappingConfig
+from ..errors import UserError
+from ..grid import GridSpec
+from ..raytrace import trace_rays
+from ..solvers.ism import ism_logodds
 
 SOLVER_ITERS = {"bp-sum": 5, "bp-max": 5, "dd": 10, "mh": 2, "mh-heat": 2, "srmp": 5}
 
 
 def cave_world():
-    from .datasets.worlds import load_world, stage_world_path
+    from ..datasets.worlds import load_world, stage_world_path
 
     path = stage_world_path("cave")
     return load_world(str(path) if path is not None else "cave")
@@ -89,7 +89,7 @@ def bench_octomap(scans, resolution: float, repeats: int, max_scans: int | None 
 
 
 def _solver_child(conn, graph, method: str, iters: int, budget: float) -> None:
-    from .pipeline import run_solver
+    from ..pipeline import run_solver
 
     config = MappingConfig(method=method, max_iters=1, max_seconds=budget)
     run_solver(graph, config)  # compile outside the figures
@@ -115,7 +115,7 @@ def _solver_child(conn, graph, method: str, iters: int, budget: float) -> None:
 
 
 def bench_solvers(graph, budget: float) -> dict:
-    from .solvers import available_methods
+    from ..solvers import available_methods
 
     ctx = mp.get_context("fork")
     out = {}
@@ -153,9 +153,9 @@ def bench_poses(cave_scans, quick: bool) -> dict:
     Simulated cave (its drifting simulated odometry as prior) and, when the data is there,
     intel-corrected with seeded synthetic odometry noise (its corrected poses are the reference).
     """
-    from .metrics import map_metrics
-    from .pipeline import build_graph, run_solver
-    from .poses.estimate import evaluate_on_log
+    from ..metrics import map_metrics
+    from ..pipeline import build_graph, run_solver
+    from ..poses.estimate import evaluate_on_log
 
     out = {}
     ev = evaluate_on_log(cave_scans, 0)
@@ -174,7 +174,7 @@ def bench_poses(cave_scans, quick: bool) -> dict:
     if quick:
         out["intel"] = {"skipped": "--quick"}
     elif intel.exists():
-        from .datasets.carmen import read_carmen
+        from ..datasets.carmen import read_carmen
 
         ev = evaluate_on_log(read_carmen(intel, progress=False).scans, 0)
         out["intel"] = {"ate_rmse_odometry_m": ev.ate_odometry, "ate_rmse_estimate_m": ev.ate_estimate,
@@ -185,9 +185,9 @@ def bench_poses(cave_scans, quick: bool) -> dict:
 
 
 def _shared_data():
-    from pathlib import Path
+    from ..datasets.locate import candidate_roots, data_root
 
-    return Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    return data_root() or candidate_roots()[-1]
 
 
 def _first_time(trace: np.ndarray, reached) -> float:
@@ -208,8 +208,8 @@ def warm_start_fraction(scans, *, model=None, resolution: float = 0.05, prefix_f
     to reach the cold run's final energy and its final relative gap (inf: never reached).
     The prefix run's own time is not counted: it is the mapping done before the scans came.
     """
-    from .models import SensorModel
-    from .solvers.srmp import solve
+    from ..models import SensorModel
+    from ..solvers.srmp import solve
 
     model = SensorModel() if model is None else model
     if not (0.0 < prefix_fraction < 1.0):
@@ -244,7 +244,7 @@ def bench_warm_start(scans, quick: bool) -> dict:
 
 def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, budget: float = 30.0,
               poses: bool = True) -> dict:
-    from .datasets.simulated import simulate
+    from ..datasets.simulated import simulate
 
     world = cave_world()
     seconds = 30.0 if quick else 120.0

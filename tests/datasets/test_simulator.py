@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+
+from tests.data import require_data
 from PIL import Image
 
 from slam_ogm.datasets.simulated import (LaserConfig, OdometryNoise, WanderConfig, cast_scans, simulate,
@@ -15,7 +16,6 @@ from slam_ogm.datasets.worlds import World, label_regions, load_world, stage_wor
 from slam_ogm.errors import UserError
 from slam_ogm.grid import GridSpec
 
-SHARED_STAGE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "stage"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -338,9 +338,8 @@ def test_builtin_world_sizes():
 
 
 def test_stage_cave_loads_with_stage_size():
-    path = stage_world_path("cave")
-    if path is None:
-        pytest.skip(f"Stage bitmaps not present at {SHARED_STAGE}")
+    path = require_data("stage", "cave.png")
+    assert stage_world_path("cave") == path
     world = load_world(path)
     assert world.shape == (500, 500)
     assert world.size == (16.0, 16.0)
