@@ -16,13 +16,16 @@ out, so each solver gathers and scatters its own per-edge state around them.
 
 from __future__ import annotations
 
+import math
 import zlib
 
 import numpy as np
 from numba import njit
 
 from .errors import UserError
-from .models import GSM, P_GSM_FREE, P_HIT_FREE, P_HIT_LAST, P_INV2VAR, P_KIND, P_LOGNORM, P_MISS_FREE, P_OTHER
+from .models import (BEAM, GSM, P_B_HIT, P_B_LAMBDA, P_B_MAX, P_B_MISS_FREE, P_B_MISS_OCC, P_B_OFFSET, P_B_PASS, P_B_RANDD,
+                     P_B_SHORT, P_B_CELL2, P_B_SIGMA0, P_B_SIGMA1, P_B_SIGMA_ZMAX, P_B_ZMAX, P_GSM_FREE, P_HIT_FREE, P_HIT_LAST,
+                     P_INV2VAR, P_KIND, P_LOGNORM, P_MISS_FREE, P_OTHER)
 
 
 @njit(cache=True)
@@ -45,7 +48,7 @@ def energy(graph, model, labels: np.ndarray) -> float:
 
 def graph_args(graph, model) -> tuple:
     """The arrays every factor kernel takes, in order, after the model parameters."""
-    return (model.params(), graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
+    return (model.params(getattr(graph, "max_range", float("nan")), graph.grid.resolution), graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
             float(graph.dist_scale))
 
 
@@ -53,12 +56,55 @@ def graph_args(graph, model) -> tuple:
 # Allocation-free energy of a labelling
 # ----------------------------------------------------------------------------------------------
 
+_BEAM_CUT = 8.0  # beyond 8 sigma the hit density is below 1e-14 of its peak: left out
+
+
+@njit(cache=True, inline="always")
+def _beam_theta(params, hit, z, d, at_end):
+    """BEAM's energy (models.py) of a ray whose first occupied cell is at distance d (or none: at_end).
+
+    Far from the end (beyond _BEAM_CUT sigmas) the energy is a constant and costs one compare;
+    exp and log are paid only for the few cells near the end.
+    """
+    if hit:
+        if at_end:
+            s = params[P_B_SIGMA_ZMAX]
+            u = (z - params[P_B_ZMAX]) / s
+            p = params[P_B_SHORT] * np.exp(-params[P_B_LAMBDA] * z) + params[P_B_RANDD]
+            if abs(u) < _BEAM_CUT:
+                p += params[P_B_MAX] * np.exp(-0.5 * u * u) / (2.5066282746310002 * s)
+            return params[P_B_OFFSET] - np.log(p)
+        lin = params[P_B_SIGMA0] + params[P_B_SIGMA1] * z
+        s2 = lin * lin + params[P_B_CELL2]
+        e = z - d
+        if e > 0.0 and e * e >= _BEAM_CUT * _BEAM_CUT * s2:  # far before the end: only a random reading explains it
+            return params[P_B_PASS]
+        p = params[P_B_RANDD]
+        if e < 0.0:
+            p += params[P_B_SHORT] * np.exp(-params[P_B_LAMBDA] * z)
+        if e * e < _BEAM_CUT * _BEAM_CUT * s2:
+            p += params[P_B_HIT] * np.exp(-0.5 * e * e / s2) / np.sqrt(s2)
+        return params[P_B_OFFSET] - np.log(p)
+    if at_end:
+        return params[P_B_MISS_FREE]
+    lin = params[P_B_SIGMA0] + params[P_B_SIGMA1] * d
+    s2 = lin * lin + params[P_B_CELL2]
+    e = params[P_B_ZMAX] - d
+    if e > 0.0 and e * e >= _BEAM_CUT * _BEAM_CUT * s2:
+        return params[P_B_MISS_OCC]
+    # a hit at d read at or past z_max: the normal upper tail Q(v) = erfc(v / sqrt 2) / 2
+    return params[P_B_OFFSET] - np.log(params[P_B_MAX] + params[P_B_HIT] * 1.2533141373155001
+                                       * math.erfc(e / np.sqrt(2.0 * s2)))
+
+
 @njit(cache=True, inline="always")
 def theta_first_hit(params, hit, z, dist, dist_scale, n, m):
     """theta_f from values at hand: the ray's return flag `hit`, range `z` and length `n`, and
-    `dist` (fixed point) of its m-th edge, read only by GSM when m < n. The one place that
-    turns a first-occupied position into an energy; `ray_energies` fills a whole table of it.
+    `dist` (fixed point) of its m-th edge, read only by GSM and BEAM when m < n. The one place
+    that turns a first-occupied position into an energy; `ray_energies` fills a whole table of it.
     """
+    if params[P_KIND] == BEAM:
+        return _beam_theta(params, hit, z, dist * dist_scale, m == n)
     if params[P_KIND] == GSM:
         if m == n:
             return params[P_GSM_FREE] if hit else params[P_LOGNORM]
@@ -321,4 +367,44 @@ def warm_edge_values(graph, state: dict, key: str) -> np.ndarray:
                         f"this graph's")
     out = np.zeros(graph.n_edges, dtype=np.float32)
     out[:e0] = values
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Ties: cells no ray can see
+# ----------------------------------------------------------------------------------------------
+
+@njit(cache=True)
+def _shadow_marks(ray_ptr, ray_cells, hit, labels, seen_free, shadowed):
+    for f in range(ray_ptr.shape[0] - 1):
+        start = ray_ptr[f]
+        n = ray_ptr[f + 1] - start
+        m = n
+        for k in range(n):
+            c = ray_cells[start + k]
+            if labels[c] != 0:
+                m = k
+                break
+            seen_free[c] = True
+        if hit[f]:
+            for k in range(m + 1, n):
+                shadowed[ray_cells[start + k]] = True
+
+
+def fill_shadows(graph, labels: np.ndarray) -> np.ndarray:
+    """`labels` with every shadowed cell occupied; the energy is exactly the same.
+
+    A cell is shadowed when each ray that reaches it crosses an occupied cell first, and
+    at least one of them is a return that ends at or beyond it: no ray can tell whether
+    it is free, so a first-hit energy leaves it at a tie (and each solver breaks the tie
+    its own way: BP-max mostly occupied, DD and SRMP free). The returns say the stretch
+    between the first occupied cell and the measured range is the obstacle's, so the tie
+    goes to occupied: thick walls, as a bitmap floor plan has them.
+    """
+    labels = np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1)
+    seen_free = np.zeros(graph.n_cells, dtype=np.bool_)
+    shadowed = np.zeros(graph.n_cells, dtype=np.bool_)
+    _shadow_marks(graph.ray_ptr, graph.ray_cells, graph.hit, labels, seen_free, shadowed)
+    out = labels.copy()
+    out[shadowed & ~seen_free] = 1
     return out

@@ -14,6 +14,28 @@ patterns "first occupied cell is the m-th"; all-free (the paper's "otherwise") c
 `gsm_free_energy` for a ray with a return; a no-return ray is read as z = its traced
 length, so its all-free case costs log(sqrt(2 pi) sigma), a perfect match.
 
+BEAM, a calibrated mixture in the spirit of Thrun's beam model (Probabilistic Robotics
+Sec. 6.3; Thrun 2003, "Learning occupancy grid maps with forward sensor models"), energies
+-log p(z | first occupied cell at distance d), with range noise sigma(r) = sigma0 + sigma1 r
+(combined with a cell term c = cell_sigma * resolution as sqrt(sigma(r)^2 + c^2) wherever
+sigma appears below) and phi(x; mu, s) the normal density:
+    ray with a return z, first occupied cell at d:
+        p = w_hit phi(z; d, sigma(z)) + w_short lambda e^(-lambda z) [z < d] + w_rand / z_max
+    ray with a return z, all free (whatever stopped it lies beyond the ray's last cell):
+        p = w_short lambda e^(-lambda z) + w_rand / z_max + w_max phi(z; z_max, sigma(z_max))
+        (the last term: a no-return read short by noise, as Stage's lasernoise makes them)
+    no-return ray, first occupied cell at d:
+        P = w_max + w_hit Q((z_max - d) / sigma(d))   (a failed return, or noise pushing a hit past z_max)
+    no-return ray, all free:  P = w_hit + w_max
+Energies are -log p plus one constant, log of an upper bound of p, so that they are >= 0.
+The hit term is what makes the end of a ray soft: a cell crossed within about sigma of the
+measured range may be the one that stopped the beam, so a ray grazing a wall does not
+vote it free. The cell term (default one cell) is there because a cell is occupied when any
+part of it is, so a beam may pass its free part and stop a cell later: where in its cell
+the surface lies is unknown. In quadrature it leaves a noisy sensor's sigma(r) nearly as
+it is, and `calibrate` fits sigma0, sigma1 of the sensor alone. Far from the end a crossed occupied cell costs the constant -log(w_rand / z_max).
+`slam_ogm.calibrate` fits the weights, sigma0, sigma1 and lambda to a log.
+
 This "first-hit" form covers every labelling of the ray exactly, so each per-factor
 kernel (energy, slave minimum, min-marginals, sum-product messages) is O(n) with prefix
 and suffix scans. The model travels to numba kernels as a small float64 vector.
@@ -29,9 +51,17 @@ from .errors import UserError
 
 PCSM = 0
 GSM = 1
+BEAM = 2
+MODEL_KINDS = ("pcsm", "gsm", "beam")
 
 # Layout of the parameter vector handed to kernels.
 P_KIND, P_HIT_LAST, P_HIT_FREE, P_OTHER, P_MISS_FREE, P_INV2VAR, P_LOGNORM, P_GSM_FREE = range(8)
+# BEAM: weights (a density's w / (sqrt(2 pi))), noise, short-reading rate, max range and the
+# energies that do not depend on the cell (precomputed so that most cells cost one compare).
+(P_B_HIT, P_B_SHORT, P_B_MAX, P_B_RANDD, P_B_SIGMA0, P_B_SIGMA1, P_B_LAMBDA, P_B_ZMAX, P_B_PASS,
+ P_B_MISS_OCC, P_B_MISS_FREE, P_B_SIGMA_ZMAX, P_B_OFFSET, P_B_CELL2) = range(8, 22)
+N_PARAMS = 22
+BEAM_FIELDS = ("w_hit", "w_short", "w_max", "w_rand", "sigma0", "sigma1", "lambda_short")
 
 
 @dataclass(frozen=True)
@@ -43,16 +73,41 @@ class SensorModel:
     e_miss_free: float = 1.0
     sigma: float = 0.05
     gsm_free_energy: float = 50.0
+    # BEAM (see the module docstring); weights are normalised to sum 1
+    w_hit: float = 0.8
+    w_short: float = 0.05
+    w_max: float = 0.1
+    w_rand: float = 0.05
+    sigma0: float = 0.01
+    sigma1: float = 0.01
+    lambda_short: float = 1.0
+    z_max: float = 0.0  # sensor's no-return range; 0: the scans' (taken from the ray graph)
+    cell_sigma: float = 1.0  # cells added to sigma(r): where in its cell the surface lies is unknown
 
     def __post_init__(self) -> None:
-        if self.kind not in ("pcsm", "gsm"):
-            raise UserError(f"unknown sensor model {self.kind!r}: choose pcsm or gsm")
+        if self.kind not in MODEL_KINDS:
+            raise UserError(f"unknown sensor model {self.kind!r}: choose {', '.join(MODEL_KINDS)}")
         if not (self.sigma > 0):
             raise UserError(f"GSM sigma must be positive, got {self.sigma}")
+        if self.kind == "beam":
+            for name in BEAM_FIELDS + ("z_max", "cell_sigma"):
+                v = getattr(self, name)
+                if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                    raise UserError(f"beam model {name} must be a number >= 0, got {v!r}")
+            if not (self.w_hit > 0 and self.w_rand > 0):
+                raise UserError(f"beam model w_hit and w_rand must be positive, got {self.w_hit}, {self.w_rand}")
 
-    def params(self) -> np.ndarray:
-        p = np.zeros(8, dtype=np.float64)
-        p[P_KIND] = PCSM if self.kind == "pcsm" else GSM
+    def beam_params(self) -> dict:
+        """The beam model's fitted quantities (what `calibrate` writes and --model-params reads)."""
+        return {k: float(getattr(self, k)) for k in BEAM_FIELDS + ("z_max",)}
+
+    def params(self, max_range: float = float("nan"), resolution: float = 0.0) -> np.ndarray:
+        """The kernels' parameter vector; `max_range` is the scans' no-return range (BEAM's default z_max),
+        `resolution` the grid's cell size (BEAM adds cell_sigma cells to its noise)."""
+        p = np.zeros(N_PARAMS, dtype=np.float64)
+        p[P_KIND] = {"pcsm": PCSM, "gsm": GSM, "beam": BEAM}[self.kind]
+        if self.kind == "beam":
+            _beam_params(self, max_range, resolution, p)
         p[P_HIT_LAST] = self.e_hit_last
         p[P_HIT_FREE] = self.e_hit_free
         p[P_OTHER] = self.e_other
@@ -61,3 +116,38 @@ class SensorModel:
         p[P_LOGNORM] = np.log(np.sqrt(2.0 * np.pi) * self.sigma)
         p[P_GSM_FREE] = self.gsm_free_energy
         return p
+
+
+def beam_sigma(model: SensorModel, r, resolution: float):
+    """The beam model's noise at range r on a grid of `resolution`: sqrt(sigma(r)^2 + cell term^2)."""
+    return np.sqrt((model.sigma0 + model.sigma1 * np.asarray(r, dtype=np.float64)) ** 2
+                   + (model.cell_sigma * float(resolution)) ** 2)
+
+
+def _beam_params(model: SensorModel, max_range: float, resolution: float, p: np.ndarray) -> None:
+    z_max = model.z_max if model.z_max > 0 else float(max_range)
+    if not (np.isfinite(z_max) and z_max > 0):
+        raise UserError("beam model: no maximum range known (set z_max, or trace the scans with one)")
+    total = model.w_hit + model.w_short + model.w_max + model.w_rand
+    w_hit, w_short, w_max, w_rand = (w / total for w in (model.w_hit, model.w_short, model.w_max, model.w_rand))
+    p[P_B_HIT] = w_hit / np.sqrt(2.0 * np.pi)
+    p[P_B_SHORT] = w_short * model.lambda_short
+    p[P_B_MAX] = w_max
+    p[P_B_RANDD] = w_rand / z_max
+    p[P_B_SIGMA0] = model.sigma0
+    p[P_B_CELL2] = (model.cell_sigma * float(resolution)) ** 2
+    if not (model.sigma0 > 0 or model.sigma1 > 0 or p[P_B_CELL2] > 0):
+        raise UserError("beam model needs sigma0 > 0, sigma1 > 0 or cell_sigma > 0")
+    p[P_B_SIGMA1] = model.sigma1
+    p[P_B_LAMBDA] = model.lambda_short
+    p[P_B_ZMAX] = z_max
+    p[P_B_SIGMA_ZMAX] = float(beam_sigma(model, z_max, resolution))
+    # log of an upper bound on every p (density or probability): energies come out >= 0, so
+    # that a relative gap (energy - bound) / energy means something (sigma is smallest at r = 0;
+    # a sensor without any floor is bounded at 0.1 m)
+    s_min = float(beam_sigma(model, 0.0, resolution)) or float(beam_sigma(model, 0.1, resolution))
+    top = p[P_B_HIT] / s_min + p[P_B_SHORT] + p[P_B_RANDD] + w_max / (np.sqrt(2.0 * np.pi) * p[P_B_SIGMA_ZMAX])
+    p[P_B_OFFSET] = max(float(np.log(min(top, 1e300))), 0.0)
+    p[P_B_PASS] = -np.log(w_rand / z_max) + p[P_B_OFFSET]
+    p[P_B_MISS_OCC] = (-np.log(w_max) if w_max > 0 else 700.0) + p[P_B_OFFSET]
+    p[P_B_MISS_FREE] = -np.log(w_hit + w_max) + p[P_B_OFFSET]

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 from .config import MappingConfig
 from .errors import UserError
+from .factors import fill_shadows
 from .grid import GridSpec, check_cell_budget
 from .raytrace import RayGraph, trace_rays
 from .scans import LaserScans
@@ -26,7 +27,7 @@ def build_graph(scans: LaserScans, config: MappingConfig, grid: GridSpec | None 
                                    max_cells=config.max_cells)
     else:
         check_cell_budget(grid.nx, grid.ny, grid.resolution, config.max_cells)
-    graph = trace_rays(scans, grid, usable_range=config.usable_range)
+    graph = trace_rays(scans, grid, usable_range=config.usable_range, min_chord=config.min_chord)
     if graph.n_rays == 0:
         raise UserError(f"no beam of {scans.name or 'the scans'} crosses the grid (origin {grid.origin}, "
                         f"{grid.nx} x {grid.ny} cells of {grid.resolution} m): is it the right grid?")
@@ -49,7 +50,10 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, **extra
             if k == "gap_tol":
                 log.warning("%s has no bound: --gap is ignored", config.method)
             kwargs.pop(k)
-    return solve(graph, config.model, **kwargs)
+    result = solve(graph, config.model, **kwargs)
+    if config.fill_shadows and config.method != "ism":
+        result.labels = fill_shadows(graph, result.labels)  # energy-neutral: Result.energy still holds
+    return result
 
 
 def _accepted_options(solve) -> set[str] | None:

@@ -50,6 +50,7 @@ class RayGraph:
     hit: np.ndarray
     ray_range: np.ndarray
     scan_ptr: np.ndarray
+    max_range: float = float("nan")  # the sensor's no-return range (what a sensor model may need)
     _transpose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _observed: np.ndarray | None = field(default=None, repr=False)
 
@@ -210,9 +211,13 @@ def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, ox, oy, re
 
 
 @njit(cache=True, inline="always")
-def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, cells, dist, start):
-    """Amanatides–Woo walk from (su,sv) to (eu,ev); writes exactly |dix|+|diy|+1 cells.
+def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, min_chord, cells, dist, start):
+    """Amanatides–Woo walk from (su,sv) to (eu,ev) over its |dix|+|diy|+1 cells; returns how many it wrote.
 
+    A cell whose chord (the length of the ray inside it, in cells) is below `min_chord` is
+    skipped, except the cell the ray ends in: a ray that only clips a cell's corner says
+    next to nothing about that cell, and counting it as "free" like a ray through its
+    centre is what erases walls that grazing rays cross.
     The step count is fixed in advance and an axis with no steps left is parked at
     t = inf, so round-off in the crossing parameters can reorder two nearly
     simultaneous crossings but never add, drop or overshoot a cell.
@@ -238,9 +243,13 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, cells, dist, start):
     # distance in fixed-point units at parameter sum s = t_enter + t_exit: a + b * s (+0.5 rounds)
     a = d0 * inv_scale + 0.5
     b = 0.5 * seg_len * inv_scale
+    # chord below min_chord cells <=> parameter interval below t_min
+    length_cells = np.sqrt(du * du + dv * dv)
+    t_min = min_chord / length_cells if length_cells > 0 else 0.0
     cell = iy * nx + ix
     n = left_x + left_y + 1
     t_enter = 0.0
+    w = start
     for j in range(n - 1):
         if t_max_x < t_max_y:
             t_exit = t_max_x
@@ -253,20 +262,37 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, cells, dist, start):
             t_max_y = t_max_y + t_delta_y if left_y > 0 else np.inf
             nxt = cell + step_y
         t_exit = min(max(t_exit, t_enter), 1.0)
-        cells[start + j] = cell
-        dist[start + j] = np.uint16(a + b * (t_enter + t_exit))
+        if t_exit - t_enter >= t_min:
+            cells[w] = cell
+            dist[w] = np.uint16(a + b * (t_enter + t_exit))
+            w += 1
         cell = nxt
         t_enter = t_exit
-    cells[start + n - 1] = cell
-    dist[start + n - 1] = np.uint16(a + b * (t_enter + 1.0))
-    return n
+    cells[w] = cell
+    dist[w] = np.uint16(a + b * (t_enter + 1.0))
+    return w + 1 - start
 
 
 @njit(cache=True)
-def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, cells, dist):
+def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist):
+    """Walk every ray into its slot of the CSR (sized for all its cells) and compact the kept edges.
+
+    ray_ptr is rewritten to the compacted layout; returns the number of edges kept. Each
+    ray's kept edges move only towards the front, so compaction in place is safe.
+    """
+    w = 0
     for f in range(ray_ptr.shape[0] - 1):
-        _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
-              cells, dist, ray_ptr[f])
+        s = ray_ptr[f]
+        k = _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
+                  min_chord, cells, dist, s)
+        if w != s:
+            for j in range(k):
+                cells[w + j] = cells[s + j]
+                dist[w + j] = dist[s + j]
+        ray_ptr[f] = w
+        w += k
+    ray_ptr[ray_ptr.shape[0] - 1] = w
+    return w
 
 
 @njit(cache=True)
@@ -283,7 +309,8 @@ def _transpose(ray_cells, n_cells, cell_ptr, cell_edges):
         fill[c] += 1
 
 
-def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None) -> RayGraph:
+def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
+               min_chord: float = 0.0) -> RayGraph:
     """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
 
     Hits farther than `usable_range` (default: max_range) are treated as no-return
@@ -317,6 +344,8 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     dist_scale = max(longest, 1e-6) / _DIST_UNITS
     cells = np.empty(n_edges, dtype=np.int32)
     dist = np.empty(n_edges, dtype=np.uint16)
-    _fill_rays(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, cells, dist)
+    kept = _fill_rays(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, float(min_chord), cells, dist)
+    if kept < n_edges:
+        cells, dist = cells[:kept].copy(), dist[:kept].copy()
     return RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=cells, ray_dist=dist, dist_scale=dist_scale, hit=hit,
-                    ray_range=ray_range, scan_ptr=scan_ptr)
+                    ray_range=ray_range, scan_ptr=scan_ptr, max_range=float(scans.max_range))

@@ -29,3 +29,10 @@ def exact_marginals(graph, model) -> np.ndarray:
     xs, es = all_energies(graph, model)
     w = np.exp(-(es - es.min()))
     return (w[:, None] * xs).sum(axis=0) / w.sum()
+
+
+def tiny_beam_model():
+    """The beam model scaled to hand-made graphs (1 m cells, rays of a few cells, 12 m range)."""
+    from slam_ogm.models import SensorModel
+
+    return SensorModel("beam", sigma0=0.6, sigma1=0.05, z_max=12.0, cell_sigma=0.0)

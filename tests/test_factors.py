@@ -12,9 +12,10 @@ from slam_ogm.factors import (edge_signature, energy, first_hit_energy, graph_ar
 from slam_ogm.models import SensorModel
 from slam_ogm.tinygraph import graph_from_rays
 
-from tests.oracle import all_labellings
+from tests.oracle import all_labellings, tiny_beam_model
 
-MODELS = {"pcsm": SensorModel("pcsm"), "gsm": SensorModel("gsm", sigma=0.7, gsm_free_energy=6.0)}
+MODELS = {"pcsm": SensorModel("pcsm"), "gsm": SensorModel("gsm", sigma=0.7, gsm_free_energy=6.0),
+          "beam": tiny_beam_model()}
 
 
 def ray_table(model: SensorModel, n: int, hit: bool, rng: np.random.Generator) -> tuple[np.ndarray, float]:

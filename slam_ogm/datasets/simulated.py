@@ -29,13 +29,22 @@ _CHUNK_STEPS = 100  # simulation steps per kernel call, so a progress bar can mo
 
 @dataclass(frozen=True)
 class LaserConfig:
-    """Stage's SICK LMS200 model; 12.5 Hz makes 2 minutes ~270,000 readings, as in the paper."""
+    """Stage's SICK LMS200 model; 12.5 Hz makes 2 minutes ~270,000 readings, as in the paper.
+
+    Range noise: a reading r becomes r + (noise_sigma + noise_frac * r) * N(0, 1), the noise
+    sigma(r) = sigma0 + sigma1 r that the beam sensor model assumes. noise_frac alone is
+    Stage's `lasernoise` (every reading times N(1, noise_frac)), which also scatters the
+    no-returns around max_range: those that land below it read as (false) returns, as in
+    the paper's recordings. With noise_frac = 0, hits stay below max_range and no-returns
+    read exactly max_range.
+    """
 
     n_beams: int = 181
     fov: float = math.pi
     max_range: float = 8.0
     noise_sigma: float = 0.0
     rate_hz: float = 12.5
+    noise_frac: float = 0.0
 
     def __post_init__(self) -> None:
         if int(self.n_beams) != self.n_beams or self.n_beams < 1:
@@ -46,6 +55,8 @@ class LaserConfig:
             raise UserError(f"laser max_range must be a positive number, got {self.max_range}")
         if not (math.isfinite(self.noise_sigma) and self.noise_sigma >= 0):
             raise UserError(f"laser noise_sigma must be >= 0, got {self.noise_sigma}")
+        if not (math.isfinite(self.noise_frac) and 0 <= self.noise_frac < 1):
+            raise UserError(f"laser noise_frac must be in [0, 1), got {self.noise_frac}")
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise UserError(f"laser rate_hz must be positive, got {self.rate_hz}")
 
@@ -195,9 +206,16 @@ def cast_scans(world: World, poses: np.ndarray, laser: LaserConfig = LaserConfig
 
 
 def finish_ranges(ranges: np.ndarray, laser: LaserConfig, rng: np.random.Generator | None = None) -> np.ndarray:
-    """float32 readings: Gaussian noise on hits, clipped so hits stay in [0, max_range)."""
+    """float32 readings with the laser's noise (see LaserConfig); hits never go below 0."""
     hit = ranges < laser.max_range
     r = ranges.copy()
+    if laser.noise_frac > 0:
+        if rng is None:
+            raise UserError("a random generator is needed for laser noise")
+        # Stage's lasernoise: every reading, no-returns included, scaled; what lands past max_range is a no-return
+        sigma = laser.noise_sigma * hit + laser.noise_frac * r
+        noisy = r + sigma * rng.standard_normal(r.shape)
+        return np.clip(noisy, 0.0, None).astype(np.float32)
     if laser.noise_sigma > 0:
         if rng is None:
             raise UserError("a random generator is needed for laser noise")
@@ -351,15 +369,22 @@ def simulate_odometry(truth_poses: np.ndarray, seed=0, trans_noise: float = 0.05
 
 def simulate(world: World | str | Path, seconds: float = 120.0, seed: int = 0,
              laser: LaserConfig = LaserConfig(), wander: WanderConfig = WanderConfig(),
-             odometry_noise: OdometryNoise = OdometryNoise(), progress: bool = True) -> LaserScans:
-    """A wander run with laser scans: poses and truth = ground truth, odometry = drifting odometry.
+             odometry_noise: OdometryNoise = OdometryNoise(), progress: bool = True,
+             pose_noise: tuple[float, float] = (0.0, 0.0)) -> LaserScans:
+    """A wander run with laser scans: truth = ground truth, odometry = drifting odometry, and
+    poses = ground truth, or with pose_noise = (sigma_m, sigma_deg) > 0 the ground truth plus
+    independent Gaussian errors per scan (x and y each sigma_m, heading sigma_deg), as the
+    output of an imperfect SLAM front end: the scans are still taken from the true poses.
 
     A progress bar appears on stderr if the run takes longer than a second.
     """
+    sigma_m, sigma_deg = (float(v) for v in pose_noise)
+    if not (math.isfinite(sigma_m) and math.isfinite(sigma_deg) and sigma_m >= 0 and sigma_deg >= 0):
+        raise UserError(f"pose noise must be two numbers >= 0 (metres, degrees), got {pose_noise}")
     if not isinstance(world, World):
         world = load_world(world)
     n = _n_steps(seconds, laser)
-    seeds = np.random.SeedSequence(seed).spawn(3)
+    seeds = np.random.SeedSequence(seed).spawn(4)
     with tqdm(total=2 * n, desc=f"simulating {world.name or 'world'}", unit="step", delay=1.0,
               disable=not progress, leave=False) as bar:
         truth = _wander(world, seconds, seeds[0], wander, laser, progress=bar)
@@ -371,6 +396,11 @@ def simulate(world: World | str | Path, seconds: float = 120.0, seed: int = 0,
     readings = finish_ranges(ranges, laser, np.random.default_rng(seeds[1]))
     odometry = simulate_odometry(truth, seeds[2], odometry_noise.trans_noise,
                                  odometry_noise.rot_noise_deg_per_m, odometry_noise.rot_noise_frac)
-    return LaserScans(poses=truth, ranges=readings, angles=laser.angles, max_range=laser.max_range,
+    poses = truth
+    if sigma_m > 0 or sigma_deg > 0:
+        err = np.random.default_rng(seeds[3]).standard_normal((n, 3)) * [sigma_m, sigma_m, math.radians(sigma_deg)]
+        poses = truth + err
+        poses[:, 2] = np.arctan2(np.sin(poses[:, 2]), np.cos(poses[:, 2]))
+    return LaserScans(poses=poses, ranges=readings, angles=laser.angles, max_range=laser.max_range,
                       timestamps=np.arange(n) / laser.rate_hz, odometry=odometry, truth=truth.copy(),
                       name=f"sim-{world.name}" if world.name else "sim")

@@ -4,8 +4,11 @@ World frame: the bitmap's bottom-left corner is the origin, x to the right, y up
 in metres. The bitmap itself is stored as in an image file (row 0 = top), so a
 pixel (row r, column c) covers x in [c*mx, (c+1)*mx) and y in [(H-1-r)*my, (H-r)*my).
 
-Like a Stage `floorplan` (which has `boundary 1`), everything outside the bitmap
-counts as occupied unless `outside_occupied` is False.
+Like a Stage `floorplan` with `boundary 1` (set for every floorplan in the paper's worlds),
+a bitmap loaded from a file gets a wall around its edge: its outermost ring of pixels is
+made occupied, so the wall lies inside the bitmap, where the truth rasterises it and where
+Stage's recordings see it. Everything outside the bitmap also counts as occupied unless
+`outside_occupied` is False.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from ..errors import UserError
 BUILTIN_WORLDS = ("cave", "office")
 STAGE_WORLDS = ("cave", "hospital_section")
 # Stage scales these bitmaps to the world size of its .world files, not to a fixed pixel size.
-STAGE_SIZES_M = {"cave.png": (16.0, 16.0), "hospital_section.png": (40.0, 18.0)}
+STAGE_SIZES_M = {"cave.png": (16.0, 16.0), "hospital_section.png": (45.25, 18.45)}
 DEFAULT_PIXEL_M = 0.05
 
 
@@ -260,12 +263,21 @@ def stage_world_path(name: str) -> Path | None:
     return path if path is not None and path.is_file() else None
 
 
-def load_world(path_or_name: str | Path, size: tuple[float, float] | None = None) -> World:
+def with_boundary(occ: np.ndarray) -> np.ndarray:
+    """The bitmap with its outermost ring of pixels occupied (Stage's `boundary 1`)."""
+    occ = np.array(occ, dtype=bool, copy=True)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    return occ
+
+
+def load_world(path_or_name: str | Path, size: tuple[float, float] | None = None, *, boundary: bool = True) -> World:
     """A built-in world by name ('cave', 'office') or a black/white bitmap file.
 
     size: (width_m, height_m). Default for a file: Stage's sizes for cave.png (16 x 16)
-    and hospital_section.png (40 x 18), else 0.05 m per pixel. For a built-in world it
+    and hospital_section.png (45.25 x 18.45, the paper's world files), else 0.05 m per pixel. For a built-in world it
     stretches the generated bitmap.
+    boundary: give a bitmap file Stage's boundary wall (its outermost pixels occupied); the
+    built-in worlds have walls of their own.
     """
     if isinstance(path_or_name, str) and path_or_name in BUILTIN_WORLDS:
         world = _builtin(path_or_name)
@@ -274,6 +286,8 @@ def load_world(path_or_name: str | Path, size: tuple[float, float] | None = None
         return World(world.occupied.copy(), _check_size(size, path_or_name), world.name)
     path = Path(path_or_name)
     occ = _read_bitmap(path)
+    if boundary:
+        occ = with_boundary(occ)
     if size is None:
         h, w = occ.shape
         size = STAGE_SIZES_M.get(path.name.lower(), (w * DEFAULT_PIXEL_M, h * DEFAULT_PIXEL_M))

@@ -51,7 +51,7 @@ from numba import njit
 
 from ..errors import UserError
 from ..factors import energy, first_hit_energy, graph_args, theta_first_hit
-from ..models import GSM, P_KIND
+from ..models import P_KIND, PCSM
 from .base import Result, Tracer
 
 LABEL_SOURCES = ("marginals", "sample", "best")
@@ -77,8 +77,8 @@ RAY_STATE = np.dtype([("count", np.int32), ("first", np.int32), ("start", np.int
 
 @njit(cache=True, inline="always")
 def _theta_at(params, hit, z, ray_dist, dist_scale, start, n, m):
-    """factors.theta_first_hit, looking the distance up (GSM only) from the ray's edges start:start+n."""
-    dist = ray_dist[start + m] if (m < n and params[P_KIND] == GSM) else np.uint16(0)
+    """factors.theta_first_hit, looking the distance up (GSM and BEAM only) from the ray's edges start:start+n."""
+    dist = ray_dist[start + m] if (m < n and params[P_KIND] != PCSM) else np.uint16(0)
     return theta_first_hit(params, hit, z, dist, dist_scale, n, m)
 
 

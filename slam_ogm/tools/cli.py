@@ -14,6 +14,7 @@ from pathlib import Path
 from ..errors import UserError
 
 METHOD_CHOICES = ("ism", "mh", "mh-heat", "bp-sum", "bp-max", "dd", "srmp")
+DEFAULT_METHOD = "srmp"  # the best forward-model maps with the beam model (README: how it was decided)
 
 
 def _positive(kind):
@@ -62,12 +63,38 @@ def add_world_args(p):
                    help="physical size of the bitmap in metres (default: known Stage worlds' sizes, else 0.05 m/px)")
 
 
-def add_solver_args(p, *, default_method="ism"):
+def add_graph_args(p):
+    p.add_argument("--resolution", type=_positive(float), default=0.05, help="cell size in metres (default 0.05)")
+    p.add_argument("--min-chord", type=_nonneg_float, default=0.5, metavar="CELLS",
+                   help="a ray crossing a cell for less than this many cells (clipping its corner) says nothing "
+                   "about it; the cell a ray ends in always counts (default 0.5; 0 keeps every crossing)")
+    p.add_argument("--usable-range", type=_positive(float),
+                   help="trace free space this far for no-return beams; farther hits count as no return")
+    p.add_argument("--max-cells", type=_positive(int), default=50_000_000, help="refuse larger grids (default 50 M)")
+    p.add_argument("--margin", type=_nonneg_float, default=1.0, help="metres of grid around the data (default 1)")
+
+
+def add_log_args(p):
+    p.add_argument("log", type=Path, help="CARMEN log (plain or gzip), e.g. from 'slam-ogm simulate'")
+    p.add_argument("--poses", default="log",
+                   help="'log' (poses written in the log), 'estimate' (kiss-icp + gtsam pose graph), or a "
+                   "trajectory file (TUM 't x y z qx qy qz qw' or 'x y theta' per scan)")
+    p.add_argument("--max-range", type=_positive(float), help="no-return value of the sensor (default: from the log)")
+    p.add_argument("--strict", action="store_true", help="abort on the first malformed log line")
+    p.add_argument("--laser-offset", type=float, metavar="M",
+                   help="laser mounted this far ahead of the robot (default: the log's robot_frontlaser_offset; "
+                   "use 0 for Radish corrected logs, whose poses are already laser poses)")
+
+
+def add_solver_args(p, *, default_method=DEFAULT_METHOD):
     p.add_argument("--method", choices=METHOD_CHOICES, default=default_method, help=f"inference method "
                    f"(default {default_method})")
-    p.add_argument("--model", choices=("pcsm", "gsm"), default="pcsm",
-                   help="forward sensor model: piecewise constant (paper eq. 26) or Gaussian (eq. 25)")
-    p.add_argument("--resolution", type=_positive(float), default=0.05, help="cell size in metres (default 0.05)")
+    p.add_argument("--model", choices=("beam", "pcsm", "gsm"), default="beam",
+                   help="forward sensor model: beam (a mixture calibrated from the log, see 'calibrate'; the "
+                   "default), pcsm (piecewise constant, paper eq. 26) or gsm (Gaussian, eq. 25)")
+    p.add_argument("--model-params", type=Path, metavar="FILE",
+                   help="beam model parameters from 'slam-ogm calibrate' (default: calibrate on this log first)")
+    add_graph_args(p)
     p.add_argument("--iters", type=_positive(int), help="iteration limit (default: the method's own)")
     p.add_argument("--seconds", type=_positive(float), default=60.0, help="CPU-time budget of the solver (default 60)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
@@ -75,10 +102,6 @@ def add_solver_args(p, *, default_method="ism"):
                    help="stop once the relative gap (energy - bound)/|energy| is below this (dual methods)")
     p.add_argument("--step", type=_positive(float), help="DD step size (default 50, the paper's)")
     p.add_argument("--sigma", type=_positive(float), default=0.05, help="GSM range noise in metres (default 0.05)")
-    p.add_argument("--usable-range", type=_positive(float),
-                   help="trace free space this far for no-return beams; farther hits count as no return")
-    p.add_argument("--max-cells", type=_positive(int), default=50_000_000, help="refuse larger grids (default 50 M)")
-    p.add_argument("--margin", type=_nonneg_float, default=1.0, help="metres of grid around the data (default 1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,26 +116,37 @@ def build_parser() -> argparse.ArgumentParser:
     add_world_args(p)
     p.add_argument("--seconds", type=_positive(float), default=120.0, help="simulated time (default 120)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
-    p.add_argument("--noise", type=_nonneg_float, default=0.0, help="Gaussian range noise sigma in metres")
+    p.add_argument("--noise", type=_nonneg_float, default=0.0,
+                   help="range noise sigma: metres (additive) or a fraction of the range (multiplicative)")
+    p.add_argument("--noise-model", choices=("additive", "multiplicative"), default="additive",
+                   help="additive: reading + N(0, noise); multiplicative: Stage's lasernoise, every reading and "
+                   "no-return times N(1, noise), e.g. --noise 0.05 (default additive)")
+    p.add_argument("--beams", type=_positive(int), default=181,
+                   help="beams per scan over 180 degrees (default 181; the paper's SICK has 361)")
+    p.add_argument("--pose-noise", nargs=2, type=_nonneg_float, default=(0.0, 0.0), metavar=("SIGMA_M", "SIGMA_DEG"),
+                   help="error of the logged poses (per scan, x/y in metres and heading in degrees); the scans "
+                   "are taken from the true poses, as from an imperfect SLAM front end")
     p.add_argument("--out", required=True, type=Path, help="log file to write (.log, or .gz to compress)")
 
     p = sub.add_parser("map", help="build a map from a log",
                        description="Trace a log's scans into the forward-model factor graph and solve it; "
                        "write PREFIX.pgm/.yaml (ROS map_server), PREFIX.png and PREFIX.npz.")
-    p.add_argument("log", type=Path, help="CARMEN log (plain or gzip), e.g. from 'slam-ogm simulate'")
+    add_log_args(p)
     add_solver_args(p)
     p.add_argument("--out", required=True, help="output prefix")
-    p.add_argument("--poses", default="log",
-                   help="'log' (poses written in the log), 'estimate' (kiss-icp + gtsam pose graph), or a "
-                   "trajectory file (TUM 't x y z qx qy qz qw' or 'x y theta' per scan)")
     p.add_argument("--grid", type=Path, help="reuse the grid (origin, resolution, size) of another map's .yaml")
-    p.add_argument("--max-range", type=_positive(float), help="no-return value of the sensor (default: from the log)")
-    p.add_argument("--strict", action="store_true", help="abort on the first malformed log line")
-    p.add_argument("--laser-offset", type=float, metavar="M",
-                   help="laser mounted this far ahead of the robot (default: the log's robot_frontlaser_offset; "
-                   "use 0 for Radish corrected logs, whose poses are already laser poses)")
     p.add_argument("--truth", help="world of a simulated log (bitmap or built-in name): report map metrics")
     p.add_argument("--world-size", nargs=2, type=_positive(float), metavar=("W", "H"), help="size of --truth bitmap")
+
+    p = sub.add_parser("calibrate", help="fit the beam sensor model to a log; write its parameters as JSON",
+                       description="Alternate mapping and fitting (Thrun 2003): a map (ISM first, then BP-max), "
+                       "the beam mixture's weights, noise sigma(r) = sigma0 + sigma1 r and short-reading rate by "
+                       "EM, repeated. 'map --model-params FILE' reads the result.")
+    add_log_args(p)
+    add_graph_args(p)
+    p.add_argument("--rounds", type=_positive(int), default=2, help="map-and-fit rounds (default 2)")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--out", required=True, type=Path, help="JSON file to write")
 
     p = sub.add_parser("run", help="end to end: estimate poses (kiss-icp + gtsam), then map",
                        description="Estimate the trajectory from the scans (kiss-icp odometry with the wheel "

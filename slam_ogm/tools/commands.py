@@ -16,10 +16,25 @@ def mapping_config(args):
     options = {}
     if getattr(args, "step", None) is not None:
         options["alpha"] = args.step
+    if args.model_params is not None and args.model != "beam":
+        raise UserError(f"--model-params holds beam model parameters: it does not apply to --model {args.model}")
+    if args.model_params is not None:
+        from ..calibrate import read_model_params
+
+        model = read_model_params(args.model_params)
+    else:
+        model = SensorModel(kind=args.model, sigma=args.sigma)
     return MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
-                         max_cells=args.max_cells, method=args.method,
-                         model=SensorModel(kind=args.model, sigma=args.sigma), max_iters=args.iters,
-                         max_seconds=args.seconds, seed=args.seed, gap_tol=args.gap, options=options)
+                         max_cells=args.max_cells, min_chord=args.min_chord, method=args.method, model=model,
+                         max_iters=args.iters, max_seconds=args.seconds, seed=args.seed, gap_tol=args.gap,
+                         options=options)
+
+
+def graph_config(args):
+    from ..config import MappingConfig
+
+    return MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
+                         max_cells=args.max_cells, min_chord=args.min_chord)
 
 
 def load_world_arg(args_world, size):
@@ -33,7 +48,13 @@ def cmd_simulate(args) -> int:
     from ..datasets.simulated import LaserConfig, simulate
 
     world = load_world_arg(args.world, args.world_size)
-    scans = simulate(world, seconds=args.seconds, seed=args.seed, laser=LaserConfig(noise_sigma=args.noise))
+    multiplicative = args.noise_model == "multiplicative"
+    if multiplicative and args.noise >= 1:
+        raise UserError(f"--noise {args.noise:g} with --noise-model multiplicative is a fraction of the range: "
+                        "use a value below 1 (e.g. 0.05 for 5 %)")
+    laser = LaserConfig(n_beams=args.beams, noise_sigma=0.0 if multiplicative else args.noise,
+                        noise_frac=args.noise if multiplicative else 0.0)
+    scans = simulate(world, seconds=args.seconds, seed=args.seed, laser=laser, pose_noise=tuple(args.pose_noise))
     write_carmen(args.out, scans)
     print(f"wrote {args.out}: {scans.n_scans} scans, {scans.n_rays} readings of world {world.name!r} "
           f"({world.size[0]:g} x {world.size[1]:g} m)")
@@ -85,6 +106,10 @@ def cmd_map(args) -> int:
     scans = load_scans(args)
     grid = grid_from_yaml(args.grid) if args.grid else None
     graph = build_graph(scans, config, grid)
+    if config.model.kind == "beam" and args.model_params is None and config.method != "ism":
+        cal = run_calibration(graph, seed=args.seed)
+        config.model = cal.model
+        print("calibrated the beam model on this log: " + describe_model(cal.model))
     with SolverProgress(config.method, config.max_seconds) as bar:
         result = run_solver(graph, config, callback=bar.update)
     metrics = None
@@ -98,6 +123,33 @@ def cmd_map(args) -> int:
     if metrics is not None:
         print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f}")
     print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def describe_model(model) -> str:
+    return ", ".join(f"{k} {v:.4g}" for k, v in model.beam_params().items())
+
+
+def run_calibration(graph, *, rounds: int = 2, seed: int = 0):
+    from tqdm import tqdm
+
+    from ..calibrate import calibrate
+
+    with tqdm(total=rounds, desc="calibrating", unit="round", leave=False, delay=1.0) as bar:
+        return calibrate(graph, rounds=rounds, seed=seed, progress=lambda k, row: bar.update(1))
+
+
+def cmd_calibrate(args) -> int:
+    from ..atomic import write_json
+    from ..pipeline import build_graph
+
+    scans = load_scans(args)
+    graph = build_graph(scans, graph_config(args))
+    cal = run_calibration(graph, rounds=args.rounds, seed=args.seed)
+    write_json(args.out, cal.to_json(log=str(args.log), resolution=args.resolution, min_chord=args.min_chord,
+                                     cell_sigma=cal.model.cell_sigma))
+    print(f"beam model of {args.log} at {args.resolution:g} m: {describe_model(cal.model)}")
+    print(f"wrote {args.out}")
     return 0
 
 

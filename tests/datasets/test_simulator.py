@@ -348,5 +348,5 @@ def test_stage_cave_loads_with_stage_size():
     hospital = stage_world_path("hospital_section")
     if hospital is not None:
         h = load_world(hospital)
-        assert h.size == (40.0, 18.0) and h.shape == (443, 1086)
+        assert h.size == (45.25, 18.45) and h.shape == (443, 1086)
     assert stage_world_path("nonexistent") is None

@@ -9,14 +9,14 @@ from slam_ogm.factors import graph_args, max_ray_length, ray_energies
 from slam_ogm.models import SensorModel
 from slam_ogm.solvers import bp, dd
 from slam_ogm.tinygraph import graph_from_rays
-from tests.oracle import all_energies, exact_marginals, exact_minimum
+from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model
 
 gtsam = pytest.importorskip("gtsam")
 
 # Small energies (PCSM 1/3/5): exp(-theta) stays far from underflow, so GTSAM's products are exact enough.
 PCSM_135 = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
 GSM_SOFT = SensorModel("gsm", sigma=1.0, gsm_free_energy=3.0)
-MODELS = {"pcsm-1-3-5": PCSM_135, "gsm": GSM_SOFT}
+MODELS = {"pcsm-1-3-5": PCSM_135, "gsm": GSM_SOFT, "beam": tiny_beam_model()}
 
 TREES = {
     "one-ray": lambda: graph_from_rays([[0, 1, 2, 3, 4]], 5),

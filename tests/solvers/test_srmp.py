@@ -13,9 +13,10 @@ from slam_ogm.models import SensorModel
 from slam_ogm.solvers import get_solver, srmp
 from slam_ogm.tinygraph import graph_from_rays
 
-from tests.oracle import all_labellings, exact_minimum
+from tests.oracle import all_labellings, exact_minimum, tiny_beam_model
 
-MODELS = {"pcsm": SensorModel("pcsm"), "gsm": SensorModel("gsm", sigma=0.7, gsm_free_energy=6.0)}
+MODELS = {"pcsm": SensorModel("pcsm"), "gsm": SensorModel("gsm", sigma=0.7, gsm_free_energy=6.0),
+          "beam": tiny_beam_model()}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,246 @@
+"""Fit the beam sensor model (models.py, kind "beam") to a log by alternating maximum likelihood.
+
+After Thrun, "Learning occupancy grid maps with forward sensor models" (Autonomous Robots
+2003): with a map fixed, every ray's first occupied cell is known, so each reading is a
+draw from the mixture at a known distance d and the mixture's parameters follow by EM
+(responsibilities of the hit, short, max-range and random components; weights, the
+short-reading rate and the noise sigma(r) = sigma0 + sigma1 r refitted from them). Then
+the map is rebuilt with the refitted model, and the two steps alternate.
+
+The first map is the log-odds ISM's (no sensor model needed), later ones come from a few
+BP-max sweeps (the fast solver). Two rounds are the default: this is hard EM (the MAP map,
+not a distribution over maps), and later rounds let sigma creep up, because a wider sigma
+lets the map's walls start at the earliest noisy return, which widens the residuals in turn.
+Measured on the cave with sigma(r) = 0.05 + 0.02 r at 0.02 m: rounds 1, 2, 3, 6 fit
+(sigma0, sigma1) = (0.039, 0.011), (0.059, 0.023), (0.096, 0.027), (0.105, 0.025). The model's cell term (cell_sigma cells, in quadrature) is held
+fixed and the sensor's sigma0, sigma1 are fitted beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from .errors import UserError
+from .models import BEAM_FIELDS, SensorModel
+
+_SQRT2PI = math.sqrt(2.0 * math.pi)
+_SIGMA_FLOOR = 1e-4  # metres: keeps the density finite when residuals vanish
+
+
+@njit(cache=True)
+def _first_hits(ray_ptr, ray_cells, ray_dist, dist_scale, labels, out):
+    """out[f] = distance (m) of ray f's first occupied cell, NaN when all its cells are free."""
+    for f in range(ray_ptr.shape[0] - 1):
+        out[f] = np.nan
+        for e in range(ray_ptr[f], ray_ptr[f + 1]):
+            if labels[ray_cells[e]] != 0:
+                out[f] = ray_dist[e] * dist_scale
+                break
+
+
+def first_hit_distances(graph, labels: np.ndarray) -> np.ndarray:
+    """(F,) distance of every ray's first occupied cell under `labels` (NaN: none)."""
+    out = np.empty(graph.n_rays, dtype=np.float64)
+    _first_hits(graph.ray_ptr, graph.ray_cells, graph.ray_dist, float(graph.dist_scale),
+                np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1), out)
+    return out
+
+
+def _phi(x, s):
+    return np.exp(-0.5 * (x / s) ** 2) / (_SQRT2PI * s)
+
+
+def _q(v):
+    """Upper tail of the standard normal, vectorised without SciPy."""
+    return 0.5 * np.vectorize(math.erfc, otypes=[float])(np.asarray(v) / math.sqrt(2.0))
+
+
+def _components(w: dict, z, d, hit, z_max, cell) -> np.ndarray:
+    """(4, F) unnormalised likelihoods of the hit, short, max and random components per ray
+    (`cell`: the model's cell term in metres, combined with sigma in quadrature)."""
+    s0, s1, lam = w["sigma0"], w["sigma1"], w["lambda_short"]
+
+    def sig(r):
+        return np.maximum(np.sqrt((s0 + s1 * r) ** 2 + cell * cell), _SIGMA_FLOOR)
+
+    f = z.shape[0]
+    c = np.zeros((4, f))
+    has_d = np.isfinite(d)
+    dd = np.where(has_d, d, 0.0)
+    sz = sig(z)
+    short = w["w_short"] * lam * np.exp(-lam * z)
+    rand = w["w_rand"] / z_max
+    # returns
+    a = hit & has_d
+    c[0, a] = w["w_hit"] * _phi(z[a] - dd[a], sz[a])
+    c[1, a] = np.where(z[a] < dd[a], short[a], 0.0)
+    c[3, a] = rand
+    b = hit & ~has_d
+    c[1, b] = short[b]
+    c[3, b] = rand
+    c[2, b] = w["w_max"] * _phi(z[b] - z_max, sig(z_max))
+    # no-returns
+    nr = ~hit & has_d
+    if nr.any():
+        sd = sig(dd[nr])
+        c[0, nr] = w["w_hit"] * _q((z_max - dd[nr]) / sd)
+        c[2, nr] = w["w_max"]
+    nf = ~hit & ~has_d
+    c[0, nf] = w["w_hit"]
+    c[2, nf] = w["w_max"]
+    return c
+
+
+def log_likelihood(model: SensorModel, z, d, hit, z_max, resolution: float) -> float:
+    """Sum over rays of log p(z | first occupied cell at d) under the beam model (weights normalised)."""
+    w = _normalised(model.beam_params())
+    c = _components(w, z, d, hit, z_max, model.cell_sigma * resolution)
+    return float(np.sum(np.log(np.maximum(c.sum(axis=0), 1e-300))))
+
+
+def _normalised(w: dict) -> dict:
+    w = dict(w)
+    total = sum(w[k] for k in ("w_hit", "w_short", "w_max", "w_rand"))
+    for k in ("w_hit", "w_short", "w_max", "w_rand"):
+        w[k] /= total
+    return w
+
+
+def _fit_sigma(e, z, r, s0, s1, cell) -> tuple[float, float]:
+    """Weighted ML of sigma(z) = sqrt((s0 + s1 z)^2 + cell^2) for residuals e (Nelder-Mead on log s0, log s1)."""
+    if r.sum() <= 0:
+        return s0, s1
+
+    def nll(p):
+        a, b = math.exp(p[0]), math.exp(p[1])
+        s = np.maximum(np.sqrt((a + b * z) ** 2 + cell * cell), _SIGMA_FLOOR)
+        return float(np.sum(r * (np.log(s) + 0.5 * (e / s) ** 2)))
+
+    x = _nelder_mead(nll, np.log([max(s0, 1e-3), max(s1, 1e-4)]), step=0.7)
+    a, b = math.exp(x[0]), math.exp(x[1])
+    return a if a > 1e-5 else 0.0, b if b > 1e-6 else 0.0
+
+
+def _nelder_mead(f, x0, *, step: float, iters: int = 120, tol: float = 1e-7) -> np.ndarray:
+    n = len(x0)
+    pts = [np.asarray(x0, dtype=float)] + [np.asarray(x0, dtype=float) + step * np.eye(n)[i] for i in range(n)]
+    vals = [f(p) for p in pts]
+    for _ in range(iters):
+        order = np.argsort(vals)
+        pts = [pts[i] for i in order]
+        vals = [vals[i] for i in order]
+        if abs(vals[-1] - vals[0]) <= tol * (abs(vals[0]) + 1e-12):
+            break
+        centre = np.mean(pts[:-1], axis=0)
+        refl = centre + (centre - pts[-1])
+        fr = f(refl)
+        if fr < vals[0]:
+            exp_ = centre + 2.0 * (centre - pts[-1])
+            fe = f(exp_)
+            pts[-1], vals[-1] = (exp_, fe) if fe < fr else (refl, fr)
+        elif fr < vals[-2]:
+            pts[-1], vals[-1] = refl, fr
+        else:
+            con = centre + 0.5 * (pts[-1] - centre)
+            fc = f(con)
+            if fc < vals[-1]:
+                pts[-1], vals[-1] = con, fc
+            else:
+                pts = [pts[0]] + [pts[0] + 0.5 * (p - pts[0]) for p in pts[1:]]
+                vals = [vals[0]] + [f(p) for p in pts[1:]]
+    return pts[int(np.argmin(vals))]
+
+
+def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, *, iters: int = 15) -> SensorModel:
+    """EM for the beam mixture with the first-hit distances d fixed (one map); the model's
+    cell term (cell_sigma cells of `resolution`) is kept, sigma0 and sigma1 fitted on top."""
+    w = _normalised(model.beam_params())
+    cell = model.cell_sigma * resolution
+    n = z.shape[0]
+    for _ in range(iters):
+        c = _components(w, z, d, hit, z_max, cell)
+        tot = np.maximum(c.sum(axis=0), 1e-300)
+        r = c / tot
+        share = r.sum(axis=1) / n
+        # keep every component alive: a weight of 0 would make some reading impossible
+        share = np.maximum(share, 1e-4)
+        share /= share.sum()
+        w["w_hit"], w["w_short"], w["w_max"], w["w_rand"] = (float(v) for v in share)
+        rs = r[1]
+        if rs.sum() > 0:
+            w["lambda_short"] = float(np.clip(rs.sum() / max(float((rs * z).sum()), 1e-9), 1e-3, 1e3))
+        a = hit & np.isfinite(d)
+        w["sigma0"], w["sigma1"] = _fit_sigma(z[a] - d[a], z[a], r[0, a], w["sigma0"], w["sigma1"], cell)
+    return replace(model, kind="beam", z_max=float(z_max), **{k: float(w[k]) for k in BEAM_FIELDS})
+
+
+@dataclass
+class Calibration:
+    model: SensorModel
+    rounds: list[dict] = field(default_factory=list)  # per round: the fitted parameters and log-likelihood
+
+    def to_json(self, **extra) -> dict:
+        return {"model": "beam", **self.model.beam_params(), **extra, "rounds": self.rounds}
+
+
+def calibrate(graph, *, rounds: int = 2, solver: str = "bp-max", solver_iters: int = 10, seed: int = 0,
+              model: SensorModel | None = None, progress=None) -> Calibration:
+    """Alternate map and mixture fit `rounds` times on `graph`; returns the fitted beam model."""
+    from .config import MappingConfig
+    from .pipeline import run_solver
+
+    if rounds < 1:
+        raise UserError(f"calibration needs at least one round, got {rounds}")
+    z_max = float(graph.max_range) if math.isfinite(getattr(graph, "max_range", math.nan)) else float(
+        graph.ray_range.max())
+    model = SensorModel("beam", z_max=z_max) if model is None else replace(model, kind="beam", z_max=z_max)
+    res = float(graph.grid.resolution)
+    z = graph.ray_range.astype(np.float64)
+    hit = np.asarray(graph.hit, dtype=bool)
+    labels = run_solver(graph, MappingConfig(method="ism", seed=seed)).labels
+    out = Calibration(model)
+    for k in range(rounds):
+        d = first_hit_distances(graph, labels)
+        model = fit_mixture(model, z, d, hit, z_max, res)
+        out.rounds.append({**model.beam_params(), "log_likelihood": log_likelihood(model, z, d, hit, z_max, res)})
+        if progress is not None:
+            progress(k + 1, out.rounds[-1])
+        if k + 1 < rounds:
+            config = MappingConfig(method=solver, model=model, max_iters=solver_iters, seed=seed)
+            labels = run_solver(graph, config).labels
+    out.model = model
+    return out
+
+
+def read_model_params(path: str | Path) -> SensorModel:
+    """The beam model of a `calibrate` JSON (or any JSON object with the beam fields)."""
+    from .inputs import read_input
+
+    path = Path(path)
+    raw = read_input(path, "model parameter file")
+    try:
+        doc = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a text file") from None
+    except json.JSONDecodeError as e:
+        raise UserError(f"{path}: not JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(doc, dict):
+        raise UserError(f"{path}: expected a JSON object of beam model parameters")
+    missing = [k for k in BEAM_FIELDS if k not in doc]
+    if missing:
+        raise UserError(f"{path}: model parameters lack {', '.join(missing)}")
+    values = {}
+    for k in BEAM_FIELDS + ("z_max", "cell_sigma"):
+        if k not in doc:
+            continue
+        v = doc[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise UserError(f"{path}: model parameter {k} must be a number >= 0, got {v!r}")
+        values[k] = float(v)
+    return SensorModel("beam", **values)

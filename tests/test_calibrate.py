@@ -1,0 +1,88 @@
+"""Calibration of the beam model: known noise recovered from a simulation, parameter files checked."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from slam_ogm.calibrate import calibrate, first_hit_distances, read_model_params
+from slam_ogm.config import MappingConfig
+from slam_ogm.datasets.simulated import LaserConfig, simulate
+from slam_ogm.errors import UserError
+from slam_ogm.models import BEAM_FIELDS
+from slam_ogm.pipeline import build_graph
+from slam_ogm.tinygraph import graph_from_rays
+
+SIGMA0, SIGMA1 = 0.05, 0.02
+
+
+@pytest.fixture(scope="module")
+def calibration():
+    laser = LaserConfig(noise_sigma=SIGMA0, noise_frac=SIGMA1)
+    scans = simulate("cave", seconds=12.0, seed=3, laser=laser, progress=False)
+    graph = build_graph(scans, MappingConfig(resolution=0.02))
+    return calibrate(graph)
+
+
+def test_calibration_recovers_the_simulated_range_noise(calibration):
+    m = calibration.model
+    assert m.sigma0 == pytest.approx(SIGMA0, rel=0.2)
+    assert m.sigma1 == pytest.approx(SIGMA1, rel=0.2)
+    # the cave is closed and noise never fakes a no-return here: hits dominate the mixture
+    assert m.w_hit > 0.8
+    assert m.z_max == 8.0
+
+
+def test_each_round_raises_the_likelihood(calibration):
+    ll = [r["log_likelihood"] for r in calibration.rounds]
+    assert len(ll) == 2 and ll[-1] > ll[0]
+
+
+def test_first_hit_distances():
+    graph = graph_from_rays([[0, 1, 2], [2, 1], [3]], 4, dists=[[0.5, 1.5, 2.5], [0.5, 1.5], [0.5]])
+    d = first_hit_distances(graph, np.array([0, 1, 0, 0], np.uint8))
+    assert d[0] == pytest.approx(1.5, abs=1e-4) and d[1] == pytest.approx(1.5, abs=1e-4) and np.isnan(d[2])
+
+
+def good_params() -> dict:
+    return {"model": "beam", "w_hit": 0.9, "w_short": 0.02, "w_max": 0.03, "w_rand": 0.05, "sigma0": 0.01,
+            "sigma1": 0.04, "lambda_short": 1.0, "z_max": 8.0}
+
+
+def test_parameter_file_round_trips(tmp_path):
+    path = tmp_path / "beam.json"
+    path.write_text(json.dumps(good_params()))
+    model = read_model_params(path)
+    assert model.kind == "beam" and model.sigma1 == 0.04 and model.z_max == 8.0
+
+
+@pytest.mark.parametrize("field", BEAM_FIELDS)
+def test_a_missing_field_is_a_one_line_error(tmp_path, field):
+    doc = good_params()
+    del doc[field]
+    path = tmp_path / "beam.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(UserError, match=f"lack {field}") as e:
+        read_model_params(path)
+    assert "\n" not in str(e.value) and str(path) in str(e.value)
+
+
+@pytest.mark.parametrize("field,value", [("sigma0", -0.1), ("w_hit", -1), ("lambda_short", "fast"), ("z_max", None)])
+def test_a_bad_value_is_a_one_line_error(tmp_path, field, value):
+    doc = {**good_params(), field: value}
+    path = tmp_path / "beam.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(UserError, match=f"{field} must be a number >= 0") as e:
+        read_model_params(path)
+    assert "\n" not in str(e.value)
+
+
+def test_not_json_or_missing_file(tmp_path):
+    path = tmp_path / "beam.json"
+    path.write_text("{w_hit: 1")
+    with pytest.raises(UserError, match="not JSON"):
+        read_model_params(path)
+    with pytest.raises(UserError, match="no such"):
+        read_model_params(tmp_path / "nope.json")
