@@ -375,7 +375,7 @@ def warm_edge_values(graph, state: dict, key: str) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 @njit(cache=True)
-def _shadow_marks(ray_ptr, ray_cells, hit, labels, seen_free, shadowed):
+def _shadow_marks(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, reach, labels, seen_free, shadowed):
     for f in range(ray_ptr.shape[0] - 1):
         start = ray_ptr[f]
         n = ray_ptr[f + 1] - start
@@ -387,24 +387,33 @@ def _shadow_marks(ray_ptr, ray_cells, hit, labels, seen_free, shadowed):
                 break
             seen_free[c] = True
         if hit[f]:
+            near = ray_range[f] - reach
             for k in range(m + 1, n):
-                shadowed[ray_cells[start + k]] = True
+                if ray_dist[start + k] * dist_scale >= near:
+                    shadowed[ray_cells[start + k]] = True
 
 
-def fill_shadows(graph, labels: np.ndarray) -> np.ndarray:
+SHADOW_REACH_CELLS = 2.0
+
+
+def fill_shadows(graph, labels: np.ndarray, *, reach_cells: float = SHADOW_REACH_CELLS) -> np.ndarray:
     """`labels` with every shadowed cell occupied; the energy is exactly the same.
 
     A cell is shadowed when each ray that reaches it crosses an occupied cell first, and
-    at least one of them is a return that ends at or beyond it: no ray can tell whether
-    it is free, so a first-hit energy leaves it at a tie (and each solver breaks the tie
-    its own way: BP-max mostly occupied, DD and SRMP free). The returns say the stretch
-    between the first occupied cell and the measured range is the obstacle's, so the tie
-    goes to occupied: thick walls, as a bitmap floor plan has them.
+    at least one of them is a return that ends within `reach_cells` cells beyond it: no
+    ray can tell whether it is free, so a first-hit energy leaves it at a tie (and each
+    solver breaks the tie its own way: BP-max mostly occupied, DD and SRMP free). The
+    return says the short stretch between the first occupied cell and the measured range
+    is the obstacle's, so the tie goes to occupied: thick walls, as a bitmap floor plan has
+    them. Farther from a return the tie stays as the solver left it (a beam that crossed
+    an occupied cell long before its end, e.g. through a thin wall, says nothing about the
+    room behind).
     """
     labels = np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1)
     seen_free = np.zeros(graph.n_cells, dtype=np.bool_)
     shadowed = np.zeros(graph.n_cells, dtype=np.bool_)
-    _shadow_marks(graph.ray_ptr, graph.ray_cells, graph.hit, labels, seen_free, shadowed)
+    _shadow_marks(graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist, float(graph.dist_scale),
+                  float(reach_cells) * graph.grid.resolution, labels, seen_free, shadowed)
     out = labels.copy()
     out[shadowed & ~seen_free] = 1
     return out

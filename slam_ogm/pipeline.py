@@ -37,7 +37,8 @@ def build_graph(scans: LaserScans, config: MappingConfig, grid: GridSpec | None 
 def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, **extra) -> Result:
     """Run `config.method` on `graph` with the shared signature; options the solver lacks are an error."""
     solve = get_solver(config.method)
-    kwargs = dict(max_seconds=config.max_seconds, seed=config.seed, callback=callback, **config.options, **extra)
+    options = {**model_defaults(config.method, config.model, config.options), **config.options}
+    kwargs = dict(max_seconds=config.max_seconds, seed=config.seed, callback=callback, **options, **extra)
     if config.max_iters is not None:
         kwargs["max_iters"] = config.max_iters
     if config.gap_tol > 0:
@@ -54,6 +55,20 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, **extra
     if config.fill_shadows and config.method != "ism":
         result.labels = fill_shadows(graph, result.labels)  # energy-neutral: Result.energy still holds
     return result
+
+
+def model_defaults(method: str, model, options: dict) -> dict:
+    """Solver options that depend on the model's energy scale.
+
+    DD's constant step of 50 suits PCSM's energies (1 / 900 / 1000); the beam model's are
+    log-likelihoods a few units apart, where that step overshoots by two orders of magnitude
+    and a Polyak step (scaled by the measured gap) converges instead. Measured on the built-in
+    cave (0.05 m, 8 CPU s): beam DD F1 0.815 with step 50, 0.876 with 1.0, 0.915 with Polyak.
+    A step size the user chose (alpha) keeps the constant rule.
+    """
+    if method == "dd" and model.kind == "beam" and not {"step", "alpha"} & set(options):
+        return {"step": "polyak"}
+    return {}
 
 
 def _accepted_options(solve) -> set[str] | None:

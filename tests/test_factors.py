@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from slam_ogm.errors import UserError
-from slam_ogm.factors import (edge_signature, energy, first_hit_energy, graph_args, labels_energy, max_ray_length,
+from slam_ogm.factors import (edge_signature, energy, fill_shadows, first_hit_energy, graph_args, labels_energy, max_ray_length,
                               ray_energies, ray_min_marginals, ray_slave_min, ray_slave_min_marginals, ray_sum_messages,
                               warm_edge_values)
 from slam_ogm.models import SensorModel
@@ -150,3 +150,21 @@ def test_warm_edge_values_accept_a_prefix_graph_and_refuse_another():
         warm_edge_values(graph_from_rays([[0, 1]], 5), state, "messages")
     with pytest.raises(UserError, match="another solver"):
         warm_edge_values(big, state, "multipliers")
+
+
+def test_fill_shadows_occupies_only_cells_no_ray_sees_and_keeps_the_energy():
+    # ray 0 returns in cell 3 and crosses 0 1 2 3; ray 1 crosses 4 then 2; ray 2 (no return) crosses 5 then 1
+    graph = graph_from_rays([[0, 1, 2, 3], [4, 2], [5, 1]], 6, hit=[True, True, False])
+    labels = np.array([0, 1, 0, 0, 1, 0], np.uint8)
+    filled = fill_shadows(graph, labels)
+    # 2 and 3 lie behind occupied cell 1 on ray 0 and behind 4 on ray 1: shadowed; 5 is seen free by ray 2;
+    # 0 is seen free by ray 0
+    np.testing.assert_array_equal(filled, [0, 1, 1, 1, 1, 0])
+    for model in MODELS.values():
+        assert energy(graph, model, filled) == energy(graph, model, labels)
+    # a cell behind an obstacle only on a no-return ray stays as it was
+    graph = graph_from_rays([[0, 1, 2]], 3, hit=[False])
+    np.testing.assert_array_equal(fill_shadows(graph, np.array([1, 0, 0], np.uint8)), [1, 0, 0])
+    # and so does one more than reach_cells (2 cells of 1 m here) before the return
+    graph = graph_from_rays([[0, 1, 2, 3, 4]], 5, hit=[True])
+    np.testing.assert_array_equal(fill_shadows(graph, np.array([1, 0, 0, 0, 0], np.uint8)), [1, 0, 1, 1, 1])

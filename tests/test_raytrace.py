@@ -194,3 +194,41 @@ def test_absurd_grid_refused():
         GridSpec.from_bounds(0, 0, 10, 10, 0.0)
     g = GridSpec.from_bounds(0, 0, 10, 10, 0.1, max_cells=10_000)
     assert g.shape == (100, 100)
+
+
+@pytest.mark.parametrize("min_chord", [0.3, 0.5, 1.0])
+def test_min_chord_drops_corner_crossings_but_never_the_end_cell(grid, min_chord):
+    rng = np.random.default_rng(5)
+    n = 40
+    starts = np.column_stack([rng.uniform(-0.9, 3.9, n), rng.uniform(-1.9, 3.9, n)])
+    angles = rng.uniform(-np.pi, np.pi, n)
+    ranges = rng.uniform(0.3, 3.0, n)
+    scans = scans_from_rays(starts, angles, ranges)
+    full = trace_rays(scans, grid)
+    thin = trace_rays(scans, grid, min_chord=min_chord)
+    assert thin.n_rays == full.n_rays and thin.n_edges < full.n_edges
+    np.testing.assert_array_equal(thin.hit, full.hit)
+    dropped = 0
+    for f in range(n):
+        cells = full.ray_cells[full.ray_ptr[f]:full.ray_ptr[f + 1]]
+        dist = full.ray_dist[full.ray_ptr[f]:full.ray_ptr[f + 1]]
+        x1 = starts[f, 0] + ranges[f] * np.cos(angles[f])
+        y1 = starts[f, 1] + ranges[f] * np.sin(angles[f])
+        _, span = sampled_cells(grid, starts[f, 0], starts[f, 1], *clip(grid, starts[f], x1, y1))
+        length = ranges[f] * clip_frac(grid, starts[f], x1, y1)
+        chord = np.array([(span[c][1] - span[c][0]) * length / grid.resolution if c in span else 0.0
+                          for c in cells])
+        # sampling resolves a chord to 2 samples; crossings that close to the threshold are left out of the check
+        sure = np.abs(chord - min_chord) > 3 * length / SAMPLES / grid.resolution
+        keep = chord >= min_chord
+        keep[-1] = True
+        got = thin.ray_cells[thin.ray_ptr[f]:thin.ray_ptr[f + 1]]
+        got_dist = thin.ray_dist[thin.ray_ptr[f]:thin.ray_ptr[f + 1]]
+        assert got[-1] == cells[-1], "the cell a ray ends in is always kept"
+        assert set(cells[keep & sure]) <= set(got) and not (set(cells[~keep & sure]) & set(got))
+        # what is kept keeps its order and its distance
+        idx = [int(np.flatnonzero(cells == c)[0]) for c in got]
+        assert idx == sorted(idx)
+        np.testing.assert_array_equal(got_dist, dist[idx])
+        dropped += len(cells) - len(got)
+    assert dropped > 0

@@ -14,7 +14,7 @@ from pathlib import Path
 from ..errors import UserError
 
 METHOD_CHOICES = ("ism", "mh", "mh-heat", "bp-sum", "bp-max", "dd", "srmp")
-DEFAULT_METHOD = "srmp"  # the best forward-model maps with the beam model (README: how it was decided)
+DEFAULT_METHOD = "bp-max"  # the best forward-model maps with the beam model at the lowest cost (README: measured)
 
 
 def _positive(kind):

@@ -14,7 +14,9 @@ from ..metrics import format_metrics_table, map_metrics
 from ..pipeline import build_graph, run_solver
 from ..plots import map_image, plot_map_rows
 from .progress import SolverProgress
+from ..calibrate import calibrate
 from ..solvers import available_methods
+from .cli import DEFAULT_METHOD
 
 def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.0, resolution: float = 0.05,
              seed: int = 0) -> dict:
@@ -26,6 +28,9 @@ def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.
     scans = simulate(world, seconds=sim_seconds, seed=seed)
     config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed)
     graph = build_graph(scans, config)
+    config.model = calibrate(graph, seed=seed).model  # the forward-model methods' default model, fitted to this run
+    print("beam model calibrated on the run: " + ", ".join(f"{k} {v:.3g}" for k, v in
+                                                           config.model.beam_params().items()))
     truth = world.rasterise(graph.grid)
     observed = graph.observed
     print(f"{scans.n_scans} scans, {graph.n_rays} rays, {graph.n_edges} ray-cell edges, "
@@ -44,9 +49,11 @@ def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.
     half = (len(panels) + 1) // 2  # two rows read better than one long strip
     fig = plot_map_rows([(world.name, panels[:half]), ("", panels[half:])], [graph.grid.extent] * 2,
                         out / "maps.png", trajectories=[scans.poses, None])
-    table = format_metrics_table(rows)
+    table = format_metrics_table({f"{k} (default)" if k == DEFAULT_METHOD else k: v for k, v in rows.items()})
     with atomic_output(out / "metrics.md", "w") as fh:
         fh.write(f"# Demo: {world.name}, {sim_seconds:g} s simulated, {resolution} m, {budget:g} CPU s per method\n\n")
+        fh.write("Forward-model methods use the beam model calibrated on this run; ism is the log-odds baseline; "
+                 "(default) is what `slam-ogm map` runs without --method.\n\n")
         fh.write(table + "\n")
     write_json(out / "metrics.json", rows)
     print(table)

@@ -290,7 +290,7 @@ def test_load_world_from_png(tmp_path):
     img[30, :] = 200              # light grey: free
     path = tmp_path / "map.png"
     Image.fromarray(img, mode="L").save(path)
-    world = load_world(path)
+    world = load_world(path, boundary=False)
     assert world.size == pytest.approx((3.0, 2.0)) and world.name == "map"
     np.testing.assert_array_equal(world.occupied, img < 128)
     sized = load_world(str(path), size=(12.0, 4.0))
@@ -299,7 +299,7 @@ def test_load_world_from_png(tmp_path):
     rgba[..., 3] = 255
     rgba[:, :5, 3] = 0            # transparent black counts as free
     Image.fromarray(rgba, mode="RGBA").save(tmp_path / "alpha.png")
-    w2 = load_world(tmp_path / "alpha.png")
+    w2 = load_world(tmp_path / "alpha.png", boundary=False)
     assert not w2.occupied[:, :5].any() and w2.occupied[:, 5:].all()
 
 
@@ -350,3 +350,47 @@ def test_stage_cave_loads_with_stage_size():
         h = load_world(hospital)
         assert h.size == (45.25, 18.45) and h.shape == (443, 1086)
     assert stage_world_path("nonexistent") is None
+
+
+def test_multiplicative_noise_scales_every_reading_and_no_returns_as_stage_does():
+    from slam_ogm.datasets.simulated import finish_ranges
+    frac = 0.05
+    clean = np.tile(np.array([1.0, 4.0, 8.0]), (4000, 1))  # two hits and a no-return at max range 8
+    out = finish_ranges(clean, LaserConfig(max_range=8.0, noise_frac=frac), np.random.default_rng(1))
+    rel = out.astype(np.float64) / clean - 1.0
+    assert rel.std(axis=0) == pytest.approx([frac] * 3, rel=0.06)
+    assert np.abs(rel.mean(axis=0)).max() < 4 * frac / math.sqrt(4000)
+    # about half the no-returns land below max range and read as (false) returns, as in the paper's logs
+    assert 0.4 < np.mean(out[:, 2] < 8.0) < 0.6
+
+
+def test_additive_and_multiplicative_noise_add_up_to_sigma0_plus_sigma1_r():
+    from slam_ogm.datasets.simulated import finish_ranges
+    clean = np.tile(np.array([1.0, 5.0]), (4000, 1))
+    out = finish_ranges(clean, LaserConfig(max_range=8.0, noise_sigma=0.03, noise_frac=0.02), np.random.default_rng(2))
+    assert (out - clean).std(axis=0) == pytest.approx([0.03 + 0.02, 0.03 + 0.1], rel=0.06)
+
+
+def test_pose_noise_perturbs_the_logged_poses_not_the_scans():
+    clean = simulate("cave", seconds=4.0, seed=5, progress=False)
+    noisy = simulate("cave", seconds=4.0, seed=5, progress=False, pose_noise=(0.02, 0.5))
+    np.testing.assert_array_equal(noisy.ranges, clean.ranges)
+    np.testing.assert_array_equal(noisy.truth, clean.poses)
+    err = noisy.poses - noisy.truth
+    err[:, 2] = np.arctan2(np.sin(err[:, 2]), np.cos(err[:, 2]))
+    assert err[:, :2].std() == pytest.approx(0.02, rel=0.15)
+    assert np.degrees(err[:, 2]).std() == pytest.approx(0.5, rel=0.15)
+    with pytest.raises(UserError, match="pose noise"):
+        simulate("cave", seconds=1.0, pose_noise=(-0.1, 0.0), progress=False)
+
+
+def test_bitmap_files_get_stages_boundary_wall(tmp_path):
+    path = tmp_path / "open.png"
+    Image.fromarray(np.full((20, 30), 255, np.uint8)).save(path)
+    world = load_world(path, size=(3.0, 2.0))
+    assert world.occupied[0].all() and world.occupied[-1].all() and world.occupied[:, 0].all()
+    assert not world.occupied[1:-1, 1:-1].any()
+    # a beam ends on the wall inside the bitmap, one pixel (0.1 m) before its edge
+    r = simulate_scan(world, (1.5, 1.0, 0.0), LaserConfig(n_beams=1, max_range=8.0))
+    assert r[0] == pytest.approx(1.4, abs=1e-6)
+    assert not load_world(path, size=(3.0, 2.0), boundary=False).occupied.any()

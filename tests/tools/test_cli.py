@@ -147,3 +147,49 @@ def test_demo_writes_maps_figure_and_table(tmp_path, capsys):
     assert set(rows) == {"ism", "mh", "mh-heat", "bp-sum", "bp-max", "dd", "srmp"}
     assert all((out / f"{m}.pgm").exists() for m in rows)
     assert (out / "maps.png").exists() and "| method |" in (out / "metrics.md").read_text()
+
+
+def test_calibrate_writes_parameters_that_map_reads(tmp_path, capsys, sim_log):
+    params = tmp_path / "beam.json"
+    code, stdout, err = run(["calibrate", str(sim_log), "--resolution", "0.1", "--out", str(params)], capsys)
+    assert code == 0, err
+    import json
+
+    doc = json.loads(params.read_text())
+    assert doc["model"] == "beam" and doc["sigma0"] >= 0 and len(doc["rounds"]) == 2
+    code, stdout, err = run(["map", str(sim_log), "--model-params", str(params), "--resolution", "0.1", "--iters", "3",
+                             "--out", str(tmp_path / "m")], capsys)
+    assert code == 0, err
+    assert stdout.startswith("bp-max: energy")  # the default method, no calibration on the fly with a file
+    code, stdout, err = run(["map", str(sim_log), "--resolution", "0.1", "--iters", "3", "--out", str(tmp_path / "n")],
+                            capsys)
+    assert code == 0 and "calibrated the beam model on this log" in stdout
+
+
+def test_bad_model_params_are_one_line_errors(tmp_path, capsys, sim_log):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"w_hit": 0.9, "w_short": 0.1, "w_max": 0.1, "w_rand": 0.1, "sigma0": -1, "sigma1": 0, '
+                   '"lambda_short": 1}')
+    code, _, err = run(["map", str(sim_log), "--model-params", str(bad), "--out", str(tmp_path / "x")], capsys)
+    assert code == 2 and "sigma0 must be a number >= 0" in err and err.count("\n") == 1
+    bad.write_text('{"w_hit": 0.9}')
+    code, _, err = run(["map", str(sim_log), "--model-params", str(bad), "--out", str(tmp_path / "x")], capsys)
+    assert code == 2 and "lack w_short" in err and err.count("\n") == 1
+    code, _, err = run(["map", str(sim_log), "--model", "pcsm", "--model-params", str(bad), "--out",
+                        str(tmp_path / "x")], capsys)
+    assert code == 2 and "does not apply to --model pcsm" in err
+    assert not list(tmp_path.glob("x.*"))
+
+
+def test_simulate_with_the_papers_laser_and_pose_noise(tmp_path, capsys):
+    log = tmp_path / "p.log"
+    code, stdout, err = run(["simulate", "--world", "cave", "--seconds", "2", "--noise", "0.05", "--noise-model",
+                             "multiplicative", "--beams", "361", "--pose-noise", "0.02", "0.5", "--out", str(log)],
+                            capsys)
+    assert code == 0, err
+    from slam_ogm.datasets.carmen import read_carmen
+
+    scans = read_carmen(log).scans
+    assert scans.ranges.shape[1] == 361
+    code, _, err = run(["simulate", "--noise", "1.5", "--noise-model", "multiplicative", "--out", str(log)], capsys)
+    assert code == 2 and "fraction" in err
