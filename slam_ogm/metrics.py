@@ -8,6 +8,10 @@ recall with no truly occupied cell, and F1 when there is neither (tp = fp = fn =
 A score of 0 would claim a failure and 1 a success on a class that is not there.
 F1 = 2 tp / (2 tp + fp + fn) is defined as soon as either side has an occupied
 cell, so "predicted nothing, truth has walls" gives F1 = 0, as it should.
+
+`boundary_f1` forgives walls drawn a cell or two off: a wall cell found within r cells
+(Chebyshev distance, the square of side 2r + 1) of its counterpart counts. At r = 0 it is
+the exact F1 of `map_metrics`.
 """
 
 from __future__ import annotations
@@ -74,12 +78,90 @@ def map_metrics(labels: np.ndarray, truth: np.ndarray, observed: np.ndarray, *,
     }
 
 
+TOLERANCES = (0, 1, 2)  # cells of slack of the tolerant F1 columns (f1_tol0, f1_tol1, f1_tol2)
+
+
+def dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    """Cells within Chebyshev distance r of a True cell of the 2-D `mask` (a square dilation).
+
+    Separable: a running OR along rows, then along columns, each by 2r shifted views (O(r) array ops).
+    """
+    out = np.asarray(mask, dtype=bool)
+    if r <= 0:
+        return out.copy()
+    for axis in (0, 1):
+        n = out.shape[axis]
+        grown = out.copy()
+        for d in range(1, min(r, n - 1) + 1):
+            lo = [slice(None)] * 2
+            hi = [slice(None)] * 2
+            lo[axis], hi[axis] = slice(0, n - d), slice(d, n)
+            grown[tuple(lo)] |= out[tuple(hi)]
+            grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
+
+
+def boundary_f1(labels: np.ndarray, truth: np.ndarray, observed: np.ndarray, *, tolerance: int = 0,
+                shape: tuple[int, int] | None = None) -> dict[str, float | int]:
+    """Occupied-class F1 with `tolerance` cells of slack, over observed cells.
+
+    A predicted wall cell (observed and occupied) is right when a true wall cell lies within
+    `tolerance` cells of it (anywhere: a wall just beyond the observed region still counts);
+    a true wall cell in an observed place is found when a predicted wall cell lies within
+    `tolerance`. precision = right / predicted, recall = found / true, F1 their harmonic mean.
+
+    labels, truth, observed: (ny, nx), or flat with `shape` (ny, nx).
+    Returns precision, recall, f1 (NaN where undefined, as `map_metrics`), n_pred, n_true.
+    """
+    if tolerance < 0 or int(tolerance) != tolerance:
+        raise ValueError(f"tolerance must be a whole number of cells >= 0, got {tolerance}")
+    a = _flatten_alike(labels=labels, truth=truth, observed=observed)
+    if shape is None:
+        grids = [np.asarray(v).shape for v in (labels, truth, observed) if np.asarray(v).ndim == 2]
+        if not grids:
+            raise ValueError("boundary_f1 needs 2-D arrays or a shape (ny, nx)")
+        shape = grids[0]
+    obs = a["observed"].astype(bool).reshape(shape)
+    pred = _binary(a["labels"], "labels").reshape(shape) & obs
+    true = _binary(a["truth"], "truth").reshape(shape)
+    true_seen = true & obs
+    n_pred = int(np.count_nonzero(pred))
+    n_true = int(np.count_nonzero(true_seen))
+    right = int(np.count_nonzero(pred & dilate(true, tolerance)))
+    found = int(np.count_nonzero(true_seen & dilate(pred, tolerance)))
+    precision, recall = _ratio(right, n_pred), _ratio(found, n_true)
+    if n_pred == 0 and n_true == 0:
+        f1 = math.nan
+    elif right == 0 or found == 0:
+        f1 = 0.0
+    else:
+        f1 = 2 * precision * recall / (precision + recall)
+    return {"precision": precision, "recall": recall, "f1": f1, "n_pred": n_pred, "n_true": n_true}
+
+
+def tolerant_f1(labels: np.ndarray, truth: np.ndarray, observed: np.ndarray, *,
+                shape: tuple[int, int] | None = None, tolerances: tuple[int, ...] = TOLERANCES) -> dict[str, float]:
+    """{"f1_tol0": ..., "f1_tol1": ..., "f1_tol2": ...}: `boundary_f1` at each tolerance."""
+    return {f"f1_tol{r}": boundary_f1(labels, truth, observed, tolerance=r, shape=shape)["f1"] for r in tolerances}
+
+
+def quality_metrics(labels: np.ndarray, truth: np.ndarray, observed: np.ndarray, *,
+                    shape: tuple[int, int]) -> dict[str, float | int]:
+    """`map_metrics` and the tolerant F1 columns in one row (what demo, run and experiment report)."""
+    return {**map_metrics(labels, truth, observed), **tolerant_f1(labels, truth, observed, shape=shape)}
+
+
 # (key in a row, column header, format)
 TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("accuracy", "accuracy", ".4f"),
     ("precision", "precision", ".4f"),
     ("recall", "recall", ".4f"),
     ("f1", "F1", ".4f"),
+    ("f1_tol1", "F1 (1 cell)", ".4f"),
+    ("f1_tol2", "F1 (2 cells)", ".4f"),
+    ("within1", "within 1 cell", ".4f"),
+    ("within2", "within 2 cells", ".4f"),
     ("energy", "energy", ".6g"),
     ("bound", "bound", ".6g"),
     ("gap", "gap", ".3g"),

@@ -283,6 +283,24 @@ def _transpose(ray_cells, n_cells, cell_ptr, cell_edges):
         fill[c] += 1
 
 
+def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np.ndarray | None = None,
+                  valid: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+    """First pass of the traversal for the beams `valid` marks (default scans.valid), in scan order:
+    (seg (F, 6), counts (F,), hit (F,), ray_range (F,), ray_scan (F,)); `ranges` replaces the readings."""
+    valid = scans.valid if valid is None else valid
+    ranges = scans.ranges if ranges is None else ranges
+    f_all = int(np.count_nonzero(valid))
+    seg = np.empty((f_all, 6), dtype=np.float64)
+    counts = np.empty(f_all, dtype=np.int64)
+    hit = np.empty(f_all, dtype=np.bool_)
+    ray_range = np.empty(f_all, dtype=np.float32)
+    ray_scan = np.empty(f_all, dtype=np.int32)
+    ox, oy = grid.origin
+    _plan_rays(scans.poses, scans.angles, ranges, valid, float(scans.max_range), float(reach),
+               ox, oy, grid.resolution, grid.nx, grid.ny, seg, counts, hit, ray_range, ray_scan)
+    return seg, counts, hit, ray_range, ray_scan
+
+
 def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None) -> RayGraph:
     """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
 
@@ -293,15 +311,7 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     reach = scans.max_range if usable_range is None else float(usable_range)
     if not (np.isfinite(reach) and reach > 0):
         raise UserError(f"usable range must be a positive number of metres, got {usable_range}")
-    f_all = scans.n_rays
-    seg = np.empty((f_all, 6), dtype=np.float64)
-    counts = np.empty(f_all, dtype=np.int64)
-    hit = np.empty(f_all, dtype=np.bool_)
-    ray_range = np.empty(f_all, dtype=np.float32)
-    ray_scan = np.empty(f_all, dtype=np.int32)
-    ox, oy = grid.origin
-    _plan_rays(scans.poses, scans.angles, scans.ranges, scans.valid, float(scans.max_range), reach,
-               ox, oy, grid.resolution, grid.nx, grid.ny, seg, counts, hit, ray_range, ray_scan)
+    seg, counts, hit, ray_range, ray_scan = plan_segments(scans, grid, reach)
     keep = counts > 0
     if not keep.all():
         seg, counts, hit, ray_range, ray_scan = seg[keep], counts[keep], hit[keep], ray_range[keep], ray_scan[keep]

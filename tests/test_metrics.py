@@ -106,3 +106,62 @@ def test_table_from_metrics_rows():
     table = format_metrics_table({"ism": m})
     assert table.splitlines()[0] == "| method | accuracy | precision | recall | F1 |"
     assert table.splitlines()[2] == "| ism | 0.6250 | 0.5000 | 0.6667 | 0.5714 |"
+
+
+# ----------------------------------------------------------------------------------------------
+# boundary F1 with a tolerance: hand-built walls whose answer is counted by eye
+# ----------------------------------------------------------------------------------------------
+
+from slam_ogm.metrics import boundary_f1, dilate, tolerant_f1  # noqa: E402
+
+
+def _wall_maps():
+    """A 7 x 7 world with a vertical true wall in column 3; the map draws it one column off
+    (column 4) on rows 0-4 and not at all on rows 5-6, plus a stray wall cell at (6, 0)."""
+    truth = np.zeros((7, 7), np.uint8)
+    truth[:, 3] = 1
+    labels = np.zeros((7, 7), np.uint8)
+    labels[0:5, 4] = 1
+    labels[6, 0] = 1
+    return labels, truth, np.ones((7, 7), bool)
+
+
+def test_tolerance_zero_is_the_exact_f1():
+    m = map_metrics(LABELS, TRUTH, OBSERVED)
+    assert boundary_f1(LABELS, TRUTH, OBSERVED, tolerance=0)["f1"] == pytest.approx(m["f1"])
+    labels, truth, observed = _wall_maps()
+    assert boundary_f1(labels, truth, observed, tolerance=0)["f1"] == 0.0  # no cell on the wall itself
+
+
+def test_one_cell_of_slack_counts_walls_drawn_one_cell_off():
+    labels, truth, observed = _wall_maps()
+    b = boundary_f1(labels, truth, observed, tolerance=1)
+    # predicted 6: the five in column 4 have the wall beside them, the stray one (6, 0) has not
+    assert b["precision"] == pytest.approx(5 / 6)
+    # true 7: rows 0-5 have a predicted cell within one (row 5 through the diagonal (4, 4)); row 6 not
+    assert b["recall"] == pytest.approx(6 / 7)
+    assert b["f1"] == pytest.approx(2 * (5 / 6) * (6 / 7) / (5 / 6 + 6 / 7))
+    # two cells reach row 6 from (4, 4) and the stray cell is 3 columns from the wall: precision stays
+    b2 = boundary_f1(labels, truth, observed, tolerance=2)
+    assert (b2["precision"], b2["recall"]) == (pytest.approx(5 / 6), 1.0)
+    f = tolerant_f1(labels, truth, observed)
+    assert list(f) == ["f1_tol0", "f1_tol1", "f1_tol2"] and f["f1_tol1"] == pytest.approx(b["f1"])
+
+
+def test_only_observed_true_walls_must_be_found_and_flat_input_needs_a_shape():
+    labels, truth, observed = _wall_maps()
+    observed[5:, :] = False  # rows 5-6 unseen: the stray cell and the unfound wall drop out
+    b = boundary_f1(labels.ravel(), truth.ravel(), observed.ravel(), tolerance=1, shape=(7, 7))
+    assert (b["precision"], b["recall"], b["n_pred"], b["n_true"]) == (1.0, 1.0, 5, 5)
+    with pytest.raises(ValueError, match="shape"):
+        boundary_f1(labels.ravel(), truth.ravel(), observed.ravel(), tolerance=1)
+    with pytest.raises(ValueError, match="tolerance"):
+        boundary_f1(labels, truth, observed, tolerance=-1)
+
+
+def test_dilate_is_the_chebyshev_ball():
+    m = np.zeros((6, 5), bool)
+    m[2, 1] = True
+    iy, ix = np.indices(m.shape)
+    for r in range(4):
+        assert np.array_equal(dilate(m, r), np.maximum(abs(iy - 2), abs(ix - 1)) <= r), r

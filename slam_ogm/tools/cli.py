@@ -29,14 +29,20 @@ def _positive(kind):
     return parse
 
 
-def _seed(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return v
+def _whole_number(lowest: int, why: str = ""):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if v < lowest:
+            raise argparse.ArgumentTypeError(f"must be >= {lowest}{why}, got {text}")
+        return v
+    return parse
+
+
+_seed = _whole_number(0)
+_hold_out = _whole_number(2, " (every K-th scan is held out)")
 
 
 def _nonneg_float(text):
@@ -113,6 +119,26 @@ def build_parser() -> argparse.ArgumentParser:
                    "use 0 for Radish corrected logs, whose poses are already laser poses)")
     p.add_argument("--truth", help="world of a simulated log (bitmap or built-in name): report map metrics")
     p.add_argument("--world-size", nargs=2, type=_positive(float), metavar=("W", "H"), help="size of --truth bitmap")
+    p.add_argument("--hold-out", type=_hold_out, metavar="K",
+                   help="leave every K-th scan (the K-th, 2K-th, ...) out of the map, for 'slam-ogm evaluate'")
+
+    p = sub.add_parser("evaluate", help="score a map: energy, held-out scan prediction, F1 against a floor plan",
+                       description="Recompute a map's energy for LOG under the model recorded with the map; with "
+                       "--hold-out K, march every returning beam of the held-out scans (every K-th) through the map "
+                       "(unknown = free) and report the share predicted within 1 and 2 cells and the median error "
+                       "(m); with --truth, the occupied F1 with 0, 1 and 2 cells of tolerance. Prints key=value "
+                       "figures on one line.")
+    p.add_argument("map", type=Path, help="the map's .yaml (its .npz beside it records the model and hold-out)")
+    p.add_argument("--log", required=True, type=Path, help="the CARMEN log the map was built from")
+    p.add_argument("--hold-out", type=_hold_out, metavar="K",
+                   help="score the scans 'map --hold-out K' left out (default: what the map recorded)")
+    p.add_argument("--truth", help="ground-truth floor plan (bitmap or built-in name) in the log's frame")
+    p.add_argument("--world-size", nargs=2, type=_positive(float), metavar=("W", "H"), help="size of --truth bitmap")
+    p.add_argument("--poses", default="log", help="'log' or a trajectory file, as the map was made with")
+    p.add_argument("--max-range", type=_positive(float), help="as for 'map'")
+    p.add_argument("--laser-offset", type=float, metavar="M", help="as for 'map'")
+    p.add_argument("--json", nargs="?", const="-", metavar="FILE",
+                   help="print the figures as JSON instead (or, with FILE, also write them there)")
 
     p = sub.add_parser("run", help="end to end: estimate poses (kiss-icp + gtsam), then map",
                        description="Estimate the trajectory from the scans (kiss-icp odometry with the wheel "

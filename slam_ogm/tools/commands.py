@@ -79,25 +79,60 @@ def summarise(result, graph, seconds: float) -> str:
 def cmd_map(args) -> int:
     from ..mapio import grid_from_yaml, save_map
     from ..pipeline import build_graph, run_solver
+    from .maprun import map_record
 
     config = mapping_config(args)
     truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
     scans = load_scans(args)
+    if args.hold_out:
+        from ..scan_prediction import split_hold_out
+
+        scans, held = split_hold_out(scans, args.hold_out)
+        print(f"holding out every {args.hold_out}th scan: mapping {scans.n_scans}, {held.n_scans} held out "
+              f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
     grid = grid_from_yaml(args.grid) if args.grid else None
     graph = build_graph(scans, config, grid)
     with SolverProgress(config.method, config.max_seconds) as bar:
         result = run_solver(graph, config, callback=bar.update)
     metrics = None
     if truth_world is not None:
-        from ..metrics import map_metrics
+        from ..metrics import quality_metrics
 
-        metrics = map_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed)
+        metrics = quality_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed,
+                                  shape=graph.grid.shape)
     paths = save_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
-                     result=result, extra={"poses": scans.poses})
+                     result=result, extra={"poses": scans.poses, **map_record(config, hold_out=args.hold_out)})
     print(summarise(result, graph, result.cpu_seconds))
     if metrics is not None:
-        print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f}")
+        print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f} "
+              f"(within 1 cell {metrics['f1_tol1']:.4f}, 2 cells {metrics['f1_tol2']:.4f})")
     print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    import json
+
+    from ..datasets.carmen import read_carmen
+    from .evaluate import evaluate_map, format_figures
+
+    truth_world = None
+    if args.truth:
+        truth_world = load_world_arg(args.truth, args.world_size)
+    elif args.world_size:
+        raise UserError("--world-size is the size of the --truth bitmap: give --truth too")
+    log = read_carmen(args.log, max_range=args.max_range, laser_offset=args.laser_offset)
+    figures = evaluate_map(args.map, log.scans, hold_out=args.hold_out, truth_world=truth_world,
+                           poses=args.poses)
+    if args.json is not None:
+        text = json.dumps(figures, sort_keys=False, allow_nan=True)
+        if args.json == "-":
+            print(text)
+            return 0
+        from ..atomic import write_json
+
+        write_json(args.json, figures)
+    print(format_figures(figures))
     return 0
 
 

@@ -9,12 +9,11 @@ from tqdm import tqdm
 
 from ..config import MappingConfig
 from ..atomic import atomic_output, ensure_dir, write_json
-from ..mapio import save_map
-from ..metrics import format_metrics_table, map_metrics
-from ..pipeline import build_graph, run_solver
+from ..metrics import format_metrics_table
+from ..pipeline import build_graph
 from ..plots import map_image, plot_map_rows
-from .progress import SolverProgress
 from ..solvers import available_methods
+from .maprun import map_once, panel_title
 
 def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.0, resolution: float = 0.05,
              seed: int = 0) -> dict:
@@ -34,13 +33,9 @@ def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.
     panels = [("ground truth + trajectory", map_image(truth, np.ones_like(observed), graph.grid.shape))]
     for method in tqdm(available_methods(), desc="methods", unit="method", leave=False):
         config.method = method
-        with SolverProgress(method, budget) as bar:
-            result = run_solver(graph, config, callback=bar.update)
-        save_map(out / method, graph.grid, result.labels, observed, probabilities=result.marginals, result=result)
-        m = map_metrics(result.labels, truth, observed)
-        rows[method] = {**m, "energy": result.energy, "bound": result.bound, "gap": result.gap,
-                        "seconds": result.cpu_seconds}
-        panels.append((f"{method}  F1 {m['f1']:.3f}", map_image(result.labels, observed, graph.grid.shape)))
+        run = map_once(graph, config, out / method, truth=truth)
+        rows[method] = run.row
+        panels.append((panel_title(run), run.image))
     half = (len(panels) + 1) // 2  # two rows read better than one long strip
     fig = plot_map_rows([(world.name, panels[:half]), ("", panels[half:])], [graph.grid.extent] * 2,
                         out / "maps.png", trajectories=[scans.poses, None])

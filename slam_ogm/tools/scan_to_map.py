@@ -16,12 +16,11 @@ import numpy as np
 
 from ..config import MappingConfig
 from ..atomic import atomic_output, ensure_dir, write_json
-from ..mapio import save_map
-from ..metrics import format_metrics_table, map_metrics
-from ..pipeline import build_graph, run_solver
+from ..metrics import format_metrics_table
+from ..pipeline import build_graph
 from ..plots import map_image, plot_map_rows
-from .progress import SolverProgress
 from ..scans import LaserScans
+from .maprun import map_once
 
 
 @dataclass
@@ -65,16 +64,11 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
         graph = build_graph(scans.with_poses(poses), config, grid)
         for m in dict.fromkeys(("ism", method)):
             config.method = m
-            with SolverProgress(f"{m} ({poses_name} poses)", budget, disable=not progress or None) as bar:
-                result = run_solver(graph, config, callback=bar.update)
             name = f"{m}_{poses_name}"
-            save_map(out / name, grid, result.labels, graph.observed, probabilities=result.marginals, result=result,
-                     extra={"poses": poses})
-            row = {"energy": result.energy, "bound": result.bound, "gap": result.gap}
-            if truth is not None:
-                row.update(map_metrics(result.labels, truth, graph.observed))
-            maps[name] = row
-            panels.append((name, map_image(result.labels, graph.observed, grid.shape)))
+            run = map_once(graph, config, out / name, label=f"{m} ({poses_name} poses)", truth=truth,
+                           extra={"poses": poses}, progress=None if progress else False)
+            maps[name] = run.row
+            panels.append((name, run.image))
     plot_map_rows([("maps", panels)], [grid.extent], out / "maps.png")
     _plot_trajectories(out / "trajectory.png", grid, maps, panels, reference, est, ev.estimate.odometry.poses)
     report = {"poses": pose_report, "maps": maps}

@@ -1,0 +1,80 @@
+"""One map of a tool's run: progress bar -> solver -> map files -> quality figures -> figure panel.
+
+demo, run (scan_to_map) and experiment all map a ray graph with several methods and report
+each map the same way; this is that loop body, written once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import MappingConfig
+from ..mapio import save_map
+from ..metrics import quality_metrics
+from ..pipeline import run_solver
+from ..plots import map_image
+from ..raytrace import RayGraph
+from ..scan_prediction import held_out_prediction
+from ..solvers.base import Result
+from .progress import SolverProgress
+
+
+@dataclass
+class MapRun:
+    """A finished map: the solver's result, its table row and its figure panel image."""
+
+    label: str
+    result: Result
+    row: dict
+    image: np.ndarray
+    paths: dict | None = None
+
+
+def map_record(config: MappingConfig, *, hold_out: int | None = None) -> dict:
+    """What made a map, for its .npz (`evaluate` recomputes the energy from it)."""
+    record = {"model": dataclasses.asdict(config.model), "usable_range": config.usable_range}
+    if hold_out:
+        record["hold_out"] = int(hold_out)
+    return record
+
+
+def solve(graph: RayGraph, config: MappingConfig, label: str | None = None, *, progress: bool | None = None) -> Result:
+    """`run_solver` under a progress bar over the CPU budget (None: only on a terminal)."""
+    with SolverProgress(label or config.method, config.max_seconds,
+                        disable=None if progress is None else not progress) as bar:
+        return run_solver(graph, config, callback=bar.update)
+
+
+def score(result: Result, graph: RayGraph, *, truth: np.ndarray | None = None, held=None) -> dict:
+    """Energy, bound, gap and CPU seconds of a result; F1 columns against `truth` (ny, nx) and
+    held-out scan prediction on `held` (LaserScans) where given."""
+    row = {"energy": result.energy, "bound": result.bound, "gap": result.gap, "seconds": result.cpu_seconds}
+    if truth is not None:
+        row.update(quality_metrics(result.labels, truth, graph.observed, shape=graph.grid.shape))
+    if held is not None:
+        row.update(held_out_prediction(held, graph.grid, result.labels, graph.observed))
+    return row
+
+
+def map_once(graph: RayGraph, config: MappingConfig, prefix: Path | str | None, *, label: str | None = None,
+             truth: np.ndarray | None = None, held=None, extra: dict | None = None,
+             progress: bool | None = None, hold_out: int | None = None) -> MapRun:
+    """Solve, save the map under `prefix` (None: do not save), score it, and draw its panel."""
+    label = label or config.method
+    result = solve(graph, config, label, progress=progress)
+    paths = None
+    if prefix is not None:
+        paths = save_map(prefix, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
+                         result=result, extra={**map_record(config, hold_out=hold_out), **(extra or {})})
+    row = score(result, graph, truth=truth, held=held)
+    return MapRun(label=label, result=result, row=row, paths=paths,
+                  image=map_image(result.labels, graph.observed, graph.grid.shape))
+
+
+def panel_title(run: MapRun) -> str:
+    f1 = run.row.get("f1")
+    return f"{run.label}  F1 {f1:.3f}" if f1 is not None else run.label

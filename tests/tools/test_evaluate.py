@@ -1,0 +1,111 @@
+"""`slam-ogm evaluate` on hand-built maps and logs whose figures are known, and its one-line errors.
+
+The log: 10 scans from (0.55, 1.05) facing +x, three beams at -0.2, 0, 0.2 rad, each ending on
+the vertical line x = 3.05 (the middle of grid column 30 of a 4 x 2 m grid at 0.1 m).
+The map "wall": column 30 occupied, every ray's cells before it free, so under PCSM each ray
+costs exactly e_hit_last = 1: the energy is the number of rays the map was built from.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from slam_ogm.config import MappingConfig
+from slam_ogm.datasets.carmen_writer import write_carmen
+from slam_ogm.grid import GridSpec
+from slam_ogm.mapio import save_map
+from slam_ogm.models import SensorModel
+from slam_ogm.pipeline import build_graph
+from slam_ogm.scan_prediction import split_hold_out
+from slam_ogm.scans import LaserScans
+from slam_ogm.tools.maprun import map_record
+from tests.tools.test_cli import run
+
+GRID = GridSpec((0.0, 0.0), 0.1, (20, 40))
+ANGLES = np.array([-0.2, 0.0, 0.2])
+N_SCANS, K = 10, 5
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("evaluate")
+    scans = LaserScans(poses=np.tile([0.55, 1.05, 0.0], (N_SCANS, 1)),
+                       ranges=np.tile(2.5 / np.cos(ANGLES), (N_SCANS, 1)), angles=ANGLES, max_range=8.0)
+    write_carmen(d / "log.log", scans)
+    train, _ = split_hold_out(scans, K)
+    observed = build_graph(train, MappingConfig(resolution=0.1), GRID).observed.reshape(GRID.shape)
+    for name, column in (("wall", 30), ("early", 29)):
+        labels = np.zeros(GRID.shape, np.uint8)
+        labels[:, column] = 1
+        save_map(d / name, GRID, labels, observed,
+                 extra=map_record(MappingConfig(model=SensorModel("pcsm")), hold_out=K))
+    save_map(d / "bare", GRID, labels, observed)  # no record: PCSM with a note, no hold-out
+    plan = np.full((20, 40), 255, np.uint8)
+    plan[:, 30] = 0  # the floor plan: a wall in column 30, 4 x 2 m
+    Image.fromarray(plan).save(d / "plan.png")
+    return d
+
+
+def figures(line: str) -> dict:
+    return {k: float(v) if v not in ("pcsm", "gsm") else v for k, v in (kv.split("=") for kv in line.split())}
+
+
+def test_the_right_map_costs_one_per_ray_and_predicts_the_held_out_scans(files, capsys):
+    code, out, err = run(["evaluate", str(files / "wall.yaml"), "--log", str(files / "log.log"),
+                          "--truth", str(files / "plan.png"), "--world-size", "4", "2"], capsys)
+    assert code == 0, err
+    assert len(out.strip().splitlines()) == 1
+    f = figures(out)
+    assert f["energy"] == 3 * (N_SCANS - N_SCANS // K)  # 8 training scans x 3 rays x e_hit_last 1
+    assert f["hold_out"] == K and f["n_beams"] == 3 * (N_SCANS // K)  # the recorded hold-out is used
+    assert f["within1"] == f["within2"] == 1.0 and f["median_err"] < 0.05
+    assert f["f1_tol0"] == f["f1_tol1"] == f["f1_tol2"] == 1.0
+
+
+def test_a_wall_one_cell_early_is_forgiven_by_the_tolerance_and_costs_more(files, capsys):
+    code, out, err = run(["evaluate", str(files / "early.yaml"), "--log", str(files / "log.log"),
+                          "--truth", str(files / "plan.png"), "--world-size", "4", "2"], capsys)
+    assert code == 0, err
+    f = figures(out)
+    assert f["f1_tol0"] == 0.0 and f["f1_tol1"] == f["f1_tol2"] == 1.0
+    assert f["energy"] == 3 * 8 * 1000  # every ray's first occupied cell is before its last: "otherwise"
+    assert f["within2"] == 1.0 and f["median_err"] == pytest.approx(0.1, abs=0.01)
+
+
+def test_json_and_no_record(files, capsys):
+    code, out, err = run(["evaluate", str(files / "bare.yaml"), "--log", str(files / "log.log"), "--json"], capsys)
+    assert code == 0, err
+    f = json.loads(out)
+    assert "records no sensor model" in err and f["model"] == "pcsm"
+    assert "within1" not in f and f["energy"] == 3 * N_SCANS * 1000  # all 10 scans, column 29 in the way
+    code, out, err = run(["evaluate", str(files / "bare.yaml"), "--log", str(files / "log.log"), "--hold-out", "2"],
+                         capsys)
+    assert code == 0 and figures(out)["n_beams"] == 15 and not math.isnan(figures(out)["within1"])
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--hold-out", "0"], "--hold-out: must be >= 2"),
+    (["--hold-out", "11"], "holds out no scan"),
+    (["--truth", "{plan}", "--world-size", "0.5", "0.5"], "does not overlap the map"),
+    (["--world-size", "4", "2"], "give --truth too"),
+])
+def test_bad_input_is_one_line(files, extra, message, capsys):
+    extra = [a.replace("{plan}", str(files / "plan.png")) for a in extra]
+    code, out, err = run(["evaluate", str(files / "wall.yaml"), "--log", str(files / "log.log"), *extra], capsys)
+    assert code == 2 and message in err
+    assert len([line for line in err.splitlines() if "error" in line]) == 1 and "Traceback" not in err
+
+
+def test_map_hold_out_leaves_scans_out_and_records_it(files, tmp_path, capsys):
+    code, out, err = run(["map", str(files / "log.log"), "--resolution", "0.1", "--hold-out", str(K),
+                          "--out", str(tmp_path / "m")], capsys)
+    assert code == 0, err
+    assert "mapping 8, 2 held out" in out
+    code, out, err = run(["evaluate", str(tmp_path / "m.yaml"), "--log", str(files / "log.log")], capsys)
+    assert code == 0, err
+    assert figures(out)["hold_out"] == K
+    code, _, err = run(["map", str(files / "log.log"), "--hold-out", "1", "--out", str(tmp_path / "n")], capsys)
+    assert code == 2 and "--hold-out" in err
