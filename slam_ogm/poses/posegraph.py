@@ -1,51 +1,44 @@
 """A gtsam pose graph over key scans: laser and wheel odometry edges plus ICP loop closures.
 
-Nodes are `Pose2` sensor poses keyed `X(i) = gtsam.symbol('x', i)`, one per key scan: the
-first scan and every scan after the robot moved `keyframe_travel` or turned `keyframe_turn`.
-Scan-to-map odometry jitters by millimetres from scan to scan without drifting; chaining
-every scan of a 12.5 Hz log as independent edges would turn that jitter into a large fake
-random walk. Other scans ride on the key scan before them.
+Nodes are `Pose2` sensor poses keyed `X(k)` (`gtsam.symbol_shorthand.X`), one per key scan:
+the first scan and every scan after the robot moved `keyframe_travel` or turned
+`keyframe_turn`. Scan-to-map odometry jitters by millimetres from scan to scan without
+drifting; chaining every scan of a 12.5 Hz log as independent edges would turn that jitter
+into a large fake random walk. Other scans ride on the key scan before them.
 
 Edges:
 * laser odometry between consecutive key scans, its translation noise stretched along any
   direction the matched walls leave free (corridors), so there wheel odometry decides;
 * wheel odometry between the same key scans, when the log has it;
-* loop closures: a key scan registered (planar ICP, `odometry.icp_2d`) against a submap of
-  key scans around an earlier visit near its estimated position, with the same corridor
-  stretching and a robust (Cauchy or Huber) kernel.
+* loop closures (`loop_closure.LoopFinder`: ICP against a submap of an earlier visit, gated
+  by the drift that can have built up), with the same corridor stretching and a robust
+  (Cauchy or Huber) kernel.
 
-The graph grows incrementally with iSAM2, so each search uses the poses corrected by the
-closures before it. A closure must match enough points and must not move the scan farther
-from its predicted place than the drift that can have built up between the two scans (the
-travel along the shortest path through the graph so far). A larger move is how an alias
-in a look-alike corridor shows, but also how true drift shows after a long stretch without
-closures: such a closure waits until `group_size` closures agree on it. After a final
-Levenberg-Marquardt solve, closures the solution still disagrees with (beyond `prune_chi`
-sigmas) are dropped and the graph is solved again.
+`KeyScanGraph` is the per-key-scan loop: it grows the graph in iSAM2 one key scan at a
+time, so each closure search uses the poses corrected by the closures before it. The batch
+`optimize_pose_graph` feeds it every key scan of a log and ends with a Levenberg-Marquardt
+solve, dropping closures the solution still disagrees with (beyond `prune_chi` sigmas)
+and solving again; the online front end (`online_frontend`) feeds it scan by scan.
 """
 
 from __future__ import annotations
 
-import heapq
 import math
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+from gtsam.symbol_shorthand import X
 from tqdm import tqdm
 
 from ..errors import UserError
 from ..scans import LaserScans
-from ..se2 import relative_motions, se2_between, se2_compose, wrap_angle
-from .odometry import (OdometryResult, PointGrid, build_grid, icp_2d, scan_points_2d, transform_points,
-                       translation_information, translation_observability)
+from ..se2 import relative_motions, se2_between, se2_compose
+from .icp2d import scan_points_2d
+from .loop_closure import LoopClosure, LoopFinder
+from .odometry import OdometryResult
 
 ROBUST_KERNELS = ("huber", "cauchy")
-
-
-def X(i: int) -> int:
-    """gtsam key of scan i's pose."""
-    return gtsam.symbol("x", int(i))
 
 
 @dataclass(frozen=True)
@@ -182,29 +175,6 @@ def _check_positive_tuple(name: str, value, n: int) -> None:
 
 
 @dataclass
-class LoopClosure:
-    """One loop-closure registration: scan `i` seen from scan `j` (scan indices).
-
-    rejected: why it was not used ("" if it was): "fitness", "correction", "rotation"
-    (beyond the gates), "corridor" (translation not pinned down), "unconfirmed" (a large
-    correction no other closure agreed with), "pruned" (inconsistent with the solved graph);
-    "pending" while it waits for agreeing closures.
-    """
-
-    j: int
-    i: int
-    relative: np.ndarray
-    fitness: float
-    correction: float
-    information: np.ndarray   # (2, 2) translation information in scan i's frame
-    rejected: str = ""
-
-    @property
-    def accepted(self) -> bool:
-        return not self.rejected
-
-
-@dataclass
 class PoseGraphResult:
     """values: Pose2 X(i) for every scan; keyframes: the scans that were graph nodes."""
 
@@ -268,23 +238,79 @@ def _pose2(p) -> gtsam.Pose2:
 # Key scans and their odometry edges
 # ----------------------------------------------------------------------------------------------
 
+class KeyScanSelector:
+    """Picks key scans on the fly: the first scan, then each scan once the travel or turning
+    since the last key scan reaches `travel` (m) or `turn` (rad)."""
+
+    def __init__(self, travel: float, turn: float) -> None:
+        self.travel, self.turn = travel, turn
+        self.dist = self.rot = 0.0
+        self.started = False
+
+    def step(self, motion) -> bool:
+        """Whether the scan reached by `motion` (from the previous scan; None for the first) is a key scan."""
+        if not self.started:
+            self.started = True
+            return True
+        self.dist += math.hypot(motion[0], motion[1])
+        self.rot += abs(motion[2])
+        if self.dist >= self.travel or self.rot >= self.turn:
+            self.dist = self.rot = 0.0
+            return True
+        return False
+
+
 def select_keyframes(relative: np.ndarray, travel: float, turn: float) -> np.ndarray:
     """Indices of key scans: 0, then each scan once travel or turning since the last one is reached."""
-    keys = [0]
-    dist = rot = 0.0
-    for i, m in enumerate(relative, start=1):
-        dist += math.hypot(m[0], m[1])
-        rot += abs(m[2])
-        if dist >= travel or rot >= turn:
-            keys.append(i)
-            dist = rot = 0.0
-    return np.asarray(keys, dtype=np.int64)
+    pick = KeyScanSelector(travel, turn)
+    pick.step(None)
+    return np.asarray([0] + [i for i, m in enumerate(relative, start=1) if pick.step(m)], dtype=np.int64)
 
 
-def _motion_totals(relative: np.ndarray, a: int, b: int) -> tuple[float, float]:
-    """(distance, |turning|) summed over the steps from scan a to scan b."""
-    seg = relative[a:b]
-    return float(np.sum(np.hypot(seg[:, 0], seg[:, 1]))), float(np.sum(np.abs(seg[:, 2])))
+@dataclass(frozen=True)
+class OdometryEdge:
+    """What the odometry says about the motion from one key scan (a) to the next (b).
+
+    laser:       (3,) laser-odometry motion a -> b, in a's frame.
+    distance, turn: travel (m) and |turning| (rad) summed over the scans in between.
+    fitness:     the worst registration fitness over scans a+1..b.
+    information: (2, 2) the weakest translation information over scans a+1..b, in b's frame.
+    wheel:       (3,) wheel-odometry motion a -> b, or None; wheel_distance, wheel_turn its totals.
+    """
+
+    laser: np.ndarray
+    distance: float
+    turn: float
+    fitness: float
+    information: np.ndarray
+    wheel: np.ndarray | None = None
+    wheel_distance: float = 0.0
+    wheel_turn: float = 0.0
+
+
+def odometry_edge(laser_poses: np.ndarray, fitness: np.ndarray, information: np.ndarray,
+                  wheel_poses: np.ndarray | None = None) -> OdometryEdge:
+    """The edge between key scans a and b from the per-scan odometry of scans a..b.
+
+    laser_poses: (m+1, 3) laser-odometry poses of scans a..b; fitness (m,) and information
+    (m, 2, 2) of scans a+1..b; wheel_poses: (m+1, 3) wheel-odometry poses of a..b, or None.
+    """
+    dist, turn = _motion_totals(relative_motions(laser_poses))
+    weakest = int(np.argmin([np.linalg.eigvalsh(h)[0] for h in information]))
+    th = float(se2_between(laser_poses[-1], laser_poses[1 + weakest])[2])
+    c, s = math.cos(th), math.sin(th)
+    rot = np.array([[c, -s], [s, c]])  # weakest scan's axes -> scan b's axes
+    edge = dict(laser=se2_between(laser_poses[0], laser_poses[-1]), distance=dist, turn=turn,
+                fitness=float(np.min(fitness)), information=rot @ information[weakest] @ rot.T)
+    if wheel_poses is not None:
+        wdist, wturn = _motion_totals(relative_motions(wheel_poses))
+        edge.update(wheel=se2_between(wheel_poses[0], wheel_poses[-1]), wheel_distance=wdist, wheel_turn=wturn)
+    return OdometryEdge(**edge)
+
+
+def _motion_totals(relative: np.ndarray) -> tuple[float, float]:
+    """(distance, |turning|) summed over relative motions."""
+    return float(np.sum(np.hypot(relative[:, 0], relative[:, 1]))), float(np.sum(np.abs(relative[:, 2])))
 
 
 def _shaped_covariance(sigma_t: float, sigma_r: float, information: np.ndarray, floor: float) -> np.ndarray:
@@ -315,15 +341,6 @@ def _loop_factor(config: PoseGraphConfig, lc: LoopClosure) -> gtsam.BetweenFacto
     return gtsam.BetweenFactorPose2(X(lc.j), X(lc.i), _pose2(lc.relative), noise)
 
 
-def _edge_information(odometry: OdometryResult, a: int, b: int) -> np.ndarray:
-    """The weakest scan's translation information over scans a+1..b, turned into scan b's frame."""
-    weakest = a + 1 + int(np.argmin([np.linalg.eigvalsh(h)[0] for h in odometry.information[a + 1:b + 1]]))
-    th = float(se2_between(odometry.poses[b], odometry.poses[weakest])[2])
-    c, s = math.cos(th), math.sin(th)
-    rot = np.array([[c, -s], [s, c]])  # weakest scan's axes -> scan b's axes
-    return rot @ odometry.information[weakest] @ rot.T
-
-
 def _wheel_noise(config: PoseGraphConfig, dist: float, turn: float):
     # Random-walk variances add over the steps, so the totals give the sigma directly.
     trans, rot_per_m, rot_per_rad = config.wheel_sigmas
@@ -338,115 +355,6 @@ def _robust(config: PoseGraphConfig, base):
     return gtsam.noiseModel.Robust.Create(kernel, base)
 
 
-# ----------------------------------------------------------------------------------------------
-# Loop closures
-# ----------------------------------------------------------------------------------------------
-
-class _LoopFinder:
-    """Searches earlier visits near a key scan and registers the scan against them.
-
-    Works in key-scan numbering: points[k], travel[k] belong to key scan k.
-    """
-
-    def __init__(self, points: list[np.ndarray], travel: np.ndarray, config: PoseGraphConfig) -> None:
-        self.points = points
-        self.travel = travel
-        self.config = config
-
-    def candidates(self, i: int, est: np.ndarray) -> list[int]:
-        """Earlier key scans near key scan i, nearest first, at most one per visit."""
-        cfg = self.config
-        last = int(np.searchsorted(self.travel, self.travel[i] - cfg.loop_min_travel, side="right"))
-        if last == 0:
-            return []
-        d = np.hypot(est[:last, 0] - est[i, 0], est[:last, 1] - est[i, 1])
-        near = np.flatnonzero(d <= cfg.loop_radius)
-        picked: list[int] = []
-        for j in near[np.argsort(d[near], kind="stable")]:
-            if len(picked) == cfg.loop_candidates:
-                break
-            if all(abs(self.travel[j] - self.travel[k]) > cfg.submap_travel for k in picked):
-                picked.append(int(j))
-        return picked
-
-    def submap(self, j: int, est: np.ndarray) -> np.ndarray:
-        """Points of the key scans around j (by travel), in key scan j's frame."""
-        cfg = self.config
-        lo = int(np.searchsorted(self.travel, self.travel[j] - cfg.submap_travel, side="left"))
-        hi = int(np.searchsorted(self.travel, self.travel[j] + cfg.submap_travel, side="right"))
-        idx = np.arange(lo, hi)
-        if len(idx) > cfg.submap_scans:
-            spread = np.linspace(0, len(idx) - 1, cfg.submap_scans).round().astype(int)
-            idx = np.unique(np.append(idx[spread], j))
-        rel = se2_between(est[j][None, :], est[idx])
-        return np.concatenate([transform_points(r, self.points[k]) for r, k in zip(rel, idx)])
-
-    def register(self, j: int, i: int, est: np.ndarray, drift_travel: float) -> LoopClosure | None:
-        """Register key scan i against the submap around j; None if either has too few points."""
-        cfg = self.config
-        source = self.points[i]
-        if len(source) < cfg.min_points:
-            return None
-        target = self.submap(j, est)
-        if len(target) < cfg.min_points:
-            return None
-        grid = build_grid(target, 2.5 * cfg.inlier_distance)
-        guess = se2_between(est[j], est[i])
-        alone = min(_gate(cfg.correction_gate, drift_travel), cfg.max_correction)
-        lc = self._match(source, grid, guess, alone, _gate(cfg.rotation_gate, drift_travel), j, i)
-        wide = min(_gate(cfg.group_gate, drift_travel), cfg.max_correction)
-        if lc.rejected in ("fitness", "correction", "rotation") and wide > alone:
-            # Maybe true drift beyond the gate: a wider ICP, kept only if others agree later.
-            wider = self._match(source, grid, guess, wide, _gate(cfg.group_rotation_gate, drift_travel), j, i)
-            if not wider.rejected:
-                wider.rejected = "pending"
-                lc = wider
-        return lc
-
-    def _match(self, source: np.ndarray, grid: PointGrid, guess: np.ndarray, gate: float, rot_gate: float,
-               j: int, i: int) -> LoopClosure:
-        cfg = self.config
-        radii = icp_schedule(1.5 * gate, cfg.inlier_distance)
-        reg = icp_2d(source, grid, guess, radii, cfg.inlier_distance)
-        correction = math.hypot(reg.pose[0] - guess[0], reg.pose[1] - guess[1])
-        turn = abs(float(wrap_angle(reg.pose[2] - guess[2])))
-        information = translation_information(source, reg.pose, grid, cfg.inlier_distance,
-                                              2.5 * cfg.inlier_distance)
-        lc = LoopClosure(j=j, i=i, relative=reg.pose, fitness=reg.fitness, correction=correction,
-                         information=information)
-        if reg.fitness < cfg.min_fitness:
-            lc.rejected = "fitness"
-        elif correction > gate:
-            lc.rejected = "correction"
-        elif turn > rot_gate:
-            lc.rejected = "rotation"
-        elif translation_observability(information) < cfg.min_observability:
-            lc.rejected = "corridor"
-        return lc
-
-
-def _gate(gate: tuple[float, float], drift_travel: float) -> float:
-    return gate[0] + gate[1] * drift_travel
-
-
-def _agree(a: LoopClosure, b: LoopClosure, est: np.ndarray, tolerance: tuple[float, float]) -> bool:
-    """Whether two closures and the odometry between their scans close a cycle."""
-    recent = se2_between(est[a.i], est[b.i])
-    earlier = se2_between(est[a.j], est[b.j])
-    e = se2_between(se2_compose(earlier, b.relative), se2_compose(a.relative, recent))
-    return math.hypot(e[0], e[1]) <= tolerance[0] and abs(float(wrap_angle(e[2]))) <= tolerance[1]
-
-
-def icp_schedule(start: float, finest: float) -> tuple[float, ...]:
-    """Correspondence distances halving from `start` down to `finest`."""
-    radii = [max(start, finest)]
-    while radii[-1] / 2 > finest:
-        radii.append(radii[-1] / 2)
-    if radii[-1] > finest:
-        radii.append(finest)
-    return tuple(radii)
-
-
 def _closure_chi(values: gtsam.Values, lc: LoopClosure, covariance: np.ndarray) -> float:
     """Mahalanobis size of the disagreement between a closure and the solution."""
     pj, pi = values.atPose2(X(lc.j)), values.atPose2(X(lc.i))
@@ -455,49 +363,88 @@ def _closure_chi(values: gtsam.Values, lc: LoopClosure, covariance: np.ndarray) 
     return float(math.sqrt(e @ np.linalg.solve(covariance, e)))
 
 
-class _DriftDistances:
-    """Travel over which drift can build up between two key scans: the shortest path through
-    the graph where an odometry edge costs its travel and an accepted closure `closure_cost`.
+# ----------------------------------------------------------------------------------------------
+# The per-key-scan loop
+# ----------------------------------------------------------------------------------------------
 
-    Once a loop is closed, its two ends are near in this sense however far apart they are
-    along the path; a stretch of corridor driven once and revisited is far.
+class KeyScanGraph:
+    """The pose graph grown one key scan at a time in iSAM2, loop closures searched as it grows.
+
+    `add(points, travel, edge)` adds key scan k = 0, 1, ... (its hit points in its own frame,
+    its travel since the first scan, the `OdometryEdge` from key scan k-1; None for k = 0,
+    which is pinned at `start`) and returns the loop closures confirmed at this step.
+    `estimate` holds the (k+1, 3) key poses the searches use, `values()` iSAM2's current
+    estimate, `closures` every closure tried (key-scan numbering), `solve()` the final
+    Levenberg-Marquardt solve with pruning.
     """
 
-    def __init__(self, closure_cost: float) -> None:
-        self.edges: list[list[tuple[int, float]]] = []
-        self.closure_cost = closure_cost
+    def __init__(self, config: PoseGraphConfig, start) -> None:
+        self.config = config
+        self.start = np.asarray(start, dtype=np.float64).reshape(3)
+        self.chain = gtsam.NonlinearFactorGraph()   # every factor but the closures (for solve())
+        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        self.finder = LoopFinder(config)
+        self.closures: list[LoopClosure] = []
+        self._est = np.zeros((64, 3))
+        self.n = 0
 
-    def add_key(self, travel_from_previous: float | None) -> None:
-        self.edges.append([])
-        k = len(self.edges) - 1
-        if travel_from_previous is not None:
-            self._link(k - 1, k, travel_from_previous)
+    @property
+    def estimate(self) -> np.ndarray:
+        return self._est[: self.n]
 
-    def add_closure(self, j: int, i: int) -> None:
-        self._link(j, i, self.closure_cost)
+    def add(self, points: np.ndarray, travel: float, edge: OdometryEdge | None) -> list[LoopClosure]:
+        cfg = self.config
+        k = self.n
+        if (k == 0) != (edge is None):
+            raise ValueError("the first key scan has no odometry edge; every later one has one")
+        if k == len(self._est):
+            self._est = np.concatenate([self._est, np.zeros_like(self._est)])
+        new = gtsam.NonlinearFactorGraph()
+        if k == 0:
+            self._est[0] = self.start
+            new.add(gtsam.PriorFactorPose2(X(0), _pose2(self.start),
+                                           gtsam.noiseModel.Diagonal.Sigmas(np.asarray(cfg.prior_sigmas))))
+        else:
+            noise = _odometry_noise(cfg, edge.distance, edge.turn, edge.fitness, edge.information)
+            new.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(edge.laser), noise))
+            if edge.wheel is not None and cfg.wheel_sigmas is not None:
+                new.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(edge.wheel),
+                                                 _wheel_noise(cfg, edge.wheel_distance, edge.wheel_turn)))
+            self._est[k] = se2_compose(self._est[k - 1], edge.laser)
+        self.n = k + 1
+        self.chain.push_back(new)
+        values = gtsam.Values()
+        values.insert(X(k), _pose2(self._est[k]))
 
-    def _link(self, a: int, b: int, cost: float) -> None:
-        self.edges[a].append((b, cost))
-        self.edges[b].append((a, cost))
+        self.finder.add_key_scan(points, travel)
+        tried, confirmed = self.finder.close(k, self.estimate)
+        self.closures += tried
+        for c in confirmed:
+            new.add(_loop_factor(cfg, c))
 
-    def from_key(self, source: int, cutoff: float) -> dict[int, float]:
-        """Distances (below cutoff) from one key scan to the others (Dijkstra)."""
-        dist = {source: 0.0}
-        heap = [(0.0, source)]
-        while heap:
-            d, a = heapq.heappop(heap)
-            if d > dist.get(a, math.inf):
-                continue
-            for b, cost in self.edges[a]:
-                nd = d + cost
-                if nd < cutoff and nd < dist.get(b, math.inf):
-                    dist[b] = nd
-                    heapq.heappush(heap, (nd, b))
-        return dist
+        self.isam.update(new, values)
+        if confirmed:
+            # A closure moves the whole loop: refresh every estimate the next search will use.
+            self.isam.update()
+            self._est[: k + 1] = gtsam.utilities.extractPose2(self.isam.calculateEstimate())
+        else:
+            latest = self.isam.calculateEstimatePose2(X(k))
+            self._est[k] = (latest.x(), latest.y(), latest.theta())
+        return confirmed
+
+    def values(self) -> gtsam.Values:
+        """iSAM2's current estimate: Pose2 X(k) for key scans 0..n-1."""
+        return self.isam.calculateEstimate()
+
+    def solve(self) -> gtsam.Values:
+        """Levenberg-Marquardt over every factor from the current estimate, dropping the closures
+        the solution disagrees with; closures still pending are not used."""
+        self.finder.finish()
+        return _solve_and_prune(self.chain, self.closures, array_to_values(self.estimate), self.config)
 
 
 # ----------------------------------------------------------------------------------------------
-# The graph
+# The batch graph
 # ----------------------------------------------------------------------------------------------
 
 def optimize_pose_graph(scans: LaserScans, odometry: OdometryResult, config: PoseGraphConfig = PoseGraphConfig(),
@@ -508,89 +455,23 @@ def optimize_pose_graph(scans: LaserScans, odometry: OdometryResult, config: Pos
     Returns a Pose2 for every scan, key scan or not.
     """
     keys = select_keyframes(odometry.relative, config.keyframe_travel, config.keyframe_turn)
-    n = len(keys)
-    laser = odometry.poses[keys]
     step = np.hypot(odometry.relative[:, 0], odometry.relative[:, 1])
     travel = np.concatenate([[0.0], np.cumsum(step)])[keys]
-    points = [scan_points_2d(scans, int(k), max_range, min_range) for k in keys]
-    finder = _LoopFinder(points, travel, config)
-    wheel_poses = scans.odometry if config.wheel_sigmas is not None else None
-
-    chain = gtsam.NonlinearFactorGraph()
-    isam = gtsam.ISAM2(gtsam.ISAM2Params())
-    est = np.empty((n, 3))
-    est[0] = laser[0]
-    closures: list[LoopClosure] = []
-    pending: list[LoopClosure] = []
-    drift = _DriftDistances(config.closure_drift)
-    # Past this travel both gates are at max_correction: no need to search farther.
-    cutoff = max((config.max_correction - g[0]) / g[1] if g[1] > 0 else 0.0
-                 for g in (config.correction_gate, config.group_gate)) + 1e-9
-
-    for k in tqdm(range(n), desc="pose graph", unit="key scan", disable=not progress, leave=False):
-        new = gtsam.NonlinearFactorGraph()
-        if k == 0:
-            new.add(gtsam.PriorFactorPose2(X(0), _pose2(est[0]),
-                                           gtsam.noiseModel.Diagonal.Sigmas(np.asarray(config.prior_sigmas))))
-        else:
-            a, b = int(keys[k - 1]), int(keys[k])
-            dist, turn = _motion_totals(odometry.relative, a, b)
-            rel = se2_between(laser[k - 1], laser[k])
-            fit = float(np.min(odometry.fitness[a + 1:b + 1]))
-            noise = _odometry_noise(config, dist, turn, fit, _edge_information(odometry, a, b))
-            new.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(rel), noise))
-            if wheel_poses is not None:
-                wrel = se2_between(wheel_poses[a], wheel_poses[b])
-                wdist, wturn = _motion_totals(relative_motions(wheel_poses[a:b + 1]), 0, b - a)
-                new.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(wrel), _wheel_noise(config, wdist, wturn)))
-            est[k] = se2_compose(est[k - 1], rel)
-        chain.push_back(new)
-        values = gtsam.Values()
-        values.insert(X(k), _pose2(est[k]))
-        drift.add_key(None if k == 0 else float(travel[k] - travel[k - 1]))
-
-        closed = False
-        candidates = finder.candidates(k, est) if config.loop_candidates else []
-        near = drift.from_key(k, cutoff) if candidates else {}
-        for j in candidates:
-            lc = finder.register(j, k, est, near.get(j, cutoff))
-            if lc is None:
-                continue
-            closures.append(lc)
-            confirmed = [lc] if lc.accepted else []
-            if lc.rejected == "pending":
-                partners = [p for p in pending if _agree(p, lc, est, config.group_tolerance)]
-                if len(partners) + 1 >= config.group_size:
-                    confirmed = partners + [lc]
-                    pending = [p for p in pending if p not in partners]
-                else:
-                    pending.append(lc)
-            for c in confirmed:
-                c.rejected = ""
-                new.add(_loop_factor(config, c))
-                drift.add_closure(c.j, c.i)
-                closed = True
-        stale = [p for p in pending if travel[k] - travel[p.i] > config.group_travel]
-        for p in stale:
-            p.rejected = "unconfirmed"
-        pending = [p for p in pending if p not in stale]
-
-        isam.update(new, values)
-        if closed:
-            # A closure moves the whole loop: refresh every estimate the next search will use.
-            isam.update()
-            est[: k + 1] = values_to_array(isam.calculateEstimate(), k + 1)
-        else:
-            latest = isam.calculateEstimatePose2(X(k))
-            est[k] = (latest.x(), latest.y(), latest.theta())
-
-    for lc in pending:
-        lc.rejected = "unconfirmed"
-    solution = _solve_and_prune(chain, closures, array_to_values(est), config)
-    key_poses = values_to_array(solution, n)
+    wheel = scans.odometry if config.wheel_sigmas is not None else None
+    graph = KeyScanGraph(config, odometry.poses[keys[0]])
+    for k in tqdm(range(len(keys)), desc="pose graph", unit="key scan", disable=not progress, leave=False):
+        b = int(keys[k])
+        edge = None
+        if k:
+            a = int(keys[k - 1])
+            edge = odometry_edge(odometry.poses[a:b + 1], odometry.fitness[a + 1:b + 1],
+                                 odometry.information[a + 1:b + 1], None if wheel is None else wheel[a:b + 1])
+        graph.add(scan_points_2d(scans, b, max_range, min_range), float(travel[k]), edge)
+    key_poses = gtsam.utilities.extractPose2(graph.solve())
+    closures = graph.closures
     for lc in closures:  # report scan indices, not key-scan numbers
         lc.j, lc.i = int(keys[lc.j]), int(keys[lc.i])
-    return PoseGraphResult(values=array_to_values(_all_scan_poses(key_poses, keys, odometry.poses)),
+    return PoseGraphResult(values=array_to_values(all_scan_poses(key_poses, keys, odometry.poses)),
                            keyframes=keys, closures=closures)
 
 
@@ -617,7 +498,7 @@ def _solve_and_prune(chain: gtsam.NonlinearFactorGraph, closures: list[LoopClosu
     return values
 
 
-def _all_scan_poses(key_poses: np.ndarray, keys: np.ndarray, laser: np.ndarray) -> np.ndarray:
+def all_scan_poses(key_poses: np.ndarray, keys: np.ndarray, laser: np.ndarray) -> np.ndarray:
     """Every scan placed on the key scan before it, by the laser odometry between them."""
     owner = np.searchsorted(keys, np.arange(len(laser)), side="right") - 1
     return se2_compose(key_poses[owner], se2_between(laser[keys[owner]], laser))

@@ -16,7 +16,7 @@ from slam_ogm.poses import (OdometryConfig, PoseEstimationConfig, PoseGraphConfi
                             ate_rmse, estimate_poses, evaluate_on_log, poses_from_values, rpe, values_to_array)
 from slam_ogm.poses.metrics import apply_se2
 from slam_ogm.se2 import integrate_motions, relative_motions, se2_between, se2_compose
-from slam_ogm.poses.odometry import build_grid, icp_2d, translation_information, translation_observability
+from slam_ogm.poses.icp2d import build_grid, icp_2d, translation_information, translation_observability
 from slam_ogm.scans import LaserScans
 
 
