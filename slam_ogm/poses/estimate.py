@@ -124,27 +124,12 @@ def evaluate_on_log(scans: LaserScans, seed: int = 0, *, odometry: str = "auto",
                     config: PoseEstimationConfig = PoseEstimationConfig(), progress: bool = False) -> PoseEvaluation:
     """Estimate poses from the readings and score them against the reference poses.
 
-    The reference is scans.truth when present, else scans.poses (e.g. a corrected Radish
-    log). odometry: "log" uses scans.odometry; "synthetic" composes the reference's relative
-    motions with seeded noise (`simulate_odometry`: 5 % of distance, 2 deg per metre, 2 % of
-    turning); "auto" takes the log's when the scans have ground truth (a simulation's
-    drifting odometry) and synthesises it otherwise. The estimator sees the readings, that
-    odometry and the first reference pose, nothing else of the reference. RPE is over
-    `rpe_delta` scans.
+    The reference and the odometry the estimator sees are `blind_log`'s (seed, odometry):
+    the estimator sees the readings, that odometry and the first reference pose, nothing
+    else of the reference. RPE is over `rpe_delta` scans.
     """
-    reference = scans.truth if scans.truth is not None else scans.poses
-    if odometry not in ("auto", "log", "synthetic"):
-        raise UserError(f"odometry must be auto, log or synthetic, got '{odometry}'")
-    use_log = odometry == "log" or (odometry == "auto" and scans.has_independent_odometry)
-    if use_log and scans.odometry is None:
-        raise UserError(f"{scans.name or 'scans'}: no odometry in the log to evaluate with")
-    # The simulator's noise model, so that logs and simulations are scored alike.
-    odo = scans.odometry if use_log else simulate_odometry(reference, seed)
-    # Hide the reference: the estimator sees the odometry as poses, moved to start at the true start.
-    blind_poses = se2_compose(reference[:1], se2_between(odo[:1], odo))
-    blind = LaserScans(poses=blind_poses, ranges=np.where(scans.valid, scans.ranges, np.nan), angles=scans.angles,
-                       max_range=scans.max_range, min_range=scans.min_range, timestamps=scans.timestamps,
-                       odometry=odo, name=scans.name, _derived=True)
+    blind, reference = blind_log(scans, seed, odometry=odometry)
+    odo = blind.odometry
     est = estimate_poses(blind, config=config, progress=progress)
     return PoseEvaluation(ate_odometry=ate_rmse(odo, reference),
                           ate_laser_odometry=ate_rmse(est.odometry.poses, reference),
@@ -154,3 +139,27 @@ def evaluate_on_log(scans: LaserScans, seed: int = 0, *, odometry: str = "auto",
                           rpe_delta=rpe_delta, n_loop_closures=est.n_loop_closures,
                           n_loop_rejected=est.n_loop_rejected, timings=est.timings, estimate=est)
 
+
+def blind_log(scans: LaserScans, seed: int = 0, *, odometry: str = "auto") -> tuple[LaserScans, np.ndarray]:
+    """(scans as an estimator may see them, reference poses) for scoring a pose estimator.
+
+    The reference is scans.truth when present, else scans.poses (e.g. a corrected Radish
+    log). odometry: "log" uses scans.odometry; "synthetic" composes the reference's relative
+    motions with seeded noise (`simulate_odometry`: 5 % of distance, 2 deg per metre, 2 % of
+    turning); "auto" takes the log's when the scans have ground truth (a simulation's
+    drifting odometry) and synthesises it otherwise. The blind scans carry the readings, that
+    odometry, and as poses the odometry moved to start at the first reference pose.
+    """
+    reference = scans.truth if scans.truth is not None else scans.poses
+    if odometry not in ("auto", "log", "synthetic"):
+        raise UserError(f"odometry must be auto, log or synthetic, got '{odometry}'")
+    use_log = odometry == "log" or (odometry == "auto" and scans.has_independent_odometry)
+    if use_log and scans.odometry is None:
+        raise UserError(f"{scans.name or 'scans'}: no odometry in the log to evaluate with")
+    # The simulator's noise model, so that logs and simulations are scored alike.
+    odo = scans.odometry if use_log else simulate_odometry(reference, seed)
+    blind_poses = se2_compose(reference[:1], se2_between(odo[:1], odo))
+    blind = LaserScans(poses=blind_poses, ranges=np.where(scans.valid, scans.ranges, np.nan), angles=scans.angles,
+                       max_range=scans.max_range, min_range=scans.min_range, timestamps=scans.timestamps,
+                       odometry=odo, name=scans.name, _derived=True)
+    return blind, reference
