@@ -41,24 +41,30 @@ def read_input_maybe_gzip(path: str | os.PathLike, what: str = "file") -> tuple[
 
 
 def _gunzip(raw: bytes) -> tuple[bytes, str | None]:
-    """Decompress every gzip member, keeping what came before any corruption or truncation."""
+    """Decompress every gzip member, keeping what came before any corruption or truncation.
+
+    `cat a.gz b.gz` is a valid gzip file of two members, which `gzip -dc` reads whole; so do
+    we. The data are fed in chunks so that the output before a corrupt byte is kept; when a
+    member ends, its decoder's `unused_data` (the rest of that chunk) plus every chunk not yet
+    fed is where the next member starts.
+    """
     out: list[bytes] = []
-    rest = raw
+    start = 0  # where the current member begins in `raw`
     chunk = 1 << 18
-    while rest:
+    while start < len(raw):
         inflater = zlib.decompressobj(wbits=16 + zlib.MAX_WBITS)
-        pos = 0
+        pos = start
         try:
-            # Feed in pieces so that the output before a corrupt byte is kept.
-            while pos < len(rest) and not inflater.eof:
-                out.append(inflater.decompress(rest[pos:pos + chunk]))
-                pos += chunk
-            out.append(inflater.flush())
+            while pos < len(raw) and not inflater.eof:
+                out.append(inflater.decompress(raw[pos:pos + chunk]))
+                pos = min(pos + chunk, len(raw))
+            if not inflater.eof:
+                out.append(inflater.flush())
         except zlib.error as exc:
             return b"".join(out), f"gzip data is corrupt ({exc})"
         if not inflater.eof:
             return b"".join(out), "gzip data is truncated"
-        rest = inflater.unused_data
-        if rest and rest[:2] != b"\x1f\x8b":
-            break  # trailing padding after the last member
+        start = pos - len(inflater.unused_data)
+        if raw[start:start + 2] != b"\x1f\x8b":
+            break  # trailing padding (or anything else) after the last member, which gzip ignores too
     return b"".join(out), None

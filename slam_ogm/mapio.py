@@ -2,7 +2,10 @@
 
 Every file the project writes goes through `atomic_output` (or `AtomicFileSet` for a
 group), so a crash or a failing writer never leaves a half-written file, nor a new
-file beside the old versions of its siblings.
+file beside the old versions of its siblings. The four files of one save carry one
+generation id (a YAML comment, a PGM comment, a PNG text chunk, an NPZ field), and
+`load_map` refuses a set whose files come from different saves (possible only if a
+writer was SIGKILLed mid-commit, or files were copied by hand), naming the odd one out.
 
 map_server conventions (http://wiki.ros.org/map_server):
   * grey value v in [0, 255] means p = (255 - v) / 255 of being occupied (v / 255 with negate: 1);
@@ -19,13 +22,15 @@ import json
 import math
 import os
 import re
+import secrets
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
-from .atomic import AtomicFileSet, jsonable
+from .atomic import AtomicFileSet, jsonable, locked
 from .flatyaml import NUMBER_RE, YamlEntry, dump_flat_yaml, parse_flat_yaml  # noqa: F401 (re-exported)
 from .inputs import read_input
 from .errors import UserError
@@ -41,6 +46,9 @@ FREE_THRESH = 0.196
 MAP_SUFFIXES = (".pgm", ".yaml", ".png", ".npz")
 NPZ_FORMAT_VERSION = 1
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# One id per save, in every file of the set: "<kind>" -> how it is written and found.
+GENERATION_KEY = "slam_ogm generation"
+_GENERATION_RE = re.compile(rb"^# slam_ogm generation:? ([0-9a-f]{8,64})[ \t\r]*$", re.MULTILINE)
 
 # The PNG is for eyes: scale tiny grids up until the longer side has at least this many pixels.
 _PNG_MIN_SIDE = 512
@@ -204,6 +212,7 @@ class MapMeta:
     occupied_thresh: float
     free_thresh: float
     mode: str
+    generation: str | None = None  # the save this YAML belongs to (None: not written by save_map)
 
 
 def read_map_yaml(yaml_path: str | os.PathLike) -> MapMeta:
@@ -239,7 +248,8 @@ def read_map_yaml(yaml_path: str | os.PathLike) -> MapMeta:
     if mode not in ("trinary", "scale"):
         raise UserError(f"{source}:{mode_entry.line}: field 'mode' must be trinary or scale, got {mode!r}")
     return MapMeta(image=yaml_path.parent / image.raw, resolution=resolution, origin=(x0, y0, yaw),
-                   negate=bool(negate), occupied_thresh=occ, free_thresh=free, mode=mode)
+                   negate=bool(negate), occupied_thresh=occ, free_thresh=free, mode=mode,
+                   generation=_generation_in(text.encode("utf-8")))
 
 
 def classify_grey(image: np.ndarray, maxval: int, *, negate: bool = False, occupied_thresh: float = OCCUPIED_THRESH,
@@ -252,22 +262,92 @@ def classify_grey(image: np.ndarray, maxval: int, *, negate: bool = False, occup
 
 def grid_from_yaml(yaml_path: str | os.PathLike) -> GridSpec:
     """The grid of an existing map (origin, resolution, size from the image header)."""
-    meta = read_map_yaml(yaml_path)
-    height, width = _image_size(meta.image)
+    with locked(lock_path(yaml_path), shared=True):
+        meta = read_map_yaml(yaml_path)
+        check_map_set(yaml_path, meta)
+        height, width = _image_size(meta.image)
     return GridSpec(origin=meta.origin[:2], resolution=meta.resolution, shape=(height, width))
 
 
 def load_map(yaml_path: str | os.PathLike) -> tuple[GridSpec, np.ndarray, np.ndarray]:
     """(grid, labels (ny, nx) uint8 with 1 = occupied, observed (ny, nx) bool) of a map_server map.
 
-    Rows are flipped back so that row iy grows with y, as in `GridSpec`.
+    Rows are flipped back so that row iy grows with y, as in `GridSpec`. A map written by
+    `save_map` whose files come from different saves is refused (see `check_map_set`).
     """
-    meta = read_map_yaml(yaml_path)
-    image, maxval = _read_image(meta.image)
+    with locked(lock_path(yaml_path), shared=True):  # never halfway through a writer's commit
+        meta = read_map_yaml(yaml_path)
+        check_map_set(yaml_path, meta)
+        image, maxval = _read_image(meta.image)
     occupied, free = classify_grey(image[::-1], maxval, negate=meta.negate, occupied_thresh=meta.occupied_thresh,
                                    free_thresh=meta.free_thresh)
     grid = GridSpec(origin=meta.origin[:2], resolution=meta.resolution, shape=image.shape)
     return grid, occupied.astype(np.uint8), occupied | free
+
+
+# --------------------------------------------------------------------------- generation ids
+
+def lock_path(prefix: str | os.PathLike) -> Path:
+    """The lock file beside a map (`.PREFIX.lock`) that serialises its writers and readers."""
+    prefix = _map_prefix(prefix)
+    return prefix.with_name(f".{prefix.name}.lock")
+
+
+def _generation_in(text: bytes) -> str | None:
+    m = _GENERATION_RE.search(text)
+    return m.group(1).decode("ascii") if m else None
+
+
+def _file_generation(path: Path) -> str | None:
+    """The generation id one file of a map set carries, or None."""
+    if path.suffix.lower() == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return str(z["generation"]) if "generation" in z.files else None
+        except Exception as e:  # a damaged zip raises anything from BadZipFile to EOFError
+            raise UserError(f"{path}: not a readable NPZ map: {e}") from None
+    head = _read_head(path, 1 << 16)
+    if head[:8] == _PNG_MAGIC:
+        from PIL import Image
+        try:
+            with Image.open(path) as im:  # text chunks before the image data are read with the header
+                value = im.info.get(GENERATION_KEY)
+        except Exception as e:
+            raise UserError(f"{path}: cannot read PNG: {e}") from None
+        return value if isinstance(value, str) else None
+    try:
+        offset = _pgm_header(head, str(path))[4]
+    except UserError:
+        return None  # not a PGM we can read the header of: the image reader says why
+    return _generation_in(head[:offset])
+
+
+def check_map_set(yaml_path: str | os.PathLike, meta: MapMeta) -> None:
+    """Refuse a map whose YAML, image, PNG and NPZ carry different generation ids, naming the odd one out.
+
+    Only maps written by save_map carry ids; a YAML without one (map_server, GIMP) is not checked.
+    """
+    if meta.generation is None:
+        return
+    yaml_path = Path(yaml_path)
+    prefix = _map_prefix(yaml_path)
+    files = {yaml_path: meta.generation, meta.image: _file_generation(meta.image)}
+    for kind in (".pgm", ".png", ".npz"):
+        sibling = prefix.with_name(prefix.name + kind)
+        if sibling not in files and sibling.exists():
+            files[sibling] = _file_generation(sibling)
+    counts = Counter(files.values())
+    if len(counts) == 1:
+        return
+    # The id most files agree on is the set; ties go to the YAML's, the file a reader opens first.
+    ref = max(counts, key=lambda g: (counts[g], g == meta.generation))
+    odd = [p for p, g in files.items() if g != ref]
+    others = [p.name for p, g in files.items() if g == ref]
+    what = ", ".join(f"{p.name} ({'no generation id' if files[p] is None else 'generation ' + files[p]})"
+                     for p in odd)
+    raise UserError(f"{yaml_path}: map files from different saves: {what} out of step with "
+                    f"{', '.join(others)} (generation {ref}); an interrupted or racing save? save the map again, "
+                    f"or delete the '# {GENERATION_KEY}' line of the YAML to use the files as they are")
 
 
 # --------------------------------------------------------------------------- save_map
@@ -295,11 +375,15 @@ def _png_scale(grid: GridSpec) -> int:
     return int(min(_PNG_MAX_SCALE, max(1, math.ceil(_PNG_MIN_SIDE / max(grid.shape)))))
 
 
-def _write_png(f: IO, image: np.ndarray, scale: int) -> None:
+def _write_png(f: IO, image: np.ndarray, scale: int, generation: str | None = None) -> None:
     from PIL import Image
+    from PIL.PngImagePlugin import PngInfo
     if scale > 1:
         image = np.repeat(np.repeat(image, scale, axis=0), scale, axis=1)  # nearest neighbour: cells stay crisp
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(f, format="PNG")
+    info = PngInfo()
+    if generation is not None:
+        info.add_text(GENERATION_KEY, generation)
+    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(f, format="PNG", pnginfo=info)
 
 
 def _write_npz(f: IO, arrays: dict[str, np.ndarray]) -> None:
@@ -366,7 +450,8 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
     result: a `solvers.base.Result`, whose trace and summary go to the NPZ.
     extra: more NPZ entries; arrays are stored as `extra_<key>`, anything else in `extra_json`.
     png_scale: nearest-neighbour upscaling of the PNG (default: enough for a 512 px side, at most 16).
-    A suffix such as .yaml on `prefix` is dropped. All four files appear together or not at all.
+    A suffix such as .yaml on `prefix` is dropped. All four files appear together or not at all,
+    with one generation id; concurrent savers of one prefix take turns (lock file `.PREFIX.lock`).
     Returns {"pgm", "yaml", "png", "npz"} -> path.
     """
     prefix = _map_prefix(prefix)
@@ -374,7 +459,8 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
     observed = _as_grid(observed, grid, "observed")
     image = grey_image(grid, labels, observed)
     paths = {kind: prefix.with_name(prefix.name + "." + kind) for kind in ("pgm", "yaml", "png", "npz")}
-    yaml_text = dump_flat_yaml({
+    generation = secrets.token_hex(8)  # one id in all four files, so a reader can tell a mixed set
+    yaml_text = f"# {GENERATION_KEY}: {generation}\n" + dump_flat_yaml({
         "image": paths["pgm"].name,
         "resolution": grid.resolution,
         "origin": [grid.origin[0], grid.origin[1], 0.0],
@@ -384,18 +470,19 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
         "mode": "trinary",
     })
     arrays = _npz_arrays(grid, labels, observed, probabilities, result, extra)
+    arrays["generation"] = np.array(generation)
     scale = _png_scale(grid) if png_scale is None else int(png_scale)
     if scale < 1 or grid.n_cells * scale * scale > _PNG_MAX_PIXELS:
         raise UserError(f"PNG scale must be a positive integer giving at most {_PNG_MAX_PIXELS} pixels, "
                         f"got {png_scale} for a {grid.nx} x {grid.ny} grid")
-    comment = f"slam_ogm {result.method}" if result is not None else "slam_ogm"
-    with AtomicFileSet() as files:
+    comment = (f"slam_ogm {result.method}" if result is not None else "slam_ogm") + f"\n{GENERATION_KEY} {generation}"
+    with AtomicFileSet(lock=lock_path(prefix)) as files:
         with files.open(paths["pgm"]) as f:
             write_pgm(f, image, comment=comment)
         with files.open(paths["yaml"], "w") as f:
             _write_text(f, yaml_text)
         with files.open(paths["png"]) as f:
-            _write_png(f, image, scale)
+            _write_png(f, image, scale, generation)
         with files.open(paths["npz"]) as f:
             _write_npz(f, arrays)
     return paths
@@ -409,7 +496,9 @@ def load_map_npz(path: str | os.PathLike) -> dict[str, Any]:
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise UserError(f"{path}: file not found") from None
-    except (OSError, ValueError) as e:
+    except UserError:
+        raise
+    except Exception as e:  # a damaged zip raises anything from BadZipFile to EOFError and zlib.error
         raise UserError(f"{path}: not a readable NPZ map: {e}") from None
     for key in ("labels", "observed", "origin", "resolution", "shape"):
         if key not in data:

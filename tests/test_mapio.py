@@ -357,7 +357,8 @@ def test_failed_commit_rolls_back_files_already_replaced(tmp_path, monkeypatch):
     with pytest.raises(UserError, match=r"cannot write .*new/m\.png"):
         save_map(tmp_path / "new" / "m", GRID, 1 - labels, observed)  # nothing older to restore
     monkeypatch.setattr(mapio.os, "replace", real_replace)
-    assert listing(tmp_path / "new") == []
+    assert listing(tmp_path / "new") == [".m.lock"]  # the empty lock file stays (removing it would race)
+    (tmp_path / "new" / ".m.lock").unlink()
     (tmp_path / "new").rmdir()
     assert listing(tmp_path) == before
     assert {k: p.read_bytes() for k, p in old.items()} == old_bytes
