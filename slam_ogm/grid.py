@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from . import limits
 from .errors import UserError
 
 DEFAULT_MAX_CELLS = 50_000_000
@@ -76,13 +78,20 @@ class GridSpec:
     @classmethod
     def from_bounds(cls, xmin: float, ymin: float, xmax: float, ymax: float, resolution: float,
                     *, max_cells: int = DEFAULT_MAX_CELLS) -> "GridSpec":
-        """The smallest grid of `resolution` covering the box, refusing one above `max_cells`."""
-        if not (np.isfinite(resolution) and resolution > 0):
-            raise UserError(f"grid resolution must be a positive number of metres, got {resolution}")
-        if not all(np.isfinite([xmin, ymin, xmax, ymax])) or xmax < xmin or ymax < ymin:
-            raise UserError(f"grid bounds are not a valid box: x [{xmin}, {xmax}], y [{ymin}, {ymax}]")
-        nx = max(1, int(np.ceil((xmax - xmin) / resolution - 1e-9)))
-        ny = max(1, int(np.ceil((ymax - ymin) / resolution - 1e-9)))
+        """The smallest grid of `resolution` covering the box, refusing one above `max_cells`.
+
+        Sizes are worked out in Python floats and checked before they become integers, so a
+        box of 1e300 m is refused with the cell budget's message, not an OverflowError.
+        """
+        limits.RESOLUTION.check(resolution, "grid resolution")
+        xmin, ymin, xmax, ymax, resolution = (float(v) for v in (xmin, ymin, xmax, ymax, resolution))
+        if not all(map(math.isfinite, (xmin, ymin, xmax, ymax))) or xmax < xmin or ymax < ymin:
+            raise UserError(f"grid bounds are not a valid box: x [{xmin:g}, {xmax:g}], y [{ymin:g}, {ymax:g}]")
+        sides = [(hi - lo) / resolution - 1e-9 for lo, hi in ((xmin, xmax), (ymin, ymax))]
+        if not all(math.isfinite(v) and v < max_cells for v in sides):  # also keeps ceil() from overflowing
+            check_cell_budget(*(math.inf if not math.isfinite(v) else max(1, math.ceil(v)) for v in sides),
+                              resolution, max_cells)
+        nx, ny = (max(1, math.ceil(v)) for v in sides)
         check_cell_budget(nx, ny, resolution, max_cells)
         return cls(origin=(xmin, ymin), resolution=resolution, shape=(ny, nx))
 
@@ -96,19 +105,35 @@ class GridSpec:
         origin is snapped to a multiple of the resolution so that grids built from
         overlapping data line up cell for cell.
         """
+        limits.RESOLUTION.check(resolution, "grid resolution")
+        limits.MARGIN.check(margin, "grid margin")
+        if usable_range is not None:
+            limits.RANGE.check(usable_range, "usable range")
         ends = scans.endpoints(usable_range, hits_only=True)
         if ends.shape[0] == 0:
             ends = scans.endpoints(usable_range)
         pts = np.concatenate([scans.poses[:, :2], ends], axis=0)
-        lo = np.floor((pts.min(axis=0) - margin) / resolution) * resolution
-        hi = pts.max(axis=0) + margin
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        if not (np.all(np.abs(lo) <= limits.COORDINATE.hi) and np.all(np.abs(hi) <= limits.COORDINATE.hi)):
+            raise UserError(f"the scans reach x [{lo[0]:g}, {hi[0]:g}], y [{lo[1]:g}, {hi[1]:g}]: coordinates must "
+                            f"be {limits.COORDINATE.describe()}")
+        lo = np.floor((lo - margin) / resolution) * resolution
+        hi = hi + margin
         return cls.from_bounds(lo[0], lo[1], hi[0], hi[1], resolution, max_cells=max_cells)
 
 
-def check_cell_budget(nx: int, ny: int, resolution: float, max_cells: int) -> None:
+def _count(n: float | int) -> str:
+    """A cell count in millions, for any size (a huge int cannot become a float)."""
+    if n == math.inf:
+        return "too many"
+    return f"{n / 1e6:.1f} M" if n < 1e300 else f"{len(str(n))}-digit"
+
+
+def check_cell_budget(nx: int | float, ny: int | float, resolution: float, max_cells: int) -> None:
     n = nx * ny
     if n > max_cells:
+        size = f"{nx} x {ny}" if max(nx, ny) < 1e15 else "more than 1e15 cells a side"
         raise UserError(
-            f"grid of {nx} x {ny} cells ({n / 1e6:.1f} M) at {resolution} m exceeds the limit of "
+            f"grid of {size} cells ({_count(n)}) at {resolution:g} m exceeds the limit of "
             f"{max_cells / 1e6:.1f} M cells: use a coarser --resolution, a shorter --usable-range, "
             f"or raise --max-cells")

@@ -21,10 +21,12 @@ and suffix scans. The model travels to numba kernels as a small float64 vector.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from . import limits
 from .errors import UserError
 
 PCSM = 0
@@ -47,8 +49,10 @@ class SensorModel:
     def __post_init__(self) -> None:
         if self.kind not in ("pcsm", "gsm"):
             raise UserError(f"unknown sensor model {self.kind!r}: choose pcsm or gsm")
-        if not (self.sigma > 0):
-            raise UserError(f"GSM sigma must be positive, got {self.sigma}")
+        limits.SIGMA.check(self.sigma, "GSM sigma")
+        for name in ("e_hit_last", "e_hit_free", "e_other", "e_miss_free", "gsm_free_energy"):
+            if not math.isfinite(getattr(self, name)):
+                raise UserError(f"sensor model energy {name} must be finite, got {getattr(self, name)}")
 
     def params(self) -> np.ndarray:
         p = np.zeros(8, dtype=np.float64)

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import limits
 from ..inputs import read_input_maybe_gzip
 from ..errors import UserError
 from ..scans import LaserScans
@@ -240,21 +241,27 @@ def read_carmen(path: str | os.PathLike, *, strict: bool = False, max_range: flo
 
 def _check_options(max_range: float | None, min_range: float, laser: str, angle_spacing: str,
                    laser_offset: float | None) -> None:
-    for name, value in (("max_range", max_range), ("min_range", min_range), ("laser_offset", laser_offset)):
-        if value is not None and not isinstance(value, (int, float, np.floating, np.integer)):
-            raise UserError(f"{name} must be a number, got {value!r}")
-    if laser_offset is not None and not np.isfinite(laser_offset):
-        raise UserError(f"laser_offset must be a finite number of metres, got {laser_offset}")
+    if laser_offset is not None:
+        limits.LASER_OFFSET.check(laser_offset, "laser_offset")
     if laser not in LASERS:
         raise UserError(f"laser must be one of {', '.join(LASERS)}, got '{laser}'")
     if angle_spacing not in ANGLE_SPACINGS:
         raise UserError(f"angle_spacing must be one of {', '.join(ANGLE_SPACINGS)}, got '{angle_spacing}'")
-    if max_range is not None and not (np.isfinite(max_range) and max_range > 0):
-        raise UserError(f"max_range must be a positive number, got {max_range}")
-    if not (np.isfinite(min_range) and min_range >= 0):
-        raise UserError(f"min_range must be a number >= 0, got {min_range}")
+    if max_range is not None:
+        limits.RANGE.check(max_range, "max_range")
+    limits.Bounds(0.0, limits.RANGE.hi, "m").check(min_range, "min_range")
     if max_range is not None and min_range >= max_range:
         raise UserError(f"min_range ({min_range}) must be below max_range ({max_range})")
+
+
+# PARAMs whose numbers are used, and what they must be (a bad one is a malformed line: the default applies).
+_PARAM_BOUNDS = {
+    **{name: limits.RANGE for names in _MAX_RANGE_PARAMS.values() for name in names},
+    **{name: (limits.ANGLE if "angular" in name else limits.LASER_OFFSET)
+       for names in _OFFSET_PARAMS.values() for name in names},
+    **{_START_ANGLE_PARAM.format(laser=laser): limits.ANGLE for laser in LASERS},
+    **{_RESOLUTION_PARAM.format(laser=laser): limits.BEAM_STEP for laser in LASERS},
+}
 
 
 def _first_pass(lines: list[str], path: Path, problems: _Problems, summary: CarmenSummary,
@@ -290,11 +297,11 @@ def _first_pass(lines: list[str], path: Path, problems: _Problems, summary: Carm
             if tag == "PARAM":
                 if len(fields) < 3:
                     raise _BadLine("PARAM needs a name and a value")
-                params[fields[1]] = _param_value(fields[2])
+                params[fields[1]] = _param_value(fields[1], fields[2])
             elif tag in ("ODOM", "TRUEPOS"):
                 if len(fields) < 7:
                     raise _BadLine(f"{tag} needs at least 6 numbers, got {len(fields) - 1} fields")
-                pose = _finite_numbers(fields, 1, 4, tag)
+                pose = _pose(fields, 1, tag, "pose")
                 (odom if tag == "ODOM" else true).append(tuple(pose))
             messages[tag] += 1  # other RAWLASERs: known, counted, not used
         except _BadLine as exc:
@@ -313,11 +320,35 @@ def _progress_bar(total: int, name: str, progress: bool):
     return tqdm(total=total, desc=name, unit="line", delay=1.0, leave=False)
 
 
-def _param_value(text: str) -> float | str:
+def _param_value(name: str, text: str) -> float | str:
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         return text
+    bounds = _PARAM_BOUNDS.get(name)
+    why = None if bounds is None else bounds.problem(value)
+    if why is not None:
+        raise _BadLine(f"PARAM {name[:48]} {why}")
+    return value
+
+
+def _pose(fields: list[str], start: int, tag: str, what: str) -> np.ndarray:
+    """x y theta at fields[start:start+3], finite and within the world's bounds."""
+    values = _finite_numbers(fields, start, start + 3, tag)
+    for v, name, bounds in zip(values.tolist(), ("x", "y", "theta"),
+                               (limits.COORDINATE, limits.COORDINATE, limits.HEADING)):
+        why = bounds.problem(v)
+        if why is not None:
+            raise _BadLine(f"{tag}: {what} {name} {why}")
+    return values
+
+
+def _stamp(fields: list[str], index: int, tag: str) -> float:
+    value = float(_finite_numbers(fields, index, index + 1, tag)[0])
+    why = limits.TIMESTAMP.problem(value)
+    if why is not None:
+        raise _BadLine(f"{tag}: timestamp {why}")
+    return value
 
 
 def _numbers(fields: list[str], start: int, stop: int, tag: str) -> np.ndarray:
@@ -404,11 +435,9 @@ def _parse_flaser(fields: list[str], tag: str) -> dict:
         raise _BadLine(f"{tag}: no beams")
     # ranges, pose, odometry, ipc_timestamp, host, logger_timestamp: a short line is a cut-off one.
     _check_length(fields, n + 11, tag)
-    values = _numbers(fields, 2, n + 9, tag)
-    tail = values[n:].tolist()
-    if not all(map(math.isfinite, tail)):
-        raise _BadLine(f"{tag}: pose, odometry or timestamp is NaN or inf")
-    return {"ranges": values[:n], "pose": values[n:n + 3], "odometry": values[n + 3:n + 6], "stamp": tail[6]}
+    ranges = _numbers(fields, 2, n + 2, tag)
+    return {"ranges": ranges, "pose": _pose(fields, n + 2, tag, "pose"),
+            "odometry": _pose(fields, n + 5, tag, "odometry"), "stamp": _stamp(fields, n + 8, tag)}
 
 
 def _parse_new_laser(fields: list[str], tag: str) -> dict:
@@ -416,6 +445,11 @@ def _parse_new_laser(fields: list[str], tag: str) -> dict:
     header = _finite_numbers(fields, 1, 8, tag) if len(fields) >= 9 else None
     if header is None:
         raise _BadLine(f"{tag}: line ends inside the laser configuration")
+    for value, what, bounds in ((header[1], "start angle", limits.ANGLE), (header[3], "angular resolution",
+                                 limits.BEAM_STEP), (header[4], "max range", limits.Bounds(-math.inf, limits.RANGE.hi))):
+        why = bounds.problem(float(value))
+        if why is not None:
+            raise _BadLine(f"{tag}: {what} {why}")
     n = _count(fields, 8, tag, "beam count")
     if n == 0:
         raise _BadLine(f"{tag}: no beams")
@@ -429,9 +463,8 @@ def _parse_new_laser(fields: list[str], tag: str) -> dict:
     item = {"ranges": ranges, "start_angle": float(header[1]), "resolution": float(header[3]),
             "max_range": float(header[4])}
     if robot:
-        item["pose"] = _finite_numbers(fields, tail, tail + 3, tag)
-    stamp_at = tail + fixed
-    item["stamp"] = float(_finite_numbers(fields, stamp_at, stamp_at + 1, tag)[0])
+        item["pose"] = _pose(fields, tail, tag, "laser pose")
+    item["stamp"] = _stamp(fields, tail + fixed, tag)
     return item
 
 
@@ -582,6 +615,11 @@ def _assemble(path: Path, parsed: _Parsed, params: dict, odom: list, true: list,
         raise UserError(f"{path}: min_range {min_range} is not below the max range {chosen_max:g} "
                         f"({summary.max_range_source})")
     summary.n_no_return = int(np.count_nonzero(ranges >= np.float32(chosen_max)))
+    readings = np.isfinite(ranges) & (ranges > min_range)
+    if max_range is not None and readings.any() and not np.any(readings & (ranges < np.float32(chosen_max))):
+        raise UserError(f"{path}: max_range {max_range:g} m makes every reading a no-return (the shortest is "
+                        f"{float(ranges[readings].min()):g} m); the sensor's max range is the value it reports "
+                        f"when nothing is hit")
     scans = LaserScans(poses=poses, ranges=ranges, angles=angles, max_range=chosen_max, min_range=min_range,
                        timestamps=timestamps, odometry=odometry, truth=truth, name=_log_name(path))
     for note in summary.notes:

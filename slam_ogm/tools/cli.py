@@ -8,57 +8,85 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import re
+import signal
 import sys
 from pathlib import Path
 
+from .. import limits
 from ..errors import UserError
 
 METHOD_CHOICES = ("ism", "mh", "mh-heat", "bp-sum", "bp-max", "dd", "srmp")
 
 
-def _positive(kind):
+def _bounded(bounds, kind=float):
+    """An argparse type: a number within `bounds` (slam_ogm.limits), whose range --help shows."""
     def parse(text):
         try:
-            v = kind(text)
+            value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not v > 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-        return v
+            raise argparse.ArgumentTypeError(f"must be a {'whole ' if kind is int else ''}number, got {text!r}") \
+                from None
+        why = bounds.problem(value)
+        if why is not None:  # echo the number as the user typed it
+            raise argparse.ArgumentTypeError(why.rsplit(", got ", 1)[0] + f", got {text}")
+        return value
     parse.__name__ = kind.__name__
+    parse.bounds = bounds
     return parse
 
 
-def _seed(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return v
+_RESOLUTION = _bounded(limits.RESOLUTION)
+_MARGIN = _bounded(limits.MARGIN)
+_RANGE = _bounded(limits.RANGE)
+_SIGMA = _bounded(limits.SIGMA)
+_NOISE = _bounded(limits.NOISE)
+_WORLD_SIZE = _bounded(limits.WORLD_SIZE)
+_LASER_OFFSET = _bounded(limits.LASER_OFFSET)
+_CPU_SECONDS = _bounded(limits.CPU_SECONDS)
+_SIM_SECONDS = _bounded(limits.SIM_SECONDS)
+_STEP = _bounded(limits.STEP)
+_GAP = _bounded(limits.GAP)
+_ITERATIONS = _bounded(limits.ITERATIONS, int)
+_MAX_CELLS = _bounded(limits.MAX_CELLS, int)
+_REPEATS = _bounded(limits.REPEATS, int)
+_SEED = _bounded(limits.SEED, int)
+
+_OPTION_ERROR = re.compile(r"^argument ([^:]+): (.*)$", re.DOTALL)
 
 
-def _nonneg_float(text):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if v < 0 or math.isnan(v):
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return v
+def one_line_option_error(prog: str, message: str) -> str:
+    """argparse's 'argument --x/-y: invalid choice: ...' as 'PROG: error: --x ...' on one line."""
+    m = _OPTION_ERROR.match(message)
+    if m:
+        flag = m.group(1).split("/")[0]
+        why = m.group(2)
+        choice = re.match(r"invalid choice: (.*) \(choose from (.*)\)$", why, re.DOTALL)
+        if choice:
+            why = f"must be one of {choice.group(2).replace(chr(39), '')}, got {choice.group(1)}"
+        elif why.startswith("expected "):
+            why = why.replace("expected one argument", "needs a value")
+        message = f"{flag} {why}"
+    message = " ".join(message.split())
+    return f"{prog}: error: {message} (see '{prog} --help')"
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit 2, like every other user error
-        self.print_usage(sys.stderr)
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, one_line_option_error(self.prog, message) + "\n")
+
+    def add_argument(self, *args, **kwargs):
+        """Options typed by `_bounded` show their allowed range in --help."""
+        bounds = getattr(kwargs.get("type"), "bounds", None)
+        if bounds is not None and kwargs.get("help") not in (None, argparse.SUPPRESS) and math.isfinite(bounds.hi):
+            kwargs["help"] += f" [{bounds.describe()}]"
+        return super().add_argument(*args, **kwargs)
 
 
 def add_world_args(p):
     p.add_argument("--world", default="cave",
                    help="a black/white bitmap (black = obstacle) or a built-in world: cave, office (default cave)")
-    p.add_argument("--world-size", nargs=2, type=_positive(float), metavar=("W", "H"),
+    p.add_argument("--world-size", nargs=2, type=_WORLD_SIZE, metavar=("W", "H"),
                    help="physical size of the bitmap in metres (default: known Stage worlds' sizes, else 0.05 m/px)")
 
 
@@ -67,18 +95,18 @@ def add_solver_args(p, *, default_method="ism"):
                    f"(default {default_method})")
     p.add_argument("--model", choices=("pcsm", "gsm"), default="pcsm",
                    help="forward sensor model: piecewise constant (paper eq. 26) or Gaussian (eq. 25)")
-    p.add_argument("--resolution", type=_positive(float), default=0.05, help="cell size in metres (default 0.05)")
-    p.add_argument("--iters", type=_positive(int), help="iteration limit (default: the method's own)")
-    p.add_argument("--seconds", type=_positive(float), default=60.0, help="CPU-time budget of the solver (default 60)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
-    p.add_argument("--gap", type=_nonneg_float, default=0.0,
+    p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size in metres (default 0.05)")
+    p.add_argument("--iters", type=_ITERATIONS, help="iteration limit (default: the method's own)")
+    p.add_argument("--seconds", type=_CPU_SECONDS, default=60.0, help="CPU-time budget of the solver (default 60)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
+    p.add_argument("--gap", type=_GAP, default=0.0,
                    help="stop once the relative gap (energy - bound)/|energy| is below this (dual methods)")
-    p.add_argument("--step", type=_positive(float), help="DD step size (default 50, the paper's)")
-    p.add_argument("--sigma", type=_positive(float), default=0.05, help="GSM range noise in metres (default 0.05)")
-    p.add_argument("--usable-range", type=_positive(float),
+    p.add_argument("--step", type=_STEP, help="DD step size (default 50, the paper's)")
+    p.add_argument("--sigma", type=_SIGMA, default=0.05, help="GSM range noise in metres (default 0.05)")
+    p.add_argument("--usable-range", type=_RANGE,
                    help="trace free space this far for no-return beams; farther hits count as no return")
-    p.add_argument("--max-cells", type=_positive(int), default=50_000_000, help="refuse larger grids (default 50 M)")
-    p.add_argument("--margin", type=_nonneg_float, default=1.0, help="metres of grid around the data (default 1)")
+    p.add_argument("--max-cells", type=_MAX_CELLS, default=50_000_000, help="refuse larger grids (default 50 M)")
+    p.add_argument("--margin", type=_MARGIN, default=1.0, help="metres of grid around the data (default 1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,9 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Drive a simulated robot with a Stage-like wander controller and a SICK-like "
                        "laser; write the scans as CARMEN FLASER lines (poses are ground truth).")
     add_world_args(p)
-    p.add_argument("--seconds", type=_positive(float), default=120.0, help="simulated time (default 120)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
-    p.add_argument("--noise", type=_nonneg_float, default=0.0, help="Gaussian range noise sigma in metres")
+    p.add_argument("--seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
+    p.add_argument("--noise", type=_NOISE, default=0.0, help="Gaussian range noise sigma in metres")
     p.add_argument("--out", required=True, type=Path, help="log file to write (.log, or .gz to compress)")
 
     p = sub.add_parser("map", help="build a map from a log",
@@ -106,13 +134,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="'log' (poses written in the log), 'estimate' (kiss-icp + gtsam pose graph), or a "
                    "trajectory file (TUM 't x y z qx qy qz qw' or 'x y theta' per scan)")
     p.add_argument("--grid", type=Path, help="reuse the grid (origin, resolution, size) of another map's .yaml")
-    p.add_argument("--max-range", type=_positive(float), help="no-return value of the sensor (default: from the log)")
+    p.add_argument("--max-range", type=_RANGE, help="no-return value of the sensor (default: from the log)")
     p.add_argument("--strict", action="store_true", help="abort on the first malformed log line")
-    p.add_argument("--laser-offset", type=float, metavar="M",
+    p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M",
                    help="laser mounted this far ahead of the robot (default: the log's robot_frontlaser_offset; "
                    "use 0 for Radish corrected logs, whose poses are already laser poses)")
     p.add_argument("--truth", help="world of a simulated log (bitmap or built-in name): report map metrics")
-    p.add_argument("--world-size", nargs=2, type=_positive(float), metavar=("W", "H"), help="size of --truth bitmap")
+    p.add_argument("--world-size", nargs=2, type=_WORLD_SIZE, metavar=("W", "H"), help="size of --truth bitmap")
 
     p = sub.add_parser("run", help="end to end: estimate poses (kiss-icp + gtsam), then map",
                        description="Estimate the trajectory from the scans (kiss-icp odometry with the wheel "
@@ -120,15 +148,15 @@ def build_parser() -> argparse.ArgumentParser:
                        "map and the ISM map, and score poses and maps against the reference where there is one.")
     p.add_argument("log", nargs="?", type=Path, help="CARMEN log; omit to simulate --world instead")
     add_world_args(p)
-    p.add_argument("--sim-seconds", type=_positive(float), default=120.0, help="simulated time (default 120)")
+    p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
     p.add_argument("--method", choices=METHOD_CHOICES, default="dd", help="forward-model method (default dd)")
-    p.add_argument("--resolution", type=_positive(float), default=0.05, help="cell size (default 0.05)")
-    p.add_argument("--budget", type=_positive(float), default=30.0, help="CPU seconds per map (default 30)")
+    p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size (default 0.05)")
+    p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="CPU seconds per map (default 30)")
     p.add_argument("--odometry", choices=("auto", "log", "synthetic"), default="auto",
                    help="motion prior: the log's odometry, or the reference motions with seeded noise "
                    "(auto: the log's when it is real odometry)")
-    p.add_argument("--laser-offset", type=float, metavar="M", help="as for 'map'")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M", help="as for 'map'")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     p.add_argument("--out", type=Path, default=Path("run_output"), help="output folder (default run_output)")
 
     p = sub.add_parser("demo", help="simulate the built-in world and map it with every method",
@@ -136,33 +164,55 @@ def build_parser() -> argparse.ArgumentParser:
                        "a side-by-side figure and a metrics table.")
     p.add_argument("--out", type=Path, default=Path("demo_output"), help="output folder (default demo_output)")
     add_world_args(p)
-    p.add_argument("--sim-seconds", type=_positive(float), default=120.0, help="simulated time (default 120)")
-    p.add_argument("--budget", type=_positive(float), default=8.0, help="CPU seconds per method (default 8)")
-    p.add_argument("--resolution", type=_positive(float), default=0.05, help="cell size (default 0.05)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
+    p.add_argument("--budget", type=_CPU_SECONDS, default=8.0, help="CPU seconds per method (default 8)")
+    p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size (default 0.05)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
 
     p = sub.add_parser("experiment", help="reproduce the paper's Figures 2-4 and a results table",
                        description="Run every method on the cave and hospital-section worlds and on Radish logs "
                        "(pose-fixed); write traces (CSV), Figures 2, 3, 4 (PNG) and results/REPORT.md.")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results)")
-    p.add_argument("--budget", type=_positive(float), default=60.0, help="CPU seconds per method and dataset "
+    p.add_argument("--budget", type=_CPU_SECONDS, default=60.0, help="CPU seconds per method and dataset "
                    "(default 60; the paper gave 400)")
     p.add_argument("--quick", action="store_true", help="a short run on coarse grids (for CI)")
     p.add_argument("--datasets", help="comma-separated subset of: cave, hospital, freiburg, intel")
     p.add_argument("--methods", help="comma-separated subset of the methods (default all)")
-    p.add_argument("--resolution", type=_positive(float), help="cell size (default 0.05, quick 0.1)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--resolution", type=_RESOLUTION, help="cell size (default 0.05, quick 0.1)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
 
     p = sub.add_parser("bench", help="benchmark ray tracing, the ISM, the solvers and OctoMap",
                        description="Speed and memory figures on the cave world; prints a table, writes JSON.")
     p.add_argument("--json", type=Path, default=Path("bench.json"), help="where to write the figures")
-    p.add_argument("--repeats", type=_positive(int), default=5, help="runs per figure; medians are reported")
+    p.add_argument("--repeats", type=_REPEATS, default=5, help="runs per figure; medians are reported")
     p.add_argument("--quick", action="store_true", help="a short run (30 s of simulation, fewer repeats)")
     p.add_argument("--solvers", action=argparse.BooleanOptionalAction, default=True, help="include the solvers")
     p.add_argument("--poses", action=argparse.BooleanOptionalAction, default=True,
                    help="include pose estimation (kiss-icp + gtsam) on the cave run and intel")
-    p.add_argument("--budget", type=_positive(float), default=30.0, help="CPU seconds per solver (default 30)")
+    p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="CPU seconds per solver (default 30)")
     return parser
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised like Ctrl-C so that every cleanup (temp files, half-published sets) runs."""
+
+
+def _raise_terminated(signum, _frame):
+    raise Terminated(signum)
+
+
+def _handle_termination() -> dict:
+    """Make SIGTERM/SIGHUP raise `Terminated` (main thread only); returns the handlers to put back."""
+    previous = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        signum = getattr(signal, name, None)
+        if signum is None or signal.getsignal(signum) is signal.SIG_IGN:
+            continue  # nohup and friends: keep ignoring
+        try:
+            previous[signum] = signal.signal(signum, _raise_terminated)
+        except ValueError:  # not the main thread
+            break
+    return previous
 
 
 def main(argv=None) -> int:
@@ -172,14 +222,20 @@ def main(argv=None) -> int:
                         format="%(levelname)s: %(message)s")
     from . import commands
 
+    previous = _handle_termination()
     try:
         return getattr(commands, "cmd_" + args.command)(args) or 0
     except UserError as e:
         print(f"slam-ogm {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("slam-ogm: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        signum = e.args[0] if isinstance(e, Terminated) and e.args else signal.SIGINT
+        what = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
+        print(f"slam-ogm {args.command}: {what}; no partial output was left", file=sys.stderr)
+        return 128 + int(signum)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 if __name__ == "__main__":

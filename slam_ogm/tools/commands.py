@@ -76,8 +76,27 @@ def summarise(result, graph, seconds: float) -> str:
     return ", ".join(parts)
 
 
+def publish_map(prefix, *args, **kwargs) -> dict:
+    """save_map as a command's last act: an interrupt that arrives while the map is published
+    (held until the set is whole) or after it does not turn a complete map into a failure."""
+    import sys
+
+    from ..atomic import published
+    from ..mapio import save_map
+
+    try:
+        paths = save_map(prefix, *args, **kwargs)
+    except KeyboardInterrupt as exc:
+        if published(exc) is None:
+            raise  # came before the commit: nothing was published, the temp files are gone
+        print(f"note: the interrupt came after {prefix}.* had been written whole; kept it", file=sys.stderr)
+        paths = {p.suffix[1:]: p for p in published(exc)}
+    return paths
+
+
 def cmd_map(args) -> int:
-    from ..mapio import grid_from_yaml, save_map
+    from ..atomic import deferred_signals
+    from ..mapio import grid_from_yaml
     from ..pipeline import build_graph, run_solver
 
     config = mapping_config(args)
@@ -92,12 +111,13 @@ def cmd_map(args) -> int:
         from ..metrics import map_metrics
 
         metrics = map_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed)
-    paths = save_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
-                     result=result, extra={"poses": scans.poses})
-    print(summarise(result, graph, result.cpu_seconds))
-    if metrics is not None:
-        print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f}")
-    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    paths = publish_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
+                        result=result, extra={"poses": scans.poses})
+    with deferred_signals(deliver=False):  # the map is complete: an interrupt now has nothing left to stop
+        print(summarise(result, graph, result.cpu_seconds))
+        if metrics is not None:
+            print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f}")
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
     return 0
 
 

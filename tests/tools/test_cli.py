@@ -56,7 +56,8 @@ def test_grid_option_reuses_another_maps_grid(sim_log, tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["map", "MISSING.log", "--out", "X"], "MISSING.log"),
-    (["map", "{log}", "--resolution", "0.00001", "--out", "{out}"], "exceeds the limit"),
+    (["map", "{log}", "--resolution", "0.0002", "--out", "{out}"], "exceeds the limit"),
+    (["map", "{log}", "--resolution", "0.00001", "--out", "{out}"], "--resolution must be 0.0001 to 100 m"),
     (["map", "{log}", "--resolution", "-1", "--out", "{out}"], "must be positive"),
     (["map", "{log}", "--poses", "no_such_trajectory.txt", "--out", "{out}"], "no_such_trajectory.txt"),
     (["simulate", "--world", "no_such_world.png", "--out", "{out}.log"], "no_such_world.png"),
@@ -68,7 +69,7 @@ def test_user_errors_are_one_line_exit_2_and_leave_nothing(argv, message, sim_lo
     assert code == 2
     assert message in err
     assert "Traceback" not in err
-    assert [line for line in err.strip().splitlines() if not line.startswith(("usage", " "))].__len__() == 1
+    assert len(err.strip().splitlines()) == 1
     assert not list(tmp_path.glob("out*"))
 
 
@@ -97,7 +98,7 @@ def test_step_option_reaches_dd_and_is_refused_elsewhere(sim_log, tmp_path, caps
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["simulate", "--seed", "-1", "--out", "x.log"], "must be >= 0"),
+    (["simulate", "--seed", "-1", "--out", "x.log"], "--seed must be 0 to 4294967295, got -1"),
     (["demo", "--out", "/dev/null/demo"], "cannot create the output folder"),
     (["experiment", "--out", "/dev/null/results", "--quick"], "cannot create the output folder"),
 ])
