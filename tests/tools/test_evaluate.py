@@ -87,7 +87,7 @@ def test_json_and_no_record(files, capsys):
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--hold-out", "0"], "--hold-out: must be >= 2"),
+    (["--hold-out", "0"], "--hold-out must be >= 2"),
     (["--hold-out", "11"], "holds out no scan"),
     (["--truth", "{plan}", "--world-size", "0.5", "0.5"], "does not overlap the map"),
     (["--world-size", "4", "2"], "give --truth too"),
