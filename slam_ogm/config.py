@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
+from .errors import UserError
 from .grid import DEFAULT_MAX_CELLS
 from .models import SensorModel
+from .solvers.base import DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW, Options, Stop
 
 
 @dataclass
@@ -16,8 +18,41 @@ class MappingConfig:
     max_cells: int = DEFAULT_MAX_CELLS  # refuse bigger grids
     method: str = "ism"
     model: SensorModel = field(default_factory=SensorModel)
-    max_iters: int | None = None        # None: the solver's own default
-    max_seconds: float = 60.0
-    seed: int = 0
-    gap_tol: float = 0.0
-    options: dict = field(default_factory=dict)  # solver-specific keyword options
+    max_iters: int | None = None        # None: the solver's own default (Options.default_iters)
+    max_seconds: float = 60.0           # CPU seconds
+    seed: int = 0                       # goes to the solvers that take one (mh, bp), and is recorded
+    gap_tol: float = 0.0                # methods with a bound only (dd, srmp)
+    converge_tol: float = DEFAULT_CONVERGE_TOL   # see solvers.base.Stop
+    converge_window: int = DEFAULT_CONVERGE_WINDOW
+    options: dict = field(default_factory=dict)  # the method's options that differ from its defaults
+
+    def stop(self) -> Stop:
+        """The solver's stop rule."""
+        return Stop(max_iters=self.max_iters, max_seconds=self.max_seconds, gap_tol=self.gap_tol,
+                    converge_tol=self.converge_tol, converge_window=self.converge_window)
+
+    def solver_options(self) -> Options:
+        """The method's options dataclass: defaults, the seed where it takes one, then `options`."""
+        from .solvers import get_method
+
+        return get_method(self.method).options(self.options, seed=self.seed)
+
+    def to_dict(self) -> dict:
+        """Everything, JSON-ready: the model as its fields, the options fully resolved."""
+        d = asdict(self)
+        d["model"] = asdict(self.model)
+        d["options"] = self.solver_options().to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MappingConfig":
+        """Inverse of `to_dict` (unknown keys are an error, missing ones take the defaults)."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise UserError(f"mapping config: unknown field {unknown[0]!r}")
+        d = dict(d)
+        if isinstance(d.get("model"), dict):
+            d["model"] = SensorModel(**d["model"])
+        d["options"] = dict(d.get("options") or {})
+        return cls(**d)

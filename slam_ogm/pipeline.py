@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import logging
 import time
 from dataclasses import dataclass
@@ -13,7 +12,7 @@ from .errors import UserError
 from .grid import GridSpec, check_cell_budget
 from .raytrace import RayGraph, trace_rays
 from .scans import LaserScans
-from .solvers import get_solver
+from .solvers import get_method
 from .solvers.base import Result
 
 log = logging.getLogger(__name__)
@@ -33,31 +32,11 @@ def build_graph(scans: LaserScans, config: MappingConfig, grid: GridSpec | None 
     return graph
 
 
-def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, **extra) -> Result:
-    """Run `config.method` on `graph` with the shared signature; options the solver lacks are an error."""
-    solve = get_solver(config.method)
-    kwargs = dict(max_seconds=config.max_seconds, seed=config.seed, callback=callback, **config.options, **extra)
-    if config.max_iters is not None:
-        kwargs["max_iters"] = config.max_iters
-    if config.gap_tol > 0:
-        kwargs["gap_tol"] = config.gap_tol
-    accepted = _accepted_options(solve)
-    if accepted is not None:
-        for k in sorted(k for k in kwargs if k not in accepted):
-            if k in config.options:
-                raise UserError(f"option {k!r} does not apply to method {config.method}")
-            if k == "gap_tol":
-                log.warning("%s has no bound: --gap is ignored", config.method)
-            kwargs.pop(k)
-    return solve(graph, config.model, **kwargs)
-
-
-def _accepted_options(solve) -> set[str] | None:
-    target = getattr(solve, "__wrapped_solve__", solve)
-    params = inspect.signature(target).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return None
-    return set(params)
+def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, init_state: dict | None = None) -> Result:
+    """Run `config.method` on `graph` with its options and stop rule; an option the method lacks is a UserError."""
+    method = get_method(config.method)
+    return method.solve(graph, config.model, config.solver_options(), config.stop(), callback=callback,
+                        init_state=init_state)
 
 
 @dataclass

@@ -27,14 +27,14 @@ the random schedule's, are evaluated by `factors.labels_energy`.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
-from ..errors import UserError
 from ..factors import (edge_signature, graph_args, labels_energy, max_ray_length, ray_energies, ray_min_marginals,
                        ray_sum_messages, sum_edges_per_cell, warm_edge_values)
-from .base import Callback, Result, Tracer
+from .base import Callback, Options, Result, Stop, Tracer, option
 
 
 @njit(cache=True)
@@ -92,39 +92,40 @@ def _bp_sweep(params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, 
     return worst, unsettled, energy
 
 
-def _check_options(semiring: str, schedule: str, damping: float, tol: float, max_iters: int,
-                   energy_every: int) -> None:
-    if semiring not in ("sum", "max"):
-        raise UserError(f"unknown BP semiring {semiring!r}: choose sum or max")
-    if schedule not in ("flood", "random"):
-        raise UserError(f"unknown BP schedule {schedule!r}: choose flood or random")
-    if not (0.0 <= damping < 1.0):
-        raise UserError(f"BP damping must be in [0, 1), got {damping}")
-    if not (tol >= 0.0):
-        raise UserError(f"BP tolerance must be >= 0, got {tol}")
-    if max_iters < 1:
-        raise UserError(f"max_iters must be at least 1, got {max_iters}")
-    if energy_every < 1:
-        raise UserError(f"energy_every must be at least 1, got {energy_every}")
+@dataclass(frozen=True)
+class BPOptions(Options):
+    solver = "bp"
+    default_iters = 50
+
+    semiring: str = option("sum", "sum-product (marginals) or max-product (MAP)", choices=("sum", "max"))
+    schedule: str = option("flood", "flood: every factor reads the previous sweep's beliefs; random: factors in a "
+                           "fresh random order, beliefs updated as they go", choices=("flood", "random"))
+    damping: float = option(0.5, "new message = (1 - damping) update + damping old", low=0.0, high=1.0,
+                            high_open=True)
+    tol: float = option(1e-4, "converged when no message moves by more than tol * max(1, |message|) in a sweep",
+                        low=0.0, flag="message-tol")
+    energy_every: int = option(1, "trace the energy of every k-th sweep's labels (and of the last one)", low=1)
+    seed: int = option(0, "seed of the random schedule's orders", low=0)
 
 
-def solve(graph, model, *, max_iters: int = 50, max_seconds: float = math.inf, seed: int = 0,
-          callback: Callback = None, semiring: str = "sum", schedule: str = "flood", damping: float = 0.5,
-          tol: float = 1e-4, gap_tol: float = 0.0, energy_every: int = 1, init_state: dict | None = None) -> Result:
-    """Run BP until no message moves by more than tol * max(1, |message|) in a sweep, or a limit is hit.
+def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = None, *,
+          callback: Callback = None, init_state: dict | None = None) -> Result:
+    """Run BP until no message moves by more than tol * max(1, |message|) in a sweep, or `stop` holds.
 
-    energy_every: trace the energy of the labels of every k-th sweep (and of the last one).
-    gap_tol is accepted for the common signature; BP has no bound, so it never stops on it.
+    BP has no bound: a `stop` with a gap tolerance is an error.
     init_state: `Result.state` of an earlier BP run on this graph or on a prefix of it
     (the same first rays, more appended); its messages are reused, new edges start at 0.
     Labels: sum-product returns the labels of its final marginals; max-product, an any-time
     MAP method, the lowest-energy labels of any traced sweep.
     """
-    _check_options(semiring, schedule, damping, tol, max_iters, energy_every)
+    options = BPOptions() if options is None else options
+    semiring, schedule, damping, tol = options.semiring, options.schedule, options.damping, options.tol
+    energy_every = options.energy_every
+    tracer = Tracer(stop, options, callback=callback)
     soft = semiring == "sum"
     args = graph_args(graph, model)
     max_len = int(max_ray_length(graph.ray_ptr))
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(options.seed)
     order = np.arange(graph.n_rays, dtype=np.int32)
     msg = (warm_edge_values(graph, init_state, "messages") if init_state
            else np.zeros(graph.n_edges, dtype=np.float32))
@@ -134,7 +135,6 @@ def solve(graph, model, *, max_iters: int = 50, max_seconds: float = math.inf, s
     labels = np.zeros(graph.n_cells, dtype=np.uint8)
     best_labels = labels.copy()
     best_energy = math.inf  # max-product keeps the lowest-energy labels it traced
-    tracer = Tracer(max_iters=max_iters, max_seconds=max_seconds, callback=callback, gap_tol=gap_tol)
     changes: list[float] = []
     unsettled_counts: list[int] = []
     go_on = True
@@ -162,7 +162,9 @@ def solve(graph, model, *, max_iters: int = 50, max_seconds: float = math.inf, s
         changes.append(change)
         unsettled_counts.append(unsettled)
         converged = unsettled == 0
-        last = converged or not go_on or iteration >= max_iters or tracer.elapsed() >= max_seconds
+        if converged:
+            tracer.stopped_by = tracer.stopped_by or "messages settled"
+        last = converged or not go_on or tracer.out_of_budget(iteration)
         if last or (schedule == "random" and iteration % energy_every == 0):
             np.less(beliefs, 0.0, out=labels.view(np.bool_))
             e = labels_energy(*args, labels)
@@ -179,6 +181,7 @@ def solve(graph, model, *, max_iters: int = 50, max_seconds: float = math.inf, s
     return Result(method=f"bp-{semiring}", labels=final_labels, energy=final_energy, marginals=marginals,
                   trace=tracer.array(),
                   info={"semiring": semiring, "schedule": schedule, "damping": damping, "iterations": iteration,
-                        "converged": converged, "max_change": np.array(changes),
+                        "converged": converged, "stopped_by": tracer.stopped_by or "max_iters",
+                        "max_change": np.array(changes),
                         "unsettled": np.array(unsettled_counts)},
                   state={"messages": msg, "labels": final_labels.copy(), **edge_signature(graph)})

@@ -28,7 +28,7 @@ cell is decided by `primal`:
 that sum at 0.) On a simulated cave (PCSM, 18 M edges) minmarginal reached lower energies
 in the same CPU time with either step rule.
 The best primal energy and the best bound are kept; the solver stops when no cell is
-disagreeing (the agreed labelling is then optimal) or the relative gap is below gap_tol.
+disagreeing (the agreed labelling is then optimal) or the relative gap is below the stop rule's gap_tol.
 
 One iteration is a single pass over the edges: the kernel applies the previous step to a
 ray's multipliers, solves the slave and casts its votes for the next step. The same pass
@@ -39,14 +39,14 @@ trace row is stamped one pass late (conservative); the last primal is evaluated 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
-from ..errors import UserError
 from ..factors import (edge_signature, graph_args, labels_energy, max_ray_length, ray_energies, ray_slave_min,
                        ray_slave_min_marginals, sum_edges_per_cell, warm_edge_values)
-from .base import Callback, Result, Tracer
+from .base import Callback, Options, Result, Stop, Tracer, option
 
 STEPS = ("constant", "diminishing", "polyak")
 POLYAK_PATIENCE = 10
@@ -139,17 +139,17 @@ def _next_shift(tally, inv_deg, alpha, cell_in):
         cell_in[i, 0] = (alpha * tally[i, 0] + tally[i, 1]) * inv_deg[i]
 
 
-def _check_options(step: str, alpha: float, polyak_scale: float, primal: str, max_iters: int) -> None:
-    if step not in STEPS:
-        raise UserError(f"unknown DD step rule {step!r}: choose one of {', '.join(STEPS)}")
-    if primal not in PRIMALS:
-        raise UserError(f"unknown DD primal rule {primal!r}: choose one of {', '.join(PRIMALS)}")
-    if not (alpha > 0 and math.isfinite(alpha)):
-        raise UserError(f"DD step size alpha must be a positive number, got {alpha}")
-    if not (polyak_scale > 0 and math.isfinite(polyak_scale)):
-        raise UserError(f"DD polyak_scale must be a positive number, got {polyak_scale}")
-    if max_iters < 1:
-        raise UserError(f"max_iters must be at least 1, got {max_iters}")
+@dataclass(frozen=True)
+class DDOptions(Options):
+    solver = "dd"
+    bounded = True
+    default_iters = 200
+
+    step: str = option("constant", "step rule: constant alpha, diminishing alpha / sqrt(t), or polyak",
+                       choices=STEPS, flag="step-rule")
+    alpha: float = option(50.0, "step size (the paper's 50 with PCSM)", low=0.0, low_open=True, flag="step")
+    polyak_scale: float = option(1.0, "initial scale of the Polyak step", low=0.0, low_open=True)
+    primal: str = option("minmarginal", "how a cell the slaves disagree on is labelled", choices=PRIMALS)
 
 
 def _step_size(rule: str, t: int, alpha: float, polyak_scale: float, best_energy: float, bound: float,
@@ -163,18 +163,18 @@ def _step_size(rule: str, t: int, alpha: float, polyak_scale: float, best_energy
     return polyak_scale * max(best_energy - bound, 0.0) / sq_norm
 
 
-def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, seed: int = 0,
-          callback: Callback = None, step: str = "constant", alpha: float = 50.0, polyak_scale: float = 1.0,
-          primal: str = "minmarginal", gap_tol: float = 0.0, init_state: dict | None = None) -> Result:
+def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = None, *,
+          callback: Callback = None, init_state: dict | None = None) -> Result:
     """Subgradient DD; `Result.bound` is the best lower bound, `Result.labels` the best primal labelling.
 
     init_state: `Result.state` of an earlier DD run on this graph or on a prefix of it (the
     same first rays, new rays appended, e.g. after more scans): its multipliers are reused
     for the first edges and new edges start at 0, which keeps every cell's sum at 0; its
-    labels, if they fit this grid, are the first primal candidate.
-    seed is accepted for the common signature: DD is deterministic.
+    labels, if they fit this grid, are the first primal candidate. DD is deterministic.
     """
-    _check_options(step, alpha, polyak_scale, primal, max_iters)
+    options = DDOptions() if options is None else options
+    step, alpha, polyak_scale, primal = options.step, options.alpha, options.polyak_scale, options.primal
+    tracer = Tracer(stop, options, callback=callback)
     args = graph_args(graph, model)
     max_len = int(max_ray_length(graph.ray_ptr))
     n_cells = graph.n_cells
@@ -198,7 +198,6 @@ def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, 
     best_bound = -math.inf
     scale = polyak_scale
     bound_rose_at = 0
-    tracer = Tracer(max_iters=max_iters, max_seconds=max_seconds, callback=callback, gap_tol=gap_tol)
     history = {"dual": [], "disagreeing": [], "step": []}
     go_on = True
 
@@ -232,7 +231,9 @@ def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, 
         history["step"].append(alpha_t)
         agreed = disagreeing == 0
         proven = math.isfinite(best_energy) and best_energy - best_bound <= 1e-9 * max(1.0, abs(best_energy))
-        if agreed or proven or not go_on or iteration >= max_iters or tracer.elapsed() >= max_seconds:
+        if agreed or proven:
+            tracer.stopped_by = tracer.stopped_by or ("slaves agree" if agreed else "gap closed")
+        if agreed or proven or not go_on or tracer.out_of_budget(iteration):
             trace(iteration, labels_energy(*args, labels), bound)
             break
         if iteration == 1:  # measured at once, so that the first step (Polyak's) knows an energy
@@ -244,6 +245,7 @@ def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, 
     return Result(method="dd", labels=best_labels, energy=float(best_energy), bound=tracer.bound,
                   trace=tracer.array(),
                   info={"step": step, "alpha": alpha, "primal": primal, "iterations": iteration, "agreed": agreed,
+                        "stopped_by": tracer.stopped_by or "max_iters",
                         "dual": np.array(history["dual"]), "disagreeing": np.array(history["disagreeing"]),
                         "step_sizes": np.array(history["step"])},
                   state={"multipliers": lam, "labels": best_labels.copy(), **edge_signature(graph)})

@@ -12,17 +12,28 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from ..errors import UserError
 from ..factors import energy
-from .base import Result, Tracer
+from .base import Callback, Options, Result, Stop, Tracer, option
+
+_P = dict(low=0.0, high=1.0, low_open=True, high_open=True)
 
 
 @dataclass(frozen=True)
-class ISMConfig:
-    p_occ: float = 0.7      # inverse sensor model at the end of a hit ray
-    p_free: float = 0.4     # ... and along it
-    p_min: float = 0.12     # clamping thresholds (OctoMap's defaults)
-    p_max: float = 0.97
-    p_prior: float = 0.5
+class ISMOptions(Options):
+    solver = "ism"
+    default_iters = 1
+
+    p_occ: float = option(0.7, "inverse sensor model at the end of a hit ray", **_P)
+    p_free: float = option(0.4, "inverse sensor model along a ray", **_P)
+    p_min: float = option(0.12, "lower clamping threshold (OctoMap's default)", **_P)
+    p_max: float = option(0.97, "upper clamping threshold (OctoMap's default)", **_P)
+    p_prior: float = option(0.5, "prior occupancy of every cell", **_P)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (self.p_min < self.p_prior < self.p_max):
+            raise UserError(f"ism needs p_min < p_prior < p_max, got {self.p_min}, {self.p_prior}, {self.p_max}")
 
     def logodds(self) -> tuple[float, float, float, float, float]:
         lo = lambda p: float(np.log(p / (1.0 - p)))  # noqa: E731
@@ -46,22 +57,27 @@ def ism_update(ray_ptr, ray_cells, hit, l_occ, l_free, l_min, l_max, logodds):
             logodds[c] = l_max if v > l_max else v
 
 
-def ism_logodds(graph, config: ISMConfig = ISMConfig()) -> np.ndarray:
-    l_occ, l_free, l_min, l_max, prior = config.logodds()
+def ism_logodds(graph, options: ISMOptions = ISMOptions()) -> np.ndarray:
+    l_occ, l_free, l_min, l_max, prior = options.logodds()
     logodds = np.full(graph.n_cells, prior, dtype=np.float32)
     ism_update(graph.ray_ptr, graph.ray_cells, graph.hit, np.float32(l_occ), np.float32(l_free),
                np.float32(l_min), np.float32(l_max), logodds)
     return logodds
 
 
-def solve(graph, model, *, max_iters: int = 1, max_seconds: float = float("inf"), seed: int = 0, callback=None,
-          config: ISMConfig = ISMConfig()) -> Result:
-    """Occupancy from the ISM; the energy reported is the forward-model energy of its thresholded map."""
-    tracer = Tracer(max_iters=max_iters, max_seconds=max_seconds, callback=callback)
-    logodds = ism_logodds(graph, config)
+def solve(graph, model, options: ISMOptions | None = None, stop: Stop | None = None, *, callback: Callback = None,
+          init_state: dict | None = None) -> Result:
+    """Occupancy from the ISM in one pass; the energy reported is the forward-model energy of its
+    thresholded map. `stop` only bounds the one pass (it has no iterations to stop between);
+    `init_state` is not supported (the ISM is a single pass)."""
+    options = ISMOptions() if options is None else options
+    if init_state:
+        raise UserError("ism takes no initial state: it is a single pass over the rays")
+    tracer = Tracer(stop, options, callback=callback)
+    logodds = ism_logodds(graph, options)
     prob = (1.0 / (1.0 + np.exp(-logodds))).astype(np.float32)
     labels = (logodds > 0).astype(np.uint8)
     e = energy(graph, model, labels)
     tracer.record(1, e)
     return Result(method="ism", labels=labels, energy=e, marginals=prob, trace=tracer.array(),
-                  info={"config": config.__dict__})
+                  info={"options": options.to_dict(), "stopped_by": "one pass"})

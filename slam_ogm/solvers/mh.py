@@ -45,6 +45,7 @@ returned labels; the trace records the energy of the chain's current sample.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -52,7 +53,7 @@ from numba import njit
 from ..errors import UserError
 from ..factors import energy, first_hit_energy, graph_args, theta_first_hit
 from ..models import GSM, P_KIND
-from .base import Result, Tracer
+from .base import Callback, Options, Result, Stop, Tracer, option
 
 LABEL_SOURCES = ("marginals", "sample", "best")
 
@@ -330,49 +331,54 @@ class Chain:
 # solver
 # ----------------------------------------------------------------------------------------------
 
-def _initial_map(graph, init, rng: np.random.Generator) -> np.ndarray:
-    if isinstance(init, str):
-        if init == "random":
-            return (rng.random(graph.n_cells) < 0.5).astype(np.uint8)
-        if init == "free":
-            return np.zeros(graph.n_cells, dtype=np.uint8)
-        raise UserError(f"unknown MH init {init!r}: choose random, free, or pass an (N,) 0/1 array")
-    x0 = np.asarray(init)
-    if x0.size != graph.n_cells:
-        raise UserError(f"MH initial map has {x0.size} cells, the grid has {graph.n_cells}")
-    return (x0.reshape(-1) != 0).astype(np.uint8)
+@dataclass(frozen=True)
+class MHOptions(Options):
+    solver = "mh"
+    default_iters = 200
+
+    heat_map: bool = option(False, "propose the last cell of every ray heat_ratio times as often (Sec. IV-A)")
+    heat_ratio: float = option(4.0, "proposal weight of a heat-map cell against any other observed cell", low=0.0,
+                               low_open=True)
+    burn_in: float = option(0.5, "share of max_iters (or of max_seconds, whichever ends first) before the "
+                            "marginals collect samples", low=0.0, high=1.0, high_open=True)
+    trace_every: int = option(1, "sweeps between trace rows", low=1)
+    init: str = option("random", "initial sample: each observed cell occupied with probability 1/2 (Alg. 1), or "
+                       "all free; a warm start (init_state) overrides it", choices=("random", "free"))
+    labels_from: str = option("marginals", "labels returned: marginal > 0.5, the final sample, or the lowest-energy "
+                              "sample seen at a trace row", choices=LABEL_SOURCES)
+    seed: int = option(0, "seed of the chain (same seed, same options: the same chain)", low=0)
 
 
-def _check_options(max_iters, max_seconds, heat_ratio, burn_in, trace_every, labels_from) -> None:
-    if not (max_iters >= 1):
-        raise UserError(f"MH max_iters must be at least 1 sweep, got {max_iters}")
-    if not (max_seconds > 0):
-        raise UserError(f"MH max_seconds must be positive, got {max_seconds}")
-    if math.isinf(max_iters) and math.isinf(max_seconds):
-        raise UserError("MH needs a finite max_iters or max_seconds: a chain has no convergence test")
-    if not (math.isfinite(heat_ratio) and heat_ratio > 0):
-        raise UserError(f"MH heat_ratio must be a positive number, got {heat_ratio}")
-    if not (0.0 <= burn_in < 1.0):
-        raise UserError(f"MH burn_in must be a fraction in [0, 1), got {burn_in}")
-    if not (isinstance(trace_every, (int, np.integer)) and trace_every >= 1):
-        raise UserError(f"MH trace_every must be a positive whole number of sweeps, got {trace_every}")
-    if labels_from not in LABEL_SOURCES:
-        raise UserError(f"MH labels_from must be one of {', '.join(LABEL_SOURCES)}, got {labels_from!r}")
+def _initial_map(graph, options: MHOptions, init_state: dict | None, rng: np.random.Generator) -> np.ndarray:
+    if init_state:
+        if "sample" not in init_state:
+            raise UserError("MH init_state must be the state of an MH run (with its 'sample')")
+        x0 = np.asarray(init_state["sample"])
+        if x0.size != graph.n_cells:
+            raise UserError(f"MH initial map has {x0.size} cells, the grid has {graph.n_cells}")
+        return (x0.reshape(-1) != 0).astype(np.uint8)
+    if options.init == "random":
+        return (rng.random(graph.n_cells) < 0.5).astype(np.uint8)
+    return np.zeros(graph.n_cells, dtype=np.uint8)
 
 
-def solve(graph, model, *, max_iters: float = 200, max_seconds: float = math.inf, seed: int = 0, callback=None,
-          heat_map: bool = False, heat_ratio: float = 4.0, burn_in: float = 0.5, trace_every: int = 1,
-          init="random", labels_from: str = "marginals") -> Result:
-    """Run one MH chain for max_iters sweeps or max_seconds CPU seconds, whichever ends first.
+def solve(graph, model, options: MHOptions | None = None, stop: Stop | None = None, *, callback: Callback = None,
+          init_state: dict | None = None) -> Result:
+    """Run one MH chain until `stop` holds: max_iters sweeps, max_seconds CPU seconds, or convergence,
+    which is only tested once the marginals collect samples (after burn-in).
 
-    init: "random" (each observed cell occupied with probability 1/2, as Alg. 1),
-    "free", or an (N,) 0/1 map such as `Result.state["sample"]` of an earlier run.
+    init_state: `Result.state` of an earlier MH run (its final sample starts the chain).
     Same seed, same options -> the same chain, labels and marginals.
     """
-    _check_options(max_iters, max_seconds, heat_ratio, burn_in, trace_every, labels_from)
+    options = MHOptions() if options is None else options
+    heat_map, heat_ratio, burn_in = options.heat_map, options.heat_ratio, options.burn_in
+    trace_every, labels_from, seed = options.trace_every, options.labels_from, options.seed
+    tracer = Tracer(stop, options, callback=callback)
+    tracer.converging = False  # a chain in burn-in has not converged, whatever its energy does
+    max_iters, max_seconds = tracer.max_iters, tracer.max_seconds
     rng = np.random.default_rng(seed)
-    chain = Chain(graph, model, _initial_map(graph, init, rng), heat_map=heat_map, heat_ratio=heat_ratio)
-    tracer = Tracer(max_iters=max_iters, max_seconds=max_seconds, callback=callback)
+    chain = Chain(graph, model, _initial_map(graph, options, init_state, rng), heat_map=heat_map,
+                  heat_ratio=heat_ratio)
     burn_sweeps = burn_in * max_iters
     burn_seconds = burn_in * max_seconds
     sweep_len = chain.n_proposable
@@ -384,6 +390,7 @@ def solve(graph, model, *, max_iters: float = 200, max_seconds: float = math.inf
     while go:
         if not chain.sampling and (sweeps >= burn_sweeps or tracer.elapsed() >= burn_seconds):
             chain.start_sampling()
+            tracer.converging = True
             burn_in_sweeps = sweeps
         target = chain.clock + int(min(trace_every, max_iters - sweeps)) * sweep_len
         while chain.clock < target:
@@ -422,6 +429,7 @@ def solve(graph, model, *, max_iters: float = 200, max_seconds: float = math.inf
         "sample_energy": chain.energy,
         "best_sample_energy": best_energy,
         "max_energy_drift": max_drift,
+        "stopped_by": tracer.stopped_by or ("nothing to sample" if sweep_len == 0 else None),
     }
     return Result(method="mh-heat" if heat_map else "mh", labels=labels, energy=energy(graph, model, labels),
                   marginals=marginals, trace=tracer.array(), info=info,

@@ -71,13 +71,13 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
-from ..errors import UserError
 from ..factors import edge_signature, first_hit_energy, graph_args, max_ray_length, ray_energies, warm_edge_values
-from .base import Callback, Result, Tracer
+from .base import Callback, Options, Result, Stop, Tracer, option
 
 _FAR = 1e300  # +inf for the scans, finite so that no inf - inf can appear
 _FULL_SWEEPS = 2  # opening sweeps of every run that absorb each unary whole
@@ -430,13 +430,15 @@ class _Polisher:
 # Driver
 # ----------------------------------------------------------------------------------------------
 
-def _check_options(max_iters: int, omega: float, icm_passes: int) -> None:
-    if max_iters < 1:
-        raise UserError(f"max_iters must be at least 1, got {max_iters}")
-    if not (0.0 < omega <= 1.0):
-        raise UserError(f"srmp push fraction omega must be in (0, 1], got {omega}")
-    if icm_passes < 0:
-        raise UserError(f"icm_passes must be >= 0, got {icm_passes}")
+@dataclass(frozen=True)
+class SRMPOptions(Options):
+    solver = "srmp"
+    bounded = True
+    default_iters = 200
+
+    omega: float = option(0.8, "scale of the push fractions from sweep 10 on (smaller climbs slower, stalls "
+                          "later; PCSM suits 0.8, GSM about 0.5)", low=0.0, high=1.0, low_open=True)
+    icm_passes: int = option(2, "rounds of iterated conditional modes on each sweep's decoded labels", low=0)
 
 
 def warm_reparam(graph, state: dict) -> np.ndarray:
@@ -444,29 +446,28 @@ def warm_reparam(graph, state: dict) -> np.ndarray:
     return warm_edge_values(graph, state, "reparam")
 
 
-def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, seed: int = 0,
-          callback: Callback = None, gap_tol: float = 0.0, icm_passes: int = 2, init_state: dict | None = None,
-          omega: float = 0.8, trail: list | None = None) -> Result:
+def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = None, *,
+          callback: Callback = None, init_state: dict | None = None, trail: list | None = None) -> Result:
     """Block-coordinate ascent on the ray dual; `Result.bound` is a certified lower bound.
 
     One iteration is one sweep over every ray (alternately forward and backward), then the
-    exact bound, the decoded labels and `icm_passes` ICM passes. Stops after max_iters
-    sweeps, max_seconds of CPU time, or when (best energy - best bound) <= gap_tol * |energy|.
+    exact bound, the decoded labels and `icm_passes` ICM passes. Stops by `stop` (sweeps,
+    CPU time, gap (best energy - best bound) <= gap_tol * |energy|, convergence).
     omega: scale of the push fractions omega (1 - 1/degree) (`push_fractions`) from sweep
     10 on (the first 10 push with scale 1): smaller climbs slower and stalls later. On the
     cave world 0.8 suits PCSM; GSM does better with about 0.5.
     trail: debug (tiny graphs): if a list, each sweep appends an (F + 1,) array of D before
-    and after every single factor update. seed is accepted for the common signature: the
-    solver is deterministic.
+    and after every single factor update. The solver is deterministic.
     """
-    _check_options(max_iters, omega, icm_passes)
+    options = SRMPOptions() if options is None else options
+    omega, icm_passes = options.omega, options.icm_passes
+    tracer = Tracer(stop, options, callback=callback)
     ga = graph_args(graph, model)
     max_len = max(1, int(max_ray_length(graph.ray_ptr)))
     n_cells, n_rays = graph.n_cells, graph.n_rays
     r = warm_reparam(graph, init_state) if init_state else np.zeros(graph.n_edges, dtype=np.float32)
     u = np.zeros(n_cells, dtype=np.float64)
     belief = np.zeros(n_cells, dtype=np.float64)
-    tracer = Tracer(max_iters=max_iters, max_seconds=max_seconds, callback=callback, gap_tol=gap_tol)
     bound0 = float(_bound(ga, max_len, r, u, belief))  # also sets u = -sum r
     degree = np.diff(graph.cell_ptr).astype(np.int32)
     observed = degree > 0
@@ -513,7 +514,8 @@ def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, 
             break
     state = {"reparam": r, "unary": u, "labels": best_labels.copy(), **edge_signature(graph)}
     edges_per_s = [graph.n_edges / s for s in sweep_seconds if s > 0]
-    info = {"sweeps": iteration, "omega": omega, "icm_passes": icm_passes, "warm_start": warm,
+    info = {"sweeps": iteration, "stopped_by": tracer.stopped_by, "omega": omega, "icm_passes": icm_passes,
+            "warm_start": warm,
             "initial_bound": bound0, "bounds": bounds, "sweep_seconds": sweep_seconds,
             "edges_per_second_median": float(np.median(edges_per_s)) if edges_per_s else math.nan}
     return Result(method="srmp", labels=best_labels, energy=float(best_energy), bound=best_bound,

@@ -91,7 +91,7 @@ def bench_octomap(scans, resolution: float, repeats: int, max_scans: int | None 
 def _solver_child(conn, graph, method: str, iters: int, budget: float) -> None:
     from ..pipeline import run_solver
 
-    config = MappingConfig(method=method, max_iters=1, max_seconds=budget)
+    config = MappingConfig(method=method, max_iters=1, max_seconds=budget, converge_tol=0.0)  # fixed work
     run_solver(graph, config)  # compile outside the figures
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     config.max_iters = iters
@@ -209,7 +209,8 @@ def warm_start_fraction(scans, *, model=None, resolution: float = 0.05, prefix_f
     The prefix run's own time is not counted: it is the mapping done before the scans came.
     """
     from ..models import SensorModel
-    from ..solvers.srmp import solve
+    from ..solvers.base import Stop
+    from ..solvers.srmp import SRMPOptions, solve
 
     model = SensorModel() if model is None else model
     if not (0.0 < prefix_fraction < 1.0):
@@ -218,8 +219,9 @@ def warm_start_fraction(scans, *, model=None, resolution: float = 0.05, prefix_f
     grid = GridSpec.from_scans(scans, resolution)
     prefix = trace_rays(scans.subset(np.arange(n_prefix)), grid)
     full = trace_rays(scans, grid)
-    before = solve(prefix, model, max_iters=max_iters, icm_passes=icm_passes)
-    cold = solve(full, model, max_iters=max_iters, icm_passes=icm_passes)
+    options = SRMPOptions(icm_passes=icm_passes)
+    before = solve(prefix, model, options, Stop(max_iters=max_iters, converge_tol=0.0))
+    cold = solve(full, model, options, Stop(max_iters=max_iters, converge_tol=0.0))
     cold_seconds = float(cold.trace[-1, 0])
     target_energy = cold.energy
     target_gap = cold.gap
@@ -227,7 +229,7 @@ def warm_start_fraction(scans, *, model=None, resolution: float = 0.05, prefix_f
     def gap_of(e: float, b: float) -> float:
         return (e - b) / abs(e) if e != 0 else math.nan
 
-    warm = solve(full, model, max_iters=4 * max_iters, icm_passes=icm_passes, init_state=before.state,
+    warm = solve(full, model, options, Stop(max_iters=4 * max_iters, converge_tol=0.0), init_state=before.state,
                  callback=lambda i, e, b: not (e <= target_energy and gap_of(e, b) <= target_gap))
     t_energy = _first_time(warm.trace, lambda e, b: e <= target_energy)
     t_gap = _first_time(warm.trace, lambda e, b: gap_of(e, b) <= target_gap)

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from .. import limits
 from ..errors import UserError
-
-METHOD_CHOICES = ("ism", "mh", "mh-heat", "bp-sum", "bp-max", "dd", "srmp")
+from ..solvers import METHODS, available_methods
+from ..solvers.base import DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW, describe_range
 
 
 def _bounded(bounds, kind=float):
@@ -45,7 +45,6 @@ _WORLD_SIZE = _bounded(limits.WORLD_SIZE)
 _LASER_OFFSET = _bounded(limits.LASER_OFFSET)
 _CPU_SECONDS = _bounded(limits.CPU_SECONDS)
 _SIM_SECONDS = _bounded(limits.SIM_SECONDS)
-_STEP = _bounded(limits.STEP)
 _GAP = _bounded(limits.GAP)
 _ITERATIONS = _bounded(limits.ITERATIONS, int)
 _MAX_CELLS = _bounded(limits.MAX_CELLS, int)
@@ -101,23 +100,64 @@ def add_world_args(p):
                    help="physical size of the bitmap in metres (default: known Stage worlds' sizes, else 0.05 m/px)")
 
 
+def method_option_flags() -> dict[str, dict]:
+    """Every method option a user may set, by field name: its CLI flag, argparse keywords and methods.
+
+    Built from the registry: a field of several methods (same name, same meaning) is one flag.
+    `seed` is left out: --seed sets it (it is also the mapping run's seed).
+    """
+    flags: dict[str, dict] = {}
+    for method in METHODS.values():
+        for f in method.free_fields():
+            if f.name == "seed":
+                continue
+            entry = flags.get(f.name)
+            if entry is None:
+                meta = f.metadata
+                kind = type(f.default)
+                kwargs = {"dest": "opt_" + f.name, "default": None}
+                if kind is bool:
+                    kwargs["action"] = argparse.BooleanOptionalAction
+                elif meta.get("choices"):
+                    kwargs["choices"] = meta["choices"]
+                else:
+                    kwargs["type"] = kind
+                    kwargs["metavar"] = "N" if kind is int else "X"
+                entry = flags[f.name] = {"flag": "--" + (meta.get("flag") or f.name.replace("_", "-")),
+                                         "kwargs": kwargs, "help": meta["help"], "default": f.default,
+                                         "range": "" if meta.get("choices") else describe_range(meta),
+                                         "methods": []}
+            entry["methods"].append(method.name)
+    return flags
+
+
 def add_solver_args(p, *, default_method="ism"):
-    p.add_argument("--method", choices=METHOD_CHOICES, default=default_method, help=f"inference method "
-                   f"(default {default_method})")
+    p.add_argument("--method", choices=available_methods(), default=default_method,
+                   help=f"inference method (default {default_method})")
     p.add_argument("--model", choices=("pcsm", "gsm"), default="pcsm",
                    help="forward sensor model: piecewise constant (paper eq. 26) or Gaussian (eq. 25)")
     p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size in metres (default 0.05)")
-    p.add_argument("--iters", type=_ITERATIONS, help="iteration limit (default: the method's own)")
-    p.add_argument("--seconds", type=_CPU_SECONDS, default=60.0, help="CPU-time budget of the solver (default 60)")
-    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
-    p.add_argument("--gap", type=_GAP, default=0.0,
-                   help="stop once the relative gap (energy - bound)/|energy| is below this (dual methods)")
-    p.add_argument("--step", type=_STEP, help="DD step size (default 50, the paper's)")
     p.add_argument("--sigma", type=_SIGMA, default=0.05, help="GSM range noise in metres (default 0.05)")
     p.add_argument("--usable-range", type=_RANGE,
                    help="trace free space this far for no-return beams; farther hits count as no return")
     p.add_argument("--max-cells", type=_MAX_CELLS, default=50_000_000, help="refuse larger grids (default 50 M)")
     p.add_argument("--margin", type=_MARGIN, default=1.0, help="metres of grid around the data (default 1)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
+    stop = p.add_argument_group("stopping (every method; the first rule that holds stops it)")
+    stop.add_argument("--iters", type=_ITERATIONS, help="iteration limit (default: the method's own)")
+    stop.add_argument("--seconds", type=_CPU_SECONDS, default=60.0, help="CPU-time budget of the solver (default 60)")
+    stop.add_argument("--gap", type=_GAP, help="stop once the relative gap (energy - bound)/|energy| is at most this "
+                      "(methods with a bound: " + ", ".join(m for m in METHODS if METHODS[m].bounded) + ")")
+    stop.add_argument("--converge", type=_GAP, default=DEFAULT_CONVERGE_TOL, metavar="REL",
+                      help="stop once the best energy (and bound) moved by at most REL (relative) over the last "
+                      f"--window iterations; 0 = run to the limits (default {DEFAULT_CONVERGE_TOL:g})")
+    stop.add_argument("--window", type=_ITERATIONS, default=DEFAULT_CONVERGE_WINDOW, metavar="N",
+                      help=f"iterations the convergence rule looks back (default {DEFAULT_CONVERGE_WINDOW})")
+    group = p.add_argument_group("method options (each applies only to the methods named)")
+    for entry in method_option_flags().values():
+        rng = f"{entry['range']}; " if entry["range"] else ""
+        group.add_argument(entry["flag"], **entry["kwargs"],
+                           help=f"{entry['help']} ({rng}default {entry['default']}) [{', '.join(entry['methods'])}]")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -180,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log", nargs="?", type=Path, help="CARMEN log; omit to simulate --world instead")
     add_world_args(p)
     p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
-    p.add_argument("--method", choices=METHOD_CHOICES, default="dd", help="forward-model method (default dd)")
+    p.add_argument("--method", choices=available_methods(), default="dd", help="forward-model method (default dd)")
     p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size (default 0.05)")
     p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="CPU seconds per map (default 30)")
     p.add_argument("--odometry", choices=("auto", "log", "synthetic"), default="auto",

@@ -9,17 +9,45 @@ from ..errors import UserError
 from .progress import SolverProgress
 
 
+def method_options(args) -> dict:
+    """The per-method flags given on the command line, as option overrides of `args.method`.
+
+    A flag of an option the method lacks is a UserError (one line, exit 2).
+    """
+    from ..solvers import get_method
+    from .cli import method_option_flags
+
+    method = get_method(args.method)
+    mine = {f.name for f in method.free_fields()}
+    options = {}
+    for name, entry in method_option_flags().items():
+        value = getattr(args, "opt_" + name, None)
+        if value is None:
+            continue
+        if name not in mine:
+            raise UserError(f"{entry['flag']} does not apply to method {method.name} "
+                            f"(it is an option of {', '.join(entry['methods'])})")
+        options[name] = value
+    return options
+
+
 def mapping_config(args):
+    """The MappingConfig of a `map`-like command, checked before any data is read."""
     from ..config import MappingConfig
     from ..models import SensorModel
+    from ..solvers import bounded_methods, get_method
 
-    options = {}
-    if getattr(args, "step", None) is not None:
-        options["alpha"] = args.step
-    return MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
-                         max_cells=args.max_cells, method=args.method,
-                         model=SensorModel(kind=args.model, sigma=args.sigma), max_iters=args.iters,
-                         max_seconds=args.seconds, seed=args.seed, gap_tol=args.gap, options=options)
+    if args.gap is not None and not get_method(args.method).bounded:
+        raise UserError(f"--gap does not apply to method {args.method}: it has no lower bound "
+                        f"(methods with one: {', '.join(bounded_methods())})")
+    config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
+                           max_cells=args.max_cells, method=args.method,
+                           model=SensorModel(kind=args.model, sigma=args.sigma), max_iters=args.iters,
+                           max_seconds=args.seconds, seed=args.seed, gap_tol=args.gap or 0.0,
+                           converge_tol=args.converge, converge_window=args.window, options=method_options(args))
+    config.solver_options()  # bad values fail here, before the log is read
+    config.stop()
+    return config
 
 
 def load_world_arg(args_world, size):

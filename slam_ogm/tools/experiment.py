@@ -57,8 +57,8 @@ PAPER_MODEL = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=900.0, e_other=1000
 DD_ALPHA = 50.0
 DD_STEPS = (20.0, 50.0, 100.0, 200.0, 500.0)
 STEP_STUDY_DATASET = "cave"
-# Time, not iterations, ends every run (as in the paper's plots); the solvers' own default
-# iteration limits would otherwise stop the fast ones long before the budget.
+# Time, not iterations or convergence, ends every run (as in the paper's plots); the solvers' own
+# default iteration limits would otherwise stop the fast ones long before the budget.
 UNLIMITED_ITERS = 10**9
 METHOD_OPTIONS: dict[str, dict] = {"dd": {"step": "constant", "alpha": DD_ALPHA}}
 FIG4_METHODS = ("ism", "mh", "mh-heat", "bp-sum", "dd", "srmp")  # the paper's columns (+ srmp)
@@ -184,7 +184,7 @@ def method_config(method: str, *, budget: float, seed: int, options: dict | None
     opts = dict(METHOD_OPTIONS.get(method, {}))
     opts.update(options or {})
     return MappingConfig(method=method, model=PAPER_MODEL, max_seconds=budget, seed=seed,
-                         max_iters=None if method == "ism" else UNLIMITED_ITERS, options=opts)
+                         max_iters=None if method == "ism" else UNLIMITED_ITERS, converge_tol=0.0, options=opts)
 
 
 def run_method(graph: RayGraph, config: MappingConfig, label: str | None = None) -> MethodRun:

@@ -8,8 +8,8 @@ import pytest
 from slam_ogm.errors import UserError
 from slam_ogm.factors import energy
 from slam_ogm.models import SensorModel
-from slam_ogm.solvers import get_solver
-from slam_ogm.solvers.bp import solve
+from slam_ogm.solvers import Stop, get_method
+from slam_ogm.solvers.bp import BPOptions, solve
 from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import all_energies, exact_marginals, exact_minimum
 
@@ -37,7 +37,8 @@ def loopy_graph():
 @pytest.mark.parametrize("schedule,damping", [("flood", 0.0), ("flood", 0.5), ("random", 0.3)])
 def test_sum_product_marginals_are_exact_on_trees(make, model, schedule, damping):
     graph = make()
-    res = solve(graph, model, semiring="sum", schedule=schedule, damping=damping, tol=1e-7, max_iters=200)
+    res = solve(graph, model, BPOptions(semiring="sum", schedule=schedule, damping=damping, tol=1e-7),
+                Stop(max_iters=200, converge_tol=0.0))
     assert res.info["converged"]
     np.testing.assert_allclose(res.marginals, exact_marginals(graph, model), atol=2e-6)
     np.testing.assert_array_equal(res.labels, (res.marginals > 0.5).astype(np.uint8))
@@ -48,7 +49,7 @@ def test_sum_product_marginals_are_exact_on_trees(make, model, schedule, damping
 @pytest.mark.parametrize("make", TREES.values(), ids=TREES.keys())
 def test_max_product_gives_exact_min_marginals_and_the_minimum_on_trees(make, model):
     graph = make()
-    res = solve(graph, model, semiring="max", tol=1e-6, max_iters=100)
+    res = solve(graph, model, BPOptions(semiring="max", tol=1e-6), Stop(max_iters=100, converge_tol=0.0))
     assert res.info["converged"]
     xs, es = all_energies(graph, model)
     seen = np.unique(graph.ray_cells)
@@ -61,7 +62,7 @@ def test_max_product_gives_exact_min_marginals_and_the_minimum_on_trees(make, mo
 
 def test_flood_without_damping_converges_on_a_chain_in_two_sweeps():
     # one factor: its messages depend on no other message, so the second sweep changes nothing
-    res = solve(TREES["one-ray"](), SOFT_PCSM, semiring="sum", damping=0.0, tol=1e-9)
+    res = solve(TREES["one-ray"](), SOFT_PCSM, BPOptions(semiring="sum", damping=0.0, tol=1e-9))
     assert res.info["iterations"] == 2 and res.info["max_change"][-1] == 0.0
 
 
@@ -70,7 +71,7 @@ def test_flood_without_damping_converges_on_a_chain_in_two_sweeps():
 def test_loopy_graph_energies_are_true_energies_and_not_below_the_minimum(semiring, schedule):
     graph = loopy_graph()
     model = SOFT_PCSM
-    res = solve(graph, model, semiring=semiring, schedule=schedule, max_iters=60)
+    res = solve(graph, model, BPOptions(semiring=semiring, schedule=schedule), Stop(max_iters=60, converge_tol=0.0))
     best, _ = exact_minimum(graph, model)
     assert res.energy == pytest.approx(energy(graph, model, res.labels))
     assert res.energy >= best - 1e-9
@@ -85,7 +86,8 @@ def test_loopy_graph_energies_are_true_energies_and_not_below_the_minimum(semiri
 
 def test_same_seed_gives_identical_results_and_seeds_change_the_random_order():
     graph = loopy_graph()
-    runs = [solve(graph, SOFT_GSM, schedule="random", seed=s, max_iters=7, tol=0.0) for s in (4, 4, 5)]
+    runs = [solve(graph, SOFT_GSM, BPOptions(schedule="random", seed=s, tol=0.0),
+                  Stop(max_iters=7, converge_tol=0.0)) for s in (4, 4, 5)]
     np.testing.assert_array_equal(runs[0].state["messages"], runs[1].state["messages"])
     np.testing.assert_array_equal(runs[0].trace[:, 3], runs[1].trace[:, 3])
     assert not np.array_equal(runs[0].state["messages"], runs[2].state["messages"])
@@ -93,50 +95,55 @@ def test_same_seed_gives_identical_results_and_seeds_change_the_random_order():
 
 def test_warm_start_continues_where_the_run_stopped():
     graph = loopy_graph()
-    whole = solve(graph, SOFT_PCSM, max_iters=12, tol=0.0)
-    first = solve(graph, SOFT_PCSM, max_iters=5, tol=0.0)
-    rest = solve(graph, SOFT_PCSM, max_iters=7, tol=0.0, init_state=first.state)
+    whole = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=12, converge_tol=0.0))
+    first = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=5, converge_tol=0.0))
+    rest = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=7, converge_tol=0.0), init_state=first.state)
     np.testing.assert_allclose(rest.state["messages"], whole.state["messages"], atol=1e-5)
     np.testing.assert_allclose(rest.marginals, whole.marginals, atol=1e-6)
 
 
 def test_warm_start_from_a_prefix_graph_and_a_foreign_one():
     rays = [[0, 1, 2, 3], [4, 1, 5, 6], [7, 2, 5, 8]]
-    small = solve(graph_from_rays(rays, 10), SOFT_PCSM, max_iters=20)
+    small = solve(graph_from_rays(rays, 10), SOFT_PCSM, BPOptions(), Stop(max_iters=20, converge_tol=0.0))
     bigger = graph_from_rays(rays + [[0, 4, 7]], 10)
-    res = solve(bigger, SOFT_PCSM, max_iters=20, init_state=small.state)
+    res = solve(bigger, SOFT_PCSM, BPOptions(), Stop(max_iters=20, converge_tol=0.0), init_state=small.state)
     np.testing.assert_array_equal(res.state["messages"].shape, (bigger.n_edges,))
     with pytest.raises(UserError):
         solve(graph_from_rays([[0, 1, 2, 3], [4, 1, 6, 5]], 10), SOFT_PCSM, init_state=small.state)
 
 
 def test_energy_every_thins_the_trace_but_keeps_the_last_sweep():
-    res = solve(loopy_graph(), SOFT_PCSM, max_iters=10, tol=0.0, energy_every=4)
+    res = solve(loopy_graph(), SOFT_PCSM, BPOptions(tol=0.0, energy_every=4), Stop(max_iters=10, converge_tol=0.0))
     np.testing.assert_array_equal(res.trace[:, 2], [4, 8, 10])
 
 
 def test_registered_variants_choose_the_semiring():
     graph = TREES["one-ray"]()
-    assert get_solver("bp-sum")(graph, SOFT_PCSM).method == "bp-sum"
-    res = get_solver("bp-max")(graph, SOFT_PCSM)
+    assert get_method("bp-sum").solve(graph, SOFT_PCSM).method == "bp-sum"
+    res = get_method("bp-max").solve(graph, SOFT_PCSM)
     assert res.method == "bp-max" and res.marginals is None
 
 
 @pytest.mark.parametrize("options", [{"semiring": "mean"}, {"schedule": "sweep"}, {"damping": 1.0},
-                                     {"damping": -0.1}, {"tol": -1.0}, {"max_iters": 0}, {"energy_every": 0}])
+                                     {"damping": -0.1}, {"tol": -1.0}, {"energy_every": 0}, {"seed": -1}])
 def test_bad_options_are_user_errors(options):
     with pytest.raises(UserError):
-        solve(TREES["one-ray"](), SOFT_PCSM, **options)
+        BPOptions(**options)
+
+
+def test_bp_has_no_bound_so_a_gap_tolerance_is_refused():
+    with pytest.raises(UserError, match="gap"):
+        solve(TREES["one-ray"](), SOFT_PCSM, stop=Stop(gap_tol=0.01))
 
 
 @pytest.mark.parametrize("schedule", ["flood", "random"])
 def test_each_trace_row_is_the_energy_of_that_sweeps_labels(schedule):
     # flooding measures sweep t's labels during sweep t+1: check it against stopping right at t
     graph = loopy_graph()
-    long = solve(graph, SOFT_GSM, schedule=schedule, max_iters=6, tol=0.0)
+    long = solve(graph, SOFT_GSM, BPOptions(schedule=schedule, tol=0.0), Stop(max_iters=6, converge_tol=0.0))
     np.testing.assert_array_equal(long.trace[:, 2], np.arange(1, 7))
     for t in range(1, 6):
-        short = solve(graph, SOFT_GSM, schedule=schedule, max_iters=t, tol=0.0)
+        short = solve(graph, SOFT_GSM, BPOptions(schedule=schedule, tol=0.0), Stop(max_iters=t, converge_tol=0.0))
         assert long.trace[t - 1, 3] == pytest.approx(short.trace[-1, 3], rel=1e-12)
         b = np.bincount(graph.ray_cells, weights=short.state["messages"], minlength=graph.n_cells)
         assert short.trace[-1, 3] == pytest.approx(energy(graph, SOFT_GSM, (b < 0).astype(np.uint8)), rel=1e-9)

@@ -8,8 +8,9 @@ import pytest
 from slam_ogm.errors import UserError
 from slam_ogm.factors import energy
 from slam_ogm.models import SensorModel
-from slam_ogm.solvers import bp, get_solver
-from slam_ogm.solvers.dd import solve
+from slam_ogm.solvers import Stop, bp, get_method
+from slam_ogm.solvers.bp import BPOptions
+from slam_ogm.solvers.dd import DDOptions, solve
 from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import exact_minimum
 
@@ -44,14 +45,15 @@ TREES = {
 def test_bound_below_minimum_below_every_solvers_energy(seed, model, step, primal):
     graph = random_graph(seed)
     best, _ = exact_minimum(graph, model)
-    res = solve(graph, model, max_iters=150, primal=primal, **step)
+    res = solve(graph, model, DDOptions(primal=primal, **step), Stop(max_iters=150, converge_tol=0.0))
     tol = 1e-6 * max(1.0, abs(best))
     assert res.bound <= best + tol
     assert np.all(res.trace[:, 4] <= best + tol)  # every iteration's bound, not only the best
     assert res.energy == pytest.approx(energy(graph, model, res.labels))
     assert res.energy >= best - tol
     for semiring in ("sum", "max"):
-        assert bp.solve(graph, model, semiring=semiring, max_iters=30).energy >= res.bound - tol
+        assert bp.solve(graph, model, BPOptions(semiring=semiring),
+                        Stop(max_iters=30, converge_tol=0.0)).energy >= res.bound - tol
 
 
 @pytest.mark.parametrize("model", MODELS.values(), ids=MODELS.keys())
@@ -59,14 +61,14 @@ def test_bound_below_minimum_below_every_solvers_energy(seed, model, step, prima
 def test_trees_reach_the_exact_minimum(make, model):
     graph = make()
     best, _ = exact_minimum(graph, model)
-    res = solve(graph, model, max_iters=400, step="polyak")
+    res = solve(graph, model, DDOptions(step="polyak"), Stop(max_iters=400, converge_tol=0.0))
     assert res.energy == pytest.approx(best, abs=1e-9)
     assert res.bound == pytest.approx(best, abs=1e-3 * max(1.0, abs(best)))  # the LP is tight on a tree
 
 
 def test_multipliers_sum_to_zero_over_each_cells_factors():
     graph = random_graph(1)
-    res = solve(graph, SensorModel("pcsm"), max_iters=40, alpha=50.0)
+    res = solve(graph, SensorModel("pcsm"), DDOptions(alpha=50.0), Stop(max_iters=40, converge_tol=0.0))
     sums = np.bincount(graph.ray_cells, weights=res.state["multipliers"].astype(np.float64),
                        minlength=graph.n_cells)
     assert np.abs(res.state["multipliers"]).max() > 1.0  # they did move
@@ -75,13 +77,13 @@ def test_multipliers_sum_to_zero_over_each_cells_factors():
 
 def test_agreement_stops_the_run_with_a_zero_gap():
     graph = TREES["two-rays-one-cell"]()
-    res = solve(graph, SOFT_PCSM, max_iters=500, alpha=1.0)
+    res = solve(graph, SOFT_PCSM, DDOptions(alpha=1.0), Stop(max_iters=500, converge_tol=0.0))
     assert res.info["agreed"] and res.info["iterations"] < 500
     assert res.info["disagreeing"][-1] == 0 and res.energy == pytest.approx(res.bound)
 
 
 def test_info_tracks_every_iteration():
-    res = solve(random_graph(2), SOFT_GSM, max_iters=25, alpha=0.5)
+    res = solve(random_graph(2), SOFT_GSM, DDOptions(alpha=0.5), Stop(max_iters=25, converge_tol=0.0))
     k = res.info["iterations"]
     for key in ("dual", "disagreeing", "step_sizes"):
         assert res.info[key].shape == (k,)
@@ -92,46 +94,50 @@ def test_info_tracks_every_iteration():
 
 
 def test_diminishing_steps_shrink_as_one_over_sqrt_t():
-    res = solve(random_graph(3), SOFT_PCSM, max_iters=10, step="diminishing", alpha=3.0)
+    res = solve(random_graph(3), SOFT_PCSM, DDOptions(step="diminishing", alpha=3.0),
+                Stop(max_iters=10, converge_tol=0.0))
     t = np.arange(1, res.info["iterations"])
     np.testing.assert_allclose(res.info["step_sizes"][1:], 3.0 / np.sqrt(t))
 
 
 def test_the_primal_rule_changes_labels_but_not_the_dual():
     graph = random_graph(0)
-    a, b = (solve(graph, SensorModel("pcsm"), max_iters=30, primal=p) for p in ("minmarginal", "majority"))
+    a, b = (solve(graph, SensorModel("pcsm"), DDOptions(primal=p),
+                  Stop(max_iters=30, converge_tol=0.0)) for p in ("minmarginal", "majority"))
     np.testing.assert_array_equal(a.info["dual"], b.info["dual"])
     assert a.info["primal"] == "minmarginal" and b.info["primal"] == "majority"
 
 
 def test_gap_tol_stops_early():
     graph = random_graph(5)
-    full = solve(graph, SensorModel("pcsm"), max_iters=300, alpha=50.0)
-    loose = solve(graph, SensorModel("pcsm"), max_iters=300, alpha=50.0, gap_tol=0.5)
+    full = solve(graph, SensorModel("pcsm"), DDOptions(alpha=50.0), Stop(max_iters=300, converge_tol=0.0))
+    loose = solve(graph, SensorModel("pcsm"), DDOptions(alpha=50.0), Stop(max_iters=300, gap_tol=0.5, converge_tol=0.0))
     assert loose.info["iterations"] <= full.info["iterations"]
     assert loose.energy - loose.bound <= 0.5 * abs(loose.energy)
 
 
 def test_same_inputs_give_identical_results():
     graph = random_graph(6)
-    a, b = (solve(graph, SOFT_GSM, max_iters=30, alpha=0.5, seed=s) for s in (0, 1))
+    a, b = (solve(graph, SOFT_GSM, DDOptions(alpha=0.5), Stop(max_iters=30, converge_tol=0.0)) for _ in range(2))
+    with pytest.raises(UserError, match="seed"):  # deterministic: it takes no seed
+        get_method("dd").options({"seed": 1})
     np.testing.assert_array_equal(a.state["multipliers"], b.state["multipliers"])
     np.testing.assert_array_equal(a.trace[:, 3:], b.trace[:, 3:])
 
 
 def test_warm_start_resumes_from_the_last_multipliers():
     graph = random_graph(7)
-    first = solve(graph, SensorModel("pcsm"), max_iters=15, alpha=50.0)
-    again = solve(graph, SensorModel("pcsm"), max_iters=1, init_state=first.state)
+    first = solve(graph, SensorModel("pcsm"), DDOptions(alpha=50.0), Stop(max_iters=15, converge_tol=0.0))
+    again = solve(graph, SensorModel("pcsm"), DDOptions(), Stop(max_iters=1, converge_tol=0.0), init_state=first.state)
     assert again.info["dual"][0] == pytest.approx(first.info["dual"][-1], rel=1e-9)
     assert again.energy <= first.energy  # the earlier best labels are the first candidate
 
 
 def test_warm_start_from_a_prefix_graph_and_a_foreign_one():
     rays = [[0, 1, 2, 3], [4, 1, 5, 6], [7, 2, 5, 8]]
-    small = solve(graph_from_rays(rays, 10), SOFT_PCSM, max_iters=20, alpha=1.0)
+    small = solve(graph_from_rays(rays, 10), SOFT_PCSM, DDOptions(alpha=1.0), Stop(max_iters=20, converge_tol=0.0))
     bigger = graph_from_rays(rays + [[0, 4, 7]], 10)
-    res = solve(bigger, SOFT_PCSM, max_iters=20, alpha=1.0, init_state=small.state)
+    res = solve(bigger, SOFT_PCSM, DDOptions(alpha=1.0), Stop(max_iters=20, converge_tol=0.0), init_state=small.state)
     best, _ = exact_minimum(bigger, SOFT_PCSM)
     assert res.bound <= best + 1e-6 and res.state["multipliers"].shape == (bigger.n_edges,)
     with pytest.raises(UserError):
@@ -139,23 +145,23 @@ def test_warm_start_from_a_prefix_graph_and_a_foreign_one():
 
 
 def test_registered_as_dd():
-    res = get_solver("dd")(TREES["one-ray"](), SOFT_PCSM)
+    res = get_method("dd").solve(TREES["one-ray"](), SOFT_PCSM)
     assert res.method == "dd" and not np.isnan(res.bound)
 
 
 @pytest.mark.parametrize("options", [{"step": "adaptive"}, {"alpha": 0.0}, {"alpha": float("nan")},
-                                     {"polyak_scale": -1.0}, {"primal": "vote"}, {"max_iters": 0}])
+                                     {"alpha": float("inf")}, {"polyak_scale": -1.0}, {"primal": "vote"}])
 def test_bad_options_are_user_errors(options):
     with pytest.raises(UserError):
-        solve(TREES["one-ray"](), SOFT_PCSM, **options)
+        DDOptions(**options)
 
 
 def test_each_trace_row_is_the_energy_of_that_iterations_primal():
     # from the second iteration on, a primal's energy is measured during the next pass
     graph = random_graph(8)
-    long = solve(graph, SOFT_GSM, max_iters=8, alpha=0.3)
+    long = solve(graph, SOFT_GSM, DDOptions(alpha=0.3), Stop(max_iters=8, converge_tol=0.0))
     assert long.info["iterations"] == 8
     np.testing.assert_array_equal(long.trace[:, 2], np.arange(1, 9))
     for t in range(1, 8):
-        short = solve(graph, SOFT_GSM, max_iters=t, alpha=0.3)
+        short = solve(graph, SOFT_GSM, DDOptions(alpha=0.3), Stop(max_iters=t, converge_tol=0.0))
         np.testing.assert_array_equal(long.trace[t - 1, 3:], short.trace[-1, 3:])

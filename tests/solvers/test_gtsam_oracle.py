@@ -7,7 +7,9 @@ import pytest
 
 from slam_ogm.factors import graph_args, max_ray_length, ray_energies
 from slam_ogm.models import SensorModel
-from slam_ogm.solvers import bp, dd
+from slam_ogm.solvers import Stop, bp, dd
+from slam_ogm.solvers.bp import BPOptions
+from slam_ogm.solvers.dd import DDOptions
 from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import all_energies, exact_marginals, exact_minimum
 
@@ -73,7 +75,7 @@ def test_sum_product_marginals_match_gtsam_on_trees(make, model):
     graph = make()
     want = gtsam_marginals(graph, to_gtsam(graph, model))
     np.testing.assert_allclose(want, exact_marginals(graph, model), atol=1e-9)  # the oracles agree
-    res = bp.solve(graph, model, semiring="sum", tol=1e-7, max_iters=200)
+    res = bp.solve(graph, model, BPOptions(semiring="sum", tol=1e-7), Stop(max_iters=200, converge_tol=0.0))
     np.testing.assert_allclose(res.marginals, want, atol=2e-6)
 
 
@@ -85,14 +87,14 @@ def test_map_matches_gtsam(make, model):
     best, _ = exact_minimum(graph, model)
     from slam_ogm.factors import energy
     assert energy(graph, model, x) == pytest.approx(best, abs=1e-9)
-    res_dd = dd.solve(graph, model, step="polyak", max_iters=400)
+    res_dd = dd.solve(graph, model, DDOptions(step="polyak"), Stop(max_iters=400, converge_tol=0.0))
     assert res_dd.bound <= best + 1e-9
     if make is not loopy_graph:  # exactness is promised on trees only
         assert res_dd.energy == pytest.approx(best, abs=1e-9)
         _, es = all_energies(graph, model)
         if np.count_nonzero(np.isclose(es, best, atol=1e-9)) == 1:
             # with tied optima, per-cell decoding of max-marginals may mix two of them
-            res_bp = bp.solve(graph, model, semiring="max", tol=1e-6, max_iters=100)
+            res_bp = bp.solve(graph, model, BPOptions(semiring="max", tol=1e-6), Stop(max_iters=100, converge_tol=0.0))
             assert res_bp.energy == pytest.approx(best, abs=1e-9)
             np.testing.assert_array_equal(res_bp.labels, x)
             np.testing.assert_array_equal(res_dd.labels, x)

@@ -10,14 +10,14 @@ from slam_ogm.factors import energy
 from slam_ogm.metrics import map_metrics
 from slam_ogm.models import SensorModel
 from slam_ogm.pipeline import map_scans
-from slam_ogm.solvers.ism import ISMConfig, ism_logodds, solve
+from slam_ogm.solvers.ism import ISMOptions, ism_logodds, solve
 from slam_ogm.tinygraph import graph_from_rays
 
 
 def test_update_rule_and_clamping():
     # cell 1 is crossed by three rays, cell 3 ends two hit rays, cell 5 ends a no-return ray
     g = graph_from_rays([[0, 1, 3], [2, 1, 3], [4, 1, 5]], 6, hit=[True, True, False])
-    cfg = ISMConfig(p_occ=0.7, p_free=0.4, p_min=0.12, p_max=0.97)
+    cfg = ISMOptions(p_occ=0.7, p_free=0.4, p_min=0.12, p_max=0.97)
     lo = ism_logodds(g, cfg)
     l_occ, l_free, l_min, l_max, _ = cfg.logodds()
     assert lo[1] == pytest.approx(max(3 * l_free, l_min), rel=1e-6)

@@ -11,8 +11,8 @@ from slam_ogm.grid import GridSpec
 from slam_ogm.models import SensorModel
 from slam_ogm.raytrace import trace_rays
 from slam_ogm.scans import LaserScans
-from slam_ogm.solvers import get_solver
-from slam_ogm.solvers.mh import C_RESCANS, RAY_STATE, Chain, _init_rays, _theta_at, solve
+from slam_ogm.solvers import Stop, get_method
+from slam_ogm.solvers.mh import C_RESCANS, RAY_STATE, Chain, MHOptions, _init_rays, _theta_at, solve
 from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import exact_marginals
 
@@ -102,7 +102,8 @@ def test_tracked_energy_after_a_run_matches_factors_energy(model):
 def test_marginals_approach_the_exact_marginals(model, heat_map):
     # Both proposals leave P(x) ~ exp(-E) stationary, so both must reach the brute-force marginals.
     graph = tiny_graph()
-    result = solve(graph, model, max_iters=40000, trace_every=500, seed=4, heat_map=heat_map)
+    result = solve(graph, model, MHOptions(trace_every=500, seed=4, heat_map=heat_map),
+                   Stop(max_iters=40000, converge_tol=0.0))
     exact = exact_marginals(graph, model)
     assert 0.05 < exact[:8].min() and exact[:8].max() < 0.95, "test distribution should not be degenerate"
     assert np.abs(result.marginals - exact).max() < 0.03
@@ -138,7 +139,8 @@ def test_heat_map_cells_are_proposed_heat_ratio_times_as_often():
 
 def test_same_seed_same_chain_and_different_seed_different_chain():
     graph = traced_graph()
-    a, b, c = (solve(graph, SOFT_GSM, max_iters=30, seed=s, heat_map=True) for s in (7, 7, 8))
+    a, b, c = (solve(graph, SOFT_GSM, MHOptions(seed=s, heat_map=True),
+                     Stop(max_iters=30, converge_tol=0.0)) for s in (7, 7, 8))
     np.testing.assert_array_equal(a.labels, b.labels)
     np.testing.assert_array_equal(a.marginals, b.marginals)
     np.testing.assert_array_equal(a.trace[:, 3], b.trace[:, 3])
@@ -148,7 +150,7 @@ def test_same_seed_same_chain_and_different_seed_different_chain():
 def test_solver_result_is_consistent():
     graph = traced_graph()
     model = SensorModel("pcsm")
-    result = get_solver("mh-heat")(graph, model, max_iters=40, seed=0)
+    result = get_method("mh-heat").solve(graph, model, {"seed": 0}, Stop(max_iters=40, converge_tol=0.0))
     assert result.method == "mh-heat"
     assert result.energy == pytest.approx(energy(graph, model, result.labels))
     assert result.info["labels_from"] == "marginals"
@@ -165,35 +167,51 @@ def test_solver_result_is_consistent():
 def test_labels_from_and_warm_start():
     graph = traced_graph()
     model = SOFT_PCSM
-    first = solve(graph, model, max_iters=10, seed=1, labels_from="sample")
+    first = solve(graph, model, MHOptions(seed=1, labels_from="sample"), Stop(max_iters=10, converge_tol=0.0))
     np.testing.assert_array_equal(first.labels, first.state["sample"])
-    best = solve(graph, model, max_iters=10, seed=1, labels_from="best")
+    best = solve(graph, model, MHOptions(seed=1, labels_from="best"), Stop(max_iters=10, converge_tol=0.0))
     assert best.energy == pytest.approx(best.info["best_sample_energy"])
-    warm = solve(graph, model, max_iters=1, seed=2, init=first.state["sample"], burn_in=0.0)
+    warm = solve(graph, model, MHOptions(seed=2, burn_in=0.0),
+                 Stop(max_iters=1, converge_tol=0.0), init_state={"sample": first.state["sample"]})
     assert warm.trace[0, 3] == pytest.approx(first.trace[-1, 3])
 
 
 def test_callback_stops_and_no_samples_falls_back_to_the_sample():
     graph = tiny_graph()
     seen = []
-    result = solve(graph, SOFT_PCSM, max_iters=100, seed=0,
-                   callback=lambda it, e, b: seen.append(it) or it < 3)
+    result = solve(graph, SOFT_PCSM, MHOptions(seed=0),
+                   Stop(max_iters=100, converge_tol=0.0), callback=lambda it, e, b: seen.append(it) or it < 3)
     assert seen == [0, 1, 2, 3]
     assert result.marginals is None and result.info["labels_from"] == "sample"
     np.testing.assert_array_equal(result.labels, result.state["sample"])
 
 
-@pytest.mark.parametrize("options", [dict(max_iters=0), dict(heat_ratio=0.0), dict(burn_in=1.0),
-                                     dict(trace_every=0), dict(init="zeros"), dict(init=np.zeros(3)),
-                                     dict(labels_from="mode"), dict(max_iters=float("inf"))])
+@pytest.mark.parametrize("options", [dict(heat_ratio=0.0), dict(burn_in=1.0), dict(trace_every=0),
+                                     dict(init="zeros"), dict(init=np.zeros(3)), dict(labels_from="mode"),
+                                     dict(heat_ratio=float("inf")), dict(seed=1.5)])
 def test_bad_options_raise_user_errors(options):
     with pytest.raises(UserError):
-        solve(tiny_graph(), SOFT_PCSM, **options)
+        MHOptions(**options)
+
+
+@pytest.mark.parametrize("stop", [dict(max_iters=0), dict(max_iters=float("inf")), dict(max_seconds=0.0),
+                                  dict(converge_window=0), dict(gap_tol=-1.0)])
+def test_bad_stop_rules_raise_user_errors(stop):
+    with pytest.raises(UserError):
+        Stop(**stop)
+
+
+def test_mh_has_no_bound_and_a_foreign_init_state_is_refused():
+    with pytest.raises(UserError, match="gap"):
+        solve(tiny_graph(), SOFT_PCSM, stop=Stop(gap_tol=0.1))
+    with pytest.raises(UserError):
+        solve(tiny_graph(), SOFT_PCSM, init_state={"sample": np.zeros(3)})
 
 
 def test_time_limit_stops_the_chain_and_times_the_burn_in():
     graph = traced_graph()
-    result = solve(graph, SOFT_PCSM, max_iters=float("inf"), max_seconds=0.2, seed=0, trace_every=5)
+    result = solve(graph, SOFT_PCSM, MHOptions(seed=0, trace_every=5),
+                   Stop(max_iters=10**9, max_seconds=0.2, converge_tol=0.0))
     cpu = result.trace[:, 0]
     assert 0.2 <= cpu[-1] < 2.0
     assert result.info["burn_in_sweeps"] > 0 and result.marginals is not None

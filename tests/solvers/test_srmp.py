@@ -10,7 +10,8 @@ from slam_ogm import factors
 from slam_ogm.errors import UserError
 from slam_ogm.factors import energy, graph_args, ray_energies
 from slam_ogm.models import SensorModel
-from slam_ogm.solvers import get_solver, srmp
+from slam_ogm.solvers import Stop, get_method, srmp
+from slam_ogm.solvers.srmp import SRMPOptions
 from slam_ogm.tinygraph import graph_from_rays
 
 from tests.oracle import all_labellings, exact_minimum
@@ -139,7 +140,7 @@ def test_bound_never_drops_and_brackets_the_exact_minimum(kind):
         graph = random_graph(rng, int(rng.integers(3, 9)), int(rng.integers(2, 7)))
         exact, _ = exact_minimum(graph, model)
         trail: list = []
-        res = srmp.solve(graph, model, max_iters=12, trail=trail)
+        res = srmp.solve(graph, model, SRMPOptions(), Stop(max_iters=12, converge_tol=0.0), trail=trail)
         steps = np.concatenate(trail)
         # exact arithmetic never lowers D; storing r as float32 may, by an ulp of |r| per edge
         scale = graph.n_edges * 2.0 ** -23 * max(1.0, abs(exact), float(np.abs(res.state["reparam"]).max()))
@@ -181,7 +182,7 @@ def test_bound_is_exact_on_trees(kind):
     for _ in range(20):
         for graph in tree_graphs(rng):
             exact, _ = exact_minimum(graph, model)
-            res = srmp.solve(graph, model, max_iters=40)
+            res = srmp.solve(graph, model, SRMPOptions(), Stop(max_iters=40, converge_tol=0.0))
             assert res.bound == pytest.approx(exact, rel=1e-6, abs=1e-6)
             assert res.energy >= exact - 1e-9
 
@@ -225,8 +226,8 @@ def test_warm_start_from_a_prefix_graph_is_a_valid_bound():
     hit = (rng.random(9) < 0.75).tolist()
     prefix = graph_from_rays(rays[:6], n_cells, hit=hit[:6])
     whole = graph_from_rays(rays, n_cells, hit=hit)
-    before = srmp.solve(prefix, model, max_iters=6)
-    warm = srmp.solve(whole, model, max_iters=6, init_state=before.state)
+    before = srmp.solve(prefix, model, SRMPOptions(), Stop(max_iters=6, converge_tol=0.0))
+    warm = srmp.solve(whole, model, SRMPOptions(), Stop(max_iters=6, converge_tol=0.0), init_state=before.state)
     exact, _ = exact_minimum(whole, model)
     assert warm.info["initial_bound"] <= exact + 1e-9
     assert warm.bound <= exact + 1e-9 <= warm.energy + 1e-9
@@ -236,18 +237,20 @@ def test_warm_start_from_a_prefix_graph_is_a_valid_bound():
     np.testing.assert_array_equal(cold_start[: prefix.n_edges], before.state["reparam"])
     assert not cold_start[prefix.n_edges:].any()
     with pytest.raises(UserError):  # a state from a graph that is not a prefix
-        srmp.solve(prefix, model, max_iters=1, init_state=warm.state)
+        srmp.solve(prefix, model, SRMPOptions(), Stop(max_iters=1, converge_tol=0.0), init_state=warm.state)
     other = graph_from_rays([list(reversed(r)) for r in rays], n_cells, hit=hit)
     with pytest.raises(UserError):
-        srmp.solve(other, model, max_iters=1, init_state=before.state)
+        srmp.solve(other, model, SRMPOptions(), Stop(max_iters=1, converge_tol=0.0), init_state=before.state)
 
 
 def test_deterministic_and_registered():
     rng = np.random.default_rng(8)
     graph = random_graph(rng, 8, 7)
     model = MODELS["pcsm"]
-    a = get_solver("srmp")(graph, model, max_iters=7, seed=1)
-    b = srmp.solve(graph, model, max_iters=7, seed=2)
+    a = get_method("srmp").solve(graph, model, stop=Stop(max_iters=7, converge_tol=0.0))
+    b = srmp.solve(graph, model, SRMPOptions(), Stop(max_iters=7, converge_tol=0.0))
+    with pytest.raises(UserError, match="seed"):  # deterministic: it takes no seed
+        get_method("srmp").options({"seed": 1})
     np.testing.assert_array_equal(a.labels, b.labels)
     np.testing.assert_array_equal(a.state["reparam"], b.state["reparam"])
     np.testing.assert_array_equal(a.trace[:, 2:], b.trace[:, 2:])
@@ -257,15 +260,17 @@ def test_stopping_rules_and_options():
     rng = np.random.default_rng(9)
     graph = random_graph(rng, 6, 4)
     model = MODELS["pcsm"]
-    res = srmp.solve(graph, model, max_iters=3)
+    res = srmp.solve(graph, model, SRMPOptions(), Stop(max_iters=3, converge_tol=0.0))
     assert res.trace.shape == (3, 5) and res.info["sweeps"] == 3
     assert np.all(np.diff(res.trace[:, 3]) <= 0) and np.all(np.diff(res.trace[:, 4]) >= 0)  # best so far
     tree = graph_from_rays([[0, 1, 2]], 3)
-    assert srmp.solve(tree, model, max_iters=50, gap_tol=1e-9).info["sweeps"] == 1  # exact: gap 0 at once
-    assert srmp.solve(graph, model, max_iters=50, callback=lambda i, e, b: i < 2).info["sweeps"] == 2
-    for bad in ({"omega": 0.0}, {"omega": 1.5}, {"icm_passes": -1}, {"max_iters": 0}):
+    assert srmp.solve(tree, model, SRMPOptions(),
+                      Stop(max_iters=50, gap_tol=1e-9, converge_tol=0.0)).info["sweeps"] == 1  # exact: gap 0 at once
+    assert srmp.solve(graph, model, SRMPOptions(),
+                      Stop(max_iters=50, converge_tol=0.0), callback=lambda i, e, b: i < 2).info["sweeps"] == 2
+    for bad in ({"omega": 0.0}, {"omega": 1.5}, {"icm_passes": -1}):
         with pytest.raises(UserError):
-            srmp.solve(graph, model, **bad)
+            SRMPOptions(**bad)
 
 
 def test_icm_screen_matches_brute_force_flips():

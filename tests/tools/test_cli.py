@@ -18,7 +18,7 @@ def run(argv, capsys):
     return code, out.out, out.err
 
 
-@pytest.mark.parametrize("command", [[], ["simulate"], ["map"], ["demo"], ["bench"]])
+@pytest.mark.parametrize("command", [[], ["simulate"], ["map"], ["run"], ["demo"], ["bench"]])
 def test_help(command, capsys):
     code, out, _ = run(command + ["--help"], capsys)
     assert code == 0
@@ -61,6 +61,11 @@ def test_grid_option_reuses_another_maps_grid(sim_log, tmp_path, capsys):
     (["map", "{log}", "--resolution", "-1", "--out", "{out}"], "must be positive"),
     (["map", "{log}", "--poses", "no_such_trajectory.txt", "--out", "{out}"], "no_such_trajectory.txt"),
     (["simulate", "--world", "no_such_world.png", "--out", "{out}.log"], "no_such_world.png"),
+    (["map", "{log}", "--method", "bp-sum", "--gap", "0.01", "--out", "{out}"], "--gap does not apply to method"),
+    (["map", "{log}", "--method", "srmp", "--damping", "0.3", "--out", "{out}"], "--damping does not apply"),
+    (["map", "{log}", "--method", "dd", "--icm-passes", "1", "--out", "{out}"], "it is an option of srmp"),
+    (["map", "{log}", "--method", "bp-max", "--damping", "1.5", "--out", "{out}"], "damping must be in [0, 1)"),
+    (["map", "{log}", "--method", "ism", "--p-min", "0.6", "--out", "{out}"], "p_min < p_prior < p_max"),
 ])
 def test_user_errors_are_one_line_exit_2_and_leave_nothing(argv, message, sim_log, tmp_path, capsys):
     out_prefix = tmp_path / "out"
@@ -148,3 +153,14 @@ def test_demo_writes_maps_figure_and_table(tmp_path, capsys):
     assert set(rows) == {"ism", "mh", "mh-heat", "bp-sum", "bp-max", "dd", "srmp"}
     assert all((out / f"{m}.pgm").exists() for m in rows)
     assert (out / "maps.png").exists() and "| method |" in (out / "metrics.md").read_text()
+
+
+def test_method_choices_and_flags_come_from_the_registry(capsys):
+    from slam_ogm.solvers import METHODS
+
+    _, out, _ = run(["map", "--help"], capsys)
+    assert "{" + ",".join(METHODS) + "}" in out
+    for method in METHODS.values():
+        for f in method.free_fields():
+            flag = "--" + (f.metadata["flag"] or f.name.replace("_", "-"))
+            assert f.name == "seed" or flag in out, flag

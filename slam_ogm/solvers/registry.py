@@ -1,0 +1,97 @@
+"""The methods: name -> solver, its options dataclass and the options the variant fixes.
+
+The CLI builds `--method` and the per-method flags from `METHODS`; the pipeline resolves a
+`MappingConfig` into a solver call through `Method.options` and `Method.solve`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from types import MappingProxyType
+from typing import Callable, Mapping
+
+from ..errors import UserError
+from . import bp, dd, ism, mh, srmp
+from .base import Callback, Options, Result, Stop
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    solver: Callable[..., Result]           # the module's solve(graph, model, options, stop, ...)
+    options_class: type[Options]
+    summary: str
+    fixed: Mapping[str, object] = field(default_factory=lambda: MappingProxyType({}))  # set by the variant
+
+    @property
+    def bounded(self) -> bool:
+        """The solver computes a lower bound (so a gap tolerance applies)."""
+        return self.options_class.bounded
+
+    def free_fields(self):
+        """The option fields a user may set for this method (the variant's fixed ones excluded)."""
+        return tuple(f for f in fields(self.options_class) if f.name not in self.fixed)
+
+    def options(self, overrides: Mapping | Options | None = None, *, seed: int | None = None) -> Options:
+        """The method's options: defaults, then `seed` where the solver takes one, then `overrides`.
+
+        An override the method lacks, or one that contradicts the variant, is a UserError.
+        """
+        if isinstance(overrides, Options):
+            if not isinstance(overrides, self.options_class):
+                raise UserError(f"method {self.name} takes {self.options_class.__name__}, "
+                                f"not {type(overrides).__name__}")
+            values = overrides.to_dict()
+        else:
+            values = dict(overrides or {})
+            names = {f.name for f in fields(self.options_class)}
+            if seed is not None and "seed" in names:
+                values.setdefault("seed", seed)
+        for k, v in self.fixed.items():
+            if k in values and values[k] != v:
+                raise UserError(f"method {self.name} fixes option {k} = {v!r} (got {values[k]!r})")
+        values.update(self.fixed)
+        return self.options_class.from_dict(values, owner=self.name)
+
+    def solve(self, graph, model, options: Mapping | Options | None = None, stop: Stop | None = None, *,
+              callback: Callback = None, init_state: dict | None = None) -> Result:
+        if stop is not None and stop.gap_tol > 0 and not self.bounded:
+            raise UserError(f"method {self.name} has no lower bound, so a gap tolerance does not apply "
+                            f"(methods with one: {', '.join(bounded_methods())})")
+        return self.solver(graph, model, self.options(options), stop, callback=callback, init_state=init_state)
+
+
+_ALL = (
+    Method("ism", ism.solve, ism.ISMOptions, "log-odds inverse sensor model (the baseline)"),
+    Method("mh", mh.solve, mh.MHOptions, "Metropolis-Hastings (paper Sec. IV)", MappingProxyType({"heat_map": False})),
+    Method("mh-heat", mh.solve, mh.MHOptions, "Metropolis-Hastings with the heat map (Sec. IV-A)",
+           MappingProxyType({"heat_map": True})),
+    Method("bp-sum", bp.solve, bp.BPOptions, "sum-product belief propagation (Sec. V-A)",
+           MappingProxyType({"semiring": "sum"})),
+    Method("bp-max", bp.solve, bp.BPOptions, "max-product belief propagation (Sec. V-A)",
+           MappingProxyType({"semiring": "max"})),
+    Method("dd", dd.solve, dd.DDOptions, "subgradient dual decomposition (Sec. V-B)"),
+    Method("srmp", srmp.solve, srmp.SRMPOptions, "monotone block-coordinate ascent on the same dual"),
+)
+METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in _ALL})
+
+
+def available_methods() -> list[str]:
+    """Every method name, in the order of the paper's comparison (baseline first)."""
+    return list(METHODS)
+
+
+def bounded_methods() -> list[str]:
+    return [m.name for m in _ALL if m.bounded]
+
+
+def get_method(name: str) -> Method:
+    if name not in METHODS:
+        raise UserError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
+    return METHODS[name]
+
+
+def solve(method: str, graph, model, options: Mapping | Options | None = None, stop: Stop | None = None, *,
+          callback: Callback = None, init_state: dict | None = None) -> Result:
+    """Run `method` (a name of `METHODS`) with the shared signature."""
+    return get_method(method).solve(graph, model, options, stop, callback=callback, init_state=init_state)
