@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields
 
 from .errors import UserError
@@ -52,6 +53,9 @@ class MappingConfig:
         if unknown:
             raise UserError(f"mapping config: unknown field {unknown[0]!r}")
         d = dict(d)
+        for key in ("max_seconds",):  # JSON has no inf: jsonable wrote null
+            if key in d and d[key] is None:
+                d[key] = math.inf
         if isinstance(d.get("model"), dict):
             d["model"] = SensorModel(**d["model"])
         d["options"] = dict(d.get("options") or {})

@@ -35,6 +35,7 @@ from .flatyaml import NUMBER_RE, YamlEntry, dump_flat_yaml, parse_flat_yaml  # n
 from .inputs import read_input
 from .errors import UserError
 from .grid import GridSpec
+from .maprecord import yaml_comment
 from .solvers.base import TRACE_COLUMNS
 
 
@@ -442,13 +443,15 @@ def _npz_arrays(grid: GridSpec, labels: np.ndarray, observed: np.ndarray, probab
 
 def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, observed: np.ndarray, *,
              probabilities: np.ndarray | None = None, result=None, extra: dict | None = None,
-             png_scale: int | None = None) -> dict[str, Path]:
+             record: dict | None = None, png_scale: int | None = None) -> dict[str, Path]:
     """Write PREFIX.pgm, PREFIX.yaml (map_server), PREFIX.png (for viewing) and PREFIX.npz (everything).
 
     labels (N,) or (ny, nx), 1 = occupied; observed: cells any ray touched (the rest are unknown).
     probabilities: P(occupied) per cell, stored in the NPZ only (default: `result.marginals`).
     result: a `solvers.base.Result`, whose trace and summary go to the NPZ.
     extra: more NPZ entries; arrays are stored as `extra_<key>`, anything else in `extra_json`.
+    record: what made the map (`maprecord.map_record`): NPZ field `record_json` and comment lines
+    of the YAML, so that the map's energy can be recomputed from its files and its log.
     png_scale: nearest-neighbour upscaling of the PNG (default: enough for a 512 px side, at most 16).
     A suffix such as .yaml on `prefix` is dropped. All four files appear together or not at all,
     with one generation id; concurrent savers of one prefix take turns (lock file `.PREFIX.lock`).
@@ -460,7 +463,7 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
     image = grey_image(grid, labels, observed)
     paths = {kind: prefix.with_name(prefix.name + "." + kind) for kind in ("pgm", "yaml", "png", "npz")}
     generation = secrets.token_hex(8)  # one id in all four files, so a reader can tell a mixed set
-    yaml_text = f"# {GENERATION_KEY}: {generation}\n" + dump_flat_yaml({
+    yaml_text = f"# {GENERATION_KEY}: {generation}\n" + (yaml_comment(record) if record else "") + dump_flat_yaml({
         "image": paths["pgm"].name,
         "resolution": grid.resolution,
         "origin": [grid.origin[0], grid.origin[1], 0.0],
@@ -471,6 +474,8 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
     })
     arrays = _npz_arrays(grid, labels, observed, probabilities, result, extra)
     arrays["generation"] = np.array(generation)
+    if record is not None:
+        arrays["record_json"] = np.array(json.dumps(jsonable(record), sort_keys=True))
     scale = _png_scale(grid) if png_scale is None else int(png_scale)
     if scale < 1 or grid.n_cells * scale * scale > _PNG_MAX_PIXELS:
         raise UserError(f"PNG scale must be a positive integer giving at most {_PNG_MAX_PIXELS} pixels, "
@@ -519,6 +524,8 @@ def load_map_npz(path: str | os.PathLike) -> dict[str, Any]:
             out[key] = tuple(str(c) for c in value)
         elif key == "result_json":
             out["result"] = json.loads(str(value))
+        elif key == "record_json":
+            out["record"] = json.loads(str(value))
         elif key in ("probabilities", "trace"):
             out[key] = value
     if "extra_json" in data:

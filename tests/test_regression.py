@@ -247,7 +247,7 @@ def test_quick_experiment_writes_everything_and_survives_a_failing_solver(tmp_pa
     assert rows["mh"] == {"status": "failed", "error": "RuntimeError: solver exploded"}
     assert rows["ism"]["status"] == rows["dd"]["status"] == "ok"
     assert rows["dd"]["bound"] <= min(rows["dd"]["energy"], rows["ism"]["energy"])
-    for name in ("REPORT.md", "results.json", "fig2_dd_step_sizes.png", "fig3_energy_vs_time.png", "fig4_maps.png"):
+    for name in ("config.json", "REPORT.md", "results.json", "fig2_dd_step_sizes.png", "fig3_energy_vs_time.png", "fig4_maps.png"):
         assert (tmp_path / name).stat().st_size > 0, name
     for trace in ("cave_ism", "cave_dd", *(f"cave_dd-step{a:g}" for a in experiment.DD_STEPS)):
         assert (tmp_path / "traces" / f"{trace}.csv").is_file(), trace

@@ -126,7 +126,7 @@ def cmd_map(args) -> int:
     from ..atomic import deferred_signals
     from ..mapio import grid_from_yaml
     from ..pipeline import build_graph, run_solver
-    from .maprun import map_record
+    from ..maprecord import map_record
 
     config = mapping_config(args)
     truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
@@ -148,7 +148,10 @@ def cmd_map(args) -> int:
         metrics = quality_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed,
                                   shape=graph.grid.shape)
     paths = publish_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
-                        result=result, extra={"poses": scans.poses, **map_record(config, hold_out=args.hold_out)})
+                        result=result, extra={"poses": scans.poses},
+                        record=map_record(config, graph.grid, log=args.log, poses=args.poses, grid_from=args.grid,
+                                          max_range=args.max_range, laser_offset=args.laser_offset,
+                                          hold_out=args.hold_out))
     with deferred_signals(deliver=False):  # the map is complete: an interrupt now has nothing left to stop
         print(summarise(result, graph, result.cpu_seconds))
         if metrics is not None:

@@ -1,8 +1,8 @@
 """`slam-ogm evaluate`: a map's figures from its files and its log alone.
 
 energy     the map's forward-model energy for the log's (training) scans, under the model the
-           map's .npz records (PCSM with the paper's constants when it records none: maps made
-           before the record existed);
+           map's record names (`maprecord.load_map_record`; PCSM with the paper's constants when
+           it records none: maps made before the record existed);
 within1, within2, median_err
            held-out scan prediction (`scan_prediction`) on the scans `map --hold-out K` left out;
 f1_tol0, f1_tol1, f1_tol2
@@ -21,36 +21,10 @@ from ..errors import UserError
 from ..factors import energy
 from ..grid import GridSpec
 from ..mapio import load_map
-from ..models import SensorModel
+from ..maprecord import load_map_record
 from ..scan_prediction import check_hold_out, held_out_prediction, split_hold_out
 from ..scans import LaserScans
 
-DEFAULT_MODEL = SensorModel("pcsm")
-
-
-def map_record(yaml_path: Path) -> dict:
-    """The record beside a map (its .npz extras: model, usable range, hold-out); {} when there is none."""
-    from ..mapio import load_map_npz
-
-    npz = Path(yaml_path).with_suffix(".npz")
-    if not npz.is_file():
-        return {}
-    record = {}
-    for key, value in load_map_npz(npz)["extra"].items():
-        record[key] = value.item() if isinstance(value, np.ndarray) and value.ndim == 0 else value
-    return record
-
-
-def recorded_model(record: dict, where: str) -> tuple[SensorModel, str | None]:
-    """(model, note): the model the record names, or PCSM with a note saying so."""
-    fields = record.get("model")
-    if not isinstance(fields, dict):
-        return DEFAULT_MODEL, f"{where} records no sensor model: energy under PCSM 1/900/1000"
-    known = set(SensorModel.__dataclass_fields__)
-    unknown = sorted(set(fields) - known)
-    if unknown:
-        raise UserError(f"{where}: recorded model has unknown fields {', '.join(unknown)}")
-    return SensorModel(**fields), None
 
 
 def truth_on_grid(world, grid: GridSpec, observed: np.ndarray) -> np.ndarray:
@@ -79,15 +53,15 @@ def evaluate_map(map_yaml: Path | str, scans: LaserScans, *, hold_out: int | Non
 
     map_yaml = Path(map_yaml)
     grid, labels, observed = load_map(map_yaml)
-    record = map_record(map_yaml)
-    model, note = recorded_model(record, str(map_yaml.with_suffix(".npz")))
-    if note:
-        print(f"note: {note}", file=sys.stderr)
+    record = load_map_record(map_yaml)
+    model = record.model
+    for note in record.notes:
+        print(f"note: {map_yaml.with_suffix('.npz')} {note}", file=sys.stderr)
     if poses != "log":
         from ..datasets.trajectory import read_trajectory
 
         scans = scans.with_poses(read_trajectory(poses, n_scans=scans.n_scans)[0])
-    recorded_k = record.get("hold_out")
+    recorded_k = record.inputs.get("hold_out")
     k = hold_out if hold_out is not None else recorded_k
     if hold_out is not None and recorded_k is not None and hold_out != recorded_k:
         print(f"note: the map was made with --hold-out {recorded_k}, scoring --hold-out {hold_out}", file=sys.stderr)
@@ -97,7 +71,7 @@ def evaluate_map(map_yaml: Path | str, scans: LaserScans, *, hold_out: int | Non
         check_hold_out(k, scans.n_scans)
         train, held = split_hold_out(scans, k)
     figures: dict = {}
-    graph = build_graph(train, MappingConfig(resolution=grid.resolution, usable_range=record.get("usable_range")),
+    graph = build_graph(train, MappingConfig(resolution=grid.resolution, usable_range=record.config.usable_range),
                         grid)
     figures["energy"] = energy(graph, model, labels.reshape(-1))
     if held is not None:

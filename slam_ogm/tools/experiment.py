@@ -31,6 +31,7 @@ from ..config import MappingConfig
 from ..errors import UserError
 from ..atomic import atomic_output, ensure_dir, write_json
 from ..mapio import save_map
+from ..maprecord import map_record, write_config_json
 from ..metrics import format_metrics_table, map_metrics
 from ..models import SensorModel
 from ..pipeline import build_graph, run_solver
@@ -93,6 +94,7 @@ class MethodRun:
     result: Result | None = None
     error: str | None = None
     call_seconds: float = 0.0
+    config: MappingConfig | None = None
 
     @property
     def ok(self) -> bool:
@@ -190,7 +192,7 @@ def method_config(method: str, *, budget: float, seed: int, options: dict | None
 def run_method(graph: RayGraph, config: MappingConfig, label: str | None = None) -> MethodRun:
     """Run one solver; an exception becomes `MethodRun.error` so that one broken solver spares the rest."""
     label = label or config.method
-    run = MethodRun(label=label, method=config.method, options=dict(config.options))
+    run = MethodRun(label=label, method=config.method, options=dict(config.options), config=config)
     t0 = time.perf_counter()
     try:
         with SolverProgress(label, config.max_seconds) as bar:
@@ -518,7 +520,8 @@ def _run_dataset(ds: Dataset, methods: list[str], *, budget: float, seed: int, o
             traces[method] = r.trace
             write_trace_csv(out / "traces" / f"{ds.name}_{method}.csv", r.trace)
             save_map(out / "maps" / f"{ds.name}_{method}", ds.graph.grid, r.labels, ds.graph.observed,
-                     probabilities=r.marginals, result=r)
+                     probabilities=r.marginals, result=r,
+                     record=map_record(run.config, ds.graph.grid, dataset=ds.name, source=ds.source))
             msg = f"{ds.name:9s} {method:8s} E {r.energy:.8g}"
             if math.isfinite(r.bound):
                 msg += f"  bound {r.bound:.8g}  gap {r.gap:.3g}"
@@ -581,6 +584,13 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
     started = datetime.datetime.now().astimezone()
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
 
+    configs = {m: method_config(m, budget=budget, seed=seed) for m in chosen_methods}
+    configs.update({f"dd step {a:g}": method_config("dd", budget=budget, seed=seed, options={"alpha": a})
+                    for a in DD_STEPS if "dd" in chosen_methods})
+    write_config_json(out, {"command": "experiment", "datasets": names, "methods": chosen_methods,
+                            "budget_cpu_seconds": budget, "quick": quick, "resolution_m": resolution, "seed": seed,
+                            "simulated_seconds": QUICK_SIM_SECONDS if quick else SIM_SECONDS,
+                            "dd_step_study": {"dataset": STEP_STUDY_DATASET, "alphas": list(DD_STEPS)}}, configs)
     warm_failures = warm_up(chosen_methods, seed)
     for method, error in warm_failures.items():
         notes.append(f"{method} failed on a toy graph during warm-up: {error}")

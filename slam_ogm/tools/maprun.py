@@ -6,7 +6,6 @@ each map the same way; this is that loop body, written once.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import numpy as np
 
 from ..config import MappingConfig
 from ..mapio import save_map
+from ..maprecord import map_record
 from ..metrics import quality_metrics
 from ..pipeline import run_solver
 from ..plots import map_image
@@ -32,14 +32,6 @@ class MapRun:
     row: dict
     image: np.ndarray
     paths: dict | None = None
-
-
-def map_record(config: MappingConfig, *, hold_out: int | None = None) -> dict:
-    """What made a map, for its .npz (`evaluate` recomputes the energy from it)."""
-    record = {"model": dataclasses.asdict(config.model), "usable_range": config.usable_range}
-    if hold_out:
-        record["hold_out"] = int(hold_out)
-    return record
 
 
 def solve(graph: RayGraph, config: MappingConfig, label: str | None = None, *, progress: bool | None = None) -> Result:
@@ -69,7 +61,7 @@ def map_once(graph: RayGraph, config: MappingConfig, prefix: Path | str | None, 
     paths = None
     if prefix is not None:
         paths = save_map(prefix, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
-                         result=result, extra={**map_record(config, hold_out=hold_out), **(extra or {})})
+                         result=result, extra=extra, record=map_record(config, graph.grid, hold_out=hold_out))
     row = score(result, graph, truth=truth, held=held)
     return MapRun(label=label, result=result, row=row, paths=paths,
                   image=map_image(result.labels, graph.observed, graph.grid.shape))

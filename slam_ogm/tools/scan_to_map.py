@@ -9,6 +9,7 @@ and the truth is used only to score trajectories and maps.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from ..config import MappingConfig
 from ..atomic import atomic_output, ensure_dir, write_json
+from ..maprecord import write_config_json
 from ..metrics import format_metrics_table
 from ..pipeline import build_graph
 from ..plots import map_image, plot_map_rows
@@ -53,6 +55,10 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
                    "loop_closures_rejected": ev.n_loop_rejected, "seconds": ev.timings.get("total")}
 
     config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed)
+    write_config_json(out, {"command": "run", "scans": scans.name, "n_scans": scans.n_scans, "method": method,
+                            "resolution_m": resolution, "budget_cpu_seconds": budget, "seed": seed,
+                            "odometry": odometry, "truth": getattr(truth_world, "name", None)},
+                      {m: dataclasses.replace(config, method=m) for m in dict.fromkeys(("ism", method))})
     reference_scans = scans.with_poses(reference)
     grid = build_graph(reference_scans, config).grid  # one grid for every map, so they compare cell by cell
     maps: dict[str, dict] = {}

@@ -140,6 +140,12 @@ def test_run_end_to_end_on_a_short_simulation(tmp_path, capsys):
     assert report["poses"]["ate_rmse_estimate_m"] < report["poses"]["ate_rmse_odometry_m"]
     assert report["maps"]["ism_reference"]["bound"] is None
     assert report["maps"]["dd_estimated"]["f1"] > 0.5
+    config = json.loads((out / "config.json").read_text())
+    assert config["settings"]["odometry"] == "auto" and config["mapping"]["dd"]["options"]["alpha"] == 50.0
+    from slam_ogm.maprecord import load_map_record
+
+    record = load_map_record(out / "dd_estimated.yaml")
+    assert record.config.method == "dd" and record.config.max_seconds == 1.0
 
 
 def test_demo_writes_maps_figure_and_table(tmp_path, capsys):

@@ -21,7 +21,7 @@ from slam_ogm.models import SensorModel
 from slam_ogm.pipeline import build_graph
 from slam_ogm.scan_prediction import split_hold_out
 from slam_ogm.scans import LaserScans
-from slam_ogm.tools.maprun import map_record
+from slam_ogm.maprecord import map_record
 from tests.tools.test_cli import run
 
 GRID = GridSpec((0.0, 0.0), 0.1, (20, 40))
@@ -41,7 +41,7 @@ def files(tmp_path_factory):
         labels = np.zeros(GRID.shape, np.uint8)
         labels[:, column] = 1
         save_map(d / name, GRID, labels, observed,
-                 extra=map_record(MappingConfig(model=SensorModel("pcsm")), hold_out=K))
+                 record=map_record(MappingConfig(model=SensorModel("pcsm")), GRID, hold_out=K))
     save_map(d / "bare", GRID, labels, observed)  # no record: PCSM with a note, no hold-out
     plan = np.full((20, 40), 255, np.uint8)
     plan[:, 30] = 0  # the floor plan: a wall in column 30, 4 x 2 m

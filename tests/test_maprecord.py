@@ -1,0 +1,89 @@
+"""Every map records what made it: the energy is recomputed from its files and its log alone."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from slam_ogm import __version__
+from slam_ogm.config import MappingConfig
+from slam_ogm.datasets.carmen import read_carmen
+from slam_ogm.errors import UserError
+from slam_ogm.factors import energy
+from slam_ogm.mapio import load_map, load_map_npz, read_map_yaml, save_map
+from slam_ogm.maprecord import load_map_record, map_record, mapping_config_from_map
+from slam_ogm.models import SensorModel
+from slam_ogm.pipeline import build_graph
+from slam_ogm.tools.cli import main
+
+
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("record") / "cave.log"
+    assert main(["simulate", "--world", "cave", "--seconds", "8", "--seed", "2", "--out", str(path)]) == 0
+    return path
+
+
+@pytest.mark.parametrize("argv, method, options, model", [
+    (["--method", "dd", "--step", "7", "--iters", "4"], "dd", {"alpha": 7.0}, SensorModel("pcsm")),
+    (["--method", "bp-max", "--damping", "0.3", "--model", "gsm", "--sigma", "0.2", "--iters", "3"], "bp-max",
+     {"damping": 0.3, "semiring": "max"}, SensorModel("gsm", sigma=0.2)),
+    (["--method", "mh", "--iters", "2", "--seed", "5"], "mh", {"seed": 5, "heat_map": False}, SensorModel()),
+])
+def test_a_maps_energy_is_recomputed_from_its_record_and_its_log(sim_log, tmp_path, argv, method, options, model):
+    prefix = tmp_path / "m"
+    assert main(["map", str(sim_log), "--resolution", "0.2", "--margin", "0.5", *argv, "--out", str(prefix)]) == 0
+    config, got_model = mapping_config_from_map(f"{prefix}.yaml")
+    record = load_map_record(f"{prefix}.npz")
+    assert config.method == method and got_model == model and record.version == __version__
+    for k, v in options.items():
+        assert config.options[k] == v
+    assert config.resolution == 0.2 and config.margin == 0.5 and record.inputs["log"] == str(sim_log)
+    grid, labels, _ = load_map(f"{prefix}.yaml")
+    assert record.grid == grid
+    scans = read_carmen(record.inputs["log"]).scans
+    graph = build_graph(scans, config, record.grid)
+    assert energy(graph, got_model, labels.reshape(-1)) == pytest.approx(load_map_npz(f"{prefix}.npz")["energy"])
+    # the solver options recorded are the whole resolved dataclass: they rebuild it
+    assert config.solver_options() == MappingConfig.from_dict(config.to_dict()).solver_options()
+
+
+def test_the_yaml_carries_the_record_in_comments_that_map_server_ignores(tmp_path):
+    from slam_ogm.grid import GridSpec
+
+    grid = GridSpec(origin=(1.0, -2.0), resolution=0.1, shape=(3, 4))
+    config = MappingConfig(method="srmp", model=SensorModel("gsm", sigma=0.3), options={"omega": 0.5}, seed=3,
+                           usable_range=7.5, max_seconds=float("inf"))
+    save_map(tmp_path / "m", grid, np.zeros(12, np.uint8), np.ones(12, bool), record=map_record(config, grid))
+    text = (tmp_path / "m.yaml").read_text()
+    assert "# slam_ogm made by:" in text and "method srmp" in text and "sigma=0.3" in text
+    assert read_map_yaml(tmp_path / "m.yaml").resolution == 0.1
+    (tmp_path / "m.npz").unlink()
+    from_yaml = load_map_record(tmp_path / "m.yaml")  # the YAML alone is enough
+    assert from_yaml.config.to_dict() == config.to_dict() and from_yaml.grid == grid
+    assert from_yaml.config.max_seconds == float("inf")  # null in JSON
+
+
+def test_older_maps_and_damaged_records(tmp_path):
+    from slam_ogm.grid import GridSpec
+
+    grid = GridSpec(origin=(0.0, 0.0), resolution=0.1, shape=(2, 2))
+    save_map(tmp_path / "old", grid, np.zeros(4, np.uint8), np.ones(4, bool),
+             extra={"model": {"kind": "gsm", "sigma": 0.4}, "usable_range": 3.0})
+    old = load_map_record(tmp_path / "old.yaml")
+    assert not old.complete and old.model == SensorModel("gsm", sigma=0.4) and old.config.usable_range == 3.0
+    save_map(tmp_path / "bare", grid, np.zeros(4, np.uint8), np.ones(4, bool))
+    assert "records no sensor model" in load_map_record(tmp_path / "bare.yaml").notes[0]
+    yaml = tmp_path / "bad.yaml"
+    yaml.write_text("# slam_ogm record: {not json\nimage: bad.pgm\n")
+    with pytest.raises(UserError, match="damaged map record"):
+        load_map_record(yaml)
+    record = map_record(MappingConfig(), grid)
+    record["config"]["model"]["colour"] = "blue"
+    yaml.write_text("# slam_ogm record: " + json.dumps(record) + "\n")
+    with pytest.raises(UserError, match="unknown fields colour"):
+        load_map_record(yaml)
+    with pytest.raises(UserError, match="no map there"):
+        load_map_record(tmp_path / "nothing")
