@@ -101,8 +101,9 @@ def _staged(path: Path, mode: str) -> Iterator[tuple[IO, Path]]:
         f.flush()
         os.fsync(f.fileno())
     except BaseException:
-        f.close()
-        _unlink_quiet(tmp)
+        with deferred_signals():
+            f.close()
+            _unlink_quiet(tmp)
         raise
     f.close()
 
@@ -162,9 +163,10 @@ class AtomicFileSet:
             yield f
 
     def abort(self) -> None:
-        for tmp, _ in self._staged:
-            _unlink_quiet(tmp)
-        self._staged.clear()
+        with deferred_signals():  # a second Ctrl-C must not leave half the temp files behind
+            for tmp, _ in self._staged:
+                _unlink_quiet(tmp)
+            self._staged.clear()
 
     def commit(self) -> list[Path]:
         finals = [final for _, final in self._staged]
@@ -182,7 +184,10 @@ class AtomicFileSet:
                 exc.published = finals
             raise
         finally:
-            self.abort()
+            if done:
+                self._staged.clear()  # every temp file is now a final name
+            else:
+                self.abort()
         return finals
 
     def _replace_all(self) -> None:

@@ -30,6 +30,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from . import limits
 from .atomic import AtomicFileSet, jsonable, locked
 from .flatyaml import NUMBER_RE, YamlEntry, dump_flat_yaml, parse_flat_yaml  # noqa: F401 (re-exported)
 from .inputs import read_input
@@ -117,10 +118,12 @@ def _pgm_header(data: bytes, source: str) -> tuple[bytes, int, int, int, int]:
         if not token.isdigit():
             got = token.decode("latin-1") if token else "end of file"
             raise UserError(f"{source}: bad PGM header: {names[len(values)]} must be a positive integer, got {got!r}")
-        values.append(int(token))
+        values.append(int(token) if len(token) <= 12 else 10 ** 12)  # no 5000-digit int() (ValueError)
     width, height, maxval = values
-    if width <= 0 or height <= 0:
-        raise UserError(f"{source}: bad PGM header: size {width} x {height} must be positive")
+    for side in (width, height):
+        why = limits.IMAGE_SIDE.problem(side)
+        if why is not None:
+            raise UserError(f"{source}: bad PGM header: image side {why}")
     if not 0 < maxval <= 255:
         raise UserError(f"{source}: bad PGM header: maxval {maxval} is not supported (1..255, 8-bit only)")
     if pos >= len(data) or not data[pos:pos + 1].isspace():
@@ -164,7 +167,7 @@ def _read_image(path: Path) -> tuple[np.ndarray, int]:
     try:
         with Image.open(path) as im:
             arr = np.asarray(im.convert("RGB") if im.mode not in ("L", "RGB") else im)
-    except OSError as e:
+    except Exception as e:  # Pillow raises OSError, ValueError, DecompressionBombError, SyntaxError...
         raise UserError(f"{path}: cannot read PNG: {e}") from None
     if arr.ndim == 3:
         arr = arr.astype(np.float64).mean(axis=2).round().astype(np.uint8)  # map_server averages the channels
@@ -179,7 +182,7 @@ def _image_size(path: Path) -> tuple[int, int]:
         try:
             with Image.open(path) as im:  # lazy: reads the header only
                 width, height = im.size
-        except OSError as e:
+        except Exception as e:  # Pillow raises OSError, ValueError, DecompressionBombError, SyntaxError...
             raise UserError(f"{path}: cannot read PNG: {e}") from None
         return height, width
     try:
@@ -228,10 +231,15 @@ def read_map_yaml(yaml_path: str | os.PathLike) -> MapMeta:
     if isinstance(image.raw, list) or not image.raw:
         raise UserError(f"{source}:{image.line}: field 'image' must be a file name, got {image.raw!r}")
     resolution = _number(entries, "resolution", source)
-    if not (math.isfinite(resolution) and resolution > 0):
-        raise UserError(f"{source}:{entries['resolution'].line}: field 'resolution' must be positive, got {resolution}")
+    why = limits.RESOLUTION.problem(resolution)
+    if why is not None:
+        raise UserError(f"{source}:{entries['resolution'].line}: field 'resolution' {why}")
     x0, y0, yaw = _number_list(entries, "origin", source, 3)
-    if abs(yaw) > 1e-9:
+    for value in (x0, y0):
+        why = limits.COORDINATE.problem(value)
+        if why is not None:
+            raise UserError(f"{source}:{entries['origin'].line}: field 'origin' {why}")
+    if not abs(yaw) <= 1e-9:
         raise UserError(f"{source}:{entries['origin'].line}: field 'origin' has yaw {yaw}: rotated maps are not "
                         "supported (the grid is axis-aligned)")
     negate = _number(entries, "negate", source, default=0)

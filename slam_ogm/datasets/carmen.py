@@ -254,7 +254,7 @@ def _check_options(max_range: float | None, min_range: float, laser: str, angle_
         raise UserError(f"min_range ({min_range}) must be below max_range ({max_range})")
 
 
-# PARAMs whose numbers are used, and what they must be (a bad one is a malformed line: the default applies).
+# PARAMs whose numbers are used, and what they must be.
 _PARAM_BOUNDS = {
     **{name: limits.RANGE for names in _MAX_RANGE_PARAMS.values() for name in names},
     **{name: (limits.ANGLE if "angular" in name else limits.LASER_OFFSET)
@@ -297,7 +297,7 @@ def _first_pass(lines: list[str], path: Path, problems: _Problems, summary: Carm
             if tag == "PARAM":
                 if len(fields) < 3:
                     raise _BadLine("PARAM needs a name and a value")
-                params[fields[1]] = _param_value(fields[1], fields[2])
+                params[fields[1]] = _param_value(fields[1], fields[2], f"{path}:{lineno}")
             elif tag in ("ODOM", "TRUEPOS"):
                 if len(fields) < 7:
                     raise _BadLine(f"{tag} needs at least 6 numbers, got {len(fields) - 1} fields")
@@ -320,7 +320,10 @@ def _progress_bar(total: int, name: str, progress: bool):
     return tqdm(total=total, desc=name, unit="line", delay=1.0, leave=False)
 
 
-def _param_value(name: str, text: str) -> float | str:
+def _param_value(name: str, text: str, where: str) -> float | str:
+    """A PARAM's number (or text). A number the reader uses (max range, laser mounting, beam
+    geometry) that is surely wrong is an error even when not strict: skipping it would
+    quietly give another map."""
     try:
         value = float(text)
     except ValueError:
@@ -328,7 +331,7 @@ def _param_value(name: str, text: str) -> float | str:
     bounds = _PARAM_BOUNDS.get(name)
     why = None if bounds is None else bounds.problem(value)
     if why is not None:
-        raise _BadLine(f"PARAM {name[:48]} {why}")
+        raise UserError(f"{where}: PARAM {name} {why}")
     return value
 
 

@@ -6,17 +6,22 @@ The format is told by the number of columns, so no option is needed when reading
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
 import numpy as np
 
+from .. import limits
 from ..atomic import atomic_output
 from ..inputs import read_input
 from ..errors import UserError
 
 TRAJECTORY_FORMATS = ("tum", "xytheta")
 _COLUMNS = {3: "x y theta", 4: "t x y theta", 8: "TUM t x y z qx qy qz qw"}
+_QUATERNION = limits.Bounds(-1e6, 1e6)  # normalised here, so any scale is fine short of overflow
+_BOUNDS = {"t": limits.TIMESTAMP, "x": limits.COORDINATE, "y": limits.COORDINATE, "z": limits.COORDINATE,
+           "theta": limits.HEADING, "qx": _QUATERNION, "qy": _QUATERNION, "qz": _QUATERNION, "qw": _QUATERNION}
 
 
 def yaw_from_quaternion(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
@@ -60,12 +65,14 @@ def read_trajectory(path: str | os.PathLike, n_scans: int | None = None) -> tupl
         except ValueError:
             bad = next(f for f in fields if not _is_number(f))
             raise UserError(f"{path}:{lineno}: '{bad}' is not a number") from None
-        if not all(np.isfinite(values)):
+        if not all(map(math.isfinite, values)):
             raise UserError(f"{path}:{lineno}: NaN or inf in a pose")
-        if ncol == 8:
-            q = np.array(values[4:8])
-            if np.linalg.norm(q) < 1e-9:
-                raise UserError(f"{path}:{lineno}: quaternion is zero")
+        for name, value in zip(_COLUMNS[ncol].split()[-ncol:], values):
+            why = _BOUNDS[name].problem(value)
+            if why is not None:
+                raise UserError(f"{path}:{lineno}: {name} {why}")
+        if ncol == 8 and math.hypot(*values[4:8]) < 1e-9:
+            raise UserError(f"{path}:{lineno}: quaternion is zero")
         rows.append(values)
 
     if not rows:

@@ -1,0 +1,116 @@
+"""Map sets under stress, for tests/test_atomic.py and scripts/stress_map_sets.py.
+
+`set_state` tells which save a map's four files come from by their contents alone (image
+sizes, YAML resolution, NPZ shape), independently of the generation ids under test.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from slam_ogm import mapio
+from slam_ogm.grid import GridSpec
+
+# Two saves that differ in every file: other size, other resolution.
+GRIDS = {"a": GridSpec(origin=(0.0, 0.0), resolution=0.1, shape=(60, 90)),
+         "b": GridSpec(origin=(0.0, 0.0), resolution=0.2, shape=(71, 53))}
+
+
+def map_arrays(grid: GridSpec, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return (rng.random(grid.shape) < 0.3).astype(np.uint8), rng.random(grid.shape) < 0.8
+
+
+def save(prefix: Path, which: str) -> dict[str, Path]:
+    grid = GRIDS[which]
+    return mapio.save_map(prefix, grid, *map_arrays(grid), png_scale=1)
+
+
+def set_state(prefix: Path) -> str:
+    """'a' or 'b' when all four files are that save's, 'none' when there are none, else 'mixed: ...'."""
+    paths = {k: prefix.with_name(prefix.name + "." + k) for k in ("pgm", "yaml", "png", "npz")}
+    if not any(p.exists() for p in paths.values()):
+        return "none"
+    seen = {}
+    for kind, path in paths.items():
+        if not path.exists():
+            seen[kind] = "missing"
+        elif kind == "pgm":
+            image, _ = mapio.read_pgm(path)
+            seen[kind] = _which(shape=image.shape)
+        elif kind == "png":
+            with Image.open(path) as im:
+                seen[kind] = _which(shape=im.size[::-1])
+        elif kind == "npz":
+            with np.load(path) as z:
+                seen[kind] = _which(shape=tuple(z["shape"]))
+        else:
+            seen[kind] = _which(resolution=mapio.read_map_yaml(path).resolution)
+    kinds = set(seen.values())
+    if len(kinds) == 1 and kinds <= set(GRIDS):
+        return kinds.pop()
+    return "mixed: " + ", ".join(f"{k} {v}" for k, v in seen.items())
+
+
+def _which(shape=None, resolution=None) -> str:
+    for name, grid in GRIDS.items():
+        if shape is not None and tuple(shape) == grid.shape or resolution is not None and resolution == grid.resolution:
+            return name
+    return "other"
+
+
+def leftovers(folder: Path) -> list[str]:
+    """Temp and backup files in `folder` (the lock file is meant to stay)."""
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith((".tmp", ".bak")))
+
+
+def _writer(prefix: str, which: str, barrier, rounds: int, done, slow: float) -> None:
+    if slow:  # random waits before renames: unserialised commits would interleave in any order
+        import random
+        import time
+        real = os.replace
+        rng = random.Random(os.getpid())
+
+        def replace(src, dst):
+            time.sleep(rng.uniform(0, slow))
+            real(src, dst)
+        os.replace = replace
+    for _ in range(rounds):
+        barrier.wait()
+        save(Path(prefix), which)
+        done.wait()
+
+
+def race_two_writers(folder: Path, rounds: int, slow: float = 0.0) -> Counter:
+    """Two processes save maps 'a' and 'b' to one prefix at the same moment, `rounds` times
+    (with up to `slow` seconds of sleep before each rename, to make interleaved commits likely).
+
+    Returns how often the set ended as 'a', as 'b', or mixed (or with temp files left).
+    """
+    ctx = multiprocessing.get_context("fork")
+    prefix = folder / "m"
+    start, done = ctx.Barrier(3), ctx.Barrier(3)  # the parent looks at the set between the two
+    procs = [ctx.Process(target=_writer, args=(str(prefix), w, start, rounds, done, slow)) for w in GRIDS]
+    for p in procs:
+        p.start()
+    outcomes: Counter = Counter()
+    try:
+        for _ in range(rounds):
+            start.wait(timeout=120)
+            done.wait(timeout=120)
+            state = set_state(prefix)
+            left = leftovers(folder)
+            outcomes[state if not left else f"{state} with leftovers {left}"] += 1
+    finally:
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                os.kill(p.pid, signal.SIGKILL)
+    return outcomes
