@@ -310,7 +310,7 @@ def _file_generation(path: Path) -> str | None:
     """The generation id one file of a map set carries, or None."""
     if path.suffix.lower() == ".npz":
         try:
-            with np.load(path, allow_pickle=False) as z:
+            with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # our handle: closed on any error
                 return str(z["generation"]) if "generation" in z.files else None
         except Exception as e:  # a damaged zip raises anything from BadZipFile to EOFError
             raise UserError(f"{path}: not a readable NPZ map: {e}") from None
@@ -500,7 +500,7 @@ def load_map_npz(path: str | os.PathLike) -> dict[str, Any]:
     """The NPZ of `save_map` as a dict: grid, labels, observed, probabilities?, trace, method, ..., extra."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # our handle: closed on any error
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise UserError(f"{path}: file not found") from None
