@@ -6,16 +6,20 @@ sizes, YAML resolution, NPZ shape), independently of the generation ids under te
 
 from __future__ import annotations
 
+import fcntl
 import multiprocessing
 import os
 import signal
+import tempfile
 from collections import Counter
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
-from slam_ogm import mapio
+from slam_ogm import atomic, mapio
+from slam_ogm.errors import UserError
 from slam_ogm.grid import GridSpec
 
 # Two saves that differ in every file: other size, other resolution.
@@ -66,9 +70,88 @@ def _which(shape=None, resolution=None) -> str:
     return "other"
 
 
+def consistent(prefix: Path) -> bool:
+    """Whether any map's four files agree (image sizes, NPZ shape, YAML vs NPZ grid), ids aside."""
+    image, _ = mapio.read_pgm(prefix.with_name(prefix.name + ".pgm"))
+    meta = mapio.read_map_yaml(prefix.with_name(prefix.name + ".yaml"))
+    with Image.open(prefix.with_name(prefix.name + ".png")) as im:
+        width, height = im.size
+    with np.load(prefix.with_name(prefix.name + ".npz")) as z:
+        shape, resolution, origin = tuple(z["shape"]), float(z["resolution"]), tuple(z["origin"])
+    scale = width // image.shape[1]
+    return (image.shape == shape and (height, width) == (scale * shape[0], scale * shape[1])
+            and meta.resolution == resolution and meta.origin[:2] == origin)
+
+
 def leftovers(folder: Path) -> list[str]:
     """Temp and backup files in `folder` (the lock file is meant to stay)."""
     return sorted(p.name for p in folder.iterdir() if p.name.endswith((".tmp", ".bak")))
+
+
+# Every system call a save makes through these names is a step where a signal can land.
+STEPS = [(os, "replace"), (os, "link"), (os, "fsync"), (os, "unlink"), (os, "listdir"), (os, "open"),
+         (os, "fchmod"), (fcntl, "flock"), (tempfile, "mkstemp")]
+
+
+@contextmanager
+def signal_at_step(k: int, signum: int):
+    """Send `signum` to this process just before the k-th step of the block (k = 0: never); yields
+    a list whose length is the number of steps taken."""
+    steps: list[str] = []
+    saved = [(module, name, getattr(module, name)) for module, name in STEPS]
+
+    def wrap(real, name):
+        def step(*args, **kwargs):
+            steps.append(name)
+            if len(steps) == k:
+                os.kill(os.getpid(), signum)
+            return real(*args, **kwargs)
+        return step
+
+    for module, name, real in saved:
+        setattr(module, name, wrap(real, name))
+    try:
+        yield steps
+    finally:
+        for module, name, real in saved:
+            setattr(module, name, real)
+
+
+def signal_sweep(folder: Path, signum: int) -> Counter:
+    """Over an existing map 'a', save map 'b' with `signum` sent at step k, for every step k of the save.
+
+    Returns how often the set ended as the old one ('a'), the new one ('b') or anything else
+    (mixed, temp files left, or an interrupt that reported the wrong thing). A handler that
+    raises must be installed for `signum` (SIGINT has Python's; the CLI's for SIGTERM).
+    """
+    save(folder / "count", "a")
+    with signal_at_step(0, signum) as steps:  # over an old set, as below: backups are steps too
+        save(folder / "count", "b")
+    outcomes: Counter = Counter()
+    for k in range(1, len(steps) + 1):
+        sub = folder / f"k{k}"
+        sub.mkdir()
+        prefix = sub / "m"
+        save(prefix, "a")
+        raised = None
+        try:
+            with signal_at_step(k, signum):
+                save(prefix, "b")
+        except KeyboardInterrupt as exc:
+            raised = exc
+        state = set_state(prefix)
+        expected = "b" if raised is None or atomic.published(raised) else "a"
+        if raised is None:
+            state += " (no interrupt raised)"
+        elif state == "b" and expected == "a":
+            state += " (published, but the interrupt did not say so)"
+        try:
+            mapio.load_map(prefix.with_name("m.yaml"))
+        except UserError as exc:
+            state += f" (load_map: {exc})"
+        left = leftovers(sub)
+        outcomes[state + (f" with leftovers {left}" if left else "")] += 1
+    return outcomes
 
 
 def _writer(prefix: str, which: str, barrier, rounds: int, done, slow: float) -> None:

@@ -1,12 +1,10 @@
 """Map sets a reader can trust: signals at every step of a save, killed and concurrent writers."""
 
-import fcntl
 import multiprocessing
 import os
 import signal
 import subprocess
 import sys
-import tempfile
 
 import numpy as np
 import pytest
@@ -14,66 +12,18 @@ import pytest
 from slam_ogm import atomic, mapio
 from slam_ogm.errors import UserError
 from slam_ogm.tools import cli
-from tests.map_sets import leftovers, race_two_writers, save, set_state
-
-# Every system call a save makes through these names is a step where a signal can land.
-STEPS = [(os, "replace"), (os, "link"), (os, "fsync"), (os, "unlink"), (os, "listdir"), (os, "open"),
-         (os, "fchmod"), (fcntl, "flock"), (tempfile, "mkstemp")]
-
-
-class SignalAtStep:
-    """Send `signum` to this process just before the k-th step (k = 0: never), counting steps."""
-
-    def __init__(self, monkeypatch, k: int, signum: int):
-        self.k, self.signum, self.count = k, signum, 0
-        for module, name in STEPS:
-            real = getattr(module, name)
-            monkeypatch.setattr(module, name, self._wrap(real))
-
-    def _wrap(self, real):
-        def step(*args, **kwargs):
-            self.count += 1
-            if self.count == self.k:
-                os.kill(os.getpid(), self.signum)
-            return real(*args, **kwargs)
-        return step
-
-
-def count_steps(tmp_path, monkeypatch) -> int:
-    save(tmp_path / "count", "a")
-    with monkeypatch.context() as m:
-        counter = SignalAtStep(m, 0, signal.SIGINT)
-        save(tmp_path / "count", "b")
-    return counter.count
-
+from tests.map_sets import leftovers, race_two_writers, save, set_state, signal_sweep
 
 @pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
-def test_a_signal_at_any_step_of_a_save_leaves_the_old_set_or_the_new_one(tmp_path, monkeypatch, signame):
-    n_steps = count_steps(tmp_path, monkeypatch)
-    assert n_steps >= 12  # staging, lock, renames, fsyncs: the loop below must cover them all
-    signum = getattr(signal, signame)
+def test_a_signal_at_any_step_of_a_save_leaves_the_old_set_or_the_new_one(tmp_path, signame):
     previous = cli._handle_termination()  # SIGTERM raises Terminated, as in the CLI
-    outcomes = []
     try:
-        for k in range(1, n_steps + 1):
-            folder = tmp_path / f"k{k}"
-            folder.mkdir()
-            prefix = folder / "m"
-            save(prefix, "a")
-            with monkeypatch.context() as m:
-                SignalAtStep(m, k, signum)
-                with pytest.raises(KeyboardInterrupt) as exc:
-                    save(prefix, "b")
-            state = set_state(prefix)
-            assert state == ("b" if atomic.published(exc.value) else "a"), (k, state)
-            assert leftovers(folder) == [], k
-            grid, _, _ = mapio.load_map(f"{prefix}.yaml")  # and the generation ids agree
-            assert grid.shape == mapio.load_map_npz(f"{prefix}.npz")["grid"].shape
-            outcomes.append(state)
+        outcomes = signal_sweep(tmp_path, getattr(signal, signame))
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-    assert "a" in outcomes and "b" in outcomes  # interrupts before the commit, and held during it
+    assert set(outcomes) == {"a", "b"}, outcomes  # interrupts before the commit, and held during it
+    assert sum(outcomes.values()) >= 12  # staging, lock, renames, fsyncs: every step was tried
 
 
 def test_interrupt_raised_inside_a_rename_rolls_back(tmp_path, monkeypatch):
