@@ -30,6 +30,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from . import limits
 from .atomic import AtomicFileSet, jsonable, locked
 from .flatyaml import NUMBER_RE, YamlEntry, dump_flat_yaml, parse_flat_yaml  # noqa: F401 (re-exported)
 from .inputs import read_input
@@ -118,10 +119,12 @@ def _pgm_header(data: bytes, source: str) -> tuple[bytes, int, int, int, int]:
         if not token.isdigit():
             got = token.decode("latin-1") if token else "end of file"
             raise UserError(f"{source}: bad PGM header: {names[len(values)]} must be a positive integer, got {got!r}")
-        values.append(int(token))
+        values.append(int(token) if len(token) <= 12 else 10 ** 12)  # no 5000-digit int() (ValueError)
     width, height, maxval = values
-    if width <= 0 or height <= 0:
-        raise UserError(f"{source}: bad PGM header: size {width} x {height} must be positive")
+    for side in (width, height):
+        why = limits.IMAGE_SIDE.problem(side)
+        if why is not None:
+            raise UserError(f"{source}: bad PGM header: image side {why}")
     if not 0 < maxval <= 255:
         raise UserError(f"{source}: bad PGM header: maxval {maxval} is not supported (1..255, 8-bit only)")
     if pos >= len(data) or not data[pos:pos + 1].isspace():
@@ -165,7 +168,7 @@ def _read_image(path: Path) -> tuple[np.ndarray, int]:
     try:
         with Image.open(path) as im:
             arr = np.asarray(im.convert("RGB") if im.mode not in ("L", "RGB") else im)
-    except OSError as e:
+    except Exception as e:  # Pillow raises OSError, ValueError, DecompressionBombError, SyntaxError...
         raise UserError(f"{path}: cannot read PNG: {e}") from None
     if arr.ndim == 3:
         arr = arr.astype(np.float64).mean(axis=2).round().astype(np.uint8)  # map_server averages the channels
@@ -180,7 +183,7 @@ def _image_size(path: Path) -> tuple[int, int]:
         try:
             with Image.open(path) as im:  # lazy: reads the header only
                 width, height = im.size
-        except OSError as e:
+        except Exception as e:  # Pillow raises OSError, ValueError, DecompressionBombError, SyntaxError...
             raise UserError(f"{path}: cannot read PNG: {e}") from None
         return height, width
     try:
@@ -229,10 +232,15 @@ def read_map_yaml(yaml_path: str | os.PathLike) -> MapMeta:
     if isinstance(image.raw, list) or not image.raw:
         raise UserError(f"{source}:{image.line}: field 'image' must be a file name, got {image.raw!r}")
     resolution = _number(entries, "resolution", source)
-    if not (math.isfinite(resolution) and resolution > 0):
-        raise UserError(f"{source}:{entries['resolution'].line}: field 'resolution' must be positive, got {resolution}")
+    why = limits.RESOLUTION.problem(resolution)
+    if why is not None:
+        raise UserError(f"{source}:{entries['resolution'].line}: field 'resolution' {why}")
     x0, y0, yaw = _number_list(entries, "origin", source, 3)
-    if abs(yaw) > 1e-9:
+    for value in (x0, y0):
+        why = limits.COORDINATE.problem(value)
+        if why is not None:
+            raise UserError(f"{source}:{entries['origin'].line}: field 'origin' {why}")
+    if not abs(yaw) <= 1e-9:
         raise UserError(f"{source}:{entries['origin'].line}: field 'origin' has yaw {yaw}: rotated maps are not "
                         "supported (the grid is axis-aligned)")
     negate = _number(entries, "negate", source, default=0)
@@ -303,7 +311,7 @@ def _file_generation(path: Path) -> str | None:
     """The generation id one file of a map set carries, or None."""
     if path.suffix.lower() == ".npz":
         try:
-            with np.load(path, allow_pickle=False) as z:
+            with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # our handle: closed on any error
                 return str(z["generation"]) if "generation" in z.files else None
         except Exception as e:  # a damaged zip raises anything from BadZipFile to EOFError
             raise UserError(f"{path}: not a readable NPZ map: {e}") from None
@@ -497,7 +505,7 @@ def load_map_npz(path: str | os.PathLike) -> dict[str, Any]:
     """The NPZ of `save_map` as a dict: grid, labels, observed, probabilities?, trace, method, ..., extra."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # our handle: closed on any error
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise UserError(f"{path}: file not found") from None
