@@ -11,6 +11,8 @@ from . import limits
 from .errors import UserError
 
 DEFAULT_MAX_CELLS = 50_000_000
+# Share of the hit end points left out on each side of each axis when sizing a grid to fit scans.
+EXTENT_TRIM = 0.0005
 
 
 @dataclass(frozen=True)
@@ -98,22 +100,26 @@ class GridSpec:
     @classmethod
     def from_scans(cls, scans, resolution: float, *, margin: float = 1.0, usable_range: float | None = None,
                    max_cells: int = DEFAULT_MAX_CELLS) -> "GridSpec":
-        """A grid covering every sensor pose and every hit of `scans`, plus `margin` metres.
+        """A grid covering every sensor pose and the hits of `scans`, plus `margin` metres.
 
-        No-return beams do not stretch the grid (a real log's 80 m no-returns through a
-        window would make a map mostly of nothing); they are clipped at its edge. The
-        origin is snapped to a multiple of the resolution so that grids built from
-        overlapping data line up cell for cell.
+        Only hits within `usable_range` (default: scans.default_usable_range()) count, and of
+        those the outermost EXTENT_TRIM share on each side of each axis is left out, so a few stray
+        long hits (through a window, a mirror) cannot stretch the grid: their beams are clipped at
+        its edge like no-return beams. No-return beams never stretch it. The origin is snapped to
+        a multiple of the resolution so that grids built from overlapping data line up cell for cell.
         """
         limits.RESOLUTION.check(resolution, "grid resolution")
         limits.MARGIN.check(margin, "grid margin")
         if usable_range is not None:
             limits.RANGE.check(usable_range, "usable range")
-        ends = scans.endpoints(usable_range, hits_only=True)
+        reach = scans.default_usable_range() if usable_range is None else usable_range
+        ends = scans.endpoints(reach, hits_only=True)[scans.ranges[scans.hit] <= reach]
         if ends.shape[0] == 0:
-            ends = scans.endpoints(usable_range)
-        pts = np.concatenate([scans.poses[:, :2], ends], axis=0)
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
+            ends = scans.endpoints(reach)
+        pts_lo = np.quantile(ends, EXTENT_TRIM, axis=0) if ends.shape[0] else scans.poses[0, :2]
+        pts_hi = np.quantile(ends, 1.0 - EXTENT_TRIM, axis=0) if ends.shape[0] else scans.poses[0, :2]
+        lo = np.minimum(pts_lo, scans.poses[:, :2].min(axis=0))
+        hi = np.maximum(pts_hi, scans.poses[:, :2].max(axis=0))
         if not (np.all(np.abs(lo) <= limits.COORDINATE.hi) and np.all(np.abs(hi) <= limits.COORDINATE.hi)):
             raise UserError(f"the scans reach x [{lo[0]:g}, {hi[0]:g}], y [{lo[1]:g}, {hi[1]:g}]: coordinates must "
                             f"be {limits.COORDINATE.describe()}")
@@ -129,11 +135,31 @@ def _count(n: float | int) -> str:
     return f"{n / 1e6:.1f} M" if n < 1e300 else f"{len(str(n))}-digit"
 
 
+def fitting_resolution(nx: int | float, ny: int | float, resolution: float, max_cells: int) -> float | None:
+    """The finest round resolution (1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8 x 10^k m) whose grid of the
+    same box has at most `max_cells` cells; None for a box too large to name one."""
+    try:
+        width, height = float(nx) * resolution, float(ny) * resolution
+    except OverflowError:
+        return None
+    need = math.sqrt(width * height / max(1, max_cells))
+    if not (math.isfinite(need) and need > 0):
+        return None
+    decade = 10.0 ** math.floor(math.log10(need))
+    for k in (0, 1):
+        for m in (1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0):
+            r = float(f"{m * decade * 10 ** k:.6g}")
+            if r >= need * (1 - 1e-12) and math.ceil(width / r) * math.ceil(height / r) <= max_cells:
+                return r
+    return float(f"{need * 2:.3g}")
+
+
 def check_cell_budget(nx: int | float, ny: int | float, resolution: float, max_cells: int) -> None:
     n = nx * ny
     if n > max_cells:
         size = f"{nx} x {ny}" if max(nx, ny) < 1e15 else "more than 1e15 cells a side"
+        fit = fitting_resolution(nx, ny, resolution, max_cells)
+        hint = f"--resolution {fit:g} would fit" if fit is not None else "use a coarser --resolution"
         raise UserError(
             f"grid of {size} cells ({_count(n)}) at {resolution:g} m exceeds the limit of "
-            f"{max_cells / 1e6:.1f} M cells: use a coarser --resolution, a shorter --usable-range, "
-            f"or raise --max-cells")
+            f"{max_cells / 1e6:.3g} M cells: {hint} (or a shorter --usable-range, or raise --max-cells)")

@@ -21,12 +21,19 @@ log = logging.getLogger(__name__)
 
 def build_graph(scans: LaserScans, config: MappingConfig, grid: GridSpec | None = None) -> RayGraph:
     """Trace the scans into the shared CSR graph, on `grid` or on one sized to fit them."""
+    if config.usable_range is None and not scans.hit.any():
+        raise UserError(f"every one of the {scans.n_rays} readings of {scans.name or 'the scans'} is a no-return "
+                        f"(at or beyond max range {scans.max_range:g} m): nothing to map; pass a larger "
+                        f"--max-range if they are hits, or --usable-range to map the free space alone")
+    reach = config.usable_range_for(scans)
+    log.info("usable range %.4g m (%s)", reach, "option" if config.usable_range is not None else
+             "1.25 x the range of 99.9 %% of the hits, at most max range")
     if grid is None:
-        grid = GridSpec.from_scans(scans, config.resolution, margin=config.margin, usable_range=config.usable_range,
+        grid = GridSpec.from_scans(scans, config.resolution, margin=config.margin, usable_range=reach,
                                    max_cells=config.max_cells)
     else:
         check_cell_budget(grid.nx, grid.ny, grid.resolution, config.max_cells)
-    graph = trace_rays(scans, grid, usable_range=config.usable_range)
+    graph = trace_rays(scans, grid, usable_range=reach)
     if graph.n_rays == 0:
         raise UserError(f"no beam of {scans.name or 'the scans'} crosses the grid (origin {grid.origin}, "
                         f"{grid.nx} x {grid.ny} cells of {grid.resolution} m): is it the right grid?")

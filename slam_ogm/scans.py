@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -10,6 +11,9 @@ import numpy as np
 from .errors import UserError
 
 log = logging.getLogger(__name__)
+
+USABLE_QUANTILE = 0.999  # see LaserScans.default_usable_range
+USABLE_FACTOR = 1.25
 
 
 @dataclass
@@ -112,6 +116,21 @@ class LaserScans:
     def hit(self) -> np.ndarray:
         """(T, K) bool: valid readings with a return (below max_range)."""
         return self.valid & (self.ranges < self.max_range)
+
+    def default_usable_range(self) -> float:
+        """How far free space is traced by default: the sensor's reach as the log shows it.
+
+        USABLE_FACTOR times the range within which USABLE_QUANTILE of the hits lie (rounded up to
+        0.1 m), never beyond max_range. A short-range sensor (Stage's 8 m SICK) gets its max range;
+        an 80 m SICK indoors, whose hits mostly end within 20 m, does not sweep free space 80 m out
+        along every no-return beam, and its few stray long hits count as no-returns. With no hits
+        at all: max_range.
+        """
+        hits = self.ranges[self.hit]
+        if hits.size == 0:
+            return float(self.max_range)
+        reach = math.ceil(USABLE_FACTOR * float(np.quantile(hits, USABLE_QUANTILE)) * 10.0) / 10.0
+        return float(min(self.max_range, reach))
 
     def endpoints(self, usable_range: float | None = None, *, hits_only: bool = False) -> np.ndarray:
         """(M, 2) world coordinates of the end of every valid beam (or of every hit).

@@ -1,5 +1,7 @@
 """Ray traversal against a brute-force oracle: sample each segment densely."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -194,3 +196,23 @@ def test_absurd_grid_refused():
         GridSpec.from_bounds(0, 0, 10, 10, 0.0)
     g = GridSpec.from_bounds(0, 0, 10, 10, 0.1, max_cells=10_000)
     assert g.shape == (100, 100)
+
+
+def test_refused_grid_names_a_resolution_that_fits():
+    with pytest.raises(UserError, match=r"--resolution (\S+) would fit") as err:
+        GridSpec.from_bounds(0, 0, 1000, 1000, 0.05)
+    fit = float(re.search(r"--resolution (\S+) would fit", str(err.value)).group(1))
+    assert GridSpec.from_bounds(0, 0, 1000, 1000, fit).n_cells <= 50_000_000
+    assert "\n" not in str(err.value)
+
+
+def test_stray_long_hits_do_not_stretch_the_grid():
+    rng = np.random.default_rng(0)
+    ranges = rng.uniform(0.5, 4.0, (400, 90))
+    ranges[5, 3] = ranges[17, 40] = 70.0  # two hits through a window
+    s = LaserScans(poses=np.zeros((400, 3)), ranges=ranges, angles=np.linspace(-np.pi, np.pi, 90, endpoint=False),
+                   max_range=80.0)
+    assert s.default_usable_range() == pytest.approx(5.0, abs=0.1)
+    g = GridSpec.from_scans(s, 0.1)
+    assert g.nx * g.resolution < 11 and g.ny * g.resolution < 11
+    assert GridSpec.from_scans(s, 0.1, usable_range=80.0).nx < 120  # trimmed even when usable

@@ -84,9 +84,25 @@ class CarmenSummary:
     max_range: float = 0.0
     max_range_source: str = ""
     no_return_value: float | None = None
+    no_return_cluster: "NoReturnCluster | None" = None
     n_no_return: int = 0
+    n_readings: int = 0
+    n_scans: int = 0
+    n_beams: int = 0
+    laser_offset_source: str = ""
     odometry_equals_poses: bool = False
     notes: list[str] = field(default_factory=list)
+
+    def headline(self) -> str:
+        """One line: what was read, the max range chosen and how many readings it makes no-returns."""
+        share = 100.0 * self.n_no_return / max(1, self.n_readings)
+        skipped = self.n_skipped_beam_count + self.n_skipped_geometry
+        extra = f"; skipped {skipped} scans of another beam layout" if skipped else ""
+        extra += f"; skipped {self.n_malformed} malformed lines" if self.n_malformed else ""
+        return (f"{Path(self.path).name}: {self.n_scans} scans x {self.n_beams} beams from {self.laser_message}; "
+                f"max range {self.max_range:g} m ({self.max_range_source}): {self.n_no_return} no-return "
+                f"readings ({share:.2g} %); laser offset {self.laser_offset[0]:g} m ({self.laser_offset_source})"
+                f"{extra}")
 
     def describe(self) -> str:
         """A few human-readable lines for logs and the CLI."""
@@ -103,7 +119,7 @@ class CarmenSummary:
                             (self.n_skipped_no_pose, "before any ODOM/TRUEPOS pose")):
             if count:
                 lines.append(f"  skipped {count} scans {what}")
-        no_ret = "none found" if self.no_return_value is None else f"{self.no_return_value:g}"
+        no_ret = "none found" if self.no_return_cluster is None else self.no_return_cluster.describe()
         lines.append(f"  max range {self.max_range:g} m ({self.max_range_source}), no-return value in data: "
                      f"{no_ret}, {self.n_no_return} no-return readings; angle spacing {self.angle_spacing}; "
                      f"laser offset {self.laser_offset}")
@@ -186,15 +202,17 @@ def read_carmen(path: str | os.PathLike, *, strict: bool = False, max_range: flo
 
     strict:        raise UserError at the first malformed line instead of skipping it.
     max_range:     no-return threshold; default: the message's max_range (ROBOTLASER/RAWLASER),
-                   else the PARAM (`laser_front_laser_max_range`, `robot_front_laser_max`),
-                   else the no-return value found in the data.
+                   else the PARAM (`laser_front_laser_max_range`, `robot_front_laser_max`) unless a
+                   no-return cluster in the data lies below it, else that cluster (see
+                   find_no_return_cluster), else just above the longest reading.
     laser:         "front" (ROBOTLASER1, FLASER, RAWLASER1) or "rear" (ROBOTLASER2, RLASER, RAWLASER2).
     angle_spacing: FLASER/RLASER beams cover 180 degrees from -90: "n" spaces them 180/n degrees,
                    "n-1" 180/(n-1); "auto" uses "n" for 180 and 360 beams and "n-1" otherwise
                    (on the Radish logs these give the best scan-to-scan overlap).
     laser_offset:  metres from the robot origin to the laser along the heading, for FLASER/RLASER
                    and ODOM/TRUEPOS poses; default the PARAM robot_frontlaser_offset (or rear), else 0.
-                   The Radish corrected logs already hold laser poses: pass 0 for them.
+                   A corrected log (odometry fields equal to its poses, as in Radish's) holds laser
+                   poses already: its default is 0.
     progress:      show a progress bar on long logs.
     Every problem with the file or the options raises UserError; nothing else escapes.
     """
@@ -475,8 +493,21 @@ def _mount(robot: np.ndarray, offset: tuple[float, float, float]) -> np.ndarray:
     return np.column_stack([robot[:, 0] + dx * c - dy * s, robot[:, 1] + dx * s + dy * c, robot[:, 2] + dth])
 
 
-def _laser_offset(params: dict, laser: str, summary: CarmenSummary,
-                  forward: float | None) -> tuple[float, float, float]:
+def _laser_offset(params: dict, laser: str, summary: CarmenSummary, forward: float | None,
+                  corrected: bool) -> tuple[float, float, float]:
+    """(forward, left, angle) of the laser on the robot.
+
+    A corrected log (FLASER odometry fields equal to its poses: Radish's scan-matched logs) holds
+    laser poses already: its mounting PARAMs describe the robot it was recorded on, not these
+    poses, so the offset is 0 unless the option says otherwise.
+    """
+    if corrected and forward is None:
+        summary.laser_offset_source = "0 for a corrected log: its poses are laser poses"
+        names = [n for n in _OFFSET_PARAMS[laser] if isinstance(params.get(n), float) and params[n] != 0.0]
+        if names:
+            summary.notes.append(f"a corrected log (odometry fields repeat the poses): ignored PARAM "
+                                 f"{', '.join(names)}; pass --laser-offset to apply one")
+        return 0.0, 0.0, (np.pi if laser == "rear" else 0.0)
     values = []
     for i, name in enumerate(_OFFSET_PARAMS[laser]):
         if i == 0 and forward is not None:
@@ -487,6 +518,9 @@ def _laser_offset(params: dict, laser: str, summary: CarmenSummary,
             summary.notes.append(f"PARAM {name} '{v}' is not a number; used 0")
             v = 0.0
         values.append(v)
+    summary.laser_offset_source = ("--laser-offset" if forward is not None else
+                                   f"PARAM {_OFFSET_PARAMS[laser][0]}" if _OFFSET_PARAMS[laser][0] in params
+                                   else "no PARAM: 0")
     # The rear laser looks backwards.
     return values[0], values[1], values[2] + (np.pi if laser == "rear" else 0.0)
 
@@ -508,40 +542,120 @@ def _beam_angles(parsed: _Parsed, n: int, params: dict, laser: str, spacing: str
     return -0.5 * np.pi + (np.pi / divisions) * np.arange(n)
 
 
-def find_no_return_value(ranges: np.ndarray) -> float | None:
-    """The reading a laser reports for "no return": a value repeated far more often than its
-    neighbours at the top of the range distribution (81.83, 81.91, 50, 32.767, 8...). None if
-    the data show no such spike."""
+# A no-return cluster: readings within this spread at the top of the range (loggers write "nothing
+# seen" as a few values, e.g. 32.759-32.767, 51.01-51.16, 81.87-81.91, not always one number).
+NO_RETURN_SPREAD = 0.16
+_CLUSTER_REACH = 0.30      # a chain of cluster values (gaps <= _CLUSTER_GAP) may reach this far down
+_CLUSTER_GAP = 0.06
+_BELOW_WINDOW = 1.0        # metres below the cluster where its background density is measured
+_MIN_SEPARATION = 5.0      # cluster density / background density, both per metre
+_MIN_WIDTH = 0.05          # a one-value cluster counts as this wide (readings are printed to ~1 cm)
+
+
+@dataclass(frozen=True)
+class NoReturnCluster:
+    """Readings a logger wrote for "no return": [low, high] metres, `value` the most frequent."""
+
+    low: float
+    high: float
+    value: float
+    count: int
+
+    def describe(self) -> str:
+        span = f"{self.low:g}" if self.low == self.high else f"{self.low:g}-{self.high:g}"
+        return f"no-return cluster {span} m in the data"
+
+
+def find_no_return_cluster(ranges: np.ndarray) -> NoReturnCluster | None:
+    """The tight cluster of readings at the top of the range that a logger writes for "no return".
+
+    A candidate is the group of values within NO_RETURN_SPREAD m below one of the top readings,
+    keeping only values repeated more often than the readings just below it (so stray hits near
+    the cluster stay hits), with at most 5 % as many readings above it. It is the no-return value
+    when it is separated from the readings below it: its density (readings per metre over its
+    spread, at least _MIN_WIDTH) is at least _MIN_SEPARATION times that of the metre below. A
+    real wall at the top of a log's ranges sits on a continuum of nearer readings and fails that
+    test; a logger's no-return value, however rare, sits alone. None if no such cluster.
+    """
     r = np.asarray(ranges, dtype=np.float32).reshape(-1)
     r = r[np.isfinite(r) & (r > 0)]
     if r.size == 0:
         return None
     values, counts = np.unique(r, return_counts=True)
-    top = max(0, len(values) - 10)
-    i = top + int(np.argmax(counts[top:]))
-    below = counts[max(0, i - 50):i]
-    typical = float(np.median(below)) if below.size else 1.0
-    above = int(counts[i + 1:].sum())
-    if counts[i] >= max(5, 1e-4 * r.size) and counts[i] >= 10 * typical and above <= 0.05 * counts[i]:
-        return float(values[i])
+    values64 = values.astype(np.float64)
+    cum = np.concatenate([[0], np.cumsum(counts)])  # cum[i] = readings below values[i]
+    total = int(cum[-1])
+
+    def n_between(lo: float, hi_index: int) -> int:  # readings in [lo, values[hi_index]]
+        return int(cum[hi_index + 1] - cum[np.searchsorted(values64, lo, "left")])
+
+    for j in range(len(values) - 1, max(-1, len(values) - 31), -1):
+        top = values64[j]
+        above = total - int(cum[j + 1])
+        i0 = int(np.searchsorted(values64, top - NO_RETURN_SPREAD, "left"))
+        below_values = counts[np.searchsorted(values64, values64[i0] - _BELOW_WINDOW, "left"):i0]
+        background = float(np.median(below_values)) if below_values.size else 1.0
+        level = max(2.0, 3.0 * background)
+        if counts[j] < level:
+            continue  # a stray reading on top: a lower candidate has it "above"
+        members = np.flatnonzero(counts[i0:j + 1] >= level) + i0
+        lo_i = int(members[0])
+        # Follow a chain of cluster values a little further down (a wider logger cluster).
+        k = lo_i - 1
+        while k >= 0 and top - values64[k] <= _CLUSTER_REACH and values64[lo_i] - values64[k] <= _CLUSTER_GAP:
+            if counts[k] >= level:
+                lo_i = k
+            k -= 1
+        low = values64[lo_i]
+        count = int(cum[j + 1] - cum[lo_i])
+        if count < 5 or above > 0.05 * count:
+            continue
+        below = n_between(low - _BELOW_WINDOW, lo_i - 1) if lo_i > 0 else 0
+        density = count / max(top - low, _MIN_WIDTH)
+        if density < _MIN_SEPARATION * below / _BELOW_WINDOW:
+            continue
+        mode = lo_i + int(np.argmax(counts[lo_i:j + 1]))
+        return NoReturnCluster(low=float(values[lo_i]), high=float(values[j]), value=float(values[mode]),
+                               count=count)
     return None
+
+
+def find_no_return_value(ranges: np.ndarray) -> float | None:
+    """The most frequent value of the no-return cluster (find_no_return_cluster), or None."""
+    cluster = find_no_return_cluster(ranges)
+    return None if cluster is None else cluster.value
 
 
 def _choose_max_range(option: float | None, parsed: _Parsed, params: dict, laser: str,
                       ranges: np.ndarray, summary: CarmenSummary) -> float:
-    no_return = find_no_return_value(ranges)
-    summary.no_return_value = no_return
+    """Readings at or above the chosen max range are no-returns.
+
+    Order: the max_range option; a ROBOTLASER/RAWLASER message's max_range field; a PARAM maximum
+    range, unless a no-return cluster lies below it (then the logger clipped there: the cluster
+    wins, and the summary says so); the no-return cluster in the data; else just above the longest
+    reading (every reading a hit).
+    """
+    cluster = find_no_return_cluster(ranges)
+    summary.no_return_value = None if cluster is None else cluster.value
+    summary.no_return_cluster = cluster
     param_name = next((p for p in _MAX_RANGE_PARAMS[laser] if isinstance(params.get(p), float)
                        and np.isfinite(params[p]) and params[p] > 0), None)
+    message_max = parsed.message_max_range
+    if message_max is not None and not (np.isfinite(message_max) and message_max > 0):
+        message_max = None
     if option is not None:
-        chosen, source = option, "option"
-    elif parsed.message_max_range is not None and np.isfinite(parsed.message_max_range) \
-            and parsed.message_max_range > 0:
-        chosen, source = parsed.message_max_range, f"{summary.laser_message} max_range field"
-    elif param_name is not None:
+        chosen, source = option, "--max-range"
+    elif message_max is not None:
+        chosen, source = message_max, f"{summary.laser_message} max_range field"
+    elif param_name is not None and (cluster is None or cluster.low >= params[param_name]):
         chosen, source = float(params[param_name]), f"PARAM {param_name}"
-    elif no_return is not None:
-        chosen, source = no_return, "no-return value in the data"
+    elif cluster is not None:
+        chosen, source = cluster.low, cluster.describe()
+        if param_name is not None:
+            source += f", below PARAM {param_name} {params[param_name]:g}"
+            summary.notes.append(f"the data's {cluster.describe()} lies below PARAM {param_name} "
+                                 f"{params[param_name]:g}: took the cluster as no-return (pass "
+                                 f"--max-range {params[param_name]:g} to map it as hits)")
     else:
         finite = ranges[np.isfinite(ranges)]
         if finite.size == 0 or finite.max() <= 0:
@@ -549,14 +663,13 @@ def _choose_max_range(option: float | None, parsed: _Parsed, params: dict, laser
                             f"pass max_range")
         # Every reading is a hit: put the threshold just above the longest one.
         chosen = float(np.nextafter(np.float32(finite.max()), np.float32(np.inf)))
-        source = "just above the longest reading (no no-return value in the data)"
+        source = "just above the longest reading (no no-return cluster in the data)"
     # Ranges are float32: a reading printed as the max range must compare as equal to it.
     with np.errstate(over="ignore"):  # beyond float32 becomes inf, which LaserScans rejects
         chosen = float(np.float32(chosen))
-    if no_return is not None and no_return < chosen:
-        summary.notes.append(f"{int(np.count_nonzero(ranges == np.float32(no_return)))} readings equal "
-                             f"{no_return:g}, which looks like a no-return value below max range {chosen:g}; "
-                             f"pass max_range={no_return:g} if so")
+    if cluster is not None and cluster.low < chosen:
+        summary.notes.append(f"{cluster.count} readings form a {cluster.describe()}, below max range "
+                             f"{chosen:g} ({source}): pass --max-range {cluster.low:g} if they mean no return")
     summary.max_range, summary.max_range_source = chosen, source
     return chosen
 
@@ -570,7 +683,9 @@ def _assemble(path: Path, parsed: _Parsed, params: dict, odom: list, true: list,
     n_odom = np.array(parsed.n_odom)
     n_true = np.array(parsed.n_true)
     stamps = np.array(parsed.stamps, dtype=np.float64)
-    offset = _laser_offset(params, laser, summary, laser_offset)
+    corrected = bool(parsed.odometry) and not parsed.pose_is_laser and \
+        np.array_equal(np.array(parsed.odometry), np.array(parsed.poses))
+    offset = _laser_offset(params, laser, summary, laser_offset, corrected)
     summary.laser_offset = tuple(float(v) for v in offset)
     odom_arr = np.array(odom, dtype=np.float64).reshape(-1, 3)
     true_arr = np.array(true, dtype=np.float64).reshape(-1, 3)
@@ -620,6 +735,8 @@ def _assemble(path: Path, parsed: _Parsed, params: dict, odom: list, true: list,
         raise UserError(f"{path}: max_range {max_range:g} m makes every reading a no-return (the shortest is "
                         f"{float(ranges[readings].min()):g} m); the sensor's max range is the value it reports "
                         f"when nothing is hit")
+    summary.n_readings = int(np.count_nonzero(np.isfinite(ranges)))
+    summary.n_scans, summary.n_beams = ranges.shape
     scans = LaserScans(poses=poses, ranges=ranges, angles=angles, max_range=chosen_max, min_range=min_range,
                        timestamps=timestamps, odometry=odometry, truth=truth, name=_log_name(path))
     for note in summary.notes:

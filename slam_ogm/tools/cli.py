@@ -115,7 +115,8 @@ def add_solver_args(p, *, default_method="ism"):
     p.add_argument("--step", type=_STEP, help="DD step size (default 50, the paper's)")
     p.add_argument("--sigma", type=_SIGMA, default=0.05, help="GSM range noise in metres (default 0.05)")
     p.add_argument("--usable-range", type=_RANGE,
-                   help="trace free space this far for no-return beams; farther hits count as no return")
+                   help="trace free space this far for no-return beams; farther hits count as no return "
+                   "(default: 1.25 x the range of 99.9 %% of the hits, at most the max range)")
     p.add_argument("--max-cells", type=_MAX_CELLS, default=50_000_000, help="refuse larger grids (default 50 M)")
     p.add_argument("--margin", type=_MARGIN, default=1.0, help="metres of grid around the data (default 1)")
 
@@ -145,11 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="'log' (poses written in the log), 'estimate' (kiss-icp + gtsam pose graph), or a "
                    "trajectory file (TUM 't x y z qx qy qz qw' or 'x y theta' per scan)")
     p.add_argument("--grid", type=Path, help="reuse the grid (origin, resolution, size) of another map's .yaml")
-    p.add_argument("--max-range", type=_RANGE, help="no-return value of the sensor (default: from the log)")
+    p.add_argument("--max-range", type=_RANGE, help="readings at or beyond this are no-returns (default: the log's "
+                   "max_range field or PARAM, or the no-return cluster at the top of its readings)")
     p.add_argument("--strict", action="store_true", help="abort on the first malformed log line")
     p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M",
-                   help="laser mounted this far ahead of the robot (default: the log's robot_frontlaser_offset; "
-                   "use 0 for Radish corrected logs, whose poses are already laser poses)")
+                   help="laser mounted this far ahead of the robot (default: the log's robot_frontlaser_offset, "
+                   "or 0 for a corrected log - odometry fields equal to its poses, as Radish's - whose poses "
+                   "are laser poses)")
     p.add_argument("--truth", help="world of a simulated log (bitmap or built-in name): report map metrics")
     p.add_argument("--world-size", nargs=2, type=_WORLD_SIZE, metavar=("W", "H"), help="size of --truth bitmap")
     p.add_argument("--hold-out", type=_hold_out, metavar="K",

@@ -46,7 +46,8 @@ def load_scans(args):
 
     log = read_carmen(args.log, strict=args.strict, max_range=args.max_range, laser_offset=args.laser_offset)
     scans = log.scans
-    if log.summary.n_malformed or log.summary.n_unknown or log.summary.truncated:
+    print(log.summary.headline())
+    if log.summary.n_malformed or log.summary.truncated:
         print(log.summary.describe())
     if args.poses == "log":
         return scans

@@ -407,9 +407,10 @@ def test_radish_angle_convention_gives_the_best_overlap(name):
 
 
 def test_freiburg_poses_are_already_laser_poses():
-    """Its PARAM robot_frontlaser_offset is -0.04, but the corrected poses fit best unshifted."""
-    with_param = radish_log("freiburg-101")
-    assert with_param.summary.laser_offset[0] == pytest.approx(-0.04)
-    unshifted = radish_log("freiburg-101", laser_offset=0.0).scans
-    assert overlap_fraction(unshifted, unshifted.angles) > overlap_fraction(with_param.scans,
-                                                                            with_param.scans.angles) + 0.005
+    """Its PARAM robot_frontlaser_offset is -0.04, but the corrected poses fit best unshifted:
+    a corrected log (odometry fields equal to its poses) defaults to offset 0."""
+    default = radish_log("freiburg-101")
+    assert default.summary.laser_offset[0] == 0.0 and "corrected log" in default.summary.laser_offset_source
+    with_param = radish_log("freiburg-101", laser_offset=-0.04)
+    assert overlap_fraction(default.scans, default.scans.angles) > overlap_fraction(with_param.scans,
+                                                                                    with_param.scans.angles) + 0.005

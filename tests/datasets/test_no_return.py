@@ -1,0 +1,129 @@
+"""No-return detection on the patterns real loggers write (issue 10 item 1), and its bad inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.datasets.no_return_logs import PATTERNS, pattern_log, pattern_scans, write_pattern_log
+
+from slam_ogm.datasets.carmen import find_no_return_cluster, read_carmen
+
+
+@pytest.mark.parametrize("name", sorted(PATTERNS))
+def test_each_logger_pattern_is_read_as_no_return(tmp_path, name):
+    path, no_return = pattern_log(tmp_path / f"{name}.log", name)
+    got = read_carmen(path)
+    values = PATTERNS[name][0]
+    assert got.scans.max_range == pytest.approx(min(values), abs=1e-4)
+    np.testing.assert_array_equal(got.scans.hit, ~no_return)   # every cluster reading, and only those
+    assert got.summary.n_no_return == no_return.sum()
+    head = got.summary.headline()
+    assert "no-return cluster" in head and f"{no_return.sum()} no-return readings" in head
+    if name == "rare-81.9":
+        assert 0.002 < no_return.mean() < 0.004
+
+
+def test_param_at_or_below_the_cluster_wins(tmp_path):
+    path, no_return = pattern_log(tmp_path / "a.log", "sick-mm-32.76", param=20.0)
+    got = read_carmen(path)
+    assert got.scans.max_range == 20.0 and got.summary.max_range_source == "PARAM robot_front_laser_max"
+    np.testing.assert_array_equal(got.scans.hit, ~no_return)
+    assert got.summary.no_return_cluster.low == pytest.approx(32.759, abs=1e-4)
+
+
+def test_cluster_below_a_param_is_still_no_return_and_said_so(tmp_path):
+    path, no_return = pattern_log(tmp_path / "a.log", "cluster-51", param=81.9)
+    got = read_carmen(path)
+    assert got.scans.max_range == pytest.approx(51.01, abs=1e-4)
+    assert "below PARAM robot_front_laser_max 81.9" in got.summary.max_range_source
+    np.testing.assert_array_equal(got.scans.hit, ~no_return)
+    assert any("--max-range 81.9" in n for n in got.summary.notes)
+
+
+def test_max_range_option_overrides_everything(tmp_path):
+    path, no_return = pattern_log(tmp_path / "a.log", "cluster-51", param=81.9)
+    got = read_carmen(path, max_range=51.12)
+    assert got.scans.max_range == pytest.approx(51.12) and got.summary.max_range_source == "--max-range"
+    assert got.scans.hit.sum() > (~no_return).sum()  # 51.01-51.10 are hits now, as asked
+
+
+def wall_ranges(seed: int = 3) -> np.ndarray:
+    """A robot wandering for 4 minutes among walls up to 5 m away, then facing a wall 5.0 m ahead
+    for a minute: the wall's readings are the tight top of the range, but they sit on a continuum
+    of nearer readings of the same kind of surface."""
+    rng = np.random.default_rng(seed)
+    wander = np.round(rng.uniform(0.3, 5.0, (3000, 181)), 2)
+    facing = np.round(rng.uniform(0.3, 5.0, (750, 181)), 2)
+    facing[:, 75:106] = np.round(5.0 + rng.normal(0, 0.01, (750, 31)), 2)
+    return np.concatenate([wander, facing])
+
+
+def test_a_real_wall_at_the_top_of_the_range_is_not_a_no_return():
+    ranges = wall_ranges()
+    top = ranges >= 4.97
+    assert top.mean() > 0.03  # the wall is a big, tight cluster at the top ...
+    assert find_no_return_cluster(ranges) is None  # ... but not separated from the readings below it
+
+
+def test_wall_log_maps_every_reading_as_a_hit(tmp_path):
+    from slam_ogm.scans import LaserScans
+
+    ranges = wall_ranges()
+    scans = LaserScans(poses=np.zeros((len(ranges), 3)), ranges=ranges, angles=np.linspace(-np.pi / 2, np.pi / 2, 181),
+                       max_range=100.0)
+    got = read_carmen(write_pattern_log(tmp_path / "wall.log", scans))
+    assert got.summary.no_return_cluster is None and got.scans.hit.all()
+
+
+def test_cluster_detection_needs_separation_not_rarity():
+    rng = np.random.default_rng(5)
+    hits = np.round(rng.gamma(2.0, 3.0, 100_000), 2)
+    hits = hits[hits < 30]
+    for share in (0.003, 0.01, 0.2):
+        n = int(share * hits.size)
+        cluster = rng.choice([32.759, 32.763, 32.767], n)
+        got = find_no_return_cluster(np.r_[hits, cluster])
+        assert got is not None and got.low == pytest.approx(32.759, abs=1e-4) and got.count == n
+    # The same cluster where hits go on through it and beyond: no cluster at the top.
+    more = np.round(rng.uniform(0, 40, 50_000), 2)
+    assert find_no_return_cluster(np.r_[more, rng.choice([32.759, 32.767], 300)]) is None
+
+
+def test_every_reading_a_no_return(tmp_path):
+    from slam_ogm.tools.cli import main
+
+    scans, _ = pattern_scans((81.91,), (1.0,), 8.0, seconds=2.0)
+    everything = scans.ranges.copy()
+    everything[:] = 81.91
+    from slam_ogm.scans import LaserScans
+
+    path = write_pattern_log(tmp_path / "none.log", LaserScans(poses=scans.poses, ranges=everything,
+                                                                 angles=scans.angles, max_range=1000.0,
+                                                                 odometry=scans.odometry))
+    got = read_carmen(path)
+    assert got.scans.max_range == pytest.approx(81.91) and not got.scans.hit.any()
+    assert main(["map", str(path), "--poses", "log", "--out", str(tmp_path / "m")]) == 2
+    assert not list(tmp_path.glob("m.*"))
+
+
+def test_max_range_below_every_reading_is_one_line(tmp_path, capsys):
+    from slam_ogm.tools.cli import main
+
+    path, _ = pattern_log(tmp_path / "a.log", "sick-mm-32.76")
+    assert main(["map", str(path), "--poses", "log", "--max-range", "0.01", "--out", str(tmp_path / "m")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "no-return" in err
+
+
+@pytest.mark.parametrize("name", sorted(PATTERNS))
+def test_pattern_logs_map_with_no_flags(tmp_path, name, capsys):
+    """`map LOG --poses log` sizes the grid to the 16 m cave, not to the no-return values."""
+    from slam_ogm.mapio import grid_from_yaml
+    from slam_ogm.tools.cli import main
+
+    path, _ = pattern_log(tmp_path / f"{name}.log", name)
+    assert main(["map", str(path), "--poses", "log", "--out", str(tmp_path / "m")]) == 0
+    grid = grid_from_yaml(tmp_path / "m.yaml")
+    assert grid.nx * grid.resolution < 16 + 2.5 and grid.ny * grid.resolution < 16 + 2.5
+    assert "no-return cluster" in capsys.readouterr().out
