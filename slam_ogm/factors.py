@@ -17,6 +17,7 @@ out, so each solver gathers and scatters its own per-edge state around them.
 from __future__ import annotations
 
 import zlib
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -40,13 +41,26 @@ def energy(graph, model, labels: np.ndarray) -> float:
     labels = np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1)
     if labels.shape[0] != graph.n_cells:
         raise ValueError(f"labels have {labels.shape[0]} cells, the graph has {graph.n_cells}")
-    return float(labels_energy(*graph_args(graph, model), labels))
+    return float(labels_energy(graph_args(graph, model), labels))
 
 
-def graph_args(graph, model) -> tuple:
-    """The arrays every factor kernel takes, in order, after the model parameters."""
-    return (model.params(), graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
-            float(graph.dist_scale))
+class RayArgs(NamedTuple):
+    """The one argument every solver kernel takes for the graph and the model (`ga`): numba reads
+    its fields by name, and one tuple type means one compiled specialisation per kernel."""
+
+    params: np.ndarray      # SensorModel.params()
+    ray_ptr: np.ndarray     # RayGraph's CSR arrays (see raytrace.py)
+    ray_cells: np.ndarray
+    hit: np.ndarray
+    ray_range: np.ndarray
+    ray_dist: np.ndarray
+    dist_scale: float
+
+
+def graph_args(graph, model) -> RayArgs:
+    """The kernels' argument `ga` for `graph` under `model`."""
+    return RayArgs(model.params(), graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
+                   float(graph.dist_scale))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -72,17 +86,18 @@ def theta_first_hit(params, hit, z, dist, dist_scale, n, m):
 
 
 @njit(cache=True, inline="always")
-def first_hit_energy(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, m):
+def first_hit_energy(ga, f, m):
     """theta_f when the first occupied cell of ray f is the m-th (m = n: all free), in O(1)."""
-    start = ray_ptr[f]
-    n = ray_ptr[f + 1] - start
-    dist = ray_dist[start + m] if m < n else ray_dist[start]
-    return theta_first_hit(params, hit[f], ray_range[f], dist, dist_scale, n, m)
+    start = ga.ray_ptr[f]
+    n = ga.ray_ptr[f + 1] - start
+    dist = ga.ray_dist[start + m] if m < n else ga.ray_dist[start]
+    return theta_first_hit(ga.params, ga.hit[f], ga.ray_range[f], dist, ga.dist_scale, n, m)
 
 
 @njit(cache=True, inline="always")
-def ray_energies(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, g):
+def ray_energies(ga, f, g):
     """Fill g[0:n] with the energy of "first occupied cell is the m-th" and return A_f (all free)."""
+    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale = ga
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
     h = hit[f]
@@ -93,8 +108,9 @@ def ray_energies(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, g):
 
 
 @njit(cache=True)
-def labels_energy(params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, labels):
+def labels_energy(ga, labels):
     """sum_f theta_f(labels): each ray is walked only up to its first occupied cell, nothing is allocated."""
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     total = 0.0
     for f in range(ray_ptr.shape[0] - 1):
         start = ray_ptr[f]
@@ -104,7 +120,7 @@ def labels_energy(params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_sca
             if labels[ray_cells[start + k]] != 0:
                 m = k
                 break
-        total += first_hit_energy(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, m)
+        total += first_hit_energy(ga, f, m)
     return total
 
 

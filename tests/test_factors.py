@@ -21,9 +21,9 @@ def ray_table(model: SensorModel, n: int, hit: bool, rng: np.random.Generator) -
     """(g, A) of one ray of n cells at random distances."""
     dists = np.sort(rng.uniform(0.1, n, size=n))
     graph = graph_from_rays([list(range(n))], n, hit=[hit], dists=[dists.tolist()])
-    params, ray_ptr, _, hit_, ray_range, ray_dist, scale = graph_args(graph, model)
+    ga = graph_args(graph, model)
     g = np.empty(n)
-    a = ray_energies(params, ray_ptr, hit_, ray_range, ray_dist, scale, 0, g)
+    a = ray_energies(ga, 0, g)
     return g, a
 
 
@@ -128,13 +128,13 @@ def test_first_hit_energy_and_labels_energy_agree_with_the_table(kind):
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, scale = args
     g = np.empty(max_ray_length(ray_ptr))
     for f in range(graph.n_rays):
-        a = ray_energies(params, ray_ptr, hit, ray_range, ray_dist, scale, f, g)
+        a = ray_energies(args, f, g)
         n = int(ray_ptr[f + 1] - ray_ptr[f])
-        got = [first_hit_energy(params, ray_ptr, hit, ray_range, ray_dist, scale, f, m) for m in range(n + 1)]
+        got = [first_hit_energy(args, f, m) for m in range(n + 1)]
         assert got == list(g[:n]) + [a]
     for _ in range(5):
         labels = (rng.random(12) < 0.3).astype(np.uint8)
-        assert labels_energy(*args, labels) == pytest.approx(energy(graph, model, labels), rel=1e-12)
+        assert labels_energy(args, labels) == pytest.approx(energy(graph, model, labels), rel=1e-12)
 
 
 def test_warm_edge_values_accept_a_prefix_graph_and_refuse_another():

@@ -38,8 +38,7 @@ from .base import Callback, Result, Tracer
 
 
 @njit(cache=True)
-def _bp_sweep(params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, max_len, order, soft, damping,
-              tol, msg, beliefs_in, beliefs_out, in_place):
+def _bp_sweep(ga, max_len, order, soft, damping, tol, msg, beliefs_in, beliefs_out, in_place):
     """Update every outgoing message of the factors in `order`.
 
     Returns (largest change, number of unsettled messages, energy). A message is unsettled
@@ -51,6 +50,7 @@ def _bp_sweep(params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, 
     the energy returned is that of the labels [beliefs_in < 0], found for free on the way
     (meaningless when in_place: the beliefs change under the scan).
     """
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     g = np.empty(max_len)
     d = np.empty(max_len)
     out = np.empty(max_len)
@@ -63,7 +63,7 @@ def _bp_sweep(params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, 
         f = order[t]
         start = ray_ptr[f]
         n = ray_ptr[f + 1] - start
-        a = ray_energies(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, g)
+        a = ray_energies(ga, f, g)
         first = n
         for k in range(n):
             e = start + k
@@ -151,10 +151,10 @@ def solve(graph, model, *, max_iters: int = 50, max_seconds: float = math.inf, s
         iteration += 1
         if schedule == "random":
             rng.shuffle(order)
-            change, unsettled, _ = _bp_sweep(*args, max_len, order, soft, damping, tol, msg, beliefs, beliefs, True)
+            change, unsettled, _ = _bp_sweep(args, max_len, order, soft, damping, tol, msg, beliefs, beliefs, True)
         else:
             spare[:] = 0.0
-            change, unsettled, e_before = _bp_sweep(*args, max_len, order, soft, damping, tol, msg, beliefs, spare,
+            change, unsettled, e_before = _bp_sweep(args, max_len, order, soft, damping, tol, msg, beliefs, spare,
                                                     False)
             beliefs, spare = spare, beliefs
             if iteration > 1 and (iteration - 1) % energy_every == 0:
@@ -165,14 +165,14 @@ def solve(graph, model, *, max_iters: int = 50, max_seconds: float = math.inf, s
         last = converged or not go_on or iteration >= max_iters or tracer.elapsed() >= max_seconds
         if last or (schedule == "random" and iteration % energy_every == 0):
             np.less(beliefs, 0.0, out=labels.view(np.bool_))
-            e = labels_energy(*args, labels)
+            e = labels_energy(args, labels)
             trace(iteration, e, beliefs)
         if last:
             break
     if soft:
         marginals = (1.0 / (1.0 + np.exp(np.clip(beliefs, -80.0, 80.0)))).astype(np.float32)
         final_labels = (marginals > 0.5).astype(np.uint8)  # b = -1e-9 rounds to 0.5: the marginal decides
-        final_energy = float(e) if np.array_equal(final_labels, labels) else labels_energy(*args, final_labels)
+        final_energy = float(e) if np.array_equal(final_labels, labels) else labels_energy(args, final_labels)
     else:
         final_labels, final_energy = best_labels, float(best_energy)
         marginals = None

@@ -54,8 +54,7 @@ PRIMALS = ("majority", "minmarginal")
 
 
 @njit(cache=True)
-def _dd_iteration(params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, max_len, alpha, cell_in, lam, x,
-                  tally, want_mm):
+def _dd_iteration(ga, max_len, alpha, cell_in, lam, x, tally, want_mm):
     """Step every multiplier, lambda_e += alpha * x_e - shift[cell], solve every slave; return (dual, energy).
 
     cell_in (N, 2) holds per cell the shift and the previous primal label (0 or 1); the
@@ -65,6 +64,7 @@ def _dd_iteration(params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_sca
     occupied, the sum of the new multipliers and (want_mm) the sum of the slaves' min-marginal
     differences. Per-cell rows share a cache line: one miss per edge and array.
     """
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     g = np.empty(max_len)
     d = np.empty(max_len)
     xs = np.empty(max_len, dtype=np.uint8)
@@ -75,7 +75,7 @@ def _dd_iteration(params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_sca
     for f in range(ray_ptr.shape[0] - 1):
         start = ray_ptr[f]
         n = ray_ptr[f + 1] - start
-        a = ray_energies(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, g)
+        a = ray_energies(ga, f, g)
         first = n
         for k in range(n):
             e = start + k
@@ -194,7 +194,7 @@ def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, 
     best_energy = math.inf
     if init_state and np.shape(init_state.get("labels")) == (n_cells,):
         best_labels[:] = init_state["labels"]
-        best_energy = labels_energy(*args, best_labels)
+        best_energy = labels_energy(args, best_labels)
     best_bound = -math.inf
     scale = polyak_scale
     bound_rose_at = 0
@@ -216,7 +216,7 @@ def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, 
     while True:
         iteration += 1
         tally[:] = 0.0
-        dual, e_before = _dd_iteration(*args, max_len, alpha_t, cell_in, lam, x, tally, use_mm)
+        dual, e_before = _dd_iteration(args, max_len, alpha_t, cell_in, lam, x, tally, use_mm)
         if pending is not None:
             trace(pending[0], e_before, pending[1])
         disagreeing, sq_norm, excess = _dd_primal(tally, degree, use_mm, labels, cell_in)
@@ -233,10 +233,10 @@ def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, 
         agreed = disagreeing == 0
         proven = math.isfinite(best_energy) and best_energy - best_bound <= 1e-9 * max(1.0, abs(best_energy))
         if agreed or proven or not go_on or iteration >= max_iters or tracer.elapsed() >= max_seconds:
-            trace(iteration, labels_energy(*args, labels), bound)
+            trace(iteration, labels_energy(args, labels), bound)
             break
         if iteration == 1:  # measured at once, so that the first step (Polyak's) knows an energy
-            trace(iteration, labels_energy(*args, labels), bound)
+            trace(iteration, labels_energy(args, labels), bound)
         else:
             pending = (iteration, bound)
         alpha_t = _step_size(step, iteration, alpha, scale, best_energy, bound, sq_norm)

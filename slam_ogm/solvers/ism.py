@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..factors import energy
+from ..factors import energy, graph_args
+from ..models import SensorModel
 from .base import Result, Tracer
 
 
@@ -31,8 +32,10 @@ class ISMConfig:
 
 
 @njit(cache=True)
-def ism_update(ray_ptr, ray_cells, hit, l_occ, l_free, l_min, l_max, logodds):
-    """Apply every ray's inverse-sensor-model update to `logodds` in place."""
+def ism_update(ga, l_occ, l_free, l_min, l_max, logodds):
+    """Apply every ray's inverse-sensor-model update to `logodds` in place (ga: factors.RayArgs;
+    the model parameters in it are not read)."""
+    ray_ptr, ray_cells, hit = ga.ray_ptr, ga.ray_cells, ga.hit
     for f in range(ray_ptr.shape[0] - 1):
         end = ray_ptr[f + 1]
         last = end - 1 if hit[f] else end
@@ -49,7 +52,7 @@ def ism_update(ray_ptr, ray_cells, hit, l_occ, l_free, l_min, l_max, logodds):
 def ism_logodds(graph, config: ISMConfig = ISMConfig()) -> np.ndarray:
     l_occ, l_free, l_min, l_max, prior = config.logodds()
     logodds = np.full(graph.n_cells, prior, dtype=np.float32)
-    ism_update(graph.ray_ptr, graph.ray_cells, graph.hit, np.float32(l_occ), np.float32(l_free),
+    ism_update(graph_args(graph, SensorModel()), np.float32(l_occ), np.float32(l_free),
                np.float32(l_min), np.float32(l_max), logodds)
     return logodds
 

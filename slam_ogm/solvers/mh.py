@@ -120,7 +120,7 @@ def _init_rays(ga, x, rays):
         r.n = n
         r.z = ray_range[f]
         r.hit = hit[f]
-        r.theta = first_hit_energy(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, first)
+        r.theta = first_hit_energy(ga, f, first)
 
 
 @njit(cache=True)

@@ -142,7 +142,7 @@ def _ray_outward(ga, f, r, u, share_of, remaining, push, absorb, shared, write, 
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
-    best = ray_energies(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, g)
+    best = ray_energies(ga, f, g)
     s = 0.0
     for k in range(n - 1, -1, -1):
         dk = _absorb(ray_cells, start + k, r, u, share_of, remaining, absorb, shared)
@@ -189,7 +189,7 @@ def _ray_inward(ga, f, r, u, share_of, remaining, push, absorb, shared, g, lead,
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
-    a = ray_energies(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, g)
+    a = ray_energies(ga, f, g)
     best = _FAR
     for k in range(n):
         dk = _absorb(ray_cells, start + k, r, u, share_of, remaining, absorb, shared)
@@ -210,17 +210,13 @@ def _ray_inward(ga, f, r, u, share_of, remaining, push, absorb, shared, g, lead,
 
 
 @njit(cache=True, inline="always")
-def _update_ray(ga, f, r, u, share_of, remaining, push, inward, shared, g, q, h, d, mm):
-    """One factor update, dispatched to a variant compiled for its literal flags."""
+def _update_ray(ga, f, r, u, share_of, remaining, push, inward, g, q, h, d, mm):
+    """One factor update, dispatched to a variant compiled for its literal flags. Every update
+    absorbs share_of[remaining[k]] of u_k: a sweep of full absorption passes share_of = 1."""
     if inward:
-        if shared:
-            _ray_inward(ga, f, r, u, share_of, remaining, push, True, True, g, q, d, mm)
-        else:
-            _ray_inward(ga, f, r, u, share_of, remaining, push, True, False, g, q, d, mm)
-    elif shared:
-        _ray_outward(ga, f, r, u, share_of, remaining, push, True, True, True, g, q, h, d, mm)
+        _ray_inward(ga, f, r, u, share_of, remaining, push, True, True, g, q, d, mm)
     else:
-        _ray_outward(ga, f, r, u, share_of, remaining, push, True, False, True, g, q, h, d, mm)
+        _ray_outward(ga, f, r, u, share_of, remaining, push, True, True, True, g, q, h, d, mm)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -228,15 +224,29 @@ def _update_ray(ga, f, r, u, share_of, remaining, push, inward, shared, g, q, h,
 # ----------------------------------------------------------------------------------------------
 
 @njit(cache=True)
-def _sweep(ga, max_len, r, u, reverse, inward, shared, push, share_of, remaining, trail):
+def _sweep(ga, max_len, r, u, reverse, inward, push, share_of, remaining):
     """One pass of factor updates over every ray, in order or in reverse.
 
-    inward: push end -> sensor (else sensor -> end). shared: absorb share_of[remaining[k]]
-    = 1 / (cell k's factors not visited yet) of u_k; remaining holds every cell's degree on
-    entry and is consumed. Else every factor absorbs all of u_k.
-    trail (debug, length F + 1, or empty): D after every factor update, carried exactly from
-    the change of the factor's minimum and of the touched min(0, u_k) (trail[0] = D before).
+    inward: push end -> sensor (else sensor -> end). Each factor absorbs share_of[remaining[k]]
+    of u_k, e.g. 1 / (cell k's factors not visited yet); remaining holds every cell's degree on
+    entry and is consumed. Two variants are compiled (a cold first run stays short).
     """
+    n_rays = ga[1].shape[0] - 1
+    g = np.empty(max_len)
+    q = np.empty(max_len)
+    h = np.empty(max_len)
+    d = np.empty(max_len)
+    mm = np.empty(max_len)
+    for t in range(n_rays):
+        f = n_rays - 1 - t if reverse else t
+        _update_ray(ga, f, r, u, share_of, remaining, push, inward, g, q, h, d, mm)
+
+
+@njit(cache=True)
+def _sweep_traced(ga, max_len, r, u, reverse, inward, push, share_of, remaining, trail):
+    """`_sweep` that also records D after every factor update (debug, tiny graphs): trail (F + 1,),
+    carried exactly from the change of the factor's minimum and of the touched min(0, u_k)
+    (trail[0] = D before)."""
     ray_ptr, ray_cells = ga[1], ga[2]
     n_rays = ray_ptr.shape[0] - 1
     g = np.empty(max_len)
@@ -244,21 +254,17 @@ def _sweep(ga, max_len, r, u, reverse, inward, shared, push, share_of, remaining
     h = np.empty(max_len)
     d = np.empty(max_len)
     mm = np.empty(max_len)
-    debug = trail.shape[0] > 0
     unused = np.zeros(1, dtype=np.int32)
     for t in range(n_rays):
         f = n_rays - 1 - t if reverse else t
-        change = 0.0
-        if debug:
-            change -= _ray_outward(ga, f, r, u, share_of, unused, push, False, False, False, g, q, h, d, mm)
-            for e in range(ray_ptr[f], ray_ptr[f + 1]):
-                change -= min(u[ray_cells[e]], 0.0)
-        _update_ray(ga, f, r, u, share_of, remaining, push, inward, shared, g, q, h, d, mm)
-        if debug:
-            change += _ray_outward(ga, f, r, u, share_of, unused, push, False, False, False, g, q, h, d, mm)
-            for e in range(ray_ptr[f], ray_ptr[f + 1]):
-                change += min(u[ray_cells[e]], 0.0)
-            trail[t + 1] = trail[t] + change
+        change = -_ray_outward(ga, f, r, u, share_of, unused, push, False, False, False, g, q, h, d, mm)
+        for e in range(ray_ptr[f], ray_ptr[f + 1]):
+            change -= min(u[ray_cells[e]], 0.0)
+        _update_ray(ga, f, r, u, share_of, remaining, push, inward, g, q, h, d, mm)
+        change += _ray_outward(ga, f, r, u, share_of, unused, push, False, False, False, g, q, h, d, mm)
+        for e in range(ray_ptr[f], ray_ptr[f + 1]):
+            change += min(u[ray_cells[e]], 0.0)
+        trail[t + 1] = trail[t] + change
 
 
 @njit(cache=True)
@@ -318,7 +324,7 @@ def _screen(ga, max_len, x, count, first, gain):
     for f in range(ray_ptr.shape[0] - 1):
         start = ray_ptr[f]
         n = ray_ptr[f + 1] - start
-        a = ray_energies(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, g)
+        a = ray_energies(ga, f, g)
         fm = n
         sm = n
         cnt = 0
@@ -369,8 +375,8 @@ def _flip_candidates(ga, cell_ptr, cell_edges, slot_ray, x, count, first, new_fi
                         nf += 1
             new_first[s - lo] = nf
             if nf != fm:
-                de += (first_hit_energy(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, nf)
-                       - first_hit_energy(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, fm))
+                de += (first_hit_energy(ga, f, nf)
+                       - first_hit_energy(ga, f, fm))
         if de < -tol:
             x[i] = 1 if turn_on else 0
             step = 1 if turn_on else -1
@@ -388,7 +394,7 @@ def _stats_energy(ga, first):
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
     total = 0.0
     for f in range(ray_ptr.shape[0] - 1):
-        total += first_hit_energy(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, first[f])
+        total += first_hit_energy(ga, f, first[f])
     return total
 
 
@@ -471,6 +477,7 @@ def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, 
     degree = np.diff(graph.cell_ptr).astype(np.int32)
     observed = degree > 0
     share_of = 1.0 / np.maximum(np.arange(int(degree.max(initial=0)) + 1, dtype=np.float64), 1.0)
+    whole = np.ones_like(share_of)  # full absorption: every factor takes all of u_k
     remaining = np.empty(n_cells, dtype=np.int32)
     early, late = push_fractions(degree, 1.0), push_fractions(degree, omega)
     polisher = _Polisher(graph, ga)
@@ -496,7 +503,11 @@ def solve(graph, model, *, max_iters: int = 200, max_seconds: float = math.inf, 
             steps[0] = float(_bound(ga, max_len, r, u, belief))
         t0 = time.process_time()
         push = early if iteration < _EARLY_SWEEPS else late
-        _sweep(ga, max_len, r, u, reverse, inward, shared, push, share_of, remaining, steps)
+        shares = share_of if shared else whole
+        if trail is not None:
+            _sweep_traced(ga, max_len, r, u, reverse, inward, push, shares, remaining, steps)
+        else:
+            _sweep(ga, max_len, r, u, reverse, inward, push, shares, remaining)
         sweep_seconds.append(time.process_time() - t0)
         if trail is not None:
             trail.append(steps)

@@ -36,7 +36,7 @@ def to_gtsam(graph, model) -> "gtsam.DiscreteFactorGraph":
     g = np.empty(max_ray_length(ray_ptr))
     fg = gtsam.DiscreteFactorGraph()
     for f in range(graph.n_rays):
-        a = ray_energies(params, ray_ptr, hit, ray_range, ray_dist, scale, f, g)
+        a = ray_energies(graph_args(graph, model), f, g)
         cells = ray_cells[ray_ptr[f]:ray_ptr[f + 1]]
         n = cells.shape[0]
         # GTSAM's table runs over the first key slowest: row j sets cell k to bit n-1-k of j

@@ -45,8 +45,8 @@ MODELS = {"pcsm": SensorModel("pcsm"), "soft-pcsm": SOFT_PCSM, "gsm": SensorMode
 
 def cached_energies_match_factors(graph, model, chain):
     """Every ray's cached energy equals factors.first_hit_energy at its first hit, bit for bit."""
-    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale = graph_args(graph, model)
-    want = [first_hit_energy(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, chain.rays["first"][f])
+    ga = graph_args(graph, model)
+    want = [first_hit_energy(ga, f, chain.rays["first"][f])
             for f in range(graph.n_rays)]
     np.testing.assert_array_equal(chain.rays["theta"], want)
 
@@ -55,12 +55,13 @@ def cached_energies_match_factors(graph, model, chain):
 @pytest.mark.parametrize("make_graph", GRAPHS.values(), ids=GRAPHS.keys())
 def test_theta_matches_first_hit_energy_for_every_position(make_graph, model):
     graph = make_graph()
-    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale = graph_args(graph, model)
+    ga = graph_args(graph, model)
+    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale = ga
     for f in range(graph.n_rays):
         start, n = ray_ptr[f], ray_ptr[f + 1] - ray_ptr[f]
         for m in range(n + 1):
             assert (_theta_at(params, hit[f], ray_range[f], ray_dist, dist_scale, start, n, m)
-                    == first_hit_energy(params, ray_ptr, hit, ray_range, ray_dist, dist_scale, f, m))
+                    == first_hit_energy(ga, f, m))
 
 
 @pytest.mark.parametrize("model", MODELS.values(), ids=MODELS.keys())

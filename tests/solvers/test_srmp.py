@@ -27,7 +27,7 @@ def one_ray(model, n: int, hit: bool, rng) -> tuple:
     graph = graph_from_rays([list(range(n))], n, hit=[hit], dists=[dists.tolist()])
     ga = graph_args(graph, model)
     g = np.empty(n)
-    a = ray_energies(ga[0], ga[1], ga[3], ga[4], ga[5], ga[6], 0, g)
+    a = ray_energies(ga, 0, g)
     return ga, g, a
 
 
@@ -201,10 +201,10 @@ def test_reparametrisation_identity_holds_through_the_sweeps():
     for sweep in range(8):
         remaining[:] = degree
         push = srmp.push_fractions(degree, 0.7 if sweep > 4 else 1.0)
-        srmp._sweep(ga, max_len, r, u, sweep % 2 == 1, sweep % 2 == 1 or sweep < 2, sweep >= 2, push, share_of,
-                    remaining, np.zeros(0))
+        shares = share_of if sweep >= 2 else np.ones_like(share_of)  # the first two absorb u whole
+        srmp._sweep(ga, max_len, r, u, sweep % 2 == 1, sweep % 2 == 1 or sweep < 2, push, shares, remaining)
         assert identity_residual(graph, r, u) <= 1e-9 * max(1.0, float(np.abs(r).max()))
-        assert np.all(remaining == 0) or sweep < 2
+        assert np.all(remaining == 0)
     # ... and so the energy decomposes exactly over the reparametrised terms, for every labelling
     for x in all_labellings(graph.n_cells)[:: 7]:
         split = float(u @ x)
