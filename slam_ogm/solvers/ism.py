@@ -13,7 +13,8 @@ import numpy as np
 from numba import njit
 
 from ..errors import UserError
-from ..factors import energy
+from ..factors import energy, graph_args
+from ..models import SensorModel
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 _P = dict(low=0.0, high=1.0, low_open=True, high_open=True)
@@ -42,8 +43,10 @@ class ISMOptions(Options):
 
 
 @njit(cache=True)
-def ism_update(ray_ptr, ray_cells, hit, l_occ, l_free, l_min, l_max, logodds):
-    """Apply every ray's inverse-sensor-model update to `logodds` in place."""
+def ism_update(ga, l_occ, l_free, l_min, l_max, logodds):
+    """Apply every ray's inverse-sensor-model update to `logodds` in place (ga: factors.RayArgs;
+    the model parameters in it are not read)."""
+    ray_ptr, ray_cells, hit = ga.ray_ptr, ga.ray_cells, ga.hit
     for f in range(ray_ptr.shape[0] - 1):
         end = ray_ptr[f + 1]
         last = end - 1 if hit[f] else end
@@ -60,7 +63,7 @@ def ism_update(ray_ptr, ray_cells, hit, l_occ, l_free, l_min, l_max, logodds):
 def ism_logodds(graph, options: ISMOptions = ISMOptions()) -> np.ndarray:
     l_occ, l_free, l_min, l_max, prior = options.logodds()
     logodds = np.full(graph.n_cells, prior, dtype=np.float32)
-    ism_update(graph.ray_ptr, graph.ray_cells, graph.hit, np.float32(l_occ), np.float32(l_free),
+    ism_update(graph_args(graph, SensorModel()), np.float32(l_occ), np.float32(l_free),
                np.float32(l_min), np.float32(l_max), logodds)
     return logodds
 
