@@ -634,8 +634,8 @@ def _choose_max_range(option: float | None, parsed: _Parsed, params: dict, laser
     """Readings at or above the chosen max range are no-returns.
 
     Order: the max_range option; a ROBOTLASER/RAWLASER message's max_range field; a PARAM maximum
-    range, unless a no-return cluster lies below it (then the logger clipped there: the cluster
-    wins, and the summary says so); the no-return cluster in the data; else just above the longest
+    range, unless a no-return cluster lies below it with hits below the cluster (then the logger
+    clipped there: the cluster wins, and the summary says so); the no-return cluster in the data; else just above the longest
     reading (every reading a hit).
     """
     cluster = find_no_return_cluster(ranges)
@@ -650,7 +650,9 @@ def _choose_max_range(option: float | None, parsed: _Parsed, params: dict, laser
         chosen, source = option, "--max-range"
     elif message_max is not None:
         chosen, source = message_max, f"{summary.laser_message} max_range field"
-    elif param_name is not None and (cluster is None or cluster.low >= params[param_name]):
+    elif param_name is not None and (cluster is None or cluster.low >= params[param_name]
+                                     or cluster.count >= np.count_nonzero(np.isfinite(ranges) & (ranges > 0))):
+        # With nothing below it, a "cluster" is no evidence of clipping: the PARAM stands.
         chosen, source = float(params[param_name]), f"PARAM {param_name}"
     elif cluster is not None:
         chosen, source = cluster.low, cluster.describe()

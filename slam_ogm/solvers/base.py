@@ -72,7 +72,8 @@ def describe_range(meta: dict) -> str:
     return ""
 
 
-def _in_range(value, meta: dict) -> bool:
+def in_range(value, meta: dict) -> bool:
+    """Whether `value` lies in the range an `option` declares."""
     low, high = meta.get("low"), meta.get("high")
     if low is not None and not (value > low if meta["low_open"] else value >= low):
         return False
@@ -105,7 +106,7 @@ def check_value(owner: str, f: Field, value):
         raise UserError(f"{where} must be a string, got {value!r}")
     if meta.get("choices") and value not in meta["choices"]:
         raise UserError(f"{where} must be {describe_range(meta)}, got {value!r}")
-    if not _in_range(value, meta):
+    if not in_range(value, meta):
         raise UserError(f"{where} must be {describe_range(meta)}, got {value}")
     return value
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from .. import limits
 from ..errors import UserError
 from ..solvers import METHODS, available_methods
-from ..solvers.base import DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW, describe_range
+from ..solvers.base import DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW, describe_range, in_range
 
 
 def _bounded(bounds, kind=float):
@@ -100,6 +100,21 @@ def add_world_args(p):
                    help="physical size of the bitmap in metres (default: known Stage worlds' sizes, else 0.05 m/px)")
 
 
+def _option_value(kind, meta: dict):
+    """An argparse type for a solver option: a number of `kind` within the option's declared range."""
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a {'whole ' if kind is int else ''}number, got {text!r}") \
+                from None
+        if not math.isfinite(value) or not in_range(value, meta):
+            raise argparse.ArgumentTypeError(f"must be {describe_range(meta) or 'a finite number'}, got {text}")
+        return value
+    parse.__name__ = kind.__name__
+    return parse
+
+
 def method_option_flags() -> dict[str, dict]:
     """Every method option a user may set, by field name: its CLI flag, argparse keywords and methods.
 
@@ -121,7 +136,7 @@ def method_option_flags() -> dict[str, dict]:
                 elif meta.get("choices"):
                     kwargs["choices"] = meta["choices"]
                 else:
-                    kwargs["type"] = kind
+                    kwargs["type"] = _option_value(kind, meta)
                     kwargs["metavar"] = "N" if kind is int else "X"
                 entry = flags[f.name] = {"flag": "--" + (meta.get("flag") or f.name.replace("_", "-")),
                                          "kwargs": kwargs, "help": meta["help"], "default": f.default,

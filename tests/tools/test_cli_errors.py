@@ -68,7 +68,7 @@ CASES = {
     "max-cells 0": (["map", "{log}", "--max-cells", "0"], "--max-cells must be positive"),
     "usable-range nan": (["map", "{log}", "--usable-range", "nan"], "--usable-range must be a number, got nan"),
     "gap -1": (["map", "{log}", "--gap", "-1"], "--gap must be 0 to 1, got -1"),
-    "step 0": (["map", "{log}", "--method", "dd", "--step", "0"], "--step must be positive"),
+    "step 0": (["map", "{log}", "--method", "dd", "--step", "0"], "--step must be > 0, got 0"),
     "laser-offset 1e9": (["map", "{log}", "--laser-offset", "1e9"], "--laser-offset must be between -100"),
     "resolution text": (["map", "{log}", "--resolution", "fine"], "--resolution must be a number, got 'fine'"),
     "no value": (["map", "{log}", "--resolution"], "--resolution needs a value"),
