@@ -1,10 +1,14 @@
-"""Brute-force oracles over every labelling of a tiny factor graph (up to ~20 cells)."""
+"""Brute-force oracles over every labelling of a tiny factor graph (up to ~20 cells).
+
+Energies come from `tests.energy_oracle` (the paper's equations written out), not from the
+package's factor kernels, so a wrong model in the package cannot hide behind its own oracle.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from slam_ogm.factors import energy
+from tests.energy_oracle import ray_inputs, ray_table
 
 
 def all_labellings(n_cells: int) -> np.ndarray:
@@ -15,7 +19,13 @@ def all_labellings(n_cells: int) -> np.ndarray:
 
 def all_energies(graph, model) -> tuple[np.ndarray, np.ndarray]:
     xs = all_labellings(graph.n_cells)
-    return xs, np.array([energy(graph, model, x) for x in xs])
+    es = np.zeros(xs.shape[0])
+    for f in range(graph.n_rays):  # one table per ray over its own cells, looked up for every labelling
+        cells = ray_inputs(graph, f)[0]
+        n = cells.shape[0]
+        table = ray_table(graph, model, f, all_labellings(n))
+        es += table[(xs[:, cells].astype(np.int64) << np.arange(n)).sum(axis=1)]
+    return xs, es
 
 
 def exact_minimum(graph, model) -> tuple[float, np.ndarray]:

@@ -12,6 +12,7 @@ from slam_ogm.factors import (edge_signature, energy, first_hit_energy, graph_ar
 from slam_ogm.models import SensorModel
 from slam_ogm.tinygraph import graph_from_rays
 
+from tests.energy_oracle import oracle_energy
 from tests.oracle import all_labellings
 
 MODELS = {"pcsm": SensorModel("pcsm"), "gsm": SensorModel("gsm", sigma=0.7, gsm_free_energy=6.0)}
@@ -132,9 +133,9 @@ def test_first_hit_energy_and_labels_energy_agree_with_the_table(kind):
         n = int(ray_ptr[f + 1] - ray_ptr[f])
         got = [first_hit_energy(args, f, m) for m in range(n + 1)]
         assert got == list(g[:n]) + [a]
-    for _ in range(5):
+    for _ in range(5):  # against the paper's equations written out apart (energy() only wraps labels_energy)
         labels = (rng.random(12) < 0.3).astype(np.uint8)
-        assert labels_energy(args, labels) == pytest.approx(energy(graph, model, labels), rel=1e-12)
+        assert labels_energy(args, labels) == pytest.approx(oracle_energy(graph, model, labels), rel=1e-12)
 
 
 def test_warm_edge_values_accept_a_prefix_graph_and_refuse_another():

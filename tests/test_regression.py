@@ -17,8 +17,16 @@ Measured with seed 0 (numba 0.68, this checkout), energies in PCSM units, CPU on
     bp-sum   40 iters     1.6101e7        1.7 s     F1 0.748
     bp-max   40 iters     1.6050e7        0.85 s    F1 0.822
     dd       40 iters     1.6247e7        0.8 s     F1 0.833, bound 1.477e7
-    dd      130 iters     1.6161e7        2.0-3.0 s F1 0.787, bound 1.532e7
-An MH sweep costs ~15-19 ms, a DD iteration ~23 ms, a BP-sum iteration ~43 ms, BP-max ~21 ms.
+    dd      130 iters     1.6161e7        2.0-3.2 s F1 0.787, bound 1.532e7
+    srmp     40 sweeps    1.6003e7        2.6 s     F1 0.775, bound 1.553e7
+An MH sweep costs ~15-19 ms, a DD iteration ~23 ms, a BP-sum iteration ~43 ms, BP-max ~21 ms,
+an SRMP sweep ~65 ms.
+
+What the CPU comparisons measure: CPU seconds (process time) read off the traces of runs in
+this one process, so they are relative speeds on the same machine at the same moment, not
+absolute figures. MH is still descending steeply at 160 sweeps (lowest 1.896e7 at 120 sweeps,
+1.749e7 at 140, 1.620e7 at 160: ~0.4 % a sweep), so a ranking against MH holds for MH at that
+point of its run, not for MH at convergence; the margins below say how many MH sweeps they are worth.
 """
 
 from __future__ import annotations
@@ -38,6 +46,8 @@ from slam_ogm.metrics import map_metrics
 from slam_ogm.pipeline import build_graph, run_solver
 from slam_ogm.solvers.base import TRACE_COLUMNS, Result
 
+pytestmark = pytest.mark.slow  # a 2 M-edge graph and ~15 CPU s of solvers: `pytest -m "not slow"` skips it
+
 SIM_SECONDS = 25.0
 RESOLUTION = 0.1
 SEED = 0
@@ -46,6 +56,8 @@ MH_SWEEPS = 160       # the MH run (2.0-3.1 s CPU); its first N_ITERS sweeps are
 DD_ITERS = 130        # the DD run: about MH_SWEEPS' CPU time (measured 2.05 s vs 2.03 s in one quiet run)
 N_DETERMINISM = 15
 MODERN = ("dd", "bp-sum", "bp-max")
+DUAL = ("dd", "srmp")
+MH_DESCENT_PER_SWEEP = 0.004  # relative, measured over MH's last 40 sweeps (see the module docstring)
 BP = ("bp-sum", "bp-max")
 
 
@@ -69,7 +81,19 @@ def results(cave):
     g = cave.graph
     return {"ism": solve(g, "ism", 1), "mh": solve(g, "mh", MH_SWEEPS), "mh-heat": solve(g, "mh-heat", N_ITERS),
             "bp-sum": solve(g, "bp-sum", N_ITERS), "bp-max": solve(g, "bp-max", N_ITERS),
-            "dd": solve(g, "dd", DD_ITERS)}
+            "dd": solve(g, "dd", DD_ITERS), "srmp": solve(g, "srmp", N_ITERS)}
+
+
+def cpu(result: Result) -> float:
+    """CPU seconds of the run, from its trace."""
+    return float(result.trace[-1, 0])
+
+
+def lowest_within_cpu(result: Result, seconds: float) -> float:
+    """The lowest energy the run had traced by `seconds` CPU seconds (inf if none)."""
+    trace = result.trace
+    within = trace[trace[:, 0] <= seconds, 3]
+    return float(within.min()) if within.size else math.inf
 
 
 def lowest_seen(result: Result, iters: float = math.inf) -> float:
@@ -91,10 +115,10 @@ def f1(cave, result: Result) -> float:
 # The paper's claims
 # ----------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("method", MODERN)
-def test_dd_and_bp_reach_lower_energy_than_mh_at_equal_iterations(results, method):
-    # 40 iterations / sweeps. Measured: DD 1.636e7, BP 1.605e7-1.610e7; MH's lowest sample 3.196e7,
-    # MH-heat's 3.880e7: MH is ~2x higher. Margin: MH at least 25 % higher.
+@pytest.mark.parametrize("method", MODERN + ("srmp",))
+def test_dd_bp_and_srmp_reach_lower_energy_than_mh_at_equal_iterations(results, method):
+    # 40 iterations / sweeps. Measured: DD 1.625e7, BP 1.605e7-1.608e7, SRMP 1.600e7; MH's lowest sample
+    # 3.196e7, MH-heat's 3.880e7: MH is ~2x higher. Margin: MH at least 25 % higher (robust: ~60 MH sweeps).
     modern = lowest_seen(results[method], N_ITERS)
     assert lowest_seen(results["mh"], N_ITERS) > 1.25 * modern
     assert lowest_seen(results["mh-heat"], N_ITERS) > 1.25 * modern
@@ -102,16 +126,23 @@ def test_dd_and_bp_reach_lower_energy_than_mh_at_equal_iterations(results, metho
 
 @pytest.mark.parametrize("method", BP)
 def test_bp_beats_mh_even_when_mh_gets_more_cpu(results, method):
-    # BP after 40 iterations (0.7-1.7 s) against MH after 160 sweeps (2.0-3.1 s). Measured: BP-max
-    # 1.6050e7, BP-sum 1.6101e7 vs MH 1.6200e7: only 0.6-0.9 % apart. Margin: 0.3 %.
-    assert lowest_seen(results["mh"]) > 1.003 * results[method].energy
+    # BP after 40 iterations against MH after 160 sweeps. Measured CPU: BP-max 0.75 s, BP-sum 0.97 s, MH
+    # 3.0 s (3-4x); energies BP-max 1.6050e7, BP-sum 1.6082e7 (lowest traced) vs MH 1.6200e7: 0.7-0.9 %.
+    # The CPU claim is checked: MH had at least twice BP's CPU. The energy margin, 0.3 %, is less than one
+    # MH sweep's descent (~0.4 %): it pins MH at 160 sweeps, not MH at convergence.
+    assert cpu(results["mh"]) >= 2 * cpu(results[method])
+    assert lowest_seen(results["mh"]) > (1 + 0.75 * MH_DESCENT_PER_SWEEP) * results[method].energy
 
 
-def test_dd_beats_mh_at_about_equal_cpu(results):
-    # DD 130 iterations (2.9 s CPU) against MH 160 sweeps (2.4 s), iteration-counted so the figures are the
-    # same on any machine. Measured: DD's best primal 1.6161e7 (min-marginal rounding) vs MH's lowest sample
-    # 1.6200e7: 0.24 % apart. Margin: 0.1 %.
-    assert lowest_seen(results["mh"]) > 1.001 * results["dd"].energy
+@pytest.mark.parametrize("method, margin", [("dd", 0.001), ("srmp", 0.005)])
+def test_dual_methods_beat_mh_within_mhs_cpu_time(results, method, margin):
+    # Equal CPU, measured: the lowest energy DD / SRMP had traced by the CPU seconds MH used for its 160
+    # sweeps (3.0 s; DD had done 120 of its 130 iterations, SRMP all 40 sweeps in 2.6 s) against MH's
+    # lowest sample. Measured: DD 1.6161e7, SRMP 1.6003e7 vs MH 1.6200e7: 0.25 % and 1.2 % apart.
+    # Margins 0.1 % and 0.5 %: a DD or SRMP that gets slower relative to MH (fewer iterations in MH's time)
+    # or worse per iteration fails them. DD's 0.1 % is a quarter of one MH sweep: it pins MH at 160 sweeps.
+    within = lowest_within_cpu(results[method], cpu(results["mh"]))
+    assert lowest_seen(results["mh"]) > (1 + margin) * within
 
 
 def test_dd_bound_never_exceeds_any_energy(results):
@@ -125,6 +156,13 @@ def test_dd_bound_never_exceeds_any_energy(results):
     # ... and it is a real bound, not a trivial one: measured 0.955 of the lowest energy (1.532e7 / 1.605e7)
     assert results["dd"].bound > 0.85 * lowest
 
+
+def test_srmp_bound_is_valid_and_tighter_than_dds(results):
+    # Measured: SRMP 1.5532e7 after 40 sweeps vs DD 1.5323e7 after 130 iterations; lowest energy 1.6003e7.
+    energies = [e for r in results.values() for e in (r.energy, *r.trace[:, 3])]
+    assert results["srmp"].bound <= min(energies) * (1 + 1e-9)
+    assert np.all(np.diff(results["srmp"].trace[:, 4]) >= 0)  # monotone ascent
+    assert results["srmp"].bound > results["dd"].bound
 
 @pytest.mark.xfail(strict=True, reason=(
     "measured on the built-in cave, 25 s, 0.1 m: occupied-class F1 ISM 0.911 vs DD 0.787 (130 it.), BP-sum 0.748, "
@@ -155,7 +193,7 @@ def test_simulation_is_reproducible(cave):
     assert np.array_equal(again.ranges, cave.scans.ranges)
 
 
-@pytest.mark.parametrize("method", ["mh", "mh-heat", "bp-sum", "bp-max", "dd"])
+@pytest.mark.parametrize("method", ["mh", "mh-heat", "bp-sum", "bp-max", "dd", "srmp"])
 def test_same_seed_gives_identical_labels_and_energies(cave, method):
     first = solve(cave.graph, method, N_DETERMINISM)
     again = solve(cave.graph, method, N_DETERMINISM)
@@ -247,7 +285,8 @@ def test_quick_experiment_writes_everything_and_survives_a_failing_solver(tmp_pa
     assert rows["mh"] == {"status": "failed", "error": "RuntimeError: solver exploded"}
     assert rows["ism"]["status"] == rows["dd"]["status"] == "ok"
     assert rows["dd"]["bound"] <= min(rows["dd"]["energy"], rows["ism"]["energy"])
-    for name in ("config.json", "REPORT.md", "results.json", "fig2_dd_step_sizes.png", "fig3_energy_vs_time.png", "fig4_maps.png"):
+    for name in ("config.json", "REPORT.md", "results.json", "fig2_dd_step_sizes.png", "fig3_energy_vs_time.png",
+                 "fig4_maps.png"):
         assert (tmp_path / name).stat().st_size > 0, name
     for trace in ("cave_ism", "cave_dd", *(f"cave_dd-step{a:g}" for a in experiment.DD_STEPS)):
         assert (tmp_path / "traces" / f"{trace}.csv").is_file(), trace

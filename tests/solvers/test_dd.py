@@ -108,12 +108,29 @@ def test_the_primal_rule_changes_labels_but_not_the_dual():
     assert a.info["primal"] == "minmarginal" and b.info["primal"] == "majority"
 
 
-def test_gap_tol_stops_early():
-    graph = random_graph(5)
-    full = solve(graph, SensorModel("pcsm"), DDOptions(alpha=50.0), Stop(max_iters=300, converge_tol=0.0))
-    loose = solve(graph, SensorModel("pcsm"), DDOptions(alpha=50.0), Stop(max_iters=300, gap_tol=0.5, converge_tol=0.0))
-    assert loose.info["iterations"] <= full.info["iterations"]
-    assert loose.energy - loose.bound <= 0.5 * abs(loose.energy)
+def gap_at_rows(res):
+    """Relative gap of the best energy and best bound so far, at every trace row."""
+    best = np.minimum.accumulate(res.trace[:, 3])
+    bound = np.fmax.accumulate(res.trace[:, 4])
+    return (best - bound) / np.abs(best)
+
+
+@pytest.mark.parametrize("solver", ["dd", "srmp"])
+def test_gap_tol_stops_at_the_first_row_within_it(solver):
+    # measured: DD's gap falls from 0.998 to 0.094 over 60 iterations here, SRMP's from 0.395 to 0.061
+    graph = random_graph(1, n_cells=24, n_rays=16)
+    model = SensorModel("pcsm")
+    run = get_method(solver).solve
+    full = run(graph, model, None, Stop(max_iters=60, converge_tol=0.0))
+    gaps = gap_at_rows(full)
+    tol = float(gaps[0] + gaps[-1]) / 2  # a gap the full run crosses part-way
+    assert gaps[0] > tol > gaps[-1]
+    loose = run(graph, model, None, Stop(max_iters=60, gap_tol=tol, converge_tol=0.0))
+    stop_row = int(np.argmax(gaps <= tol))  # where the full run first met the tolerance
+    assert loose.info["stopped_by"] == "gap"
+    # the same run up to that row; DD measures its primal one pass late, so one row may follow
+    assert stop_row + 1 <= len(loose.trace) <= stop_row + 2 < len(full.trace)
+    np.testing.assert_array_equal(loose.trace[:stop_row + 1, 2:], full.trace[:stop_row + 1, 2:])
 
 
 def test_same_inputs_give_identical_results():

@@ -5,15 +5,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_ogm.factors import graph_args, max_ray_length, ray_energies
+from slam_ogm.factors import energy
+from slam_ogm.gtsam_discrete import discrete_map as gtsam_map
+from slam_ogm.gtsam_discrete import discrete_marginals as gtsam_marginals
+from slam_ogm.gtsam_discrete import first_hit_table, ray_bits, ray_graph_to_gtsam
 from slam_ogm.models import SensorModel
-from slam_ogm.solvers import Stop, bp, dd
+from slam_ogm.solvers import Stop, bp, dd, srmp
 from slam_ogm.solvers.bp import BPOptions
 from slam_ogm.solvers.dd import DDOptions
+from slam_ogm.solvers.srmp import SRMPOptions
 from slam_ogm.tinygraph import graph_from_rays
+from tests.energy_oracle import ray_table
 from tests.oracle import all_energies, exact_marginals, exact_minimum
 
-gtsam = pytest.importorskip("gtsam")
+import gtsam  # noqa: E402,F401 - a dependency: a missing gtsam fails here, it does not skip
 
 # Small energies (PCSM 1/3/5): exp(-theta) stays far from underflow, so GTSAM's products are exact enough.
 PCSM_135 = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
@@ -32,41 +37,9 @@ def loopy_graph():
                            hit=[True, True, True, False, True, True])
 
 
-def to_gtsam(graph, model) -> "gtsam.DiscreteFactorGraph":
-    """One DecisionTreeFactor per ray: table exp(-theta) over its cells, normalised per factor."""
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, scale = graph_args(graph, model)
-    g = np.empty(max_ray_length(ray_ptr))
-    fg = gtsam.DiscreteFactorGraph()
-    for f in range(graph.n_rays):
-        a = ray_energies(graph_args(graph, model), f, g)
-        cells = ray_cells[ray_ptr[f]:ray_ptr[f + 1]]
-        n = cells.shape[0]
-        # GTSAM's table runs over the first key slowest: row j sets cell k to bit n-1-k of j
-        bits = (np.arange(2**n)[:, None] >> np.arange(n - 1, -1, -1)) & 1
-        first = np.where(bits.any(axis=1), bits.argmax(axis=1), n)
-        theta = np.where(first < n, g[np.minimum(first, n - 1)], a)
-        p = np.exp(-(theta - theta.min()))
-        keys = gtsam.DiscreteKeys()
-        for c in cells:
-            keys.push_back((int(c), 2))
-        fg.push_back(gtsam.DecisionTreeFactor(keys, (p / p.sum()).tolist()))
-    return fg
-
-
-def gtsam_marginals(graph, fg) -> np.ndarray:
-    marginals = gtsam.DiscreteMarginals(fg)
-    out = np.full(graph.n_cells, 0.5)
-    for c in np.unique(graph.ray_cells):
-        out[c] = marginals.marginalProbabilities((int(c), 2)).ravel()[1]
-    return out
-
-
-def gtsam_map(graph, fg) -> np.ndarray:
-    values = fg.optimize()
-    out = np.zeros(graph.n_cells, dtype=np.uint8)
-    for c in np.unique(graph.ray_cells):
-        out[c] = values[int(c)]
-    return out
+def to_gtsam(graph, model):
+    """The package's conversion, with the factor tables from the independent oracle (tests/energy_oracle)."""
+    return ray_graph_to_gtsam(graph, model, ray_table=ray_table)
 
 
 @pytest.mark.parametrize("model", MODELS.values(), ids=MODELS.keys())
@@ -85,12 +58,15 @@ def test_map_matches_gtsam(make, model):
     graph = make()
     x = gtsam_map(graph, to_gtsam(graph, model))
     best, _ = exact_minimum(graph, model)
-    from slam_ogm.factors import energy
     assert energy(graph, model, x) == pytest.approx(best, abs=1e-9)
     res_dd = dd.solve(graph, model, DDOptions(step="polyak"), Stop(max_iters=400, converge_tol=0.0))
     assert res_dd.bound <= best + 1e-9
+    res_srmp = srmp.solve(graph, model, SRMPOptions(), Stop(max_iters=100, converge_tol=0.0))
+    assert res_srmp.bound <= best + 1e-6 * max(1.0, abs(best)) and res_srmp.energy >= best - 1e-9
+    assert res_srmp.energy == pytest.approx(energy(graph, model, res_srmp.labels))
     if make is not loopy_graph:  # exactness is promised on trees only
         assert res_dd.energy == pytest.approx(best, abs=1e-9)
+        assert res_srmp.energy == pytest.approx(best, abs=1e-9)
         _, es = all_energies(graph, model)
         if np.count_nonzero(np.isclose(es, best, atol=1e-9)) == 1:
             # with tied optima, per-cell decoding of max-marginals may mix two of them
@@ -98,3 +74,22 @@ def test_map_matches_gtsam(make, model):
             assert res_bp.energy == pytest.approx(best, abs=1e-9)
             np.testing.assert_array_equal(res_bp.labels, x)
             np.testing.assert_array_equal(res_dd.labels, x)
+
+
+@pytest.mark.parametrize("model", MODELS.values(), ids=MODELS.keys())
+@pytest.mark.parametrize("make", list(TREES.values()) + [loopy_graph], ids=list(TREES) + ["loopy"])
+def test_the_packages_own_tables_are_the_oracles(make, model):
+    graph = make()
+    for f in range(graph.n_rays):
+        bits = ray_bits(int(graph.ray_ptr[f + 1] - graph.ray_ptr[f]))
+        np.testing.assert_allclose(first_hit_table(graph, model, f, bits), ray_table(graph, model, f, bits),
+                                   rtol=1e-12, atol=1e-12)
+    default = ray_graph_to_gtsam(graph, model)  # the conversion users get, with the package's tables
+    np.testing.assert_allclose(gtsam_marginals(graph, default), exact_marginals(graph, model), atol=1e-9)
+
+
+def test_long_rays_are_refused():
+    from slam_ogm.errors import UserError
+
+    with pytest.raises(UserError, match="2\\^20"):
+        ray_graph_to_gtsam(graph_from_rays([list(range(20))], 20), PCSM_135)

@@ -80,11 +80,10 @@ def test_min_marginals_and_minimum_match_brute_force(kind):
         v, mm, _ = _run_ray(ga, d.copy(), False, 0.0, False)
         assert v == pytest.approx(minimum, rel=1e-12, abs=1e-9)
         np.testing.assert_allclose(mm, want, rtol=1e-12, atol=1e-9)
-        if hasattr(factors, "ray_min_marginals"):  # the shared kernel, where it exists, agrees
-            out = np.empty(n)
-            work = np.empty(2 * n + 2)
-            factors.ray_min_marginals(g, a, d.astype(np.float64), n, True, out, work)
-            np.testing.assert_allclose(mm, out, rtol=1e-12, atol=1e-9)
+        out = np.empty(n)  # the shared kernel agrees
+        work = np.empty(2 * n + 2)
+        factors.ray_min_marginals(g, a, d.astype(np.float64), n, True, out, work)
+        np.testing.assert_allclose(mm, out, rtol=1e-12, atol=1e-9)
 
 
 @pytest.mark.parametrize("kind", ["pcsm", "gsm"])

@@ -125,6 +125,7 @@ def test_grid_that_misses_the_scans_is_an_error(sim_log, tmp_path, capsys):
     assert not list(tmp_path.glob("m.*"))
 
 
+@pytest.mark.slow
 def test_run_end_to_end_on_a_short_simulation(tmp_path, capsys):
     out = tmp_path / "run"
     code, stdout, err = run(["run", "--world", "cave", "--sim-seconds", "15", "--method", "dd", "--resolution", "0.1",
@@ -148,6 +149,7 @@ def test_run_end_to_end_on_a_short_simulation(tmp_path, capsys):
     assert record.config.method == "dd" and record.config.max_seconds == 1.0
 
 
+@pytest.mark.slow
 def test_demo_writes_maps_figure_and_table(tmp_path, capsys):
     out = tmp_path / "demo"
     code, stdout, err = run(["demo", "--out", str(out), "--sim-seconds", "10", "--budget", "0.5",

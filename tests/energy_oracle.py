@@ -1,0 +1,81 @@
+"""The sensor models' ray energies written out from the paper's equations, apart from the package.
+
+Independent of the code under test: nothing here imports `slam_ogm.factors` or the model
+kernels; only the plain float fields of `SensorModel` (its constants) and the ray graph's
+arrays (cells, return flag, range, cell distances) are read. Each model is a function of a
+ray's WHOLE labelling x (sensor first), as the equations state it - not the first-hit tables
+the package builds - so a slip in those tables (or in the parameter vector the kernels read)
+shows up as a difference.
+
+PCSM (eq. 26), ray with a return: 1 if x = [0 ... 0 1] ("all free but last", R1),
+900 if x = [0 ... 0] ("all free", R2), 1000 otherwise; a ray without a return (the paper's
+extension here): e_miss_free if all free, 1000 otherwise. The constants are the model's fields.
+
+GSM (eq. 25): -log p(z | x) = (zbar(x) - z)^2 / (2 sigma^2) + log(sqrt(2 pi) sigma), zbar(x)
+the distance from the sensor to the first occupied cell (eq. 31's delta(m)); a hit ray with
+no occupied cell costs `gsm_free_energy` (eq. 27's "otherwise", a constant the paper leaves
+open); a no-return ray is read as z = its traced length, so all free is a perfect match.
+
+Adding a model: write `def my_model(model, x, hit, z, dist) -> float` and add it to RAY_ENERGY.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def pcsm_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray) -> float:
+    """Eq. 26 with the model's constants (paper: 1 / 900 / 1000)."""
+    occupied = [i for i, v in enumerate(x) if v]
+    if hit:
+        if occupied == [len(x) - 1]:
+            return model.e_hit_last   # R1: all free but the last
+        if not occupied:
+            return model.e_hit_free   # R2: all free
+        return model.e_other          # otherwise
+    return model.e_miss_free if not occupied else model.e_other
+
+
+def gsm_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray) -> float:
+    """Eq. 25 as an energy: the negative log of the Gaussian density of z around zbar(x)."""
+    sigma = model.sigma
+    log_norm = math.log(math.sqrt(2.0 * math.pi) * sigma)
+    occupied = [i for i, v in enumerate(x) if v]
+    if not occupied:
+        return model.gsm_free_energy if hit else log_norm
+    zbar = dist[occupied[0]]
+    return (zbar - z) ** 2 / (2.0 * sigma ** 2) + log_norm
+
+
+RAY_ENERGY = {"pcsm": pcsm_ray_energy, "gsm": gsm_ray_energy}
+
+
+def ray_inputs(graph, f: int) -> tuple[np.ndarray, bool, float, np.ndarray]:
+    """(cells, hit, z, distances in metres) of ray f, read straight from the graph's arrays."""
+    start, end = int(graph.ray_ptr[f]), int(graph.ray_ptr[f + 1])
+    dist = graph.ray_dist[start:end].astype(np.float64) * float(graph.dist_scale)
+    return graph.ray_cells[start:end], bool(graph.hit[f]), float(graph.ray_range[f]), dist
+
+
+def ray_energy(graph, model, f: int, x_ray: np.ndarray) -> float:
+    """theta_f of ray f for the labelling x_ray of its own cells (sensor first)."""
+    _, hit, z, dist = ray_inputs(graph, f)
+    return RAY_ENERGY[model.kind](model, np.asarray(x_ray), hit, z, dist)
+
+
+def oracle_energy(graph, model, labels: np.ndarray) -> float:
+    """sum_f theta_f(x_f) of a labelling (N,) of the grid's cells."""
+    labels = np.asarray(labels).reshape(-1)
+    total = 0.0
+    for f in range(graph.n_rays):
+        cells, _, _, _ = ray_inputs(graph, f)
+        total += ray_energy(graph, model, f, labels[cells])
+    return total
+
+
+def ray_table(graph, model, f: int, bits: np.ndarray) -> np.ndarray:
+    """theta_f of every row of `bits` ((K, n) 0/1 labellings of ray f's cells, sensor first):
+    the table `slam_ogm.gtsam_discrete.ray_graph_to_gtsam` takes as `ray_table`."""
+    return np.array([ray_energy(graph, model, f, row) for row in bits])
