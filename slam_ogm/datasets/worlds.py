@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from .. import limits
 from ..errors import UserError
 
 BUILTIN_WORLDS = ("cave", "office")
@@ -243,6 +244,8 @@ def _check_size(size, where: str) -> tuple[float, float]:
         raise UserError(f"{where}: world size must be two numbers (width_m height_m), got {size!r}") from None
     if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0):
         raise UserError(f"{where}: world size must be positive (width_m height_m), got {w:g} x {h:g}")
+    for side in (w, h):
+        limits.WORLD_SIZE.check(side, f"{where}: world size")
     return w, h
 
 
