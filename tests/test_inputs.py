@@ -13,9 +13,9 @@ CHUNK = 1 << 18  # the reader's feed size: member boundaries on and off it
 
 
 def text(n_lines: int, seed: int) -> bytes:
-    rng = np.random.default_rng(seed)
-    return b"".join(b"FLASER %d %s\n" % (i, " ".join(f"{v:.3f}" for v in rng.random(6)).encode())
-                    for i in range(n_lines))
+    """Log-like lines of random hex, which compress only about 2:1 (members span chunks)."""
+    digits = np.random.default_rng(seed).bytes(16 * n_lines).hex().encode()
+    return b"".join(b"FLASER " + digits[32 * i:32 * i + 32] + b"\n" for i in range(n_lines))
 
 
 def member_of_exact_size(size: int) -> tuple[bytes, bytes]:
@@ -40,7 +40,7 @@ def read(tmp_path, raw: bytes):
 
 @pytest.mark.parametrize("n_members", [2, 3, 5])
 def test_every_member_is_read(tmp_path, n_members):
-    parts = [text(12000 + 3000 * i, i) for i in range(n_members)]  # members end inside and across chunks
+    parts = [text(6000 + 2000 * i, i) for i in range(n_members)]  # members end inside and across chunks
     raw = b"".join(gzip.compress(p) for p in parts)
     assert len(raw) > CHUNK
     data, problem = read(tmp_path, raw)

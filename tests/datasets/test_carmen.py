@@ -414,3 +414,23 @@ def test_freiburg_poses_are_already_laser_poses():
     with_param = radish_log("freiburg-101", laser_offset=-0.04)
     assert overlap_fraction(default.scans, default.scans.angles) > overlap_fraction(with_param.scans,
                                                                                     with_param.scans.angles) + 0.005
+
+
+def test_concatenated_gzip_logs_are_read_whole(tmp_path):
+    """`cat a.log.gz b.log.gz`: every member's scans, no false truncation note, --strict reads it."""
+    single = tmp_path / "one.log.gz"
+    write_carmen(single, random_scans(3, n_scans=30))
+    double = tmp_path / "two.log.gz"
+    double.write_bytes(single.read_bytes() * 2)
+    got = read_carmen(double, strict=True)
+    assert got.scans.n_scans == 60 and not got.summary.truncated
+
+
+def test_doubled_intel_log_reads_twice_the_scans(tmp_path):
+    """Issue 13's reproducer on the real log: 1,820 scans, not 1,044 with a false truncation note."""
+    path = require_data("radish", "intel-corrected.log.gz")
+    one = read_carmen(path, strict=True).scans.n_scans
+    doubled = tmp_path / "two.log.gz"
+    doubled.write_bytes(path.read_bytes() * 2)
+    got = read_carmen(doubled, strict=True)
+    assert got.scans.n_scans == 2 * one == 1820 and not got.summary.truncated
