@@ -29,7 +29,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from slam_ogm.tools import experiment
+from slam_ogm.tools import experiment, maprun
 from slam_ogm.config import MappingConfig
 from slam_ogm.datasets.simulated import simulate
 from slam_ogm.datasets.worlds import load_world
@@ -233,21 +233,22 @@ def test_unknown_dataset_or_method_is_a_user_error(tmp_path):
 
 
 def test_quick_experiment_writes_everything_and_survives_a_failing_solver(tmp_path, monkeypatch):
-    real = experiment.run_solver
+    real = maprun.run_solver
 
     def flaky(graph, config, **kw):
         if config.method == "mh" and graph.n_rays > 100:  # the warm-up's toy graph still works
             raise RuntimeError("solver exploded")
         return real(graph, config, **kw)
 
-    monkeypatch.setattr(experiment, "run_solver", flaky)
+    monkeypatch.setattr(maprun, "run_solver", flaky)  # the one place tools call solvers
     summary = experiment.run_experiment(tmp_path, budget=0.2, quick=True, datasets=["cave"],
                                         methods=["ism", "mh", "dd"])
     rows = summary["datasets"]["cave"]["results"]
     assert rows["mh"] == {"status": "failed", "error": "RuntimeError: solver exploded"}
     assert rows["ism"]["status"] == rows["dd"]["status"] == "ok"
     assert rows["dd"]["bound"] <= min(rows["dd"]["energy"], rows["ism"]["energy"])
-    for name in ("config.json", "REPORT.md", "results.json", "fig2_dd_step_sizes.png", "fig3_energy_vs_time.png", "fig4_maps.png"):
+    for name in ("config.json", "REPORT.md", "results.json", "fig2_dd_step_sizes.png", "fig3_energy_vs_time.png",
+                 "fig4_maps.png", "energy_vs_f1.png"):
         assert (tmp_path / name).stat().st_size > 0, name
     for trace in ("cave_ism", "cave_dd", *(f"cave_dd-step{a:g}" for a in experiment.DD_STEPS)):
         assert (tmp_path / "traces" / f"{trace}.csv").is_file(), trace
@@ -255,3 +256,5 @@ def test_quick_experiment_writes_everything_and_survives_a_failing_solver(tmp_pa
     report = (tmp_path / "REPORT.md").read_text()
     assert "mh failed: `RuntimeError: solver exploded`" in report
     assert "## Findings" in report and "CPUs" in report
+    assert "### Energy and quality" in report and "dd along its iterations" in report
+    assert "f1_tol1" in rows["dd"] and summary["energy_vs_f1_iterations"]["dataset"] == "cave"

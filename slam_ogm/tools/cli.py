@@ -244,13 +244,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
 
     p = sub.add_parser("experiment", help="reproduce the paper's Figures 2-4 and a results table",
-                       description="Run every method on the cave and hospital-section worlds and on Radish logs "
-                       "(pose-fixed); write traces (CSV), Figures 2, 3, 4 (PNG) and results/REPORT.md.")
+                       description="Run every method on the cave and hospital-section worlds (simulated, and the "
+                       "paper's own recordings at its 16/111 m cells) and on Radish logs (pose-fixed, every 10th scan "
+                       "held out); write traces (CSV), Figures 2, 3, 4, the paper comparison and energy against F1 "
+                       "(PNG) and results/REPORT.md.")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results)")
     p.add_argument("--budget", type=_CPU_SECONDS, default=60.0, help="CPU seconds per method and dataset "
                    "(default 60; the paper gave 400)")
     p.add_argument("--quick", action="store_true", help="a short run on coarse grids (for CI)")
-    p.add_argument("--datasets", help="comma-separated subset of: cave, hospital, freiburg, intel")
+    p.add_argument("--datasets", help="comma-separated subset of: cave, hospital (simulated), paper-cave, "
+                   "paper-hospital (the paper's recordings), intel, aces, csail, freiburg (Radish)")
     p.add_argument("--methods", help="comma-separated subset of the methods (default all)")
     p.add_argument("--resolution", type=_RESOLUTION, help="cell size (default 0.05, quick 0.1)")
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")

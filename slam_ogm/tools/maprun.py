@@ -54,14 +54,15 @@ def score(result: Result, graph: RayGraph, *, truth: np.ndarray | None = None, h
 
 def map_once(graph: RayGraph, config: MappingConfig, prefix: Path | str | None, *, label: str | None = None,
              truth: np.ndarray | None = None, held=None, extra: dict | None = None,
-             progress: bool | None = None, hold_out: int | None = None) -> MapRun:
-    """Solve, save the map under `prefix` (None: do not save), score it, and draw its panel."""
+             progress: bool | None = None, hold_out: int | None = None, inputs: dict | None = None) -> MapRun:
+    """Solve, save the map under `prefix` (None: do not save), score it, and draw its panel.
+    `inputs` go to the map's record beside `hold_out` (where the scans came from)."""
     label = label or config.method
     result = solve(graph, config, label, progress=progress)
     paths = None
     if prefix is not None:
         paths = save_map(prefix, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
-                         result=result, extra=extra, record=map_record(config, graph.grid, hold_out=hold_out))
+                         result=result, extra=extra, record=map_record(config, graph.grid, hold_out=hold_out, **(inputs or {})))
     row = score(result, graph, truth=truth, held=held)
     return MapRun(label=label, result=result, row=row, paths=paths,
                   image=map_image(result.labels, graph.observed, graph.grid.shape))

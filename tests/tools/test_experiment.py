@@ -1,0 +1,58 @@
+"""The experiment package's new pieces: energy-quality agreement, the paper's recordings, the
+Radish hold-out. (Its older pieces and a whole quick run are in tests/test_regression.py.)"""
+
+import math
+
+import numpy as np
+import pytest
+
+from slam_ogm.tools.experiment import datasets, scoring
+from tests.data import require_data
+
+
+def test_rank_correlation_against_hand_computed_spearman():
+    assert scoring.rank_correlation([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert scoring.rank_correlation([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # ranks (1, 2, 3, 4) and (2, 1, 4, 3): d^2 = 1 + 1 + 1 + 1 = 4, rho = 1 - 6*4 / (4*15) = 0.6
+    assert scoring.rank_correlation([0.1, 0.2, 0.3, 0.4], [5, 1, 9, 7]) == pytest.approx(0.6)
+    # ties share their mean rank: b's ranks (1.5, 1.5, 3); Pearson of (1, 2, 3) with them = sqrt(3)/2
+    assert scoring.rank_correlation([1, 2, 3], [7, 7, 9]) == pytest.approx(math.sqrt(3) / 2)
+    assert math.isnan(scoring.rank_correlation([1, 2], [1, 2]))
+    assert math.isnan(scoring.rank_correlation([1, 2, 3], [5, 5, 5]))
+
+
+def test_disagreements_are_lower_energy_with_worse_map_beyond_the_slack():
+    pts = [("a", 100.0, 0.80), ("b", 101.0, 0.805), ("c", 102.0, 0.90), ("d", 99.0, 0.95)]
+    bad = scoring.disagreements(pts, slack=0.01)
+    # a (lower energy than c) is worse by 0.10; b vs c by 0.095; a vs b by 0.005 is within the slack
+    assert [(x, y) for x, y, _ in bad] == [("a", "c"), ("b", "c")]
+    assert bad[0][2] == pytest.approx(0.10)
+    rows = {m: {"status": "ok", "energy": e, "f1": f} for m, e, f in pts}
+    rows["x"] = {"status": "failed"}
+    agree = scoring.energy_quality(rows)
+    assert agree["n"] == 4 and len(agree["disagreements"]) == 2
+    assert agree["rho"] == pytest.approx(scoring.rank_correlation([100, 101, 102, 99], [0.8, 0.805, 0.9, 0.95]))
+
+
+def test_the_papers_cave_recording_at_the_papers_cell_size():
+    require_data("paper", "cave", "cave-paper.log.gz")
+    require_data("stage", "cave.png")
+    ds = datasets.paper_dataset("paper-cave")
+    assert ds.graph.grid.resolution == pytest.approx(16 / 111) and ds.resolution == ds.graph.grid.resolution
+    assert ds.n_scans == 768 and ds.truth.shape == ds.graph.grid.shape
+    # poses are in the bitmap frame: the robot stays inside the 16 x 16 m world, on free cells of the truth
+    assert np.all((ds.trajectory[:, :2] > 0) & (ds.trajectory[:, :2] < 16))
+    iy, ix = ds.graph.grid.world_to_cell(ds.trajectory[:, :2])
+    assert not ds.truth[iy, ix].any()
+    assert [m for m, _ in ds.paper_images] == [m for m, _ in datasets.PAPER_IMAGES]
+    # the rasterised truth counts Stage's boundary wall: cells beyond the bitmap's edge are walls
+    x0, y0 = ds.graph.grid.origin
+    if x0 < 0:
+        assert ds.truth[:, 0].all()
+
+
+def test_radish_logs_hold_out_every_tenth_scan():
+    require_data("radish", "aces-corrected.log.gz")
+    ds = datasets.radish_dataset("aces", resolution=0.2)
+    assert ds.held.n_scans == 440 // datasets.HOLD_OUT and ds.n_scans == 440 - ds.held.n_scans
+    assert "held out" in ds.source
