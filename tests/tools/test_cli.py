@@ -18,7 +18,8 @@ def run(argv, capsys):
     return code, out.out, out.err
 
 
-@pytest.mark.parametrize("command", [[], ["simulate"], ["map"], ["run"], ["demo"], ["bench"]])
+@pytest.mark.parametrize("command", [[], ["simulate"], ["map"], ["run"], ["evaluate"], ["experiment"], ["demo"],
+                                     ["bench"]])
 def test_help(command, capsys):
     code, out, _ = run(command + ["--help"], capsys)
     assert code == 0
