@@ -382,3 +382,41 @@ def write_json(path: str | os.PathLike, value: Any) -> Path:
     with atomic_output(path, "w") as fh:
         json.dump(jsonable(value), fh, indent=2, allow_nan=False)
     return Path(path)
+
+
+def staging_folder(path: str | os.PathLike) -> Path:
+    """A new empty folder beside `path` (same file system) for a writer that makes files of its own.
+
+    The caller builds its output inside, hands it to `publish_staged`, and removes the folder.
+    """
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    except OSError as e:
+        raise UserError(f"cannot write {path}: {e.strerror or e}") from None
+
+
+def publish_staged(built: Path, path: str | os.PathLike) -> None:
+    """Rename a finished file or folder `built` (from `staging_folder`) onto `path` in one step.
+
+    An existing folder at `path` is moved aside first and removed only after the new one is in place.
+    """
+    path = Path(path)
+    old = None
+    try:
+        if built.is_dir() and path.is_dir():
+            old = path.with_name(f".{path.name}.{secrets.token_hex(6)}.old")
+            os.replace(path, old)
+        if built.is_dir():
+            os.chmod(built, 0o777 & ~_UMASK)  # mkdtemp makes 0700 folders
+        else:
+            os.chmod(built, 0o666 & ~_UMASK)
+        os.replace(built, path)
+    except OSError as e:
+        if old is not None and not path.exists():
+            os.replace(old, path)
+        raise UserError(f"cannot write {path}: {e.strerror or e}") from None
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    _fsync_dir(path.parent)

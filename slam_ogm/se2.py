@@ -54,3 +54,15 @@ def integrate_motions(start: np.ndarray, motions: np.ndarray) -> np.ndarray:
     steps = np.stack([c * motions[:, 0] - s * motions[:, 1], s * motions[:, 0] + c * motions[:, 1]], axis=1)
     xy = start[:2] + np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
     return np.column_stack([xy, wrap_angle(th)])
+
+
+def robot_poses(laser_poses: np.ndarray, mount) -> np.ndarray:
+    """Poses of the robot carrying lasers at `laser_poses`, the laser mounted at `mount` (x, y, yaw) on it.
+
+    A zero mount returns the poses unchanged (headings not re-wrapped).
+    """
+    laser_poses = np.asarray(laser_poses, dtype=np.float64)
+    mount = np.asarray(mount, dtype=np.float64)
+    if not np.any(mount):
+        return laser_poses.copy()
+    return se2_compose(laser_poses, se2_inverse(mount))

@@ -120,25 +120,45 @@ def add_solver_args(p, *, default_method="ism"):
     p.add_argument("--margin", type=_MARGIN, default=1.0, help="metres of grid around the data (default 1)")
 
 
+def add_bag_args(p, *, poses=True):
+    """Topic options of ROS bag input (topics are found by type when there is one of each)."""
+    g = p.add_argument_group("ROS bag input (.bag, .db3, .mcap or a bag folder)")
+    g.add_argument("--scan-topic", metavar="TOPIC", help="sensor_msgs/LaserScan topic (default: the only one)")
+    g.add_argument("--odom-topic", metavar="TOPIC", help="nav_msgs/Odometry topic (default: the only one)")
+    if poses:
+        g.add_argument("--pose-topic", metavar="TOPIC", help="the log's poses for --poses log: geometry_msgs/"
+                       "PoseStamped or nav_msgs/Odometry, e.g. from another SLAM system (default: /slam_ogm/poses "
+                       "in bags slam_ogm wrote, else the odometry)")
+
+
+def add_out_bag_arg(p):
+    p.add_argument("--out-bag", type=Path, metavar="FILE", help="also write the map (nav_msgs/OccupancyGrid), the "
+                   "trajectory (nav_msgs/Path) and the scans as a ROS 2 bag (FILE.mcap; .db3, .bag or a folder "
+                   "also work) for Foxglove or RViz")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="slam-ogm", description="Occupancy grid mapping from 2-D laser scans with forward-sensor-"
                      "model factor graphs and modern MAP inference (Dhiman et al., ICRA 2014).")
     parser.add_argument("-v", "--verbose", action="store_true", help="log more")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("simulate", help="simulate a robot wandering in a world; write a CARMEN log",
+    p = sub.add_parser("simulate", help="simulate a robot wandering in a world; write a CARMEN log or a ROS bag",
                        description="Drive a simulated robot with a Stage-like wander controller and a SICK-like "
-                       "laser; write the scans as CARMEN FLASER lines (poses are ground truth).")
+                       "laser; write the scans as CARMEN FLASER lines (poses are ground truth), or, for --out "
+                       "RUN.mcap (.db3, .bag), as a ROS bag: /scan, /odom (noisy odometry), /ground_truth, "
+                       "/tf_static.")
     add_world_args(p)
     p.add_argument("--seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     p.add_argument("--noise", type=_NOISE, default=0.0, help="Gaussian range noise sigma in metres")
-    p.add_argument("--out", required=True, type=Path, help="log file to write (.log, or .gz to compress)")
+    p.add_argument("--out", required=True, type=Path, help="log file to write (.log, or .gz to compress), or a ROS "
+                   "bag (.mcap, .db3, .bag)")
 
     p = sub.add_parser("map", help="build a map from a log",
                        description="Trace a log's scans into the forward-model factor graph and solve it; "
                        "write PREFIX.pgm/.yaml (ROS map_server), PREFIX.png and PREFIX.npz.")
-    p.add_argument("log", type=Path, help="CARMEN log (plain or gzip), e.g. from 'slam-ogm simulate'")
+    p.add_argument("log", type=Path, help="CARMEN log (plain or gzip), e.g. from 'slam-ogm simulate', or a ROS bag")
     add_solver_args(p)
     p.add_argument("--out", required=True, help="output prefix")
     p.add_argument("--poses", default="log",
@@ -152,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "use 0 for Radish corrected logs, whose poses are already laser poses)")
     p.add_argument("--truth", help="world of a simulated log (bitmap or built-in name): report map metrics")
     p.add_argument("--world-size", nargs=2, type=_WORLD_SIZE, metavar=("W", "H"), help="size of --truth bitmap")
+    add_bag_args(p)
+    add_out_bag_arg(p)
     p.add_argument("--hold-out", type=_hold_out, metavar="K",
                    help="leave every K-th scan (the K-th, 2K-th, ...) out of the map, for 'slam-ogm evaluate'")
 
@@ -177,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Estimate the trajectory from the scans (kiss-icp odometry with the wheel "
                        "odometry as motion prior, gtsam pose graph with loop closures), build the forward-model "
                        "map and the ISM map, and score poses and maps against the reference where there is one.")
-    p.add_argument("log", nargs="?", type=Path, help="CARMEN log; omit to simulate --world instead")
+    p.add_argument("log", nargs="?", type=Path, help="CARMEN log or ROS bag; omit to simulate --world instead")
     add_world_args(p)
     p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
     p.add_argument("--method", choices=METHOD_CHOICES, default="dd", help="forward-model method (default dd)")
@@ -189,6 +211,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M", help="as for 'map'")
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     p.add_argument("--out", type=Path, default=Path("run_output"), help="output folder (default run_output)")
+    add_bag_args(p)
+    add_out_bag_arg(p)
+
+    p = sub.add_parser("convert", help="convert between CARMEN logs and ROS bags",
+                       description="Read a CARMEN log or a ROS bag and write it as the other (or as another bag "
+                       "format), told by OUT's name: .log/.gz = CARMEN; .mcap, .db3, .bag or a folder = ROS bag. "
+                       "Every reading and pose is kept.")
+    p.add_argument("input", type=Path, metavar="IN", help="CARMEN log (plain or gzip) or ROS bag")
+    p.add_argument("output", type=Path, metavar="OUT", help="file to write")
+    p.add_argument("--max-range", type=_RANGE, help="no-return value of the sensor (default: from the input)")
+    p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M", help="CARMEN input: as for 'map'")
+    p.add_argument("--strict", action="store_true", help="abort on the first malformed line or skipped scan")
+    add_bag_args(p)
 
     p = sub.add_parser("demo", help="simulate the built-in world and map it with every method",
                        description="Simulate the built-in cave world, map it with every method, and write the maps, "

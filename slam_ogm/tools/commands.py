@@ -28,32 +28,58 @@ def load_world_arg(args_world, size):
     return load_world(args_world, size=None if size is None else tuple(size))
 
 
-def cmd_simulate(args) -> int:
+def write_recording(path, scans, mount=(0.0, 0.0, 0.0)) -> str:
+    """Write scans as a ROS bag or a CARMEN log, told by the path; returns a note for the user ('' if none)."""
+    from ..ros import is_bag
+
+    if is_bag(path) or path.suffix.lower() in (".mcap", ".db3", ".bag"):
+        from ..datasets.rosbag_writer import write_bag
+
+        info = write_bag(path, scans, mount=mount)
+        return (f"; {info['stamps']}" if info["stamps"] else "") + \
+            " (topics " + ", ".join(f"{t} {n}" for t, n in info["topics"].items()) + ")"
     from ..datasets.carmen_writer import write_carmen
+
+    write_carmen(path, scans, mount=mount)
+    return ""
+
+
+def cmd_simulate(args) -> int:
     from ..datasets.simulated import LaserConfig, simulate
 
     world = load_world_arg(args.world, args.world_size)
     scans = simulate(world, seconds=args.seconds, seed=args.seed, laser=LaserConfig(noise_sigma=args.noise))
-    write_carmen(args.out, scans)
+    note = write_recording(args.out, scans)
     print(f"wrote {args.out}: {scans.n_scans} scans, {scans.n_rays} readings of world {world.name!r} "
-          f"({world.size[0]:g} x {world.size[1]:g} m)")
+          f"({world.size[0]:g} x {world.size[1]:g} m){note}")
     return 0
 
 
-def load_scans(args):
-    """The log's scans, with the poses that --poses asks for."""
-    from ..datasets.carmen import read_carmen
+def read_recording_arg(args, path):
+    """The Recording (CARMEN log or ROS bag) at `path`, read with the command's options."""
+    from ..datasets.recorded import read_recording
 
-    log = read_carmen(args.log, strict=args.strict, max_range=args.max_range, laser_offset=args.laser_offset)
-    scans = log.scans
-    if log.summary.n_malformed or log.summary.n_unknown or log.summary.truncated:
-        print(log.summary.describe())
+    rec = read_recording(path, strict=getattr(args, "strict", False), max_range=getattr(args, "max_range", None),
+                         laser_offset=getattr(args, "laser_offset", None), scan_topic=getattr(args, "scan_topic", None),
+                         odom_topic=getattr(args, "odom_topic", None), pose_topic=getattr(args, "pose_topic", None))
+    if rec.problems:
+        print(rec.summary.describe())
+    return rec
+
+
+def load_scans(args, rec=None):
+    """The log's scans, with the poses that --poses asks for."""
+    rec = read_recording_arg(args, args.log) if rec is None else rec
+    scans = rec.scans
     if args.poses == "log":
+        if rec.is_bag and not rec.summary.pose_source:
+            raise UserError(f"{args.log}: the bag has no odometry or pose topic, so it has no poses to map with: "
+                            "use --poses estimate, --poses FILE or --pose-topic")
         return scans
     if args.poses == "estimate":
         from ..poses.estimate import estimate_poses
 
-        if scans.odometry is not None and not scans.has_independent_odometry:
+        if scans.odometry is not None and not scans.has_independent_odometry and not rec.poses_are_odometry:
             raise UserError(f"{args.log}: its odometry fields repeat its (corrected) poses, so there is no "
                             "independent motion prior to estimate from: use --poses log, or 'slam-ogm run LOG "
                             "--odometry synthetic' to estimate from noisy odometry and score against these poses")
@@ -102,7 +128,8 @@ def cmd_map(args) -> int:
 
     config = mapping_config(args)
     truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
-    scans = load_scans(args)
+    rec = read_recording_arg(args, args.log)
+    scans = load_scans(args, rec)
     if args.hold_out:
         from ..scan_prediction import split_hold_out
 
@@ -121,6 +148,8 @@ def cmd_map(args) -> int:
                                   shape=graph.grid.shape)
     paths = publish_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
                         result=result, extra={"poses": scans.poses, **map_record(config, hold_out=args.hold_out)})
+    if args.out_bag is not None:
+        write_map_bag_arg(args.out_bag, graph, result, scans, rec.mount)
     with deferred_signals(deliver=False):  # the map is complete: an interrupt now has nothing left to stop
         print(summarise(result, graph, result.cpu_seconds))
         if metrics is not None:
@@ -156,21 +185,55 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def write_map_bag_arg(path, graph, result, scans, mount) -> None:
+    """The map, the trajectory and the scans as a ROS bag (one OccupancyGrid at the last scan's stamp)."""
+    from ..mapbag import MapUpdate, write_map_bag
+
+    counts = write_map_bag(path, [MapUpdate(None, graph.grid, result.labels, result.marginals, graph.observed)],
+                           scans=scans, mount=mount)
+    print(f"wrote {path}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+
+
+def cmd_convert(args) -> int:
+    if args.output.resolve() == args.input.resolve():
+        raise UserError(f"{args.output}: is the input; write the conversion elsewhere")
+    rec = read_recording_arg(args, args.input)
+    note = write_recording(args.output, rec.scans, rec.mount)
+    scans = rec.scans
+    print(f"wrote {args.output}: {scans.n_scans} scans of {scans.n_beams} beams, {scans.n_rays} readings"
+          f"{', odometry' if scans.odometry is not None else ''}{', ground truth' if scans.truth is not None else ''}"
+          f"{note}")
+    return 0
+
+
 def cmd_run(args) -> int:
     from .scan_to_map import scan_to_map
 
     truth_world = None
+    odometry, mount = args.odometry, (0.0, 0.0, 0.0)
     if args.log is None:
         from ..datasets.simulated import simulate
 
         truth_world = load_world_arg(args.world, args.world_size)
         scans = simulate(truth_world, seconds=args.sim_seconds, seed=args.seed)
     else:
-        from ..datasets.carmen import read_carmen
+        rec = read_recording_arg(args, args.log)
+        scans = rec.scans
+        if rec.is_bag and not rec.summary.pose_source:
+            raise UserError(f"{args.log}: the bag has no odometry or pose topic to start the estimate from or "
+                            "score it against (--pose-topic, --odom-topic)")
+        if rec.poses_are_odometry and args.odometry == "auto":
+            odometry = "log"  # a robot's bag: its wheel odometry is the prior, and the only reference
+        mount = rec.mount
+    result = scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
+                         seed=args.seed, odometry=odometry, truth_world=truth_world)
+    if args.out_bag is not None:
+        from ..mapbag import MapUpdate, write_map_bag
 
-        scans = read_carmen(args.log, laser_offset=args.laser_offset).scans
-    scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
-                seed=args.seed, odometry=args.odometry, truth_world=truth_world)
+        best = result.map_arrays[f"{args.method}_estimated"]
+        counts = write_map_bag(args.out_bag, [MapUpdate(None, *best)], trajectory=result.poses, scans=scans,
+                               mount=mount)
+        print(f"wrote {args.out_bag}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     return 0
 
 

@@ -9,7 +9,7 @@ and the truth is used only to score trajectories and maps.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,8 @@ class ScanToMapResult:
     pose_report: dict
     maps: dict
     out: Path
+    # name -> (grid, labels, marginals or None, observed): what each map is, for writers other than save_map
+    map_arrays: dict = field(default_factory=dict)
 
 
 def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution: float = 0.05,
@@ -56,6 +58,7 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
     reference_scans = scans.with_poses(reference)
     grid = build_graph(reference_scans, config).grid  # one grid for every map, so they compare cell by cell
     maps: dict[str, dict] = {}
+    map_arrays: dict[str, tuple] = {}
     panels = []
     truth = truth_world.rasterise(grid) if truth_world is not None else None
     if truth is not None:
@@ -68,6 +71,7 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
             run = map_once(graph, config, out / name, label=f"{m} ({poses_name} poses)", truth=truth,
                            extra={"poses": poses}, progress=None if progress else False)
             maps[name] = run.row
+            map_arrays[name] = (grid, run.result.labels, run.result.marginals, graph.observed)
             panels.append((name, run.image))
     plot_map_rows([("maps", panels)], [grid.extent], out / "maps.png")
     _plot_trajectories(out / "trajectory.png", grid, maps, panels, reference, est, ev.estimate.odometry.poses)
@@ -82,7 +86,8 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
     print(table)
     print(f"wrote {out}/: trajectory_estimated.txt, maps (*.pgm, *.yaml, *.png, *.npz), maps.png, trajectory.png, "
           "report.md, report.json")
-    return ScanToMapResult(poses=est, reference=reference, pose_report=pose_report, maps=maps, out=out)
+    return ScanToMapResult(poses=est, reference=reference, pose_report=pose_report, maps=maps, out=out,
+                           map_arrays=map_arrays)
 
 
 def _plot_trajectories(path, grid, maps, panels, reference, estimate, laser_odometry):

@@ -1,0 +1,128 @@
+"""Maps and trajectories as a ROS bag, for Foxglove, RViz (`ros2 bag play`) and other ROS tools.
+
+Topics:
+
+    /map          nav_msgs/OccupancyGrid, one per map update (a single map: one message). Cells are
+                  0-100 = P(occupied) in percent where the method computes marginals, else 0 (free)
+                  or 100 (occupied), as map_server publishes a trinary map; -1 where no ray went.
+    /trajectory   nav_msgs/Path in `map`: the poses up to each update.
+    /scan, /tf, /tf_static   the scans placed by the mapping poses (map -> base_link -> laser), when given.
+
+Row-major from the grid's lower-left cell, rows growing with y: the same layout as GridSpec's flat index.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .datasets.rosbag_writer import add_mount, add_scans, add_tf, scan_stamps_ns
+from .errors import UserError
+from .grid import GridSpec
+from .ros import OCCUPANCY_GRID, PATH, POSE_STAMPED, BagOutput, stamps_to_ns
+from .scans import LaserScans
+from .se2 import robot_poses
+
+MAP_TOPIC = "/map"
+TRAJECTORY_TOPIC = "/trajectory"
+MAP_FRAME = "map"
+
+
+@dataclass
+class MapUpdate:
+    """One map to publish: at `stamp` (seconds; None = at the last trajectory stamp), labels (1 = occupied) on `grid`.
+
+    probabilities: P(occupied) per cell, or None (labels give 0 / 100).
+    observed:      cells any ray touched; None = cells whose label is 0 or 1 (negative labels: unknown).
+    """
+
+    stamp: float | None
+    grid: GridSpec
+    labels: np.ndarray
+    probabilities: np.ndarray | None = None
+    observed: np.ndarray | None = None
+
+
+def occupancy_values(labels: np.ndarray, observed: np.ndarray | None = None,
+                     probabilities: np.ndarray | None = None) -> np.ndarray:
+    """(N,) int8 OccupancyGrid data: 0-100 from the probabilities (or 0 / 100 from the labels), -1 unknown."""
+    labels = np.asarray(labels).reshape(-1)
+    known = labels >= 0 if observed is None else np.asarray(observed, dtype=bool).reshape(-1)
+    if probabilities is not None:
+        p = np.asarray(probabilities, dtype=np.float64).reshape(-1)
+        if p.shape != labels.shape:
+            raise UserError(f"probabilities have {p.size} cells, labels {labels.size}")
+        value = np.rint(100.0 * np.clip(np.nan_to_num(p, nan=0.5), 0.0, 1.0))
+    else:
+        value = np.where(labels == 1, 100, 0)
+    return np.where(known, value, -1).astype(np.int8)
+
+
+def write_map_bag(path: str | os.PathLike, updates: Sequence[MapUpdate | tuple], *,
+                  trajectory: np.ndarray | None = None, trajectory_stamps: np.ndarray | None = None,
+                  scans: LaserScans | None = None, mount=(0.0, 0.0, 0.0)) -> dict:
+    """Write map updates (MapUpdate or (stamp, grid, labels, probabilities[, observed]) tuples) as a bag. Atomic.
+
+    trajectory: (T, 3) laser poses in the map frame with their stamps (s); each update gets the
+                Path of the poses up to its stamp (all of them without stamps).
+    scans:      the scans mapped, placed by `trajectory` (default their own poses).
+    mount:      the laser's (x, y, yaw) on the robot: Path and /tf hold robot poses.
+    Returns {topic: message count}.
+    """
+    updates = [u if isinstance(u, MapUpdate) else MapUpdate(*u) for u in updates]
+    if not updates:
+        raise UserError(f"{path}: no map to write")
+    if scans is not None and trajectory is None:
+        trajectory = scans.poses
+    counts: dict[str, int] = {MAP_TOPIC: 0}
+    if trajectory is not None:
+        robot = robot_poses(trajectory, mount)
+        if trajectory_stamps is None and scans is not None:
+            traj_ns = scan_stamps_ns(scans)[0]
+        elif trajectory_stamps is not None:
+            traj_ns = stamps_to_ns(trajectory_stamps)
+        else:
+            traj_ns = None
+        counts[TRAJECTORY_TOPIC] = 0
+    with BagOutput(path) as bag:
+        for u in updates:
+            if u.stamp is not None:
+                ns = int(stamps_to_ns(u.stamp))
+            else:
+                ns = int(traj_ns[-1]) if trajectory is not None and traj_ns is not None else 0
+            bag.write(MAP_TOPIC, OCCUPANCY_GRID, ns, _grid_message(bag, u, ns))
+            counts[MAP_TOPIC] += 1
+            if trajectory is not None:
+                upto = len(robot) if traj_ns is None else int(np.searchsorted(traj_ns, ns, side="right"))
+                bag.write(TRAJECTORY_TOPIC, PATH, ns, _path_message(bag, robot[:upto],
+                                                                   None if traj_ns is None else traj_ns[:upto], ns))
+                counts[TRAJECTORY_TOPIC] += 1
+        if scans is not None:
+            stamps = scan_stamps_ns(scans)[0]
+            counts["/tf_static"] = add_mount(bag, stamps[0], mount)
+            counts["/scan"] = add_scans(bag, scans, stamps)
+            counts["/tf"] = add_tf(bag, stamps, robot, MAP_FRAME)
+    return counts
+
+
+def _grid_message(bag: BagOutput, u: MapUpdate, ns: int):
+    t = bag.types
+    grid = u.grid
+    labels = np.asarray(u.labels).reshape(-1)
+    if labels.size != grid.n_cells:
+        raise UserError(f"map update at {u.stamp}: {labels.size} labels for a grid of {grid.n_cells} cells")
+    info = t["nav_msgs/msg/MapMetaData"](map_load_time=bag.time(ns), resolution=float(grid.resolution),
+                                         width=grid.nx, height=grid.ny,
+                                         origin=bag.pose(grid.origin[0], grid.origin[1], 0.0))
+    return t[OCCUPANCY_GRID](header=bag.header(ns, MAP_FRAME), info=info,
+                             data=occupancy_values(labels, u.observed, u.probabilities))
+
+
+def _path_message(bag: BagOutput, robot: np.ndarray, stamps: np.ndarray | None, ns: int):
+    t = bag.types
+    poses = [t[POSE_STAMPED](header=bag.header(int(stamps[i]) if stamps is not None else ns, MAP_FRAME),
+                             pose=bag.pose(x, y, yaw)) for i, (x, y, yaw) in enumerate(robot.tolist())]
+    return t[PATH](header=bag.header(ns, MAP_FRAME), poses=poses)
