@@ -52,7 +52,8 @@ def occupancy_values(labels: np.ndarray, observed: np.ndarray | None = None,
     labels = np.asarray(labels).reshape(-1)
     known = labels >= 0 if observed is None else np.asarray(observed, dtype=bool).reshape(-1)
     if probabilities is not None:
-        p = np.asarray(probabilities, dtype=np.float64).reshape(-1)
+        # float32 first, as the map's NPZ stores them, so both give the same percentages
+        p = np.asarray(probabilities, dtype=np.float32).astype(np.float64).reshape(-1)
         if p.shape != labels.shape:
             raise UserError(f"probabilities have {p.size} cells, labels {labels.size}")
         value = np.rint(100.0 * np.clip(np.nan_to_num(p, nan=0.5), 0.0, 1.0))

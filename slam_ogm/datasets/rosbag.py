@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 LOG_POSES_TOPIC = "/slam_ogm/poses"
 TRUTH_TOPICS = ("/ground_truth", "/base_pose_ground_truth")
 DEFAULT_BASE_FRAME = "base_link"
+_END_SLACK = 0.05  # seconds
 _FAN_TOLERANCE = 1e-6  # radians: a beam fan that moves less than this is the same fan
 
 
@@ -449,7 +450,7 @@ def _poses_at(found: _Poses, topic: str | None, times: np.ndarray, summary: BagS
     t = ns_to_seconds(stamps)
     yaw = np.unwrap(yaw_from_quaternion(rows[:, 2], rows[:, 3], rows[:, 4], rows[:, 5]))
     period = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
-    slack = 0.5 * period + 1e-6  # a scan half a message period beyond the ends takes the end pose
+    slack = min(0.5 * period, _END_SLACK) + 1e-6  # a scan just beyond the ends takes the end pose
     inside = (times >= t[0] - slack) & (times <= t[-1] + slack)
     out = np.column_stack([np.interp(times, t, rows[:, 0]), np.interp(times, t, rows[:, 1]),
                            np.interp(times, t, yaw)])

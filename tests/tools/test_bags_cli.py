@@ -1,0 +1,132 @@
+"""ROS bags through the command line: simulate/convert/map/run with bags, and the issue's targets:
+bags map to the same labels as the CARMEN path, CARMEN -> bag -> CARMEN keeps every reading and pose."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slam_ogm.datasets.carmen import read_carmen
+from slam_ogm.datasets.rosbag import read_bag
+from slam_ogm.tools.cli import main
+from tests.data import require_data
+
+RADISH = ["intel", "aces", "csail", "freiburg-101"]
+
+
+def run(argv, capsys):
+    try:
+        code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def agreement(a, b):
+    a, b = np.load(a), np.load(b)
+    assert np.array_equal(a["shape"], b["shape"]) and np.array_equal(a["origin"], b["origin"])  # identical grids
+    return float(np.mean(a["labels"] == b["labels"]))
+
+
+@pytest.fixture(scope="module")
+def sim_runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    for out in ("run.mcap", "run.log"):
+        assert main(["simulate", "--seconds", "30", "--seed", "4", "--out", str(d / out)]) == 0
+    return d
+
+
+def test_simulator_bag_maps_like_its_carmen_log(sim_runs, tmp_path, capsys):
+    for name in ("run.mcap", "run.log"):
+        code, _, err = run(["map", str(sim_runs / name), "--method", "ism", "--resolution", "0.05",
+                            "--out", str(tmp_path / name)], capsys)
+        assert code == 0, err
+    assert agreement(tmp_path / "run.mcap.npz", tmp_path / "run.log.npz") >= 0.999
+    bag = read_bag(sim_runs / "run.mcap")
+    assert bag.summary.odom_topic == "/odom" and bag.summary.truth_topic == "/ground_truth"
+    log = read_carmen(sim_runs / "run.log")
+    assert np.abs(bag.scans.odometry - log.scans.odometry)[:, :2].max() < 1e-6  # the noisy odometry is in the bag
+
+
+def test_map_out_bag_holds_grid_path_and_scans(sim_runs, tmp_path, capsys):
+    from rosbags.highlevel import AnyReader
+
+    out_bag = tmp_path / "map.mcap"
+    code, out, err = run(["map", str(sim_runs / "run.mcap"), "--method", "ism", "--resolution", "0.1",
+                          "--out", str(tmp_path / "m"), "--out-bag", str(out_bag)], capsys)
+    assert code == 0, err
+    npz = np.load(tmp_path / "m.npz")
+    with AnyReader([out_bag]) as reader:
+        topics = {t: i.msgcount for t, i in reader.topics.items()}
+        grid = next(reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()
+                    if c.topic == "/map")
+    assert topics["/map"] == 1 and topics["/trajectory"] == 1 and topics["/scan"] == npz["extra_poses"].shape[0]
+    ny, nx = npz["shape"]
+    assert (grid.info.height, grid.info.width) == (ny, nx)
+    assert (grid.info.origin.position.x, grid.info.origin.position.y) == tuple(npz["origin"])
+    data = grid.data.reshape(ny, nx)
+    observed = npz["observed"]
+    assert np.all((data == -1) == ~observed)
+    # the ISM has probabilities: percent, rounded
+    np.testing.assert_array_equal(data[observed], np.rint(100 * npz["probabilities"][observed].astype(np.float64)))
+
+
+def test_convert_both_ways_and_option_errors(sim_runs, tmp_path, capsys):
+    code, out, err = run(["convert", str(sim_runs / "run.log"), str(tmp_path / "a.db3")], capsys)
+    assert code == 0, err
+    code, out, err = run(["convert", str(tmp_path / "a.db3"), str(tmp_path / "b.bag")], capsys)
+    assert code == 0, err
+    code, out, err = run(["convert", str(tmp_path / "b.bag"), str(tmp_path / "c.log")], capsys)
+    assert code == 0, err
+    a, c = read_carmen(sim_runs / "run.log").scans, read_carmen(tmp_path / "c.log").scans
+    np.testing.assert_array_equal(a.ranges, c.ranges)
+    np.testing.assert_allclose(c.poses, a.poses, atol=1e-6)
+    np.testing.assert_allclose(c.truth, a.truth, atol=1e-6)
+    for argv, message in ((["convert", str(sim_runs / "run.log"), str(tmp_path / "x.mcap"), "--scan-topic", "/s"],
+                           "--scan-topic is for ROS bags"),
+                          (["map", str(sim_runs / "run.mcap"), "--laser-offset", "0.1", "--out", str(tmp_path / "y")],
+                           "--laser-offset is for CARMEN logs"),
+                          (["map", str(sim_runs / "run.mcap"), "--scan-topic", "/odom", "--out", str(tmp_path / "y")],
+                           "topic /odom carries nav_msgs/Odometry, not sensor_msgs/LaserScan")):
+        code, out, err = run(argv, capsys)
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "y.npz").exists()
+
+
+def test_run_on_a_robot_bag_with_odometry_only(tmp_path, capsys):
+    from slam_ogm.datasets.rosbag_writer import write_bag
+    from slam_ogm.datasets.simulated import simulate
+
+    scans = simulate("cave", seconds=15, seed=5, progress=False)
+    robot = scans.with_poses(scans.odometry)  # a robot's bag: scans and drifting odometry, nothing else
+    robot.truth = None
+    write_bag(tmp_path / "robot.mcap", robot)
+    assert read_bag(tmp_path / "robot.mcap").summary.pose_source == "odometry /odom"
+    code, out, err = run(["run", str(tmp_path / "robot.mcap"), "--method", "ism", "--resolution", "0.1",
+                          "--budget", "2", "--out", str(tmp_path / "run"), "--out-bag", str(tmp_path / "out.mcap")],
+                         capsys)
+    assert code == 0, err
+    assert (tmp_path / "run" / "report.json").exists() and read_bag(tmp_path / "out.mcap", pose_topic=None,
+                                                                    odom_topic=None, scan_topic="/scan").scans.n_scans
+
+
+@pytest.mark.parametrize("name", RADISH)
+def test_radish_bags_map_like_the_logs_and_round_trip(name, tmp_path, capsys):
+    log_path = require_data("radish", f"{name}-corrected.log.gz")
+    bag_path, back = tmp_path / f"{name}.mcap", tmp_path / f"{name}.log.gz"
+    assert run(["convert", str(log_path), str(bag_path)], capsys)[0] == 0
+    assert run(["convert", str(bag_path), str(back)], capsys)[0] == 0
+    for src, prefix in ((log_path, "log"), (bag_path, "bag")):
+        code, _, err = run(["map", str(src), "--method", "ism", "--out", str(tmp_path / prefix)], capsys)
+        assert code == 0, err
+    assert agreement(tmp_path / "bag.npz", tmp_path / "log.npz") >= 0.999
+    # CARMEN -> bag -> CARMEN: every reading and pose to the printed precision (headings modulo 2 pi)
+    a, b = read_carmen(log_path, progress=False), read_carmen(back, progress=False)
+    assert a.summary.laser_offset == pytest.approx(b.summary.laser_offset)
+    np.testing.assert_array_equal(a.scans.ranges, b.scans.ranges)
+    np.testing.assert_array_equal(a.scans.valid, b.scans.valid)
+    for p, q in ((a.scans.poses, b.scans.poses), (a.scans.odometry, b.scans.odometry)):
+        assert np.abs(p[:, :2] - q[:, :2]).max() <= 1e-6
+        assert np.abs(np.angle(np.exp(1j * (p[:, 2] - q[:, 2])))).max() <= 1e-8
+    assert a.scans.max_range == b.scans.max_range
