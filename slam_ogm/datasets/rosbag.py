@@ -38,6 +38,7 @@ from ..errors import UserError
 from ..ros import LASER_SCAN, ODOMETRY, POSE_TYPES, TF_MESSAGE, is_bag, ns_to_seconds, typestore
 from ..scans import LaserScans
 from ..se2 import se2_compose
+from . import cdr
 from .trajectory import yaw_from_quaternion
 
 log = logging.getLogger(__name__)
@@ -129,6 +130,13 @@ class _Poses:
     rows: list[tuple[float, ...]] = field(default_factory=list)  # x, y, qx, qy, qz, qw
     child_frame: str = ""
 
+    def add(self, fields, bag_ns: int) -> None:
+        stamp, child, row = fields
+        self.stamps.append(stamp if stamp else bag_ns)
+        self.rows.append(row)
+        if child and not self.child_frame:
+            self.child_frame = _frame(child)
+
 
 def read_bag(path: str | os.PathLike, *, scan_topic: str | None = None, odom_topic: str | None = None,
              pose_topic: str | None = None, truth_topic: str | None = None, strict: bool = False,
@@ -214,7 +222,16 @@ def _read(reader, path: Path, summary: BagSummary, problems: _Problems, *, scan_
     for conn, bag_ns, raw in reader.messages(connections=conns):
         role = roles[conn.topic]
         try:
-            msg = deserialize(raw, conn.msgtype)
+            fast = reader.is2 and cdr.is_fast(raw) and role != "tf"
+            if fast:
+                try:
+                    fields = cdr.laser_scan(raw) if role == "scan" else cdr.pose(raw, conn.msgtype == ODOMETRY)
+                except (ValueError, struct.error):
+                    fast = False  # let rosbags decode it, or say why it cannot
+            if not fast:
+                msg = deserialize(raw, conn.msgtype)
+                fields = _scan_fields(msg) if role == "scan" else None if role == "tf" else \
+                    _pose_fields(msg, conn.msgtype)
         except Exception as exc:  # a corrupt message: rosbags raises its own errors
             if role == "scan":
                 summary.n_undecodable += problems.skip(1, f"scan message at {bag_ns} ns cannot be decoded "
@@ -224,7 +241,7 @@ def _read(reader, path: Path, summary: BagSummary, problems: _Problems, *, scan_
                 raise UserError(f"{path}: a {conn.topic} message cannot be decoded ({_reason(exc)})") from None
             continue
         if role == "scan":
-            scan.add(msg, bag_ns)
+            scan.add(fields, bag_ns)
             if bar is not None and len(scan.stamps) % 4096 == 0:
                 bar.update(4096)
         elif role == "tf":
@@ -233,7 +250,7 @@ def _read(reader, path: Path, summary: BagSummary, problems: _Problems, *, scan_
                 transforms[_frame(tr.child_frame_id)] = (_frame(tr.header.frame_id), (t.x, t.y, t.z),
                                                          (q.x, q.y, q.z, q.w))
         else:
-            _add_pose(poses[role], msg, conn.msgtype, bag_ns)
+            poses[role].add(fields, bag_ns)
     if bar is not None:
         bar.close()
     if not scan.stamps:
@@ -288,29 +305,34 @@ class _ScanColumns:
         self.ranges: list[np.ndarray] = []
         self.frames: list[str] = []
 
-    def add(self, msg, bag_ns: int) -> None:
-        s = msg.header.stamp
-        self.stamps.append(s.sec * 1_000_000_000 + s.nanosec)
+    def add(self, fields, bag_ns: int) -> None:
+        stamp, frame, fan, ranges = fields
+        self.stamps.append(stamp)
         self.bag_stamps.append(bag_ns)
-        self.fan.append((msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max))
-        self.ranges.append(msg.ranges)
-        self.frames.append(msg.header.frame_id)
+        self.fan.append(fan)
+        self.ranges.append(ranges)
+        self.frames.append(frame)
 
 
-def _add_pose(out: _Poses, msg, msgtype: str, bag_ns: int) -> None:
+def _scan_fields(msg):
+    """What cdr.laser_scan reads, from a message rosbags decoded."""
+    s = msg.header.stamp
+    return (s.sec * 1_000_000_000 + s.nanosec, msg.header.frame_id,
+            (msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max), msg.ranges)
+
+
+def _pose_fields(msg, msgtype: str):
+    """What cdr.pose reads, from a message rosbags decoded."""
+    child = ""
     if msgtype == ODOMETRY:
-        pose = msg.pose.pose
-        if not out.child_frame:
-            out.child_frame = _frame(msg.child_frame_id)
+        pose, child = msg.pose.pose, msg.child_frame_id
     elif msgtype.endswith("PoseWithCovarianceStamped"):
         pose = msg.pose.pose
     else:
         pose = msg.pose
     s = msg.header.stamp
-    stamp = s.sec * 1_000_000_000 + s.nanosec
-    out.stamps.append(stamp if stamp else bag_ns)
     p, q = pose.position, pose.orientation
-    out.rows.append((p.x, p.y, q.x, q.y, q.z, q.w))
+    return s.sec * 1_000_000_000 + s.nanosec, child, (p.x, p.y, q.x, q.y, q.z, q.w)
 
 
 def _assemble(path: Path, summary: BagSummary, problems: _Problems, scan: _ScanColumns, poses: dict,

@@ -184,6 +184,41 @@ def bench_poses(cave_scans, quick: bool) -> dict:
     return out
 
 
+def bench_bag_reading(n_scans: int, repeats: int) -> dict:
+    """Seconds to read the same n_scans scans (with odometry and truth) from a CARMEN log and from an MCAP bag.
+
+    A 120 s cave run repeated, moved on in time, until it has n_scans scans; both files are
+    written once into a temporary folder, then each is read `repeats` times (medians).
+    """
+    import tempfile
+    from pathlib import Path
+
+    from ..datasets.carmen import read_carmen
+    from ..datasets.carmen_writer import write_carmen
+    from ..datasets.rosbag import read_bag
+    from ..datasets.rosbag_writer import write_bag
+    from ..datasets.simulated import simulate
+    from ..scans import LaserScans
+
+    base = simulate(cave_world(), seconds=120.0, seed=1, progress=False)
+    reps = -(-n_scans // base.n_scans)
+    tile = lambda a: np.concatenate([a] * reps)[:n_scans]  # noqa: E731
+    period = base.timestamps[-1] + base.timestamps[1]
+    stamps = (base.timestamps[None, :] + period * np.arange(reps)[:, None]).reshape(-1)[:n_scans]
+    scans = LaserScans(poses=tile(base.poses), ranges=tile(np.where(base.valid, base.ranges, np.nan)),
+                       angles=base.angles, max_range=base.max_range, timestamps=stamps,
+                       odometry=tile(base.odometry), truth=tile(base.truth), name="bench", _derived=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        log_path, bag_path = Path(tmp) / "bench.log", Path(tmp) / "bench.mcap"
+        write_carmen(log_path, scans)
+        write_bag(bag_path, scans)
+        t_log = _median_time(lambda: read_carmen(log_path, progress=False), repeats)
+        t_bag = _median_time(lambda: read_bag(bag_path, progress=False), repeats)
+        sizes = {"log_mb": log_path.stat().st_size / 1e6, "bag_mb": bag_path.stat().st_size / 1e6}
+    return {"scans": n_scans, "beams": scans.n_beams, "carmen_seconds": t_log, "bag_seconds": t_bag,
+            "bag_over_carmen": t_bag / t_log, "bag_microseconds_per_scan": 1e6 * t_bag / n_scans, **sizes}
+
+
 def _shared_data():
     from ..datasets.locate import candidate_roots, data_root
 
@@ -243,7 +278,7 @@ def bench_warm_start(scans, quick: bool) -> dict:
 
 
 def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, budget: float = 30.0,
-              poses: bool = True) -> dict:
+              poses: bool = True, bags: bool = True) -> dict:
     from ..datasets.simulated import simulate
 
     world = cave_world()
@@ -264,6 +299,8 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
         figures["srmp_warm_start"] = bench_warm_start(scans, quick)
     if poses:
         figures["poses"] = bench_poses(scans, quick)
+    if bags:
+        figures["bag_reading"] = bench_bag_reading(20_000 if quick else 100_000, repeats)
     print(format_bench(figures))
     return figures
 
@@ -307,6 +344,10 @@ def format_bench(f: dict) -> str:
         if "map_f1_true_poses_bp_max" in p:
             lines.append(f"| poses {name}: map F1 true / estimated poses (bp-max) | {p['map_f1_true_poses_bp_max']:.3f}"
                          f" / {p['map_f1_estimated_poses_bp_max']:.3f} | within 0.05 |")
+    b = f.get("bag_reading")
+    if b:
+        lines.append(f"| reading {b['scans'] // 1000} k scans: MCAP bag / CARMEN log | {b['bag_seconds']:.2f} s / "
+                     f"{b['carmen_seconds']:.2f} s = {b['bag_over_carmen']:.2f} x | <= 1.5 x |")
     return "\n".join(lines)
 
 

@@ -255,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solvers", action=argparse.BooleanOptionalAction, default=True, help="include the solvers")
     p.add_argument("--poses", action=argparse.BooleanOptionalAction, default=True,
                    help="include pose estimation (kiss-icp + gtsam) on the cave run and intel")
+    p.add_argument("--bags", action=argparse.BooleanOptionalAction, default=True,
+                   help="include reading 100 k scans from an MCAP bag against the same CARMEN log")
     p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="CPU seconds per solver (default 30)")
     return parser
 

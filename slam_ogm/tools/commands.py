@@ -260,7 +260,7 @@ def cmd_bench(args) -> int:
 
     ensure_dir(args.json.parent)  # fail before the benchmark, not after it
     figures = run_bench(repeats=args.repeats, quick=args.quick, solvers=args.solvers, budget=args.budget,
-                        poses=args.poses)
+                        poses=args.poses, bags=args.bags)
     write_json(args.json, figures)
     print(f"wrote {args.json}")
     return 0

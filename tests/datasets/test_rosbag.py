@@ -245,3 +245,27 @@ def test_truncated_and_garbage_bags_are_one_line_errors(sim, tmp_path):
         read_bag(tmp_path / "cut.mcap")
     with pytest.raises(UserError, match="no such bag"):
         read_bag(tmp_path / "missing.mcap")
+
+
+def test_cdr_fast_path_reads_what_rosbags_decodes(tmp_path, monkeypatch):
+    import slam_ogm.datasets.cdr as cdr
+
+    msgs = [tf_static("base_link", "laser_frame_long_name", 0.2, 0.1, 0.3), odom(0, 0.5, 0.25, 0.1, child="bf"),
+            odom(NS, 1.0, 0.0, -0.2, child="bf"), pose_stamped(0, 5.0, 5.0, 0.7), pose_stamped(NS, 7.0, 5.0, 0.9),
+            ("/pc", "geometry_msgs/msg/PoseWithCovarianceStamped", 0, T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+                header=_header(0, "m"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(1.0, 2.0, 0.3),
+                                                                                       covariance=np.zeros(36)))),
+            ("/pc", "geometry_msgs/msg/PoseWithCovarianceStamped", NS, T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+                header=_header(NS, "m"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(3.0, 2.0, 0.5),
+                                                                                        covariance=np.zeros(36)))),
+            scan(NS // 3, [1.0, 2.5, np.inf], frame="laser_frame_long_name"), scan(NS // 2, [3.0, 0.5, 1.5], frame="x")]
+    path = make_bag(tmp_path / "cdr.mcap", msgs)
+    for topic in ("/slam/pose", "/pc"):
+        fast = read_bag(path, pose_topic=topic)
+        monkeypatch.setattr(cdr, "is_fast", lambda raw: False)
+        slow = read_bag(path, pose_topic=topic)
+        monkeypatch.undo()
+        for name in ("poses", "odometry", "ranges", "timestamps", "angles"):
+            np.testing.assert_array_equal(getattr(fast.scans, name), getattr(slow.scans, name))
+        assert fast.summary.laser_mount == slow.summary.laser_mount and fast.summary.base_frame == "bf"
+        assert fast.summary.frame_id == "laser_frame_long_name"

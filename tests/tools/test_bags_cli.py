@@ -118,7 +118,8 @@ def test_radish_bags_map_like_the_logs_and_round_trip(name, tmp_path, capsys):
     assert run(["convert", str(log_path), str(bag_path)], capsys)[0] == 0
     assert run(["convert", str(bag_path), str(back)], capsys)[0] == 0
     for src, prefix in ((log_path, "log"), (bag_path, "bag")):
-        code, _, err = run(["map", str(src), "--method", "ism", "--out", str(tmp_path / prefix)], capsys)
+        code, _, err = run(["map", str(src), "--method", "ism", "--resolution", "0.1", "--out",
+                            str(tmp_path / prefix)], capsys)
         assert code == 0, err
     assert agreement(tmp_path / "bag.npz", tmp_path / "log.npz") >= 0.999
     # CARMEN -> bag -> CARMEN: every reading and pose to the printed precision (headings modulo 2 pi)
