@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "(m); with --truth, the occupied F1 with 0, 1 and 2 cells of tolerance. Prints key=value "
                        "figures on one line.")
     p.add_argument("map", type=Path, help="the map's .yaml (its .npz beside it records the model and hold-out)")
-    p.add_argument("--log", required=True, type=Path, help="the CARMEN log the map was built from")
+    p.add_argument("--log", required=True, type=Path, help="the CARMEN log or ROS bag the map was built from")
     p.add_argument("--hold-out", type=_hold_out, metavar="K",
                    help="score the scans 'map --hold-out K' left out (default: what the map recorded)")
     p.add_argument("--truth", help="ground-truth floor plan (bitmap or built-in name) in the log's frame")

@@ -149,7 +149,8 @@ def cmd_map(args) -> int:
     paths = publish_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
                         result=result, extra={"poses": scans.poses, **map_record(config, hold_out=args.hold_out)})
     if args.out_bag is not None:
-        write_map_bag_arg(args.out_bag, graph, result, scans, rec.mount)
+        write_map_bag_arg(args.out_bag, (graph.grid, result.labels, result.marginals, graph.observed), scans,
+                          rec.mount)
     with deferred_signals(deliver=False):  # the map is complete: an interrupt now has nothing left to stop
         print(summarise(result, graph, result.cpu_seconds))
         if metrics is not None:
@@ -162,7 +163,7 @@ def cmd_map(args) -> int:
 def cmd_evaluate(args) -> int:
     import json
 
-    from ..datasets.carmen import read_carmen
+    from ..datasets.recorded import read_recording
     from .evaluate import evaluate_map, format_figures
 
     truth_world = None
@@ -170,7 +171,7 @@ def cmd_evaluate(args) -> int:
         truth_world = load_world_arg(args.truth, args.world_size)
     elif args.world_size:
         raise UserError("--world-size is the size of the --truth bitmap: give --truth too")
-    log = read_carmen(args.log, max_range=args.max_range, laser_offset=args.laser_offset)
+    log = read_recording(args.log, max_range=args.max_range, laser_offset=args.laser_offset)
     figures = evaluate_map(args.map, log.scans, hold_out=args.hold_out, truth_world=truth_world,
                            poses=args.poses)
     if args.json is not None:
@@ -185,12 +186,12 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def write_map_bag_arg(path, graph, result, scans, mount) -> None:
-    """The map, the trajectory and the scans as a ROS bag (one OccupancyGrid at the last scan's stamp)."""
+def write_map_bag_arg(path, layers, scans, mount, trajectory=None) -> None:
+    """A map (grid, labels, marginals, observed), its trajectory (default the scan poses) and the scans as a
+    ROS bag: one OccupancyGrid at the last scan's stamp."""
     from ..mapbag import MapUpdate, write_map_bag
 
-    counts = write_map_bag(path, [MapUpdate(None, graph.grid, result.labels, result.marginals, graph.observed)],
-                           scans=scans, mount=mount)
+    counts = write_map_bag(path, [MapUpdate(None, *layers)], trajectory=trajectory, scans=scans, mount=mount)
     print(f"wrote {path}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
 
 
@@ -228,12 +229,8 @@ def cmd_run(args) -> int:
     result = scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
                          seed=args.seed, odometry=odometry, truth_world=truth_world)
     if args.out_bag is not None:
-        from ..mapbag import MapUpdate, write_map_bag
-
-        best = result.map_arrays[f"{args.method}_estimated"]
-        counts = write_map_bag(args.out_bag, [MapUpdate(None, *best)], trajectory=result.poses, scans=scans,
-                               mount=mount)
-        print(f"wrote {args.out_bag}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+        write_map_bag_arg(args.out_bag, result.map_arrays[f"{args.method}_estimated"], scans, mount,
+                          trajectory=result.poses)
     return 0
 
 
