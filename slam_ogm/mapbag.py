@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .datasets.rosbag_writer import add_mount, add_scans, add_tf, scan_stamps_ns
+from .datasets.rosbag_writer import mount_messages, scan_messages, scan_stamps_ns, tf_messages
 from .errors import UserError
 from .grid import GridSpec
 from .ros import OCCUPANCY_GRID, PATH, POSE_STAMPED, BagOutput, stamps_to_ns
@@ -78,35 +78,32 @@ def write_map_bag(path: str | os.PathLike, updates: Sequence[MapUpdate | tuple],
         raise UserError(f"{path}: no map to write")
     if scans is not None and trajectory is None:
         trajectory = scans.poses
-    counts: dict[str, int] = {MAP_TOPIC: 0}
+    robot = traj_ns = None
     if trajectory is not None:
         robot = robot_poses(trajectory, mount)
-        if trajectory_stamps is None and scans is not None:
-            traj_ns = scan_stamps_ns(scans)[0]
-        elif trajectory_stamps is not None:
+        if trajectory_stamps is not None:
             traj_ns = stamps_to_ns(trajectory_stamps)
-        else:
-            traj_ns = None
-        counts[TRAJECTORY_TOPIC] = 0
+        elif scans is not None:
+            traj_ns = scan_stamps_ns(scans)[0]
+    end_ns = int(traj_ns[-1]) if traj_ns is not None else 0
+    stamped = sorted(((end_ns if u.stamp is None else int(stamps_to_ns(u.stamp)), i) for i, u in enumerate(updates)))
     with BagOutput(path) as bag:
-        for u in updates:
-            if u.stamp is not None:
-                ns = int(stamps_to_ns(u.stamp))
-            else:
-                ns = int(traj_ns[-1]) if trajectory is not None and traj_ns is not None else 0
-            bag.write(MAP_TOPIC, OCCUPANCY_GRID, ns, _grid_message(bag, u, ns))
-            counts[MAP_TOPIC] += 1
-            if trajectory is not None:
-                upto = len(robot) if traj_ns is None else int(np.searchsorted(traj_ns, ns, side="right"))
-                bag.write(TRAJECTORY_TOPIC, PATH, ns, _path_message(bag, robot[:upto],
-                                                                   None if traj_ns is None else traj_ns[:upto], ns))
-                counts[TRAJECTORY_TOPIC] += 1
+        streams = [_map_messages(bag, [(ns, updates[i]) for ns, i in stamped], robot, traj_ns)]
         if scans is not None:
             stamps = scan_stamps_ns(scans)[0]
-            counts["/tf_static"] = add_mount(bag, stamps[0], mount)
-            counts["/scan"] = add_scans(bag, scans, stamps)
-            counts["/tf"] = add_tf(bag, stamps, robot, MAP_FRAME)
-    return counts
+            streams += [mount_messages(bag, stamps[0], mount), scan_messages(bag, scans, stamps),
+                        tf_messages(bag, stamps, robot, MAP_FRAME)]
+        return bag.write_in_time_order(*streams)
+
+
+def _map_messages(bag: BagOutput, updates, robot: np.ndarray | None, traj_ns: np.ndarray | None):
+    """Per update: the OccupancyGrid, then the Path of the poses up to its stamp."""
+    for ns, u in updates:
+        yield ns, MAP_TOPIC, OCCUPANCY_GRID, _grid_message(bag, u, ns)
+        if robot is not None:
+            upto = len(robot) if traj_ns is None else int(np.searchsorted(traj_ns, ns, side="right"))
+            yield ns, TRAJECTORY_TOPIC, PATH, _path_message(bag, robot[:upto],
+                                                            None if traj_ns is None else traj_ns[:upto], ns)
 
 
 def _grid_message(bag: BagOutput, u: MapUpdate, ns: int):

@@ -13,6 +13,7 @@ target, and only a complete bag is renamed into place.
 
 from __future__ import annotations
 
+import heapq
 import os
 import shutil
 from pathlib import Path
@@ -133,6 +134,15 @@ class BagOutput:
             conn = self._connections[key] = self._writer.add_connection(topic, msgtype, typestore=self.store,
                                                                         **extra)
         self._writer.write(conn, int(ns), self._serialize(message, msgtype))
+
+    def write_in_time_order(self, *streams) -> dict[str, int]:
+        """Write message streams, each yielding (ns, topic, msgtype, message) in time order, merged as a
+        recorder would have written them; returns the count per topic (in order of first appearance)."""
+        counts: dict[str, int] = {}
+        for ns, topic, msgtype, message in heapq.merge(*streams, key=lambda m: m[0]):
+            self.write(topic, msgtype, ns, message)
+            counts[topic] = counts.get(topic, 0) + 1
+        return counts
 
     def __enter__(self) -> "BagOutput":
         from rosbags.rosbag1 import Writer as Writer1

@@ -28,7 +28,7 @@ class Recording:
         """Whether the reader skipped anything the user should hear about."""
         s = self.summary
         if self.is_bag:
-            return bool(s.n_skipped or s.n_pose_backwards)
+            return bool(s.n_skipped or s.n_pose_backwards or s.truncated)
         return bool(s.n_malformed or s.n_unknown or s.truncated)
 
 

@@ -29,6 +29,8 @@ import logging
 import math
 import os
 import struct
+import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,6 +78,7 @@ class BagSummary:
     n_skipped_backwards: int = 0
     n_skipped_no_pose: int = 0
     n_undecodable: int = 0
+    truncated: str = ""              # why the file was read only up to some point ('' if whole)
     n_pose_backwards: int = 0
     n_no_return: int = 0
     n_too_close: int = 0
@@ -150,8 +153,6 @@ def read_bag(path: str | os.PathLike, *, scan_topic: str | None = None, odom_top
                 child_frame_id, else base_link).
     strict: raise at the first skipped scan or pose message instead of counting it.
     """
-    from rosbags.highlevel import AnyReader
-
     path = Path(path)
     if not path.exists():
         raise UserError(f"{path}: no such bag")
@@ -162,20 +163,87 @@ def read_bag(path: str | os.PathLike, *, scan_topic: str | None = None, odom_top
             raise UserError(f"{name} must be a positive number, got {value}")
     summary = BagSummary(path=str(path))
     problems = _Problems(path, strict)
+    options = dict(scan_topic=scan_topic, odom_topic=odom_topic, pose_topic=pose_topic, truth_topic=truth_topic,
+                   max_range=max_range, min_range=min_range, base_frame=base_frame, progress=progress)
     try:
-        reader = AnyReader([path], default_typestore=typestore())
+        return _read_file(path, path, summary, problems, options)
+    except _Unreadable as exc:
+        if strict or not exc.truncated or path.suffix.lower() != ".mcap" or not path.is_file():
+            raise UserError(f"{path}: not a readable bag ({exc.reason})") from None
+    # A recording cut short (the robot lost power): read the records before the damage.
+    with _mcap_cut_at_damage(path, summary) as copy:
+        try:
+            return _read_file(copy, path, summary, problems, options)
+        except (_Unreadable, UserError) as exc:
+            why = exc.reason if isinstance(exc, _Unreadable) else str(exc).removeprefix(f"{path}: ")
+            raise UserError(f"{path}: {summary.truncated}, and the records before it give no scans ({why})") from None
+
+
+class _Unreadable(Exception):
+    def __init__(self, exc: BaseException) -> None:
+        self.reason = _reason(exc)
+        self.truncated = self.reason.endswith("truncated or damaged")
+
+
+def _read_file(open_path: Path, path: Path, summary: BagSummary, problems: _Problems, options: dict) -> BagLog:
+    """read_bag's work on `open_path` (the bag, or a repaired copy of it); the errors of rosbags as _Unreadable."""
+    from rosbags.highlevel import AnyReader
+
+    try:
+        reader = AnyReader([open_path], default_typestore=typestore())
         with reader:
-            return _read(reader, path, summary, problems, scan_topic=scan_topic, odom_topic=odom_topic,
-                         pose_topic=pose_topic, truth_topic=truth_topic, max_range=max_range,
-                         min_range=min_range, base_frame=base_frame, progress=progress)
+            return _read(reader, path, summary, problems, **options)
     except UserError:
         raise
     except (OSError, EOFError, struct.error, ValueError, KeyError, IndexError, AssertionError, TypeError) as exc:
-        raise UserError(f"{path}: not a readable bag ({_reason(exc)})") from None
+        raise _Unreadable(exc) from None
     except Exception as exc:  # rosbags' own error classes (reader, serde, typesys) have no common base
         if type(exc).__module__.startswith("rosbags"):
-            raise UserError(f"{path}: not a readable bag ({_reason(exc)})") from None
+            raise _Unreadable(exc) from None
         raise
+
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@contextmanager
+def _mcap_cut_at_damage(path: Path, summary: BagSummary):
+    """A temporary copy of a damaged MCAP file ending after its last complete record, closed properly.
+
+    An MCAP file is a magic, then records (opcode byte, uint64 length, body), then a footer
+    and the magic again. The copy keeps the whole records and adds an empty DataEnd, a footer
+    without a summary (readers then scan the records) and the magic.
+    """
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        if f.read(8) != _MCAP_MAGIC:
+            raise UserError(f"{path}: not a readable bag (not an MCAP file: its first bytes are not the MCAP magic)")
+        pos = 8
+        while pos + 9 <= size:
+            f.seek(pos)
+            head = f.read(9)
+            op, length = head[0], struct.unpack_from("<Q", head, 1)[0]
+            if op in (0x0F, 0x02) or pos + 9 + length > size:  # DataEnd/Footer: the data ends here
+                break
+            pos += 9 + length
+        if pos <= 8:
+            raise UserError(f"{path}: not a readable bag (the MCAP file is cut off before its first record)")
+        with tempfile.TemporaryDirectory(prefix="slam_ogm_mcap_") as tmp:
+            copy = Path(tmp) / "repaired.mcap"
+            with open(copy, "wb") as out:
+                f.seek(0)
+                remaining = pos
+                while remaining:
+                    block = f.read(min(remaining, 1 << 24))
+                    out.write(block)
+                    remaining -= len(block)
+                out.write(b"\x0f" + struct.pack("<QI", 4, 0))                  # DataEnd, no CRC
+                out.write(b"\x02" + struct.pack("<QQQI", 20, 0, 0, 0))         # Footer, no summary
+                out.write(_MCAP_MAGIC)
+            summary.truncated = f"the MCAP file is truncated or damaged after byte {pos} of {size}"
+            summary.notes.append(summary.truncated + ": read the records before it")
+            log.warning("%s: %s; reading the %d bytes before it", path, summary.truncated, pos)
+            yield copy
 
 
 def _reason(exc: BaseException) -> str:
@@ -196,8 +264,9 @@ def _read(reader, path: Path, summary: BagSummary, problems: _Problems, *, scan_
         pose_topic = LOG_POSES_TOPIC
     pose_conns, summary.pose_topic = _pick_topic(path, topics, pose_topic, POSE_TYPES, "--pose-topic",
                                                   required=False, auto=False)
-    if truth_topic is None:
-        truth_topic = next((t for t in TRUTH_TOPICS if t in topics), None)
+    if truth_topic is None:  # a conventional name, used only when it carries poses
+        truth_topic = next((t for t in TRUTH_TOPICS if t in topics
+                            and any(c.msgtype in POSE_TYPES for c in topics[t].connections)), None)
     truth_conns, summary.truth_topic = _pick_topic(path, topics, truth_topic, POSE_TYPES, "--truth-topic",
                                                     required=False, auto=False)
     taken = {summary.pose_topic, summary.truth_topic}

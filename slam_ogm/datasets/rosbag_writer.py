@@ -6,9 +6,8 @@ Topics (the names a ROS 2 robot uses):
                       readings keep their value at or above range_max), dropped readings as NaN
     /odom             nav_msgs/Odometry of base_link in `odom`: the wheel odometry (or the poses
                       when the scans have none), and the same as /tf odom -> base_link
-    /slam_ogm/poses   geometry_msgs/PoseStamped in `map`: the log's own poses, when they are not
-                      the odometry (a simulated run's true poses, a corrected log's); read_bag
-                      takes them as the scan poses
+    /slam_ogm/poses   geometry_msgs/PoseStamped in `map`: the log's own poses (a simulated run's
+                      true poses, a corrected log's); read_bag takes them as the scan poses
     /ground_truth     nav_msgs/Odometry: ground truth, when the scans have it
     /tf_static        base_link -> laser: the laser mount
 
@@ -69,28 +68,27 @@ def write_bag(path: str | os.PathLike, scans: LaserScans, *, mount=(0.0, 0.0, 0.
     if odometry is not None and (odometry.shape != (scans.n_scans, 3) or not np.all(np.isfinite(odometry))):
         raise UserError(f"{path}: odometry must be ({scans.n_scans}, 3) finite poses")
     odom = scans.poses if odometry is None else odometry
-    counts: dict[str, int] = {}
     with BagOutput(path) as bag:
-        counts["/tf_static"] = add_mount(bag, stamps[0], mount)
-        counts[SCAN_TOPIC] = add_scans(bag, scans, stamps)
-        counts[ODOM_TOPIC] = add_poses(bag, ODOM_TOPIC, ODOMETRY, stamps, robot_poses(odom, mount), "odom")
-        counts["/tf"] = add_tf(bag, stamps, robot_poses(odom, mount), "odom")
-        if odometry is not None and not np.array_equal(scans.poses, odometry):
-            counts[LOG_POSES_TOPIC] = add_poses(bag, LOG_POSES_TOPIC, POSE_STAMPED, stamps,
-                                                robot_poses(scans.poses, mount), "map")
+        odom_robot = robot_poses(odom, mount)
+        streams = [mount_messages(bag, stamps[0], mount), scan_messages(bag, scans, stamps),
+                   pose_messages(bag, ODOM_TOPIC, ODOMETRY, stamps, odom_robot, "odom"),
+                   tf_messages(bag, stamps, odom_robot, "odom"),
+                   # Always, even when they equal the odometry: a corrected log's odometry fields repeat
+                   # its poses, and read back without this topic they would pass for a real motion prior.
+                   pose_messages(bag, LOG_POSES_TOPIC, POSE_STAMPED, stamps, robot_poses(scans.poses, mount), "map")]
         if scans.truth is not None:
-            counts[TRUTH_TOPIC] = add_poses(bag, TRUTH_TOPIC, ODOMETRY, stamps, robot_poses(scans.truth, mount), "map")
+            streams.append(pose_messages(bag, TRUTH_TOPIC, ODOMETRY, stamps, robot_poses(scans.truth, mount), "map"))
+        counts = bag.write_in_time_order(*streams)
     return {"topics": counts, "stamps": stamp_note}
 
 
-def add_mount(bag: BagOutput, stamp_ns: int, mount, base_frame: str = BASE_FRAME) -> int:
+def mount_messages(bag: BagOutput, stamp_ns: int, mount, base_frame: str = BASE_FRAME):
     """/tf_static base_link -> laser: one message, latched."""
     tf = bag.types[TF_MESSAGE](transforms=[bag.transform(stamp_ns, base_frame, LASER_FRAME, *mount)])
-    bag.write("/tf_static", TF_MESSAGE, stamp_ns, tf)
-    return 1
+    yield int(stamp_ns), "/tf_static", TF_MESSAGE, tf
 
 
-def add_scans(bag: BagOutput, scans: LaserScans, stamps: np.ndarray, topic: str = SCAN_TOPIC) -> int:
+def scan_messages(bag: BagOutput, scans: LaserScans, stamps: np.ndarray, topic: str = SCAN_TOPIC):
     """One sensor_msgs/LaserScan per scan, in frame `laser`."""
     angles = scans.angles
     k = scans.n_beams
@@ -106,12 +104,11 @@ def add_scans(bag: BagOutput, scans: LaserScans, stamps: np.ndarray, topic: str 
                  range_max=float(scans.max_range), intensities=no_intensities)
     for t in range(scans.n_scans):
         ns = int(stamps[t])
-        bag.write(topic, LASER_SCAN, ns, msg_type(header=bag.header(ns, LASER_FRAME), ranges=ranges[t], **fixed))
-    return scans.n_scans
+        yield ns, topic, LASER_SCAN, msg_type(header=bag.header(ns, LASER_FRAME), ranges=ranges[t], **fixed)
 
 
-def add_poses(bag: BagOutput, topic: str, msgtype: str, stamps: np.ndarray, robot: np.ndarray,
-              frame: str, child: str = BASE_FRAME) -> int:
+def pose_messages(bag: BagOutput, topic: str, msgtype: str, stamps: np.ndarray, robot: np.ndarray,
+                  frame: str, child: str = BASE_FRAME):
     """One nav_msgs/Odometry or geometry_msgs/PoseStamped per pose."""
     t = bag.types
     if msgtype == ODOMETRY:
@@ -130,15 +127,12 @@ def add_poses(bag: BagOutput, topic: str, msgtype: str, stamps: np.ndarray, robo
             return t[POSE_STAMPED](header=bag.header(ns, frame), pose=pose)
     for i, (x, y, yaw) in enumerate(robot.tolist()):
         ns = int(stamps[i])
-        bag.write(topic, msgtype, ns, build(ns, bag.pose(x, y, yaw)))
-    return len(robot)
+        yield ns, topic, msgtype, build(ns, bag.pose(x, y, yaw))
 
 
-def add_tf(bag: BagOutput, stamps: np.ndarray, robot: np.ndarray, parent: str,
-           child: str = BASE_FRAME) -> int:
+def tf_messages(bag: BagOutput, stamps: np.ndarray, robot: np.ndarray, parent: str, child: str = BASE_FRAME):
     """/tf parent -> base_link at every stamp, so viewers place the scans."""
     tf = bag.types[TF_MESSAGE]
     for i, (x, y, yaw) in enumerate(robot.tolist()):
         ns = int(stamps[i])
-        bag.write("/tf", TF_MESSAGE, ns, tf(transforms=[bag.transform(ns, parent, child, x, y, yaw)]))
-    return len(robot)
+        yield ns, "/tf", TF_MESSAGE, tf(transforms=[bag.transform(ns, parent, child, x, y, yaw)])

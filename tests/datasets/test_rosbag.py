@@ -230,19 +230,36 @@ def test_fan_changing_mid_bag_and_stamps_going_backwards_are_counted_skips(tmp_p
         read_bag(path, strict=True)
 
 
-def test_truncated_and_garbage_bags_are_one_line_errors(sim, tmp_path):
+def test_truncated_mcap_is_read_up_to_the_damage(tmp_path):
+    long = simulate("cave", seconds=60, seed=2, progress=False)  # several 1 MB chunks
+    good = tmp_path / "g.mcap"
+    write_bag(good, long)
+    data = good.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    bag = read_bag(cut)
+    n = bag.scans.n_scans
+    assert 0.2 * long.n_scans < n < 0.8 * long.n_scans
+    np.testing.assert_array_equal(bag.scans.ranges, long.ranges[:n])  # the scans before the damage, unchanged
+    assert "truncated or damaged after byte" in bag.summary.describe()
+    with pytest.raises(UserError, match="truncated or damaged"):
+        read_bag(cut, strict=True)
+    cut.write_bytes(data[:2000])  # inside the first chunk: nothing to read
+    with pytest.raises(UserError, match="truncated or damaged after byte .* give no scans"):
+        read_bag(cut)
+
+
+def test_garbage_bags_are_one_line_errors(sim, tmp_path):
     good = tmp_path / "g.mcap"
     write_bag(good, sim)
     data = good.read_bytes()
-    for name, blob in (("cut.mcap", data[: len(data) // 2]), ("junk.mcap", b"not a bag at all" * 10),
-                       ("empty.mcap", b""), ("cut.bag", b"#ROSBAG V2.0\n" + data[100:400])):
+    for name, blob in (("junk.mcap", b"not a bag at all" * 10), ("empty.mcap", b""),
+                       ("cut.bag", b"#ROSBAG V2.0\n" + data[100:400]), ("cut.db3", data[:3000])):
         p = tmp_path / name
         p.write_bytes(blob)
         with pytest.raises(UserError) as err:
             read_bag(p)
         assert str(err.value).startswith(f"{p}: not a readable bag") and "\n" not in str(err.value)
-    with pytest.raises(UserError, match="truncated or damaged"):
-        read_bag(tmp_path / "cut.mcap")
     with pytest.raises(UserError, match="no such bag"):
         read_bag(tmp_path / "missing.mcap")
 

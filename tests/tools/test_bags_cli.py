@@ -95,13 +95,15 @@ def test_convert_both_ways_and_option_errors(sim_runs, tmp_path, capsys):
 
 
 def test_run_on_a_robot_bag_with_odometry_only(tmp_path, capsys):
-    from slam_ogm.datasets.rosbag_writer import write_bag
+    from slam_ogm.datasets.rosbag_writer import pose_messages, scan_messages, scan_stamps_ns
     from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.ros import ODOMETRY, BagOutput
 
     scans = simulate("cave", seconds=15, seed=5, progress=False)
-    robot = scans.with_poses(scans.odometry)  # a robot's bag: scans and drifting odometry, nothing else
-    robot.truth = None
-    write_bag(tmp_path / "robot.mcap", robot)
+    stamps = scan_stamps_ns(scans)[0]
+    with BagOutput(tmp_path / "robot.mcap") as bag:  # a robot's bag: scans and drifting odometry, nothing else
+        bag.write_in_time_order(scan_messages(bag, scans, stamps),
+                                pose_messages(bag, "/odom", ODOMETRY, stamps, scans.odometry, "odom"))
     assert read_bag(tmp_path / "robot.mcap").summary.pose_source == "odometry /odom"
     code, out, err = run(["run", str(tmp_path / "robot.mcap"), "--method", "ism", "--resolution", "0.1",
                           "--budget", "2", "--out", str(tmp_path / "run"), "--out-bag", str(tmp_path / "out.mcap")],
@@ -122,6 +124,9 @@ def test_radish_bags_map_like_the_logs_and_round_trip(name, tmp_path, capsys):
                             str(tmp_path / prefix)], capsys)
         assert code == 0, err
     assert agreement(tmp_path / "bag.npz", tmp_path / "log.npz") >= 0.999
+    # the bag still knows that a corrected log's odometry is no motion prior
+    code, _, err = run(["map", str(bag_path), "--poses", "estimate", "--out", str(tmp_path / "e")], capsys)
+    assert code == 2 and "repeat its (corrected) poses" in err
     # CARMEN -> bag -> CARMEN: every reading and pose to the printed precision (headings modulo 2 pi)
     a, b = read_carmen(log_path, progress=False), read_carmen(back, progress=False)
     assert a.summary.laser_offset == pytest.approx(b.summary.laser_offset)
