@@ -30,11 +30,13 @@ from typing import IO, Any
 
 import numpy as np
 
+from . import limits
 from .atomic import AtomicFileSet, jsonable, locked
 from .flatyaml import NUMBER_RE, YamlEntry, dump_flat_yaml, parse_flat_yaml  # noqa: F401 (re-exported)
 from .inputs import read_input
 from .errors import UserError
 from .grid import GridSpec
+from .maprecord import yaml_comment
 from .solvers.base import TRACE_COLUMNS
 
 
@@ -117,10 +119,12 @@ def _pgm_header(data: bytes, source: str) -> tuple[bytes, int, int, int, int]:
         if not token.isdigit():
             got = token.decode("latin-1") if token else "end of file"
             raise UserError(f"{source}: bad PGM header: {names[len(values)]} must be a positive integer, got {got!r}")
-        values.append(int(token))
+        values.append(int(token) if len(token) <= 12 else 10 ** 12)  # no 5000-digit int() (ValueError)
     width, height, maxval = values
-    if width <= 0 or height <= 0:
-        raise UserError(f"{source}: bad PGM header: size {width} x {height} must be positive")
+    for side in (width, height):
+        why = limits.IMAGE_SIDE.problem(side)
+        if why is not None:
+            raise UserError(f"{source}: bad PGM header: image side {why}")
     if not 0 < maxval <= 255:
         raise UserError(f"{source}: bad PGM header: maxval {maxval} is not supported (1..255, 8-bit only)")
     if pos >= len(data) or not data[pos:pos + 1].isspace():
@@ -164,7 +168,7 @@ def _read_image(path: Path) -> tuple[np.ndarray, int]:
     try:
         with Image.open(path) as im:
             arr = np.asarray(im.convert("RGB") if im.mode not in ("L", "RGB") else im)
-    except OSError as e:
+    except Exception as e:  # Pillow raises OSError, ValueError, DecompressionBombError, SyntaxError...
         raise UserError(f"{path}: cannot read PNG: {e}") from None
     if arr.ndim == 3:
         arr = arr.astype(np.float64).mean(axis=2).round().astype(np.uint8)  # map_server averages the channels
@@ -179,7 +183,7 @@ def _image_size(path: Path) -> tuple[int, int]:
         try:
             with Image.open(path) as im:  # lazy: reads the header only
                 width, height = im.size
-        except OSError as e:
+        except Exception as e:  # Pillow raises OSError, ValueError, DecompressionBombError, SyntaxError...
             raise UserError(f"{path}: cannot read PNG: {e}") from None
         return height, width
     try:
@@ -228,10 +232,15 @@ def read_map_yaml(yaml_path: str | os.PathLike) -> MapMeta:
     if isinstance(image.raw, list) or not image.raw:
         raise UserError(f"{source}:{image.line}: field 'image' must be a file name, got {image.raw!r}")
     resolution = _number(entries, "resolution", source)
-    if not (math.isfinite(resolution) and resolution > 0):
-        raise UserError(f"{source}:{entries['resolution'].line}: field 'resolution' must be positive, got {resolution}")
+    why = limits.RESOLUTION.problem(resolution)
+    if why is not None:
+        raise UserError(f"{source}:{entries['resolution'].line}: field 'resolution' {why}")
     x0, y0, yaw = _number_list(entries, "origin", source, 3)
-    if abs(yaw) > 1e-9:
+    for value in (x0, y0):
+        why = limits.COORDINATE.problem(value)
+        if why is not None:
+            raise UserError(f"{source}:{entries['origin'].line}: field 'origin' {why}")
+    if not abs(yaw) <= 1e-9:
         raise UserError(f"{source}:{entries['origin'].line}: field 'origin' has yaw {yaw}: rotated maps are not "
                         "supported (the grid is axis-aligned)")
     negate = _number(entries, "negate", source, default=0)
@@ -302,7 +311,7 @@ def _file_generation(path: Path) -> str | None:
     """The generation id one file of a map set carries, or None."""
     if path.suffix.lower() == ".npz":
         try:
-            with np.load(path, allow_pickle=False) as z:
+            with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # our handle: closed on any error
                 return str(z["generation"]) if "generation" in z.files else None
         except Exception as e:  # a damaged zip raises anything from BadZipFile to EOFError
             raise UserError(f"{path}: not a readable NPZ map: {e}") from None
@@ -442,13 +451,15 @@ def _npz_arrays(grid: GridSpec, labels: np.ndarray, observed: np.ndarray, probab
 
 def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, observed: np.ndarray, *,
              probabilities: np.ndarray | None = None, result=None, extra: dict | None = None,
-             png_scale: int | None = None) -> dict[str, Path]:
+             record: dict | None = None, png_scale: int | None = None) -> dict[str, Path]:
     """Write PREFIX.pgm, PREFIX.yaml (map_server), PREFIX.png (for viewing) and PREFIX.npz (everything).
 
     labels (N,) or (ny, nx), 1 = occupied; observed: cells any ray touched (the rest are unknown).
     probabilities: P(occupied) per cell, stored in the NPZ only (default: `result.marginals`).
     result: a `solvers.base.Result`, whose trace and summary go to the NPZ.
     extra: more NPZ entries; arrays are stored as `extra_<key>`, anything else in `extra_json`.
+    record: what made the map (`maprecord.map_record`): NPZ field `record_json` and comment lines
+    of the YAML, so that the map's energy can be recomputed from its files and its log.
     png_scale: nearest-neighbour upscaling of the PNG (default: enough for a 512 px side, at most 16).
     A suffix such as .yaml on `prefix` is dropped. All four files appear together or not at all,
     with one generation id; concurrent savers of one prefix take turns (lock file `.PREFIX.lock`).
@@ -460,7 +471,7 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
     image = grey_image(grid, labels, observed)
     paths = {kind: prefix.with_name(prefix.name + "." + kind) for kind in ("pgm", "yaml", "png", "npz")}
     generation = secrets.token_hex(8)  # one id in all four files, so a reader can tell a mixed set
-    yaml_text = f"# {GENERATION_KEY}: {generation}\n" + dump_flat_yaml({
+    yaml_text = f"# {GENERATION_KEY}: {generation}\n" + (yaml_comment(record) if record else "") + dump_flat_yaml({
         "image": paths["pgm"].name,
         "resolution": grid.resolution,
         "origin": [grid.origin[0], grid.origin[1], 0.0],
@@ -471,6 +482,8 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
     })
     arrays = _npz_arrays(grid, labels, observed, probabilities, result, extra)
     arrays["generation"] = np.array(generation)
+    if record is not None:
+        arrays["record_json"] = np.array(json.dumps(jsonable(record), sort_keys=True))
     scale = _png_scale(grid) if png_scale is None else int(png_scale)
     if scale < 1 or grid.n_cells * scale * scale > _PNG_MAX_PIXELS:
         raise UserError(f"PNG scale must be a positive integer giving at most {_PNG_MAX_PIXELS} pixels, "
@@ -492,7 +505,7 @@ def load_map_npz(path: str | os.PathLike) -> dict[str, Any]:
     """The NPZ of `save_map` as a dict: grid, labels, observed, probabilities?, trace, method, ..., extra."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # our handle: closed on any error
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise UserError(f"{path}: file not found") from None
@@ -519,6 +532,8 @@ def load_map_npz(path: str | os.PathLike) -> dict[str, Any]:
             out[key] = tuple(str(c) for c in value)
         elif key == "result_json":
             out["result"] = json.loads(str(value))
+        elif key == "record_json":
+            out["record"] = json.loads(str(value))
         elif key in ("probabilities", "trace"):
             out[key] = value
     if "extra_json" in data:

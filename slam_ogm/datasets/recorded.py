@@ -29,7 +29,7 @@ class Recording:
         s = self.summary
         if self.is_bag:
             return bool(s.n_skipped or s.n_pose_backwards or s.truncated)
-        return bool(s.n_malformed or s.n_unknown or s.truncated)
+        return bool(s.n_malformed or s.truncated)
 
 
 def read_recording(path: str | os.PathLike, *, strict: bool = False, max_range: float | None = None,

@@ -89,6 +89,15 @@ class BagSummary:
     def n_skipped(self) -> int:
         return self.n_skipped_geometry + self.n_skipped_backwards + self.n_skipped_no_pose + self.n_undecodable
 
+    def headline(self) -> str:
+        """One line: what was read, from which topics, and how many scans were skipped."""
+        share = 100.0 * self.n_no_return / max(1, self.n_scans * self.n_beams)
+        extra = f"; skipped {self.n_skipped} of {self.n_scan_messages} scans" if self.n_skipped else ""
+        extra += "; truncated" if self.truncated else ""
+        return (f"{Path(self.path).name}: {self.n_scans} scans x {self.n_beams} beams from {self.scan_topic}; "
+                f"poses: {self.pose_source or 'none'}; max range {self.range_max:g} m: {self.n_no_return} no-return "
+                f"readings ({share:.2g} %); laser mount {tuple(round(v, 4) for v in self.laser_mount)}{extra}")
+
     def describe(self) -> str:
         """A few human-readable lines for logs and the CLI."""
         lines = [f"{self.path}: {self.n_scans} scans of {self.n_beams} beams from {self.scan_topic} "
