@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from slam_ogm.errors import UserError
-from slam_ogm.factors import (edge_signature, energy, first_hit_energy, graph_args, labels_energy, max_ray_length,
+from slam_ogm.factors import (edge_signature, first_hit_energy, graph_args, labels_energy, max_ray_length,
                               ray_energies, ray_min_marginals, ray_slave_min, ray_slave_min_marginals, ray_sum_messages,
                               warm_edge_values)
 from slam_ogm.models import SensorModel

@@ -62,7 +62,7 @@ def map_once(graph: RayGraph, config: MappingConfig, prefix: Path | str | None, 
     paths = None
     if prefix is not None:
         paths = save_map(prefix, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
-                         result=result, extra=extra, record=map_record(config, graph.grid, hold_out=hold_out, **(inputs or {})))
+                         result=result, extra=extra, record=map_record(config, graph.grid, **{"hold_out": hold_out, **(inputs or {})}))
     row = score(result, graph, truth=truth, held=held)
     return MapRun(label=label, result=result, row=row, paths=paths,
                   image=map_image(result.labels, graph.observed, graph.grid.shape))
