@@ -19,19 +19,25 @@ from ..solvers import METHODS, available_methods
 from ..solvers.base import DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW, describe_range, in_range
 
 
-def _bounded(bounds, kind=float):
-    """An argparse type: a number within `bounds` (slam_ogm.limits), whose range --help shows."""
+def _number_type(kind, problem):
+    """An argparse type: a number of `kind` for which problem(value) is None, else its message."""
     def parse(text):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"must be a {'whole ' if kind is int else ''}number, got {text!r}") \
                 from None
-        why = bounds.problem(value)
+        why = problem(value)
         if why is not None:  # echo the number as the user typed it
             raise argparse.ArgumentTypeError(why.rsplit(", got ", 1)[0] + f", got {text}")
         return value
     parse.__name__ = kind.__name__
+    return parse
+
+
+def _bounded(bounds, kind=float):
+    """An argparse type: a number within `bounds` (slam_ogm.limits), whose range --help shows."""
+    parse = _number_type(kind, bounds.problem)
     parse.bounds = bounds
     return parse
 
@@ -102,17 +108,11 @@ def add_world_args(p):
 
 def _option_value(kind, meta: dict):
     """An argparse type for a solver option: a number of `kind` within the option's declared range."""
-    def parse(text):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a {'whole ' if kind is int else ''}number, got {text!r}") \
-                from None
-        if not math.isfinite(value) or not in_range(value, meta):
-            raise argparse.ArgumentTypeError(f"must be {describe_range(meta) or 'a finite number'}, got {text}")
-        return value
-    parse.__name__ = kind.__name__
-    return parse
+    def problem(value):
+        if math.isfinite(value) and in_range(value, meta):
+            return None
+        return f"must be {describe_range(meta) or 'a finite number'}, got {value}"
+    return _number_type(kind, problem)
 
 
 def method_option_flags() -> dict[str, dict]:
