@@ -1,7 +1,7 @@
 """`slam-ogm evaluate` on hand-built maps and logs whose figures are known, and its one-line errors.
 
-The log: 10 scans from (0.55, 1.05) facing +x, three beams at -0.2, 0, 0.2 rad, each ending on
-the vertical line x = 3.05 (the middle of grid column 30 of a 4 x 2 m grid at 0.1 m).
+The log: 10 scans from (0.55 + 0.02 t, 1.05) facing +x, three beams at -0.2, 0, 0.2 rad, each
+ending on the vertical line x = 3.05 (the middle of grid column 30 of a 4 x 2 m grid at 0.1 m).
 The map "wall": column 30 occupied, every ray's cells before it free, so under PCSM each ray
 costs exactly e_hit_last = 1: the energy is the number of rays the map was built from.
 """
@@ -32,8 +32,12 @@ N_SCANS, K = 10, 5
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("evaluate")
-    scans = LaserScans(poses=np.tile([0.55, 1.05, 0.0], (N_SCANS, 1)),
-                       ranges=np.tile(2.5 / np.cos(ANGLES), (N_SCANS, 1)), angles=ANGLES, max_range=8.0)
+    poses = np.tile([0.55, 1.05, 0.0], (N_SCANS, 1))
+    # readings that differ, as a real log's (no no-return cluster); from these x the slanted beams enter
+    # column 30 and end in it within one row (y 1.51-1.56 and 0.54-0.59), so their last cell is their first in it
+    poses[:, 0] += 0.02 * np.arange(N_SCANS)
+    scans = LaserScans(poses=poses, ranges=(3.05 - poses[:, :1]) / np.cos(ANGLES)[None, :], angles=ANGLES,
+                       max_range=8.0)
     write_carmen(d / "log.log", scans)
     train, _ = split_hold_out(scans, K)
     observed = build_graph(train, MappingConfig(resolution=0.1), GRID).observed.reshape(GRID.shape)

@@ -68,14 +68,16 @@ def method_config(method: str, *, budget: float, seed: int, options: dict | None
 
 
 def run_method(graph, config: MappingConfig, label: str | None = None, *, prefix: Path | None = None,
-               truth: np.ndarray | None = None, held=None, inputs: dict | None = None) -> MethodRun:
+               truth: np.ndarray | None = None, held=None, hold_out: int | None = None,
+               inputs: dict | None = None) -> MethodRun:
     """Run one solver (saving its map under `prefix`, with `inputs` in its record, and scoring it where
     asked); an exception becomes `MethodRun.error`."""
     label = label or config.method
     run = MethodRun(label=label, method=config.method, options=dict(config.options), config=config)
     t0 = time.perf_counter()
     try:
-        done = maprun.map_once(graph, config, prefix, label=label, truth=truth, held=held, inputs=inputs)
+        done = maprun.map_once(graph, config, prefix, label=label, truth=truth, held=held, hold_out=hold_out,
+                               inputs=inputs)
         run.result, run.quality, run.image = done.result, done.row, done.image
     except Exception as exc:  # noqa: BLE001 - reported in the table and REPORT.md instead
         log.warning("%s failed", label, exc_info=True)
@@ -119,8 +121,8 @@ def run_dataset(ds, methods: list[str], *, budget: float, seed: int, out: Path, 
         bar.set_postfix_str(f"{ds.name}/{method}")
         run = run_method(ds.graph, method_config(method, budget=budget, seed=seed),
                          prefix=out / "maps" / f"{ds.name}_{method}", truth=ds.truth, held=ds.held,
-                         inputs={"dataset": ds.name, "source": ds.source,
-                                 "hold_out": HOLD_OUT if ds.held is not None else None})
+                         hold_out=HOLD_OUT if ds.held is not None else None,
+                         inputs={"dataset": ds.name, "source": ds.source})
         runs.append(run)
         if run.ok:
             r = run.result
