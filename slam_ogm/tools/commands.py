@@ -276,15 +276,17 @@ def cmd_demo(args) -> int:
 
 
 def cmd_experiment(args) -> int:
-    from .experiment import run_experiment
-
-    split = lambda text: None if text is None else [t.strip() for t in text.split(",") if t.strip()]  # noqa: E731
     import shlex
     import sys
 
+    from ..models import SensorModel
+    from .experiment import run_experiment
+
+    split = lambda text: None if text is None else [t.strip() for t in text.split(",") if t.strip()]  # noqa: E731
     command = "slam-ogm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["experiment"] else None
     run_experiment(out=args.out, budget=args.budget, quick=args.quick, datasets=split(args.datasets),
-                   methods=split(args.methods), resolution=args.resolution, seed=args.seed, command=command)
+                   methods=split(args.methods), resolution=args.resolution, seed=args.seed, command=command,
+                   model=None if args.model == "paper" else SensorModel(kind=args.model))
     return 0
 
 

@@ -56,3 +56,15 @@ def test_radish_logs_hold_out_every_tenth_scan():
     ds = datasets.radish_dataset("aces", resolution=0.2)
     assert ds.held.n_scans == 440 // datasets.HOLD_OUT and ds.n_scans == 440 - ds.held.n_scans
     assert "held out" in ds.source
+
+
+def test_another_model_reaches_every_run_and_the_report_says_so():
+    from slam_ogm.models import SensorModel
+    from slam_ogm.tools.experiment import report, runs
+
+    gsm = SensorModel("gsm", sigma=0.1)
+    assert runs.method_config("dd", budget=1.0, seed=0, model=gsm).model == gsm
+    assert runs.method_config("dd", budget=1.0, seed=0).model == runs.PAPER_MODEL
+    s = report.settings(budget=1.0, quick=True, resolution=0.1, seed=0, methods=["dd"], model=gsm)
+    assert not s["paper_model"] and s["model"]["kind"] == "gsm" and s["model"]["sigma"] == 0.1
+    assert report.settings(budget=1.0, quick=True, resolution=0.1, seed=0, methods=["dd"])["paper_model"]

@@ -89,7 +89,8 @@ def _describe(ds: Dataset, resolution: float) -> dict:
 
 def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: bool = False,
                    datasets: list[str] | None = None, methods: list[str] | None = None,
-                   resolution: float | None = None, seed: int = 0, command: str | None = None) -> dict:
+                   resolution: float | None = None, seed: int = 0, command: str | None = None,
+                   model=None) -> dict:
     """Run every method on every dataset; write traces, figures, results.json and REPORT.md under `out`.
 
     budget: CPU seconds per method and dataset (--quick caps it at QUICK_BUDGET).
@@ -97,6 +98,7 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
     datasets: subset of DATASETS (default all; quick: QUICK_DATASETS); methods: default every
     available one. A method that raises is reported as failed; the others still run.
     command: the command line to quote in REPORT.md (default: one rebuilt from the settings).
+    model: the sensor model of every run (default the paper's PCSM 1/900/1000).
     Returns the content of results.json.
     """
     if not (budget > 0):
@@ -116,8 +118,8 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
     t_start = time.perf_counter()
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
 
-    configs = {m: method_config(m, budget=budget, seed=seed) for m in chosen_methods}
-    configs.update({f"dd step {a:g}": method_config("dd", budget=budget, seed=seed, options={"alpha": a})
+    configs = {m: method_config(m, budget=budget, seed=seed, model=model) for m in chosen_methods}
+    configs.update({f"dd step {a:g}": method_config("dd", budget=budget, seed=seed, options={"alpha": a}, model=model)
                     for a in DD_STEPS if "dd" in chosen_methods})
     write_config_json(out, {"command": "experiment", "datasets": names, "methods": chosen_methods,
                             "budget_cpu_seconds": budget, "quick": quick, "resolution_m": resolution, "seed": seed,
@@ -126,7 +128,7 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                             "dd_step_study": {"dataset": STEP_STUDY_DATASET, "alphas": list(DD_STEPS)},
                             "iteration_study": {"candidates": list(ITERATION_DATASETS),
                                                 "iterations": list(ITERATION_POINTS)}}, configs)
-    warm_failures = warm_up(chosen_methods, seed)
+    warm_failures = warm_up(chosen_methods, seed, model)
     for method, error in warm_failures.items():
         notes.append(f"{method} failed on a toy graph during warm-up: {error}")
 
@@ -155,17 +157,17 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
             description = _describe(ds, ds.resolution or resolution)
             tqdm.write(f"{name}: {description['rays']} rays, {description['edges']} edges, grid "
                        f"{description['grid']} at {description['resolution']:.4g} m ({ds.source})")
-            runs, traces = run_dataset(ds, chosen_methods, budget=budget, seed=seed, out=out, bar=bar)
+            runs, traces = run_dataset(ds, chosen_methods, budget=budget, seed=seed, out=out, bar=bar, model=model)
             if do_steps and name == STEP_STUDY_DATASET:
                 main_dd = next((r for r in runs if r.method == "dd"), None)
-                step = step_study(ds, main_dd, budget=budget, seed=seed, out=out, bar=bar)
+                step = step_study(ds, main_dd, budget=budget, seed=seed, out=out, bar=bar, model=model)
                 step_traces = {r.label: r.result.trace for r in step if r.ok}
                 step_rows = score_runs(ds, step)
                 for r in step:
                     if r.ok:
                         step_rows[r.label]["oscillation_pct"] = oscillation_pct(r.result.trace)
             if name == iteration_dataset and ds.truth is not None:
-                iteration_points = iteration_study(ds, iteration_methods, budget=budget, seed=seed, bar=bar)
+                iteration_points = iteration_study(ds, iteration_methods, budget=budget, seed=seed, bar=bar, model=model)
             outcomes.append(DatasetOutcome(name=name, description=description, rows=score_runs(ds, runs),
                                            traces=traces, panels=fig4_panels(ds, runs), notes=ds.notes,
                                            paper_rows=paper_rows(ds, runs)))
@@ -183,7 +185,8 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
         "finished": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
         "wall_minutes": (time.perf_counter() - t_start) / 60.0,
         "command": command,
-        "settings": settings(budget=budget, quick=quick, resolution=resolution, seed=seed, methods=chosen_methods),
+        "settings": settings(budget=budget, quick=quick, resolution=resolution, seed=seed, methods=chosen_methods,
+                             model=model),
         "machine": machine, "notes": notes,
         "datasets": {o.name: {**o.description, "notes": o.notes, "results": o.rows} for o in outcomes},
         "dd_step_sizes": {"dataset": STEP_STUDY_DATASET, "results": step_rows} if step_rows else None,

@@ -30,9 +30,12 @@ TABLE = (
 )
 
 
-def settings(*, budget: float, quick: bool, resolution: float, seed: int, methods: list[str]) -> dict:
-    m = PAPER_MODEL
+def settings(*, budget: float, quick: bool, resolution: float, seed: int, methods: list[str], model=None) -> dict:
+    import dataclasses
+
+    m = model or PAPER_MODEL
     return {
+        "model": dataclasses.asdict(m), "paper_model": m == PAPER_MODEL,
         "budget_cpu_seconds": budget, "quick": quick, "resolution_m": resolution, "seed": seed,
         "simulated_seconds": QUICK_SIM_SECONDS if quick else SIM_SECONDS,
         "methods": methods,
@@ -83,11 +86,13 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
         f"iteration limit {s['max_iters']}",
         f"- grid: {s['resolution_m']:g} m; simulated runs: {s['simulated_seconds']:g} s of the wander driver, "
         f"seed {s['seed']}",
-        f"- sensor model: PCSM, energies {s['sensor_model']['hit_last (R1)']:g} (all free but the last = R1), "
-        f"{s['sensor_model']['all_free (R2)']:g} (all free = R2), {s['sensor_model']['otherwise']:g} (otherwise); "
-        f"no-return rays: {s['sensor_model']['no_return_all_free']:g} all free, "
-        f"{s['sensor_model']['otherwise']:g} otherwise (the paper does not say how it treats them); "
-        f"occupancy prior: {s['occupancy_prior']}",
+        (f"- sensor model: PCSM, energies {s['sensor_model']['hit_last (R1)']:g} (all free but the last = R1), "
+         f"{s['sensor_model']['all_free (R2)']:g} (all free = R2), {s['sensor_model']['otherwise']:g} (otherwise); "
+         f"no-return rays: {s['sensor_model']['no_return_all_free']:g} all free, "
+         f"{s['sensor_model']['otherwise']:g} otherwise (the paper does not say how it treats them); "
+         f"occupancy prior: {s['occupancy_prior']}" if s.get("paper_model", True) else
+         f"- sensor model: {s['model']['kind']} (not the paper's): "
+         + ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}" for k, v in s["model"].items())),
         f"- methods: {', '.join(s['methods'])}; options: "
         + ", ".join(f"{k} {v}" for k, v in s["method_options"].items() if v) + " (others: their defaults)",
         f"- Fig. 2 DD step sizes: {', '.join(f'{a:g}' for a in s['dd_step_sizes_fig2'])}",

@@ -59,11 +59,12 @@ class MethodRun:
         return self.result is not None
 
 
-def method_config(method: str, *, budget: float, seed: int, options: dict | None = None) -> MappingConfig:
-    """The paper's settings for `method`, ended by `budget` CPU seconds."""
+def method_config(method: str, *, budget: float, seed: int, options: dict | None = None,
+                  model: SensorModel | None = None) -> MappingConfig:
+    """The paper's settings for `method` (its PCSM unless `model` is given), ended by `budget` CPU seconds."""
     opts = dict(METHOD_OPTIONS.get(method, {}))
     opts.update(options or {})
-    return MappingConfig(method=method, model=PAPER_MODEL, max_seconds=budget, seed=seed,
+    return MappingConfig(method=method, model=model or PAPER_MODEL, max_seconds=budget, seed=seed,
                          max_iters=None if method == "ism" else UNLIMITED_ITERS, converge_tol=0.0, options=opts)
 
 
@@ -86,7 +87,7 @@ def run_method(graph, config: MappingConfig, label: str | None = None, *, prefix
     return run
 
 
-def warm_up(methods: list[str], seed: int) -> dict[str, str]:
+def warm_up(methods: list[str], seed: int, model: SensorModel | None = None) -> dict[str, str]:
     """Run every method once on a toy graph, so numba compiling (or loading its cache) is not charged
     to the first dataset's CPU time. Returns {method: error} for those that failed."""
     from ...tinygraph import graph_from_rays
@@ -94,7 +95,7 @@ def warm_up(methods: list[str], seed: int) -> dict[str, str]:
     toy = graph_from_rays([[0, 1, 2, 3], [4, 1, 5], [6, 2, 7, 3], [0, 5, 7]], 9, hit=[True, True, True, False])
     failed = {}
     for method in methods:
-        config = method_config(method, budget=math.inf, seed=seed)
+        config = method_config(method, budget=math.inf, seed=seed, model=model)
         config.max_iters = None if method == "ism" else 2
         run = run_method(toy, config)
         if not run.ok:
@@ -112,14 +113,15 @@ def write_trace_csv(path: Path, trace: np.ndarray) -> Path:
     return path
 
 
-def run_dataset(ds, methods: list[str], *, budget: float, seed: int, out: Path, bar) -> tuple[
+def run_dataset(ds, methods: list[str], *, budget: float, seed: int, out: Path, bar,
+                model: SensorModel | None = None) -> tuple[
         list[MethodRun], dict[str, np.ndarray]]:
     """Every method on `ds`: maps under out/maps, traces under out/traces."""
     runs = []
     traces = {}
     for method in methods:
         bar.set_postfix_str(f"{ds.name}/{method}")
-        run = run_method(ds.graph, method_config(method, budget=budget, seed=seed),
+        run = run_method(ds.graph, method_config(method, budget=budget, seed=seed, model=model),
                          prefix=out / "maps" / f"{ds.name}_{method}", truth=ds.truth, held=ds.held,
                          hold_out=HOLD_OUT if ds.held is not None else None,
                          inputs={"dataset": ds.name, "source": ds.source})
@@ -141,7 +143,8 @@ def run_dataset(ds, methods: list[str], *, budget: float, seed: int, out: Path, 
     return runs, traces
 
 
-def step_study(ds, main_dd: MethodRun | None, *, budget: float, seed: int, out: Path, bar) -> list[MethodRun]:
+def step_study(ds, main_dd: MethodRun | None, *, budget: float, seed: int, out: Path, bar,
+               model: SensorModel | None = None) -> list[MethodRun]:
     """DD at every step size of Fig. 2 on `ds` (the main run stands in for the paper's step)."""
     runs: list[MethodRun] = []
     for alpha in DD_STEPS:
@@ -151,8 +154,8 @@ def step_study(ds, main_dd: MethodRun | None, *, budget: float, seed: int, out: 
                             call_seconds=main_dd.call_seconds, quality=main_dd.quality)
         else:
             bar.set_postfix_str(f"{ds.name}/{label}")
-            run = run_method(ds.graph, method_config("dd", budget=budget, seed=seed, options={"alpha": alpha}), label,
-                             truth=ds.truth)
+            config = method_config("dd", budget=budget, seed=seed, options={"alpha": alpha}, model=model)
+            run = run_method(ds.graph, config, label, truth=ds.truth)
             bar.update(1)
         runs.append(run)
         if run.ok:
@@ -160,7 +163,8 @@ def step_study(ds, main_dd: MethodRun | None, *, budget: float, seed: int, out: 
     return runs
 
 
-def iteration_study(ds, methods: list[str], *, budget: float, seed: int, bar) -> dict[str, list[dict]]:
+def iteration_study(ds, methods: list[str], *, budget: float, seed: int, bar,
+                    model: SensorModel | None = None) -> dict[str, list[dict]]:
     """{method: [{iterations, energy, f1, f1_tol1, f1_tol2}, ...]}: each solver stopped after each of
     ITERATION_POINTS iterations (and never beyond `budget` CPU s), its map scored against the truth."""
     points: dict[str, list[dict]] = {}
@@ -168,7 +172,7 @@ def iteration_study(ds, methods: list[str], *, budget: float, seed: int, bar) ->
         rows = []
         for iters in ITERATION_POINTS:
             bar.set_postfix_str(f"{ds.name}/{method} x{iters}")
-            config = method_config(method, budget=budget, seed=seed)
+            config = method_config(method, budget=budget, seed=seed, model=model)
             config.max_iters = iters
             run = run_method(ds.graph, config, f"{method} x{iters}", truth=ds.truth)
             if not run.ok:
