@@ -39,14 +39,16 @@ def scan_stamps_ns(scans: LaserScans) -> tuple[np.ndarray, str]:
     """Strictly increasing nanosecond stamps of the scans, and what had to be changed ('' if nothing).
 
     Bag readers skip scans whose stamps go backwards, so a stamp at or before an earlier one is
-    moved just after it (1 us); scans without stamps, or with mostly repeated ones (printed with
-    too few digits), are stamped at 10 Hz from 0.
+    moved just after it (1 us); scans without stamps are stamped at 10 Hz from 0, and scans with
+    mostly repeated ones (printed with too few digits) at 10 Hz from their first stamp.
     """
     t = scans.timestamps
     n = scans.n_scans
     if t is None or len(np.unique(t)) < 0.5 * n:
+        start = 0.0 if t is None else float(t[0])
         why = "no timestamps" if t is None else "mostly repeated timestamps"
-        return stamps_to_ns(np.arange(n) / _SYNTHETIC_RATE_HZ), f"{why}: stamped at 10 Hz from 0"
+        return (stamps_to_ns(start + np.arange(n) / _SYNTHETIC_RATE_HZ),
+                f"{why}: stamped at 10 Hz from {start:.6f} s")
     ns = stamps_to_ns(t)
     step = np.arange(n, dtype=np.int64) * _NUDGE_NS
     fixed = np.maximum.accumulate(ns - step) + step  # the least stamps >= the originals, 1 us apart

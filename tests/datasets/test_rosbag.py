@@ -286,3 +286,19 @@ def test_cdr_fast_path_reads_what_rosbags_decodes(tmp_path, monkeypatch):
             np.testing.assert_array_equal(getattr(fast.scans, name), getattr(slow.scans, name))
         assert fast.summary.laser_mount == slow.summary.laser_mount and fast.summary.base_frame == "bf"
         assert fast.summary.frame_id == "laser_frame_long_name"
+
+
+def test_written_stamps_always_increase():
+    from slam_ogm.datasets.rosbag_writer import scan_stamps_ns
+    from slam_ogm.scans import LaserScans
+
+    def stamps(t):
+        s = LaserScans(poses=np.zeros((len(t), 3)), ranges=np.ones((len(t), 1)), angles=[0.0], max_range=5.0,
+                       timestamps=t)
+        return scan_stamps_ns(s)
+
+    ns, note = stamps([1.0, 2.0, 1.5, 1.5, 3.0])  # backwards, then repeated: moved just after the one before
+    assert ns.tolist() == [1 * NS, 2 * NS, 2 * NS + 1000, 2 * NS + 2000, 3 * NS] and note.startswith("2 stamps")
+    ns, note = stamps([7.0, 7.0, 7.0, 8.0])  # mostly repeated: 10 Hz from the first
+    assert ns.tolist() == [7 * NS, 7 * NS + NS // 10, 7 * NS + 2 * NS // 10, 7 * NS + 3 * NS // 10]
+    assert stamps([1.0, 2.0])[1] == ""

@@ -38,11 +38,14 @@ def sim_runs(tmp_path_factory):
 
 
 def test_simulator_bag_maps_like_its_carmen_log(sim_runs, tmp_path, capsys):
-    for name in ("run.mcap", "run.log"):
-        code, _, err = run(["map", str(sim_runs / name), "--method", "ism", "--resolution", "0.05",
-                            "--out", str(tmp_path / name)], capsys)
-        assert code == 0, err
-    assert agreement(tmp_path / "run.mcap.npz", tmp_path / "run.log.npz") >= 0.999
+    # The log rounds ranges to 0.1 mm and poses to 1 um, the bag holds the simulation exactly; a grid
+    # sized from the data can differ by a cell at its edge, so the bag is mapped on the log map's grid.
+    code, _, err = run(["map", str(sim_runs / "run.log"), "--method", "ism", "--out", str(tmp_path / "log")], capsys)
+    assert code == 0, err
+    code, _, err = run(["map", str(sim_runs / "run.mcap"), "--method", "ism", "--grid", str(tmp_path / "log.yaml"),
+                        "--out", str(tmp_path / "bag")], capsys)
+    assert code == 0, err
+    assert agreement(tmp_path / "bag.npz", tmp_path / "log.npz") >= 0.999
     bag = read_bag(sim_runs / "run.mcap")
     assert bag.summary.odom_topic == "/odom" and bag.summary.truth_topic == "/ground_truth"
     log = read_carmen(sim_runs / "run.log")
