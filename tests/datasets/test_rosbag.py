@@ -299,6 +299,6 @@ def test_written_stamps_always_increase():
 
     ns, note = stamps([1.0, 2.0, 1.5, 1.5, 3.0])  # backwards, then repeated: moved just after the one before
     assert ns.tolist() == [1 * NS, 2 * NS, 2 * NS + 1000, 2 * NS + 2000, 3 * NS] and note.startswith("2 stamps")
-    ns, note = stamps([7.0, 7.0, 7.0, 8.0])  # mostly repeated: 10 Hz from the first
-    assert ns.tolist() == [7 * NS, 7 * NS + NS // 10, 7 * NS + 2 * NS // 10, 7 * NS + 3 * NS // 10]
+    ns, note = stamps([7.0, 7.0, 7.0, 7.0, 8.0])  # mostly repeated: 10 Hz from the first
+    assert ns.tolist() == [7 * NS + k * NS // 10 for k in range(5)] and "10 Hz from 7.000000 s" in note
     assert stamps([1.0, 2.0])[1] == ""
