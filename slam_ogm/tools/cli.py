@@ -76,6 +76,9 @@ def one_line_option_error(prog: str, message: str) -> str:
             why = f"must be one of {choice.group(2).replace(chr(39), '')}, got {choice.group(1)}"
         elif why.startswith("expected "):
             why = why.replace("expected one argument", "needs a value")
+        else:  # argparse's own type conversion ("invalid float value: 'abc'")
+            why = re.sub(r"^invalid (float|int) value: (.*)$",
+                         lambda v: f"must be a {'whole ' if v.group(1) == 'int' else ''}number, got {v.group(2)}", why)
         message = f"{flag} {why}"
     message = " ".join(message.split())
     return f"{prog}: error: {message} (see '{prog} --help')"
