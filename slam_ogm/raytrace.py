@@ -283,12 +283,20 @@ def _transpose(ray_cells, n_cells, cell_ptr, cell_edges):
         fill[c] += 1
 
 
-def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None) -> RayGraph:
+def dist_scale_for(reach: float) -> float:
+    """The `dist_scale` that holds any ray up to `reach` metres (what graphs spliced together share)."""
+    return max(float(reach), 1e-6) / _DIST_UNITS
+
+
+def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
+               dist_scale: float | None = None) -> RayGraph:
     """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
 
     Hits farther than `usable_range` (default: max_range) are treated as no-return
     beams, and no-return beams are traced as free space up to `usable_range`.
     Beams that lie wholly outside the grid are dropped; beams leaving it are clipped.
+    dist_scale: metres per unit of `ray_dist` (default: the longest ray / 65534). Graphs
+    traced apart and spliced together (slam_ogm.online) share one, at least reach / 65534.
     """
     reach = scans.max_range if usable_range is None else float(usable_range)
     if not (np.isfinite(reach) and reach > 0):
@@ -314,7 +322,10 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     scan_ptr = np.zeros(scans.n_scans + 1, dtype=np.int64)
     np.cumsum(np.bincount(ray_scan, minlength=scans.n_scans), out=scan_ptr[1:])
     longest = float(ray_range.max()) if ray_range.size else 1.0
-    dist_scale = max(longest, 1e-6) / _DIST_UNITS
+    if dist_scale is None:
+        dist_scale = dist_scale_for(longest)
+    elif not longest <= dist_scale * _DIST_UNITS * (1 + 1e-6):
+        raise ValueError(f"dist_scale {dist_scale} cannot hold a ray of {longest} m")
     cells = np.empty(n_edges, dtype=np.int32)
     dist = np.empty(n_edges, dtype=np.uint16)
     _fill_rays(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, cells, dist)

@@ -1,0 +1,429 @@
+"""`OnlineMapper`: a forward-model map that follows a gtsam estimate, loop closures included.
+
+A gtsam user registers each scan under the key of its Pose2 variable (`add_scan`) and hands
+the mapper the current estimate whenever it likes (`update(isam.calculateEstimate())`). The
+map is the solution of an inference problem over rays, so following the estimate is:
+
+1. re-trace the scans whose pose moved by more than `tolerance` since they were traced (and
+   the new ones), on a grid grown when the robot leaves it;
+2. splice the ray graph: the moved scans' old rays out, their new rays in (slam_ogm.online.splice,
+   CSR-level numpy/numba; the graph is kept in (key, beam) order, so it is the graph a batch
+   trace of the same poses would give, ray for ray);
+3. warm-start the solver from its previous state for a bounded budget: every per-edge array of
+   `Result.state` (SRMP's reparametrisation, DD's multipliers, BP's messages) is carried by ray
+   identity (scan key, beam). Kept rays keep theirs; a re-traced ray gets its old values by
+   distance from the sensor (its range does not change, so free space stays free space and the
+   hit stays the hit); new rays start at 0. Dual bounds stay valid whatever the carried values
+   (SRMP recomputes its unaries from them, DD removes their residual on its first pass).
+
+Tolerance: a scan is re-traced when some point it traced may have moved more than
+`tolerance` metres, bounded by |delta t| + reach |delta theta| (reach = its longest traced ray).
+The default, a quarter of a cell, keeps every stale ray within a quarter cell of where it should
+be, below what the map can show, while an iSAM2 relinearisation that nudges far poses by
+micrometres re-traces nothing. `tolerance=0` re-traces every scan that moved at all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import MappingConfig
+from ..errors import UserError
+from ..factors import edge_signature
+from ..grid import GridSpec, check_cell_budget
+from ..mapio import save_map
+from ..pipeline import run_solver
+from ..raytrace import dist_scale_for, trace_rays
+from ..scans import LaserScans
+from ..se2 import se2_compose, wrap_angle
+from ..solvers.base import Result
+from .splice import RayTable, match_rays, shift_cell_values, shift_cells, splice, transfer_edge_values
+
+EDGE_STATE_KEYS = ("reparam", "multipliers", "messages")  # per-edge solver state (Result.state)
+SIGNATURE_KEYS = ("n_rays", "n_edges", "edge_crc")
+DEFAULT_UPDATE_ITERS = 10
+
+
+def describe_key(key: int) -> str:
+    """A gtsam key as gtsam prints it: 'x5' for symbol('x', 5), '5' for a plain integer."""
+    import gtsam
+
+    return gtsam.DefaultKeyFormatter(int(key))
+
+
+@dataclass
+class UpdateReport:
+    """What one `update` did and cost."""
+
+    scans: int                 # scans registered
+    scans_retraced: int
+    rays_retraced: int
+    rays: int                  # rays in the graph after the update
+    edges: int
+    grid_grown: bool
+    cpu_seconds: float         # the whole update (trace, splice, solve)
+    trace_seconds: float       # CPU seconds of tracing and splicing
+    solve_seconds: float
+    energy: float
+    bound: float
+    warm: bool
+
+
+@dataclass
+class OnlineMap:
+    """The mapper's current map: flat (N,) arrays on `grid` (row iy, column ix at iy * nx + ix)."""
+
+    grid: GridSpec
+    labels: np.ndarray               # uint8, 1 = occupied
+    marginals: np.ndarray | None     # float32 P(occupied), where the method has them
+    observed: np.ndarray             # bool, cells some ray crosses
+    energy: float
+    bound: float
+    result: Result | None = field(default=None, repr=False)
+
+
+class OnlineMapper:
+    """A map beside a user's gtsam estimate; see the module docstring.
+
+    config: the mapping settings (method, model, resolution, margin, usable range, budget of
+        the first solve: max_iters / max_seconds). Default: SRMP at 5 cm.
+    update_iters / update_seconds: budget of every later, warm-started solve (default 10
+        iterations, and config.max_seconds / 10 of CPU).
+    tolerance: metres a scan may move before it is re-traced (default resolution / 4).
+    sensor_pose: (x, y, theta) of the laser in the frame of the Pose2 variables (default the
+        identity: the variables are the laser's poses).
+    grow: metres added beyond what is needed when the grid must grow (at least a quarter of
+        its extent), so that a robot exploring new ground re-grows it rarely.
+    transfer: carry a re-traced ray's solver state by distance along the ray (else it restarts at 0).
+    """
+
+    def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None = DEFAULT_UPDATE_ITERS,
+                 update_seconds: float | None = None, tolerance: float | None = None,
+                 sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool = True):
+        self.config = config if config is not None else MappingConfig(method="srmp")
+        res = self.config.resolution
+        self.tolerance = res / 4.0 if tolerance is None else float(tolerance)
+        if not (self.tolerance >= 0 and math.isfinite(self.tolerance)):
+            raise UserError(f"tolerance must be a non-negative number of metres, got {tolerance}")
+        if update_iters is not None and update_iters < 1:
+            raise UserError(f"update_iters must be at least 1, got {update_iters}")
+        self.update_iters = update_iters
+        self.update_seconds = self.config.max_seconds / 10.0 if update_seconds is None else float(update_seconds)
+        self.sensor_pose = np.asarray(sensor_pose, dtype=np.float64).reshape(3)
+        self.grow = float(grow)
+        self.transfer = bool(transfer)
+        # the scans, in registration order (their slot)
+        self._keys: list[int] = []
+        self._slot_of: dict[int, int] = {}
+        self._ranges = np.zeros((0, 0), dtype=np.float32)
+        self._angles: np.ndarray | None = None
+        self._max_range = math.nan
+        self._min_range = 0.0
+        self._traced_pose = np.zeros((0, 3))  # sensor pose each scan was traced at (NaN: not yet)
+        self._reach = np.zeros(0)             # longest traced ray of each scan
+        self._clipped = np.zeros(0, dtype=bool)  # some ray of the scan left the grid
+        self._table: RayTable | None = None
+        self._edge_state: dict[str, np.ndarray] = {}
+        self._cell_state: dict[str, np.ndarray] = {}
+        self._result: Result | None = None
+        self._dist_scale = math.nan
+        self.history: list[UpdateReport] = []
+
+    # ------------------------------------------------------------------------------------------
+    # Registering scans
+    # ------------------------------------------------------------------------------------------
+
+    @property
+    def n_scans(self) -> int:
+        return len(self._keys)
+
+    @property
+    def keys(self) -> list[int]:
+        return list(self._keys)
+
+    def add_scan(self, key: int, ranges, angles, *, max_range: float, min_range: float = 0.0) -> None:
+        """Register a scan taken at the pose of gtsam variable `key` (a Pose2 key, e.g. X(i), or an int).
+
+        ranges (K,) metres, readings >= max_range mean no return, NaN/inf/below min_range are dropped;
+        angles (K,) beam angles in the sensor frame. Every scan shares the first scan's beam layout.
+        The scan is traced at the next `update`.
+        """
+        try:
+            key = int(key)
+        except (TypeError, ValueError):
+            raise UserError(f"scan key must be a gtsam key (an integer such as X(5)), got {key!r}") from None
+        if not 0 <= key < 2**64:
+            raise UserError(f"scan key {key} is not a gtsam key (0 <= key < 2^64)")
+        if key in self._slot_of:
+            raise UserError(f"scan key {describe_key(key)} is already registered")
+        ranges = np.asarray(ranges, dtype=np.float32).reshape(-1)
+        angles = np.asarray(angles, dtype=np.float64).reshape(-1)
+        if self._angles is None:
+            probe = LaserScans(poses=np.zeros((1, 3)), ranges=ranges[None], angles=angles, max_range=float(max_range),
+                               min_range=float(min_range), name=f"scan {describe_key(key)}")  # checks them
+            self._angles, self._max_range, self._min_range = probe.angles, probe.max_range, probe.min_range
+            self._ranges = np.zeros((16, ranges.shape[0]), dtype=np.float32)
+            reach = self.config.usable_range if self.config.usable_range is not None else self._max_range
+            self._dist_scale = dist_scale_for(reach)
+        elif (angles.shape != self._angles.shape or not np.allclose(angles, self._angles)
+              or float(max_range) != self._max_range or float(min_range) != self._min_range):
+            raise UserError(f"scan {describe_key(key)}: beam angles / range limits differ from the first scan's; "
+                            "an OnlineMapper takes one laser")
+        if ranges.shape[0] != self._angles.shape[0]:
+            raise UserError(f"scan {describe_key(key)}: {ranges.shape[0]} ranges for {self._angles.shape[0]} beams")
+        slot = len(self._keys)
+        if slot == self._ranges.shape[0]:
+            self._ranges = np.concatenate([self._ranges, np.zeros_like(self._ranges)])
+        self._ranges[slot] = ranges
+        self._keys.append(key)
+        self._slot_of[key] = slot
+        self._traced_pose = np.concatenate([self._traced_pose, np.full((1, 3), np.nan)])
+        self._reach = np.append(self._reach, 0.0)
+        self._clipped = np.append(self._clipped, False)
+
+    # ------------------------------------------------------------------------------------------
+    # Following the estimate
+    # ------------------------------------------------------------------------------------------
+
+    def sensor_poses(self, values) -> np.ndarray:
+        """(T, 3) sensor poses of the registered scans (registration order) from a gtsam.Values."""
+        if not self._keys:
+            raise UserError("no scan registered: call add_scan before update")
+        poses = np.empty((len(self._keys), 3))
+        for slot, key in enumerate(self._keys):
+            if not values.exists(key):
+                raise UserError(f"the Values has no pose for scan key {describe_key(key)} (registered by add_scan)")
+            try:
+                p = values.atPose2(key)
+            except RuntimeError:
+                raise UserError(f"the Values holds a non-Pose2 under scan key {describe_key(key)}") from None
+            poses[slot] = (p.x(), p.y(), p.theta())
+        if not np.all(np.isfinite(poses)):
+            bad = self._keys[int(np.flatnonzero(~np.isfinite(poses).all(axis=1))[0])]
+            raise UserError(f"the pose of scan key {describe_key(bad)} is not finite")
+        if np.any(self.sensor_pose != 0):
+            poses = se2_compose(poses, self.sensor_pose)
+        return poses
+
+    def moved(self, poses: np.ndarray) -> np.ndarray:
+        """(T,) bool: scans never traced, or whose traced points may have moved more than `tolerance`."""
+        old = self._traced_pose
+        shift = np.hypot(poses[:, 0] - old[:, 0], poses[:, 1] - old[:, 1])
+        turn = np.abs(wrap_angle(poses[:, 2] - old[:, 2]))
+        with np.errstate(invalid="ignore"):
+            return ~(shift + self._reach * turn <= self.tolerance)  # NaN (never traced) counts as moved
+
+    def update(self, values, *, max_iters: int | None = None, max_seconds: float | None = None) -> UpdateReport:
+        """Follow the estimate `values` (e.g. iSAM2's calculateEstimate()): re-trace, splice, solve.
+
+        The first update solves cold with the config's budget, later ones warm with the update
+        budget; max_iters / max_seconds override it for this call (e.g. a last, longer solve).
+        When nothing moved and no budget is given, the map is left as it is.
+        """
+        cpu0 = time.process_time()
+        poses = self.sensor_poses(values)
+        moved = self.moved(poses)
+        grid, grown = self._fitted_grid(poses, moved)
+        if grown:
+            moved |= self._clipped  # rays cut at the old edge reach further now
+        override = max_iters is not None or max_seconds is not None
+        if not moved.any() and not override and self._result is not None:
+            report = self._report(0, 0, False, time.process_time() - cpu0, 0.0, 0.0, False)
+            self.history.append(report)
+            return report
+        retraced_scans = np.flatnonzero(moved)
+        table, n_new = self._retrace(poses, retraced_scans, grid)
+        trace_cpu = time.process_time() - cpu0
+        warm = self._result is not None and self.config.method != "ism"
+        config = self.config
+        if self._result is not None:
+            config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=self.update_seconds)
+        if override:
+            config = dataclasses.replace(config, max_iters=max_iters if max_iters is not None else config.max_iters,
+                                         max_seconds=max_seconds if max_seconds is not None else config.max_seconds)
+        init_state = self._init_state(table.graph) if warm else None
+        t_solve = time.process_time()
+        result = run_solver(table.graph, config, **({"init_state": init_state} if init_state else {}))
+        solve_cpu = time.process_time() - t_solve
+        self._keep_state(result, table.graph)
+        self._result = result
+        report = self._report(len(retraced_scans), n_new, grown, time.process_time() - cpu0, trace_cpu, solve_cpu,
+                              warm)
+        self.history.append(report)
+        return report
+
+    def _report(self, scans, rays, grown, cpu, trace_cpu, solve_cpu, warm) -> UpdateReport:
+        g = self._table.graph
+        r = self._result
+        return UpdateReport(scans=self.n_scans, scans_retraced=int(scans), rays_retraced=int(rays), rays=g.n_rays,
+                            edges=g.n_edges, grid_grown=bool(grown), cpu_seconds=cpu, trace_seconds=trace_cpu,
+                            solve_seconds=solve_cpu, energy=float(r.energy), bound=float(r.bound), warm=bool(warm))
+
+    # ------------------------------------------------------------------------------------------
+    # Grid, tracing, splicing
+    # ------------------------------------------------------------------------------------------
+
+    def _scans_at(self, poses: np.ndarray, slots: np.ndarray) -> LaserScans:
+        ranges = self._ranges[slots]
+        return LaserScans(poses=poses[slots], ranges=ranges, angles=self._angles, max_range=self._max_range,
+                          min_range=self._min_range, _derived=True)
+
+    @property
+    def _usable_range(self) -> float:
+        return self.config.usable_range if self.config.usable_range is not None else self._max_range
+
+    def _fitted_grid(self, poses: np.ndarray, moved: np.ndarray) -> tuple[GridSpec, bool]:
+        """The current grid, grown (cell-aligned, with slack) if the moved scans do not fit it."""
+        cfg = self.config
+        old = self._table.graph.grid if self._table is not None else None
+        if not moved.any():
+            return old, False
+        scans = self._scans_at(poses, np.flatnonzero(moved))
+        ends = scans.endpoints(self._usable_range, hits_only=True)
+        pts = np.concatenate([scans.poses[:, :2], ends], axis=0)
+        lo = pts.min(axis=0) - cfg.margin
+        hi = pts.max(axis=0) + cfg.margin
+        res = cfg.resolution
+        if old is None:
+            lo = np.floor(lo / res) * res  # snapped, as GridSpec.from_scans does: grids line up cell for cell
+            return GridSpec.from_bounds(lo[0], lo[1], hi[0], hi[1], res, max_cells=cfg.max_cells), False
+        x0, y0, = old.origin
+        x1, y1 = x0 + old.nx * res, y0 + old.ny * res
+        if lo[0] >= x0 and lo[1] >= y0 and hi[0] <= x1 and hi[1] <= y1:
+            return old, False
+        slack_x = max(self.grow, 0.25 * (x1 - x0))
+        slack_y = max(self.grow, 0.25 * (y1 - y0))
+        left = int(np.ceil((x0 - lo[0] + slack_x) / res)) if lo[0] < x0 else 0
+        down = int(np.ceil((y0 - lo[1] + slack_y) / res)) if lo[1] < y0 else 0
+        right = int(np.ceil((hi[0] - x1 + slack_x) / res)) if hi[0] > x1 else 0
+        up = int(np.ceil((hi[1] - y1 + slack_y) / res)) if hi[1] > y1 else 0
+        nx, ny = old.nx + left + right, old.ny + down + up
+        check_cell_budget(nx, ny, res, cfg.max_cells)
+        return GridSpec(origin=(x0 - left * res, y0 - down * res), resolution=res, shape=(ny, nx)), True
+
+    def _retrace(self, poses: np.ndarray, slots: np.ndarray, grid: GridSpec) -> tuple[RayTable, int]:
+        """Trace `slots` at `poses` on `grid` and splice them into the graph; returns (table, new rays)."""
+        scans = self._scans_at(poses, slots)
+        reach = self._usable_range
+        fresh_graph = trace_rays(scans, grid, usable_range=self.config.usable_range, dist_scale=self._dist_scale)
+        t_idx, beam = np.nonzero(scans.valid)
+        if fresh_graph.n_rays != t_idx.shape[0]:  # the grid holds every pose, so no ray can fall outside it
+            raise AssertionError("a ray of a scan inside the grid was dropped")
+        fresh = RayTable(fresh_graph, slots[t_idx].astype(np.int32), beam.astype(np.int32))
+        # what the splice needs to know about these scans from now on
+        self._traced_pose[slots] = poses[slots]
+        self._reach[slots] = _per_scan_max(fresh_graph.ray_range, fresh_graph.scan_ptr)
+        ends = scans.endpoints(reach)
+        iy, ix = grid.world_to_cell(ends)
+        outside = ~grid.contains(iy, ix)
+        self._clipped[slots] = np.bincount(t_idx, weights=outside, minlength=slots.shape[0]) > 0
+        rank = np.empty(self.n_scans, dtype=np.int64)
+        rank[np.argsort(np.asarray(self._keys, dtype=np.uint64), kind="stable")] = np.arange(self.n_scans)
+        n_beams = self._angles.shape[0]
+        old = self._table
+        if old is None:
+            kept = RayTable(_empty_graph(grid, self._dist_scale), np.zeros(0, np.int32), np.zeros(0, np.int32))
+            kept_edges = {}
+        else:
+            kept, kept_edges = self._on_grid(old, grid)
+        is_retraced = np.zeros(self.n_scans, dtype=bool)
+        is_retraced[slots] = True
+        keep_ray = ~is_retraced[kept.slot]
+        fresh_edges = {}
+        if kept_edges:
+            match = (match_rays(kept.identity(n_beams), fresh.identity(n_beams)) if self.transfer
+                     else np.full(fresh.graph.n_rays, -1, dtype=np.int64))
+            fresh_edges = {k: transfer_edge_values(kept, v, fresh, match) for k, v in kept_edges.items()}
+        table, edges = splice(kept, keep_ray, fresh, rank, n_beams, kept_edges, fresh_edges)
+        self._table = table
+        self._edge_state = edges
+        return table, fresh_graph.n_rays
+
+    def _on_grid(self, table: RayTable, grid: GridSpec) -> tuple[RayTable, dict]:
+        """`table` and the solver state moved onto `grid` (the same grid, or a grown one)."""
+        old = table.graph
+        if old.grid == grid:
+            return table, dict(self._edge_state)
+        g = dataclasses.replace(old, grid=grid, ray_cells=shift_cells(old.ray_cells, old.grid, grid),
+                                _transpose=None, _observed=None)
+        self._cell_state = {k: shift_cell_values(v, old.grid, grid) for k, v in self._cell_state.items()}
+        return RayTable(g, table.slot, table.beam), dict(self._edge_state)
+
+    # ------------------------------------------------------------------------------------------
+    # Solver state
+    # ------------------------------------------------------------------------------------------
+
+    def _keep_state(self, result: Result, graph) -> None:
+        """Split `result.state` into per-edge arrays (carried by ray) and per-cell arrays (by cell)."""
+        self._edge_state, self._cell_state = {}, {}
+        for k, v in result.state.items():
+            if k in SIGNATURE_KEYS:
+                continue
+            arr = np.asarray(v)
+            if arr.shape == (graph.n_edges,) and (k in EDGE_STATE_KEYS or graph.n_edges != graph.n_cells):
+                self._edge_state[k] = arr.astype(np.float32, copy=False)
+            elif arr.shape == (graph.n_cells,):
+                self._cell_state[k] = arr
+
+    def _init_state(self, graph) -> dict | None:
+        if not self._edge_state and not self._cell_state:
+            return None
+        return {**self._edge_state, **self._cell_state, **edge_signature(graph)}
+
+    # ------------------------------------------------------------------------------------------
+    # Results
+    # ------------------------------------------------------------------------------------------
+
+    @property
+    def graph(self):
+        """The current ray graph (scans in key order, beams in order), None before the first update."""
+        return None if self._table is None else self._table.graph
+
+    @property
+    def ray_identity(self) -> tuple[np.ndarray, np.ndarray]:
+        """(F,) scan key and (F,) beam index of every ray of `graph`."""
+        keys = np.asarray(self._keys, dtype=np.uint64)
+        return keys[self._table.slot], self._table.beam.copy()
+
+    def traced_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """(keys in key order, (T, 3) sensor poses the current rays were traced at)."""
+        keys = np.asarray(self._keys, dtype=np.uint64)
+        order = np.argsort(keys, kind="stable")
+        return keys[order], self._traced_pose[order]
+
+    def map(self) -> OnlineMap:
+        """The current labels, marginals (where the method has them), observed cells and grid."""
+        if self._result is None:
+            raise UserError("the mapper has no map yet: call update(values) first")
+        g, r = self._table.graph, self._result
+        return OnlineMap(grid=g.grid, labels=r.labels, marginals=r.marginals, observed=g.observed, energy=r.energy,
+                         bound=r.bound, result=r)
+
+    def save(self, prefix) -> dict:
+        """Write PREFIX.pgm/.yaml/.png/.npz (mapio.save_map, all four or none); returns their paths."""
+        m = self.map()
+        keys, poses = self.traced_poses()
+        return save_map(prefix, m.grid, m.labels, m.observed, probabilities=m.marginals, result=m.result,
+                        extra={"poses": poses, "keys": keys})
+
+
+def _per_scan_max(values: np.ndarray, scan_ptr: np.ndarray) -> np.ndarray:
+    """Largest value of each scan's rays (0 for a scan without rays)."""
+    out = np.zeros(scan_ptr.shape[0] - 1)
+    has = np.diff(scan_ptr) > 0
+    if has.any():
+        out[has] = np.maximum.reduceat(values, scan_ptr[:-1][has])
+    return out
+
+
+def _empty_graph(grid: GridSpec, dist_scale: float):
+    from ..raytrace import RayGraph
+
+    return RayGraph(grid=grid, ray_ptr=np.zeros(1, np.int64), ray_cells=np.zeros(0, np.int32),
+                    ray_dist=np.zeros(0, np.uint16), dist_scale=dist_scale, hit=np.zeros(0, bool),
+                    ray_range=np.zeros(0, np.float32), scan_ptr=np.zeros(1, np.int64))
