@@ -1,0 +1,187 @@
+"""OnlineMapper: the spliced graph is the graph traced from scratch, warm starts stay valid, errors are one line."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import L, X
+
+from slam_ogm.config import MappingConfig
+from slam_ogm.datasets.simulated import simulate
+from slam_ogm.errors import UserError
+from slam_ogm.mapio import load_map_npz
+from slam_ogm.online import OnlineMapper
+from slam_ogm.pipeline import run_solver
+from slam_ogm.raytrace import RayGraph, trace_rays
+from slam_ogm.tinygraph import graph_from_rays
+from tests.oracle import exact_minimum
+
+
+@pytest.fixture(scope="module")
+def cave():
+    return simulate("cave", seconds=12, seed=3, progress=False)
+
+
+def values_of(poses, keys) -> gtsam.Values:
+    v = gtsam.Values()
+    for k, p in zip(keys, poses):
+        v.insert(k, gtsam.Pose2(*p))
+    return v
+
+
+def mapper_for(scans, order=None, *, method="ism", resolution=0.2, **kwargs) -> OnlineMapper:
+    m = OnlineMapper(MappingConfig(method=method, resolution=resolution, max_iters=kwargs.pop("max_iters", 20)),
+                     **kwargs)
+    for i in (range(scans.n_scans) if order is None else order):
+        m.add_scan(X(i), np.where(scans.valid[i], scans.ranges[i], np.nan), scans.angles, max_range=scans.max_range)
+    return m
+
+
+def scratch(scans, poses, mapper) -> RayGraph:
+    """The graph a batch trace of every scan at `poses` gives on the mapper's grid."""
+    g = mapper.graph
+    return trace_rays(scans.with_poses(poses), g.grid, dist_scale=g.dist_scale)
+
+
+def assert_same_graph(a: RayGraph, b: RayGraph) -> None:
+    assert a.grid == b.grid
+    for name in ("ray_ptr", "ray_cells", "ray_dist", "hit", "ray_range", "scan_ptr"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_moving_one_scan_retraces_exactly_its_rays(cave):
+    keys = [X(i) for i in range(cave.n_scans)]
+    m = mapper_for(cave)
+    m.update(values_of(cave.poses, keys))
+    assert_same_graph(m.graph, scratch(cave, cave.poses, m))
+    moved = cave.poses.copy()
+    j = cave.n_scans // 2
+    moved[j] += (0.3, -0.2, 0.05)
+    report = m.update(values_of(moved, keys))
+    assert report.scans_retraced == 1
+    assert report.rays_retraced == int(cave.valid[j].sum())
+    assert_same_graph(m.graph, scratch(cave, moved, m))
+    # below the tolerance nothing is re-traced, and the map is left alone
+    nudged = moved.copy()
+    nudged[:, 0] += 1e-6
+    assert m.update(values_of(nudged, keys)).rays_retraced == 0
+
+
+def test_growing_grid_keeps_rays_and_retraces_clipped_scans(cave):
+    keys = [X(i) for i in range(cave.n_scans)]
+    half = cave.n_scans // 2
+    # first half only, then everything, then everything shifted far away: the grid grows twice
+    m = mapper_for(cave, range(half))
+    m.update(values_of(cave.poses[:half], keys[:half]))
+    for i in range(half, cave.n_scans):
+        m.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles, max_range=cave.max_range)
+    far = cave.poses.copy()
+    far[half:, :2] += (25.0, -12.0)
+    report = m.update(values_of(far, keys))
+    assert report.grid_grown
+    assert_same_graph(m.graph, scratch(cave, far, m))
+
+
+def test_keys_in_any_order(cave):
+    keys = [X(i) for i in range(cave.n_scans)]
+    order = np.random.default_rng(1).permutation(cave.n_scans)
+    a = mapper_for(cave)
+    b = mapper_for(cave, order)
+    va = values_of(cave.poses, keys)
+    a.update(va)
+    b.update(values_of(cave.poses[order], [keys[i] for i in order]))
+    assert_same_graph(a.graph, b.graph)
+    assert np.array_equal(a.map().labels, b.map().labels)
+    assert np.array_equal(b.ray_identity[0][b.graph.scan_ptr[:-1]], np.asarray(sorted(keys), dtype=np.uint64))
+    # plain integer keys work the same
+    c = OnlineMapper(MappingConfig(resolution=0.2))
+    for i in order:
+        c.add_scan(int(i), np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles, max_range=cave.max_range)
+    c.update(values_of(cave.poses, range(cave.n_scans)))
+    assert_same_graph(a.graph, c.graph)
+
+
+def test_values_missing_a_key_or_not_a_pose2_is_one_line(cave):
+    m = mapper_for(cave.subset(slice(0, 3)))
+    v = values_of(cave.poses[:2], [X(0), X(1)])
+    with pytest.raises(UserError, match=r"no pose for scan key x2") as e:
+        m.update(v)
+    assert "\n" not in str(e.value)
+    v.insert(X(2), gtsam.Point2(1.0, 2.0))
+    with pytest.raises(UserError, match=r"non-Pose2 under scan key x2") as e:
+        m.update(v)
+    assert "\n" not in str(e.value)
+    v.erase(X(2))
+    v.insert(X(2), gtsam.Pose2(*cave.poses[2]))
+    v.insert(L(0), gtsam.Point2(0.0, 0.0))  # other variables are ignored
+    m.update(v)
+    with pytest.raises(UserError, match="already registered"):
+        m.add_scan(X(1), cave.ranges[1], cave.angles, max_range=cave.max_range)
+    with pytest.raises(UserError, match="ranges for"):
+        m.add_scan(X(7), cave.ranges[1][:-1], cave.angles, max_range=cave.max_range)
+    with pytest.raises(UserError, match="call add_scan"):
+        OnlineMapper().update(v)
+
+
+def _compressed(graph: RayGraph) -> RayGraph:
+    """The same factors over the observed cells only, renumbered 0..n-1 (for brute force)."""
+    cells = np.flatnonzero(graph.observed)
+    index = np.full(graph.n_cells, -1)
+    index[cells] = np.arange(cells.size)
+    rays = [index[graph.ray_cells[a:b]].tolist() for a, b in zip(graph.ray_ptr[:-1], graph.ray_ptr[1:])]
+    dists = [list(graph.edge_distance()[a:b]) for a, b in zip(graph.ray_ptr[:-1], graph.ray_ptr[1:])]
+    return graph_from_rays(rays, cells.size, hit=graph.hit.tolist(), ranges=graph.ray_range.tolist(), dists=dists)
+
+
+@pytest.mark.parametrize("method", ["srmp", "dd"])
+def test_warm_start_after_a_move_is_a_valid_bound_on_a_tiny_map(method):
+    # three scans of three beams at 1 m cells: few enough cells to try every labelling
+    angles = np.array([-0.4, 0.0, 0.4])
+    poses = np.array([[0.5, 0.5, 0.0], [0.7, 1.2, 0.3], [1.1, 0.6, -0.2]])
+    ranges = np.array([[2.6, 3.1, 2.2], [2.4, 9.0, 2.9], [3.3, 2.5, 9.0]])
+    m = OnlineMapper(MappingConfig(method=method, resolution=1.0, margin=0.0, max_iters=30), update_iters=30)
+    keys = [X(i) for i in range(3)]
+    for k, r in zip(keys, ranges):
+        m.add_scan(k, r, angles, max_range=5.0)
+    m.update(values_of(poses, keys))
+    moved = poses.copy()
+    moved[1] += (0.6, -0.4, 0.2)
+    report = m.update(values_of(moved, keys))
+    assert report.warm and report.scans_retraced == 1
+    tiny = _compressed(m.graph)
+    assert tiny.n_cells <= 18
+    exact, _ = exact_minimum(tiny, MappingConfig().model)
+    out = m.map()
+    assert out.bound <= exact + 1e-6 <= out.energy + 1e-6
+
+
+@pytest.mark.parametrize("method", ["srmp", "dd", "bp-sum"])
+def test_warm_start_from_the_patched_graph_reaches_the_cold_energy(cave, method):
+    keys = [X(i) for i in range(cave.n_scans)]
+    iters = 25
+    m = mapper_for(cave, method=method, max_iters=iters, update_iters=iters)
+    m.update(values_of(cave.poses, keys))
+    moved = cave.poses.copy()
+    moved[cave.n_scans // 3:] += (0.15, -0.1, 0.02)  # a "loop closure" moving two thirds of the scans
+    report = m.update(values_of(moved, keys))
+    assert report.warm and report.scans_retraced >= cave.n_scans // 2
+    cold = run_solver(m.graph, MappingConfig(method=method, resolution=0.2, max_iters=iters))
+    warm = m.map()
+    assert warm.energy <= cold.energy * (1 + 2e-3)
+    if method != "bp-sum":
+        assert warm.bound <= cold.energy and warm.bound <= warm.energy
+
+
+def test_save_writes_the_four_files(cave, tmp_path):
+    keys = [X(i) for i in range(cave.n_scans)]
+    m = mapper_for(cave, method="bp-sum", max_iters=5)
+    with pytest.raises(UserError, match="no map yet"):
+        m.map()
+    m.update(values_of(cave.poses, keys))
+    paths = m.save(tmp_path / "online")
+    assert sorted(p.suffix for p in paths.values()) == [".npz", ".pgm", ".png", ".yaml"]
+    data = load_map_npz(paths["npz"])
+    assert np.array_equal(data["labels"], m.map().labels.reshape(m.graph.grid.shape))
+    assert data["probabilities"].shape == m.graph.grid.shape  # BP's marginals
+    assert np.allclose(data["extra"]["poses"], cave.poses)
