@@ -118,8 +118,10 @@ class OnlineMapper:
         self.grow = float(grow)
         self.transfer = bool(transfer)
         # the scans, in registration order (their slot)
-        self._keys: list[int] = []
-        self._slot_of: dict[int, int] = {}
+        self._keys: list[int] = []            # gtsam key of every slot
+        self._variables: dict[int, int] = {}  # key -> index of the variable (first registration order)
+        self._variable_of: list[int] = []     # slot -> its variable's index
+        self._relative = np.zeros((0, 3))     # slot -> scan pose in its variable's frame
         self._ranges = np.zeros((0, 0), dtype=np.float32)
         self._angles: np.ndarray | None = None
         self._max_range = math.nan
@@ -146,11 +148,14 @@ class OnlineMapper:
     def keys(self) -> list[int]:
         return list(self._keys)
 
-    def add_scan(self, key: int, ranges, angles, *, max_range: float, min_range: float = 0.0) -> None:
+    def add_scan(self, key: int, ranges, angles, *, max_range: float, min_range: float = 0.0,
+                 relative=None) -> None:
         """Register a scan taken at the pose of gtsam variable `key` (a Pose2 key, e.g. X(i), or an int).
 
         ranges (K,) metres, readings >= max_range mean no return, NaN/inf/below min_range are dropped;
         angles (K,) beam angles in the sensor frame. Every scan shares the first scan's beam layout.
+        relative: (x, y, theta) of this scan in the frame of `key`'s pose, for scans between key
+        frames: several scans can follow one variable that way (without it a key is taken once).
         The scan is traced at the next `update`.
         """
         try:
@@ -159,8 +164,12 @@ class OnlineMapper:
             raise UserError(f"scan key must be a gtsam key (an integer such as X(5)), got {key!r}") from None
         if not 0 <= key < 2**64:
             raise UserError(f"scan key {key} is not a gtsam key (0 <= key < 2^64)")
-        if key in self._slot_of:
-            raise UserError(f"scan key {describe_key(key)} is already registered")
+        if key in self._variables and relative is None:
+            raise UserError(f"scan key {describe_key(key)} is already registered (give relative= to attach "
+                            "more scans to one variable)")
+        rel = np.zeros(3) if relative is None else np.asarray(relative, dtype=np.float64).reshape(-1)
+        if rel.shape != (3,) or not np.all(np.isfinite(rel)):
+            raise UserError(f"scan {describe_key(key)}: relative pose must be 3 finite numbers (x, y, theta)")
         ranges = np.asarray(ranges, dtype=np.float32).reshape(-1)
         angles = np.asarray(angles, dtype=np.float64).reshape(-1)
         if self._angles is None:
@@ -181,7 +190,8 @@ class OnlineMapper:
             self._ranges = np.concatenate([self._ranges, np.zeros_like(self._ranges)])
         self._ranges[slot] = ranges
         self._keys.append(key)
-        self._slot_of[key] = slot
+        self._variable_of.append(self._variables.setdefault(key, len(self._variables)))
+        self._relative = np.concatenate([self._relative, rel[None]])
         self._traced_pose = np.concatenate([self._traced_pose, np.full((1, 3), np.nan)])
         self._reach = np.append(self._reach, 0.0)
         self._clipped = np.append(self._clipped, False)
@@ -194,8 +204,8 @@ class OnlineMapper:
         """(T, 3) sensor poses of the registered scans (registration order) from a gtsam.Values."""
         if not self._keys:
             raise UserError("no scan registered: call add_scan before update")
-        poses = np.empty((len(self._keys), 3))
-        for slot, key in enumerate(self._keys):
+        poses = np.empty((len(self._variables), 3))
+        for slot, key in enumerate(self._variables):
             if not values.exists(key):
                 raise UserError(f"the Values has no pose for scan key {describe_key(key)} (registered by add_scan)")
             try:
@@ -204,8 +214,11 @@ class OnlineMapper:
                 raise UserError(f"the Values holds a non-Pose2 under scan key {describe_key(key)}") from None
             poses[slot] = (p.x(), p.y(), p.theta())
         if not np.all(np.isfinite(poses)):
-            bad = self._keys[int(np.flatnonzero(~np.isfinite(poses).all(axis=1))[0])]
+            bad = list(self._variables)[int(np.flatnonzero(~np.isfinite(poses).all(axis=1))[0])]
             raise UserError(f"the pose of scan key {describe_key(bad)} is not finite")
+        poses = poses[np.asarray(self._variable_of)]
+        if np.any(self._relative != 0):
+            poses = se2_compose(poses, self._relative)
         if np.any(self.sensor_pose != 0):
             poses = se2_compose(poses, self.sensor_pose)
         return poses
@@ -218,12 +231,12 @@ class OnlineMapper:
         with np.errstate(invalid="ignore"):
             return ~(shift + self._reach * turn <= self.tolerance)  # NaN (never traced) counts as moved
 
-    def update(self, values, *, max_iters: int | None = None, max_seconds: float | None = None) -> UpdateReport:
+    def update(self, values, *, full: bool = False) -> UpdateReport:
         """Follow the estimate `values` (e.g. iSAM2's calculateEstimate()): re-trace, splice, solve.
 
-        The first update solves cold with the config's budget, later ones warm with the update
-        budget; max_iters / max_seconds override it for this call (e.g. a last, longer solve).
-        When nothing moved and no budget is given, the map is left as it is.
+        The first update solves cold with the config's budget, later ones warm-start with the
+        update budget; full=True gives this one the config's budget too (e.g. the last map of
+        a run, to match an offline map). When nothing moved and not full, the map is left as is.
         """
         cpu0 = time.process_time()
         poses = self.sensor_poses(values)
@@ -231,8 +244,7 @@ class OnlineMapper:
         grid, grown = self._fitted_grid(poses, moved)
         if grown:
             moved |= self._clipped  # rays cut at the old edge reach further now
-        override = max_iters is not None or max_seconds is not None
-        if not moved.any() and not override and self._result is not None:
+        if not moved.any() and not full and self._result is not None:
             report = self._report(0, 0, False, time.process_time() - cpu0, 0.0, 0.0, False)
             self.history.append(report)
             return report
@@ -241,11 +253,8 @@ class OnlineMapper:
         trace_cpu = time.process_time() - cpu0
         warm = self._result is not None and self.config.method != "ism"
         config = self.config
-        if self._result is not None:
+        if self._result is not None and not full:
             config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=self.update_seconds)
-        if override:
-            config = dataclasses.replace(config, max_iters=max_iters if max_iters is not None else config.max_iters,
-                                         max_seconds=max_seconds if max_seconds is not None else config.max_seconds)
         init_state = self._init_state(table.graph) if warm else None
         t_solve = time.process_time()
         result = run_solver(table.graph, config, **({"init_state": init_state} if init_state else {}))

@@ -130,6 +130,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--laser-offset", type=float, metavar="M", help="as for 'map'")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--out", type=Path, default=Path("run_output"), help="output folder (default run_output)")
+    p.add_argument("--online", action="store_true",
+                   help="grow the pose graph scan by scan and keep the map up to date beside it (OnlineMapper): "
+                   "writes online.json, a PNG per map update, online.gif, the trajectory and the final maps")
+    p.add_argument("--update-every", type=_positive(int), default=10, metavar="N",
+                   help="with --online: update the map every N key scans (default 10)")
 
     p = sub.add_parser("demo", help="simulate the built-in world and map it with every method",
                        description="Simulate the built-in cave world, map it with every method, and write the maps, "

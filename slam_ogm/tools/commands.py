@@ -114,6 +114,12 @@ def cmd_run(args) -> int:
         from ..datasets.carmen import read_carmen
 
         scans = read_carmen(args.log, laser_offset=args.laser_offset).scans
+    if args.online:
+        from .online_run import online_scan_to_map
+
+        online_scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
+                           seed=args.seed, odometry=args.odometry, update_every=args.update_every)
+        return 0
     scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
                 seed=args.seed, odometry=args.odometry, truth_world=truth_world)
     return 0
