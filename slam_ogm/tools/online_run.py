@@ -10,9 +10,10 @@ the end `online.gif` (every snapshot on the final grid), `trajectory_estimated.t
 `ism_estimated.*` and `report.json`. Every file is written atomically, so a Ctrl-C
 leaves the last complete snapshot, map and `online.json`.
 
-Front end: until the incremental front end of slam_ogm.poses lands, `replay_front_end` replays
-the batch estimator (kiss-icp + gtsam) key scan by key scan into a fresh iSAM2: odometry edges
-from its laser odometry and each accepted loop closure at the key scan where it was found.
+Front end: slam_ogm.poses.online_frontend (KISS-ICP frame by frame, key scans into iSAM2, loop
+closures verified as the batch estimator verifies them). Every scan is mapped: a key scan under
+its own key, the scans after it on that key with their laser-odometry offset (`relative=`), so
+the final map is traced from exactly the poses written to `trajectory_estimated.txt`.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ from typing import Callable, Iterator
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X
 from tqdm import tqdm
 
 from ..atomic import atomic_output, ensure_dir, write_json
@@ -33,7 +33,7 @@ from ..config import MappingConfig
 from ..mapio import grey_image, save_map
 from ..online import OnlineMapper
 from ..scans import LaserScans
-from ..se2 import se2_between, se2_compose
+from ..se2 import se2_between
 
 GIF_MAX_SIDE = 512
 
@@ -42,83 +42,64 @@ GIF_MAX_SIDE = 512
 class FrontEndStep:
     """One scan through the front end."""
 
-    scan: int                              # index of the scan in the log
-    key: int                               # gtsam key of the key scan it hangs on
-    relative: np.ndarray                   # its sensor pose in that key scan's frame
-    is_key: bool                           # it is a key scan (a new pose-graph variable)
-    key_scans: int                         # key scans so far
-    closures: int                          # loop closures accepted so far
-    estimate: Callable[[], gtsam.Values]   # the current iSAM2 estimate (asked only when mapping)
+    scan: int                 # index of the scan in the log
+    key: int                  # gtsam key of the key scan it hangs on
+    relative: np.ndarray      # its sensor pose in that key scan's frame (laser odometry)
+    is_key: bool              # it is a key scan (a new pose-graph variable)
+    key_scans: int            # key scans so far
+    closures: int             # loop closures accepted so far
+    estimate: gtsam.Values    # iSAM2's current estimate of the key scans
 
 
 @dataclass
 class FrontEnd:
     steps: Iterator[FrontEndStep]
     final_poses: Callable[[], np.ndarray]  # (T, 3) every scan's pose once the steps are done
-    describe: Callable[[], str]
-    report: Callable[[], dict]
+    report: Callable[[np.ndarray], dict]   # figures of the trajectory, given the final poses
 
 
-def replay_front_end(scans: LaserScans, seed: int = 0, *, odometry: str = "auto", progress: bool = True) -> FrontEnd:
-    """The batch estimate (`evaluate_on_log`) replayed into iSAM2 one key scan at a time."""
-    from ..poses.estimate import evaluate_on_log
+def incremental_front_end(scans: LaserScans, seed: int = 0, *, odometry: str = "auto") -> FrontEnd:
+    """slam_ogm.poses.online_frontend over the log, seen as `evaluate_on_log` sees it (`blind_log`:
+    noisy odometry where the log has none of its own, the reference kept for scoring only)."""
+    from ..poses.estimate import blind_log
+    from ..poses.icp2d import scan_points_2d
+    from ..poses.metrics import ate_rmse
+    from ..poses.online_frontend import front_end_for
 
-    ev = evaluate_on_log(scans, seed, odometry=odometry, progress=progress)
-    laser = ev.estimate.odometry.poses
-    keys = np.asarray(ev.estimate.keyframes, dtype=np.int64)
-    owner = np.searchsorted(keys, np.arange(scans.n_scans), side="right") - 1
-    relative = se2_between(laser[keys[owner]], laser)
-    closures_at: dict[int, list] = {}
-    for lc in ev.estimate.closures:
-        if lc.accepted:
-            a, b = int(np.searchsorted(keys, lc.j)), int(np.searchsorted(keys, lc.i))
-            closures_at.setdefault(max(a, b), []).append((a, b, lc))
-    isam = gtsam.ISAM2()
-    odo_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.05, 0.01]))
-    loop_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(1.0),
-                                                gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1, 0.1, 0.02])))
-    state = {"closures": 0, "values": None}
-
-    def estimate() -> gtsam.Values:
-        if state["values"] is None:
-            state["values"] = isam.calculateEstimate()
-        return state["values"]
+    blind, reference = blind_log(scans, seed, odometry=odometry)
+    fe = front_end_for(blind)
+    wheel = blind.odometry
 
     def steps() -> Iterator[FrontEndStep]:
-        k = -1
-        for t in range(scans.n_scans):
-            is_key = k + 1 < len(keys) and keys[k + 1] == t
-            if is_key:
-                k += 1
-                graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
-                if k == 0:
-                    graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*laser[t]),
-                                                     gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-4]))))
-                    initial.insert(X(0), gtsam.Pose2(*laser[t]))
-                else:
-                    step = se2_between(laser[keys[k - 1]], laser[t])
-                    graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), gtsam.Pose2(*step), odo_noise))
-                    p = estimate().atPose2(X(k - 1))
-                    initial.insert(X(k), p.compose(gtsam.Pose2(*step)))
-                for a, b, lc in closures_at.get(k, ()):
-                    graph.add(gtsam.BetweenFactorPose2(X(a), X(b), gtsam.Pose2(*lc.relative), loop_noise))
-                    state["closures"] += 1
-                isam.update(graph, initial)
-                if k in closures_at:
-                    isam.update()
-                state["values"] = None
-            yield FrontEndStep(scan=t, key=X(int(owner[t])), relative=relative[t], is_key=bool(is_key),
-                               key_scans=k + 1, closures=state["closures"], estimate=estimate)
+        key_step = None
+        for t in range(blind.n_scans):
+            ks = fe.add_scan(scan_points_2d(blind, t, fe.max_range, fe.min_range),
+                             None if wheel is None else wheel[t])
+            laser = _last_laser_pose(fe)
+            if ks is not None:
+                key_step = FrontEndStep(scan=t, key=ks.key, relative=np.zeros(3), is_key=True,
+                                        key_scans=ks.number + 1, closures=ks.n_closures, estimate=ks.estimate)
+                key_laser = laser
+                yield key_step
+            else:
+                yield FrontEndStep(scan=t, key=key_step.key, relative=se2_between(key_laser, laser), is_key=False,
+                                   key_scans=key_step.key_scans, closures=key_step.closures,
+                                   estimate=key_step.estimate)
 
-    def final_poses() -> np.ndarray:
-        values = estimate()
-        key_poses = np.array([[p.x(), p.y(), p.theta()] for p in (values.atPose2(X(k)) for k in range(len(keys)))])
-        return se2_compose(key_poses[owner], relative)
+    def report(poses: np.ndarray) -> dict:
+        return {"ate_rmse_online_m": ate_rmse(poses, reference), "ate_rmse_odometry_m": ate_rmse(blind.odometry,
+                                                                                                 reference)
+                if blind.odometry is not None else None,
+                "key_scans": int(fe.keyframes.shape[0]), "loop_closures": int(fe.n_accepted),
+                "loop_closures_rejected": int(sum(not c.accepted for c in fe.closures))}
 
-    return FrontEnd(steps=steps(), final_poses=final_poses, describe=ev.describe,
-                    report=lambda: {"ate_rmse_batch_estimate_m": ev.ate_estimate,
-                                    "loop_closures": ev.n_loop_closures,
-                                    "loop_closures_rejected": ev.n_loop_rejected})
+    return FrontEnd(steps=steps(), final_poses=fe.finish, report=report)
+
+
+def _last_laser_pose(fe) -> np.ndarray:
+    """The laser-odometry pose of the scan the front end took last (where a non-key scan sits
+    relative to its key scan). OnlineFrontEnd keeps them in `_laser`; no public accessor yet."""
+    return fe._laser[-1]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -188,7 +169,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
     cpu0 = time.process_time()
     out = ensure_dir(Path(out))
     print(f"{scans.name}: {scans.n_scans} scans; online: map updated every {update_every} key scans")
-    front_end = front_end or replay_front_end(scans, seed, odometry=odometry, progress=progress)
+    front_end = front_end or incremental_front_end(scans, seed, odometry=odometry)
     config = MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed)
     mapper = OnlineMapper(config, update_iters=update_iters, update_seconds=budget / 10.0)
     snapshots = Snapshots(out / "online")
@@ -198,7 +179,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
     step = None
 
     def do_update(step: FrontEndStep, full: bool = False) -> None:
-        report = mapper.update(step.estimate(), full=full)
+        report = mapper.update(step.estimate, full=full)
         m = mapper.map()
         row = {"scans": report.scans, "key_scans": step.key_scans, "cpu_seconds": report.cpu_seconds,
                "rays_retraced": report.rays_retraced, "scans_retraced": report.scans_retraced,
@@ -240,9 +221,11 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
                          "update_cpu_median": float(np.median(cpu_updates)),
                          "update_cpu_p95": float(np.percentile(cpu_updates, 95)),
                          "energy": m.energy, "bound": m.bound},
-              "poses": front_end.report()}
+              "poses": front_end.report(poses)}
     write_json(out / "report.json", report)
-    print(front_end.describe())
+    pr = report["poses"]
+    print(f"online trajectory: ATE RMSE {pr['ate_rmse_online_m']:.3f} m, {pr['key_scans']} key scans, "
+          f"{pr['loop_closures']} loop closures kept, {pr['loop_closures_rejected']} rejected")
     print(f"{len(updates)} map updates, median {report['online']['update_cpu_median']:.2f} s, "
           f"p95 {report['online']['update_cpu_p95']:.2f} s CPU; whole run {cpu:.1f} s CPU; final energy "
           f"{m.energy:.6g}" + ("" if math.isnan(m.bound) else f", bound {m.bound:.6g}"))
