@@ -14,6 +14,7 @@ from slam_ogm.mapio import load_map_npz
 from slam_ogm.online import OnlineMapper
 from slam_ogm.pipeline import run_solver
 from slam_ogm.raytrace import RayGraph, trace_rays
+from slam_ogm.se2 import se2_between, se2_compose
 from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import exact_minimum
 
@@ -185,3 +186,20 @@ def test_save_writes_the_four_files(cave, tmp_path):
     assert np.array_equal(data["labels"], m.map().labels.reshape(m.graph.grid.shape))
     assert data["probabilities"].shape == m.graph.grid.shape  # BP's marginals
     assert np.allclose(data["extra"]["poses"], cave.poses)
+
+
+def test_scans_between_key_frames_ride_on_their_key(cave):
+    owner = np.arange(cave.n_scans) // 4 * 4  # every 4th scan is a key frame
+    relative = se2_between(cave.poses[owner], cave.poses)
+    m = OnlineMapper(MappingConfig(resolution=0.2))
+    for i in range(cave.n_scans):
+        m.add_scan(X(int(owner[i])), np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles,
+                   max_range=cave.max_range, relative=None if owner[i] == i else relative[i])
+    key_frames = np.unique(owner)
+    m.update(values_of(cave.poses[key_frames], [X(int(i)) for i in key_frames]))
+    assert_same_graph(m.graph, scratch(cave, cave.poses, m))
+    moved = cave.poses[key_frames].copy()
+    moved[3] += (0.2, 0.1, -0.03)  # key frame 12 carries scans 12..15
+    report = m.update(values_of(moved, [X(int(i)) for i in key_frames]))
+    assert report.scans_retraced == 4 and report.rays_retraced == int(cave.valid[12:16].sum())
+    assert_same_graph(m.graph, scratch(cave, se2_compose(np.repeat(moved, 4, axis=0)[:cave.n_scans], relative), m))
