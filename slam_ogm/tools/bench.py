@@ -243,7 +243,7 @@ def bench_warm_start(scans, quick: bool) -> dict:
 
 
 def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, budget: float = 30.0,
-              poses: bool = True) -> dict:
+              poses: bool = True, online: bool = True, online_method: str = "dd") -> dict:
     from ..datasets.simulated import simulate
 
     world = cave_world()
@@ -264,6 +264,10 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
         figures["srmp_warm_start"] = bench_warm_start(scans, quick)
     if poses:
         figures["poses"] = bench_poses(scans, quick)
+    if online:
+        from .bench_online import bench_online
+
+        figures["online"] = bench_online(quick=quick, method=online_method, budget=budget)
     print(format_bench(figures))
     return figures
 
@@ -307,6 +311,10 @@ def format_bench(f: dict) -> str:
         if "map_f1_true_poses_bp_max" in p:
             lines.append(f"| poses {name}: map F1 true / estimated poses (bp-max) | {p['map_f1_true_poses_bp_max']:.3f}"
                          f" / {p['map_f1_estimated_poses_bp_max']:.3f} | within 0.05 |")
+    if "online" in f:
+        from .bench_online import format_online
+
+        lines += format_online(f["online"])
     return "\n".join(lines)
 
 

@@ -167,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", action=argparse.BooleanOptionalAction, default=True,
                    help="include pose estimation (kiss-icp + gtsam) on the cave run and intel")
     p.add_argument("--budget", type=_positive(float), default=30.0, help="CPU seconds per solver (default 30)")
+    p.add_argument("--online", action=argparse.BooleanOptionalAction, default=True,
+                   help="include online mapping (run --online against the offline run, loop-closure updates "
+                   "against cold rebuilds) on the cave run and intel")
+    p.add_argument("--online-only", action="store_true", help="run the online section alone")
+    p.add_argument("--online-method", choices=METHOD_CHOICES, default="dd",
+                   help="method of the online section (default dd, as 'run')")
     return parser
 
 

@@ -147,8 +147,14 @@ def cmd_bench(args) -> int:
     from .bench import run_bench
 
     ensure_dir(args.json.parent)  # fail before the benchmark, not after it
-    figures = run_bench(repeats=args.repeats, quick=args.quick, solvers=args.solvers, budget=args.budget,
-                        poses=args.poses)
+    if args.online_only:
+        from .bench_online import bench_online, format_online
+
+        figures = {"online": bench_online(quick=args.quick, method=args.online_method, budget=args.budget)}
+        print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_online(figures["online"])))
+    else:
+        figures = run_bench(repeats=args.repeats, quick=args.quick, solvers=args.solvers, budget=args.budget,
+                            poses=args.poses, online=args.online, online_method=args.online_method)
     write_json(args.json, figures)
     print(f"wrote {args.json}")
     return 0

@@ -161,8 +161,11 @@ class OnlineRunResult:
 def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution: float = 0.05,
                        budget: float = 30.0, seed: int = 0, odometry: str = "auto", update_every: int = 10,
                        update_iters: int = 10, progress: bool = True, front_end: FrontEnd | None = None,
-                       on_update: Callable[[dict], None] | None = None) -> OnlineRunResult:
-    """Run the front end over `scans`, update an OnlineMapper every `update_every` key scans, write `out`."""
+                       on_update: Callable[[dict, OnlineMapper], None] | None = None) -> OnlineRunResult:
+    """Run the front end over `scans`, update an OnlineMapper every `update_every` key scans, write `out`.
+
+    on_update(row, mapper) is called after each update's files are written (row: its online.json entry).
+    """
     from ..datasets.trajectory import write_trajectory
     from ..pipeline import build_graph, run_solver
 
@@ -191,7 +194,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
         write_json(out / "online.json", {"method": method, "update_every": update_every, "updates": updates})
         bar.set_postfix_str(f"closures {step.closures} updates {len(updates)} E {report.energy:.4g}", refresh=False)
         if on_update is not None:
-            on_update(row)
+            on_update(row, mapper)
 
     try:
         for step in front_end.steps:

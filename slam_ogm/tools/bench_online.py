@@ -1,0 +1,152 @@
+"""The online benchmark (`slam-ogm bench --online-only`, or a section of the full `bench`).
+
+On one log (the simulated cave with its drifting odometry; intel-corrected with seeded synthetic
+odometry noise when the data is there) it runs, in this process, with the same method and budget:
+
+- the offline `slam-ogm run` (batch poses, then the maps), for its CPU seconds;
+- the online run (`slam-ogm run --online`, an update every 10 key scans): per-update CPU seconds,
+  median and 95th percentile, and the whole run's CPU seconds over the offline run's;
+- at every update whose re-trace moved >= 30 % of the scans (a loop closure), a cold rebuild on the
+  same poses (trace every scan, solve from scratch with the full budget): the update's CPU over
+  the rebuild's, and the F1 of both maps against the ground truth (simulations);
+- after the last update, an offline map from the same final poses on the same grid (same method
+  and budget): occupied-class F1 between it and the online map.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import MappingConfig
+from ..metrics import map_metrics
+
+CLOSURE_SHARE = 0.30     # an update re-tracing at least this share of the scans counts as a loop closure
+MAX_COLD_REBUILDS = 3    # cold rebuilds measured per log (each costs a full budget)
+
+
+def occupied_f1(a: np.ndarray, b: np.ndarray, observed: np.ndarray) -> float:
+    """Occupied-class F1 of labels `a` against labels `b` over the observed cells."""
+    return float(map_metrics(a, b, observed)["f1"])
+
+
+def bench_online_log(scans, *, method: str, budget: float, resolution: float, update_every: int = 10,
+                     truth_world=None, seed: int = 0) -> dict:
+    from ..pipeline import run_solver
+    from ..raytrace import trace_rays
+    from .online_run import online_scan_to_map
+    from .scan_to_map import scan_to_map
+
+    config = MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed)
+    events: list[dict] = []
+    spent = [0.0]  # CPU seconds of the measurements made inside the online run, taken out of its figure
+
+    def on_update(row: dict, mapper) -> None:
+        t_hook = time.process_time()
+        try:
+            measure(row, mapper)
+        finally:
+            spent[0] += time.process_time() - t_hook
+
+    def measure(row: dict, mapper) -> None:
+        if row["final"] or len(events) >= MAX_COLD_REBUILDS:
+            return
+        if row["scans_retraced"] < CLOSURE_SHARE * row["scans"] or row["scans_retraced"] == row["scans"]:
+            return
+        m = mapper.map()
+        t0 = time.process_time()
+        keys, poses = mapper.traced_poses()
+        graph = trace_rays(scans.subset(np.arange(row["scans"])).with_poses(poses), m.grid,
+                           usable_range=config.usable_range, dist_scale=mapper.graph.dist_scale)
+        cold = run_solver(graph, config)
+        cold_cpu = time.process_time() - t0
+        event = {"scans": row["scans"], "scans_retraced": row["scans_retraced"],
+                 "share_retraced": row["scans_retraced"] / row["scans"], "update_cpu_seconds": row["cpu_seconds"],
+                 "cold_rebuild_cpu_seconds": cold_cpu, "update_over_cold": row["cpu_seconds"] / cold_cpu,
+                 "energy_update": row["energy"], "energy_cold": cold.energy,
+                 "f1_update_vs_cold": occupied_f1(m.labels, cold.labels, m.observed)}
+        if truth_world is not None:
+            truth = truth_world.rasterise(m.grid)
+            event["f1_update_truth"] = occupied_f1(m.labels, truth, m.observed)
+            event["f1_cold_truth"] = occupied_f1(cold.labels, truth, m.observed)
+            event["f1_difference"] = abs(event["f1_update_truth"] - event["f1_cold_truth"])
+        events.append(event)
+
+    with tempfile.TemporaryDirectory(prefix="bench-online-") as tmp:
+        t0 = time.process_time()
+        scan_to_map(scans, out=Path(tmp) / "offline", method=method, resolution=resolution, budget=budget, seed=seed,
+                    truth_world=truth_world, progress=False)
+        offline_cpu = time.process_time() - t0
+        t0 = time.process_time()
+        run = online_scan_to_map(scans, out=Path(tmp) / "online", method=method, resolution=resolution,
+                                 budget=budget, seed=seed, update_every=update_every, progress=False,
+                                 on_update=on_update)
+        online_cpu = time.process_time() - t0 - spent[0]
+    cpu = [u["cpu_seconds"] for u in run.updates if not u["final"]]
+    final = run.mapper.map()
+    # the offline map from the same final poses, on the same grid, same method and budget
+    graph = trace_rays(scans.with_poses(run.poses), final.grid, usable_range=config.usable_range)
+    offline = run_solver(graph, config)
+    out = {"scans": scans.n_scans, "method": method, "budget_seconds": budget, "resolution": resolution,
+           "update_every_key_scans": update_every, "updates": len(run.updates),
+           "update_cpu_median": float(np.median(cpu)) if cpu else None,
+           "update_cpu_p95": float(np.percentile(cpu, 95)) if cpu else None,
+           "final_update_cpu": run.updates[-1]["cpu_seconds"],
+           "online_cpu_seconds": online_cpu, "offline_run_cpu_seconds": offline_cpu,
+           "online_over_offline": online_cpu / offline_cpu,
+           "f1_online_vs_offline_final": occupied_f1(final.labels, offline.labels, graph.observed),
+           "energy_online_final": final.energy, "energy_offline_final": offline.energy,
+           "loop_closure_updates": events}
+    if events:
+        out["worst_update_over_cold"] = max(e["update_over_cold"] for e in events)
+        if truth_world is not None:
+            out["worst_f1_difference"] = max(e["f1_difference"] for e in events)
+    return out
+
+
+def bench_online(*, quick: bool = False, method: str = "dd", budget: float = 30.0) -> dict:
+    from ..datasets.simulated import simulate
+    from .bench import _shared_data, cave_world
+
+    world = cave_world()
+    seconds = 30.0 if quick else 120.0
+    scans = simulate(world, seconds=seconds, seed=0, progress=False)
+    out = {"cave": bench_online_log(scans, method=method, budget=5.0 if quick else budget, resolution=0.05,
+                                    truth_world=world)}
+    intel = _shared_data() / "radish" / "intel-corrected.log.gz"
+    if quick:
+        out["intel"] = {"skipped": "--quick"}
+    elif intel.exists():
+        from ..datasets.carmen import read_carmen
+
+        out["intel"] = bench_online_log(read_carmen(intel, progress=False).scans, method=method, budget=budget,
+                                        resolution=0.1)
+    else:
+        out["intel"] = {"skipped": f"{intel} not found"}
+    return out
+
+
+def format_online(figures: dict) -> list[str]:
+    lines = []
+    for name, r in figures.items():
+        if "skipped" in r:
+            lines.append(f"| online {name} | skipped: {r['skipped']} | |")
+            continue
+        lines.append(f"| online {name} ({r['method']}): per-update CPU s, median / p95 (every "
+                     f"{r['update_every_key_scans']} key scans) | {r['update_cpu_median']:.2f} / "
+                     f"{r['update_cpu_p95']:.2f} | |")
+        lines.append(f"| online {name}: whole run CPU over offline run | {r['online_over_offline']:.2f} x | <= 3 x |")
+        lines.append(f"| online {name}: occupied F1 online vs offline map, same final poses | "
+                     f"{r['f1_online_vs_offline_final']:.4f} | >= 0.98 |")
+        if r["loop_closure_updates"]:
+            lines.append(f"| online {name}: loop-closure update CPU over cold rebuild (worst of "
+                         f"{len(r['loop_closure_updates'])}) | {r['worst_update_over_cold']:.3f} | <= 0.20 |")
+            if "worst_f1_difference" in r:
+                lines.append(f"| online {name}: F1 (truth) loop-closure update vs cold rebuild, worst difference | "
+                             f"{r['worst_f1_difference']:.4f} | <= 0.005 |")
+        else:
+            lines.append(f"| online {name}: no update moved >= 30 % of the scans | | |")
+    return lines
