@@ -11,10 +11,11 @@ map is the solution of an inference problem over rays, so following the estimate
    trace of the same poses would give, ray for ray);
 3. warm-start the solver from its previous state for a bounded budget: every per-edge array of
    `Result.state` (SRMP's reparametrisation, DD's multipliers, BP's messages) is carried by ray
-   identity (scan key, beam). Kept rays keep theirs; a re-traced ray gets its old values by
-   distance from the sensor (its range does not change, so free space stays free space and the
-   hit stays the hit); new rays start at 0. Dual bounds stay valid whatever the carried values
-   (SRMP recomputes its unaries from them, DD removes their residual on its first pass).
+   identity (scan key, beam). Kept rays keep theirs; re-traced and new rays start at 0 (with
+   `transfer=True` a re-traced ray gets its old values by distance from the sensor: its range
+   does not change, so free space stays free space and the hit stays the hit). Dual bounds stay
+   valid whatever the carried values (SRMP recomputes its unaries from them, DD removes their
+   residual on its first pass). The previous labels are the solver's first primal candidate.
 
 Tolerance: a scan is re-traced when some point it traced may have moved more than
 `tolerance` metres, bounded by |delta t| + reach |delta theta| (reach = its longest traced ray).
@@ -99,12 +100,14 @@ class OnlineMapper:
         identity: the variables are the laser's poses).
     grow: metres added beyond what is needed when the grid must grow (at least a quarter of
         its extent), so that a robot exploring new ground re-grows it rarely.
-    transfer: carry a re-traced ray's solver state by distance along the ray (else it restarts at 0).
+    transfer: carry a re-traced ray's solver state by distance along the ray instead of restarting it
+        at 0. Off by default: on the cave world (SRMP, 40 % of the scans moved by a few cm) restarting
+        gave lower energies and maps closer to a cold solve's (occupied F1 0.97 against 0.96).
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None = DEFAULT_UPDATE_ITERS,
                  update_seconds: float | None = None, tolerance: float | None = None,
-                 sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool = True):
+                 sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool = False):
         self.config = config if config is not None else MappingConfig(method="srmp")
         res = self.config.resolution
         self.tolerance = res / 4.0 if tolerance is None else float(tolerance)

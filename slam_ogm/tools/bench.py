@@ -243,7 +243,7 @@ def bench_warm_start(scans, quick: bool) -> dict:
 
 
 def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, budget: float = 30.0,
-              poses: bool = True, online: bool = True, online_method: str = "dd") -> dict:
+              poses: bool = True, online: bool = True, online_method: str = "srmp") -> dict:
     from ..datasets.simulated import simulate
 
     world = cave_world()

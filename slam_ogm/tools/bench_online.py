@@ -61,11 +61,17 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
         keys, poses = mapper.traced_poses()
         graph = trace_rays(scans.subset(np.arange(row["scans"])).with_poses(poses), m.grid,
                            usable_range=config.usable_range, dist_scale=mapper.graph.dist_scale)
+        trace_cpu = time.process_time() - t0
         cold = run_solver(graph, config)
         cold_cpu = time.process_time() - t0
+        reached = np.flatnonzero(cold.trace[:, 3] <= row["energy"])
+        cold_to_energy = (trace_cpu + float(cold.trace[reached[0], 0])) if reached.size else None
         event = {"scans": row["scans"], "scans_retraced": row["scans_retraced"],
                  "share_retraced": row["scans_retraced"] / row["scans"], "update_cpu_seconds": row["cpu_seconds"],
                  "cold_rebuild_cpu_seconds": cold_cpu, "update_over_cold": row["cpu_seconds"] / cold_cpu,
+                 "cold_cpu_seconds_to_update_energy": cold_to_energy,
+                 "update_over_cold_to_same_energy": (row["cpu_seconds"] / cold_to_energy
+                                                     if cold_to_energy else None),
                  "energy_update": row["energy"], "energy_cold": cold.energy,
                  "f1_update_vs_cold": occupied_f1(m.labels, cold.labels, m.observed)}
         if truth_world is not None:
@@ -107,7 +113,7 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
     return out
 
 
-def bench_online(*, quick: bool = False, method: str = "dd", budget: float = 30.0) -> dict:
+def bench_online(*, quick: bool = False, method: str = "srmp", budget: float = 30.0) -> dict:
     from ..datasets.simulated import simulate
     from .bench import _shared_data, cave_world
 

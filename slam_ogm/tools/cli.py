@@ -171,8 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="include online mapping (run --online against the offline run, loop-closure updates "
                    "against cold rebuilds) on the cave run and intel")
     p.add_argument("--online-only", action="store_true", help="run the online section alone")
-    p.add_argument("--online-method", choices=METHOD_CHOICES, default="dd",
-                   help="method of the online section (default dd, as 'run')")
+    p.add_argument("--online-method", choices=METHOD_CHOICES, default="srmp",
+                   help="method of the online section (default srmp: monotone, certified bound, warm-startable)")
     return parser
 
 
