@@ -136,12 +136,14 @@ def _compressed(graph: RayGraph) -> RayGraph:
 
 
 @pytest.mark.parametrize("method", ["srmp", "dd"])
-def test_warm_start_after_a_move_is_a_valid_bound_on_a_tiny_map(method):
+@pytest.mark.parametrize("transfer", [False, True])
+def test_warm_start_after_a_move_is_a_valid_bound_on_a_tiny_map(method, transfer):
     # three scans of three beams at 1 m cells: few enough cells to try every labelling
     angles = np.array([-0.4, 0.0, 0.4])
     poses = np.array([[0.5, 0.5, 0.0], [0.7, 1.2, 0.3], [1.1, 0.6, -0.2]])
     ranges = np.array([[2.6, 3.1, 2.2], [2.4, 9.0, 2.9], [3.3, 2.5, 9.0]])
-    m = OnlineMapper(MappingConfig(method=method, resolution=1.0, margin=0.0, max_iters=30), update_iters=30)
+    m = OnlineMapper(MappingConfig(method=method, resolution=1.0, margin=0.0, max_iters=30), update_iters=30,
+                     transfer=transfer)
     keys = [X(i) for i in range(3)]
     for k, r in zip(keys, ranges):
         m.add_scan(k, r, angles, max_range=5.0)
@@ -203,3 +205,19 @@ def test_scans_between_key_frames_ride_on_their_key(cave):
     report = m.update(values_of(moved, [X(int(i)) for i in key_frames]))
     assert report.scans_retraced == 4 and report.rays_retraced == int(cave.valid[12:16].sum())
     assert_same_graph(m.graph, scratch(cave, se2_compose(np.repeat(moved, 4, axis=0)[:cave.n_scans], relative), m))
+
+
+def test_transfer_carries_a_rays_values_by_distance_along_it():
+    from slam_ogm.online.splice import RayTable, match_rays, transfer_edge_values
+
+    # both graphs' longest edge at 4.4 m: the same fixed-point scale, as the mapper's graphs share one
+    old = graph_from_rays([[0, 1, 2, 3], [4, 5]], 8, dists=[[0.5, 1.5, 2.5, 3.5], [0.5, 4.4]])
+    new = graph_from_rays([[7, 6, 5], [1, 2, 3, 4, 0]], 8, dists=[[0.6, 1.4, 2.6], [0.4, 1.6, 2.4, 3.4, 4.4]])
+    a = RayTable(old, np.array([0, 1], np.int32), np.array([3, 9], np.int32))
+    b = RayTable(new, np.array([1, 0], np.int32), np.array([9, 3], np.int32))
+    match = match_rays(a.identity(10), b.identity(10))
+    assert match.tolist() == [1, 0]
+    values = np.array([10, 11, 12, 13, 20, 21], np.float32)
+    out = transfer_edge_values(a, values, b, match)
+    assert old.dist_scale == new.dist_scale
+    assert out.tolist() == [20, 20, 21, 10, 11, 12, 13, 13]
