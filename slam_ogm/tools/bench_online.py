@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from ..config import MappingConfig
 from ..metrics import map_metrics
@@ -31,6 +32,31 @@ MAX_COLD_REBUILDS = 3    # cold rebuilds measured per log (each costs a full bud
 def occupied_f1(a: np.ndarray, b: np.ndarray, observed: np.ndarray) -> float:
     """Occupied-class F1 of labels `a` against labels `b` over the observed cells."""
     return float(map_metrics(a, b, observed)["f1"])
+
+
+@njit(cache=True)
+def _seen(ray_ptr, ray_cells, labels, seen):
+    for f in range(ray_ptr.shape[0] - 1):
+        for e in range(ray_ptr[f], ray_ptr[f + 1]):
+            seen[ray_cells[e]] = True
+            if labels[ray_cells[e]] != 0:
+                break
+
+
+def seen_cells(graph, labels: np.ndarray) -> np.ndarray:
+    """(N,) bool: cells some ray reaches up to and including its first occupied cell under `labels`.
+
+    The forward-model energy depends on no other cell (PCSM, GSM: a ray's cost is fixed by its
+    first occupied cell), so a solver labels the others arbitrarily, e.g. inside thick walls.
+    """
+    seen = np.zeros(graph.n_cells, dtype=np.bool_)
+    _seen(graph.ray_ptr, graph.ray_cells, np.ascontiguousarray(labels, dtype=np.uint8), seen)
+    return seen
+
+
+def f1_where_seen(graph, a: np.ndarray, b: np.ndarray) -> float:
+    """Occupied F1 of `a` against `b` over the cells both labellings let the energy see."""
+    return occupied_f1(a, b, seen_cells(graph, a) & seen_cells(graph, b))
 
 
 def bench_online_log(scans, *, method: str, budget: float, resolution: float, update_every: int = 10,
@@ -73,7 +99,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
                  "update_over_cold_to_same_energy": (row["cpu_seconds"] / cold_to_energy
                                                      if cold_to_energy else None),
                  "energy_update": row["energy"], "energy_cold": cold.energy,
-                 "f1_update_vs_cold": occupied_f1(m.labels, cold.labels, m.observed)}
+                 "f1_update_vs_cold": occupied_f1(m.labels, cold.labels, m.observed),
+                 "f1_update_vs_cold_seen": f1_where_seen(graph, m.labels, cold.labels)}
         if truth_world is not None:
             truth = truth_world.rasterise(m.grid)
             event["f1_update_truth"] = occupied_f1(m.labels, truth, m.observed)
@@ -104,6 +131,7 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
            "online_cpu_seconds": online_cpu, "offline_run_cpu_seconds": offline_cpu,
            "online_over_offline": online_cpu / offline_cpu,
            "f1_online_vs_offline_final": occupied_f1(final.labels, offline.labels, graph.observed),
+           "f1_online_vs_offline_final_seen": f1_where_seen(graph, final.labels, offline.labels),
            "energy_online_final": final.energy, "energy_offline_final": offline.energy,
            "loop_closure_updates": events}
     if events:
@@ -145,8 +173,8 @@ def format_online(figures: dict) -> list[str]:
                      f"{r['update_every_key_scans']} key scans) | {r['update_cpu_median']:.2f} / "
                      f"{r['update_cpu_p95']:.2f} | |")
         lines.append(f"| online {name}: whole run CPU over offline run | {r['online_over_offline']:.2f} x | <= 3 x |")
-        lines.append(f"| online {name}: occupied F1 online vs offline map, same final poses | "
-                     f"{r['f1_online_vs_offline_final']:.4f} | >= 0.98 |")
+        lines.append(f"| online {name}: occupied F1 online vs offline map, same final poses (seen cells) | "
+                     f"{r['f1_online_vs_offline_final']:.4f} ({r['f1_online_vs_offline_final_seen']:.4f}) | >= 0.98 |")
         if r["loop_closure_updates"]:
             lines.append(f"| online {name}: loop-closure update CPU over cold rebuild (worst of "
                          f"{len(r['loop_closure_updates'])}) | {r['worst_update_over_cold']:.3f} | <= 0.20 |")
