@@ -137,6 +137,7 @@ class OnlineMapper:
         self._cell_state: dict[str, np.ndarray] = {}
         self._result: Result | None = None
         self._dist_scale = math.nan
+        self._usable = math.nan  # usable range: fixed at the first update (config, or the first scans' own)
         self.history: list[UpdateReport] = []
 
     # ------------------------------------------------------------------------------------------
@@ -180,8 +181,6 @@ class OnlineMapper:
                                min_range=float(min_range), name=f"scan {describe_key(key)}")  # checks them
             self._angles, self._max_range, self._min_range = probe.angles, probe.max_range, probe.min_range
             self._ranges = np.zeros((16, ranges.shape[0]), dtype=np.float32)
-            reach = self.config.usable_range if self.config.usable_range is not None else self._max_range
-            self._dist_scale = dist_scale_for(reach)
         elif (angles.shape != self._angles.shape or not np.allclose(angles, self._angles)
               or float(max_range) != self._max_range or float(min_range) != self._min_range):
             raise UserError(f"scan {describe_key(key)}: beam angles / range limits differ from the first scan's; "
@@ -243,6 +242,7 @@ class OnlineMapper:
         """
         cpu0 = time.process_time()
         poses = self.sensor_poses(values)
+        self._fix_usable_range(poses)
         moved = self.moved(poses)
         grid, grown = self._fitted_grid(poses, moved)
         if grown:
@@ -286,8 +286,17 @@ class OnlineMapper:
                           min_range=self._min_range, _derived=True)
 
     @property
-    def _usable_range(self) -> float:
-        return self.config.usable_range if self.config.usable_range is not None else self._max_range
+    def usable_range(self) -> float:
+        """How far free space is traced (metres): config.usable_range, else what the scans of the
+        first update show (LaserScans.default_usable_range, as the offline mapping stage chooses it),
+        kept from then on so that every ray of the graph is traced alike. NaN before the first update."""
+        return self._usable
+
+    def _fix_usable_range(self, poses: np.ndarray) -> None:
+        if math.isnan(self._usable):
+            scans = self._scans_at(poses, np.arange(self.n_scans))
+            self._usable = self.config.usable_range_for(scans)
+            self._dist_scale = dist_scale_for(self._usable)
 
     def _fitted_grid(self, poses: np.ndarray, moved: np.ndarray) -> tuple[GridSpec, bool]:
         """The current grid, grown (cell-aligned, with slack) if the moved scans do not fit it."""
@@ -296,7 +305,7 @@ class OnlineMapper:
         if not moved.any():
             return old, False
         scans = self._scans_at(poses, np.flatnonzero(moved))
-        ends = scans.endpoints(self._usable_range, hits_only=True)
+        ends = scans.endpoints(self._usable, hits_only=True)
         pts = np.concatenate([scans.poses[:, :2], ends], axis=0)
         lo = pts.min(axis=0) - cfg.margin
         hi = pts.max(axis=0) + cfg.margin
@@ -321,8 +330,8 @@ class OnlineMapper:
     def _retrace(self, poses: np.ndarray, slots: np.ndarray, grid: GridSpec) -> tuple[RayTable, int]:
         """Trace `slots` at `poses` on `grid` and splice them into the graph; returns (table, new rays)."""
         scans = self._scans_at(poses, slots)
-        reach = self._usable_range
-        fresh_graph = trace_rays(scans, grid, usable_range=self.config.usable_range, dist_scale=self._dist_scale)
+        reach = self._usable
+        fresh_graph = trace_rays(scans, grid, usable_range=reach, dist_scale=self._dist_scale)
         t_idx, beam = np.nonzero(scans.valid)
         if fresh_graph.n_rays != t_idx.shape[0]:  # the grid holds every pose, so no ray can fall outside it
             raise AssertionError("a ray of a scan inside the grid was dropped")

@@ -8,77 +8,189 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import re
+import signal
 import sys
 from pathlib import Path
 
+from .. import limits
 from ..errors import UserError
+from ..solvers import METHODS, available_methods
+from ..solvers.base import DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW, describe_range, in_range
 
-METHOD_CHOICES = ("ism", "mh", "mh-heat", "bp-sum", "bp-max", "dd", "srmp")
 
-
-def _positive(kind):
+def _bounded(bounds, kind=float):
+    """An argparse type: a number within `bounds` (slam_ogm.limits), whose range --help shows."""
     def parse(text):
         try:
-            v = kind(text)
+            value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not v > 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-        return v
+            raise argparse.ArgumentTypeError(f"must be a {'whole ' if kind is int else ''}number, got {text!r}") \
+                from None
+        why = bounds.problem(value)
+        if why is not None:  # echo the number as the user typed it
+            raise argparse.ArgumentTypeError(why.rsplit(", got ", 1)[0] + f", got {text}")
+        return value
     parse.__name__ = kind.__name__
+    parse.bounds = bounds
     return parse
 
 
-def _seed(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return v
+_RESOLUTION = _bounded(limits.RESOLUTION)
+_MARGIN = _bounded(limits.MARGIN)
+_RANGE = _bounded(limits.RANGE)
+_SIGMA = _bounded(limits.SIGMA)
+_NOISE = _bounded(limits.NOISE)
+_WORLD_SIZE = _bounded(limits.WORLD_SIZE)
+_LASER_OFFSET = _bounded(limits.LASER_OFFSET)
+_CPU_SECONDS = _bounded(limits.CPU_SECONDS)
+_SIM_SECONDS = _bounded(limits.SIM_SECONDS)
+_GAP = _bounded(limits.GAP)
+_ITERATIONS = _bounded(limits.ITERATIONS, int)
+_MAX_CELLS = _bounded(limits.MAX_CELLS, int)
+_REPEATS = _bounded(limits.REPEATS, int)
+_SEED = _bounded(limits.SEED, int)
+
+_OPTION_ERROR = re.compile(r"^argument ([^:]+): (.*)$", re.DOTALL)
 
 
-def _nonneg_float(text):
+def _hold_out(text):
+    """--hold-out K: a whole number >= 2 (every K-th scan is held out)."""
     try:
-        v = float(text)
+        value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if v < 0 or math.isnan(v):
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return v
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"must be >= 2 (every K-th scan is held out), got {text}")
+    return value
+
+
+def one_line_option_error(prog: str, message: str) -> str:
+    """argparse's 'argument --x/-y: invalid choice: ...' as 'PROG: error: --x ...' on one line."""
+    m = _OPTION_ERROR.match(message)
+    if m:
+        flag = m.group(1).split("/")[0]
+        why = m.group(2)
+        choice = re.match(r"invalid choice: (.*) \(choose from (.*)\)$", why, re.DOTALL)
+        if choice:
+            why = f"must be one of {choice.group(2).replace(chr(39), '')}, got {choice.group(1)}"
+        elif why.startswith("expected "):
+            why = why.replace("expected one argument", "needs a value")
+        message = f"{flag} {why}"
+    message = " ".join(message.split())
+    return f"{prog}: error: {message} (see '{prog} --help')"
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit 2, like every other user error
-        self.print_usage(sys.stderr)
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, one_line_option_error(self.prog, message) + "\n")
+
+    def add_argument(self, *args, **kwargs):
+        """Options typed by `_bounded` show their allowed range in --help."""
+        bounds = getattr(kwargs.get("type"), "bounds", None)
+        if bounds is not None and kwargs.get("help") not in (None, argparse.SUPPRESS) and math.isfinite(bounds.hi):
+            kwargs["help"] += f" [{bounds.describe()}]"
+        return super().add_argument(*args, **kwargs)
 
 
 def add_world_args(p):
     p.add_argument("--world", default="cave",
                    help="a black/white bitmap (black = obstacle) or a built-in world: cave, office (default cave)")
-    p.add_argument("--world-size", nargs=2, type=_positive(float), metavar=("W", "H"),
+    p.add_argument("--world-size", nargs=2, type=_WORLD_SIZE, metavar=("W", "H"),
                    help="physical size of the bitmap in metres (default: known Stage worlds' sizes, else 0.05 m/px)")
 
 
+def _option_value(kind, meta: dict):
+    """An argparse type for a solver option: a number of `kind` within the option's declared range."""
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a {'whole ' if kind is int else ''}number, got {text!r}") \
+                from None
+        if not math.isfinite(value) or not in_range(value, meta):
+            raise argparse.ArgumentTypeError(f"must be {describe_range(meta) or 'a finite number'}, got {text}")
+        return value
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def method_option_flags() -> dict[str, dict]:
+    """Every method option a user may set, by field name: its CLI flag, argparse keywords and methods.
+
+    Built from the registry: a field of several methods (same name, same meaning) is one flag.
+    `seed` is left out: --seed sets it (it is also the mapping run's seed).
+    """
+    flags: dict[str, dict] = {}
+    for method in METHODS.values():
+        for f in method.free_fields():
+            if f.name == "seed":
+                continue
+            entry = flags.get(f.name)
+            if entry is None:
+                meta = f.metadata
+                kind = type(f.default)
+                kwargs = {"dest": "opt_" + f.name, "default": None}
+                if kind is bool:
+                    kwargs["action"] = argparse.BooleanOptionalAction
+                elif meta.get("choices"):
+                    kwargs["choices"] = meta["choices"]
+                else:
+                    kwargs["type"] = _option_value(kind, meta)
+                    kwargs["metavar"] = "N" if kind is int else "X"
+                entry = flags[f.name] = {"flag": "--" + (meta.get("flag") or f.name.replace("_", "-")),
+                                         "kwargs": kwargs, "help": meta["help"], "default": f.default,
+                                         "range": "" if meta.get("choices") else describe_range(meta),
+                                         "methods": []}
+            entry["methods"].append(method.name)
+    return flags
+
+
 def add_solver_args(p, *, default_method="ism"):
-    p.add_argument("--method", choices=METHOD_CHOICES, default=default_method, help=f"inference method "
-                   f"(default {default_method})")
+    p.add_argument("--method", choices=available_methods(), default=default_method,
+                   help=f"inference method (default {default_method})")
     p.add_argument("--model", choices=("pcsm", "gsm"), default="pcsm",
                    help="forward sensor model: piecewise constant (paper eq. 26) or Gaussian (eq. 25)")
-    p.add_argument("--resolution", type=_positive(float), default=0.05, help="cell size in metres (default 0.05)")
-    p.add_argument("--iters", type=_positive(int), help="iteration limit (default: the method's own)")
-    p.add_argument("--seconds", type=_positive(float), default=60.0, help="CPU-time budget of the solver (default 60)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
-    p.add_argument("--gap", type=_nonneg_float, default=0.0,
-                   help="stop once the relative gap (energy - bound)/|energy| is below this (dual methods)")
-    p.add_argument("--step", type=_positive(float), help="DD step size (default 50, the paper's)")
-    p.add_argument("--sigma", type=_positive(float), default=0.05, help="GSM range noise in metres (default 0.05)")
-    p.add_argument("--usable-range", type=_positive(float),
-                   help="trace free space this far for no-return beams; farther hits count as no return")
-    p.add_argument("--max-cells", type=_positive(int), default=50_000_000, help="refuse larger grids (default 50 M)")
-    p.add_argument("--margin", type=_nonneg_float, default=1.0, help="metres of grid around the data (default 1)")
+    p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size in metres (default 0.05)")
+    p.add_argument("--sigma", type=_SIGMA, default=0.05, help="GSM range noise in metres (default 0.05)")
+    p.add_argument("--usable-range", type=_RANGE,
+                   help="trace free space this far for no-return beams; farther hits count as no return "
+                   "(default: 1.25 x the range of 99.9 %% of the hits, at most the max range)")
+    p.add_argument("--max-cells", type=_MAX_CELLS, default=50_000_000, help="refuse larger grids (default 50 M)")
+    p.add_argument("--margin", type=_MARGIN, default=1.0, help="metres of grid around the data (default 1)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
+    stop = p.add_argument_group("stopping (every method; the first rule that holds stops it)")
+    stop.add_argument("--iters", type=_ITERATIONS, help="iteration limit (default: the method's own)")
+    stop.add_argument("--seconds", type=_CPU_SECONDS, default=60.0, help="CPU-time budget of the solver (default 60)")
+    stop.add_argument("--gap", type=_GAP, help="stop once the relative gap (energy - bound)/|energy| is at most this "
+                      "(methods with a bound: " + ", ".join(m for m in METHODS if METHODS[m].bounded) + ")")
+    stop.add_argument("--converge", type=_GAP, default=DEFAULT_CONVERGE_TOL, metavar="REL",
+                      help="stop once the best energy (and bound) moved by at most REL (relative) over the last "
+                      f"--window iterations; 0 = run to the limits (default {DEFAULT_CONVERGE_TOL:g})")
+    stop.add_argument("--window", type=_ITERATIONS, default=DEFAULT_CONVERGE_WINDOW, metavar="N",
+                      help=f"iterations the convergence rule looks back (default {DEFAULT_CONVERGE_WINDOW})")
+    group = p.add_argument_group("method options (each applies only to the methods named)")
+    for entry in method_option_flags().values():
+        rng = f"{entry['range']}; " if entry["range"] else ""
+        group.add_argument(entry["flag"], **entry["kwargs"],
+                           help=f"{entry['help']} ({rng}default {entry['default']}) [{', '.join(entry['methods'])}]")
+
+
+def add_bag_args(p, *, poses=True):
+    """Topic options of ROS bag input (topics are found by type when there is one of each)."""
+    g = p.add_argument_group("ROS bag input (.bag, .db3, .mcap or a bag folder)")
+    g.add_argument("--scan-topic", metavar="TOPIC", help="sensor_msgs/LaserScan topic (default: the only one)")
+    g.add_argument("--odom-topic", metavar="TOPIC", help="nav_msgs/Odometry topic (default: the only one)")
+    if poses:
+        g.add_argument("--pose-topic", metavar="TOPIC", help="the log's poses for --poses log: geometry_msgs/"
+                       "PoseStamped or nav_msgs/Odometry, e.g. from another SLAM system (default: /slam_ogm/poses "
+                       "in bags slam_ogm wrote, else the odometry)")
+
+
+def add_out_bag_arg(p):
+    p.add_argument("--out-bag", type=Path, metavar="FILE", help="also write the map (nav_msgs/OccupancyGrid), the "
+                   "trajectory (nav_msgs/Path) and the scans as a ROS 2 bag (FILE.mcap; .db3, .bag or a folder "
+                   "also work) for Foxglove or RViz")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,93 +199,160 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log more")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("simulate", help="simulate a robot wandering in a world; write a CARMEN log",
+    p = sub.add_parser("simulate", help="simulate a robot wandering in a world; write a CARMEN log or a ROS bag",
                        description="Drive a simulated robot with a Stage-like wander controller and a SICK-like "
-                       "laser; write the scans as CARMEN FLASER lines (poses are ground truth).")
+                       "laser; write the scans as CARMEN FLASER lines (poses are ground truth), or, for --out "
+                       "RUN.mcap (.db3, .bag), as a ROS bag: /scan, /odom (noisy odometry), /ground_truth, "
+                       "/tf_static.")
     add_world_args(p)
-    p.add_argument("--seconds", type=_positive(float), default=120.0, help="simulated time (default 120)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
-    p.add_argument("--noise", type=_nonneg_float, default=0.0, help="Gaussian range noise sigma in metres")
-    p.add_argument("--out", required=True, type=Path, help="log file to write (.log, or .gz to compress)")
+    p.add_argument("--seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
+    p.add_argument("--noise", type=_NOISE, default=0.0, help="Gaussian range noise sigma in metres")
+    p.add_argument("--out", required=True, type=Path, help="log file to write (.log, or .gz to compress), or a ROS "
+                   "bag (.mcap, .db3, .bag)")
 
     p = sub.add_parser("map", help="build a map from a log",
                        description="Trace a log's scans into the forward-model factor graph and solve it; "
                        "write PREFIX.pgm/.yaml (ROS map_server), PREFIX.png and PREFIX.npz.")
-    p.add_argument("log", type=Path, help="CARMEN log (plain or gzip), e.g. from 'slam-ogm simulate'")
+    p.add_argument("log", type=Path, help="CARMEN log (plain or gzip), e.g. from 'slam-ogm simulate', or a ROS bag")
     add_solver_args(p)
     p.add_argument("--out", required=True, help="output prefix")
     p.add_argument("--poses", default="log",
                    help="'log' (poses written in the log), 'estimate' (kiss-icp + gtsam pose graph), or a "
                    "trajectory file (TUM 't x y z qx qy qz qw' or 'x y theta' per scan)")
     p.add_argument("--grid", type=Path, help="reuse the grid (origin, resolution, size) of another map's .yaml")
-    p.add_argument("--max-range", type=_positive(float), help="no-return value of the sensor (default: from the log)")
+    p.add_argument("--max-range", type=_RANGE, help="readings at or beyond this are no-returns (default: the log's "
+                   "max_range field or PARAM, or the no-return cluster at the top of its readings)")
     p.add_argument("--strict", action="store_true", help="abort on the first malformed log line")
-    p.add_argument("--laser-offset", type=float, metavar="M",
-                   help="laser mounted this far ahead of the robot (default: the log's robot_frontlaser_offset; "
-                   "use 0 for Radish corrected logs, whose poses are already laser poses)")
+    p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M",
+                   help="laser mounted this far ahead of the robot (default: the log's robot_frontlaser_offset, "
+                   "or 0 for a corrected log - odometry fields equal to its poses, as Radish's - whose poses "
+                   "are laser poses)")
     p.add_argument("--truth", help="world of a simulated log (bitmap or built-in name): report map metrics")
-    p.add_argument("--world-size", nargs=2, type=_positive(float), metavar=("W", "H"), help="size of --truth bitmap")
+    p.add_argument("--world-size", nargs=2, type=_WORLD_SIZE, metavar=("W", "H"), help="size of --truth bitmap")
+    add_bag_args(p)
+    add_out_bag_arg(p)
+    p.add_argument("--hold-out", type=_hold_out, metavar="K",
+                   help="leave every K-th scan (the K-th, 2K-th, ...) out of the map, for 'slam-ogm evaluate'")
+
+    p = sub.add_parser("evaluate", help="score a map: energy, held-out scan prediction, F1 against a floor plan",
+                       description="Recompute a map's energy for LOG under the model recorded with the map; with "
+                       "--hold-out K, march every returning beam of the held-out scans (every K-th) through the map "
+                       "(unknown = free) and report the share predicted within 1 and 2 cells and the median error "
+                       "(m); with --truth, the occupied F1 with 0, 1 and 2 cells of tolerance. Prints key=value "
+                       "figures on one line.")
+    p.add_argument("map", type=Path, help="the map's .yaml (its .npz beside it records the model and hold-out)")
+    p.add_argument("--log", required=True, type=Path, help="the CARMEN log or ROS bag the map was built from")
+    p.add_argument("--hold-out", type=_hold_out, metavar="K",
+                   help="score the scans 'map --hold-out K' left out (default: what the map recorded)")
+    p.add_argument("--truth", help="ground-truth floor plan (bitmap or built-in name) in the log's frame")
+    p.add_argument("--world-size", nargs=2, type=_WORLD_SIZE, metavar=("W", "H"), help="size of --truth bitmap")
+    p.add_argument("--poses", default="log", help="'log' or a trajectory file, as the map was made with")
+    p.add_argument("--max-range", type=_RANGE, help="as for 'map'")
+    p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M", help="as for 'map'")
+    p.add_argument("--json", nargs="?", const="-", metavar="FILE",
+                   help="print the figures as JSON instead (or, with FILE, also write them there)")
 
     p = sub.add_parser("run", help="end to end: estimate poses (kiss-icp + gtsam), then map",
                        description="Estimate the trajectory from the scans (kiss-icp odometry with the wheel "
                        "odometry as motion prior, gtsam pose graph with loop closures), build the forward-model "
                        "map and the ISM map, and score poses and maps against the reference where there is one.")
-    p.add_argument("log", nargs="?", type=Path, help="CARMEN log; omit to simulate --world instead")
+    p.add_argument("log", nargs="?", type=Path, help="CARMEN log or ROS bag; omit to simulate --world instead")
     add_world_args(p)
-    p.add_argument("--sim-seconds", type=_positive(float), default=120.0, help="simulated time (default 120)")
-    p.add_argument("--method", choices=METHOD_CHOICES, default="dd", help="forward-model method (default dd)")
-    p.add_argument("--resolution", type=_positive(float), default=0.05, help="cell size (default 0.05)")
-    p.add_argument("--budget", type=_positive(float), default=30.0, help="CPU seconds per map (default 30)")
+    p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
+    p.add_argument("--method", choices=available_methods(), default="dd", help="forward-model method (default dd)")
+    p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size (default 0.05)")
+    p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="CPU seconds per map (default 30)")
     p.add_argument("--odometry", choices=("auto", "log", "synthetic"), default="auto",
                    help="motion prior: the log's odometry, or the reference motions with seeded noise "
                    "(auto: the log's when it is real odometry)")
-    p.add_argument("--laser-offset", type=float, metavar="M", help="as for 'map'")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M", help="as for 'map'")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     p.add_argument("--out", type=Path, default=Path("run_output"), help="output folder (default run_output)")
     p.add_argument("--online", action="store_true",
                    help="grow the pose graph scan by scan and keep the map up to date beside it (OnlineMapper): "
                    "writes online.json, a PNG per map update, online.gif, the trajectory and the final maps")
-    p.add_argument("--update-every", type=_positive(int), default=10, metavar="N",
+    p.add_argument("--update-every", type=_ITERATIONS, default=10, metavar="N",
                    help="with --online: update the map every N key scans (default 10)")
+    add_bag_args(p)
+    add_out_bag_arg(p)
+
+    p = sub.add_parser("convert", help="convert between CARMEN logs and ROS bags",
+                       description="Read a CARMEN log or a ROS bag and write it as the other (or as another bag "
+                       "format), told by OUT's name: .log/.gz = CARMEN; .mcap, .db3, .bag or a folder = ROS bag. "
+                       "Every reading and pose is kept.")
+    p.add_argument("input", type=Path, metavar="IN", help="CARMEN log (plain or gzip) or ROS bag")
+    p.add_argument("output", type=Path, metavar="OUT", help="file to write")
+    p.add_argument("--max-range", type=_RANGE, help="no-return value of the sensor (default: from the input)")
+    p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M", help="CARMEN input: as for 'map'")
+    p.add_argument("--strict", action="store_true", help="abort on the first malformed line or skipped scan")
+    add_bag_args(p)
 
     p = sub.add_parser("demo", help="simulate the built-in world and map it with every method",
                        description="Simulate the built-in cave world, map it with every method, and write the maps, "
                        "a side-by-side figure and a metrics table.")
     p.add_argument("--out", type=Path, default=Path("demo_output"), help="output folder (default demo_output)")
     add_world_args(p)
-    p.add_argument("--sim-seconds", type=_positive(float), default=120.0, help="simulated time (default 120)")
-    p.add_argument("--budget", type=_positive(float), default=8.0, help="CPU seconds per method (default 8)")
-    p.add_argument("--resolution", type=_positive(float), default=0.05, help="cell size (default 0.05)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
+    p.add_argument("--budget", type=_CPU_SECONDS, default=8.0, help="CPU seconds per method (default 8)")
+    p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size (default 0.05)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
 
     p = sub.add_parser("experiment", help="reproduce the paper's Figures 2-4 and a results table",
-                       description="Run every method on the cave and hospital-section worlds and on Radish logs "
-                       "(pose-fixed); write traces (CSV), Figures 2, 3, 4 (PNG) and results/REPORT.md.")
+                       description="Run every method on the cave and hospital-section worlds (simulated, and the "
+                       "paper's own recordings at its 16/111 m cells) and on Radish logs (pose-fixed, every 10th scan "
+                       "held out); write traces (CSV), Figures 2, 3, 4, the paper comparison and energy against F1 "
+                       "(PNG) and results/REPORT.md.")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results)")
-    p.add_argument("--budget", type=_positive(float), default=60.0, help="CPU seconds per method and dataset "
+    p.add_argument("--budget", type=_CPU_SECONDS, default=60.0, help="CPU seconds per method and dataset "
                    "(default 60; the paper gave 400)")
     p.add_argument("--quick", action="store_true", help="a short run on coarse grids (for CI)")
-    p.add_argument("--datasets", help="comma-separated subset of: cave, hospital, freiburg, intel")
+    p.add_argument("--datasets", help="comma-separated subset of: cave, hospital (simulated), paper-cave, "
+                   "paper-hospital (the paper's recordings), intel, aces, csail, freiburg (Radish)")
     p.add_argument("--methods", help="comma-separated subset of the methods (default all)")
-    p.add_argument("--resolution", type=_positive(float), help="cell size (default 0.05, quick 0.1)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--resolution", type=_RESOLUTION, help="cell size (default 0.05, quick 0.1)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
 
     p = sub.add_parser("bench", help="benchmark ray tracing, the ISM, the solvers and OctoMap",
                        description="Speed and memory figures on the cave world; prints a table, writes JSON.")
     p.add_argument("--json", type=Path, default=Path("bench.json"), help="where to write the figures")
-    p.add_argument("--repeats", type=_positive(int), default=5, help="runs per figure; medians are reported")
+    p.add_argument("--repeats", type=_REPEATS, default=5, help="runs per figure; medians are reported")
     p.add_argument("--quick", action="store_true", help="a short run (30 s of simulation, fewer repeats)")
     p.add_argument("--solvers", action=argparse.BooleanOptionalAction, default=True, help="include the solvers")
     p.add_argument("--poses", action=argparse.BooleanOptionalAction, default=True,
                    help="include pose estimation (kiss-icp + gtsam) on the cave run and intel")
-    p.add_argument("--budget", type=_positive(float), default=30.0, help="CPU seconds per solver (default 30)")
+    p.add_argument("--bags", action=argparse.BooleanOptionalAction, default=True,
+                   help="include reading 100 k scans from an MCAP bag against the same CARMEN log")
+    p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="CPU seconds per solver (default 30)")
     p.add_argument("--online", action=argparse.BooleanOptionalAction, default=True,
                    help="include online mapping (run --online against the offline run, loop-closure updates "
                    "against cold rebuilds) on the cave run and intel")
     p.add_argument("--online-only", action="store_true", help="run the online section alone")
-    p.add_argument("--online-method", choices=METHOD_CHOICES, default="srmp",
+    p.add_argument("--online-method", choices=available_methods(), default="srmp",
                    help="method of the online section (default srmp: monotone, certified bound, warm-startable)")
     return parser
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised like Ctrl-C so that every cleanup (temp files, half-published sets) runs."""
+
+
+def _raise_terminated(signum, _frame):
+    raise Terminated(signum)
+
+
+def _handle_termination() -> dict:
+    """Make SIGTERM/SIGHUP raise `Terminated` (main thread only); returns the handlers to put back."""
+    previous = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        signum = getattr(signal, name, None)
+        if signum is None or signal.getsignal(signum) is signal.SIG_IGN:
+            continue  # nohup and friends: keep ignoring
+        try:
+            previous[signum] = signal.signal(signum, _raise_terminated)
+        except ValueError:  # not the main thread
+            break
+    return previous
 
 
 def main(argv=None) -> int:
@@ -183,14 +362,20 @@ def main(argv=None) -> int:
                         format="%(levelname)s: %(message)s")
     from . import commands
 
+    previous = _handle_termination()
     try:
         return getattr(commands, "cmd_" + args.command)(args) or 0
     except UserError as e:
         print(f"slam-ogm {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("slam-ogm: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        signum = e.args[0] if isinstance(e, Terminated) and e.args else signal.SIGINT
+        what = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
+        print(f"slam-ogm {args.command}: {what}; no partial output was left", file=sys.stderr)
+        return 128 + int(signum)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 if __name__ == "__main__":

@@ -9,17 +9,45 @@ from ..errors import UserError
 from .progress import SolverProgress
 
 
+def method_options(args) -> dict:
+    """The per-method flags given on the command line, as option overrides of `args.method`.
+
+    A flag of an option the method lacks is a UserError (one line, exit 2).
+    """
+    from ..solvers import get_method
+    from .cli import method_option_flags
+
+    method = get_method(args.method)
+    mine = {f.name for f in method.free_fields()}
+    options = {}
+    for name, entry in method_option_flags().items():
+        value = getattr(args, "opt_" + name, None)
+        if value is None:
+            continue
+        if name not in mine:
+            raise UserError(f"{entry['flag']} does not apply to method {method.name} "
+                            f"(it is an option of {', '.join(entry['methods'])})")
+        options[name] = value
+    return options
+
+
 def mapping_config(args):
+    """The MappingConfig of a `map`-like command, checked before any data is read."""
     from ..config import MappingConfig
     from ..models import SensorModel
+    from ..solvers import bounded_methods, get_method
 
-    options = {}
-    if getattr(args, "step", None) is not None:
-        options["alpha"] = args.step
-    return MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
-                         max_cells=args.max_cells, method=args.method,
-                         model=SensorModel(kind=args.model, sigma=args.sigma), max_iters=args.iters,
-                         max_seconds=args.seconds, seed=args.seed, gap_tol=args.gap, options=options)
+    if args.gap is not None and not get_method(args.method).bounded:
+        raise UserError(f"--gap does not apply to method {args.method}: it has no lower bound "
+                        f"(methods with one: {', '.join(bounded_methods())})")
+    config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
+                           max_cells=args.max_cells, method=args.method,
+                           model=SensorModel(kind=args.model, sigma=args.sigma), max_iters=args.iters,
+                           max_seconds=args.seconds, seed=args.seed, gap_tol=args.gap or 0.0,
+                           converge_tol=args.converge, converge_window=args.window, options=method_options(args))
+    config.solver_options()  # bad values fail here, before the log is read
+    config.stop()
+    return config
 
 
 def load_world_arg(args_world, size):
@@ -28,32 +56,59 @@ def load_world_arg(args_world, size):
     return load_world(args_world, size=None if size is None else tuple(size))
 
 
-def cmd_simulate(args) -> int:
+def write_recording(path, scans, mount=(0.0, 0.0, 0.0)) -> str:
+    """Write scans as a ROS bag or a CARMEN log, told by the path; returns a note for the user ('' if none)."""
+    from ..ros import is_bag
+
+    if is_bag(path) or path.suffix.lower() in (".mcap", ".db3", ".bag"):
+        from ..datasets.rosbag_writer import write_bag
+
+        info = write_bag(path, scans, mount=mount)
+        return (f"; {info['stamps']}" if info["stamps"] else "") + \
+            " (topics " + ", ".join(f"{t} {n}" for t, n in info["topics"].items()) + ")"
     from ..datasets.carmen_writer import write_carmen
+
+    write_carmen(path, scans, mount=mount)
+    return ""
+
+
+def cmd_simulate(args) -> int:
     from ..datasets.simulated import LaserConfig, simulate
 
     world = load_world_arg(args.world, args.world_size)
     scans = simulate(world, seconds=args.seconds, seed=args.seed, laser=LaserConfig(noise_sigma=args.noise))
-    write_carmen(args.out, scans)
+    note = write_recording(args.out, scans)
     print(f"wrote {args.out}: {scans.n_scans} scans, {scans.n_rays} readings of world {world.name!r} "
-          f"({world.size[0]:g} x {world.size[1]:g} m)")
+          f"({world.size[0]:g} x {world.size[1]:g} m){note}")
     return 0
 
 
-def load_scans(args):
-    """The log's scans, with the poses that --poses asks for."""
-    from ..datasets.carmen import read_carmen
+def read_recording_arg(args, path):
+    """The Recording (CARMEN log or ROS bag) at `path`, read with the command's options."""
+    from ..datasets.recorded import read_recording
 
-    log = read_carmen(args.log, strict=args.strict, max_range=args.max_range, laser_offset=args.laser_offset)
-    scans = log.scans
-    if log.summary.n_malformed or log.summary.n_unknown or log.summary.truncated:
-        print(log.summary.describe())
+    rec = read_recording(path, strict=getattr(args, "strict", False), max_range=getattr(args, "max_range", None),
+                         laser_offset=getattr(args, "laser_offset", None), scan_topic=getattr(args, "scan_topic", None),
+                         odom_topic=getattr(args, "odom_topic", None), pose_topic=getattr(args, "pose_topic", None))
+    print(rec.summary.headline())
+    if rec.problems:
+        print(rec.summary.describe())
+    return rec
+
+
+def load_scans(args, rec=None):
+    """The log's scans, with the poses that --poses asks for."""
+    rec = read_recording_arg(args, args.log) if rec is None else rec
+    scans = rec.scans
     if args.poses == "log":
+        if rec.is_bag and not rec.summary.pose_source:
+            raise UserError(f"{args.log}: the bag has no odometry or pose topic, so it has no poses to map with: "
+                            "use --poses estimate, --poses FILE or --pose-topic")
         return scans
     if args.poses == "estimate":
         from ..poses.estimate import estimate_poses
 
-        if scans.odometry is not None and not scans.has_independent_odometry:
+        if scans.odometry is not None and not scans.has_independent_odometry and not rec.poses_are_odometry:
             raise UserError(f"{args.log}: its odometry fields repeat its (corrected) poses, so there is no "
                             "independent motion prior to estimate from: use --poses log, or 'slam-ogm run LOG "
                             "--odometry synthetic' to estimate from noisy odometry and score against these poses")
@@ -76,28 +131,112 @@ def summarise(result, graph, seconds: float) -> str:
     return ", ".join(parts)
 
 
+def publish_map(prefix, *args, **kwargs) -> dict:
+    """save_map as a command's last act: an interrupt that arrives while the map is published
+    (held until the set is whole) or after it does not turn a complete map into a failure."""
+    import sys
+
+    from ..atomic import published
+    from ..mapio import save_map
+
+    try:
+        paths = save_map(prefix, *args, **kwargs)
+    except KeyboardInterrupt as exc:
+        if published(exc) is None:
+            raise  # came before the commit: nothing was published, the temp files are gone
+        print(f"note: the interrupt came after {prefix}.* had been written whole; kept it", file=sys.stderr)
+        paths = {p.suffix[1:]: p for p in published(exc)}
+    return paths
+
+
 def cmd_map(args) -> int:
-    from ..mapio import grid_from_yaml, save_map
+    from ..atomic import deferred_signals
+    from ..mapio import grid_from_yaml
     from ..pipeline import build_graph, run_solver
+    from ..maprecord import map_record
 
     config = mapping_config(args)
     truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
-    scans = load_scans(args)
+    rec = read_recording_arg(args, args.log)
+    scans = load_scans(args, rec)
+    if args.hold_out:
+        from ..scan_prediction import split_hold_out
+
+        scans, held = split_hold_out(scans, args.hold_out)
+        print(f"holding out every {args.hold_out}th scan: mapping {scans.n_scans}, {held.n_scans} held out "
+              f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
     grid = grid_from_yaml(args.grid) if args.grid else None
     graph = build_graph(scans, config, grid)
     with SolverProgress(config.method, config.max_seconds) as bar:
         result = run_solver(graph, config, callback=bar.update)
     metrics = None
     if truth_world is not None:
-        from ..metrics import map_metrics
+        from ..metrics import quality_metrics
 
-        metrics = map_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed)
-    paths = save_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
-                     result=result, extra={"poses": scans.poses})
-    print(summarise(result, graph, result.cpu_seconds))
-    if metrics is not None:
-        print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f}")
-    print("wrote " + ", ".join(str(p) for p in paths.values()))
+        metrics = quality_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed,
+                                  shape=graph.grid.shape)
+    paths = publish_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
+                        result=result, extra={"poses": scans.poses},
+                        record=map_record(config, graph.grid, log=args.log, poses=args.poses, grid_from=args.grid,
+                                          max_range=args.max_range, laser_offset=args.laser_offset,
+                                          hold_out=args.hold_out, scan_topic=args.scan_topic,
+                                          odom_topic=args.odom_topic, pose_topic=args.pose_topic))
+    if args.out_bag is not None:
+        write_map_bag_arg(args.out_bag, (graph.grid, result.labels, result.marginals, graph.observed), scans,
+                          rec.mount)
+    with deferred_signals(deliver=False):  # the map is complete: an interrupt now has nothing left to stop
+        print(summarise(result, graph, result.cpu_seconds))
+        if metrics is not None:
+            print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f} "
+                  f"(within 1 cell {metrics['f1_tol1']:.4f}, 2 cells {metrics['f1_tol2']:.4f})")
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    import json
+
+    from ..datasets.recorded import read_recording
+    from .evaluate import evaluate_map, format_figures
+
+    truth_world = None
+    if args.truth:
+        truth_world = load_world_arg(args.truth, args.world_size)
+    elif args.world_size:
+        raise UserError("--world-size is the size of the --truth bitmap: give --truth too")
+    log = read_recording(args.log, max_range=args.max_range, laser_offset=args.laser_offset)
+    figures = evaluate_map(args.map, log.scans, hold_out=args.hold_out, truth_world=truth_world,
+                           poses=args.poses)
+    if args.json is not None:
+        text = json.dumps(figures, sort_keys=False, allow_nan=True)
+        if args.json == "-":
+            print(text)
+            return 0
+        from ..atomic import write_json
+
+        write_json(args.json, figures)
+    print(format_figures(figures))
+    return 0
+
+
+def write_map_bag_arg(path, layers, scans, mount, trajectory=None) -> None:
+    """A map (grid, labels, marginals, observed), its trajectory (default the scan poses) and the scans as a
+    ROS bag: one OccupancyGrid at the last scan's stamp."""
+    from ..mapbag import MapUpdate, write_map_bag
+
+    counts = write_map_bag(path, [MapUpdate(None, *layers)], trajectory=trajectory, scans=scans, mount=mount)
+    print(f"wrote {path}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+
+
+def cmd_convert(args) -> int:
+    if args.output.resolve() == args.input.resolve():
+        raise UserError(f"{args.output}: is the input; write the conversion elsewhere")
+    rec = read_recording_arg(args, args.input)
+    note = write_recording(args.output, rec.scans, rec.mount)
+    scans = rec.scans
+    print(f"wrote {args.output}: {scans.n_scans} scans of {scans.n_beams} beams, {scans.n_rays} readings"
+          f"{', odometry' if scans.odometry is not None else ''}{', ground truth' if scans.truth is not None else ''}"
+          f"{note}")
     return 0
 
 
@@ -105,23 +244,34 @@ def cmd_run(args) -> int:
     from .scan_to_map import scan_to_map
 
     truth_world = None
+    odometry, mount = args.odometry, (0.0, 0.0, 0.0)
     if args.log is None:
         from ..datasets.simulated import simulate
 
         truth_world = load_world_arg(args.world, args.world_size)
         scans = simulate(truth_world, seconds=args.sim_seconds, seed=args.seed)
     else:
-        from ..datasets.carmen import read_carmen
-
-        scans = read_carmen(args.log, laser_offset=args.laser_offset).scans
+        rec = read_recording_arg(args, args.log)
+        scans = rec.scans
+        if rec.is_bag and not rec.summary.pose_source:
+            raise UserError(f"{args.log}: the bag has no odometry or pose topic to start the estimate from or "
+                            "score it against (--pose-topic, --odom-topic)")
+        if rec.poses_are_odometry and args.odometry == "auto":
+            odometry = "log"  # a robot's bag: its wheel odometry is the prior, and the only reference
+        mount = rec.mount
     if args.online:
         from .online_run import online_scan_to_map
 
+        if args.out_bag is not None:
+            raise UserError("--out-bag does not apply to run --online (yet): write the bag from its maps")
         online_scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
-                           seed=args.seed, odometry=args.odometry, update_every=args.update_every)
+                           seed=args.seed, odometry=odometry, update_every=args.update_every)
         return 0
-    scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
-                seed=args.seed, odometry=args.odometry, truth_world=truth_world)
+    result = scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
+                         seed=args.seed, odometry=odometry, truth_world=truth_world)
+    if args.out_bag is not None:
+        write_map_bag_arg(args.out_bag, result.map_arrays[f"{args.method}_estimated"], scans, mount,
+                          trajectory=result.poses)
     return 0
 
 
@@ -137,8 +287,12 @@ def cmd_experiment(args) -> int:
     from .experiment import run_experiment
 
     split = lambda text: None if text is None else [t.strip() for t in text.split(",") if t.strip()]  # noqa: E731
+    import shlex
+    import sys
+
+    command = "slam-ogm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["experiment"] else None
     run_experiment(out=args.out, budget=args.budget, quick=args.quick, datasets=split(args.datasets),
-                   methods=split(args.methods), resolution=args.resolution, seed=args.seed)
+                   methods=split(args.methods), resolution=args.resolution, seed=args.seed, command=command)
     return 0
 
 
@@ -154,7 +308,7 @@ def cmd_bench(args) -> int:
         print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_online(figures["online"])))
     else:
         figures = run_bench(repeats=args.repeats, quick=args.quick, solvers=args.solvers, budget=args.budget,
-                            poses=args.poses, online=args.online, online_method=args.online_method)
+                            poses=args.poses, bags=args.bags, online=args.online, online_method=args.online_method)
     write_json(args.json, figures)
     print(f"wrote {args.json}")
     return 0

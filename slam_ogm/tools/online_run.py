@@ -214,7 +214,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
     write_trajectory(out / "trajectory_estimated.txt", poses, scans.timestamps)
     snapshots.write_gif(out / "online.gif")
     m = mapper.map()
-    ism_config = MappingConfig(method="ism", resolution=resolution, seed=seed)
+    ism_config = MappingConfig(method="ism", resolution=resolution, seed=seed, usable_range=mapper.usable_range)
     ism = run_solver(build_graph(scans.with_poses(poses), ism_config, m.grid), ism_config)
     save_map(out / "ism_estimated", m.grid, ism.labels, m.observed, probabilities=ism.marginals, result=ism,
              extra={"poses": poses})

@@ -407,9 +407,30 @@ def test_radish_angle_convention_gives_the_best_overlap(name):
 
 
 def test_freiburg_poses_are_already_laser_poses():
-    """Its PARAM robot_frontlaser_offset is -0.04, but the corrected poses fit best unshifted."""
-    with_param = radish_log("freiburg-101")
-    assert with_param.summary.laser_offset[0] == pytest.approx(-0.04)
-    unshifted = radish_log("freiburg-101", laser_offset=0.0).scans
-    assert overlap_fraction(unshifted, unshifted.angles) > overlap_fraction(with_param.scans,
-                                                                            with_param.scans.angles) + 0.005
+    """Its PARAM robot_frontlaser_offset is -0.04, but the corrected poses fit best unshifted:
+    a corrected log (odometry fields equal to its poses) defaults to offset 0."""
+    default = radish_log("freiburg-101")
+    assert default.summary.laser_offset[0] == 0.0 and "corrected log" in default.summary.laser_offset_source
+    with_param = radish_log("freiburg-101", laser_offset=-0.04)
+    assert overlap_fraction(default.scans, default.scans.angles) > overlap_fraction(with_param.scans,
+                                                                                    with_param.scans.angles) + 0.005
+
+
+def test_concatenated_gzip_logs_are_read_whole(tmp_path):
+    """`cat a.log.gz b.log.gz`: every member's scans, no false truncation note, --strict reads it."""
+    single = tmp_path / "one.log.gz"
+    write_carmen(single, random_scans(3, n_scans=30))
+    double = tmp_path / "two.log.gz"
+    double.write_bytes(single.read_bytes() * 2)
+    got = read_carmen(double, strict=True)
+    assert got.scans.n_scans == 60 and not got.summary.truncated
+
+
+def test_doubled_intel_log_reads_twice_the_scans(tmp_path):
+    """Issue 13's reproducer on the real log: 1,820 scans, not 1,044 with a false truncation note."""
+    path = require_data("radish", "intel-corrected.log.gz")
+    one = read_carmen(path, strict=True).scans.n_scans
+    doubled = tmp_path / "two.log.gz"
+    doubled.write_bytes(path.read_bytes() * 2)
+    got = read_carmen(doubled, strict=True)
+    assert got.scans.n_scans == 2 * one == 1820 and not got.summary.truncated

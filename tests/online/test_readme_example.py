@@ -25,7 +25,8 @@ def test_readme_online_example_runs(tmp_path, capsys):
         exec(compile(code, str(README), "exec"), scope)
     finally:
         os.chdir(cwd)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"online_map.{s}" for s in ("npz", "pgm", "png", "yaml")]
+    written = sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("."))  # .online_map.lock stays
+    assert written == [f"online_map.{s}" for s in ("npz", "pgm", "png", "yaml")]
     mapper, report = scope["mapper"], scope["report"]
     assert report.scans == mapper.n_scans and report.warm
     assert report.rays_retraced > 0  # the loop closure moved scans

@@ -23,7 +23,7 @@ def cave():
 
 
 def assert_only_complete_files(out):
-    leftovers = [p.name for p in out.rglob("*") if p.name.startswith(".") or p.suffix == ".tmp"]
+    leftovers = [p.name for p in out.rglob("*") if p.suffix == ".tmp"]  # lock files (.NAME.lock) stay
     assert not leftovers
     prefixes = {p.with_suffix("") for p in out.glob("*") if p.suffix[1:] in MAP_FILES}
     for prefix in prefixes:
