@@ -280,7 +280,7 @@ def bench_warm_start(scans, quick: bool) -> dict:
 
 
 def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, budget: float = 30.0,
-              poses: bool = True, bags: bool = True) -> dict:
+              poses: bool = True, bags: bool = True, online: bool = True, online_method: str = "srmp") -> dict:
     from ..datasets.simulated import simulate
 
     world = cave_world()
@@ -303,6 +303,10 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
         figures["poses"] = bench_poses(scans, quick)
     if bags:
         figures["bag_reading"] = bench_bag_reading(20_000 if quick else 100_000, repeats)
+    if online:
+        from .bench_online import bench_online
+
+        figures["online"] = bench_online(quick=quick, method=online_method, budget=budget)
     print(format_bench(figures))
     return figures
 
@@ -350,6 +354,10 @@ def format_bench(f: dict) -> str:
     if b:
         lines.append(f"| reading {b['scans'] // 1000} k scans: MCAP bag / CARMEN log | {b['bag_seconds']:.2f} s / "
                      f"{b['carmen_seconds']:.2f} s = {b['bag_over_carmen']:.2f} x | <= 1.5 x |")
+    if "online" in f:
+        from .bench_online import format_online
+
+        lines += format_online(f["online"])
     return "\n".join(lines)
 
 

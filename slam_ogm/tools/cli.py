@@ -272,6 +272,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M", help="as for 'map'")
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     p.add_argument("--out", type=Path, default=Path("run_output"), help="output folder (default run_output)")
+    p.add_argument("--online", action="store_true",
+                   help="grow the pose graph scan by scan and keep the map up to date beside it (OnlineMapper): "
+                   "writes online.json, a PNG per map update, online.gif, the trajectory and the final maps")
+    p.add_argument("--update-every", type=_ITERATIONS, default=10, metavar="N",
+                   help="with --online: update the map every N key scans (default 10)")
     add_bag_args(p)
     add_out_bag_arg(p)
 
@@ -324,6 +329,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bags", action=argparse.BooleanOptionalAction, default=True,
                    help="include reading 100 k scans from an MCAP bag against the same CARMEN log")
     p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="CPU seconds per solver (default 30)")
+    p.add_argument("--online", action=argparse.BooleanOptionalAction, default=True,
+                   help="include online mapping (run --online against the offline run, loop-closure updates "
+                   "against cold rebuilds) on the cave run and intel")
+    p.add_argument("--online-only", action="store_true", help="run the online section alone")
+    p.add_argument("--online-method", choices=available_methods(), default="srmp",
+                   help="method of the online section (default srmp: monotone, certified bound, warm-startable)")
     return parser
 
 

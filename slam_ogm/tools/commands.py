@@ -259,6 +259,14 @@ def cmd_run(args) -> int:
         if rec.poses_are_odometry and args.odometry == "auto":
             odometry = "log"  # a robot's bag: its wheel odometry is the prior, and the only reference
         mount = rec.mount
+    if args.online:
+        from .online_run import online_scan_to_map
+
+        if args.out_bag is not None:
+            raise UserError("--out-bag does not apply to run --online (yet): write the bag from its maps")
+        online_scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
+                           seed=args.seed, odometry=odometry, update_every=args.update_every)
+        return 0
     result = scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
                          seed=args.seed, odometry=odometry, truth_world=truth_world)
     if args.out_bag is not None:
@@ -295,8 +303,14 @@ def cmd_bench(args) -> int:
     from .bench import run_bench
 
     ensure_dir(args.json.parent)  # fail before the benchmark, not after it
-    figures = run_bench(repeats=args.repeats, quick=args.quick, solvers=args.solvers, budget=args.budget,
-                        poses=args.poses, bags=args.bags)
+    if args.online_only:
+        from .bench_online import bench_online, format_online
+
+        figures = {"online": bench_online(quick=args.quick, method=args.online_method, budget=args.budget)}
+        print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_online(figures["online"])))
+    else:
+        figures = run_bench(repeats=args.repeats, quick=args.quick, solvers=args.solvers, budget=args.budget,
+                            poses=args.poses, bags=args.bags, online=args.online, online_method=args.online_method)
     write_json(args.json, figures)
     print(f"wrote {args.json}")
     return 0
