@@ -309,26 +309,45 @@ def _transpose(ray_cells, n_cells, cell_ptr, cell_edges):
         fill[c] += 1
 
 
-def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
-               min_chord: float = 0.0) -> RayGraph:
-    """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
+def dist_scale_for(reach: float) -> float:
+    """The `dist_scale` that holds any ray up to `reach` metres (what graphs spliced together share)."""
+    return max(float(reach), 1e-6) / _DIST_UNITS
 
-    Hits farther than `usable_range` (default: max_range) are treated as no-return
-    beams, and no-return beams are traced as free space up to `usable_range`.
-    Beams that lie wholly outside the grid are dropped; beams leaving it are clipped.
-    """
-    reach = scans.max_range if usable_range is None else float(usable_range)
-    if not (np.isfinite(reach) and reach > 0):
-        raise UserError(f"usable range must be a positive number of metres, got {usable_range}")
-    f_all = scans.n_rays
+
+def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np.ndarray | None = None,
+                  valid: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+    """First pass of the traversal for the beams `valid` marks (default scans.valid), in scan order:
+    (seg (F, 6), counts (F,), hit (F,), ray_range (F,), ray_scan (F,)); `ranges` replaces the readings."""
+    valid = scans.valid if valid is None else valid
+    ranges = scans.ranges if ranges is None else ranges
+    f_all = int(np.count_nonzero(valid))
     seg = np.empty((f_all, 6), dtype=np.float64)
     counts = np.empty(f_all, dtype=np.int64)
     hit = np.empty(f_all, dtype=np.bool_)
     ray_range = np.empty(f_all, dtype=np.float32)
     ray_scan = np.empty(f_all, dtype=np.int32)
     ox, oy = grid.origin
-    _plan_rays(scans.poses, scans.angles, scans.ranges, scans.valid, float(scans.max_range), reach,
+    _plan_rays(scans.poses, scans.angles, ranges, valid, float(scans.max_range), float(reach),
                ox, oy, grid.resolution, grid.nx, grid.ny, seg, counts, hit, ray_range, ray_scan)
+    return seg, counts, hit, ray_range, ray_scan
+
+
+def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
+               dist_scale: float | None = None, min_chord: float = 0.0) -> RayGraph:
+    """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
+
+    Hits farther than `usable_range` (default: max_range) are treated as no-return
+    beams, and no-return beams are traced as free space up to `usable_range`.
+    Beams that lie wholly outside the grid are dropped; beams leaving it are clipped.
+    dist_scale: metres per unit of `ray_dist` (default: the longest ray / 65534). Graphs
+    traced apart and spliced together (slam_ogm.online) share one, at least reach / 65534.
+    min_chord: crossings shorter than this many cells are left out, except each ray's last
+    cell (see `_walk`; MappingConfig's default is 0.5).
+    """
+    reach = scans.max_range if usable_range is None else float(usable_range)
+    if not (np.isfinite(reach) and reach > 0):
+        raise UserError(f"usable range must be a positive number of metres, got {usable_range}")
+    seg, counts, hit, ray_range, ray_scan = plan_segments(scans, grid, reach)
     keep = counts > 0
     if not keep.all():
         seg, counts, hit, ray_range, ray_scan = seg[keep], counts[keep], hit[keep], ray_range[keep], ray_scan[keep]
@@ -341,7 +360,10 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     scan_ptr = np.zeros(scans.n_scans + 1, dtype=np.int64)
     np.cumsum(np.bincount(ray_scan, minlength=scans.n_scans), out=scan_ptr[1:])
     longest = float(ray_range.max()) if ray_range.size else 1.0
-    dist_scale = max(longest, 1e-6) / _DIST_UNITS
+    if dist_scale is None:
+        dist_scale = dist_scale_for(longest)
+    elif not longest <= dist_scale * _DIST_UNITS * (1 + 1e-6):
+        raise ValueError(f"dist_scale {dist_scale} cannot hold a ray of {longest} m")
     cells = np.empty(n_edges, dtype=np.int32)
     dist = np.empty(n_edges, dtype=np.uint16)
     kept = _fill_rays(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, float(min_chord), cells, dist)

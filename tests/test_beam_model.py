@@ -12,49 +12,18 @@ from slam_ogm.factors import first_hit_energy, graph_args
 from slam_ogm.models import SensorModel
 from slam_ogm.tinygraph import graph_from_rays
 
+from tests.energy_oracle import beam_energy as oracle
+
 # Weights that sum to 1, broad noise and a 1 m grid (tinygraph's): every density stays below 1,
 # so the energy offset (log of an upper bound on p, floored at 0) is 0 and energies are -log p.
 W = dict(w_hit=0.8, w_short=0.05, w_max=0.1, w_rand=0.05, sigma0=1.0, sigma1=0.1, lambda_short=1.0, z_max=10.0,
          cell_sigma=0.0)
 
 
-def oracle(hit: bool, z: float, d: float | None, *, w_hit, w_short, w_max, w_rand, sigma0, sigma1, lambda_short,
-           z_max, cell_sigma, resolution=1.0) -> float:
-    """-log p(z | first occupied cell at d) + offset, from models.py's docstring."""
-    total = w_hit + w_short + w_max + w_rand
-    w_hit, w_short, w_max, w_rand = (w / total for w in (w_hit, w_short, w_max, w_rand))
-    cell = cell_sigma * resolution
-
-    def sigma(r):
-        return math.sqrt((sigma0 + sigma1 * r) ** 2 + cell ** 2)
-
-    def normal(x, s):
-        return math.exp(-x * x / (2 * s * s)) / (math.sqrt(2 * math.pi) * s)
-
-    s_min = sigma(0.0) or sigma(0.1)
-    top = w_hit / (math.sqrt(2 * math.pi) * s_min) + w_short * lambda_short + w_rand / z_max \
-        + w_max / (math.sqrt(2 * math.pi) * sigma(z_max))
-    offset = max(math.log(top), 0.0)
-    if hit:
-        if d is None:
-            p = w_short * lambda_short * math.exp(-lambda_short * z) + w_rand / z_max + w_max * normal(z - z_max,
-                                                                                                      sigma(z_max))
-        else:
-            p = w_hit * normal(z - d, sigma(z)) + w_rand / z_max
-            if z < d:
-                p += w_short * lambda_short * math.exp(-lambda_short * z)
-    else:
-        if d is None:
-            p = w_hit + w_max
-        else:
-            p = w_max + w_hit * 0.5 * math.erfc((z_max - d) / (sigma(d) * math.sqrt(2)))
-    return offset - math.log(p)
-
-
 def energies(model, hit: bool, z: float, dists: list[float]) -> list[float]:
     graph = graph_from_rays([list(range(len(dists)))], len(dists), hit=[hit], ranges=[z], dists=[dists])
-    params, ray_ptr, _, h, rr, rd, scale = graph_args(graph, model)
-    return [first_hit_energy(params, ray_ptr, h, rr, rd, scale, 0, m) for m in range(len(dists) + 1)]
+    ga = graph_args(graph, model)
+    return [first_hit_energy(ga, 0, m) for m in range(len(dists) + 1)]
 
 
 def test_hand_computed_cases():
@@ -92,8 +61,8 @@ def test_energies_are_never_negative_on_a_real_grid():
     model = SensorModel("beam", sigma0=0.0, sigma1=0.01, z_max=8.0)
     graph = graph_from_rays([list(range(6))], 6, hit=[True], ranges=[2.0], dists=[[0.1, 0.5, 1.0, 1.9, 2.0, 2.02]])
     graph.grid = graph.grid.__class__(origin=(0.0, 0.0), resolution=0.05, shape=(1, 6))
-    params, ray_ptr, _, h, rr, rd, scale = graph_args(graph, model)
-    assert min(first_hit_energy(params, ray_ptr, h, rr, rd, scale, 0, m) for m in range(7)) >= 0.0
+    ga = graph_args(graph, model)
+    assert min(first_hit_energy(ga, 0, m) for m in range(7)) >= 0.0
 
 
 @pytest.mark.parametrize("bad", [dict(w_hit=-0.1), dict(sigma0=-1.0), dict(w_rand=0.0), dict(lambda_short=math.nan),

@@ -91,7 +91,7 @@ def bench_octomap(scans, resolution: float, repeats: int, max_scans: int | None 
 def _solver_child(conn, graph, method: str, iters: int, budget: float) -> None:
     from ..pipeline import run_solver
 
-    config = MappingConfig(method=method, max_iters=1, max_seconds=budget)
+    config = MappingConfig(method=method, max_iters=1, max_seconds=budget, converge_tol=0.0)  # fixed work
     run_solver(graph, config)  # compile outside the figures
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     config.max_iters = iters
@@ -184,6 +184,41 @@ def bench_poses(cave_scans, quick: bool) -> dict:
     return out
 
 
+def bench_bag_reading(n_scans: int, repeats: int) -> dict:
+    """Seconds to read the same n_scans scans (with odometry and truth) from a CARMEN log and from an MCAP bag.
+
+    A 120 s cave run repeated, moved on in time, until it has n_scans scans; both files are
+    written once into a temporary folder, then each is read `repeats` times (medians).
+    """
+    import tempfile
+    from pathlib import Path
+
+    from ..datasets.carmen import read_carmen
+    from ..datasets.carmen_writer import write_carmen
+    from ..datasets.rosbag import read_bag
+    from ..datasets.rosbag_writer import write_bag
+    from ..datasets.simulated import simulate
+    from ..scans import LaserScans
+
+    base = simulate(cave_world(), seconds=120.0, seed=1, progress=False)
+    reps = -(-n_scans // base.n_scans)
+    tile = lambda a: np.concatenate([a] * reps)[:n_scans]  # noqa: E731
+    period = base.timestamps[-1] + base.timestamps[1]
+    stamps = (base.timestamps[None, :] + period * np.arange(reps)[:, None]).reshape(-1)[:n_scans]
+    scans = LaserScans(poses=tile(base.poses), ranges=tile(np.where(base.valid, base.ranges, np.nan)),
+                       angles=base.angles, max_range=base.max_range, timestamps=stamps,
+                       odometry=tile(base.odometry), truth=tile(base.truth), name="bench", _derived=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        log_path, bag_path = Path(tmp) / "bench.log", Path(tmp) / "bench.mcap"
+        write_carmen(log_path, scans)
+        write_bag(bag_path, scans)
+        t_log = _median_time(lambda: read_carmen(log_path, progress=False), repeats)
+        t_bag = _median_time(lambda: read_bag(bag_path, progress=False), repeats)
+        sizes = {"log_mb": log_path.stat().st_size / 1e6, "bag_mb": bag_path.stat().st_size / 1e6}
+    return {"scans": n_scans, "beams": scans.n_beams, "carmen_seconds": t_log, "bag_seconds": t_bag,
+            "bag_over_carmen": t_bag / t_log, "bag_microseconds_per_scan": 1e6 * t_bag / n_scans, **sizes}
+
+
 def _shared_data():
     from ..datasets.locate import candidate_roots, data_root
 
@@ -209,7 +244,8 @@ def warm_start_fraction(scans, *, model=None, resolution: float = 0.05, prefix_f
     The prefix run's own time is not counted: it is the mapping done before the scans came.
     """
     from ..models import SensorModel
-    from ..solvers.srmp import solve
+    from ..solvers.base import Stop
+    from ..solvers.srmp import SRMPOptions, solve
 
     model = SensorModel() if model is None else model
     if not (0.0 < prefix_fraction < 1.0):
@@ -218,8 +254,9 @@ def warm_start_fraction(scans, *, model=None, resolution: float = 0.05, prefix_f
     grid = GridSpec.from_scans(scans, resolution)
     prefix = trace_rays(scans.subset(np.arange(n_prefix)), grid)
     full = trace_rays(scans, grid)
-    before = solve(prefix, model, max_iters=max_iters, icm_passes=icm_passes)
-    cold = solve(full, model, max_iters=max_iters, icm_passes=icm_passes)
+    options = SRMPOptions(icm_passes=icm_passes)
+    before = solve(prefix, model, options, Stop(max_iters=max_iters, converge_tol=0.0))
+    cold = solve(full, model, options, Stop(max_iters=max_iters, converge_tol=0.0))
     cold_seconds = float(cold.trace[-1, 0])
     target_energy = cold.energy
     target_gap = cold.gap
@@ -227,7 +264,7 @@ def warm_start_fraction(scans, *, model=None, resolution: float = 0.05, prefix_f
     def gap_of(e: float, b: float) -> float:
         return (e - b) / abs(e) if e != 0 else math.nan
 
-    warm = solve(full, model, max_iters=4 * max_iters, icm_passes=icm_passes, init_state=before.state,
+    warm = solve(full, model, options, Stop(max_iters=4 * max_iters, converge_tol=0.0), init_state=before.state,
                  callback=lambda i, e, b: not (e <= target_energy and gap_of(e, b) <= target_gap))
     t_energy = _first_time(warm.trace, lambda e, b: e <= target_energy)
     t_gap = _first_time(warm.trace, lambda e, b: gap_of(e, b) <= target_gap)
@@ -243,7 +280,7 @@ def bench_warm_start(scans, quick: bool) -> dict:
 
 
 def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, budget: float = 30.0,
-              poses: bool = True) -> dict:
+              poses: bool = True, bags: bool = True, online: bool = True, online_method: str = "srmp") -> dict:
     from ..datasets.simulated import simulate
 
     world = cave_world()
@@ -264,6 +301,12 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
         figures["srmp_warm_start"] = bench_warm_start(scans, quick)
     if poses:
         figures["poses"] = bench_poses(scans, quick)
+    if bags:
+        figures["bag_reading"] = bench_bag_reading(20_000 if quick else 100_000, repeats)
+    if online:
+        from .bench_online import bench_online
+
+        figures["online"] = bench_online(quick=quick, method=online_method, budget=budget)
     print(format_bench(figures))
     return figures
 
@@ -307,6 +350,14 @@ def format_bench(f: dict) -> str:
         if "map_f1_true_poses_bp_max" in p:
             lines.append(f"| poses {name}: map F1 true / estimated poses (bp-max) | {p['map_f1_true_poses_bp_max']:.3f}"
                          f" / {p['map_f1_estimated_poses_bp_max']:.3f} | within 0.05 |")
+    b = f.get("bag_reading")
+    if b:
+        lines.append(f"| reading {b['scans'] // 1000} k scans: MCAP bag / CARMEN log | {b['bag_seconds']:.2f} s / "
+                     f"{b['carmen_seconds']:.2f} s = {b['bag_over_carmen']:.2f} x | <= 1.5 x |")
+    if "online" in f:
+        from .bench_online import format_online
+
+        lines += format_online(f["online"])
     return "\n".join(lines)
 
 

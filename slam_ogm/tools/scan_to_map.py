@@ -9,19 +9,20 @@ and the truth is used only to score trajectories and maps.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..config import MappingConfig
 from ..atomic import atomic_output, ensure_dir, write_json
-from ..mapio import save_map
-from ..metrics import format_metrics_table, map_metrics
-from ..pipeline import build_graph, run_solver
+from ..maprecord import write_config_json
+from ..metrics import format_metrics_table
+from ..pipeline import build_graph
 from ..plots import map_image, plot_map_rows
-from .progress import SolverProgress
 from ..scans import LaserScans
+from .maprun import map_once
 
 
 @dataclass
@@ -31,6 +32,8 @@ class ScanToMapResult:
     pose_report: dict
     maps: dict
     out: Path
+    # name -> (grid, labels, marginals or None, observed): what each map is, for writers other than save_map
+    map_arrays: dict = field(default_factory=dict)
 
 
 def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution: float = 0.05,
@@ -54,9 +57,14 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
                    "loop_closures_rejected": ev.n_loop_rejected, "seconds": ev.timings.get("total")}
 
     config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed)
+    write_config_json(out, {"command": "run", "scans": scans.name, "n_scans": scans.n_scans, "method": method,
+                            "resolution_m": resolution, "budget_cpu_seconds": budget, "seed": seed,
+                            "odometry": odometry, "truth": getattr(truth_world, "name", None)},
+                      {m: dataclasses.replace(config, method=m) for m in dict.fromkeys(("ism", method))})
     reference_scans = scans.with_poses(reference)
     grid = build_graph(reference_scans, config).grid  # one grid for every map, so they compare cell by cell
     maps: dict[str, dict] = {}
+    map_arrays: dict[str, tuple] = {}
     panels = []
     truth = truth_world.rasterise(grid) if truth_world is not None else None
     if truth is not None:
@@ -65,16 +73,12 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
         graph = build_graph(scans.with_poses(poses), config, grid)
         for m in dict.fromkeys(("ism", method)):
             config.method = m
-            with SolverProgress(f"{m} ({poses_name} poses)", budget, disable=not progress or None) as bar:
-                result = run_solver(graph, config, callback=bar.update)
             name = f"{m}_{poses_name}"
-            save_map(out / name, grid, result.labels, graph.observed, probabilities=result.marginals, result=result,
-                     extra={"poses": poses})
-            row = {"energy": result.energy, "bound": result.bound, "gap": result.gap}
-            if truth is not None:
-                row.update(map_metrics(result.labels, truth, graph.observed))
-            maps[name] = row
-            panels.append((name, map_image(result.labels, graph.observed, grid.shape)))
+            run = map_once(graph, config, out / name, label=f"{m} ({poses_name} poses)", truth=truth,
+                           extra={"poses": poses}, progress=None if progress else False)
+            maps[name] = run.row
+            map_arrays[name] = (grid, run.result.labels, run.result.marginals, graph.observed)
+            panels.append((name, run.image))
     plot_map_rows([("maps", panels)], [grid.extent], out / "maps.png")
     _plot_trajectories(out / "trajectory.png", grid, maps, panels, reference, est, ev.estimate.odometry.poses)
     report = {"poses": pose_report, "maps": maps}
@@ -88,7 +92,8 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
     print(table)
     print(f"wrote {out}/: trajectory_estimated.txt, maps (*.pgm, *.yaml, *.png, *.npz), maps.png, trajectory.png, "
           "report.md, report.json")
-    return ScanToMapResult(poses=est, reference=reference, pose_report=pose_report, maps=maps, out=out)
+    return ScanToMapResult(poses=est, reference=reference, pose_report=pose_report, maps=maps, out=out,
+                           map_arrays=map_arrays)
 
 
 def _plot_trajectories(path, grid, maps, panels, reference, estimate, laser_odometry):

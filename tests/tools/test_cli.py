@@ -18,7 +18,8 @@ def run(argv, capsys):
     return code, out.out, out.err
 
 
-@pytest.mark.parametrize("command", [[], ["simulate"], ["map"], ["demo"], ["bench"]])
+@pytest.mark.parametrize("command", [[], ["simulate"], ["map"], ["run"], ["evaluate"], ["experiment"], ["demo"],
+                                     ["bench"]])
 def test_help(command, capsys):
     code, out, _ = run(command + ["--help"], capsys)
     assert code == 0
@@ -56,10 +57,16 @@ def test_grid_option_reuses_another_maps_grid(sim_log, tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["map", "MISSING.log", "--out", "X"], "MISSING.log"),
-    (["map", "{log}", "--resolution", "0.00001", "--out", "{out}"], "exceeds the limit"),
+    (["map", "{log}", "--resolution", "0.0002", "--out", "{out}"], "exceeds the limit"),
+    (["map", "{log}", "--resolution", "0.00001", "--out", "{out}"], "--resolution must be 0.0001 to 100 m"),
     (["map", "{log}", "--resolution", "-1", "--out", "{out}"], "must be positive"),
     (["map", "{log}", "--poses", "no_such_trajectory.txt", "--out", "{out}"], "no_such_trajectory.txt"),
     (["simulate", "--world", "no_such_world.png", "--out", "{out}.log"], "no_such_world.png"),
+    (["map", "{log}", "--method", "bp-sum", "--gap", "0.01", "--out", "{out}"], "--gap does not apply to method"),
+    (["map", "{log}", "--method", "srmp", "--damping", "0.3", "--out", "{out}"], "--damping does not apply"),
+    (["map", "{log}", "--method", "dd", "--icm-passes", "1", "--out", "{out}"], "it is an option of srmp"),
+    (["map", "{log}", "--method", "bp-max", "--damping", "1.5", "--out", "{out}"], "damping must be in [0, 1)"),
+    (["map", "{log}", "--method", "ism", "--p-min", "0.6", "--out", "{out}"], "p_min < p_prior < p_max"),
 ])
 def test_user_errors_are_one_line_exit_2_and_leave_nothing(argv, message, sim_log, tmp_path, capsys):
     out_prefix = tmp_path / "out"
@@ -68,7 +75,7 @@ def test_user_errors_are_one_line_exit_2_and_leave_nothing(argv, message, sim_lo
     assert code == 2
     assert message in err
     assert "Traceback" not in err
-    assert [line for line in err.strip().splitlines() if not line.startswith(("usage", " "))].__len__() == 1
+    assert len(err.strip().splitlines()) == 1
     assert not list(tmp_path.glob("out*"))
 
 
@@ -97,7 +104,7 @@ def test_step_option_reaches_dd_and_is_refused_elsewhere(sim_log, tmp_path, caps
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["simulate", "--seed", "-1", "--out", "x.log"], "must be >= 0"),
+    (["simulate", "--seed", "-1", "--out", "x.log"], "--seed must be 0 to 4294967295, got -1"),
     (["demo", "--out", "/dev/null/demo"], "cannot create the output folder"),
     (["experiment", "--out", "/dev/null/results", "--quick"], "cannot create the output folder"),
 ])
@@ -119,6 +126,7 @@ def test_grid_that_misses_the_scans_is_an_error(sim_log, tmp_path, capsys):
     assert not list(tmp_path.glob("m.*"))
 
 
+@pytest.mark.slow
 def test_run_end_to_end_on_a_short_simulation(tmp_path, capsys):
     out = tmp_path / "run"
     code, stdout, err = run(["run", "--world", "cave", "--sim-seconds", "15", "--method", "dd", "--resolution", "0.1",
@@ -134,8 +142,15 @@ def test_run_end_to_end_on_a_short_simulation(tmp_path, capsys):
     assert report["poses"]["ate_rmse_estimate_m"] < report["poses"]["ate_rmse_odometry_m"]
     assert report["maps"]["ism_reference"]["bound"] is None
     assert report["maps"]["dd_estimated"]["f1"] > 0.5
+    config = json.loads((out / "config.json").read_text())
+    assert config["settings"]["odometry"] == "auto" and config["mapping"]["dd"]["options"]["alpha"] == 50.0
+    from slam_ogm.maprecord import load_map_record
+
+    record = load_map_record(out / "dd_estimated.yaml")
+    assert record.config.method == "dd" and record.config.max_seconds == 1.0
 
 
+@pytest.mark.slow
 def test_demo_writes_maps_figure_and_table(tmp_path, capsys):
     out = tmp_path / "demo"
     code, stdout, err = run(["demo", "--out", str(out), "--sim-seconds", "10", "--budget", "0.5",
@@ -193,3 +208,14 @@ def test_simulate_with_the_papers_laser_and_pose_noise(tmp_path, capsys):
     assert scans.ranges.shape[1] == 361
     code, _, err = run(["simulate", "--noise", "1.5", "--noise-model", "multiplicative", "--out", str(log)], capsys)
     assert code == 2 and "fraction" in err
+
+
+def test_method_choices_and_flags_come_from_the_registry(capsys):
+    from slam_ogm.solvers import METHODS
+
+    _, out, _ = run(["map", "--help"], capsys)
+    assert "{" + ",".join(METHODS) + "}" in out
+    for method in METHODS.values():
+        for f in method.free_fields():
+            flag = "--" + (f.metadata["flag"] or f.name.replace("_", "-"))
+            assert f.name == "seed" or flag in out, flag
