@@ -13,6 +13,7 @@ from .grid import GridSpec, check_cell_budget
 from .raytrace import RayGraph, trace_rays
 from .scans import LaserScans
 from .solvers import get_method
+from .solvers.warmup import compile_kernels
 from .solvers.base import Result
 
 log = logging.getLogger(__name__)
@@ -42,8 +43,11 @@ def build_graph(scans: LaserScans, config: MappingConfig, grid: GridSpec | None 
 def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, init_state: dict | None = None) -> Result:
     """Run `config.method` on `graph` with its options and stop rule; an option the method lacks is a UserError."""
     method = get_method(config.method)
-    return method.solve(graph, config.model, config.solver_options(), config.stop(), callback=callback,
-                        init_state=init_state)
+    options = config.solver_options()
+    compiled = compile_kernels(config.method, config.model, options)  # outside the solver's CPU budget
+    if compiled > 0.05:
+        log.info("%s: %.2f CPU s compiling or loading its kernels", config.method, compiled)
+    return method.solve(graph, config.model, options, config.stop(), callback=callback, init_state=init_state)
 
 
 @dataclass

@@ -27,7 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .errors import UserError
 from .grid import GridSpec
@@ -163,13 +163,16 @@ def _cell_of(u, n):
     return i
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, ox, oy, res, nx, ny,
-               seg, counts, hit, ray_range, ray_scan):
-    """First pass: clipped segment (in cell units) and cell count of every valid beam."""
+               scan_first, seg, counts, hit, ray_range, ray_scan):
+    """First pass: clipped segment (in cell units) and cell count of every valid beam.
+
+    Scans are planned in parallel, each writing its own rays from scan_first[t] on (the
+    number of valid beams before scan t), so the result does not depend on the threads."""
     T, K = ranges.shape
-    f = 0
-    for t in range(T):
+    for t in prange(T):
+        f = scan_first[t]
         px = (poses[t, 0] - ox) / res
         py = (poses[t, 1] - oy) / res
         for k in range(K):
@@ -262,9 +265,10 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, cells, dist, start):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, cells, dist):
-    for f in range(ray_ptr.shape[0] - 1):
+    """Second pass: every ray walks into its own slice of the CSR, in parallel."""
+    for f in prange(ray_ptr.shape[0] - 1):
         _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
               cells, dist, ray_ptr[f])
 
@@ -301,8 +305,10 @@ def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np
     ray_range = np.empty(f_all, dtype=np.float32)
     ray_scan = np.empty(f_all, dtype=np.int32)
     ox, oy = grid.origin
+    scan_first = np.zeros(valid.shape[0], dtype=np.int64)
+    np.cumsum(np.count_nonzero(valid, axis=1)[:-1], out=scan_first[1:])
     _plan_rays(scans.poses, scans.angles, ranges, valid, float(scans.max_range), float(reach),
-               ox, oy, grid.resolution, grid.nx, grid.ny, seg, counts, hit, ray_range, ray_scan)
+               ox, oy, grid.resolution, grid.nx, grid.ny, scan_first, seg, counts, hit, ray_range, ray_scan)
     return seg, counts, hit, ray_range, ray_scan
 
 

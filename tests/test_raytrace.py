@@ -216,3 +216,22 @@ def test_stray_long_hits_do_not_stretch_the_grid():
     g = GridSpec.from_scans(s, 0.1)
     assert g.nx * g.resolution < 11 and g.ny * g.resolution < 11
     assert GridSpec.from_scans(s, 0.1, usable_range=80.0).nx < 120  # trimmed even when usable
+
+
+def test_tracing_is_the_same_on_one_thread_and_on_all():
+    import numba
+
+    rng = np.random.default_rng(4)
+    s = LaserScans(poses=np.column_stack([rng.uniform(2, 8, 300), rng.uniform(2, 8, 300), rng.uniform(-3, 3, 300)]),
+                   ranges=rng.uniform(0.2, 6.0, (300, 91)), angles=np.linspace(-np.pi / 2, np.pi / 2, 91),
+                   max_range=5.0)
+    grid = GridSpec.from_bounds(0, 0, 10, 10, 0.05)
+    both = trace_rays(s, grid)
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        one = trace_rays(s, grid)
+    finally:
+        numba.set_num_threads(before)
+    for name in ("ray_ptr", "ray_cells", "ray_dist", "hit", "ray_range", "scan_ptr"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(both, name))

@@ -422,9 +422,8 @@ class _Polisher:
             if passes == 0:
                 break
             energy = float(_stats_energy(self.ga, self.first))
+            # no early exit on an empty list: one code path, compiled on any graph (solvers.compile_kernels)
             candidates = np.flatnonzero(self.gain < -_FLIP_TOL * max(1.0, abs(energy))).astype(np.int64)
-            if candidates.size == 0:
-                break
             flips, _ = _flip_candidates(self.ga, self.cell_ptr, self.cell_edges, self.slot_ray, labels, self.count,
                                         self.first, self.new_first, candidates, _FLIP_TOL * max(1.0, abs(energy)))
             if flips == 0:
