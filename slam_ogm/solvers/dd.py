@@ -42,7 +42,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..factors import (edge_signature, graph_args, labels_energy, max_ray_length, ray_energies, ray_slave_min,
                        ray_slave_min_marginals, sum_edges_per_cell, warm_edge_values)
@@ -53,52 +53,88 @@ POLYAK_PATIENCE = 10
 PRIMALS = ("majority", "minmarginal")
 
 
-@njit(cache=True)
-def _dd_iteration(ga, max_len, alpha, cell_in, lam, x, tally, want_mm):
-    """Step every multiplier, lambda_e += alpha * x_e - shift[cell], solve every slave; return (dual, energy).
+_RAY_BLOCKS = 64  # independent blocks of rays per pass: any thread count gives the same numbers
 
-    cell_in (N, 2) holds per cell the shift and the previous primal label (0 or 1); the
-    energy returned is that labelling's, found on the way since its cells are read anyway.
-    x (E,) holds the slaves' labels of the previous iteration on entry and of this one on
-    exit. tally (N, 3), zeroed by the caller, receives per cell the number of slaves saying
-    occupied, the sum of the new multipliers and (want_mm) the sum of the slaves' min-marginal
-    differences. Per-cell rows share a cache line: one miss per edge and array.
+
+@njit(cache=True, parallel=True)
+def _dd_slaves(ga, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy):
+    """Step every multiplier, lambda_e += alpha * x_e - shift[cell], and solve every slave.
+
+    cell_in (N, 2) holds per cell the shift and the previous primal label (0 or 1). x (E,)
+    holds the slaves' labels of the previous iteration on entry and of this one on exit;
+    mm (E,) receives (want_mm) the slaves' min-marginal differences. ray_dual[f] and
+    ray_energy[f] receive slave f's minimum and its energy under the previous primal labels.
+    Rays run in _RAY_BLOCKS blocks on all cores; each writes only its own edges and rays.
     """
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
-    g = np.empty(max_len)
-    d = np.empty(max_len)
-    xs = np.empty(max_len, dtype=np.uint8)
-    out = np.empty(max_len)
-    work = np.empty(2 * max_len + 2)
+    n_rays = ray_ptr.shape[0] - 1
+    n_blocks = max(1, min(_RAY_BLOCKS, n_rays))
+    for b in prange(n_blocks):
+        g = np.empty(max_len)
+        d = np.empty(max_len)
+        xs = np.empty(max_len, dtype=np.uint8)
+        out = np.empty(max_len)
+        work = np.empty(2 * max_len + 2)
+        for f in range(n_rays * b // n_blocks, n_rays * (b + 1) // n_blocks):
+            start = ray_ptr[f]
+            n = ray_ptr[f + 1] - start
+            a = ray_energies(ga, f, g)
+            first = n
+            for k in range(n):
+                e = start + k
+                c = ray_cells[e]
+                v = np.float32(lam[e] + (alpha * x[e] - cell_in[c, 0]))
+                lam[e] = v
+                d[k] = v
+                if cell_in[c, 1] != 0.0 and first == n:
+                    first = k
+            ray_energy[f] = g[first] if first < n else a
+            if want_mm:
+                ray_dual[f] = ray_slave_min_marginals(g, a, d, n, xs, out, work)
+                for k in range(n):
+                    mm[start + k] = out[k]
+            else:
+                ray_dual[f] = ray_slave_min(g, a, d, n, xs)
+            for k in range(n):
+                x[start + k] = xs[k]
+
+
+@njit(cache=True, parallel=True)
+def _dd_tally(cell_ptr, cell_edges, x, lam, mm, want_mm, tally):
+    """Per cell, over its edges in edge order: slaves saying occupied, sum of the multipliers and
+    (want_mm) of the min-marginal differences. Cells run on all cores; each writes its own row."""
+    for c in prange(cell_ptr.shape[0] - 1):
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for s in range(cell_ptr[c], cell_ptr[c + 1]):
+            e = cell_edges[s]
+            s0 += x[e]
+            s1 += lam[e]
+            if want_mm:
+                s2 += mm[e]
+        tally[c, 0] = s0
+        tally[c, 1] = s1
+        tally[c, 2] = s2
+
+
+@njit(cache=True)
+def _ordered_sums(ray_dual, ray_energy):
+    """Sums in ray order, the same whatever the threads did."""
     dual = 0.0
     energy = 0.0
-    for f in range(ray_ptr.shape[0] - 1):
-        start = ray_ptr[f]
-        n = ray_ptr[f + 1] - start
-        a = ray_energies(ga, f, g)
-        first = n
-        for k in range(n):
-            e = start + k
-            c = ray_cells[e]
-            v = np.float32(lam[e] + (alpha * x[e] - cell_in[c, 0]))
-            lam[e] = v
-            d[k] = v
-            if cell_in[c, 1] != 0.0 and first == n:
-                first = k
-        energy += g[first] if first < n else a
-        if want_mm:
-            dual += ray_slave_min_marginals(g, a, d, n, xs, out, work)
-        else:
-            dual += ray_slave_min(g, a, d, n, xs)
-        for k in range(n):
-            e = start + k
-            c = ray_cells[e]
-            x[e] = xs[k]
-            tally[c, 0] += xs[k]
-            tally[c, 1] += d[k]
-            if want_mm:
-                tally[c, 2] += out[k]
+    for f in range(ray_dual.shape[0]):
+        dual += ray_dual[f]
+        energy += ray_energy[f]
     return dual, energy
+
+
+def _dd_iteration(ga, cells, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy, tally):
+    """One pass: multipliers stepped, slaves solved, tallies per cell; returns (dual, energy of the
+    previous primal labels). Per-cell rows of tally (N, 3) share a cache line."""
+    _dd_slaves(ga, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy)
+    _dd_tally(cells[0], cells[1], x, lam, mm, want_mm, tally)
+    return _ordered_sums(ray_dual, ray_energy)
 
 
 @njit(cache=True)
@@ -178,17 +214,21 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
     args = graph_args(graph, model)
     max_len = int(max_ray_length(graph.ray_ptr))
     n_cells = graph.n_cells
-    degree = np.bincount(graph.ray_cells, minlength=n_cells).astype(np.int32)  # no transpose needed
+    cells = graph.transpose()  # the tally gathers each cell's edges, so cells run in parallel
+    degree = np.diff(cells[0]).astype(np.int32)
     inv_deg = np.zeros(n_cells, dtype=np.float64)
     np.divide(1.0, degree, out=inv_deg, where=degree > 0)
     lam = (warm_edge_values(graph, init_state, "multipliers") if init_state
            else np.zeros(graph.n_edges, dtype=np.float32))
     x = np.zeros(graph.n_edges, dtype=np.uint8)
+    use_mm = primal == "minmarginal"
+    mm = np.zeros(graph.n_edges if use_mm else 1, dtype=np.float32)  # allocated once, not per iteration
+    ray_dual = np.zeros(graph.n_rays)
+    ray_energy = np.zeros(graph.n_rays)
     tally = np.zeros((n_cells, 3))
     sum_edges_per_cell(graph.ray_cells, lam, tally[:, 1])
     cell_in = np.zeros((n_cells, 2))
     _next_shift(tally, inv_deg, 0.0, cell_in)  # a warm start's float32 residue is removed by the first pass
-    use_mm = primal == "minmarginal"
     labels = np.zeros(n_cells, dtype=np.uint8)
     best_labels = np.zeros(n_cells, dtype=np.uint8)
     best_energy = math.inf
@@ -214,8 +254,8 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
     iteration = 0
     while True:
         iteration += 1
-        tally[:] = 0.0
-        dual, e_before = _dd_iteration(args, max_len, alpha_t, cell_in, lam, x, tally, use_mm)
+        dual, e_before = _dd_iteration(args, cells, max_len, alpha_t, cell_in, lam, x, mm, use_mm, ray_dual,
+                                       ray_energy, tally)
         if pending is not None:
             trace(pending[0], e_before, pending[1])
         disagreeing, sq_norm, excess = _dd_primal(tally, degree, use_mm, labels, cell_in)

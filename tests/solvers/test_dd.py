@@ -182,3 +182,26 @@ def test_each_trace_row_is_the_energy_of_that_iterations_primal():
     for t in range(1, 8):
         short = solve(graph, SOFT_GSM, DDOptions(alpha=0.3), Stop(max_iters=t, converge_tol=0.0))
         np.testing.assert_array_equal(long.trace[t - 1, 3:], short.trace[-1, 3:])
+
+
+def test_dd_is_the_same_on_one_thread_and_on_all():
+    import numba
+
+    from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.grid import GridSpec
+    from slam_ogm.models import SensorModel
+    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.solvers import dd
+
+    scans = simulate("cave", seconds=6, seed=2, progress=False)
+    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.1))
+    both = dd.solve(graph, SensorModel(), max_iters=6)
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        one = dd.solve(graph, SensorModel(), max_iters=6)
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(one.labels, both.labels)
+    np.testing.assert_array_equal(one.state["multipliers"], both.state["multipliers"])
+    assert one.bound == both.bound and one.energy == both.energy
