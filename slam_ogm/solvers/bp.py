@@ -30,66 +30,138 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..factors import (edge_signature, graph_args, labels_energy, max_ray_length, ray_energies, ray_min_marginals,
                        ray_sum_messages, sum_edges_per_cell, warm_edge_values)
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 
-@njit(cache=True)
-def _bp_sweep(ga, max_len, order, soft, damping, tol, msg, beliefs_in, beliefs_out, in_place):
-    """Update every outgoing message of the factors in `order`.
+@njit(cache=True, inline="always")
+def _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work):
+    """New outgoing messages of factor f from beliefs_in; the old ones are left in prev[0:n].
 
-    Returns (largest change, number of unsettled messages, energy). A message is unsettled
-    when it moved by more than tol * max(1, |message|): float32 messages of factors with
-    energies in the thousands cannot settle to ~1e-4 absolute.
-
-    in_place: beliefs_out is beliefs_in and follows each change (sequential schedule);
-    otherwise beliefs_out, zeroed by the caller, receives the sum of the new messages, and
-    the energy returned is that of the labels [beliefs_in < 0], found for free on the way
-    (meaningless when in_place: the beliefs change under the scan).
+    Returns (largest change, number of unsettled messages, energy of f under the labels
+    [beliefs_in < 0]). A message is unsettled when it moved by more than tol * max(1, |message|):
+    float32 messages of factors with energies in the thousands cannot settle to ~1e-4 absolute.
     """
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
+    start = ray_ptr[f]
+    n = ray_ptr[f + 1] - start
+    a = ray_energies(ga, f, g)
+    first = n
+    for k in range(n):
+        e = start + k
+        b = beliefs_in[ray_cells[e]]
+        d[k] = b - msg[e]
+        if b < 0.0 and first == n:
+            first = k
+    if soft:
+        ray_sum_messages(g, a, d, n, False, out, work)
+    else:
+        ray_min_marginals(g, a, d, n, False, out, work)
+    take = 1.0 - damping
+    worst = 0.0
+    unsettled = 0
+    for k in range(n):
+        e = start + k
+        old = np.float64(msg[e])
+        new32 = np.float32(take * out[k] + damping * old)
+        new = np.float64(new32)
+        prev[k] = old
+        msg[e] = new32
+        change = abs(new - old)
+        worst = max(worst, change)
+        unsettled += change > tol * max(1.0, abs(new))
+    return worst, unsettled, (g[first] if first < n else a)
+
+
+@njit(cache=True)
+def _bp_sequential(ga, max_len, order, soft, damping, tol, msg, beliefs):
+    """Update the factors one after another in `order`, each reading the beliefs its predecessors
+    left (beliefs follow every change). Returns (largest change, unsettled messages)."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     g = np.empty(max_len)
     d = np.empty(max_len)
     out = np.empty(max_len)
+    prev = np.empty(max_len)
     work = np.empty(2 * max_len + 2)
-    take = 1.0 - damping
     worst = 0.0
     unsettled = 0
-    energy = 0.0
     for t in range(order.shape[0]):
         f = order[t]
+        w, u, _ = _bp_ray(ga, f, soft, damping, tol, msg, beliefs, prev, g, d, out, work)
+        worst = max(worst, w)
+        unsettled += u
         start = ray_ptr[f]
-        n = ray_ptr[f + 1] - start
-        a = ray_energies(ga, f, g)
-        first = n
-        for k in range(n):
-            e = start + k
-            b = beliefs_in[ray_cells[e]]
-            d[k] = b - msg[e]
-            if b < 0.0 and first == n:
-                first = k
-        energy += g[first] if first < n else a
-        if soft:
-            ray_sum_messages(g, a, d, n, False, out, work)
-        else:
-            ray_min_marginals(g, a, d, n, False, out, work)
-        for k in range(n):
-            e = start + k
-            old = np.float64(msg[e])
-            new32 = np.float32(take * out[k] + damping * old)
-            new = np.float64(new32)
-            msg[e] = new32
-            change = abs(new - old)
-            worst = max(worst, change)
-            unsettled += change > tol * max(1.0, abs(new))
-            if in_place:
-                beliefs_out[ray_cells[e]] += new - old
-            else:
-                beliefs_out[ray_cells[e]] += new
-    return worst, unsettled, energy
+        for k in range(ray_ptr[f + 1] - start):
+            beliefs[ray_cells[start + k]] += np.float64(msg[start + k]) - prev[k]
+    return worst, unsettled
+
+
+_RAY_BLOCKS = 64  # independent blocks of rays per flood: any thread count gives the same numbers
+
+
+@njit(cache=True, parallel=True)
+def _bp_flood_factors(ga, max_len, soft, damping, tol, msg, beliefs_in, ray_energy, block_worst, block_unsettled):
+    """Every factor's new messages from the same beliefs_in, in ray blocks on all cores."""
+    n_rays = ga.ray_ptr.shape[0] - 1
+    n_blocks = block_worst.shape[0]
+    for b in prange(n_blocks):
+        g = np.empty(max_len)
+        d = np.empty(max_len)
+        out = np.empty(max_len)
+        prev = np.empty(max_len)
+        work = np.empty(2 * max_len + 2)
+        worst = 0.0
+        unsettled = 0
+        for f in range(n_rays * b // n_blocks, n_rays * (b + 1) // n_blocks):
+            w, u, e = _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work)
+            worst = max(worst, w)
+            unsettled += u
+            ray_energy[f] = e
+        block_worst[b] = worst
+        block_unsettled[b] = unsettled
+
+
+@njit(cache=True, parallel=True)
+def _gather_beliefs(cell_ptr, cell_edges, msg, beliefs):
+    """beliefs[i] = sum of cell i's incoming messages, in edge order, cells on all cores."""
+    for i in prange(cell_ptr.shape[0] - 1):
+        total = 0.0
+        for s in range(cell_ptr[i], cell_ptr[i + 1]):
+            total += np.float64(msg[cell_edges[s]])
+        beliefs[i] = total
+
+
+@njit(cache=True)
+def _ordered_sum(values):
+    """A sum in index order, the same whatever the threads did."""
+    total = 0.0
+    for i in range(values.shape[0]):
+        total += values[i]
+    return total
+
+
+class _Flood:
+    """Flooding sweeps: all factors from the same beliefs, then each cell sums its messages.
+    Buffers are allocated once per solve (none is edge-sized)."""
+
+    def __init__(self, graph, args, max_len: int, soft: bool, damping: float, tol: float):
+        self.args, self.max_len, self.soft, self.damping, self.tol = args, max_len, soft, damping, tol
+        self.cells = graph.transpose()
+        self.ray_energy = np.zeros(graph.n_rays)
+        n_blocks = max(1, min(_RAY_BLOCKS, graph.n_rays))
+        self.block_worst = np.zeros(n_blocks)
+        self.block_unsettled = np.zeros(n_blocks, dtype=np.int64)
+
+    def sweep(self, msg: np.ndarray, beliefs_in: np.ndarray, beliefs_out: np.ndarray) -> tuple[float, int, float]:
+        """(largest change, unsettled messages, energy of the labels [beliefs_in < 0])."""
+        _bp_flood_factors(self.args, self.max_len, self.soft, self.damping, self.tol, msg, beliefs_in,
+                          self.ray_energy, self.block_worst, self.block_unsettled)
+        _gather_beliefs(self.cells[0], self.cells[1], msg, beliefs_out)
+        return (float(self.block_worst.max()), int(self.block_unsettled.sum()),
+                float(_ordered_sum(self.ray_energy)))
 
 
 @dataclass(frozen=True)
@@ -132,6 +204,7 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     beliefs = np.zeros(graph.n_cells, dtype=np.float64)
     sum_edges_per_cell(graph.ray_cells, msg, beliefs)
     spare = np.zeros_like(beliefs)
+    flood = _Flood(graph, args, max_len, soft, damping, tol) if schedule == "flood" else None
     labels = np.zeros(graph.n_cells, dtype=np.uint8)
     best_labels = labels.copy()
     best_energy = math.inf  # max-product keeps the lowest-energy labels it traced
@@ -151,11 +224,9 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
         iteration += 1
         if schedule == "random":
             rng.shuffle(order)
-            change, unsettled, _ = _bp_sweep(args, max_len, order, soft, damping, tol, msg, beliefs, beliefs, True)
+            change, unsettled = _bp_sequential(args, max_len, order, soft, damping, tol, msg, beliefs)
         else:
-            spare[:] = 0.0
-            change, unsettled, e_before = _bp_sweep(args, max_len, order, soft, damping, tol, msg, beliefs, spare,
-                                                    False)
+            change, unsettled, e_before = flood.sweep(msg, beliefs, spare)
             beliefs, spare = spare, beliefs
             if iteration > 1 and (iteration - 1) % energy_every == 0:
                 trace(iteration - 1, e_before, spare)  # spare now holds the beliefs the sweep read

@@ -147,3 +147,27 @@ def test_each_trace_row_is_the_energy_of_that_sweeps_labels(schedule):
         assert long.trace[t - 1, 3] == pytest.approx(short.trace[-1, 3], rel=1e-12)
         b = np.bincount(graph.ray_cells, weights=short.state["messages"], minlength=graph.n_cells)
         assert short.trace[-1, 3] == pytest.approx(energy(graph, SOFT_GSM, (b < 0).astype(np.uint8)), rel=1e-9)
+
+
+@pytest.mark.parametrize("semiring", ["sum", "max"])
+def test_flooding_is_the_same_on_one_thread_and_on_all(semiring):
+    import numba
+
+    from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.grid import GridSpec
+    from slam_ogm.models import SensorModel
+    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.solvers import bp
+
+    scans = simulate("cave", seconds=6, seed=2, progress=False)
+    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.1))
+    both = bp.solve(graph, SensorModel(), semiring=semiring, max_iters=5)
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        one = bp.solve(graph, SensorModel(), semiring=semiring, max_iters=5)
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(one.state["messages"], both.state["messages"])
+    np.testing.assert_array_equal(one.labels, both.labels)
+    assert one.energy == both.energy
