@@ -76,16 +76,18 @@ def _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work):
     return worst, unsettled, (g[first] if first < n else a)
 
 
+@njit(cache=True, inline="always")
+def _scratch(max_len):
+    """One thread's buffers for `_bp_ray`: g, d, out, prev (max_len each) and work (2 max_len + 2)."""
+    return np.empty(max_len), np.empty(max_len), np.empty(max_len), np.empty(max_len), np.empty(2 * max_len + 2)
+
+
 @njit(cache=True)
 def _bp_sequential(ga, max_len, order, soft, damping, tol, msg, beliefs):
     """Update the factors one after another in `order`, each reading the beliefs its predecessors
     left (beliefs follow every change). Returns (largest change, unsettled messages)."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
-    g = np.empty(max_len)
-    d = np.empty(max_len)
-    out = np.empty(max_len)
-    prev = np.empty(max_len)
-    work = np.empty(2 * max_len + 2)
+    g, d, out, prev, work = _scratch(max_len)
     worst = 0.0
     unsettled = 0
     for t in range(order.shape[0]):
@@ -108,11 +110,7 @@ def _bp_flood_factors(ga, max_len, soft, damping, tol, msg, beliefs_in, ray_ener
     n_rays = ga.ray_ptr.shape[0] - 1
     n_blocks = block_worst.shape[0]
     for b in prange(n_blocks):
-        g = np.empty(max_len)
-        d = np.empty(max_len)
-        out = np.empty(max_len)
-        prev = np.empty(max_len)
-        work = np.empty(2 * max_len + 2)
+        g, d, out, prev, work = _scratch(max_len)
         worst = 0.0
         unsettled = 0
         for f in range(n_rays * b // n_blocks, n_rays * (b + 1) // n_blocks):
