@@ -157,15 +157,15 @@ def test_flooding_is_the_same_on_one_thread_and_on_all(semiring):
     from slam_ogm.grid import GridSpec
     from slam_ogm.models import SensorModel
     from slam_ogm.raytrace import trace_rays
-    from slam_ogm.solvers import bp
+    from slam_ogm.solvers import Stop, solve
 
     scans = simulate("cave", seconds=6, seed=2, progress=False)
     graph = trace_rays(scans, GridSpec.from_scans(scans, 0.1))
-    both = bp.solve(graph, SensorModel(), semiring=semiring, max_iters=5)
+    both = solve(f"bp-{semiring}", graph, SensorModel(), stop=Stop(max_iters=5))
     before = numba.get_num_threads()
     numba.set_num_threads(1)
     try:
-        one = bp.solve(graph, SensorModel(), semiring=semiring, max_iters=5)
+        one = solve(f"bp-{semiring}", graph, SensorModel(), stop=Stop(max_iters=5))
     finally:
         numba.set_num_threads(before)
     np.testing.assert_array_equal(one.state["messages"], both.state["messages"])

@@ -191,15 +191,15 @@ def test_dd_is_the_same_on_one_thread_and_on_all():
     from slam_ogm.grid import GridSpec
     from slam_ogm.models import SensorModel
     from slam_ogm.raytrace import trace_rays
-    from slam_ogm.solvers import dd
+    from slam_ogm.solvers import Stop, solve
 
     scans = simulate("cave", seconds=6, seed=2, progress=False)
     graph = trace_rays(scans, GridSpec.from_scans(scans, 0.1))
-    both = dd.solve(graph, SensorModel(), max_iters=6)
+    both = solve("dd", graph, SensorModel(), stop=Stop(max_iters=6))
     before = numba.get_num_threads()
     numba.set_num_threads(1)
     try:
-        one = dd.solve(graph, SensorModel(), max_iters=6)
+        one = solve("dd", graph, SensorModel(), stop=Stop(max_iters=6))
     finally:
         numba.set_num_threads(before)
     np.testing.assert_array_equal(one.labels, both.labels)
