@@ -279,6 +279,75 @@ def bench_warm_start(scans, quick: bool) -> dict:
     return warm_start_fraction(scans, max_iters=5 if quick else 20)
 
 
+def _load() -> str:
+    """The machine's load averages (1, 5, 15 min): other jobs share these cores."""
+    try:
+        return " ".join(f"{v:.2f}" for v in __import__("os").getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def bench_threads(scans, graph, repeats: int, iters: int = 4) -> dict:
+    """Wall seconds of tracing and of one DD / BP-max iteration on one thread and on all, in the
+    same run (same-run ratios survive a loaded machine better than absolute figures)."""
+    import numba
+
+    from ..models import SensorModel
+    from ..solvers import Stop, solve
+
+    out = {"threads": numba.config.NUMBA_NUM_THREADS, "load_before": _load()}
+    graph.transpose()
+    for n in sorted({1, numba.config.NUMBA_NUM_THREADS}):
+        numba.set_num_threads(n)
+        row = {"trace_seconds": _median_time(lambda: trace_rays(scans, graph.grid), repeats)}
+        row["ray_cells_per_second_trace"] = graph.n_edges / row["trace_seconds"]
+        for method in ("dd", "bp-max"):
+            r = solve(method, graph, SensorModel(), stop=Stop(max_iters=iters, converge_tol=0.0))
+            per_iter = float(np.median(np.diff(r.trace[:, 1]))) if len(r.trace) > 1 else math.nan
+            row[f"{method}_seconds_per_iteration"] = per_iter
+            row[f"{method}_edges_per_second"] = graph.n_edges / per_iter
+            row[f"{method}_energy"] = r.energy
+        out[f"{n}_thread" + ("s" if n > 1 else "")] = row
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    if len(out) > 3:
+        one, all_ = out["1_thread"], out[f"{numba.config.NUMBA_NUM_THREADS}_threads"]
+        out["speedup"] = {k: one[k] / all_[k] for k in one if k.endswith("seconds") or k.endswith("per_iteration")}
+        out["same_energies"] = all(one[f"{m}_energy"] == all_[f"{m}_energy"] for m in ("dd", "bp-max"))
+    out["load_after"] = _load()
+    return out
+
+
+def bench_cold_start(log_path, method: str = "ism", repeats: int = 3, extra: tuple[str, ...] = ()) -> dict:
+    """Wall and CPU seconds of `slam-ogm map LOG --poses log` in a new process with an empty numba
+    cache (a fresh install) and with a warm one, medians of `repeats`."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    def run(cache_dir: str) -> tuple[float, float]:
+        with tempfile.TemporaryDirectory() as out:
+            env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "slam_ogm", "map", str(log_path), "--poses", "log", "--method",
+                            method, *extra, "--out", os.path.join(out, "m")], env=env, check=True, capture_output=True)
+            wall = time.perf_counter() - t
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+    cold, warm = [], []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as cache:
+            cold.append(run(cache))
+            warm.append(run(cache))
+    med = lambda xs, i: statistics.median(x[i] for x in xs)  # noqa: E731
+    return {"log": str(log_path), "method": method, "options": list(extra), "load": _load(),
+            "cold_wall_seconds": med(cold, 0), "warm_wall_seconds": med(warm, 0),
+            "cold_cpu_seconds": med(cold, 1), "warm_cpu_seconds": med(warm, 1),
+            "cold_over_warm_wall": med(cold, 0) / med(warm, 0), "cold_over_warm_cpu": med(cold, 1) / med(warm, 1)}
+
+
 def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, budget: float = 30.0,
               poses: bool = True, bags: bool = True, online: bool = True, online_method: str = "srmp") -> dict:
     from ..datasets.simulated import simulate
@@ -292,6 +361,7 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
           f"grid {grid.nx} x {grid.ny} at 0.05 m; medians of {repeats} runs")
     figures = {"world": world.name, "sim_seconds": seconds, "repeats": repeats}
     figures["tracing"], graph = bench_tracing(scans, grid, repeats)
+    figures["threads"] = bench_threads(scans, graph, repeats)
     figures["octomap"] = bench_octomap(scans, 0.05, 1 if quick else min(3, repeats))
     if "rays_per_second" in figures["octomap"]:
         figures["octomap"]["our_rays_per_second_over_octomap"] = (
@@ -319,6 +389,12 @@ def format_bench(f: dict) -> str:
              f"| ray-cells / s, ISM update | {t['ray_cells_per_second_ism'] / 1e6:.0f} M | |",
              f"| ray-cells / s, tracing + ISM | {t['ray_cells_per_second_trace_plus_ism'] / 1e6:.0f} M | >= 100 M |",
              f"| CSR bytes / edge (all arrays, transpose included) | {t['bytes_per_edge']:.2f} | <= 12 |"]
+    th = f.get("threads", {})
+    for key, row in th.items():
+        if key.endswith("thread") or key.endswith("threads"):
+            lines.append(f"| {key.replace('_', ' ')}: tracing / DD / BP-max M edges per s (wall) | "
+                         f"{row['ray_cells_per_second_trace'] / 1e6:.0f} / {row['dd_edges_per_second'] / 1e6:.0f} / "
+                         f"{row['bp-max_edges_per_second'] / 1e6:.0f} | >= 300 / 150 / 150 (both cores) |")
     o = f.get("octomap", {})
     if "rays_per_second" in o:
         lines.append(f"| OctoMap rays / s (insertPointCloud) | {o['rays_per_second'] / 1e6:.3f} M | |")
