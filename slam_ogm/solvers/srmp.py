@@ -473,7 +473,9 @@ def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = 
     r = warm_reparam(graph, init_state) if init_state else np.zeros(graph.n_edges, dtype=np.float32)
     u = np.zeros(n_cells, dtype=np.float64)
     belief = np.zeros(n_cells, dtype=np.float64)
-    bound0 = float(_bound(ga, max_len, r, u, belief))  # also sets u = -sum r
+    # A warm start's bound (which also sets u = -sum r); a cold start's r and u are 0, and its first
+    # sweep can only raise the bound, so that pass is skipped (a fifth of the first iteration).
+    bound0 = float(_bound(ga, max_len, r, u, belief)) if init_state else -math.inf
     degree = np.diff(graph.cell_ptr).astype(np.int32)
     observed = degree > 0
     share_of = 1.0 / np.maximum(np.arange(int(degree.max(initial=0)) + 1, dtype=np.float64), 1.0)
@@ -526,7 +528,7 @@ def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = 
     edges_per_s = [graph.n_edges / s for s in sweep_seconds if s > 0]
     info = {"sweeps": iteration, "stopped_by": tracer.stopped_by, "omega": omega, "icm_passes": icm_passes,
             "warm_start": warm,
-            "initial_bound": bound0, "bounds": bounds, "sweep_seconds": sweep_seconds,
+            "initial_bound": bound0 if warm else None, "bounds": bounds, "sweep_seconds": sweep_seconds,
             "edges_per_second_median": float(np.median(edges_per_s)) if edges_per_s else math.nan}
     return Result(method="srmp", labels=best_labels, energy=float(best_energy), bound=best_bound,
                   trace=tracer.array(), info=info, state=state)
