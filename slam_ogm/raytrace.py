@@ -163,15 +163,16 @@ def _cell_of(u, n):
     return i
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, ox, oy, res, nx, ny,
                scan_first, seg, counts, hit, ray_range, ray_scan):
     """First pass: clipped segment (in cell units) and cell count of every valid beam.
 
-    Scans are planned in parallel, each writing its own rays from scan_first[t] on (the
-    number of valid beams before scan t), so the result does not depend on the threads."""
+    Scan t writes its rays from scan_first[t] on (the number of valid beams before it). One
+    thread: this pass costs a few per cent of the walk, and a serial kernel compiles in half
+    the time of a parallel one (the first run after an install pays for it)."""
     T, K = ranges.shape
-    for t in prange(T):
+    for t in range(T):
         f = scan_first[t]
         px = (poses[t, 0] - ox) / res
         py = (poses[t, 1] - oy) / res
@@ -265,12 +266,29 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, cells, dist, start):
     return n
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, inline="always")
+def _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, cells, dist):
+    _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
+          cells, dist, ray_ptr[f])
+
+
+@njit(cache=True)
 def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, cells, dist):
-    """Second pass: every ray walks into its own slice of the CSR, in parallel."""
+    """Second pass: every ray walks into its own slice of the CSR."""
+    for f in range(ray_ptr.shape[0] - 1):
+        _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, cells, dist)
+
+
+@njit(cache=True, parallel=True)
+def _fill_rays_parallel(seg, ray_ptr, nx, ny, inv_scale, cells, dist):
+    """`_fill_rays` on every core: the slices are disjoint, so the CSR is the same on any thread count."""
     for f in prange(ray_ptr.shape[0] - 1):
-        _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
-              cells, dist, ray_ptr[f])
+        _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, cells, dist)
+
+
+# Graphs of at least this many edges are walked on every core; smaller ones take well under a
+# second on one, and skip compiling the parallel kernel (seconds, once per install).
+PARALLEL_EDGES = 20_000_000
 
 
 @njit(cache=True)
@@ -344,6 +362,7 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
         raise ValueError(f"dist_scale {dist_scale} cannot hold a ray of {longest} m")
     cells = np.empty(n_edges, dtype=np.int32)
     dist = np.empty(n_edges, dtype=np.uint16)
-    _fill_rays(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, cells, dist)
+    fill = _fill_rays_parallel if n_edges >= PARALLEL_EDGES else _fill_rays
+    fill(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, cells, dist)
     return RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=cells, ray_dist=dist, dist_scale=dist_scale, hit=hit,
                     ray_range=ray_range, scan_ptr=scan_ptr)

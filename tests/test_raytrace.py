@@ -221,17 +221,23 @@ def test_stray_long_hits_do_not_stretch_the_grid():
 def test_tracing_is_the_same_on_one_thread_and_on_all():
     import numba
 
+    from slam_ogm import raytrace
+
     rng = np.random.default_rng(4)
     s = LaserScans(poses=np.column_stack([rng.uniform(2, 8, 300), rng.uniform(2, 8, 300), rng.uniform(-3, 3, 300)]),
                    ranges=rng.uniform(0.2, 6.0, (300, 91)), angles=np.linspace(-np.pi / 2, np.pi / 2, 91),
                    max_range=5.0)
     grid = GridSpec.from_bounds(0, 0, 10, 10, 0.05)
-    both = trace_rays(s, grid)
-    before = numba.get_num_threads()
-    numba.set_num_threads(1)
+    serial = trace_rays(s, grid)
+    before, threshold = numba.get_num_threads(), raytrace.PARALLEL_EDGES
+    raytrace.PARALLEL_EDGES = 0  # the parallel walk, on all threads and on one
     try:
+        both = trace_rays(s, grid)
+        numba.set_num_threads(1)
         one = trace_rays(s, grid)
     finally:
         numba.set_num_threads(before)
+        raytrace.PARALLEL_EDGES = threshold
     for name in ("ray_ptr", "ray_cells", "ray_dist", "hit", "ray_range", "scan_ptr"):
         np.testing.assert_array_equal(getattr(one, name), getattr(both, name))
+        np.testing.assert_array_equal(getattr(serial, name), getattr(both, name))
