@@ -78,10 +78,19 @@ def cave():
 
 @pytest.fixture(scope="module")
 def results(cave):
+    # The paper compares methods at equal CPU time, one core each: DD and BP run their kernels on
+    # every core, whose process time adds up over threads, so the comparison runs on one thread.
+    import numba
+
     g = cave.graph
-    return {"ism": solve(g, "ism", 1), "mh": solve(g, "mh", MH_SWEEPS), "mh-heat": solve(g, "mh-heat", N_ITERS),
-            "bp-sum": solve(g, "bp-sum", N_ITERS), "bp-max": solve(g, "bp-max", N_ITERS),
-            "dd": solve(g, "dd", DD_ITERS), "srmp": solve(g, "srmp", N_ITERS)}
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        return {"ism": solve(g, "ism", 1), "mh": solve(g, "mh", MH_SWEEPS), "mh-heat": solve(g, "mh-heat", N_ITERS),
+                "bp-sum": solve(g, "bp-sum", N_ITERS), "bp-max": solve(g, "bp-max", N_ITERS),
+                "dd": solve(g, "dd", DD_ITERS), "srmp": solve(g, "srmp", N_ITERS)}
+    finally:
+        numba.set_num_threads(threads)
 
 
 def cpu(result: Result) -> float:
