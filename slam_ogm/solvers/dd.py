@@ -42,6 +42,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numba
 from numba import njit, prange
 
 from ..factors import (edge_signature, graph_args, labels_energy, max_ray_length, ray_energies, ray_slave_min,
@@ -57,18 +58,21 @@ _RAY_BLOCKS = 64  # independent blocks of rays per pass: any thread count gives 
 
 
 @njit(cache=True, parallel=True)
-def _dd_slaves(ga, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy):
+def _dd_slaves(ga, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy, n_blocks, tally):
     """Step every multiplier, lambda_e += alpha * x_e - shift[cell], and solve every slave.
 
     cell_in (N, 2) holds per cell the shift and the previous primal label (0 or 1). x (E,)
     holds the slaves' labels of the previous iteration on entry and of this one on exit;
     mm (E,) receives (want_mm) the slaves' min-marginal differences. ray_dual[f] and
     ray_energy[f] receive slave f's minimum and its energy under the previous primal labels.
-    Rays run in _RAY_BLOCKS blocks on all cores; each writes only its own edges and rays.
+    Rays run in n_blocks blocks on all cores; each writes only its own edges and rays. With one
+    block (one thread) the slaves add straight into tally (N, 3), zeroed by the caller, and mm
+    is not written: the fused pass of one core, whose sums come out in the same edge order as
+    `_dd_tally`'s (so the numbers are the same on any thread count).
     """
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     n_rays = ray_ptr.shape[0] - 1
-    n_blocks = max(1, min(_RAY_BLOCKS, n_rays))
+    fused = n_blocks == 1
     for b in prange(n_blocks):
         g = np.empty(max_len)
         d = np.empty(max_len)
@@ -91,12 +95,19 @@ def _dd_slaves(ga, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_e
             ray_energy[f] = g[first] if first < n else a
             if want_mm:
                 ray_dual[f] = ray_slave_min_marginals(g, a, d, n, xs, out, work)
-                for k in range(n):
-                    mm[start + k] = out[k]
             else:
                 ray_dual[f] = ray_slave_min(g, a, d, n, xs)
             for k in range(n):
-                x[start + k] = xs[k]
+                e = start + k
+                x[e] = xs[k]
+                if fused:
+                    c = ray_cells[e]
+                    tally[c, 0] += xs[k]
+                    tally[c, 1] += d[k]
+                    if want_mm:
+                        tally[c, 2] += out[k]
+                elif want_mm:
+                    mm[e] = out[k]
 
 
 @njit(cache=True, parallel=True)
@@ -131,9 +142,17 @@ def _ordered_sums(ray_dual, ray_energy):
 
 def _dd_iteration(ga, cells, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy, tally):
     """One pass: multipliers stepped, slaves solved, tallies per cell; returns (dual, energy of the
-    previous primal labels). Per-cell rows of tally (N, 3) share a cache line."""
-    _dd_slaves(ga, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy)
-    _dd_tally(cells[0], cells[1], x, lam, mm, want_mm, tally)
+    previous primal labels). Per-cell rows of tally (N, 3) share a cache line. On one thread the
+    tallies are added as the slaves go (one pass over the edges); on more, the slaves run in
+    independent ray blocks and each cell gathers its edges afterwards."""
+    n_blocks = 1 if numba.get_num_threads() == 1 else max(1, min(_RAY_BLOCKS, ray_dual.shape[0]))
+    if want_mm and mm.shape[0] != x.shape[0]:
+        n_blocks = 1  # the solve began on one thread: no per-edge buffer for the gather
+    if n_blocks == 1:
+        tally[:] = 0.0
+    _dd_slaves(ga, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy, n_blocks, tally)
+    if n_blocks > 1:
+        _dd_tally(cells[0], cells[1], x, lam, mm, want_mm, tally)
     return _ordered_sums(ray_dual, ray_energy)
 
 
@@ -222,7 +241,8 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
            else np.zeros(graph.n_edges, dtype=np.float32))
     x = np.zeros(graph.n_edges, dtype=np.uint8)
     use_mm = primal == "minmarginal"
-    mm = np.zeros(graph.n_edges if use_mm else 1, dtype=np.float32)  # allocated once, not per iteration
+    # float64, as the fused one-thread pass sums them: the same numbers on any thread count
+    mm = np.zeros(graph.n_edges if use_mm and numba.get_num_threads() > 1 else 1)  # once, not per iteration
     ray_dual = np.zeros(graph.n_rays)
     ray_energy = np.zeros(graph.n_rays)
     tally = np.zeros((n_cells, 3))
