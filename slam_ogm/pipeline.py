@@ -14,6 +14,7 @@ from .grid import GridSpec, check_cell_budget
 from .raytrace import RayGraph, trace_rays
 from .scans import LaserScans
 from .solvers import get_method
+from .solvers.warmup import compile_kernels
 from .solvers.base import Result
 
 log = logging.getLogger(__name__)
@@ -49,6 +50,9 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, init_st
     method = get_method(config.method)
     options = method.options({**model_defaults(config.method, config.model, config.options), **config.options},
                              seed=config.seed)
+    compiled = compile_kernels(config.method, config.model, options)  # outside the solver's CPU budget
+    if compiled > 0.05:
+        log.info("%s: %.2f CPU s compiling or loading its kernels", config.method, compiled)
     result = method.solve(graph, config.model, options, config.stop(), callback=callback, init_state=init_state)
     if config.fill_shadows and config.method != "ism":
         result.labels = fill_shadows(graph, result.labels)  # energy-neutral: Result.energy still holds

@@ -27,7 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .errors import UserError
 from .grid import GridSpec
@@ -166,11 +166,15 @@ def _cell_of(u, n):
 
 @njit(cache=True)
 def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, ox, oy, res, nx, ny,
-               seg, counts, hit, ray_range, ray_scan):
-    """First pass: clipped segment (in cell units) and cell count of every valid beam."""
+               scan_first, seg, counts, hit, ray_range, ray_scan):
+    """First pass: clipped segment (in cell units) and cell count of every valid beam.
+
+    Scan t writes its rays from scan_first[t] on (the number of valid beams before it). One
+    thread: this pass costs a few per cent of the walk, and a serial kernel compiles in half
+    the time of a parallel one (the first run after an install pays for it)."""
     T, K = ranges.shape
-    f = 0
     for t in range(T):
+        f = scan_first[t]
         px = (poses[t, 0] - ox) / res
         py = (poses[t, 1] - oy) / res
         for k in range(K):
@@ -273,18 +277,36 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, min_chord, cells, dist
     return w + 1 - start
 
 
-@njit(cache=True)
-def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist):
-    """Walk every ray into its slot of the CSR (sized for all its cells) and compact the kept edges.
+@njit(cache=True, inline="always")
+def _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist):
+    return _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
+                 min_chord, cells, dist, ray_ptr[f])
 
-    ray_ptr is rewritten to the compacted layout; returns the number of edges kept. Each
-    ray's kept edges move only towards the front, so compaction in place is safe.
-    """
+
+@njit(cache=True)
+def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept):
+    """Second pass: every ray walks into its own slot of the CSR (sized for all its cells) and
+    writes how many edges it kept (crossings shorter than min_chord are dropped)."""
+    for f in range(ray_ptr.shape[0] - 1):
+        kept[f] = _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist)
+
+
+@njit(cache=True, parallel=True)
+def _fill_rays_parallel(seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept):
+    """`_fill_rays` on every core: the slots are disjoint, so the CSR is the same on any thread count."""
+    for f in prange(ray_ptr.shape[0] - 1):
+        kept[f] = _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist)
+
+
+@njit(cache=True)
+def _compact(ray_ptr, kept, cells, dist):
+    """Close the gaps the dropped crossings left: ray_ptr is rewritten to the compacted layout and
+    the number of edges kept returned. Each ray's edges move only towards the front, so it is
+    safe in place (and a memory move, cheap beside the walk)."""
     w = 0
     for f in range(ray_ptr.shape[0] - 1):
         s = ray_ptr[f]
-        k = _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
-                  min_chord, cells, dist, s)
+        k = kept[f]
         if w != s:
             for j in range(k):
                 cells[w + j] = cells[s + j]
@@ -293,6 +315,11 @@ def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist):
         w += k
     ray_ptr[ray_ptr.shape[0] - 1] = w
     return w
+
+
+# Graphs of at least this many edges are walked on every core; smaller ones take well under a
+# second on one, and skip compiling the parallel kernel (seconds, once per install).
+PARALLEL_EDGES = 20_000_000
 
 
 @njit(cache=True)
@@ -327,8 +354,10 @@ def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np
     ray_range = np.empty(f_all, dtype=np.float32)
     ray_scan = np.empty(f_all, dtype=np.int32)
     ox, oy = grid.origin
+    scan_first = np.zeros(valid.shape[0], dtype=np.int64)
+    np.cumsum(np.count_nonzero(valid, axis=1)[:-1], out=scan_first[1:])
     _plan_rays(scans.poses, scans.angles, ranges, valid, float(scans.max_range), float(reach),
-               ox, oy, grid.resolution, grid.nx, grid.ny, seg, counts, hit, ray_range, ray_scan)
+               ox, oy, grid.resolution, grid.nx, grid.ny, scan_first, seg, counts, hit, ray_range, ray_scan)
     return seg, counts, hit, ray_range, ray_scan
 
 
@@ -366,8 +395,12 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
         raise ValueError(f"dist_scale {dist_scale} cannot hold a ray of {longest} m")
     cells = np.empty(n_edges, dtype=np.int32)
     dist = np.empty(n_edges, dtype=np.uint16)
-    kept = _fill_rays(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, float(min_chord), cells, dist)
-    if kept < n_edges:
+    fill = _fill_rays_parallel if n_edges >= PARALLEL_EDGES else _fill_rays
+    n_rays = ray_ptr.shape[0] - 1
+    kept_per_ray = np.empty(n_rays, dtype=np.int64)
+    fill(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, float(min_chord), cells, dist, kept_per_ray)
+    if int(kept_per_ray.sum()) < n_edges:
+        kept = _compact(ray_ptr, kept_per_ray, cells, dist)
         cells, dist = cells[:kept].copy(), dist[:kept].copy()
     return RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=cells, ray_dist=dist, dist_scale=dist_scale, hit=hit,
                     ray_range=ray_range, scan_ptr=scan_ptr, max_range=float(scans.max_range))
