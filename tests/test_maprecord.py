@@ -27,17 +27,20 @@ def sim_log(tmp_path_factory):
 
 
 @pytest.mark.parametrize("argv, method, options, model", [
-    (["--method", "dd", "--step", "7", "--iters", "4"], "dd", {"alpha": 7.0}, SensorModel("pcsm")),
+    (["--method", "dd", "--model", "pcsm", "--step", "7", "--iters", "4"], "dd", {"alpha": 7.0}, SensorModel("pcsm")),
     (["--method", "bp-max", "--damping", "0.3", "--model", "gsm", "--sigma", "0.2", "--iters", "3"], "bp-max",
      {"damping": 0.3, "semiring": "max"}, SensorModel("gsm", sigma=0.2)),
-    (["--method", "mh", "--iters", "2", "--seed", "5"], "mh", {"seed": 5, "heat_map": False}, SensorModel()),
+    (["--method", "mh", "--model", "pcsm", "--iters", "2", "--seed", "5"], "mh", {"seed": 5, "heat_map": False},
+     SensorModel()),
+    (["--method", "bp-max", "--iters", "2"], "bp-max", {}, "beam"),  # the default model, calibrated on the fly
 ])
 def test_a_maps_energy_is_recomputed_from_its_record_and_its_log(sim_log, tmp_path, argv, method, options, model):
     prefix = tmp_path / "m"
     assert main(["map", str(sim_log), "--resolution", "0.2", "--margin", "0.5", *argv, "--out", str(prefix)]) == 0
     config, got_model = mapping_config_from_map(f"{prefix}.yaml")
     record = load_map_record(f"{prefix}.npz")
-    assert config.method == method and got_model == model and record.version == __version__
+    assert config.method == method and record.version == __version__
+    assert got_model.kind == model if isinstance(model, str) else got_model == model
     for k, v in options.items():
         assert config.options[k] == v
     assert config.resolution == 0.2 and config.margin == 0.5 and record.inputs["log"] == str(sim_log)
