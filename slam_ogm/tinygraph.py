@@ -9,11 +9,13 @@ from .raytrace import RayGraph
 
 
 def graph_from_rays(rays: list[list[int]], n_cells: int, *, hit: list[bool] | None = None,
-                    ranges: list[float] | None = None, dists: list[list[float]] | None = None) -> RayGraph:
+                    ranges: list[float] | None = None, dists: list[list[float]] | None = None,
+                    max_range: float = float("nan")) -> RayGraph:
     """A RayGraph over cells 0..n_cells-1 (a 1 x n_cells grid) whose ray f crosses `rays[f]` in order.
 
     Distances default to the cell's position along the ray (0.5, 1.5, ...) and ranges
-    to the last cell's distance, so GSM factors are meaningful too.
+    to the last cell's distance, so GSM factors are meaningful too. `max_range` is the sensor's
+    no-return range, which the beam model needs (NaN: unknown).
     """
     f = len(rays)
     hit = [True] * f if hit is None else hit
@@ -29,4 +31,5 @@ def graph_from_rays(rays: list[list[int]], n_cells: int, *, hit: list[bool] | No
                     ray_cells=np.concatenate([np.asarray(r, dtype=np.int32) for r in rays]),
                     ray_dist=np.round(np.concatenate([np.asarray(d) for d in dists]) / scale).astype(np.uint16),
                     dist_scale=scale, hit=np.asarray(hit, dtype=np.bool_),
-                    ray_range=np.asarray(ranges, dtype=np.float32), scan_ptr=np.array([0, f], dtype=np.int64))
+                    ray_range=np.asarray(ranges, dtype=np.float32), scan_ptr=np.array([0, f], dtype=np.int64),
+                    max_range=float(max_range))

@@ -19,7 +19,8 @@ def compile_kernels(method: str, model, options=None) -> float:
         return 0.0
     from ..tinygraph import graph_from_rays
 
-    tiny = graph_from_rays([[0, 1, 2], [3, 1, 4], [4, 5, 6, 7]], 8, hit=[True, False, True])
+    tiny = graph_from_rays([[0, 1, 2], [3, 1, 4], [4, 5, 6, 7]], 8, hit=[True, False, True],
+                           max_range=8.0)  # a sensor reaching past every ray, for models that need one
     start = time.process_time()
     get_method(method).solve(tiny, model, options, Stop(max_iters=2))
     _COMPILED.add(key)
