@@ -23,6 +23,10 @@ from ..scans import LaserScans
 _MAX_GRID_CELLS = 4_000_000
 # A neighbourhood is a line if its spread across is below this fraction of its spread along.
 _MAX_FLATNESS = 0.1
+# Point-to-point stages whose radius spans more cells than this each way use a coarser index.
+_COARSE_REACH = 4
+# Coarse point-to-point stages stop once a step moves less than this fraction of their radius.
+_COARSE_TOLERANCE = 0.01
 
 
 # ----------------------------------------------------------------------------------------------
@@ -32,7 +36,7 @@ _MAX_FLATNESS = 0.1
 def scan_points_2d(scans: LaserScans, index: int, max_range: float, min_range: float = 0.0) -> np.ndarray:
     """(M, 2) hit end points of one scan in its sensor frame, ranges in [min_range, max_range)."""
     r = scans.ranges[index].astype(np.float64)
-    keep = scans.hit[index] & (r >= min_range) & (r < max_range)
+    keep = scans.valid[index] & (r < scans.max_range) & (r >= min_range) & (r < max_range)  # hit, in range
     r, a = r[keep], scans.angles[keep]
     return np.column_stack([r * np.cos(a), r * np.sin(a)])
 
@@ -102,7 +106,12 @@ def build_grid(points: np.ndarray, cell: float) -> PointGrid:
 
 @njit(cache=True)
 def _nearest_one(qx, qy, points, x0, y0, cell, nx, ny, start, order, radius):
-    """Index of the nearest point within `radius` of (qx, qy) and its squared distance (-1 if none)."""
+    """Index of the nearest point within `radius` of (qx, qy) and its squared distance (-1 if none).
+
+    Cells are searched in rings around the query's cell, stopping once the next ring is
+    farther than the best point so far: the nearest wall point is usually in the first ring,
+    however wide the radius.
+    """
     reach = int(math.ceil(radius / cell))
     fx = (qx - x0) / cell
     fy = (qy - y0) / cell
@@ -110,16 +119,25 @@ def _nearest_one(qx, qy, points, x0, y0, cell, nx, ny, start, order, radius):
         return -1, 0.0
     cx, cy = int(math.floor(fx)), int(math.floor(fy))
     best, best_d2 = -1, radius * radius
-    for i in range(max(cx - reach, 0), min(cx + reach, nx - 1) + 1):
-        for j in range(max(cy - reach, 0), min(cy + reach, ny - 1) + 1):
-            c = i * ny + j
-            for k in range(start[c], start[c + 1]):
-                p = order[k]
-                dx = points[p, 0] - qx
-                dy = points[p, 1] - qy
-                d2 = dx * dx + dy * dy
-                if d2 <= best_d2:
-                    best, best_d2 = p, d2
+    for ring in range(reach + 1):
+        # Points of this ring and beyond are at least (ring - 1) cells away from the query.
+        if ring > 1 and best >= 0 and best_d2 <= ((ring - 1) * cell) ** 2:
+            break
+        for i in range(max(cx - ring, 0), min(cx + ring, nx - 1) + 1):
+            edge_row = i == cx - ring or i == cx + ring
+            step = 1 if edge_row else 2 * ring
+            j = cy - ring
+            while j <= cy + ring:
+                if 0 <= j < ny:
+                    c = i * ny + j
+                    for k in range(start[c], start[c + 1]):
+                        p = order[k]
+                        dx = points[p, 0] - qx
+                        dy = points[p, 1] - qy
+                        d2 = dx * dx + dy * dy
+                        if d2 <= best_d2:
+                            best, best_d2 = p, d2
+                j += step if step > 0 else 1
     return best, best_d2
 
 
@@ -258,18 +276,6 @@ def _normal_information(src, pose, points, x0, y0, cell, nx, ny, start, order, r
 
 
 @njit(cache=True)
-def _all_line_normals(points, x0, y0, cell, nx, ny, start, order, radius, max_flatness):
-    """Line normal of every target point (ok False where there is no line)."""
-    n = points.shape[0]
-    normals = np.zeros((n, 2))
-    ok = np.zeros(n, np.bool_)
-    for p in range(n):
-        ok[p], normals[p, 0], normals[p, 1] = _line_normal(points, x0, y0, cell, nx, ny, start, order, p,
-                                                           radius, max_flatness)
-    return normals, ok
-
-
-@njit(cache=True)
 def _solve3(h, g):
     """x with h x = g for a symmetric positive definite 3x3 h (Cramer's rule; no LAPACK needed)."""
     a, b, c = h[0, 0], h[0, 1], h[0, 2]
@@ -286,15 +292,19 @@ def _solve3(h, g):
 
 
 @njit(cache=True)
-def _icp_point_to_line(src, init, points, x0, y0, cell, nx, ny, start, order, normals, ok, radius, max_iter,
-                       tol, huber):
+def _icp_point_to_line(src, init, points, x0, y0, cell, nx, ny, start, order, radius, max_iter, tol, huber,
+                       line_radius, max_flatness):
     """Planar point-to-line ICP (Gauss-Newton on distances to the target's local lines).
 
     Point-to-point ICP stalls where evenly spaced wall points pair up one sample off;
     distances to lines have no such false minima and converge in a few steps. A tiny
     damping keeps the step finite along a corridor, where the lines leave it free.
+    A target point's line (PCA within line_radius) is worked out the first time a source
+    point matches it: submaps hold ten times more points than a scan matches.
     """
     pose = init.copy()
+    normals = np.zeros((points.shape[0], 2))
+    state = np.zeros(points.shape[0], np.int8)   # 0 not known yet, 1 on a line, 2 no line
     h = np.zeros((3, 3))
     g = np.zeros(3)
     for _ in range(max_iter):
@@ -307,7 +317,13 @@ def _icp_point_to_line(src, init, points, x0, y0, cell, nx, ny, start, order, no
             qx = pose[0] + c * px - s * py
             qy = pose[1] + s * px + c * py
             k, _d2 = _nearest_one(qx, qy, points, x0, y0, cell, nx, ny, start, order, radius)
-            if k < 0 or not ok[k]:
+            if k < 0:
+                continue
+            if state[k] == 0:
+                on_line, normals[k, 0], normals[k, 1] = _line_normal(points, x0, y0, cell, nx, ny, start, order, k,
+                                                                     line_radius, max_flatness)
+                state[k] = 1 if on_line else 2
+            if state[k] != 1:
                 continue
             n0, n1 = normals[k, 0], normals[k, 1]
             r = n0 * (qx - points[k, 0]) + n1 * (qy - points[k, 1])
@@ -400,16 +416,19 @@ def icp_2d(source: np.ndarray, target: PointGrid, initial_guess, radii=(1.0, 0.5
     init = np.asarray(initial_guess, dtype=np.float64).copy()
     if len(source) < 3 or len(target.points) < 3:
         return Registration2D(init, 0.0, math.inf, len(source))
-    t = target
-    radii = np.asarray(radii, dtype=np.float64)
-    pose = _icp_point_to_point(source, init, t.points, t.x0, t.y0, t.cell, t.nx, t.ny, t.start, t.order, radii,
-                               int(max_iterations), float(tolerance))
+    pose = init
+    for radius in radii:
+        # A query scans (2 ceil(radius / cell) + 1)^2 cells: wide radii search a coarser index.
+        t = target if radius <= _COARSE_REACH * target.cell else build_grid(target.points, radius / 2)
+        # A coarse stage only has to bring the pose within reach of the next, finer one.
+        tol = float(tolerance) if radius == radii[-1] else max(float(tolerance), _COARSE_TOLERANCE * radius)
+        pose = _icp_point_to_point(source, pose, t.points, t.x0, t.y0, t.cell, t.nx, t.ny, t.start, t.order,
+                                   np.array([float(radius)]), int(max_iterations), tol)
     if line_radius > 0:
-        normals, ok = _all_line_normals(t.points, t.x0, t.y0, t.cell, t.nx, t.ny, t.start, t.order,
-                                        float(line_radius), _MAX_FLATNESS)
+        t = target
         pose = _icp_point_to_line(source, pose, t.points, t.x0, t.y0, t.cell, t.nx, t.ny, t.start, t.order,
-                                  normals, ok, float(radii[-1]), int(max_iterations), float(tolerance),
-                                  float(radii[-1]) / 2)
+                                  float(radii[-1]), int(max_iterations), float(tolerance), float(radii[-1]) / 2,
+                                  float(line_radius), _MAX_FLATNESS)
     fitness, rmse = inlier_fitness(source, pose, target, inlier_distance)
     return Registration2D(pose, fitness, rmse, len(source))
 

@@ -93,8 +93,10 @@ class LoopFinder:
         tried: list[LoopClosure] = []
         confirmed_all: list[LoopClosure] = []
         candidates = self.candidates(k, est) if cfg.loop_candidates else []
-        near = self.drift.from_key(k, self.cutoff) if candidates else {}
+        near = self.drift.from_key(k, self.cutoff, candidates) if candidates else {}
         for j in candidates:
+            if sum(c.i == k for c in confirmed_all) >= cfg.closures_per_key:
+                break   # enough for this key scan: in a place driven round and round, every key has two
             lc = self.register(j, k, est, near.get(j, self.cutoff))
             if lc is None:
                 continue
@@ -233,14 +235,21 @@ class DriftDistances:
         self.edges[a].append((b, cost))
         self.edges[b].append((a, cost))
 
-    def from_key(self, source: int, cutoff: float) -> dict[int, float]:
-        """Distances (below cutoff) from one key scan to the others (Dijkstra)."""
+    def from_key(self, source: int, cutoff: float, targets=None) -> dict[int, float]:
+        """Distances (below cutoff) from one key scan to the others (Dijkstra); with `targets`,
+        only theirs are sure to be there: the search stops once they are all settled (a
+        closed loop makes the whole graph near, and searching all of it costs O(keys))."""
         dist = {source: 0.0}
         heap = [(0.0, source)]
+        left = None if targets is None else set(targets) - {source}
         while heap:
             d, a = heapq.heappop(heap)
             if d > dist.get(a, math.inf):
                 continue
+            if left is not None:
+                left.discard(a)
+                if not left:
+                    break
             for b, cost in self.edges[a]:
                 nd = d + cost
                 if nd < cutoff and nd < dist.get(b, math.inf):

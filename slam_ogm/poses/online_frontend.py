@@ -51,7 +51,9 @@ class KeyScan:
     index:     the scan's index among the scans given to the front end.
     points:    (M, 2) hit points used for registration, in the sensor frame.
     pose:      (3,) its current estimate (x, y, theta).
-    estimate:  iSAM2's current estimate of every key scan so far (gtsam.Values, Pose2 under X(0..k)).
+    estimate:  iSAM2's estimate of every key scan so far (gtsam.Values, Pose2 under X(0..k)),
+               worked out when first read (it costs O(key scans), so a loop that maps every
+               N key scans pays for it only then); read it before the next scan goes in.
     closures:  loop closures confirmed at this step (key-scan numbering: closure.j, closure.i);
                a closure may confirm pending ones of earlier key scans, so the list can hold several.
     n_closures: closures accepted so far in total.
@@ -64,11 +66,18 @@ class KeyScan:
     index: int
     points: np.ndarray
     pose: np.ndarray
-    estimate: gtsam.Values
     closures: list[LoopClosure] = field(default_factory=list)
     n_closures: int = 0
     ranges: np.ndarray | None = None
     angles: np.ndarray | None = None
+    _graph: KeyScanGraph | None = field(default=None, repr=False)
+    _estimate: gtsam.Values | None = field(default=None, repr=False)
+
+    @property
+    def estimate(self) -> gtsam.Values:
+        if self._estimate is None:
+            self._estimate = self._graph.values()
+        return self._estimate
 
 
 class OnlineFrontEnd:
@@ -136,11 +145,15 @@ class OnlineFrontEnd:
         self.n_accepted += len(confirmed)
         self._keys.append(self.n_scans - 1)
         k = self.graph.n - 1
-        estimate = self.graph.values()
-        p = estimate.atPose2(X(k))
+        p = self.graph.isam.calculateEstimatePose2(X(k))
         return KeyScan(key=X(k), number=k, index=self.n_scans - 1, points=points,
-                       pose=np.array([p.x(), p.y(), p.theta()]), estimate=estimate, closures=confirmed,
-                       n_closures=self.n_accepted)
+                       pose=np.array([p.x(), p.y(), p.theta()]), closures=confirmed, n_closures=self.n_accepted,
+                       _graph=self.graph)
+
+    def laser_pose(self, index: int = -1) -> np.ndarray:
+        """The laser-odometry pose of scan `index` (default the last one given), in the start's frame:
+        where a non-key scan sits relative to its key scan (se2_between of the two)."""
+        return self._laser[index].copy()
 
     @property
     def keyframes(self) -> np.ndarray:

@@ -60,7 +60,8 @@ class PoseGraphConfig:
                       drags a 12.5 Hz laser odometry (10x more precise) off.
     loop_radius:      earlier key scans whose estimated position is this close (m) are candidates...
     loop_min_travel:  ...provided the robot travelled at least this far (m) in between.
-    loop_candidates:  closures tried per key scan, each from a different earlier visit.
+    loop_candidates:  closures tried per key scan, each from a different earlier visit, nearest
+                      first, until `closures_per_key` of them are accepted.
     submap_travel:    the target submap holds the key scans within this travel (m) of the
                       candidate, at most `submap_scans` of them.
     inlier_distance:  a point is an inlier if the submap has a point this close (m).
@@ -95,6 +96,11 @@ class PoseGraphConfig:
     prior_sigmas, wheel_floor, min_points (a scan or submap needs this many hits for a
                       closure): rarely changed.
     final_iterations: Levenberg-Marquardt iterations of each final solve.
+    refresh_correction, refresh_every: after a closure that moves its scan more than this (m)
+                      from the estimate, every key pose the later searches use is read back from
+                      iSAM2 (O(key scans)); a smaller one (the loop already agrees: most of them,
+                      in a place driven round and round) refreshes only the newest pose, and the
+                      rest waits for the next large one or at most `refresh_every` key scans.
     """
 
     keyframe_travel: float = 0.3
@@ -109,6 +115,7 @@ class PoseGraphConfig:
     loop_radius: float = 2.5
     loop_min_travel: float = 5.0
     loop_candidates: int = 2
+    closures_per_key: int = 1
     submap_travel: float = 2.0
     submap_scans: int = 15
     inlier_distance: float = 0.1
@@ -131,6 +138,8 @@ class PoseGraphConfig:
     prune_chi: float = 3.0
     prune_rounds: int = 3
     final_iterations: int = 100
+    refresh_correction: float = 0.02
+    refresh_every: int = 25
 
     def __post_init__(self) -> None:
         for name, n in (("odometry_sigmas", 2), ("odometry_rates", 3), ("prior_sigmas", 3), ("loop_sigmas", 2),
@@ -151,7 +160,12 @@ class PoseGraphConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v <= 1):
                 raise UserError(f"pose graph {name} must be in (0, 1], got {v}")
-        for name in ("loop_candidates", "submap_scans", "min_points", "prune_rounds", "final_iterations"):
+        if not (isinstance(self.refresh_correction, (int, float)) and self.refresh_correction >= 0):
+            raise UserError(f"pose graph refresh_correction must be a number >= 0, got {self.refresh_correction}")
+        if int(self.closures_per_key) != self.closures_per_key or self.closures_per_key < 1:
+            raise UserError(f"pose graph closures_per_key must be an integer >= 1, got {self.closures_per_key}")
+        for name in ("loop_candidates", "submap_scans", "min_points", "prune_rounds", "final_iterations",
+                     "refresh_every"):
             v = getattr(self, name)
             if int(v) != v or v < 0:
                 raise UserError(f"pose graph {name} must be an integer >= 0, got {v}")
@@ -296,7 +310,7 @@ def odometry_edge(laser_poses: np.ndarray, fitness: np.ndarray, information: np.
     (m, 2, 2) of scans a+1..b; wheel_poses: (m+1, 3) wheel-odometry poses of a..b, or None.
     """
     dist, turn = _motion_totals(relative_motions(laser_poses))
-    weakest = int(np.argmin([np.linalg.eigvalsh(h)[0] for h in information]))
+    weakest = int(np.argmin(np.linalg.eigvalsh(information)[:, 0]))
     th = float(se2_between(laser_poses[-1], laser_poses[1 + weakest])[2])
     c, s = math.cos(th), math.sin(th)
     rot = np.array([[c, -s], [s, c]])  # weakest scan's axes -> scan b's axes
@@ -387,6 +401,7 @@ class KeyScanGraph:
         self.closures: list[LoopClosure] = []
         self._est = np.zeros((64, 3))
         self.n = 0
+        self._stale = 0   # key scans with closures since every estimate was last read back
 
     @property
     def estimate(self) -> np.ndarray:
@@ -424,9 +439,13 @@ class KeyScanGraph:
 
         self.isam.update(new, values)
         if confirmed:
+            self._stale += 1
+        if any(c.correction > cfg.refresh_correction for c in confirmed) or (
+                confirmed and self._stale >= cfg.refresh_every):
             # A closure moves the whole loop: refresh every estimate the next search will use.
             self.isam.update()
             self._est[: k + 1] = gtsam.utilities.extractPose2(self.isam.calculateEstimate())
+            self._stale = 0
         else:
             latest = self.isam.calculateEstimatePose2(X(k))
             self._est[k] = (latest.x(), latest.y(), latest.theta())

@@ -219,6 +219,45 @@ def bench_bag_reading(n_scans: int, repeats: int) -> dict:
             "bag_over_carmen": t_bag / t_log, "bag_microseconds_per_scan": 1e6 * t_bag / n_scans, **sizes}
 
 
+def bench_pose_graph_scale(quick: bool, repeats: int) -> dict:
+    """The per-key-scan loop of the pose graph on 5,000 key scans (issue 10 item 6).
+
+    A brisk 2 m/s wander of the cave world, cut after its 5,000th key scan (key scans come
+    every 0.3 m or 0.3 rad: about 21 minutes, 16,000 scans; --quick: 500 key scans). To time the pose graph alone, its laser-odometry input is the truth
+    with KISS-ICP-sized drift (0.5 % of distance, 0.2 deg per m) instead of a KISS-ICP run;
+    the wheel odometry is the simulator's (5 %, 2 deg per m); loop closures register the real
+    scans. CPU seconds are the process's own (the machine is shared).
+    """
+    from ..datasets.simulated import WanderConfig, simulate, simulate_odometry
+    from ..poses.metrics import ate_rmse
+    from ..poses.odometry import OdometryResult
+    from ..poses.posegraph import PoseGraphConfig, optimize_pose_graph, select_keyframes, values_to_array
+    from ..se2 import relative_motions
+
+    n_keys = 500 if quick else 5000
+    seconds = 150.0 if quick else 1500.0
+    scans = simulate(cave_world(), seconds=seconds, seed=0, wander=WanderConfig(cruise_speed=2.0), progress=False)
+    laser = simulate_odometry(scans.truth, 1, trans_noise=0.005, rot_noise_deg_per_m=0.2, rot_noise_frac=0.002)
+    keys = select_keyframes(relative_motions(laser), PoseGraphConfig().keyframe_travel, PoseGraphConfig().keyframe_turn)
+    n = int(keys[n_keys]) if len(keys) > n_keys else scans.n_scans
+    scans, laser = scans.subset(slice(0, n)), laser[:n]
+    odometry = OdometryResult(poses=laser, relative=relative_motions(laser), fitness=np.ones(n),
+                              n_points=np.full(n, scans.n_beams), residual=np.zeros(n),
+                              information=np.tile(0.5 * np.eye(2), (n, 1, 1)), prior="wheel odometry")
+    cpu, wall = [], []
+    for _ in range(1 if quick else max(1, min(repeats, 3))):
+        t, c = time.perf_counter(), time.process_time()
+        result = optimize_pose_graph(scans, odometry, PoseGraphConfig(), max_range=30.0, min_range=0.1,
+                                     progress=False)
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - t)
+    return {"sim_seconds": float(scans.timestamps[-1]), "scans": n, "key_scans": int(len(result.keyframes)),
+            "loop_closures": result.n_accepted, "loop_rejected": result.n_rejected,
+            "cpu_seconds": statistics.median(cpu), "wall_seconds": statistics.median(wall), "runs": len(cpu),
+            "ate_rmse_laser_odometry_m": ate_rmse(laser, scans.truth),
+            "ate_rmse_estimate_m": ate_rmse(values_to_array(result.values, n), scans.truth)}
+
+
 def _shared_data():
     from ..datasets.locate import candidate_roots, data_root
 
@@ -301,6 +340,7 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
         figures["srmp_warm_start"] = bench_warm_start(scans, quick)
     if poses:
         figures["poses"] = bench_poses(scans, quick)
+        figures["pose_graph_scale"] = bench_pose_graph_scale(quick, repeats)
     if bags:
         figures["bag_reading"] = bench_bag_reading(20_000 if quick else 100_000, repeats)
     if online:
@@ -354,6 +394,10 @@ def format_bench(f: dict) -> str:
     if b:
         lines.append(f"| reading {b['scans'] // 1000} k scans: MCAP bag / CARMEN log | {b['bag_seconds']:.2f} s / "
                      f"{b['carmen_seconds']:.2f} s = {b['bag_over_carmen']:.2f} x | <= 1.5 x |")
+    g = f.get("pose_graph_scale")
+    if g:
+        lines.append(f"| pose graph, {g['key_scans']} key scans ({g['loop_closures']} closures): CPU s (wall) | "
+                     f"{g['cpu_seconds']:.1f} ({g['wall_seconds']:.1f}) | <= 60 for 5,000 |")
     if "online" in f:
         from .bench_online import format_online
 

@@ -20,7 +20,10 @@ def online_and_batch(scans):
     blind, reference = blind_log(scans, 0)
     batch = estimate_poses(blind, progress=False)
     fe = front_end_for(blind)
-    steps = list(online_key_scans(blind, front_end=fe))
+    steps = []
+    for s in online_key_scans(blind, front_end=fe):
+        s.estimate   # read now: the estimate at this step, not a later one
+        steps.append(s)
     return blind, reference, batch, fe, steps
 
 
@@ -82,3 +85,9 @@ def test_front_end_mistakes_are_user_errors():
     assert fe.add_scan(pts, odometry=(0.0, 0.0, 0.0)).key == X(0)
     with pytest.raises(UserError, match="every scan or for none"):
         fe.add_scan(pts)
+
+
+def test_laser_poses_place_the_scans_between_key_scans(cave):
+    blind, reference, batch, fe, steps = cave
+    np.testing.assert_allclose(fe.laser_pose(), fe._laser[-1])
+    np.testing.assert_allclose(fe.laser_pose(7), batch.odometry.poses[7], atol=1e-9)
