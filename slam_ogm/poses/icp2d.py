@@ -25,8 +25,6 @@ _MAX_GRID_CELLS = 4_000_000
 _MAX_FLATNESS = 0.1
 # Point-to-point stages whose radius spans more cells than this each way use a coarser index.
 _COARSE_REACH = 4
-# Coarse point-to-point stages stop once a step moves less than this fraction of their radius.
-_COARSE_TOLERANCE = 0.01
 
 
 # ----------------------------------------------------------------------------------------------
@@ -404,13 +402,15 @@ def inlier_fitness(source: np.ndarray, pose, target: PointGrid, distance: float)
 
 def icp_2d(source: np.ndarray, target: PointGrid, initial_guess, radii=(1.0, 0.5, 0.25, 0.1),
            inlier_distance: float = 0.1, max_iterations: int = 30, tolerance: float = 1e-4,
-           line_radius: float = 0.25) -> Registration2D:
+           line_radius: float = 0.25, coarse_tolerance: float = 0.0) -> Registration2D:
     """Register (M, 2) source points onto an indexed target, starting from initial_guess (x, y, theta).
 
     `radii` is the coarse-to-fine schedule of correspondence distances: point-to-point
     stages pull in a rough guess (they need no target structure), then a point-to-line
     stage at the last radius settles the pose exactly. line_radius: neighbourhood (m) that
-    defines a target point's line; 0 skips the point-to-line stage.
+    defines a target point's line; 0 skips the point-to-line stage. coarse_tolerance: the
+    stages before the last stop once a step moves less than this fraction of their radius
+    (they only have to bring the pose within reach of the next one); 0: `tolerance` everywhere.
     """
     source = np.ascontiguousarray(source, dtype=np.float64)
     init = np.asarray(initial_guess, dtype=np.float64).copy()
@@ -421,7 +421,7 @@ def icp_2d(source: np.ndarray, target: PointGrid, initial_guess, radii=(1.0, 0.5
         # A query scans (2 ceil(radius / cell) + 1)^2 cells: wide radii search a coarser index.
         t = target if radius <= _COARSE_REACH * target.cell else build_grid(target.points, radius / 2)
         # A coarse stage only has to bring the pose within reach of the next, finer one.
-        tol = float(tolerance) if radius == radii[-1] else max(float(tolerance), _COARSE_TOLERANCE * radius)
+        tol = float(tolerance) if radius == radii[-1] else max(float(tolerance), coarse_tolerance * radius)
         pose = _icp_point_to_point(source, pose, t.points, t.x0, t.y0, t.cell, t.nx, t.ny, t.start, t.order,
                                    np.array([float(radius)]), int(max_iterations), tol)
     if line_radius > 0:

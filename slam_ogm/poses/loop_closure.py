@@ -31,6 +31,10 @@ from .icp2d import (PointGrid, build_grid, icp_2d, icp_schedule, transform_point
 if TYPE_CHECKING:
     from .posegraph import PoseGraphConfig
 
+# A closure's coarse ICP stages (radii up to 4.5 m) stop at 1 % of their radius: a third of the
+# closure search's time on a long run, and the finest stage still converges to `tolerance`.
+_COARSE_TOLERANCE = 0.01
+
 
 @dataclass
 class LoopClosure:
@@ -180,7 +184,7 @@ class LoopFinder:
                j: int, i: int) -> LoopClosure:
         cfg = self.config
         radii = icp_schedule(1.5 * gate, cfg.inlier_distance)
-        reg = icp_2d(source, grid, guess, radii, cfg.inlier_distance)
+        reg = icp_2d(source, grid, guess, radii, cfg.inlier_distance, coarse_tolerance=_COARSE_TOLERANCE)
         correction = math.hypot(reg.pose[0] - guess[0], reg.pose[1] - guess[1])
         turn = abs(float(wrap_angle(reg.pose[2] - guess[2])))
         information = translation_information(source, reg.pose, grid, cfg.inlier_distance,

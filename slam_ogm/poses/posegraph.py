@@ -437,7 +437,12 @@ class KeyScanGraph:
         for c in confirmed:
             new.add(_loop_factor(cfg, c))
 
-        self.isam.update(new, values)
+        try:
+            self.isam.update(new, values)
+        except RuntimeError as e:   # gtsam's IndeterminateLinearSystemException
+            raise UserError(f"pose graph: iSAM2 cannot solve at key scan {k} ({str(e).strip().splitlines()[0]}): "
+                            f"the laser odometry has lost track (motion {edge.distance if edge else 0:.1f} m "
+                            f"since the last key scan)") from None
         if confirmed:
             self._stale += 1
         if any(c.correction > cfg.refresh_correction for c in confirmed) or (

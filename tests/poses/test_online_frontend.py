@@ -29,14 +29,14 @@ def online_and_batch(scans):
 
 @pytest.fixture(scope="module")
 def cave():
-    # The paper's 2-minute cave wander (built-in world): odometry drifts 0.3 m, ~65 closures.
+    # The paper's 2-minute cave wander (built-in world): odometry drifts 0.4 m, ~90 closures.
     return online_and_batch(simulate("cave", seconds=120.0, seed=0, progress=False))
 
 
 def test_online_trajectory_is_as_good_as_the_batch_one(cave):
     blind, reference, batch, fe, steps = cave
     online = fe.finish()
-    # Measured: wheel odometry 0.385 m, batch 0.0050 m, online (iSAM2 only) 0.0050 m.
+    # Measured: wheel odometry 0.385 m, batch 0.0055 m, online (iSAM2 only) 0.0054 m.
     assert ate_rmse(online, reference) <= 1.2 * ate_rmse(batch.poses, reference)
     assert ate_rmse(online, reference) < 0.05 * ate_rmse(blind.odometry, reference)
     # The same key scans as the batch graph, so the final solve gives the batch answer.
@@ -73,7 +73,7 @@ def test_key_frame_log_online_matches_batch():
     path = require_data("radish", "intel-corrected.log.gz")
     from slam_ogm.datasets.carmen import read_carmen
     blind, reference, batch, fe, steps = online_and_batch(read_carmen(path, progress=False).scans.subset(slice(0, 300)))
-    # Measured (first 300 scans): odometry 3.25 m, batch 0.0355 m, online 0.0362 m.
+    # Measured (first 300 scans): odometry 3.25 m, batch 0.0433 m, online 0.0435 m.
     assert ate_rmse(fe.finish(), reference) <= 1.2 * ate_rmse(batch.poses, reference)
 
 

@@ -177,7 +177,7 @@ def cave_run() -> LaserScans:
 
 def test_estimate_beats_the_drifting_odometry_on_a_simulated_run(cave_run):
     ev = evaluate_on_log(cave_run, 0)
-    # Measured: odometry ATE 0.385 m, laser odometry 0.003 m, pose graph 0.005 m, ~150 closures.
+    # Measured: odometry ATE 0.385 m, pose graph 0.0055 m, ~90 closures.
     assert ev.ate_odometry > 0.2
     assert ev.ate_estimate < 0.02
     assert ev.ate_estimate < 0.1 * ev.ate_odometry
@@ -208,7 +208,7 @@ def test_key_frame_log_with_noisy_odometry():
     from slam_ogm.datasets.carmen import read_carmen
     scans = read_carmen(path, progress=False).scans.subset(slice(0, 200))
     ev = evaluate_on_log(scans, 0)
-    # Measured: odometry ATE 2.78 m, laser odometry 0.057 m, pose graph 0.039 m (first 200 scans, 1.5 s).
+    # Measured: odometry ATE 2.78 m, laser odometry 0.057 m, pose graph 0.042 m (first 200 scans).
     assert ev.ate_estimate < 0.15 < ev.ate_odometry
     assert ev.ate_estimate < ev.ate_laser_odometry
     # Key scans are 0.5-1 m and 10-20 degrees apart: without the wheel-odometry prediction
@@ -216,3 +216,34 @@ def test_key_frame_log_with_noisy_odometry():
     blind = PoseEstimationConfig(odometry=OdometryConfig(use_wheel_odometry=False),
                                  graph=PoseGraphConfig(loop_candidates=0))
     assert evaluate_on_log(scans, 0, config=blind).ate_laser_odometry > 1.0
+
+
+def test_grid_nearest_neighbour_is_the_brute_force_one():
+    from slam_ogm.poses.icp2d import _nearest_one
+    rng = np.random.default_rng(5)
+    points = np.concatenate([room_points(), rng.uniform(-1, 7, (300, 2))])
+    for cell in (0.1, 0.25, 1.0):
+        g = build_grid(points, cell)
+        for q in rng.uniform(-2, 8, (300, 2)):
+            for radius in (0.05, 0.3, 2.0):
+                k, d2 = _nearest_one(q[0], q[1], g.points, g.x0, g.y0, g.cell, g.nx, g.ny, g.start, g.order, radius)
+                d = np.hypot(*(points - q).T)
+                if d.min() > radius:
+                    assert k == -1
+                else:
+                    assert k >= 0 and math.sqrt(d2) == pytest.approx(d.min(), abs=1e-12)
+
+
+def test_drift_distances_stopping_at_the_targets_match_a_full_search():
+    from slam_ogm.poses.loop_closure import DriftDistances
+    rng = np.random.default_rng(2)
+    drift = DriftDistances(0.5)
+    for k in range(300):
+        drift.add_key(None if k == 0 else float(rng.uniform(0.2, 0.4)))
+        if k > 20 and rng.uniform() < 0.2:
+            drift.add_closure(int(rng.integers(0, k - 10)), k)
+    full = drift.from_key(299, 60.0)
+    targets = [int(t) for t in rng.choice(299, 6, replace=False)]
+    part = drift.from_key(299, 60.0, targets)
+    for t in targets:
+        assert part.get(t, math.inf) == full.get(t, math.inf)

@@ -1,0 +1,27 @@
+"""ATE of the online front end (iSAM2 only) against the batch estimator on the same blind log.
+
+    python scripts/compare_online_batch.py [cave] [intel]
+"""
+import sys, time, numpy as np
+from slam_ogm.tools.bench import cave_world, _shared_data
+from slam_ogm.datasets.simulated import simulate
+from slam_ogm.datasets.carmen import read_carmen
+from slam_ogm.poses import estimate_poses, ate_rmse
+from slam_ogm.poses.online_frontend import online_key_scans, front_end_for
+from slam_ogm.poses.estimate import blind_log
+
+which = sys.argv[1:] or ["cave", "intel"]
+for name in which:
+    if name == "cave":
+        scans = simulate(cave_world(), seconds=120.0, seed=0, progress=False)
+    else:
+        scans = read_carmen(_shared_data() / "radish" / "intel-corrected.log.gz", progress=False).scans
+    b, ref = blind_log(scans, 0)
+    t = time.perf_counter(); est = estimate_poses(b, progress=False); tb = time.perf_counter() - t
+    fe = front_end_for(b)
+    t = time.perf_counter(); n = sum(1 for _ in online_key_scans(b, front_end=fe)); to = time.perf_counter() - t
+    on = fe.finish()
+    t2 = time.perf_counter(); solved = fe.finish(solve=True); ts = time.perf_counter() - t2
+    print(name, f"batch ATE {ate_rmse(est.poses, ref):.4f} ({tb:.1f}s, {est.n_loop_closures} closures) "
+          f"online iSAM2 ATE {ate_rmse(on, ref):.4f} ({to:.1f}s, {n} keys, {fe.n_accepted} closures) "
+          f"online+final solve {ate_rmse(solved, ref):.4f} (+{ts:.1f}s)", flush=True)
