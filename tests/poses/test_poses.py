@@ -247,3 +247,17 @@ def test_drift_distances_stopping_at_the_targets_match_a_full_search():
     part = drift.from_key(299, 60.0, targets)
     for t in targets:
         assert part.get(t, math.inf) == full.get(t, math.inf)
+
+
+def test_an_unsolvable_pose_graph_is_a_one_line_user_error():
+    from slam_ogm.poses.posegraph import KeyScanGraph
+
+    class Indeterminate:
+        def update(self, *args):
+            raise RuntimeError("\nIndeterminate linear system detected while working near variable x1.\nmore")
+
+    graph = KeyScanGraph(PoseGraphConfig(loop_candidates=0), np.zeros(3))
+    graph.isam = Indeterminate()
+    with pytest.raises(UserError, match=r"key scan 0 \(Indeterminate linear system.*lost track") as e:
+        graph.add(room_points(), 0.0, None)
+    assert "\n" not in str(e.value)
