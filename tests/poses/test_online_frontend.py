@@ -20,20 +20,23 @@ def online_and_batch(scans):
     blind, reference = blind_log(scans, 0)
     batch = estimate_poses(blind, progress=False)
     fe = front_end_for(blind)
-    steps = list(online_key_scans(blind, front_end=fe))
+    steps = []
+    for s in online_key_scans(blind, front_end=fe):
+        s.estimate   # read now: the estimate at this step, not a later one
+        steps.append(s)
     return blind, reference, batch, fe, steps
 
 
 @pytest.fixture(scope="module")
 def cave():
-    # The paper's 2-minute cave wander (built-in world): odometry drifts 0.3 m, ~65 closures.
+    # The paper's 2-minute cave wander (built-in world): odometry drifts 0.4 m, ~90 closures.
     return online_and_batch(simulate("cave", seconds=120.0, seed=0, progress=False))
 
 
 def test_online_trajectory_is_as_good_as_the_batch_one(cave):
     blind, reference, batch, fe, steps = cave
     online = fe.finish()
-    # Measured: wheel odometry 0.385 m, batch 0.0050 m, online (iSAM2 only) 0.0050 m.
+    # Measured: wheel odometry 0.385 m, batch 0.0055 m, online (iSAM2 only) 0.0054 m.
     assert ate_rmse(online, reference) <= 1.2 * ate_rmse(batch.poses, reference)
     assert ate_rmse(online, reference) < 0.05 * ate_rmse(blind.odometry, reference)
     # The same key scans as the batch graph, so the final solve gives the batch answer.
@@ -70,7 +73,7 @@ def test_key_frame_log_online_matches_batch():
     path = require_data("radish", "intel-corrected.log.gz")
     from slam_ogm.datasets.carmen import read_carmen
     blind, reference, batch, fe, steps = online_and_batch(read_carmen(path, progress=False).scans.subset(slice(0, 300)))
-    # Measured (first 300 scans): odometry 3.25 m, batch 0.0355 m, online 0.0362 m.
+    # Measured (first 300 scans): odometry 3.25 m, batch 0.0433 m, online 0.0435 m.
     assert ate_rmse(fe.finish(), reference) <= 1.2 * ate_rmse(batch.poses, reference)
 
 
@@ -82,3 +85,9 @@ def test_front_end_mistakes_are_user_errors():
     assert fe.add_scan(pts, odometry=(0.0, 0.0, 0.0)).key == X(0)
     with pytest.raises(UserError, match="every scan or for none"):
         fe.add_scan(pts)
+
+
+def test_laser_poses_place_the_scans_between_key_scans(cave):
+    blind, reference, batch, fe, steps = cave
+    np.testing.assert_allclose(fe.laser_pose(), fe._laser[-1])
+    np.testing.assert_allclose(fe.laser_pose(7), batch.odometry.poses[7], atol=1e-9)
