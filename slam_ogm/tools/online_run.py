@@ -186,6 +186,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
         m = mapper.map()
         row = {"scans": report.scans, "key_scans": step.key_scans, "cpu_seconds": report.cpu_seconds,
                "rays_retraced": report.rays_retraced, "scans_retraced": report.scans_retraced,
+               "trace_cpu_seconds": report.trace_seconds, "solve_cpu_seconds": report.solve_seconds,
                "energy": report.energy, "bound": report.bound, "closures": step.closures,
                "grid": [m.grid.nx, m.grid.ny], "final": full}
         snapshots.add(m.grid, m.labels, m.observed)

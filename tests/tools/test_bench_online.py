@@ -1,0 +1,20 @@
+"""The online benchmark's map comparison: which cells the energy sees under a labelling."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slam_ogm.tinygraph import graph_from_rays
+from slam_ogm.tools.bench_online import f1_where_seen, seen_cells
+
+
+def test_seen_cells_stop_at_each_rays_first_occupied_cell():
+    graph = graph_from_rays([[0, 1, 2], [3, 1, 4], [5, 6]], 8)
+    labels = np.array([0, 1, 1, 0, 1, 0, 0, 1], dtype=np.uint8)
+    assert np.flatnonzero(seen_cells(graph, labels)).tolist() == [0, 1, 3, 5, 6]
+    # cell 2 lies behind cell 1 on its only ray: the two maps may disagree there at no cost
+    other = labels.copy()
+    other[2] = 0
+    assert f1_where_seen(graph, labels, other) == 1.0
+    other[6] = 1
+    assert f1_where_seen(graph, labels, other) < 1.0
