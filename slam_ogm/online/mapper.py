@@ -237,8 +237,12 @@ class OnlineMapper:
         """Follow the estimate `values` (e.g. iSAM2's calculateEstimate()): re-trace, splice, solve.
 
         The first update solves cold with the config's budget, later ones warm-start with the
-        update budget; full=True gives this one the config's budget too (e.g. the last map of
-        a run, to match an offline map). When nothing moved and not full, the map is left as is.
+        update budget. full=True solves this one from scratch with the config's budget, as an
+        offline run would on these poses (e.g. the last map of a run): on the simulated cave and
+        intel, warm solves settle 0.01-2 % above the cold energy in maps whose occupied cells
+        differ by 8-20 % (F1 0.78-0.94), while the cold solve on the spliced graph gives the
+        offline map (F1 1.0); its state warm-starts the updates after it. When nothing moved and
+        not full, the map is left as it is.
         """
         cpu0 = time.process_time()
         poses = self.sensor_poses(values)
@@ -252,9 +256,12 @@ class OnlineMapper:
             self.history.append(report)
             return report
         retraced_scans = np.flatnonzero(moved)
-        table, n_new = self._retrace(poses, retraced_scans, grid)
+        if retraced_scans.size:
+            table, n_new = self._retrace(poses, retraced_scans, grid)
+        else:  # a full re-solve of an unchanged graph
+            table, n_new = self._table, 0
         trace_cpu = time.process_time() - cpu0
-        warm = self._result is not None and self.config.method != "ism"
+        warm = self._result is not None and self.config.method != "ism" and not full
         config = self.config
         if self._result is not None and not full:
             config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=self.update_seconds)

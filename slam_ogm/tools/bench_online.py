@@ -9,8 +9,10 @@ odometry noise when the data is there) it runs, in this process, with the same m
 - at every update whose re-trace moved >= 30 % of the scans (a loop closure), a cold rebuild on the
   same poses (trace every scan, solve from scratch with the full budget): the update's CPU over
   the rebuild's, and the F1 of both maps against the ground truth (simulations);
-- after the last update, an offline map from the same final poses on the same grid (same method
-  and budget): occupied-class F1 between it and the online map.
+- after the last update (solved from scratch on the spliced graph, as `run --online` ends), an
+  offline map traced afresh from the same final poses on the same grid (same method and budget):
+  occupied-class F1 between it and the online map, i.e. what the graph upkeep (splices, scans
+  left within the re-trace tolerance) changes.
 """
 
 from __future__ import annotations
@@ -123,8 +125,6 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
     # the offline map from the same final poses, on the same grid, same method and budget
     graph = trace_rays(scans.with_poses(run.poses), final.grid, usable_range=run.mapper.usable_range)
     offline = run_solver(graph, config)
-    # the same solve, cold, on the online (spliced, tolerance-stale) graph: what the graph upkeep alone changes
-    cold_online = run_solver(run.mapper.graph, config)
     out = {"scans": scans.n_scans, "method": method, "budget_seconds": budget, "resolution": resolution,
            "update_every_key_scans": update_every, "updates": len(run.updates),
            "update_cpu_median": float(np.median(cpu)) if cpu else None,
@@ -134,8 +134,6 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
            "online_over_offline": online_cpu / offline_cpu,
            "f1_online_vs_offline_final": occupied_f1(final.labels, offline.labels, graph.observed),
            "f1_online_vs_offline_final_seen": f1_where_seen(graph, final.labels, offline.labels),
-           "f1_cold_on_online_graph_vs_offline": occupied_f1(cold_online.labels, offline.labels, graph.observed),
-           "energy_cold_on_online_graph": cold_online.energy,
            "energy_online_final": final.energy, "energy_offline_final": offline.energy,
            "loop_closure_updates": events}
     if events:
@@ -179,9 +177,6 @@ def format_online(figures: dict) -> list[str]:
         lines.append(f"| online {name}: whole run CPU over offline run | {r['online_over_offline']:.2f} x | <= 3 x |")
         lines.append(f"| online {name}: occupied F1 online vs offline map, same final poses (seen cells) | "
                      f"{r['f1_online_vs_offline_final']:.4f} ({r['f1_online_vs_offline_final_seen']:.4f}) | >= 0.98 |")
-        if "f1_cold_on_online_graph_vs_offline" in r:
-            lines.append(f"| online {name}: the same, solved cold on the online graph (graph upkeep alone) | "
-                         f"{r['f1_cold_on_online_graph_vs_offline']:.4f} | |")
         if r["loop_closure_updates"]:
             lines.append(f"| online {name}: loop-closure update CPU over cold rebuild (worst of "
                          f"{len(r['loop_closure_updates'])}) | {r['worst_update_over_cold']:.3f} | <= 0.20 |")

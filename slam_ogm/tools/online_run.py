@@ -1,8 +1,9 @@
 """`slam-ogm run LOG --online`: the pose graph grows scan by scan and the map follows it.
 
 A front end turns scans into key scans of an iSAM2 pose graph (odometry edges, loop closures as
-they are confirmed); an `OnlineMapper` beside it is updated every `update_every` key scans and
-once more at the end with the full budget. The output folder receives, as each update completes:
+they are confirmed); an `OnlineMapper` beside it is updated every `update_every` key scans
+(warm-started, bounded budget) and once more at the end from scratch with the full budget (the
+map `run` would make from these poses). The output folder receives, as each update completes:
 `online.json` ({"updates": [{"scans", "key_scans", "cpu_seconds", "rays_retraced", "energy",
 "bound", "closures"}, ...]}), `online/update_NNNN.png` (a snapshot of the map) and the map itself
 (`METHOD_estimated.*`, the four files of `mapio.save_map`, as the offline `run` names them); at
@@ -208,7 +209,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
                 do_update(step)
         if step is None:
             return OnlineRunResult(np.zeros((0, 3)), [], mapper, out, 0.0)
-        do_update(step, full=True)  # the last map gets the offline budget
+        do_update(step, full=True)  # the last map: solved cold with the offline budget, as `run` would
     finally:
         bar.close()
     poses = front_end.final_poses()

@@ -221,3 +221,16 @@ def test_transfer_carries_a_rays_values_by_distance_along_it():
     out = transfer_edge_values(a, values, b, match)
     assert old.dist_scale == new.dist_scale
     assert out.tolist() == [20, 20, 21, 10, 11, 12, 13, 13]
+
+
+def test_a_full_update_is_the_offline_map_of_the_spliced_graph(cave):
+    keys = [X(i) for i in range(cave.n_scans)]
+    m = mapper_for(cave, method="srmp", max_iters=15, update_iters=3)
+    m.update(values_of(cave.poses, keys))
+    moved = cave.poses.copy()
+    moved[::3] += (0.1, 0.05, 0.01)
+    assert m.update(values_of(moved, keys)).warm
+    report = m.update(values_of(moved, keys), full=True)
+    assert not report.warm and report.rays_retraced == 0
+    offline = run_solver(scratch(cave, moved, m), MappingConfig(method="srmp", resolution=0.2, max_iters=15))
+    assert np.array_equal(m.map().labels, offline.labels) and m.map().energy == offline.energy
