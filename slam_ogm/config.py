@@ -17,6 +17,7 @@ class MappingConfig:
     margin: float = 1.0                 # metres of grid around the data
     usable_range: float | None = None   # free space is traced this far; None: scans.default_usable_range()
     max_cells: int = DEFAULT_MAX_CELLS  # refuse bigger grids
+    min_chord: float = 0.5              # skip ray-cell crossings shorter than this many cells (not the end cell)
     method: str = "ism"
     model: SensorModel = field(default_factory=SensorModel)
     max_iters: int | None = None        # None: the solver's own default (Options.default_iters)
@@ -25,6 +26,7 @@ class MappingConfig:
     gap_tol: float = 0.0                # methods with a bound only (dd, srmp)
     converge_tol: float = DEFAULT_CONVERGE_TOL   # see solvers.base.Stop
     converge_window: int = DEFAULT_CONVERGE_WINDOW
+    fill_shadows: bool = True           # ties of cells no ray can see go to occupied (factors.fill_shadows)
     options: dict = field(default_factory=dict)  # the method's options that differ from its defaults
 
     def stop(self) -> Stop:

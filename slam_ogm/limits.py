@@ -78,6 +78,10 @@ MARGIN = Bounds(0.0, 1000.0, "m")
 RANGE = Bounds(0.01, 1e4, "m", lo_open=False)   # max range, usable range: 1 cm to 10 km
 SIGMA = Bounds(1e-4, 100.0, "m")                # GSM range noise
 NOISE = Bounds(0.0, 100.0, "m")                 # simulated range noise
+NOISE_FRACTION = Bounds(0.0, 0.999)                # multiplicative range noise (a fraction of the range)
+MIN_CHORD = Bounds(0.0, 1.5, "cells")            # a ray's chord through a cell is at most sqrt(2) cells
+BEAMS = Bounds(1, 100_000, integer=True)         # beams per simulated scan
+ROUNDS = Bounds(1, 100, integer=True)            # calibration rounds
 WORLD_SIZE = Bounds(0.1, 1e5, "m")              # simulated world side
 LASER_OFFSET = Bounds(-100.0, 100.0, "m")       # laser mounted on the robot
 ANGLE = Bounds(-4 * math.pi, 4 * math.pi, "rad")            # a beam's start angle, a mounting angle

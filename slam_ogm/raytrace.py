@@ -27,7 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .errors import UserError
 from .grid import GridSpec
@@ -50,6 +50,7 @@ class RayGraph:
     hit: np.ndarray
     ray_range: np.ndarray
     scan_ptr: np.ndarray
+    max_range: float = float("nan")  # the sensor's no-return range (what a sensor model may need)
     _transpose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _observed: np.ndarray | None = field(default=None, repr=False)
 
@@ -165,11 +166,15 @@ def _cell_of(u, n):
 
 @njit(cache=True)
 def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, ox, oy, res, nx, ny,
-               seg, counts, hit, ray_range, ray_scan):
-    """First pass: clipped segment (in cell units) and cell count of every valid beam."""
+               scan_first, seg, counts, hit, ray_range, ray_scan):
+    """First pass: clipped segment (in cell units) and cell count of every valid beam.
+
+    Scan t writes its rays from scan_first[t] on (the number of valid beams before it). One
+    thread: this pass costs a few per cent of the walk, and a serial kernel compiles in half
+    the time of a parallel one (the first run after an install pays for it)."""
     T, K = ranges.shape
-    f = 0
     for t in range(T):
+        f = scan_first[t]
         px = (poses[t, 0] - ox) / res
         py = (poses[t, 1] - oy) / res
         for k in range(K):
@@ -210,9 +215,13 @@ def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, ox, oy, re
 
 
 @njit(cache=True, inline="always")
-def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, cells, dist, start):
-    """Amanatides–Woo walk from (su,sv) to (eu,ev); writes exactly |dix|+|diy|+1 cells.
+def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, min_chord, cells, dist, start):
+    """Amanatides–Woo walk from (su,sv) to (eu,ev) over its |dix|+|diy|+1 cells; returns how many it wrote.
 
+    A cell whose chord (the length of the ray inside it, in cells) is below `min_chord` is
+    skipped, except the cell the ray ends in: a ray that only clips a cell's corner says
+    next to nothing about that cell, and counting it as "free" like a ray through its
+    centre is what erases walls that grazing rays cross.
     The step count is fixed in advance and an axis with no steps left is parked at
     t = inf, so round-off in the crossing parameters can reorder two nearly
     simultaneous crossings but never add, drop or overshoot a cell.
@@ -238,9 +247,13 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, cells, dist, start):
     # distance in fixed-point units at parameter sum s = t_enter + t_exit: a + b * s (+0.5 rounds)
     a = d0 * inv_scale + 0.5
     b = 0.5 * seg_len * inv_scale
+    # chord below min_chord cells <=> parameter interval below t_min
+    length_cells = np.sqrt(du * du + dv * dv)
+    t_min = min_chord / length_cells if length_cells > 0 else 0.0
     cell = iy * nx + ix
     n = left_x + left_y + 1
     t_enter = 0.0
+    w = start
     for j in range(n - 1):
         if t_max_x < t_max_y:
             t_exit = t_max_x
@@ -253,20 +266,60 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, cells, dist, start):
             t_max_y = t_max_y + t_delta_y if left_y > 0 else np.inf
             nxt = cell + step_y
         t_exit = min(max(t_exit, t_enter), 1.0)
-        cells[start + j] = cell
-        dist[start + j] = np.uint16(a + b * (t_enter + t_exit))
+        if t_exit - t_enter >= t_min:
+            cells[w] = cell
+            dist[w] = np.uint16(a + b * (t_enter + t_exit))
+            w += 1
         cell = nxt
         t_enter = t_exit
-    cells[start + n - 1] = cell
-    dist[start + n - 1] = np.uint16(a + b * (t_enter + 1.0))
-    return n
+    cells[w] = cell
+    dist[w] = np.uint16(a + b * (t_enter + 1.0))
+    return w + 1 - start
+
+
+@njit(cache=True, inline="always")
+def _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist):
+    return _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
+                 min_chord, cells, dist, ray_ptr[f])
 
 
 @njit(cache=True)
-def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, cells, dist):
+def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept):
+    """Second pass: every ray walks into its own slot of the CSR (sized for all its cells) and
+    writes how many edges it kept (crossings shorter than min_chord are dropped)."""
     for f in range(ray_ptr.shape[0] - 1):
-        _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
-              cells, dist, ray_ptr[f])
+        kept[f] = _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist)
+
+
+@njit(cache=True, parallel=True)
+def _fill_rays_parallel(seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept):
+    """`_fill_rays` on every core: the slots are disjoint, so the CSR is the same on any thread count."""
+    for f in prange(ray_ptr.shape[0] - 1):
+        kept[f] = _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist)
+
+
+@njit(cache=True)
+def _compact(ray_ptr, kept, cells, dist):
+    """Close the gaps the dropped crossings left: ray_ptr is rewritten to the compacted layout and
+    the number of edges kept returned. Each ray's edges move only towards the front, so it is
+    safe in place (and a memory move, cheap beside the walk)."""
+    w = 0
+    for f in range(ray_ptr.shape[0] - 1):
+        s = ray_ptr[f]
+        k = kept[f]
+        if w != s:
+            for j in range(k):
+                cells[w + j] = cells[s + j]
+                dist[w + j] = dist[s + j]
+        ray_ptr[f] = w
+        w += k
+    ray_ptr[ray_ptr.shape[0] - 1] = w
+    return w
+
+
+# Graphs of at least this many edges are walked on every core; smaller ones take well under a
+# second on one, and skip compiling the parallel kernel (seconds, once per install).
+PARALLEL_EDGES = 20_000_000
 
 
 @njit(cache=True)
@@ -301,13 +354,15 @@ def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np
     ray_range = np.empty(f_all, dtype=np.float32)
     ray_scan = np.empty(f_all, dtype=np.int32)
     ox, oy = grid.origin
+    scan_first = np.zeros(valid.shape[0], dtype=np.int64)
+    np.cumsum(np.count_nonzero(valid, axis=1)[:-1], out=scan_first[1:])
     _plan_rays(scans.poses, scans.angles, ranges, valid, float(scans.max_range), float(reach),
-               ox, oy, grid.resolution, grid.nx, grid.ny, seg, counts, hit, ray_range, ray_scan)
+               ox, oy, grid.resolution, grid.nx, grid.ny, scan_first, seg, counts, hit, ray_range, ray_scan)
     return seg, counts, hit, ray_range, ray_scan
 
 
 def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
-               dist_scale: float | None = None) -> RayGraph:
+               dist_scale: float | None = None, min_chord: float = 0.0) -> RayGraph:
     """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
 
     Hits farther than `usable_range` (default: max_range) are treated as no-return
@@ -315,6 +370,8 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     Beams that lie wholly outside the grid are dropped; beams leaving it are clipped.
     dist_scale: metres per unit of `ray_dist` (default: the longest ray / 65534). Graphs
     traced apart and spliced together (slam_ogm.online) share one, at least reach / 65534.
+    min_chord: crossings shorter than this many cells are left out, except each ray's last
+    cell (see `_walk`; MappingConfig's default is 0.5).
     """
     reach = scans.max_range if usable_range is None else float(usable_range)
     if not (np.isfinite(reach) and reach > 0):
@@ -338,6 +395,12 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
         raise ValueError(f"dist_scale {dist_scale} cannot hold a ray of {longest} m")
     cells = np.empty(n_edges, dtype=np.int32)
     dist = np.empty(n_edges, dtype=np.uint16)
-    _fill_rays(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, cells, dist)
+    fill = _fill_rays_parallel if n_edges >= PARALLEL_EDGES else _fill_rays
+    n_rays = ray_ptr.shape[0] - 1
+    kept_per_ray = np.empty(n_rays, dtype=np.int64)
+    fill(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, float(min_chord), cells, dist, kept_per_ray)
+    if int(kept_per_ray.sum()) < n_edges:
+        kept = _compact(ray_ptr, kept_per_ray, cells, dist)
+        cells, dist = cells[:kept].copy(), dist[:kept].copy()
     return RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=cells, ray_dist=dist, dist_scale=dist_scale, hit=hit,
-                    ray_range=ray_range, scan_ptr=scan_ptr)
+                    ray_range=ray_range, scan_ptr=scan_ptr, max_range=float(scans.max_range))

@@ -16,6 +16,10 @@ the distance from the sensor to the first occupied cell (eq. 31's delta(m)); a h
 no occupied cell costs `gsm_free_energy` (eq. 27's "otherwise", a constant the paper leaves
 open); a no-return ray is read as z = its traced length, so all free is a perfect match.
 
+BEAM (Thrun's beam mixture, `beam_energy`): -log p(z | first occupied cell at zbar(x)) with a
+hit (normal, sigma(r) = sigma0 + sigma1 r with a cell term in quadrature), short, max-range and
+random component, plus a constant (log of an upper bound on p) that keeps energies >= 0.
+
 Adding a model: write `def my_model(model, x, hit, z, dist) -> float` and add it to RAY_ENERGY.
 """
 
@@ -49,7 +53,48 @@ def gsm_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray) 
     return (zbar - z) ** 2 / (2.0 * sigma ** 2) + log_norm
 
 
-RAY_ENERGY = {"pcsm": pcsm_ray_energy, "gsm": gsm_ray_energy}
+def beam_energy(hit: bool, z: float, d: float | None, *, w_hit, w_short, w_max, w_rand, sigma0, sigma1, lambda_short,
+           z_max, cell_sigma, resolution=1.0) -> float:
+    """-log p(z | first occupied cell at d) + the offset, from the beam model's equations (models.py's docstring)."""
+    total = w_hit + w_short + w_max + w_rand
+    w_hit, w_short, w_max, w_rand = (w / total for w in (w_hit, w_short, w_max, w_rand))
+    cell = cell_sigma * resolution
+
+    def sigma(r):
+        return math.sqrt((sigma0 + sigma1 * r) ** 2 + cell ** 2)
+
+    def normal(x, s):
+        return math.exp(-x * x / (2 * s * s)) / (math.sqrt(2 * math.pi) * s)
+
+    s_min = sigma(0.0) or sigma(0.1)
+    top = w_hit / (math.sqrt(2 * math.pi) * s_min) + w_short * lambda_short + w_rand / z_max \
+        + w_max / (math.sqrt(2 * math.pi) * sigma(z_max))
+    offset = max(math.log(top), 0.0)
+    if hit:
+        if d is None:
+            p = w_short * lambda_short * math.exp(-lambda_short * z) + w_rand / z_max + w_max * normal(z - z_max,
+                                                                                                      sigma(z_max))
+        else:
+            p = w_hit * normal(z - d, sigma(z)) + w_rand / z_max
+            if z < d:
+                p += w_short * lambda_short * math.exp(-lambda_short * z)
+    else:
+        if d is None:
+            p = w_hit + w_max
+        else:
+            p = w_max + w_hit * 0.5 * math.erfc((z_max - d) / (sigma(d) * math.sqrt(2)))
+    return offset - math.log(p)
+
+
+
+def beam_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray, resolution: float = 1.0) -> float:
+    occupied = [i for i, v in enumerate(x) if v]
+    fields = {k: getattr(model, k) for k in ("w_hit", "w_short", "w_max", "w_rand", "sigma0", "sigma1",
+                                            "lambda_short", "z_max", "cell_sigma")}
+    return beam_energy(hit, z, dist[occupied[0]] if occupied else None, resolution=resolution, **fields)
+
+
+RAY_ENERGY = {"pcsm": pcsm_ray_energy, "gsm": gsm_ray_energy, "beam": beam_ray_energy}
 
 
 def ray_inputs(graph, f: int) -> tuple[np.ndarray, bool, float, np.ndarray]:
@@ -62,6 +107,8 @@ def ray_inputs(graph, f: int) -> tuple[np.ndarray, bool, float, np.ndarray]:
 def ray_energy(graph, model, f: int, x_ray: np.ndarray) -> float:
     """theta_f of ray f for the labelling x_ray of its own cells (sensor first)."""
     _, hit, z, dist = ray_inputs(graph, f)
+    if model.kind == "beam":  # its cell term is in cells: the grid's resolution is part of the model
+        return beam_ray_energy(model, np.asarray(x_ray), hit, z, dist, float(graph.grid.resolution))
     return RAY_ENERGY[model.kind](model, np.asarray(x_ray), hit, z, dist)
 
 

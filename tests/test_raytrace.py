@@ -198,6 +198,44 @@ def test_absurd_grid_refused():
     assert g.shape == (100, 100)
 
 
+@pytest.mark.parametrize("min_chord", [0.3, 0.5, 1.0])
+def test_min_chord_drops_corner_crossings_but_never_the_end_cell(grid, min_chord):
+    rng = np.random.default_rng(5)
+    n = 40
+    starts = np.column_stack([rng.uniform(-0.9, 3.9, n), rng.uniform(-1.9, 3.9, n)])
+    angles = rng.uniform(-np.pi, np.pi, n)
+    ranges = rng.uniform(0.3, 3.0, n)
+    scans = scans_from_rays(starts, angles, ranges)
+    full = trace_rays(scans, grid)
+    thin = trace_rays(scans, grid, min_chord=min_chord)
+    assert thin.n_rays == full.n_rays and thin.n_edges < full.n_edges
+    np.testing.assert_array_equal(thin.hit, full.hit)
+    dropped = 0
+    for f in range(n):
+        cells = full.ray_cells[full.ray_ptr[f]:full.ray_ptr[f + 1]]
+        dist = full.ray_dist[full.ray_ptr[f]:full.ray_ptr[f + 1]]
+        x1 = starts[f, 0] + ranges[f] * np.cos(angles[f])
+        y1 = starts[f, 1] + ranges[f] * np.sin(angles[f])
+        _, span = sampled_cells(grid, starts[f, 0], starts[f, 1], *clip(grid, starts[f], x1, y1))
+        length = ranges[f] * clip_frac(grid, starts[f], x1, y1)
+        chord = np.array([(span[c][1] - span[c][0]) * length / grid.resolution if c in span else 0.0
+                          for c in cells])
+        # sampling resolves a chord to 2 samples; crossings that close to the threshold are left out of the check
+        sure = np.abs(chord - min_chord) > 3 * length / SAMPLES / grid.resolution
+        keep = chord >= min_chord
+        keep[-1] = True
+        got = thin.ray_cells[thin.ray_ptr[f]:thin.ray_ptr[f + 1]]
+        got_dist = thin.ray_dist[thin.ray_ptr[f]:thin.ray_ptr[f + 1]]
+        assert got[-1] == cells[-1], "the cell a ray ends in is always kept"
+        assert set(cells[keep & sure]) <= set(got) and not (set(cells[~keep & sure]) & set(got))
+        # what is kept keeps its order and its distance
+        idx = [int(np.flatnonzero(cells == c)[0]) for c in got]
+        assert idx == sorted(idx)
+        np.testing.assert_array_equal(got_dist, dist[idx])
+        dropped += len(cells) - len(got)
+    assert dropped > 0
+
+
 def test_refused_grid_names_a_resolution_that_fits():
     with pytest.raises(UserError, match=r"--resolution (\S+) would fit") as err:
         GridSpec.from_bounds(0, 0, 1000, 1000, 0.05)
@@ -216,3 +254,28 @@ def test_stray_long_hits_do_not_stretch_the_grid():
     g = GridSpec.from_scans(s, 0.1)
     assert g.nx * g.resolution < 11 and g.ny * g.resolution < 11
     assert GridSpec.from_scans(s, 0.1, usable_range=80.0).nx < 120  # trimmed even when usable
+
+
+def test_tracing_is_the_same_on_one_thread_and_on_all():
+    import numba
+
+    from slam_ogm import raytrace
+
+    rng = np.random.default_rng(4)
+    s = LaserScans(poses=np.column_stack([rng.uniform(2, 8, 300), rng.uniform(2, 8, 300), rng.uniform(-3, 3, 300)]),
+                   ranges=rng.uniform(0.2, 6.0, (300, 91)), angles=np.linspace(-np.pi / 2, np.pi / 2, 91),
+                   max_range=5.0)
+    grid = GridSpec.from_bounds(0, 0, 10, 10, 0.05)
+    serial = trace_rays(s, grid)
+    before, threshold = numba.get_num_threads(), raytrace.PARALLEL_EDGES
+    raytrace.PARALLEL_EDGES = 0  # the parallel walk, on all threads and on one
+    try:
+        both = trace_rays(s, grid)
+        numba.set_num_threads(1)
+        one = trace_rays(s, grid)
+    finally:
+        numba.set_num_threads(before)
+        raytrace.PARALLEL_EDGES = threshold
+    for name in ("ray_ptr", "ray_cells", "ray_dist", "hit", "ray_range", "scan_ptr"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(both, name))
+        np.testing.assert_array_equal(getattr(serial, name), getattr(both, name))

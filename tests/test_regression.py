@@ -72,16 +72,25 @@ def solve(graph, method: str, iters: int, seed: int = SEED, **options) -> Result
 def cave():
     world = load_world("cave")
     scans = simulate(world, seconds=SIM_SECONDS, seed=SEED, progress=False)
-    graph = build_graph(scans, MappingConfig(resolution=RESOLUTION))
+    graph = build_graph(scans, MappingConfig(resolution=RESOLUTION, min_chord=0.0))  # the paper's full traversal
     return SimpleNamespace(world=world, scans=scans, graph=graph, truth=world.rasterise(graph.grid))
 
 
 @pytest.fixture(scope="module")
 def results(cave):
+    # The paper compares methods at equal CPU time, one core each: DD and BP run their kernels on
+    # every core, whose process time adds up over threads, so the comparison runs on one thread.
+    import numba
+
     g = cave.graph
-    return {"ism": solve(g, "ism", 1), "mh": solve(g, "mh", MH_SWEEPS), "mh-heat": solve(g, "mh-heat", N_ITERS),
-            "bp-sum": solve(g, "bp-sum", N_ITERS), "bp-max": solve(g, "bp-max", N_ITERS),
-            "dd": solve(g, "dd", DD_ITERS), "srmp": solve(g, "srmp", N_ITERS)}
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        return {"ism": solve(g, "ism", 1), "mh": solve(g, "mh", MH_SWEEPS), "mh-heat": solve(g, "mh-heat", N_ITERS),
+                "bp-sum": solve(g, "bp-sum", N_ITERS), "bp-max": solve(g, "bp-max", N_ITERS),
+                "dd": solve(g, "dd", DD_ITERS), "srmp": solve(g, "srmp", N_ITERS)}
+    finally:
+        numba.set_num_threads(threads)
 
 
 def cpu(result: Result) -> float:
@@ -164,15 +173,35 @@ def test_srmp_bound_is_valid_and_tighter_than_dds(results):
     assert np.all(np.diff(results["srmp"].trace[:, 4]) >= 0)  # monotone ascent
     assert results["srmp"].bound > results["dd"].bound
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured on the built-in cave, 25 s, 0.1 m: occupied-class F1 ISM 0.911 vs DD 0.787 (130 it.), BP-sum 0.748, "
-    "BP-max 0.822 (40 iterations). The forward-model maps have precision 1.0 but recall 0.6-0.7: they keep "
-    "one cell per wall surface where the rasterised truth has more (ISM recall 0.84). The paper's 'BP and DD "
-    "converge to thick solid walls' does not show as a higher F1 here. (Stage cave, `experiment --quick`: DD "
-    "0.905, BP-sum 0.858 vs ISM 0.827, above; Stage hospital: 0.826 / 0.838 vs 0.923, below.)"))
-@pytest.mark.parametrize("method", MODERN)
-def test_dd_and_bp_have_higher_occupied_f1_than_ism(cave, results, method):
-    assert f1(cave, results[method]) > f1(cave, results["ism"])
+@pytest.fixture(scope="module")
+def cave05(cave):
+    """The same run on the demo's 0.05 m grid, traced with the defaults (min_chord 0.5), the ISM and the
+    forward-model methods with the default sensor model calibrated on it (what `slam-ogm map` does)."""
+    from slam_ogm.calibrate import calibrate
+
+    graph = build_graph(cave.scans, MappingConfig(resolution=0.05))
+    model = calibrate(graph).model
+    runs = {"ism": run_solver(graph, MappingConfig(method="ism"))}
+    for method, iters in (("dd", DD_ITERS), ("bp-sum", N_ITERS), ("bp-max", N_ITERS), ("srmp", 20)):
+        config = MappingConfig(method=method, model=model, max_iters=iters, max_seconds=math.inf, seed=SEED,
+                               converge_tol=0.0)
+        runs[method] = run_solver(graph, config)
+    truth = cave.world.rasterise(graph.grid)
+    return {m: map_metrics(r.labels, truth, graph.observed)["f1"] for m, r in runs.items()}
+
+
+# Measured (seed 0, 0.05 m, 25 s): ISM 0.929; beam model DD 0.944 (130 it.), BP-max 0.948 (40), SRMP 0.947 (20),
+# BP-sum 0.832 (40). With PCSM 1/900/1000 on the 0.1 m graph of the tests above they lost to the ISM (0.787 /
+# 0.748 / 0.822 vs 0.911): walls that grazing rays cross were erased.
+@pytest.mark.parametrize("method", ["dd", "bp-max", "srmp"])
+def test_forward_model_maps_have_higher_occupied_f1_than_ism(cave05, method):
+    assert cave05[method] > cave05["ism"] + 0.01
+
+
+@pytest.mark.xfail(strict=True, reason="BP-sum's marginal map (P > 0.5) with the beam model: F1 0.832 vs ISM 0.929 "
+                   "(seed 0, 0.05 m, 25 s); its marginals stay below 0.5 on wall cells the MAP methods keep")
+def test_bp_sum_map_has_higher_occupied_f1_than_ism(cave05):
+    assert cave05["bp-sum"] > cave05["ism"]
 
 
 def test_dd_and_bp_maps_beat_mh_maps(cave, results):
@@ -296,3 +325,4 @@ def test_quick_experiment_writes_everything_and_survives_a_failing_solver(tmp_pa
     assert "## Findings" in report and "CPUs" in report
     assert "### Energy and quality" in report and "dd along its iterations" in report
     assert "f1_tol1" in rows["dd"] and summary["energy_vs_f1_iterations"]["dataset"] == "cave"
+

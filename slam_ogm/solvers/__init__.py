@@ -4,7 +4,7 @@
 """
 
 from .base import Options, Result, Stop
-from .registry import METHODS, Method, available_methods, bounded_methods, get_method, solve
+from .registry import DEFAULT_METHOD, METHODS, Method, available_methods, bounded_methods, get_method, solve
 
-__all__ = ["METHODS", "Method", "Options", "Result", "Stop", "available_methods", "bounded_methods",
+__all__ = ["DEFAULT_METHOD", "METHODS", "Method", "Options", "Result", "Stop", "available_methods", "bounded_methods",
            "get_method", "solve"]

@@ -76,6 +76,12 @@ _ALL = (
 METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in _ALL})
 
 
+# What `slam-ogm map` runs without --method: with the beam model, BP-max's maps are as good as
+# SRMP's (built-in cave F1 0.950 / 0.952, Stage cave 0.964 / 0.962 at 0.05 m) at a fraction of
+# SRMP's time per iteration, DD's lag behind (0.940 / 0.961), and BP-max stops on its own.
+DEFAULT_METHOD = "bp-max"
+
+
 def available_methods() -> list[str]:
     """Every method name, in the order of the paper's comparison (baseline first)."""
     return list(METHODS)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .. import limits
 from ..errors import UserError
-from ..solvers import METHODS, available_methods
+from ..solvers import DEFAULT_METHOD, METHODS, available_methods
 from ..solvers.base import DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW, describe_range, in_range
 
 
@@ -56,6 +56,10 @@ _ITERATIONS = _bounded(limits.ITERATIONS, int)
 _MAX_CELLS = _bounded(limits.MAX_CELLS, int)
 _REPEATS = _bounded(limits.REPEATS, int)
 _SEED = _bounded(limits.SEED, int)
+_MIN_CHORD = _bounded(limits.MIN_CHORD)
+_FRACTION = _bounded(limits.NOISE_FRACTION)
+_BEAMS = _bounded(limits.BEAMS, int)
+_ROUNDS = _bounded(limits.ROUNDS, int)
 
 _OPTION_ERROR = re.compile(r"^argument ([^:]+): (.*)$", re.DOTALL)
 
@@ -149,12 +153,22 @@ def method_option_flags() -> dict[str, dict]:
     return flags
 
 
-def add_solver_args(p, *, default_method="ism"):
+def add_min_chord_arg(p):
+    p.add_argument("--min-chord", type=_MIN_CHORD, default=0.5, metavar="CELLS",
+                   help="a ray crossing a cell for less than this many cells (clipping its corner) says nothing "
+                   "about it; the cell a ray ends in always counts (default 0.5; 0 keeps every crossing)")
+
+
+def add_solver_args(p, *, default_method=DEFAULT_METHOD):
     p.add_argument("--method", choices=available_methods(), default=default_method,
                    help=f"inference method (default {default_method})")
-    p.add_argument("--model", choices=("pcsm", "gsm"), default="pcsm",
-                   help="forward sensor model: piecewise constant (paper eq. 26) or Gaussian (eq. 25)")
+    p.add_argument("--model", choices=("beam", "pcsm", "gsm"), default="beam",
+                   help="forward sensor model: beam (a mixture fitted to the log, see 'calibrate'; default), "
+                   "pcsm (piecewise constant, paper eq. 26) or gsm (Gaussian, eq. 25)")
+    p.add_argument("--model-params", type=Path, metavar="FILE",
+                   help="beam model parameters from 'slam-ogm calibrate' (default: calibrate on the log first)")
     p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size in metres (default 0.05)")
+    add_min_chord_arg(p)
     p.add_argument("--sigma", type=_SIGMA, default=0.05, help="GSM range noise in metres (default 0.05)")
     p.add_argument("--usable-range", type=_RANGE,
                    help="trace free space this far for no-return beams; farther hits count as no return "
@@ -210,7 +224,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_world_args(p)
     p.add_argument("--seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
-    p.add_argument("--noise", type=_NOISE, default=0.0, help="Gaussian range noise sigma in metres")
+    p.add_argument("--noise", type=_NOISE, default=0.0,
+                   help="range noise sigma: metres (additive) or a fraction of the range (multiplicative)")
+    p.add_argument("--noise-model", choices=("additive", "multiplicative"), default="additive",
+                   help="additive: reading + N(0, noise); multiplicative: Stage's lasernoise, every reading and "
+                   "no-return times N(1, noise), e.g. --noise 0.05 (default additive)")
+    p.add_argument("--beams", type=_BEAMS, default=181,
+                   help="beams per scan over 180 degrees (default 181; the paper's SICK has 361)")
+    p.add_argument("--pose-noise", nargs=2, type=_NOISE, default=(0.0, 0.0), metavar=("SIGMA_M", "SIGMA_DEG"),
+                   help="error of the logged poses (per scan, x/y in metres and heading in degrees); the scans "
+                   "are taken from the true poses, as from an imperfect SLAM front end")
     p.add_argument("--out", required=True, type=Path, help="log file to write (.log, or .gz to compress), or a ROS "
                    "bag (.mcap, .db3, .bag)")
 
@@ -237,6 +260,26 @@ def build_parser() -> argparse.ArgumentParser:
     add_out_bag_arg(p)
     p.add_argument("--hold-out", type=_hold_out, metavar="K",
                    help="leave every K-th scan (the K-th, 2K-th, ...) out of the map, for 'slam-ogm evaluate'")
+
+    p = sub.add_parser("calibrate", help="fit the beam sensor model to a log; write its parameters as JSON",
+                       description="Alternate mapping and fitting (Thrun 2003): a map (the ISM's first, then "
+                       "BP-max's), then the beam mixture's weights, noise sigma(r) = sigma0 + sigma1 r and "
+                       "short-reading rate by EM; repeated. 'map --model-params FILE' reads the result.")
+    p.add_argument("log", type=Path, help="CARMEN log (plain or gzip) or a ROS bag")
+    p.add_argument("--poses", default="log", help="as for 'map'")
+    p.add_argument("--max-range", type=_RANGE, help="as for 'map'")
+    p.add_argument("--strict", action="store_true", help="abort on the first malformed log line")
+    p.add_argument("--laser-offset", type=_LASER_OFFSET, metavar="M", help="as for 'map'")
+    p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size in metres (default 0.05; "
+                   "calibrate at the resolution you will map at)")
+    add_min_chord_arg(p)
+    p.add_argument("--usable-range", type=_RANGE, help="as for 'map'")
+    p.add_argument("--max-cells", type=_MAX_CELLS, default=50_000_000, help="refuse larger grids (default 50 M)")
+    p.add_argument("--margin", type=_MARGIN, default=1.0, help="metres of grid around the data (default 1)")
+    p.add_argument("--rounds", type=_ROUNDS, default=2, help="map-and-fit rounds (default 2)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
+    add_bag_args(p)
+    p.add_argument("--out", required=True, type=Path, help="JSON file to write")
 
     p = sub.add_parser("evaluate", help="score a map: energy, held-out scan prediction, F1 against a floor plan",
                        description="Recompute a map's energy for LOG under the model recorded with the map; with "

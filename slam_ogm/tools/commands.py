@@ -40,9 +40,17 @@ def mapping_config(args):
     if args.gap is not None and not get_method(args.method).bounded:
         raise UserError(f"--gap does not apply to method {args.method}: it has no lower bound "
                         f"(methods with one: {', '.join(bounded_methods())})")
+    if args.model_params is not None and args.model != "beam":
+        raise UserError(f"--model-params holds beam model parameters: it does not apply to --model {args.model}")
+    if args.model_params is not None:
+        from ..calibrate import read_model_params
+
+        model = read_model_params(args.model_params)
+    else:
+        model = SensorModel(kind=args.model, sigma=args.sigma)
     config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
-                           max_cells=args.max_cells, method=args.method,
-                           model=SensorModel(kind=args.model, sigma=args.sigma), max_iters=args.iters,
+                           max_cells=args.max_cells, min_chord=args.min_chord, method=args.method,
+                           model=model, max_iters=args.iters,
                            max_seconds=args.seconds, seed=args.seed, gap_tol=args.gap or 0.0,
                            converge_tol=args.converge, converge_window=args.window, options=method_options(args))
     config.solver_options()  # bad values fail here, before the log is read
@@ -76,7 +84,13 @@ def cmd_simulate(args) -> int:
     from ..datasets.simulated import LaserConfig, simulate
 
     world = load_world_arg(args.world, args.world_size)
-    scans = simulate(world, seconds=args.seconds, seed=args.seed, laser=LaserConfig(noise_sigma=args.noise))
+    multiplicative = args.noise_model == "multiplicative"
+    if multiplicative and not args.noise < 1:
+        raise UserError(f"--noise {args.noise:g} with --noise-model multiplicative is a fraction of the range: "
+                        "use a value below 1 (e.g. 0.05 for 5 %)")
+    laser = LaserConfig(n_beams=args.beams, noise_sigma=0.0 if multiplicative else args.noise,
+                        noise_frac=args.noise if multiplicative else 0.0)
+    scans = simulate(world, seconds=args.seconds, seed=args.seed, laser=laser, pose_noise=tuple(args.pose_noise))
     note = write_recording(args.out, scans)
     print(f"wrote {args.out}: {scans.n_scans} scans, {scans.n_rays} readings of world {world.name!r} "
           f"({world.size[0]:g} x {world.size[1]:g} m){note}")
@@ -167,6 +181,9 @@ def cmd_map(args) -> int:
               f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
     grid = grid_from_yaml(args.grid) if args.grid else None
     graph = build_graph(scans, config, grid)
+    if config.model.kind == "beam" and args.model_params is None and config.method != "ism":
+        config.model = run_calibration(graph, seed=args.seed).model
+        print("calibrated the beam model on this log: " + describe_model(config.model))
     with SolverProgress(config.method, config.max_seconds) as bar:
         result = run_solver(graph, config, callback=bar.update)
     metrics = None
@@ -190,6 +207,36 @@ def cmd_map(args) -> int:
             print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f} "
                   f"(within 1 cell {metrics['f1_tol1']:.4f}, 2 cells {metrics['f1_tol2']:.4f})")
         print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def describe_model(model) -> str:
+    return ", ".join(f"{k} {v:.4g}" for k, v in model.beam_params().items())
+
+
+def run_calibration(graph, *, rounds: int = 2, seed: int = 0):
+    from tqdm import tqdm
+
+    from ..calibrate import calibrate
+
+    with tqdm(total=rounds, desc="calibrating", unit="round", leave=False, delay=1.0) as bar:
+        return calibrate(graph, rounds=rounds, seed=seed, progress=lambda k, row: bar.update(1))
+
+
+def cmd_calibrate(args) -> int:
+    from ..atomic import write_json
+    from ..config import MappingConfig
+    from ..pipeline import build_graph
+
+    scans = load_scans(args)
+    config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
+                           max_cells=args.max_cells, min_chord=args.min_chord)
+    graph = build_graph(scans, config)
+    cal = run_calibration(graph, rounds=args.rounds, seed=args.seed)
+    write_json(args.out, cal.to_json(log=str(args.log), resolution=args.resolution, min_chord=args.min_chord,
+                                     cell_sigma=cal.model.cell_sigma))
+    print(f"beam model of {args.log} at {args.resolution:g} m: {describe_model(cal.model)}")
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -11,12 +11,12 @@ from slam_ogm.models import SensorModel
 from slam_ogm.solvers import Stop, get_method
 from slam_ogm.solvers.bp import BPOptions, solve
 from slam_ogm.tinygraph import graph_from_rays
-from tests.oracle import all_energies, exact_marginals, exact_minimum
+from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model
 
 # Small energies keep every labelling's probability visible, so marginals are a real test.
 SOFT_PCSM = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
 SOFT_GSM = SensorModel("gsm", sigma=1.2, gsm_free_energy=3.0)
-MODELS = {"pcsm": SensorModel("pcsm"), "soft-pcsm": SOFT_PCSM, "soft-gsm": SOFT_GSM}
+MODELS = {"pcsm": SensorModel("pcsm"), "soft-pcsm": SOFT_PCSM, "soft-gsm": SOFT_GSM, "beam": tiny_beam_model()}
 
 TREES = {
     "one-ray": lambda: graph_from_rays([[0, 1, 2, 3, 4]], 5),
@@ -147,3 +147,27 @@ def test_each_trace_row_is_the_energy_of_that_sweeps_labels(schedule):
         assert long.trace[t - 1, 3] == pytest.approx(short.trace[-1, 3], rel=1e-12)
         b = np.bincount(graph.ray_cells, weights=short.state["messages"], minlength=graph.n_cells)
         assert short.trace[-1, 3] == pytest.approx(energy(graph, SOFT_GSM, (b < 0).astype(np.uint8)), rel=1e-9)
+
+
+@pytest.mark.parametrize("semiring", ["sum", "max"])
+def test_flooding_is_the_same_on_one_thread_and_on_all(semiring):
+    import numba
+
+    from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.grid import GridSpec
+    from slam_ogm.models import SensorModel
+    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.solvers import Stop, solve
+
+    scans = simulate("cave", seconds=6, seed=2, progress=False)
+    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.1))
+    both = solve(f"bp-{semiring}", graph, SensorModel(), stop=Stop(max_iters=5))
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        one = solve(f"bp-{semiring}", graph, SensorModel(), stop=Stop(max_iters=5))
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(one.state["messages"], both.state["messages"])
+    np.testing.assert_array_equal(one.labels, both.labels)
+    assert one.energy == both.energy
