@@ -338,7 +338,8 @@ class OnlineMapper:
         """Trace `slots` at `poses` on `grid` and splice them into the graph; returns (table, new rays)."""
         scans = self._scans_at(poses, slots)
         reach = self._usable
-        fresh_graph = trace_rays(scans, grid, usable_range=reach, dist_scale=self._dist_scale)
+        fresh_graph = trace_rays(scans, grid, usable_range=reach, dist_scale=self._dist_scale,
+                                 min_chord=self.config.min_chord)
         t_idx, beam = np.nonzero(scans.valid)
         if fresh_graph.n_rays != t_idx.shape[0]:  # the grid holds every pose, so no ray can fall outside it
             raise AssertionError("a ray of a scan inside the grid was dropped")

@@ -88,7 +88,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
         t0 = time.process_time()
         keys, poses = mapper.traced_poses()
         graph = trace_rays(scans.subset(np.arange(row["scans"])).with_poses(poses), m.grid,
-                           usable_range=mapper.usable_range, dist_scale=mapper.graph.dist_scale)
+                           usable_range=mapper.usable_range, dist_scale=mapper.graph.dist_scale,
+                           min_chord=config.min_chord)
         trace_cpu = time.process_time() - t0
         cold = run_solver(graph, config)
         cold_cpu = time.process_time() - t0
@@ -123,7 +124,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
     cpu = [u["cpu_seconds"] for u in run.updates if not u["final"]]
     final = run.mapper.map()
     # the offline map from the same final poses, on the same grid, same method and budget
-    graph = trace_rays(scans.with_poses(run.poses), final.grid, usable_range=run.mapper.usable_range)
+    graph = trace_rays(scans.with_poses(run.poses), final.grid, usable_range=run.mapper.usable_range,
+                       min_chord=config.min_chord)
     offline = run_solver(graph, config)
     out = {"scans": scans.n_scans, "method": method, "budget_seconds": budget, "resolution": resolution,
            "update_every_key_scans": update_every, "updates": len(run.updates),

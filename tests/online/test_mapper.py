@@ -42,7 +42,8 @@ def mapper_for(scans, order=None, *, method="ism", resolution=0.2, **kwargs) -> 
 def scratch(scans, poses, mapper) -> RayGraph:
     """The graph a batch trace of every scan at `poses` gives on the mapper's grid."""
     g = mapper.graph
-    return trace_rays(scans.with_poses(poses), g.grid, usable_range=mapper.usable_range, dist_scale=g.dist_scale)
+    return trace_rays(scans.with_poses(poses), g.grid, usable_range=mapper.usable_range, dist_scale=g.dist_scale,
+                      min_chord=mapper.config.min_chord)
 
 
 def assert_same_graph(a: RayGraph, b: RayGraph) -> None:
