@@ -9,8 +9,10 @@ odometry noise when the data is there) it runs, in this process, with the same m
 - at every update whose re-trace moved >= 30 % of the scans (a loop closure), a cold rebuild on the
   same poses (trace every scan, solve from scratch with the full budget): the update's CPU over
   the rebuild's, and the F1 of both maps against the ground truth (simulations);
-- after the last update, an offline map from the same final poses on the same grid (same method
-  and budget): occupied-class F1 between it and the online map.
+- after the last update (solved from scratch on the spliced graph, as `run --online` ends), an
+  offline map traced afresh from the same final poses on the same grid (same method and budget):
+  occupied-class F1 between it and the online map, i.e. what the graph upkeep (splices, scans
+  left within the re-trace tolerance) changes.
 """
 
 from __future__ import annotations
@@ -86,7 +88,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
         t0 = time.process_time()
         keys, poses = mapper.traced_poses()
         graph = trace_rays(scans.subset(np.arange(row["scans"])).with_poses(poses), m.grid,
-                           usable_range=mapper.usable_range, dist_scale=mapper.graph.dist_scale)
+                           usable_range=mapper.usable_range, dist_scale=mapper.graph.dist_scale,
+                           min_chord=config.min_chord)
         trace_cpu = time.process_time() - t0
         cold = run_solver(graph, config)
         cold_cpu = time.process_time() - t0
@@ -121,7 +124,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
     cpu = [u["cpu_seconds"] for u in run.updates if not u["final"]]
     final = run.mapper.map()
     # the offline map from the same final poses, on the same grid, same method and budget
-    graph = trace_rays(scans.with_poses(run.poses), final.grid, usable_range=run.mapper.usable_range)
+    graph = trace_rays(scans.with_poses(run.poses), final.grid, usable_range=run.mapper.usable_range,
+                       min_chord=config.min_chord)
     offline = run_solver(graph, config)
     out = {"scans": scans.n_scans, "method": method, "budget_seconds": budget, "resolution": resolution,
            "update_every_key_scans": update_every, "updates": len(run.updates),
