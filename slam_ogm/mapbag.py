@@ -33,17 +33,31 @@ MAP_FRAME = "map"
 
 @dataclass
 class MapUpdate:
-    """One map to publish: at `stamp` (seconds; None = at the last trajectory stamp), labels (1 = occupied) on `grid`.
+    """One map to publish: at `stamp` (seconds), labels (1 = occupied) on `grid`.
 
     probabilities: P(occupied) per cell, or None (labels give 0 / 100).
     observed:      cells any ray touched; None = cells whose label is 0 or 1 (negative labels: unknown).
+    n_scans:       the map holds the first n_scans scans: its Path has their poses, and without a
+                   `stamp` it is stamped at the last one's (without either: at the trajectory's end).
+    occupancy:     the OccupancyGrid values already worked out (see `snapshot`); labels are then unused.
     """
 
     stamp: float | None
     grid: GridSpec
-    labels: np.ndarray
+    labels: np.ndarray | None
     probabilities: np.ndarray | None = None
     observed: np.ndarray | None = None
+    n_scans: int | None = None
+    occupancy: np.ndarray | None = None
+
+
+def snapshot(grid: GridSpec, labels: np.ndarray, probabilities: np.ndarray | None, observed: np.ndarray | None, *,
+             stamp: float | None = None, n_scans: int | None = None) -> MapUpdate:
+    """A MapUpdate that keeps one byte per cell (the OccupancyGrid values), for runs that publish many maps."""
+    labels = np.asarray(labels).reshape(-1)
+    if labels.size != grid.n_cells:
+        raise UserError(f"map update: {labels.size} labels for a grid of {grid.n_cells} cells")
+    return MapUpdate(stamp, grid, None, n_scans=n_scans, occupancy=occupancy_values(labels, observed, probabilities))
 
 
 def occupancy_values(labels: np.ndarray, observed: np.ndarray | None = None,
@@ -67,6 +81,8 @@ def write_map_bag(path: str | os.PathLike, updates: Sequence[MapUpdate | tuple],
                   scans: LaserScans | None = None, mount=(0.0, 0.0, 0.0)) -> dict:
     """Write map updates (MapUpdate or (stamp, grid, labels, probabilities[, observed]) tuples) as a bag. Atomic.
 
+    For `run --online`: one update per map (`snapshot` keeps each small), in any order.
+
     trajectory: (T, 3) laser poses in the map frame with their stamps (s); each update gets the
                 Path of the poses up to its stamp (all of them without stamps).
     scans:      the scans mapped, placed by `trajectory` (default their own poses).
@@ -85,8 +101,14 @@ def write_map_bag(path: str | os.PathLike, updates: Sequence[MapUpdate | tuple],
             traj_ns = stamps_to_ns(trajectory_stamps)
         elif scans is not None:
             traj_ns = scan_stamps_ns(scans)[0]
-    end_ns = int(traj_ns[-1]) if traj_ns is not None else 0
-    stamped = sorted(((end_ns if u.stamp is None else int(stamps_to_ns(u.stamp)), i) for i, u in enumerate(updates)))
+    def stamp_ns(u: MapUpdate) -> int:
+        if u.stamp is not None:
+            return int(stamps_to_ns(u.stamp))
+        if traj_ns is None:
+            return 0
+        return int(traj_ns[-1 if u.n_scans is None else min(max(u.n_scans, 1), len(traj_ns)) - 1])
+
+    stamped = sorted((stamp_ns(u), i) for i, u in enumerate(updates))
     with BagOutput(path) as bag:
         streams = [_map_messages(bag, [(ns, updates[i]) for ns, i in stamped], robot, traj_ns)]
         if scans is not None:
@@ -101,7 +123,10 @@ def _map_messages(bag: BagOutput, updates, robot: np.ndarray | None, traj_ns: np
     for ns, u in updates:
         yield ns, MAP_TOPIC, OCCUPANCY_GRID, _grid_message(bag, u, ns)
         if robot is not None:
-            upto = len(robot) if traj_ns is None else int(np.searchsorted(traj_ns, ns, side="right"))
+            if u.n_scans is not None:
+                upto = min(u.n_scans, len(robot))
+            else:
+                upto = len(robot) if traj_ns is None else int(np.searchsorted(traj_ns, ns, side="right"))
             yield ns, TRAJECTORY_TOPIC, PATH, _path_message(bag, robot[:upto],
                                                             None if traj_ns is None else traj_ns[:upto], ns)
 
@@ -109,14 +134,19 @@ def _map_messages(bag: BagOutput, updates, robot: np.ndarray | None, traj_ns: np
 def _grid_message(bag: BagOutput, u: MapUpdate, ns: int):
     t = bag.types
     grid = u.grid
-    labels = np.asarray(u.labels).reshape(-1)
-    if labels.size != grid.n_cells:
-        raise UserError(f"map update at {u.stamp}: {labels.size} labels for a grid of {grid.n_cells} cells")
+    if u.occupancy is not None:
+        data = np.asarray(u.occupancy, dtype=np.int8).reshape(-1)
+    else:
+        labels = np.asarray(u.labels).reshape(-1)
+        if labels.size != grid.n_cells:
+            raise UserError(f"map update at {u.stamp}: {labels.size} labels for a grid of {grid.n_cells} cells")
+        data = occupancy_values(labels, u.observed, u.probabilities)
+    if data.size != grid.n_cells:
+        raise UserError(f"map update at {u.stamp}: {data.size} values for a grid of {grid.n_cells} cells")
     info = t["nav_msgs/msg/MapMetaData"](map_load_time=bag.time(ns), resolution=float(grid.resolution),
                                          width=grid.nx, height=grid.ny,
                                          origin=bag.pose(grid.origin[0], grid.origin[1], 0.0))
-    return t[OCCUPANCY_GRID](header=bag.header(ns, MAP_FRAME), info=info,
-                             data=occupancy_values(labels, u.observed, u.probabilities))
+    return t[OCCUPANCY_GRID](header=bag.header(ns, MAP_FRAME), info=info, data=data)
 
 
 def _path_message(bag: BagOutput, robot: np.ndarray, stamps: np.ndarray | None, ns: int):

@@ -219,12 +219,13 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def write_map_bag_arg(path, layers, scans, mount, trajectory=None) -> None:
-    """A map (grid, labels, marginals, observed), its trajectory (default the scan poses) and the scans as a
-    ROS bag: one OccupancyGrid at the last scan's stamp."""
+def write_map_bag_arg(path, maps, scans, mount, trajectory=None) -> None:
+    """Maps (MapUpdates, or one (grid, labels, marginals, observed) stamped at the last scan), their trajectory
+    (default the scan poses) and the scans as a ROS bag."""
     from ..mapbag import MapUpdate, write_map_bag
 
-    counts = write_map_bag(path, [MapUpdate(None, *layers)], trajectory=trajectory, scans=scans, mount=mount)
+    updates = maps if isinstance(maps, list) else [MapUpdate(None, *maps)]
+    counts = write_map_bag(path, updates, trajectory=trajectory, scans=scans, mount=mount)
     print(f"wrote {path}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
 
 
@@ -262,10 +263,19 @@ def cmd_run(args) -> int:
     if args.online:
         from .online_run import online_scan_to_map
 
+        from ..mapbag import snapshot
+
+        updates = []  # one OccupancyGrid per map update, one byte per cell each
+
+        def keep(row, mapper):
+            m = mapper.map()
+            updates.append(snapshot(m.grid, m.labels, m.marginals, m.observed, n_scans=row["scans"]))
+
+        online = online_scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution,
+                                    budget=args.budget, seed=args.seed, odometry=odometry,
+                                    update_every=args.update_every, on_update=keep if args.out_bag else None)
         if args.out_bag is not None:
-            raise UserError("--out-bag does not apply to run --online (yet): write the bag from its maps")
-        online_scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
-                           seed=args.seed, odometry=odometry, update_every=args.update_every)
+            write_map_bag_arg(args.out_bag, updates, scans, mount, trajectory=online.poses)
         return 0
     result = scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
                          seed=args.seed, odometry=odometry, truth_world=truth_world)

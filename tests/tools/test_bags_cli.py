@@ -139,3 +139,30 @@ def test_radish_bags_map_like_the_logs_and_round_trip(name, tmp_path, capsys):
         assert np.abs(p[:, :2] - q[:, :2]).max() <= 1e-6
         assert np.abs(np.angle(np.exp(1j * (p[:, 2] - q[:, 2])))).max() <= 1e-8
     assert a.scans.max_range == b.scans.max_range
+
+
+def test_run_online_writes_one_grid_per_update(tmp_path, capsys):
+    import json
+
+    from rosbags.highlevel import AnyReader
+
+    out, bag = tmp_path / "run", tmp_path / "online.mcap"
+    code, _, err = run(["run", "--world", "cave", "--sim-seconds", "12", "--seed", "2", "--online", "--update-every",
+                        "4", "--method", "ism", "--resolution", "0.1", "--budget", "1", "--out", str(out),
+                        "--out-bag", str(bag)], capsys)
+    assert code == 0, err
+    updates = json.loads((out / "online.json").read_text())["updates"]
+    grids, paths = [], []
+    with AnyReader([bag]) as reader:
+        scan_stamps = [ns for c, ns, _ in reader.messages() if c.topic == "/scan"]
+        for c, ns, raw in reader.messages():
+            if c.topic in ("/map", "/trajectory"):
+                (grids if c.topic == "/map" else paths).append((ns, reader.deserialize(raw, c.msgtype)))
+    assert len(grids) == len(paths) == len(updates) >= 2
+    # each map at the stamp of the last scan it holds, its Path with the poses of those scans
+    assert [ns for ns, _ in grids] == [scan_stamps[u["scans"] - 1] for u in updates]
+    assert [len(p.poses) for _, p in paths] == [u["scans"] for u in updates]
+    assert [[g.info.width, g.info.height] for _, g in grids] == [u["grid"] for u in updates]
+    final = np.load(out / "ism_estimated.npz")
+    data = grids[-1][1].data.reshape(final["shape"])
+    assert np.array_equal(data == -1, ~final["observed"]) and set(np.unique(data)) <= set(range(-1, 101))
