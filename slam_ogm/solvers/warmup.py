@@ -20,6 +20,7 @@ def compile_kernels(method: str, model, options=None) -> float:
     from ..tinygraph import graph_from_rays
 
     tiny = graph_from_rays([[0, 1, 2], [3, 1, 4], [4, 5, 6, 7]], 8, hit=[True, False, True])
+    tiny.max_range = 10.0  # a model that takes its range from the scans (beam) needs one; the types are what count
     start = time.process_time()
     get_method(method).solve(tiny, model, options, Stop(max_iters=2))
     _COMPILED.add(key)

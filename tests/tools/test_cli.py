@@ -175,7 +175,8 @@ def test_calibrate_writes_parameters_that_map_reads(tmp_path, capsys, sim_log):
     code, stdout, err = run(["map", str(sim_log), "--model-params", str(params), "--resolution", "0.1", "--iters", "3",
                              "--out", str(tmp_path / "m")], capsys)
     assert code == 0, err
-    assert stdout.startswith("bp-max: energy")  # the default method, no calibration on the fly with a file
+    assert "\nbp-max: energy" in stdout  # the default method
+    assert "calibrated the beam model" not in stdout  # with a file: no calibration on the fly
     code, stdout, err = run(["map", str(sim_log), "--resolution", "0.1", "--iters", "3", "--out", str(tmp_path / "n")],
                             capsys)
     assert code == 0 and "calibrated the beam model on this log" in stdout
