@@ -27,10 +27,11 @@ def sim_log(tmp_path_factory):
 
 
 @pytest.mark.parametrize("argv, method, options, model", [
-    (["--method", "dd", "--step", "7", "--iters", "4"], "dd", {"alpha": 7.0}, SensorModel("pcsm")),
+    (["--method", "dd", "--model", "pcsm", "--step", "7", "--iters", "4"], "dd", {"alpha": 7.0}, SensorModel("pcsm")),
     (["--method", "bp-max", "--damping", "0.3", "--model", "gsm", "--sigma", "0.2", "--iters", "3"], "bp-max",
      {"damping": 0.3, "semiring": "max"}, SensorModel("gsm", sigma=0.2)),
-    (["--method", "mh", "--iters", "2", "--seed", "5"], "mh", {"seed": 5, "heat_map": False}, SensorModel()),
+    (["--method", "mh", "--model", "pcsm", "--iters", "2", "--seed", "5"], "mh", {"seed": 5, "heat_map": False},
+     SensorModel("pcsm")),
 ])
 def test_a_maps_energy_is_recomputed_from_its_record_and_its_log(sim_log, tmp_path, argv, method, options, model):
     prefix = tmp_path / "m"

@@ -54,7 +54,7 @@ def files(tmp_path_factory):
 
 
 def figures(line: str) -> dict:
-    return {k: float(v) if v not in ("pcsm", "gsm") else v for k, v in (kv.split("=") for kv in line.split())}
+    return {k: float(v) if v not in ("pcsm", "gsm", "beam") else v for k, v in (kv.split("=") for kv in line.split())}
 
 
 def test_the_right_map_costs_one_per_ray_and_predicts_the_held_out_scans(files, capsys):
