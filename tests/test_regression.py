@@ -135,11 +135,12 @@ def test_dd_bp_and_srmp_reach_lower_energy_than_mh_at_equal_iterations(results, 
 
 @pytest.mark.parametrize("method", BP)
 def test_bp_beats_mh_even_when_mh_gets_more_cpu(results, method):
-    # BP after 40 iterations against MH after 160 sweeps. Measured CPU: BP-max 0.75 s, BP-sum 0.97 s, MH
-    # 3.0 s (3-4x); energies BP-max 1.6050e7, BP-sum 1.6082e7 (lowest traced) vs MH 1.6200e7: 0.7-0.9 %.
-    # The CPU claim is checked: MH had at least twice BP's CPU. The energy margin, 0.3 %, is less than one
+    # BP after 40 iterations against MH after 160 sweeps. Measured CPU: BP-max 0.75 s, BP-sum 0.97-1.11 s, MH
+    # 2.2-3.0 s (2-4x, on a loaded machine); energies BP-max 1.6050e7, BP-sum 1.6082e7 (lowest traced) vs MH
+    # 1.6200e7: 0.7-0.9 %. The CPU claim is checked: MH had at least 1.5x BP's CPU (a regression that made
+    # BP as slow as MH's 160 sweeps breaks it; the noise of a shared machine does not). The energy margin, 0.3 %, is less than one
     # MH sweep's descent (~0.4 %): it pins MH at 160 sweeps, not MH at convergence.
-    assert cpu(results["mh"]) >= 2 * cpu(results[method])
+    assert cpu(results["mh"]) >= 1.5 * cpu(results[method])
     assert lowest_seen(results["mh"]) > (1 + 0.75 * MH_DESCENT_PER_SWEEP) * results[method].energy
 
 
