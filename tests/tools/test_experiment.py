@@ -68,3 +68,10 @@ def test_another_model_reaches_every_run_and_the_report_says_so():
     s = report.settings(budget=1.0, quick=True, resolution=0.1, seed=0, methods=["dd"], model=gsm)
     assert not s["paper_model"] and s["model"]["kind"] == "gsm" and s["model"]["sigma"] == 0.1
     assert report.settings(budget=1.0, quick=True, resolution=0.1, seed=0, methods=["dd"])["paper_model"]
+
+
+def test_warm_up_runs_under_the_beam_model_on_the_toy_graph():
+    from slam_ogm.models import SensorModel
+    from slam_ogm.tools.experiment import runs
+
+    assert runs.warm_up(["ism", "bp-max", "dd"], 0, SensorModel("beam")) == {}

@@ -154,20 +154,28 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                     iteration_dataset = next((d for d in ITERATION_DATASETS[ITERATION_DATASETS.index(name) + 1:]
                                               if d in names), None)
                 continue
+            ds_model = model
+            if model is not None and model.kind == "beam":  # the beam model is fitted to each dataset's log
+                from ...calibrate import calibrate
+
+                bar.set_postfix_str(f"{name}: calibrating the beam model")
+                ds_model = calibrate(ds.graph, seed=seed).model
+                ds.notes.append("beam model calibrated on this dataset: " + ", ".join(
+                    f"{k} {v:.4g}" for k, v in ds_model.beam_params().items()))
             description = _describe(ds, ds.resolution or resolution)
             tqdm.write(f"{name}: {description['rays']} rays, {description['edges']} edges, grid "
                        f"{description['grid']} at {description['resolution']:.4g} m ({ds.source})")
-            runs, traces = run_dataset(ds, chosen_methods, budget=budget, seed=seed, out=out, bar=bar, model=model)
+            runs, traces = run_dataset(ds, chosen_methods, budget=budget, seed=seed, out=out, bar=bar, model=ds_model)
             if do_steps and name == STEP_STUDY_DATASET:
                 main_dd = next((r for r in runs if r.method == "dd"), None)
-                step = step_study(ds, main_dd, budget=budget, seed=seed, out=out, bar=bar, model=model)
+                step = step_study(ds, main_dd, budget=budget, seed=seed, out=out, bar=bar, model=ds_model)
                 step_traces = {r.label: r.result.trace for r in step if r.ok}
                 step_rows = score_runs(ds, step)
                 for r in step:
                     if r.ok:
                         step_rows[r.label]["oscillation_pct"] = oscillation_pct(r.result.trace)
             if name == iteration_dataset and ds.truth is not None:
-                iteration_points = iteration_study(ds, iteration_methods, budget=budget, seed=seed, bar=bar, model=model)
+                iteration_points = iteration_study(ds, iteration_methods, budget=budget, seed=seed, bar=bar, model=ds_model)
             outcomes.append(DatasetOutcome(name=name, description=description, rows=score_runs(ds, runs),
                                            traces=traces, panels=fig4_panels(ds, runs), notes=ds.notes,
                                            paper_rows=paper_rows(ds, runs)))

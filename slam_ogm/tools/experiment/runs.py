@@ -92,6 +92,10 @@ def warm_up(methods: list[str], seed: int, model: SensorModel | None = None) -> 
     to the first dataset's CPU time. Returns {method: error} for those that failed."""
     from ...tinygraph import graph_from_rays
 
+    if model is not None and model.kind == "beam" and not model.z_max:
+        import dataclasses
+
+        model = dataclasses.replace(model, z_max=10.0)  # the toy graph has no sensor range of its own
     toy = graph_from_rays([[0, 1, 2, 3], [4, 1, 5], [6, 2, 7, 3], [0, 5, 7]], 9, hit=[True, True, True, False])
     failed = {}
     for method in methods:
