@@ -35,10 +35,12 @@ class MappingConfig:
                     converge_tol=self.converge_tol, converge_window=self.converge_window)
 
     def solver_options(self) -> Options:
-        """The method's options dataclass: defaults, the seed where it takes one, then `options`."""
+        """The method's options dataclass: defaults, those the model calls for (`model_defaults`),
+        the seed where it takes one, then `options`. What runs is what a map's record says."""
         from .solvers import get_method
 
-        return get_method(self.method).options(self.options, seed=self.seed)
+        return get_method(self.method).options({**model_defaults(self.method, self.model, self.options),
+                                                **self.options}, seed=self.seed)
 
     def to_dict(self) -> dict:
         """Everything, JSON-ready: the model as its fields, the options fully resolved."""
@@ -67,3 +69,17 @@ class MappingConfig:
         """The usable range for `scans`: the option, else the sensor's reach in these scans
         (LaserScans.default_usable_range: 1.25 x the range of 99.9 % of the hits, at most max_range)."""
         return float(self.usable_range) if self.usable_range is not None else scans.default_usable_range()
+
+
+def model_defaults(method: str, model, options: dict) -> dict:
+    """Solver options that depend on the model's energy scale.
+
+    DD's constant step of 50 suits PCSM's energies (1 / 900 / 1000); the beam model's are
+    log-likelihoods a few units apart, where that step overshoots by two orders of magnitude
+    and a Polyak step (scaled by the measured gap) converges instead. Measured on the built-in
+    cave (0.05 m, 8 CPU s): beam DD F1 0.815 with step 50, 0.876 with 1.0, 0.915 with Polyak.
+    A step size the user chose (alpha) keeps the constant rule.
+    """
+    if method == "dd" and model.kind == "beam" and not {"step", "alpha"} & set(options):
+        return {"step": "polyak"}
+    return {}

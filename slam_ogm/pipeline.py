@@ -48,8 +48,7 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, init_st
     energy-neutral) unless config.fill_shadows is False.
     """
     method = get_method(config.method)
-    options = method.options({**model_defaults(config.method, config.model, config.options), **config.options},
-                             seed=config.seed)
+    options = config.solver_options()
     compiled = compile_kernels(config.method, config.model, options)  # outside the solver's CPU budget
     if compiled > 0.05:
         log.info("%s: %.2f CPU s compiling or loading its kernels", config.method, compiled)
@@ -57,20 +56,6 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, init_st
     if config.fill_shadows and config.method != "ism":
         result.labels = fill_shadows(graph, result.labels)  # energy-neutral: Result.energy still holds
     return result
-
-
-def model_defaults(method: str, model, options: dict) -> dict:
-    """Solver options that depend on the model's energy scale.
-
-    DD's constant step of 50 suits PCSM's energies (1 / 900 / 1000); the beam model's are
-    log-likelihoods a few units apart, where that step overshoots by two orders of magnitude
-    and a Polyak step (scaled by the measured gap) converges instead. Measured on the built-in
-    cave (0.05 m, 8 CPU s): beam DD F1 0.815 with step 50, 0.876 with 1.0, 0.915 with Polyak.
-    A step size the user chose (alpha) keeps the constant rule.
-    """
-    if method == "dd" and model.kind == "beam" and not {"step", "alpha"} & set(options):
-        return {"step": "polyak"}
-    return {}
 
 
 @dataclass
