@@ -2,7 +2,7 @@
 
     python scripts/compare_online_batch.py [cave] [intel]
 """
-import sys, time, numpy as np
+import sys, time
 from slam_ogm.tools.bench import cave_world, _shared_data
 from slam_ogm.datasets.simulated import simulate
 from slam_ogm.datasets.carmen import read_carmen

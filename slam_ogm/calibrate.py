@@ -197,7 +197,7 @@ def calibrate(graph, *, rounds: int = 2, solver: str = "bp-max", solver_iters: i
 
     if rounds < 1:
         raise UserError(f"calibration needs at least one round, got {rounds}")
-    z_max = float(graph.max_range) if math.isfinite(getattr(graph, "max_range", math.nan)) else float(
+    z_max = float(graph.max_range) if math.isfinite(graph.max_range) else float(
         graph.ray_range.max())
     model = SensorModel("beam", z_max=z_max) if model is None else replace(model, kind="beam", z_max=z_max)
     res = float(graph.grid.resolution)

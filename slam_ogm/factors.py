@@ -62,8 +62,8 @@ class RayArgs(NamedTuple):
 
 def graph_args(graph, model) -> RayArgs:
     """The kernels' argument `ga` for `graph` under `model`."""
-    return RayArgs(model.params(getattr(graph, "max_range", float("nan")), graph.grid.resolution), graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
-                   float(graph.dist_scale))
+    return RayArgs(model.params(graph.max_range, graph.grid.resolution), graph.ray_ptr, graph.ray_cells, graph.hit,
+                   graph.ray_range, graph.ray_dist, float(graph.dist_scale))
 
 
 # ----------------------------------------------------------------------------------------------

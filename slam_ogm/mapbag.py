@@ -95,12 +95,13 @@ def write_map_bag(path: str | os.PathLike, updates: Sequence[MapUpdate | tuple],
     if scans is not None and trajectory is None:
         trajectory = scans.poses
     robot = traj_ns = None
+    scan_ns = scan_stamps_ns(scans)[0] if scans is not None else None
     if trajectory is not None:
         robot = robot_poses(trajectory, mount)
         if trajectory_stamps is not None:
             traj_ns = stamps_to_ns(trajectory_stamps)
         elif scans is not None:
-            traj_ns = scan_stamps_ns(scans)[0]
+            traj_ns = scan_ns
     def stamp_ns(u: MapUpdate) -> int:
         if u.stamp is not None:
             return int(stamps_to_ns(u.stamp))
@@ -112,9 +113,8 @@ def write_map_bag(path: str | os.PathLike, updates: Sequence[MapUpdate | tuple],
     with BagOutput(path) as bag:
         streams = [_map_messages(bag, [(ns, updates[i]) for ns, i in stamped], robot, traj_ns)]
         if scans is not None:
-            stamps = scan_stamps_ns(scans)[0]
-            streams += [mount_messages(bag, stamps[0], mount), scan_messages(bag, scans, stamps),
-                        tf_messages(bag, stamps, robot, MAP_FRAME)]
+            streams += [mount_messages(bag, scan_ns[0], mount), scan_messages(bag, scans, scan_ns),
+                        tf_messages(bag, scan_ns, robot, MAP_FRAME)]
         return bag.write_in_time_order(*streams)
 
 

@@ -42,6 +42,11 @@ def data_root() -> Path | None:
     return None
 
 
+def data_root_or_default() -> Path:
+    """The data root, or where the last candidate (../shared/data) would be: for paths in messages."""
+    return data_root() or candidate_roots()[-1]
+
+
 def find_data(*parts: str) -> Path | None:
     """The file `parts` under the data root (e.g. find_data("radish", "intel-corrected.log.gz")), or None."""
     root = data_root()

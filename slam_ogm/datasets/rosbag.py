@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import UserError
 from ..ros import LASER_SCAN, ODOMETRY, POSE_TYPES, TF_MESSAGE, is_bag, ns_to_seconds, typestore
 from ..scans import LaserScans
-from ..se2 import se2_compose
+from ..se2 import se2_compose, wrap_angle
 from . import cdr
 from .trajectory import yaw_from_quaternion
 
@@ -413,6 +413,15 @@ def _pose_fields(msg, msgtype: str):
     return s.sec * 1_000_000_000 + s.nanosec, child, (p.x, p.y, q.x, q.y, q.z, q.w)
 
 
+
+def _later_than_all_before(stamps: np.ndarray) -> np.ndarray:
+    """Mask of the stamps later than every earlier one (the first always is): what a time-ordered
+    stream keeps when stamps go backwards."""
+    later = np.ones(len(stamps), dtype=bool)
+    later[1:] = stamps[1:] > np.maximum.accumulate(stamps)[:-1]
+    return later
+
+
 def _assemble(path: Path, summary: BagSummary, problems: _Problems, scan: _ScanColumns, poses: dict,
               transforms: dict, *, max_range, min_range, base_frame) -> BagLog:
     stamps = np.array(scan.stamps, dtype=np.int64)
@@ -435,8 +444,7 @@ def _assemble(path: Path, summary: BagSummary, problems: _Problems, scan: _ScanC
     # Stamps must increase: a scan at or before the latest one kept so far is skipped.
     idx = np.flatnonzero(same_fan)
     st = stamps[idx]
-    later = np.ones(len(idx), dtype=bool)
-    later[1:] = st[1:] > np.maximum.accumulate(st)[:-1]
+    later = _later_than_all_before(st)
     summary.n_skipped_backwards = problems.skip(int(np.count_nonzero(~later)),
                                                 f"LaserScans on {summary.scan_topic} have stamps that go backwards")
     idx = idx[later]
@@ -533,17 +541,16 @@ def _poses_at(found: _Poses, topic: str | None, times: np.ndarray, summary: BagS
         raise UserError(f"{summary.path}: topic {topic} holds no readable pose messages")
     stamps = np.array(found.stamps, dtype=np.int64)
     rows = np.array(found.rows, dtype=np.float64)
-    later = np.ones(len(stamps), dtype=bool)
-    later[1:] = stamps[1:] > np.maximum.accumulate(stamps)[:-1]
+    later = _later_than_all_before(stamps)
     n_back = int(np.count_nonzero(~later))
     summary.n_pose_backwards += problems.skip(n_back, f"messages on {topic} have stamps that go backwards")
     if n_back:
         summary.notes.append(f"skipped {n_back} messages on {topic} whose stamps go backwards")
     stamps, rows = stamps[later], rows[later]
-    if not np.all(np.isfinite(rows)):
-        bad = int(np.count_nonzero(~np.all(np.isfinite(rows), axis=1)))
+    ok = np.all(np.isfinite(rows), axis=1)
+    if not ok.all():
+        bad = int(np.count_nonzero(~ok))
         summary.notes.append(f"skipped {bad} messages on {topic} with NaN or inf poses")
-        ok = np.all(np.isfinite(rows), axis=1)
         stamps, rows = stamps[ok], rows[ok]
         if not len(stamps):
             raise UserError(f"{summary.path}: every pose on {topic} is NaN or inf")
@@ -554,7 +561,7 @@ def _poses_at(found: _Poses, topic: str | None, times: np.ndarray, summary: BagS
     inside = (times >= t[0] - slack) & (times <= t[-1] + slack)
     out = np.column_stack([np.interp(times, t, rows[:, 0]), np.interp(times, t, rows[:, 1]),
                            np.interp(times, t, yaw)])
-    out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    out[:, 2] = wrap_angle(out[:, 2])
     return out, inside
 
 

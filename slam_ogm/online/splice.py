@@ -133,7 +133,8 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
                    ray_cells=pick(g0.ray_cells, fresh.graph.ray_cells),
                    ray_dist=pick(g0.ray_dist, fresh.graph.ray_dist), dist_scale=scale,
                    hit=pick_ray(g0.hit, fresh.graph.hit), ray_range=pick_ray(g0.ray_range, fresh.graph.ray_range),
-                   scan_ptr=_scan_ptr(slot_rank[slot[order]], slot_rank.shape[0]))
+                   scan_ptr=_scan_ptr(slot_rank[slot[order]], slot_rank.shape[0]),
+                   max_range=float(np.fmax(g0.max_range, fresh.graph.max_range)))  # either may be empty (NaN)
     table = RayTable(out, slot[order].astype(np.int32), beam[order].astype(np.int32))
     edges = {k: pick(kept_edges[k], fresh_edges[k]) for k in fresh_edges}
     return table, edges

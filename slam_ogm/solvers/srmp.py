@@ -231,7 +231,7 @@ def _sweep(ga, max_len, r, u, reverse, inward, push, share_of, remaining):
     of u_k, e.g. 1 / (cell k's factors not visited yet); remaining holds every cell's degree on
     entry and is consumed. Two variants are compiled (a cold first run stays short).
     """
-    n_rays = ga[1].shape[0] - 1
+    n_rays = ga.ray_ptr.shape[0] - 1
     g = np.empty(max_len)
     q = np.empty(max_len)
     h = np.empty(max_len)
@@ -247,7 +247,7 @@ def _sweep_traced(ga, max_len, r, u, reverse, inward, push, share_of, remaining,
     """`_sweep` that also records D after every factor update (debug, tiny graphs): trail (F + 1,),
     carried exactly from the change of the factor's minimum and of the touched min(0, u_k)
     (trail[0] = D before)."""
-    ray_ptr, ray_cells = ga[1], ga[2]
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     n_rays = ray_ptr.shape[0] - 1
     g = np.empty(max_len)
     q = np.empty(max_len)
@@ -274,7 +274,7 @@ def _bound(ga, max_len, r, u, belief):
     belief[k] = u_k + sum_f (min-marginal difference of ray f's residual at k): what the whole
     reparametrised model says about x_k, for decoding.
     """
-    ray_ptr, ray_cells = ga[1], ga[2]
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     g = np.empty(max_len)
     q = np.empty(max_len)
     h = np.empty(max_len)

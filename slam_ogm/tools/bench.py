@@ -40,9 +40,8 @@ def _median_time(fn, repeats: int) -> float:
 
 
 def bench_tracing(scans, grid, repeats: int) -> dict:
-    trace_rays(scans, grid)  # compile + first touch
+    graph = trace_rays(scans, grid)  # compile + first touch
     t_trace = _median_time(lambda: trace_rays(scans, grid), repeats)
-    graph = trace_rays(scans, grid)
     ism_logodds(graph)  # compile
     t_ism = _median_time(lambda: ism_logodds(graph), repeats)
     t_transpose = _median_time(lambda: (setattr(graph, "_transpose", None), graph.transpose()), repeats)
@@ -259,9 +258,9 @@ def bench_pose_graph_scale(quick: bool, repeats: int) -> dict:
 
 
 def _shared_data():
-    from ..datasets.locate import candidate_roots, data_root
+    from ..datasets.locate import data_root_or_default
 
-    return data_root() or candidate_roots()[-1]
+    return data_root_or_default()
 
 
 def _first_time(trace: np.ndarray, reached) -> float:

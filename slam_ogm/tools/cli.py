@@ -64,15 +64,7 @@ _ROUNDS = _bounded(limits.ROUNDS, int)
 _OPTION_ERROR = re.compile(r"^argument ([^:]+): (.*)$", re.DOTALL)
 
 
-def _hold_out(text):
-    """--hold-out K: a whole number >= 2 (every K-th scan is held out)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"must be >= 2 (every K-th scan is held out), got {text}")
-    return value
+_hold_out = _number_type(int, lambda v: None if v >= 2 else f"must be >= 2 (every K-th scan is held out), got {v}")
 
 
 def one_line_option_error(prog: str, message: str) -> str:

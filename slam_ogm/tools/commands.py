@@ -6,7 +6,6 @@ import math
 
 
 from ..errors import UserError
-from .progress import SolverProgress
 
 
 def method_options(args) -> dict:
@@ -166,7 +165,8 @@ def publish_map(prefix, *args, **kwargs) -> dict:
 def cmd_map(args) -> int:
     from ..atomic import deferred_signals
     from ..mapio import grid_from_yaml
-    from ..pipeline import build_graph, run_solver
+    from ..pipeline import build_graph
+    from .maprun import solve
     from ..maprecord import map_record
 
     config = mapping_config(args)
@@ -184,8 +184,7 @@ def cmd_map(args) -> int:
     if config.model.kind == "beam" and args.model_params is None and config.method != "ism":
         config.model = run_calibration(graph, seed=args.seed).model
         print("calibrated the beam model on this log: " + describe_model(config.model))
-    with SolverProgress(config.method, config.max_seconds) as bar:
-        result = run_solver(graph, config, callback=bar.update)
+    result = solve(graph, config)
     metrics = None
     if truth_world is not None:
         from ..metrics import quality_metrics

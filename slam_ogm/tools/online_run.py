@@ -23,11 +23,14 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import gtsam
 import numpy as np
 from tqdm import tqdm
+
+if TYPE_CHECKING:
+    from ..poses.online_frontend import KeyScan
 
 from ..atomic import atomic_output, ensure_dir, write_json
 from ..config import MappingConfig
@@ -49,7 +52,13 @@ class FrontEndStep:
     is_key: bool              # it is a key scan (a new pose-graph variable)
     key_scans: int            # key scans so far
     closures: int             # loop closures accepted so far
-    estimate: gtsam.Values    # iSAM2's current estimate of the key scans
+    key_scan: "KeyScan"       # the key scan it hangs on (iSAM2's estimate is read from it on demand)
+
+    @property
+    def estimate(self) -> gtsam.Values:
+        """iSAM2's current estimate of the key scans: read only when asked (a map update), since
+        reading it costs O(key scans); iSAM2 changes only at key scans, so a non-key step's is its key's."""
+        return self.key_scan.estimate
 
 
 @dataclass
@@ -76,16 +85,16 @@ def incremental_front_end(scans: LaserScans, seed: int = 0, *, odometry: str = "
         for t in range(blind.n_scans):
             ks = fe.add_scan(scan_points_2d(blind, t, fe.max_range, fe.min_range),
                              None if wheel is None else wheel[t])
-            laser = _last_laser_pose(fe)
+            laser = fe.laser_pose()
             if ks is not None:
                 key_step = FrontEndStep(scan=t, key=ks.key, relative=np.zeros(3), is_key=True,
-                                        key_scans=ks.number + 1, closures=ks.n_closures, estimate=ks.estimate)
+                                        key_scans=ks.number + 1, closures=ks.n_closures, key_scan=ks)
                 key_laser = laser
                 yield key_step
             else:
                 yield FrontEndStep(scan=t, key=key_step.key, relative=se2_between(key_laser, laser), is_key=False,
                                    key_scans=key_step.key_scans, closures=key_step.closures,
-                                   estimate=key_step.estimate)
+                                   key_scan=key_step.key_scan)
 
     def report(poses: np.ndarray) -> dict:
         return {"ate_rmse_online_m": ate_rmse(poses, reference), "ate_rmse_odometry_m": ate_rmse(blind.odometry,
@@ -95,12 +104,6 @@ def incremental_front_end(scans: LaserScans, seed: int = 0, *, odometry: str = "
                 "loop_closures_rejected": int(sum(not c.accepted for c in fe.closures))}
 
     return FrontEnd(steps=steps(), final_poses=fe.finish, report=report)
-
-
-def _last_laser_pose(fe) -> np.ndarray:
-    """The laser-odometry pose of the scan the front end took last (where a non-key scan sits
-    relative to its key scan). OnlineFrontEnd keeps them in `_laser`; no public accessor yet."""
-    return fe._laser[-1]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -50,6 +50,7 @@ def assert_same_graph(a: RayGraph, b: RayGraph) -> None:
     assert a.grid == b.grid
     for name in ("ray_ptr", "ray_cells", "ray_dist", "hit", "ray_range", "scan_ptr"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.max_range == b.max_range  # the beam model reads it
 
 
 def test_moving_one_scan_retraces_exactly_its_rays(cave):

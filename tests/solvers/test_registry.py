@@ -110,4 +110,4 @@ def test_convergence_ends_a_default_run_before_its_iteration_limit():
         assert res.info["stopped_by"] == "converged", name
         assert res.trace[-1, 2] < 500
         full = solve(name, graph, SOFT_PCSM, stop=Stop(max_iters=500, converge_tol=0.0))
-        assert full.trace[-1, 2] == 500 or full.info["stopped_by"] != "max_iters"
+        assert full.info["stopped_by"] != "converged", name

@@ -62,9 +62,9 @@ class Dataset:
 
 def shared_data_dir() -> Path:
     """The reference-data root (see slam_ogm.datasets.locate); ../shared/data when there is none."""
-    from ...datasets.locate import candidate_roots, data_root
+    from ...datasets.locate import data_root_or_default
 
-    return data_root() or candidate_roots()[-1]
+    return data_root_or_default()
 
 
 def _dataset(name, scans: LaserScans, cell_size: float, source: str, **kw) -> Dataset:
