@@ -35,9 +35,11 @@ def ray_bits(n: int) -> np.ndarray:
     return ((np.arange(2**n)[:, None] >> np.arange(n - 1, -1, -1)) & 1).astype(np.uint8)
 
 
-def first_hit_table(graph, model, f: int, bits: np.ndarray) -> np.ndarray:
-    """theta_f of every labelling in `bits`, from the package's factor kernels (first-hit form)."""
-    ga = graph_args(graph, model)
+def first_hit_table(graph, model, f: int, bits: np.ndarray, *, ga=None) -> np.ndarray:
+    """theta_f of every labelling in `bits`, from the package's factor kernels (first-hit form).
+
+    `ga`: the graph's kernel arguments, when the caller builds them once for many rays."""
+    ga = graph_args(graph, model) if ga is None else ga
     n = bits.shape[1]
     by_first = np.array([first_hit_energy(ga, f, m) for m in range(n + 1)])
     first = np.where(bits.any(axis=1), bits.argmax(axis=1), n)
@@ -48,7 +50,13 @@ def ray_graph_to_gtsam(graph, model, *, ray_table: RayTable | None = None, max_r
     """A `gtsam.DiscreteFactorGraph` with one table factor per ray of `graph` under `model`."""
     import gtsam
 
-    table_of = first_hit_table if ray_table is None else ray_table
+    if ray_table is None:
+        ga = graph_args(graph, model)
+
+        def table_of(graph, model, f, bits):
+            return first_hit_table(graph, model, f, bits, ga=ga)
+    else:
+        table_of = ray_table
     fg = gtsam.DiscreteFactorGraph()
     for f in range(graph.n_rays):
         cells = graph.ray_cells[graph.ray_ptr[f]:graph.ray_ptr[f + 1]]

@@ -124,10 +124,6 @@ class Options:
             object.__setattr__(self, f.name, check_value(self.solver, f, getattr(self, f.name)))
 
     @classmethod
-    def option_fields(cls) -> tuple[Field, ...]:
-        return fields(cls)
-
-    @classmethod
     def from_dict(cls, values: dict, *, owner: str | None = None):
         """Build from a {field: value} mapping; a key that is no field is a UserError."""
         names = {f.name for f in fields(cls)}
@@ -210,6 +206,13 @@ class Result:
         return (self.energy - self.bound) / abs(self.energy)
 
 
+def require_bound_for_gap(name: str, options_class: type[Options], stop: Stop | None) -> None:
+    """A gap tolerance on a solver with no lower bound is a UserError, not a rule silently ignored."""
+    if stop is not None and stop.gap_tol > 0 and not options_class.bounded:
+        raise UserError(f"{name} computes no lower bound, so a gap tolerance does not apply "
+                        f"(got {stop.gap_tol:g})")
+
+
 class Tracer:
     """Records (cpu s, wall s, iteration, energy, bound) and applies the `Stop` rule.
 
@@ -219,9 +222,7 @@ class Tracer:
 
     def __init__(self, stop: Stop | None, options: Options, *, callback: Callback = None):
         stop = Stop() if stop is None else stop
-        if stop.gap_tol > 0 and not options.bounded:
-            raise UserError(f"{options.solver} computes no lower bound, so a gap tolerance does not apply "
-                            f"(got {stop.gap_tol:g})")
+        require_bound_for_gap(options.solver, type(options), stop)
         self.stop = stop
         self.max_iters = options.default_iters if stop.max_iters is None else stop.max_iters
         self.max_seconds = stop.max_seconds

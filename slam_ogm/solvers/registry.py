@@ -12,7 +12,7 @@ from typing import Callable, Mapping
 
 from ..errors import UserError
 from . import bp, dd, ism, mh, srmp
-from .base import Callback, Options, Result, Stop
+from .base import Callback, Options, Result, Stop, require_bound_for_gap
 
 
 @dataclass(frozen=True)
@@ -55,9 +55,8 @@ class Method:
 
     def solve(self, graph, model, options: Mapping | Options | None = None, stop: Stop | None = None, *,
               callback: Callback = None, init_state: dict | None = None) -> Result:
-        if stop is not None and stop.gap_tol > 0 and not self.bounded:
-            raise UserError(f"method {self.name} has no lower bound, so a gap tolerance does not apply "
-                            f"(methods with one: {', '.join(bounded_methods())})")
+        # checked here too, before the solver builds its state, so the error comes at once
+        require_bound_for_gap(f"method {self.name}", self.options_class, stop)
         return self.solver(graph, model, self.options(options), stop, callback=callback, init_state=init_state)
 
 

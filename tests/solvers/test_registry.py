@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 import math
+from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -29,7 +30,7 @@ def test_every_method_has_the_shared_signature_and_documented_options():
         assert params[:4] == ["graph", "model", "options", "stop"], method.name
         assert {"callback", "init_state"} <= set(params)
         defaults = method.options()
-        for f in method.options_class.option_fields():
+        for f in fields(method.options_class):
             assert f.metadata["help"], (method.name, f.name)
             assert getattr(defaults, f.name) == method.fixed.get(f.name, f.default)
         for k, v in method.fixed.items():
