@@ -78,11 +78,13 @@ from numba import njit
 
 from ..factors import edge_signature, first_hit_energy, graph_args, max_ray_length, ray_energies, warm_edge_values
 from .base import Callback, Options, Result, Stop, Tracer, option
+from .rayblocks import Workers, plan_blocks
 
 _FAR = 1e300  # +inf for the scans, finite so that no inf - inf can appear
 _FULL_SWEEPS = 2  # opening sweeps of every run that absorb each unary whole
 _EARLY_SWEEPS = 10  # sweeps that push with scale 1 (fastest early) before `omega` takes over
 _FLIP_TOL = 1e-12  # ICM keeps a flip only if it gains more than this fraction of the energy
+_RESYNC_SWEEPS = 16  # every so many sweeps u is recomputed as -sum r, so that float64 drift cannot build up
 
 
 def push_fractions(degree: np.ndarray, omega: float) -> np.ndarray:
@@ -116,33 +118,40 @@ def _absorb(ray_cells, e, r, u, share_of, remaining, absorb, shared):
 
 
 @njit(cache=True, inline="always")
-def _write_back(ray_cells, e, r, u, nd):
-    """Store d_e as float32 and give the cell exactly what the edge lost: u + sum r stays 0."""
+def _write_back(ray_cells, e, r, u, belief, nd, kept):
+    """Store d_e as float32, give the cell exactly what the edge lost (u + sum r stays 0) and add
+    what the ray keeps of its min-marginal to the cell's belief; returns the stored value."""
     new = np.float32(nd)
-    u[ray_cells[e]] -= np.float64(new) - np.float64(r[e])
+    cell = ray_cells[e]
+    u[cell] -= np.float64(new) - np.float64(r[e])
     r[e] = new
+    belief[cell] += kept
+    return np.float64(new)
 
 
 @njit(cache=True, inline="always")
-def _ray_outward(ga, f, r, u, share_of, remaining, push, absorb, shared, write, g, q, h, d, mm):
-    """Update ray f pushing sensor -> end; returns the factor's minimum before the push.
+def _ray_outward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, write, g, q, h, d, mm):
+    """Update ray f pushing sensor -> end; returns the factor's minimum before and after the push.
 
     absorb: add each cell's share of u to d (shared: share_of[remaining[k]], and remaining
     is decremented; else all of it). write: push push[k] (a per-cell fraction) of the
-    residual's min-marginal into each cell, store the new r and settle the cells' u (else
-    nothing moves). mm[k]: the residual's min-marginal difference when cell k was pushed
-    (write False: the factor's min-marginals). g, q, h, d: scratch of length n. The flags are
-    literals at every call site, so that numba compiles each variant without branches.
+    residual's min-marginal into each cell, store the new r, settle the cells' u and add the
+    (1 - push) the ray keeps to belief (else nothing moves, and "after" is "before").
+    mm[k]: the residual's min-marginal difference when cell k was pushed (write False: the
+    factor's min-marginals). g, q, h, d: scratch of length n.
 
     In the notation of the module docstring, with y = P(k) + max(0, -d_k) (the best first hit
     before k, cell k left out) and h_k = g(k) + S(k): M_k(1) = min(h_k, y) + d_k and
     M_k(0) = min(y, Q(k)); pushing a fraction w of M_k(1) - M_k(0) gives
-    P(k+1) = min(y, (1 - w) M_k(1) + w M_k(0)).
+    P(k+1) = min(y, (1 - w) M_k(1) + w M_k(0)). A second chain carries the same P from the
+    stored (float32) values, whose last value gives the minimum after the push: the bound,
+    at no extra pass.
     """
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
-    best = ray_energies(ga, f, g)
+    a = ray_energies(ga, f, g)
+    best = a
     s = 0.0
     for k in range(n - 1, -1, -1):
         dk = _absorb(ray_cells, start + k, r, u, share_of, remaining, absorb, shared)
@@ -155,6 +164,7 @@ def _ray_outward(ga, f, r, u, share_of, remaining, push, absorb, shared, write, 
         if dk < 0.0:
             s += dk
     p = _FAR
+    stored = _FAR
     for k in range(n):
         dk = d[k]
         b = max(-dk, 0.0)
@@ -169,22 +179,23 @@ def _ray_outward(ga, f, r, u, share_of, remaining, push, absorb, shared, write, 
         # P(k+1) = min(y, (1 - w) M_k(1) + w M_k(0)), expanded into a min of terms affine in p so
         # that the loop-carried chain is one multiply-add and two min levels
         v = 1.0 - w
-        a = v * (h[k] + dk)
-        p = min(min(p + (b + v * min(dk, 0.0)), a + w * q[k]),
-                min((a + w * b) + w * p, (v * (dk + b) + w * q[k]) + v * p))
-        _write_back(ray_cells, start + k, r, u, dk - w * (m1 - m0))
-    return best
+        a1 = v * (h[k] + dk)
+        p = min(min(p + (b + v * min(dk, 0.0)), a1 + w * q[k]),
+                min((a1 + w * b) + w * p, (v * (dk + b) + w * q[k]) + v * p))
+        nd = _write_back(ray_cells, start + k, r, u, belief, dk - w * (m1 - m0), v * (m1 - m0))
+        stored = min(stored + (b + min(nd, 0.0)), h[k] + nd)
+    return best, (min(a, stored) if write else best)
 
 
 @njit(cache=True, inline="always")
-def _ray_inward(ga, f, r, u, share_of, remaining, push, absorb, shared, g, lead, d, mm):
+def _ray_inward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, g, lead, d, mm):
     """The mirror of `_ray_outward` (always writing): cells are pushed end -> sensor.
 
     The pre-pass keeps lead[k] = min_{m<k} [g(m) + d_m + sum_{m<j<k} min(0, d_j)], the best
     first hit before k with cell k and the cells beyond it left out; pushes only touch those
     beyond, so everything is carried relative to S(k): with qr = Q(k) - S(k),
     M_k(1) - S(k) = min(g(k), lead_k) + d_k and M_k(0) - S(k) = min(lead_k, qr).
-    Returns the factor's minimum before the push.
+    Returns the factor's minimum before and after the push (the latter from the stored values).
     """
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
     start = ray_ptr[f]
@@ -198,55 +209,63 @@ def _ray_inward(ga, f, r, u, share_of, remaining, push, absorb, shared, g, lead,
         best = min(best + min(dk, 0.0), g[k] + dk)
     minimum = min(a, best)
     qr = a
+    stored = a
+    below = 0.0
     for k in range(n - 1, -1, -1):
         dk = d[k]
         lk = lead[k]
         m = min(g[k], lk) + dk - min(lk, qr)
         mm[k] = m
-        nd = dk - push[ray_cells[start + k]] * m
+        w = push[ray_cells[start + k]]
+        nd = dk - w * m
         qr = min(qr - min(nd, 0.0), g[k] + max(nd, 0.0))
-        _write_back(ray_cells, start + k, r, u, nd)
-    return minimum
-
-
-@njit(cache=True, inline="always")
-def _update_ray(ga, f, r, u, share_of, remaining, push, inward, g, q, h, d, mm):
-    """One factor update, dispatched to a variant compiled for its literal flags. Every update
-    absorbs share_of[remaining[k]] of u_k: a sweep of full absorption passes share_of = 1."""
-    if inward:
-        _ray_inward(ga, f, r, u, share_of, remaining, push, True, True, g, q, d, mm)
-    else:
-        _ray_outward(ga, f, r, u, share_of, remaining, push, True, True, True, g, q, h, d, mm)
+        nd32 = _write_back(ray_cells, start + k, r, u, belief, nd, (1.0 - w) * m)
+        stored = min(stored - min(nd32, 0.0), g[k] + max(nd32, 0.0))
+        below += min(nd32, 0.0)
+    return minimum, stored + below
 
 
 # ----------------------------------------------------------------------------------------------
-# Sweeps and the bound
+# Sweeps and the bound, block by block (solvers/rayblocks.py: blocks of a phase touch disjoint
+# cells, so these run on every core with results independent of the thread count)
 # ----------------------------------------------------------------------------------------------
 
-@njit(cache=True)
-def _sweep(ga, max_len, r, u, reverse, inward, push, share_of, remaining):
-    """One pass of factor updates over every ray, in order or in reverse.
+@njit(cache=True, nogil=True)
+def _sweep_blocks(ga, max_len, r, u, belief, part, order, block_ptr, blocks, reverse, inward, push, share_of,
+                  remaining):
+    """Factor updates over every ray of `blocks`, in order or in reverse; part[b] = the sum of
+    block b's factor minima after its updates (the bound's factor side).
 
     inward: push end -> sensor (else sensor -> end). Each factor absorbs share_of[remaining[k]]
-    of u_k, e.g. 1 / (cell k's factors not visited yet); remaining holds every cell's degree on
-    entry and is consumed. Two variants are compiled (a cold first run stays short).
+    of u_k, e.g. 1 / (cell k's factors not visited yet); remaining holds every cell's degree at
+    the sweep's start and is consumed. One compiled variant (a cold first run stays short).
     """
-    n_rays = ga.ray_ptr.shape[0] - 1
     g = np.empty(max_len)
     q = np.empty(max_len)
     h = np.empty(max_len)
     d = np.empty(max_len)
     mm = np.empty(max_len)
-    for t in range(n_rays):
-        f = n_rays - 1 - t if reverse else t
-        _update_ray(ga, f, r, u, share_of, remaining, push, inward, g, q, h, d, mm)
+    for j in range(blocks.shape[0]):
+        b = blocks[blocks.shape[0] - 1 - j] if reverse else blocks[j]
+        lo = block_ptr[b]
+        n = block_ptr[b + 1] - lo
+        total = 0.0
+        for t in range(n):
+            f = order[lo + n - 1 - t] if reverse else order[lo + t]
+            if inward:
+                after = _ray_inward(ga, f, r, u, belief, share_of, remaining, push, True, True, g, q, d, mm)[1]
+            else:
+                after = _ray_outward(ga, f, r, u, belief, share_of, remaining, push, True, True, True,
+                                     g, q, h, d, mm)[1]
+            total += after
+        part[b] = total
 
 
 @njit(cache=True)
-def _sweep_traced(ga, max_len, r, u, reverse, inward, push, share_of, remaining, trail):
-    """`_sweep` that also records D after every factor update (debug, tiny graphs): trail (F + 1,),
-    carried exactly from the change of the factor's minimum and of the touched min(0, u_k)
-    (trail[0] = D before)."""
+def _sweep_traced(ga, max_len, r, u, belief, order, reverse, inward, push, share_of, remaining, trail):
+    """The sweep in `order` on one thread, recording D after every factor update (debug, tiny
+    graphs): trail (F + 1,), carried exactly from the change of the factor's minimum and of the
+    touched min(0, u_k) (trail[0] = D before)."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     n_rays = ray_ptr.shape[0] - 1
     g = np.empty(max_len)
@@ -256,24 +275,24 @@ def _sweep_traced(ga, max_len, r, u, reverse, inward, push, share_of, remaining,
     mm = np.empty(max_len)
     unused = np.zeros(1, dtype=np.int32)
     for t in range(n_rays):
-        f = n_rays - 1 - t if reverse else t
-        change = -_ray_outward(ga, f, r, u, share_of, unused, push, False, False, False, g, q, h, d, mm)
+        f = order[n_rays - 1 - t] if reverse else order[t]
+        change = -_ray_outward(ga, f, r, u, belief, share_of, unused, push, False, False, False, g, q, h, d, mm)[0]
         for e in range(ray_ptr[f], ray_ptr[f + 1]):
             change -= min(u[ray_cells[e]], 0.0)
-        _update_ray(ga, f, r, u, share_of, remaining, push, inward, g, q, h, d, mm)
-        change += _ray_outward(ga, f, r, u, share_of, unused, push, False, False, False, g, q, h, d, mm)
+        if inward:
+            _ray_inward(ga, f, r, u, belief, share_of, remaining, push, True, True, g, q, d, mm)
+        else:
+            _ray_outward(ga, f, r, u, belief, share_of, remaining, push, True, True, True, g, q, h, d, mm)
+        change += _ray_outward(ga, f, r, u, belief, share_of, unused, push, False, False, False, g, q, h, d, mm)[0]
         for e in range(ray_ptr[f], ray_ptr[f + 1]):
             change += min(u[ray_cells[e]], 0.0)
         trail[t + 1] = trail[t] + change
 
 
-@njit(cache=True)
-def _bound(ga, max_len, r, u, belief):
-    """D(r), with u = -sum_f r_fk recomputed in float64 (u is overwritten: drift is dropped).
-
-    belief[k] = u_k + sum_f (min-marginal difference of ray f's residual at k): what the whole
-    reparametrised model says about x_k, for decoding.
-    """
+@njit(cache=True, nogil=True)
+def _bound_blocks(ga, max_len, r, u, belief, part, order, block_ptr, blocks):
+    """The factor side of D(r) per block (part[b]) and, scattered into u and belief (zeroed by
+    the caller), -sum_f r_fk and the sum of the factors' min-marginal differences at each cell."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     g = np.empty(max_len)
     q = np.empty(max_len)
@@ -281,71 +300,125 @@ def _bound(ga, max_len, r, u, belief):
     d = np.empty(max_len)
     mm = np.empty(max_len)
     unused = np.zeros(1, dtype=np.int32)
+    for j in range(blocks.shape[0]):
+        b = blocks[j]
+        total = 0.0
+        for t in range(block_ptr[b], block_ptr[b + 1]):
+            f = order[t]
+            start = ray_ptr[f]
+            total += _ray_outward(ga, f, r, u, belief, q, unused, q, False, False, False, g, q, h, d, mm)[0]
+            for k in range(ray_ptr[f + 1] - start):
+                cell = ray_cells[start + k]
+                u[cell] -= np.float64(r[start + k])
+                belief[cell] += mm[k]
+        part[b] = total
+
+
+@njit(cache=True, nogil=True)
+def _count_blocks(ray_ptr, ray_cells, order, block_ptr, blocks, degree):
+    """degree[k] += rays of `blocks` through cell k."""
+    for j in range(blocks.shape[0]):
+        b = blocks[j]
+        for t in range(block_ptr[b], block_ptr[b + 1]):
+            f = order[t]
+            for e in range(ray_ptr[f], ray_ptr[f + 1]):
+                degree[ray_cells[e]] += 1
+
+
+def unary_term(u: np.ndarray) -> float:
+    """sum_k min(0, u_k): the cells' side of D."""
+    return float(np.minimum(u, 0.0).sum())
+
+
+class _Blocks:
+    """A graph's ray blocks (`rayblocks.plan_blocks`) and the workers that sweep them."""
+
+    def __init__(self, graph, workers: Workers):
+        self.plan = plan_blocks(graph)
+        self.workers = workers
+        self.bins = self.plan.bins(workers.threads)
+        self.part = np.zeros(self.plan.block_edges.shape[0], dtype=np.float64)
+
+    def run(self, kernel, reverse: bool = False) -> None:
+        """kernel(blocks) over every phase, in order (reverse: backward)."""
+        for p in (range(len(self.bins) - 1, -1, -1) if reverse else range(len(self.bins))):
+            self.workers.run(kernel, self.bins[p])
+
+    def factor_total(self) -> float:
+        """The sum of the blocks' parts, in block order (the same for every thread count)."""
+        return float(self.part.sum())
+
+
+def _exact_bound(blocks: _Blocks, ga, max_len, r, u, belief) -> float:
+    """D(r), with u = -sum_f r_fk recomputed in float64 (drift in the swept u is dropped); belief
+    as the sweeps leave it."""
     u[:] = 0.0
     belief[:] = 0.0
-    total = 0.0
-    for f in range(ray_ptr.shape[0] - 1):
-        start = ray_ptr[f]
-        total += _ray_outward(ga, f, r, u, q, unused, q, False, False, False, g, q, h, d, mm)
-        for k in range(ray_ptr[f + 1] - start):
-            cell = ray_cells[start + k]
-            u[cell] -= np.float64(r[start + k])
-            belief[cell] += mm[k]
-    for i in range(u.shape[0]):
-        belief[i] += u[i]
-        if u[i] < 0.0:
-            total += u[i]
-    return total
+    plan = blocks.plan
+    blocks.run(lambda bl: _bound_blocks(ga, max_len, r, u, belief, blocks.part, plan.order, plan.block_ptr, bl))
+    belief += u
+    return blocks.factor_total() + unary_term(u)
 
 
 # ----------------------------------------------------------------------------------------------
 # Primal: decode, then iterated conditional modes
 # ----------------------------------------------------------------------------------------------
 
-@njit(cache=True)
-def _decode(belief, observed, labels):
-    """Occupied where the reparametrised model prefers it; cells no ray saw stay free."""
-    for i in range(belief.shape[0]):
-        labels[i] = 1 if (observed[i] and belief[i] < 0.0) else 0
-
-
-@njit(cache=True)
-def _screen(ga, max_len, x, count, first, gain):
+@njit(cache=True, nogil=True)
+def _screen_blocks(ga, max_len, x, count, first, gain, order, block_ptr, blocks):
     """Energy change of flipping each cell alone, for all cells in one ray-major pass.
 
     Also refreshes count[f] (occupied cells of ray f) and first[f] (position of the first one,
     n if none). Only a ray's cells up to its first occupied one can change its energy: turning
     on a cell before it moves the first hit there, turning off the first one moves it to the
-    second. gain (N,) is overwritten.
+    second. gain (N,) is zeroed by the caller.
     """
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
     g = np.empty(max_len)
-    gain[:] = 0.0
-    for f in range(ray_ptr.shape[0] - 1):
-        start = ray_ptr[f]
-        n = ray_ptr[f + 1] - start
-        a = ray_energies(ga, f, g)
-        fm = n
-        sm = n
-        cnt = 0
-        for k in range(n):
-            if x[ray_cells[start + k]] != 0:
-                if cnt == 0:
-                    fm = k
-                elif cnt == 1:
-                    sm = k
-                cnt += 1
-        count[f] = cnt
-        first[f] = fm
-        now = g[fm] if fm < n else a
-        for k in range(fm):
-            gain[ray_cells[start + k]] += g[k] - now
-        if fm < n:
-            gain[ray_cells[start + fm]] += (g[sm] if sm < n else a) - now
+    for j in range(blocks.shape[0]):
+        b = blocks[j]
+        for t in range(block_ptr[b], block_ptr[b + 1]):
+            f = order[t]
+            start = ray_ptr[f]
+            n = ray_ptr[f + 1] - start
+            a = ray_energies(ga, f, g)
+            fm = n
+            sm = n
+            cnt = 0
+            for k in range(n):
+                if x[ray_cells[start + k]] != 0:
+                    if cnt == 0:
+                        fm = k
+                    elif cnt == 1:
+                        sm = k
+                    cnt += 1
+            count[f] = cnt
+            first[f] = fm
+            now = g[fm] if fm < n else a
+            for k in range(fm):
+                gain[ray_cells[start + k]] += g[k] - now
+            if fm < n:
+                gain[ray_cells[start + fm]] += (g[sm] if sm < n else a) - now
 
 
 @njit(cache=True)
-def _flip_candidates(ga, cell_ptr, cell_edges, slot_ray, x, count, first, new_first, candidates, tol):
+def _gather(ray_ptr, ray_cells, slot, cand_ptr, slot_ray, slot_pos):
+    """For each candidate cell c (slot[cell] = c, else -1): its rays and the cell's position on
+    each, in ray order, into slot_ray/slot_pos[cand_ptr[c]:cand_ptr[c + 1]] (a transpose of the
+    candidates alone: no edge-sized array is kept)."""
+    fill = cand_ptr[:-1].copy()
+    for f in range(ray_ptr.shape[0] - 1):
+        start = ray_ptr[f]
+        for e in range(start, ray_ptr[f + 1]):
+            c = slot[ray_cells[e]]
+            if c >= 0:
+                slot_ray[fill[c]] = f
+                slot_pos[fill[c]] = e - start
+                fill[c] += 1
+
+
+@njit(cache=True)
+def _flip_candidates(ga, candidates, cand_ptr, slot_ray, slot_pos, x, count, first, new_first, tol):
     """Sequential single-cell ICM over `candidates`: each flip is re-evaluated exactly and kept
     when it lowers the energy by more than tol. Returns (flips, energy change)."""
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
@@ -353,14 +426,14 @@ def _flip_candidates(ga, cell_ptr, cell_edges, slot_ray, x, count, first, new_fi
     total = 0.0
     for t in range(candidates.shape[0]):
         i = candidates[t]
-        lo = cell_ptr[i]
-        hi = cell_ptr[i + 1]
+        lo = cand_ptr[t]
+        hi = cand_ptr[t + 1]
         turn_on = x[i] == 0
         de = 0.0
         for s in range(lo, hi):
             f = slot_ray[s]
             start = ray_ptr[f]
-            p = cell_edges[s] - start
+            p = slot_pos[s]
             fm = first[f]
             nf = fm
             if turn_on:
@@ -399,33 +472,48 @@ def _stats_energy(ga, first):
 
 
 class _Polisher:
-    """ICM over the ray factors: screen every cell in one ray-major pass, then flip the
-    promising ones one at a time with exact bookkeeping (the screen's gains go stale as
+    """ICM over the ray factors: screen every cell in one ray-major pass (on every core), then
+    flip the promising ones one at a time with exact bookkeeping (the screen's gains go stale as
     cells flip; the exact check does not)."""
 
-    def __init__(self, graph, ga: tuple):
+    def __init__(self, graph, ga: tuple, blocks: _Blocks, degree: np.ndarray):
         self.ga = ga
+        self.graph = graph
+        self.blocks = blocks
+        self.degree = degree
         self.max_len = max(1, int(max_ray_length(graph.ray_ptr)))
-        self.cell_ptr, self.cell_edges = graph.transpose()
-        edge_ray = np.repeat(np.arange(graph.n_rays, dtype=np.int32), np.diff(graph.ray_ptr))
-        self.slot_ray = edge_ray[self.cell_edges]  # ray of every edge, in the transpose's order
-        self.count = np.zeros(graph.n_rays, dtype=np.int64)
-        self.first = np.zeros(graph.n_rays, dtype=np.int64)
+        self.count = np.zeros(graph.n_rays, dtype=np.int32)
+        self.first = np.zeros(graph.n_rays, dtype=np.int32)
         self.gain = np.zeros(graph.n_cells, dtype=np.float64)
-        degree = np.diff(self.cell_ptr)
-        self.new_first = np.zeros(max(1, int(degree.max(initial=0))), dtype=np.int64)
+        self.slot = np.full(graph.n_cells, -1, dtype=np.int32)
+        self.new_first = np.zeros(max(1, int(degree.max(initial=0))), dtype=np.int32)
+
+    def screen(self, labels: np.ndarray) -> None:
+        """gain, count and first for `labels`."""
+        plan = self.blocks.plan
+        self.gain[:] = 0.0
+        self.blocks.run(lambda bl: _screen_blocks(self.ga, self.max_len, labels, self.count, self.first, self.gain,
+                                                  plan.order, plan.block_ptr, bl))
 
     def polish(self, labels: np.ndarray, passes: int) -> float:
         """Improve `labels` in place by up to `passes` rounds of screening and flips; returns their energy."""
         for _ in range(max(1, passes)):
-            _screen(self.ga, self.max_len, labels, self.count, self.first, self.gain)
+            self.screen(labels)
             if passes == 0:
                 break
             energy = float(_stats_energy(self.ga, self.first))
+            tol = _FLIP_TOL * max(1.0, abs(energy))
             # no early exit on an empty list: one code path, compiled on any graph (solvers.compile_kernels)
-            candidates = np.flatnonzero(self.gain < -_FLIP_TOL * max(1.0, abs(energy))).astype(np.int64)
-            flips, _ = _flip_candidates(self.ga, self.cell_ptr, self.cell_edges, self.slot_ray, labels, self.count,
-                                        self.first, self.new_first, candidates, _FLIP_TOL * max(1.0, abs(energy)))
+            candidates = np.flatnonzero(self.gain < -tol).astype(np.int32)
+            cand_ptr = np.zeros(candidates.shape[0] + 1, dtype=np.int64)
+            np.cumsum(self.degree[candidates], out=cand_ptr[1:])
+            slot_ray = np.empty(int(cand_ptr[-1]), dtype=np.int32)
+            slot_pos = np.empty(int(cand_ptr[-1]), dtype=np.int32)
+            self.slot[candidates] = np.arange(candidates.shape[0], dtype=np.int32)
+            _gather(self.graph.ray_ptr, self.graph.ray_cells, self.slot, cand_ptr, slot_ray, slot_pos)
+            self.slot[candidates] = -1
+            flips, _ = _flip_candidates(self.ga, candidates, cand_ptr, slot_ray, slot_pos, labels, self.count,
+                                        self.first, self.new_first, tol)
             if flips == 0:
                 break
         return float(_stats_energy(self.ga, self.first))
@@ -451,38 +539,54 @@ def warm_reparam(graph, state: dict) -> np.ndarray:
     return warm_edge_values(graph, state, "reparam")
 
 
+def cell_degree(graph, blocks: _Blocks) -> np.ndarray:
+    """(N,) int32 rays through each cell, counted block by block on every core."""
+    degree = np.zeros(graph.n_cells, dtype=np.int32)
+    plan = blocks.plan
+    blocks.run(lambda bl: _count_blocks(graph.ray_ptr, graph.ray_cells, plan.order, plan.block_ptr, bl, degree))
+    return degree
+
+
 def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = None, *,
-          callback: Callback = None, init_state: dict | None = None, trail: list | None = None) -> Result:
+          callback: Callback = None, init_state: dict | None = None, trail: list | None = None,
+          threads: int | None = None) -> Result:
     """Block-coordinate ascent on the ray dual; `Result.bound` is a certified lower bound.
 
-    One iteration is one sweep over every ray (alternately forward and backward), then the
-    exact bound, the decoded labels and `icm_passes` ICM passes. Stops by `stop` (sweeps,
-    CPU time, gap (best energy - best bound) <= gap_tol * |energy|, convergence).
-    omega: scale of the push fractions omega (1 - 1/degree) (`push_fractions`) from sweep
-    10 on (the first 10 push with scale 1): smaller climbs slower and stalls later. On the
-    cave world 0.8 suits PCSM; GSM does better with about 0.5.
+    One iteration is one sweep over every ray (alternately forward and backward), which also
+    yields the bound and the beliefs, then the decoded labels and `icm_passes` ICM passes. Stops
+    by `stop` (sweeps, CPU time, gap (best energy - best bound) <= gap_tol * |energy|,
+    convergence). omega: scale of the push fractions omega (1 - 1/degree) (`push_fractions`)
+    from sweep 10 on (the first 10 push with scale 1): smaller climbs slower and stalls later.
+    On the cave world 0.8 suits PCSM; GSM does better with about 0.5.
+    threads: workers (default numba's thread count); the result is the same for every count.
     trail: debug (tiny graphs): if a list, each sweep appends an (F + 1,) array of D before
     and after every single factor update. The solver is deterministic.
     """
     options = SRMPOptions() if options is None else options
     omega, icm_passes = options.omega, options.icm_passes
     tracer = Tracer(stop, options, callback=callback)
+    with Workers(threads) as workers:
+        return _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers)
+
+
+def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) -> Result:
     ga = graph_args(graph, model)
     max_len = max(1, int(max_ray_length(graph.ray_ptr)))
     n_cells, n_rays = graph.n_cells, graph.n_rays
+    blocks = _Blocks(graph, workers)
+    plan = blocks.plan
     r = warm_reparam(graph, init_state) if init_state else np.zeros(graph.n_edges, dtype=np.float32)
     u = np.zeros(n_cells, dtype=np.float64)
     belief = np.zeros(n_cells, dtype=np.float64)
-    # A warm start's bound (which also sets u = -sum r); a cold start's r and u are 0, and its first
-    # sweep can only raise the bound, so that pass is skipped (a fifth of the first iteration).
-    bound0 = float(_bound(ga, max_len, r, u, belief)) if init_state else -math.inf
-    degree = np.diff(graph.cell_ptr).astype(np.int32)
+    # A warm start's bound (which also sets u = -sum r); a cold start's r and u are 0.
+    bound0 = _exact_bound(blocks, ga, max_len, r, u, belief) if init_state else -math.inf
+    degree = cell_degree(graph, blocks)
     observed = degree > 0
     share_of = 1.0 / np.maximum(np.arange(int(degree.max(initial=0)) + 1, dtype=np.float64), 1.0)
     whole = np.ones_like(share_of)  # full absorption: every factor takes all of u_k
     remaining = np.empty(n_cells, dtype=np.int32)
     early, late = push_fractions(degree, 1.0), push_fractions(degree, omega)
-    polisher = _Polisher(graph, ga)
+    polisher = _Polisher(graph, ga, blocks, degree)
     labels = np.zeros(n_cells, dtype=np.uint8)
     best_labels = np.zeros(n_cells, dtype=np.uint8)
     best_energy = math.inf
@@ -499,25 +603,30 @@ def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = 
         reverse = iteration % 2 == 1
         shared = iteration >= _FULL_SWEEPS
         inward = reverse or not shared
+        if iteration and iteration % _RESYNC_SWEEPS == 0:
+            _exact_bound(blocks, ga, max_len, r, u, belief)  # u = -sum r again: float64 drift dropped
         remaining[:] = degree
-        steps = np.zeros(n_rays + 1 if trail is not None else 0)
-        if trail is not None:
-            steps[0] = float(_bound(ga, max_len, r, u, belief))
-        t0 = time.process_time()
+        belief[:] = 0.0
         push = early if iteration < _EARLY_SWEEPS else late
         shares = share_of if shared else whole
+        t0 = time.process_time()
         if trail is not None:
-            _sweep_traced(ga, max_len, r, u, reverse, inward, push, shares, remaining, steps)
-        else:
-            _sweep(ga, max_len, r, u, reverse, inward, push, shares, remaining)
-        sweep_seconds.append(time.process_time() - t0)
-        if trail is not None:
+            steps = np.zeros(n_rays + 1)
+            steps[0] = _exact_bound(blocks, ga, max_len, r, u, belief)
+            belief[:] = 0.0
+            # a copy of the sweep run one ray at a time, measuring D after each; the real sweep follows
+            rc, uc, bc, rem = r.copy(), u.copy(), belief.copy(), remaining.copy()
+            _sweep_traced(ga, max_len, rc, uc, bc, plan.order, reverse, inward, push, shares, rem, steps)
             trail.append(steps)
+        blocks.run(lambda bl: _sweep_blocks(ga, max_len, r, u, belief, blocks.part, plan.order, plan.block_ptr,
+                                            bl, reverse, inward, push, shares, remaining), reverse)
+        bound = blocks.factor_total() + unary_term(u)
+        belief += u
+        sweep_seconds.append(time.process_time() - t0)
         iteration += 1
-        bound = float(_bound(ga, max_len, r, u, belief))
         bounds.append(bound)
         best_bound = max(best_bound, bound)
-        _decode(belief, observed, labels)
+        np.logical_and(observed, belief < 0.0, out=labels.view(np.bool_))
         e = polisher.polish(labels, icm_passes)
         if e < best_energy:
             best_energy = e
@@ -527,7 +636,7 @@ def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = 
     state = {"reparam": r, "unary": u, "labels": best_labels.copy(), **edge_signature(graph)}
     edges_per_s = [graph.n_edges / s for s in sweep_seconds if s > 0]
     info = {"sweeps": iteration, "stopped_by": tracer.stopped_by, "omega": omega, "icm_passes": icm_passes,
-            "warm_start": warm,
+            "warm_start": warm, "threads": workers.threads, "strip_width": plan.width,
             "initial_bound": bound0 if warm else None, "bounds": bounds, "sweep_seconds": sweep_seconds,
             "edges_per_second_median": float(np.median(edges_per_s)) if edges_per_s else math.nan}
     return Result(method="srmp", labels=best_labels, energy=float(best_energy), bound=best_bound,

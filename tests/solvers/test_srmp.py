@@ -51,9 +51,11 @@ def random_differences(n: int, rng) -> np.ndarray:
 
 @njit
 def _run_ray(ga, r, inward, omega, write):
-    """One update of ray 0 with nothing to absorb (u = 0), pushing omega of each min-marginal."""
+    """One update of ray 0 with nothing to absorb (u = 0), pushing omega of each min-marginal:
+    (minimum before, minimum after, min-marginals, u, belief)."""
     n = ga[1][1] - ga[1][0]
     u = np.zeros(n)
+    belief = np.zeros(n)
     push = np.full(n, omega)
     g = np.empty(n)
     q = np.empty(n)
@@ -62,12 +64,12 @@ def _run_ray(ga, r, inward, omega, write):
     mm = np.empty(n)
     rem = np.zeros(1, dtype=np.int32)
     if not write:
-        v = srmp._ray_outward(ga, 0, r, u, q, rem, push, False, False, False, g, q, h, d, mm)
+        v = srmp._ray_outward(ga, 0, r, u, belief, q, rem, push, False, False, False, g, q, h, d, mm)
     elif inward:
-        v = srmp._ray_inward(ga, 0, r, u, q, rem, push, False, False, g, q, d, mm)
+        v = srmp._ray_inward(ga, 0, r, u, belief, q, rem, push, False, False, g, q, d, mm)
     else:
-        v = srmp._ray_outward(ga, 0, r, u, q, rem, push, False, False, True, g, q, h, d, mm)
-    return v, mm, u
+        v = srmp._ray_outward(ga, 0, r, u, belief, q, rem, push, False, False, True, g, q, h, d, mm)
+    return v[0], v[1], mm, u, belief
 
 
 @pytest.mark.parametrize("kind", ["pcsm", "gsm"])
@@ -78,8 +80,8 @@ def test_min_marginals_and_minimum_match_brute_force(kind):
         ga, g, a = one_ray(MODELS[kind], n, bool(rng.random() < 0.7), rng)
         d = random_differences(n, rng)
         want, minimum = brute_min_marginals(g, a, d.astype(np.float64))
-        v, mm, _ = _run_ray(ga, d.copy(), False, 0.0, False)
-        assert v == pytest.approx(minimum, rel=1e-12, abs=1e-9)
+        v, after, mm, _, _ = _run_ray(ga, d.copy(), False, 0.0, False)
+        assert v == pytest.approx(minimum, rel=1e-12, abs=1e-9) and after == v
         np.testing.assert_allclose(mm, want, rtol=1e-12, atol=1e-9)
         out = np.empty(n)  # the shared kernel agrees
         work = np.empty(2 * n + 2)
@@ -99,7 +101,7 @@ def test_sequential_push_matches_brute_force_and_keeps_the_bound(kind, inward):
         omega = float(rng.choice([1.0, 1.0, 0.0, 0.3, 0.5, 0.9]))
         full = omega == 1.0
         r = d.copy()
-        _, mm, u = _run_ray(ga, r, inward, omega, True)
+        before_push, after_push, mm, u, belief = _run_ray(ga, r, inward, omega, True)
         residual = d.astype(np.float64).copy()
         pushed = np.empty(n)
         for k in (range(n - 1, -1, -1) if inward else range(n)):
@@ -112,6 +114,11 @@ def test_sequential_push_matches_brute_force_and_keeps_the_bound(kind, inward):
         after = brute_min_marginals(g, a, r.astype(np.float64))[1] + np.minimum(u, 0.0).sum()
         rounding = n * 2.0 ** -23 * max(1.0, abs(before), float(np.abs(d).max()), float(np.abs(r).max()))  # float32 r
         assert after >= before - rounding
+        # the minima the update returns: before its push, and after it from the stored float32 r
+        assert before_push == pytest.approx(before, rel=1e-12, abs=1e-9)
+        assert after_push == pytest.approx(brute_min_marginals(g, a, r.astype(np.float64))[1], rel=1e-12, abs=1e-9)
+        # the belief: what the ray keeps of each min-marginal it pushed
+        np.testing.assert_allclose(belief, (1.0 - omega) * pushed, rtol=1e-9, atol=1e-6)
         if full:
             assert after == pytest.approx(before, abs=rounding)
 
@@ -196,16 +203,22 @@ def test_reparametrisation_identity_holds_through_the_sweeps():
     max_len = int(factors.max_ray_length(graph.ray_ptr))
     r = np.zeros(graph.n_edges, dtype=np.float32)
     u = np.zeros(graph.n_cells)
-    degree = np.diff(graph.cell_ptr).astype(np.int32)
+    belief = np.zeros(graph.n_cells)
+    degree = np.bincount(graph.ray_cells, minlength=graph.n_cells).astype(np.int32)
     share_of = 1.0 / np.maximum(np.arange(degree.max() + 1, dtype=np.float64), 1.0)
     remaining = np.empty(graph.n_cells, dtype=np.int32)
-    for sweep in range(8):
-        remaining[:] = degree
-        push = srmp.push_fractions(degree, 0.7 if sweep > 4 else 1.0)
-        shares = share_of if sweep >= 2 else np.ones_like(share_of)  # the first two absorb u whole
-        srmp._sweep(ga, max_len, r, u, sweep % 2 == 1, sweep % 2 == 1 or sweep < 2, push, shares, remaining)
-        assert identity_residual(graph, r, u) <= 1e-9 * max(1.0, float(np.abs(r).max()))
-        assert np.all(remaining == 0)
+    with srmp.Workers(2) as workers:
+        blocks = srmp._Blocks(graph, workers)
+        plan = blocks.plan
+        for sweep in range(8):
+            remaining[:] = degree
+            push = srmp.push_fractions(degree, 0.7 if sweep > 4 else 1.0)
+            shares = share_of if sweep >= 2 else np.ones_like(share_of)  # the first two absorb u whole
+            blocks.run(lambda bl: srmp._sweep_blocks(ga, max_len, r, u, belief, blocks.part, plan.order,
+                                                     plan.block_ptr, bl, sweep % 2 == 1, sweep % 2 == 1 or sweep < 2,
+                                                     push, shares, remaining), sweep % 2 == 1)
+            assert identity_residual(graph, r, u) <= 1e-9 * max(1.0, float(np.abs(r).max()))
+            assert np.all(remaining == 0)
     # ... and so the energy decomposes exactly over the reparametrised terms, for every labelling
     for x in all_labellings(graph.n_cells)[:: 7]:
         split = float(u @ x)
@@ -280,10 +293,12 @@ def test_icm_screen_matches_brute_force_flips():
         model = MODELS[kind]
         graph = random_graph(rng, 8, 7)
         ga = graph_args(graph, model)
-        polisher = srmp._Polisher(graph, ga)
+        workers = srmp.Workers(1)
+        degree = np.bincount(graph.ray_cells, minlength=graph.n_cells).astype(np.int32)
+        polisher = srmp._Polisher(graph, ga, srmp._Blocks(graph, workers), degree)
         for _ in range(5):
             x = (rng.random(graph.n_cells) < 0.4).astype(np.uint8)
-            srmp._screen(ga, polisher.max_len, x, polisher.count, polisher.first, polisher.gain)
+            polisher.screen(x)
             base = energy(graph, model, x)
             for i in range(graph.n_cells):
                 y = x.copy()
@@ -292,3 +307,29 @@ def test_icm_screen_matches_brute_force_flips():
             polished = x.copy()
             e = polisher.polish(polished, 3)
             assert e == pytest.approx(energy(graph, model, polished)) and e <= base + 1e-9
+
+
+def test_threads_give_the_same_run_and_a_valid_bound():
+    """The blocks of a phase touch disjoint cells: 1 and 2 workers give the same run, bit for bit,
+    and the bound carried through the sweep is D(r) recomputed from r alone."""
+    from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.grid import GridSpec
+    from slam_ogm.raytrace import trace_rays
+
+    scans = simulate("cave", seconds=6, seed=2, progress=False)
+    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.1))
+    model = SensorModel()
+    runs = [srmp.solve(graph, model, SRMPOptions(), Stop(max_iters=6, converge_tol=0.0), threads=t) for t in (1, 2, 2)]
+    assert max(np.diff(srmp.plan_blocks(graph).phase_ptr)) >= 2  # the 2-worker runs do run blocks at once
+    one = runs[0]
+    for other in runs[1:]:
+        np.testing.assert_array_equal(one.state["reparam"], other.state["reparam"])
+        np.testing.assert_array_equal(one.labels, other.labels)
+        np.testing.assert_array_equal(one.trace[:, 2:], other.trace[:, 2:])
+    assert np.all(np.diff(one.info["bounds"]) >= 0)
+    assert one.bound <= one.energy
+    ga = graph_args(graph, model)
+    with srmp.Workers(2) as workers:
+        exact = srmp._exact_bound(srmp._Blocks(graph, workers), ga, int(factors.max_ray_length(graph.ray_ptr)),
+                                  one.state["reparam"], np.zeros(graph.n_cells), np.zeros(graph.n_cells))
+    assert one.info["bounds"][-1] == pytest.approx(exact, rel=1e-9)
