@@ -77,9 +77,14 @@ def _plan(boxes, lengths, width, y_first, stride, key, write):
         if write:
             key[f] = k
     cost = 0.0
-    for p in range(_PHASES):
-        cost += max(loads[p].sum() / _PLAN_THREADS, loads[p].max())
-    return cost + loads[_PHASES].sum()
+    for p in range(_PHASES + 1):
+        total = 0.0
+        largest = 0.0
+        for s in range(stride):
+            total += loads[p, s]
+            largest = max(largest, loads[p, s])
+        cost += max(total / _PLAN_THREADS, largest) if p < _PHASES else total
+    return cost
 
 
 @dataclass(frozen=True)

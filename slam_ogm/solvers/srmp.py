@@ -76,7 +76,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..factors import edge_signature, first_hit_energy, graph_args, max_ray_length, ray_energies, warm_edge_values
+from ..factors import edge_signature, graph_args, max_ray_length, theta_first_hit, warm_edge_values
 from .base import Callback, Options, Result, Stop, Tracer, option
 from .rayblocks import Workers, plan_blocks
 
@@ -118,39 +118,72 @@ def _absorb(ray_cells, e, r, u, share_of, remaining, absorb, shared):
 
 
 @njit(cache=True, inline="always")
-def _write_back(ray_cells, e, r, u, belief, nd, kept):
-    """Store d_e as float32, give the cell exactly what the edge lost (u + sum r stays 0) and add
-    what the ray keeps of its min-marginal to the cell's belief; returns the stored value."""
+def _write_back(ray_cells, e, r, u, nd):
+    """Store d_e as float32 and give the cell exactly what the edge lost (u + sum r stays 0);
+    returns the stored value."""
     new = np.float32(nd)
-    cell = ray_cells[e]
-    u[cell] -= np.float64(new) - np.float64(r[e])
+    u[ray_cells[e]] -= np.float64(new) - np.float64(r[e])
     r[e] = new
-    belief[cell] += kept
     return np.float64(new)
 
 
 @njit(cache=True, inline="always")
+def _final_marginal(g, lead, d, qr):
+    """The residual's min-marginal difference at a cell from the best first hit before it (lead),
+    after it relative to the suffix (qr), its own first-hit energy g and value d."""
+    return min(g, lead) + d - min(lead, qr)
+
+
+# The model's theta compiled once as a function (factors.theta_first_hit is inline="always"):
+# inlined at every call site, it is compiled once per site, a second or more each, most of a
+# cold first run. Only the table loop, the hot one, inlines it (a call there costs 2.5x).
+_theta = njit(cache=True, nogil=True)(theta_first_hit.py_func)
+
+
+@njit(cache=True, nogil=True)
+def _ray_table(ga, f, g):
+    """`factors.ray_energies` with one inlined copy of theta: g[0:n] and A_f."""
+    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale = ga
+    start = ray_ptr[f]
+    n = ray_ptr[f + 1] - start
+    h = hit[f]
+    z = ray_range[f]
+    for m in range(n):
+        g[m] = theta_first_hit(params, h, z, ray_dist[start + m], dist_scale, n, m)
+    return _theta(params, h, z, ray_dist[start], dist_scale, n, n)
+
+
+@njit(cache=True, nogil=True)
+def _first_hit(ga, f, m):
+    """`factors.first_hit_energy` over the shared `_theta`."""
+    start = ga.ray_ptr[f]
+    n = ga.ray_ptr[f + 1] - start
+    dist = ga.ray_dist[start + m] if m < n else ga.ray_dist[start]
+    return _theta(ga.params, ga.hit[f], ga.ray_range[f], dist, ga.dist_scale, n, m)
+
+
+@njit(cache=True, nogil=True)
 def _ray_outward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, write, g, q, h, d, mm):
     """Update ray f pushing sensor -> end; returns the factor's minimum before and after the push.
 
     absorb: add each cell's share of u to d (shared: share_of[remaining[k]], and remaining
     is decremented; else all of it). write: push push[k] (a per-cell fraction) of the
     residual's min-marginal into each cell, store the new r, settle the cells' u and add the
-    (1 - push) the ray keeps to belief (else nothing moves, and "after" is "before").
+    min-marginals of the updated factor to belief (else nothing moves, "after" is "before").
     mm[k]: the residual's min-marginal difference when cell k was pushed (write False: the
     factor's min-marginals). g, q, h, d: scratch of length n.
 
     In the notation of the module docstring, with y = P(k) + max(0, -d_k) (the best first hit
     before k, cell k left out) and h_k = g(k) + S(k): M_k(1) = min(h_k, y) + d_k and
     M_k(0) = min(y, Q(k)); pushing a fraction w of M_k(1) - M_k(0) gives
-    P(k+1) = min(y, (1 - w) M_k(1) + w M_k(0)). A second chain carries the same P from the
-    stored (float32) values, whose last value gives the minimum after the push: the bound,
-    at no extra pass.
+    P(k+1) = min(y, (1 - w) M_k(1) + w M_k(0)). A second chain carries the best first hit
+    before k in the stored (float32) values, and a backward pass over them gives the updated
+    factor's minimum (the bound) and min-marginals (the beliefs): no separate pass over r.
     """
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
-    a = ray_energies(ga, f, g)
+    a = _ray_table(ga, f, g)
     best = a
     s = 0.0
     for k in range(n - 1, -1, -1):
@@ -164,7 +197,7 @@ def _ray_outward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared,
         if dk < 0.0:
             s += dk
     p = _FAR
-    stored = _FAR
+    ahead = _FAR  # the best first hit before k in the pushed (stored) values: min-marginals after the update
     for k in range(n):
         dk = d[k]
         b = max(-dk, 0.0)
@@ -182,12 +215,24 @@ def _ray_outward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared,
         a1 = v * (h[k] + dk)
         p = min(min(p + (b + v * min(dk, 0.0)), a1 + w * q[k]),
                 min((a1 + w * b) + w * p, (v * (dk + b) + w * q[k]) + v * p))
-        nd = _write_back(ray_cells, start + k, r, u, belief, dk - w * (m1 - m0), v * (m1 - m0))
-        stored = min(stored + (b + min(nd, 0.0)), h[k] + nd)
-    return best, (min(a, stored) if write else best)
+        nd = _write_back(ray_cells, start + k, r, u, dk - w * (m1 - m0))
+        d[k] = nd
+        h[k] = ahead
+        ahead = min(ahead + min(nd, 0.0), g[k] + nd)
+    if not write:
+        return best, best
+    # a backward pass over the stored values: the factor's minimum and min-marginals after the push
+    qr = a
+    below = 0.0
+    for k in range(n - 1, -1, -1):
+        nd = d[k]
+        belief[ray_cells[start + k]] += _final_marginal(g[k], h[k], nd, qr)
+        qr = min(qr - min(nd, 0.0), g[k] + max(nd, 0.0))
+        below += min(nd, 0.0)
+    return best, qr + below
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True)
 def _ray_inward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, g, lead, d, mm):
     """The mirror of `_ray_outward` (always writing): cells are pushed end -> sensor.
 
@@ -195,12 +240,13 @@ def _ray_inward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, 
     first hit before k with cell k and the cells beyond it left out; pushes only touch those
     beyond, so everything is carried relative to S(k): with qr = Q(k) - S(k),
     M_k(1) - S(k) = min(g(k), lead_k) + d_k and M_k(0) - S(k) = min(lead_k, qr).
-    Returns the factor's minimum before and after the push (the latter from the stored values).
+    Returns the factor's minimum before and after the push (the latter from the stored values)
+    and adds the updated factor's min-marginals to belief.
     """
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
-    a = ray_energies(ga, f, g)
+    a = _ray_table(ga, f, g)
     best = _FAR
     for k in range(n):
         dk = _absorb(ray_cells, start + k, r, u, share_of, remaining, absorb, shared)
@@ -209,19 +255,26 @@ def _ray_inward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, 
         best = min(best + min(dk, 0.0), g[k] + dk)
     minimum = min(a, best)
     qr = a
-    stored = a
+    stored = a  # qr in the pushed (stored) values: the minimum and min-marginals after the update
     below = 0.0
     for k in range(n - 1, -1, -1):
         dk = d[k]
         lk = lead[k]
         m = min(g[k], lk) + dk - min(lk, qr)
         mm[k] = m
-        w = push[ray_cells[start + k]]
-        nd = dk - w * m
+        nd = dk - push[ray_cells[start + k]] * m
         qr = min(qr - min(nd, 0.0), g[k] + max(nd, 0.0))
-        nd32 = _write_back(ray_cells, start + k, r, u, belief, nd, (1.0 - w) * m)
+        nd32 = _write_back(ray_cells, start + k, r, u, nd)
+        d[k] = nd32
+        lead[k] = stored
         stored = min(stored - min(nd32, 0.0), g[k] + max(nd32, 0.0))
         below += min(nd32, 0.0)
+    # a forward pass over the stored values: the min-marginals after the push
+    ahead = _FAR
+    for k in range(n):
+        nd = d[k]
+        belief[ray_cells[start + k]] += _final_marginal(g[k], ahead, nd, lead[k])
+        ahead = min(ahead + min(nd, 0.0), g[k] + nd)
     return minimum, stored + below
 
 
@@ -230,35 +283,58 @@ def _ray_inward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, 
 # cells, so these run on every core with results independent of the thread count)
 # ----------------------------------------------------------------------------------------------
 
-@njit(cache=True, nogil=True)
-def _sweep_blocks(ga, max_len, r, u, belief, part, order, block_ptr, blocks, reverse, inward, push, share_of,
-                  remaining):
-    """Factor updates over every ray of `blocks`, in order or in reverse; part[b] = the sum of
-    block b's factor minima after its updates (the bound's factor side).
+@njit(cache=True, inline="always")
+def _block_at(block_ptr, blocks, j, reverse):
+    """The j-th block a sweep visits (reverse: from the last), its first ray and its ray count."""
+    b = blocks[blocks.shape[0] - 1 - j] if reverse else blocks[j]
+    return b, block_ptr[b], block_ptr[b + 1] - block_ptr[b]
 
-    inward: push end -> sensor (else sensor -> end). Each factor absorbs share_of[remaining[k]]
-    of u_k, e.g. 1 / (cell k's factors not visited yet); remaining holds every cell's degree at
-    the sweep's start and is consumed. One compiled variant (a cold first run stays short).
+
+@njit(cache=True, nogil=True)
+def _sweep_inward(ga, max_len, r, u, belief, part, order, block_ptr, blocks, reverse, push, share_of, remaining):
+    """Factor updates pushing end -> sensor over every ray of `blocks`, in order or in reverse;
+    part[b] = the sum of block b's factor minima after its updates (the bound's factor side).
+
+    Each factor absorbs share_of[remaining[k]] of u_k, e.g. 1 / (cell k's factors not visited
+    yet); remaining holds every cell's degree at the sweep's start and is consumed. A kernel per
+    direction: a cold first run compiles only the one it runs.
     """
+    g = np.empty(max_len)
+    q = np.empty(max_len)
+    d = np.empty(max_len)
+    mm = np.empty(max_len)
+    for j in range(blocks.shape[0]):
+        b, lo, n = _block_at(block_ptr, blocks, j, reverse)
+        total = 0.0
+        for t in range(n):
+            f = order[lo + n - 1 - t] if reverse else order[lo + t]
+            total += _ray_inward(ga, f, r, u, belief, share_of, remaining, push, True, True, g, q, d, mm)[1]
+        part[b] = total
+
+
+@njit(cache=True, nogil=True)
+def _sweep_outward(ga, max_len, r, u, belief, part, order, block_ptr, blocks, reverse, push, share_of, remaining):
+    """`_sweep_inward` pushing sensor -> end."""
     g = np.empty(max_len)
     q = np.empty(max_len)
     h = np.empty(max_len)
     d = np.empty(max_len)
     mm = np.empty(max_len)
     for j in range(blocks.shape[0]):
-        b = blocks[blocks.shape[0] - 1 - j] if reverse else blocks[j]
-        lo = block_ptr[b]
-        n = block_ptr[b + 1] - lo
+        b, lo, n = _block_at(block_ptr, blocks, j, reverse)
         total = 0.0
         for t in range(n):
             f = order[lo + n - 1 - t] if reverse else order[lo + t]
-            if inward:
-                after = _ray_inward(ga, f, r, u, belief, share_of, remaining, push, True, True, g, q, d, mm)[1]
-            else:
-                after = _ray_outward(ga, f, r, u, belief, share_of, remaining, push, True, True, True,
-                                     g, q, h, d, mm)[1]
-            total += after
+            total += _ray_outward(ga, f, r, u, belief, share_of, remaining, push, True, True, True, g, q, h, d, mm)[1]
         part[b] = total
+
+
+def sweep(blocks, ga, max_len, r, u, belief, reverse: bool, inward: bool, push, share_of, remaining) -> None:
+    """One sweep over every ray on the blocks' workers (see `_sweep_inward`)."""
+    plan = blocks.plan
+    kernel = _sweep_inward if inward else _sweep_outward
+    blocks.run(lambda bl: kernel(ga, max_len, r, u, belief, blocks.part, plan.order, plan.block_ptr, bl, reverse,
+                                 push, share_of, remaining), reverse)
 
 
 @njit(cache=True)
@@ -365,23 +441,24 @@ def _exact_bound(blocks: _Blocks, ga, max_len, r, u, belief) -> float:
 # ----------------------------------------------------------------------------------------------
 
 @njit(cache=True, nogil=True)
-def _screen_blocks(ga, max_len, x, count, first, gain, order, block_ptr, blocks):
+def _screen_blocks(ga, max_len, x, count, first, gain, part, order, block_ptr, blocks):
     """Energy change of flipping each cell alone, for all cells in one ray-major pass.
 
     Also refreshes count[f] (occupied cells of ray f) and first[f] (position of the first one,
     n if none). Only a ray's cells up to its first occupied one can change its energy: turning
     on a cell before it moves the first hit there, turning off the first one moves it to the
-    second. gain (N,) is zeroed by the caller.
+    second. gain (N,) is zeroed by the caller; part[b] = block b's energy under x.
     """
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
     g = np.empty(max_len)
     for j in range(blocks.shape[0]):
         b = blocks[j]
+        total = 0.0
         for t in range(block_ptr[b], block_ptr[b + 1]):
             f = order[t]
             start = ray_ptr[f]
             n = ray_ptr[f + 1] - start
-            a = ray_energies(ga, f, g)
+            a = _ray_table(ga, f, g)
             fm = n
             sm = n
             cnt = 0
@@ -395,10 +472,12 @@ def _screen_blocks(ga, max_len, x, count, first, gain, order, block_ptr, blocks)
             count[f] = cnt
             first[f] = fm
             now = g[fm] if fm < n else a
+            total += now
             for k in range(fm):
                 gain[ray_cells[start + k]] += g[k] - now
             if fm < n:
                 gain[ray_cells[start + fm]] += (g[sm] if sm < n else a) - now
+        part[b] = total
 
 
 @njit(cache=True)
@@ -448,8 +527,7 @@ def _flip_candidates(ga, candidates, cand_ptr, slot_ray, slot_pos, x, count, fir
                         nf += 1
             new_first[s - lo] = nf
             if nf != fm:
-                de += (first_hit_energy(ga, f, nf)
-                       - first_hit_energy(ga, f, fm))
+                de += _first_hit(ga, f, nf) - _first_hit(ga, f, fm)
         if de < -tol:
             x[i] = 1 if turn_on else 0
             step = 1 if turn_on else -1
@@ -460,15 +538,6 @@ def _flip_candidates(ga, candidates, cand_ptr, slot_ray, slot_pos, x, count, fir
             flips += 1
             total += de
     return flips, total
-
-
-@njit(cache=True)
-def _stats_energy(ga, first):
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
-    total = 0.0
-    for f in range(ray_ptr.shape[0] - 1):
-        total += first_hit_energy(ga, f, first[f])
-    return total
 
 
 class _Polisher:
@@ -486,22 +555,23 @@ class _Polisher:
         self.first = np.zeros(graph.n_rays, dtype=np.int32)
         self.gain = np.zeros(graph.n_cells, dtype=np.float64)
         self.slot = np.full(graph.n_cells, -1, dtype=np.int32)
+        self.part = np.zeros(blocks.part.shape[0], dtype=np.float64)
         self.new_first = np.zeros(max(1, int(degree.max(initial=0))), dtype=np.int32)
 
-    def screen(self, labels: np.ndarray) -> None:
-        """gain, count and first for `labels`."""
+    def screen(self, labels: np.ndarray) -> float:
+        """gain, count and first for `labels`; returns their energy."""
         plan = self.blocks.plan
         self.gain[:] = 0.0
         self.blocks.run(lambda bl: _screen_blocks(self.ga, self.max_len, labels, self.count, self.first, self.gain,
-                                                  plan.order, plan.block_ptr, bl))
+                                                  self.part, plan.order, plan.block_ptr, bl))
+        return float(self.part.sum())
 
     def polish(self, labels: np.ndarray, passes: int) -> float:
         """Improve `labels` in place by up to `passes` rounds of screening and flips; returns their energy."""
         for _ in range(max(1, passes)):
-            self.screen(labels)
+            energy = self.screen(labels)
             if passes == 0:
                 break
-            energy = float(_stats_energy(self.ga, self.first))
             tol = _FLIP_TOL * max(1.0, abs(energy))
             # no early exit on an empty list: one code path, compiled on any graph (solvers.compile_kernels)
             candidates = np.flatnonzero(self.gain < -tol).astype(np.int32)
@@ -512,11 +582,12 @@ class _Polisher:
             self.slot[candidates] = np.arange(candidates.shape[0], dtype=np.int32)
             _gather(self.graph.ray_ptr, self.graph.ray_cells, self.slot, cand_ptr, slot_ray, slot_pos)
             self.slot[candidates] = -1
-            flips, _ = _flip_candidates(self.ga, candidates, cand_ptr, slot_ray, slot_pos, labels, self.count,
-                                        self.first, self.new_first, tol)
+            flips, change = _flip_candidates(self.ga, candidates, cand_ptr, slot_ray, slot_pos, labels, self.count,
+                                             self.first, self.new_first, tol)
+            energy += change
             if flips == 0:
                 break
-        return float(_stats_energy(self.ga, self.first))
+        return energy
 
 
 # ----------------------------------------------------------------------------------------------
@@ -618,8 +689,7 @@ def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) 
             rc, uc, bc, rem = r.copy(), u.copy(), belief.copy(), remaining.copy()
             _sweep_traced(ga, max_len, rc, uc, bc, plan.order, reverse, inward, push, shares, rem, steps)
             trail.append(steps)
-        blocks.run(lambda bl: _sweep_blocks(ga, max_len, r, u, belief, blocks.part, plan.order, plan.block_ptr,
-                                            bl, reverse, inward, push, shares, remaining), reverse)
+        sweep(blocks, ga, max_len, r, u, belief, reverse, inward, push, shares, remaining)
         bound = blocks.factor_total() + unary_term(u)
         belief += u
         sweep_seconds.append(time.process_time() - t0)

@@ -117,8 +117,8 @@ def test_sequential_push_matches_brute_force_and_keeps_the_bound(kind, inward):
         # the minima the update returns: before its push, and after it from the stored float32 r
         assert before_push == pytest.approx(before, rel=1e-12, abs=1e-9)
         assert after_push == pytest.approx(brute_min_marginals(g, a, r.astype(np.float64))[1], rel=1e-12, abs=1e-9)
-        # the belief: what the ray keeps of each min-marginal it pushed
-        np.testing.assert_allclose(belief, (1.0 - omega) * pushed, rtol=1e-9, atol=1e-6)
+        # the belief: the updated factor's min-marginals
+        np.testing.assert_allclose(belief, brute_min_marginals(g, a, r.astype(np.float64))[0], rtol=1e-9, atol=1e-6)
         if full:
             assert after == pytest.approx(before, abs=rounding)
 
@@ -214,9 +214,8 @@ def test_reparametrisation_identity_holds_through_the_sweeps():
             remaining[:] = degree
             push = srmp.push_fractions(degree, 0.7 if sweep > 4 else 1.0)
             shares = share_of if sweep >= 2 else np.ones_like(share_of)  # the first two absorb u whole
-            blocks.run(lambda bl: srmp._sweep_blocks(ga, max_len, r, u, belief, blocks.part, plan.order,
-                                                     plan.block_ptr, bl, sweep % 2 == 1, sweep % 2 == 1 or sweep < 2,
-                                                     push, shares, remaining), sweep % 2 == 1)
+            srmp.sweep(blocks, ga, max_len, r, u, belief, sweep % 2 == 1, sweep % 2 == 1 or sweep < 2, push, shares,
+                       remaining)
             assert identity_residual(graph, r, u) <= 1e-9 * max(1.0, float(np.abs(r).max()))
             assert np.all(remaining == 0)
     # ... and so the energy decomposes exactly over the reparametrised terms, for every labelling
@@ -298,8 +297,8 @@ def test_icm_screen_matches_brute_force_flips():
         polisher = srmp._Polisher(graph, ga, srmp._Blocks(graph, workers), degree)
         for _ in range(5):
             x = (rng.random(graph.n_cells) < 0.4).astype(np.uint8)
-            polisher.screen(x)
             base = energy(graph, model, x)
+            assert polisher.screen(x) == pytest.approx(base, rel=1e-12)
             for i in range(graph.n_cells):
                 y = x.copy()
                 y[i] ^= 1
