@@ -84,6 +84,7 @@ _FAR = 1e300  # +inf for the scans, finite so that no inf - inf can appear
 _FULL_SWEEPS = 2  # opening sweeps of every run that absorb each unary whole
 _EARLY_SWEEPS = 10  # sweeps that push with scale 1 (fastest early) before `omega` takes over
 _FLIP_TOL = 1e-12  # ICM keeps a flip only if it gains more than this fraction of the energy
+_MAX_POLISH_INTERVAL = 8  # sweeps between decodings once they stop finding better labels
 _RESYNC_SWEEPS = 16  # every so many sweeps u is recomputed as -sum r, so that float64 drift cannot build up
 
 
@@ -624,7 +625,9 @@ def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = 
     """Block-coordinate ascent on the ray dual; `Result.bound` is a certified lower bound.
 
     One iteration is one sweep over every ray (alternately forward and backward), which also
-    yields the bound and the beliefs, then the decoded labels and `icm_passes` ICM passes. Stops
+    yields the bound and the beliefs; then, when due, the decoded labels and `icm_passes` ICM
+    passes (after every sweep while they improve, then at doubling intervals of up to 8
+    sweeps, and after the last one, so that the primal does not cost more than the sweeps). Stops
     by `stop` (sweeps, CPU time, gap (best energy - best bound) <= gap_tol * |energy|,
     convergence). omega: scale of the push fractions omega (1 - 1/degree) (`push_fractions`)
     from sweep 10 on (the first 10 push with scale 1): smaller climbs slower and stalls later.
@@ -667,8 +670,10 @@ def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) 
     best_bound = bound0
     warm = bool(init_state)
     sweep_seconds: list[float] = []
+    sweep_wall: list[float] = []
     bounds: list[float] = []
     iteration = 0
+    next_polish, interval, polishes = 1, 1, 0
     while True:
         # every run, cold or warm, opens with sweeps of full absorption (see the module docstring)
         reverse = iteration % 2 == 1
@@ -680,7 +685,7 @@ def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) 
         belief[:] = 0.0
         push = early if iteration < _EARLY_SWEEPS else late
         shares = share_of if shared else whole
-        t0 = time.process_time()
+        t0, w0 = time.process_time(), time.perf_counter()
         if trail is not None:
             steps = np.zeros(n_rays + 1)
             steps[0] = _exact_bound(blocks, ga, max_len, r, u, belief)
@@ -692,15 +697,22 @@ def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) 
         sweep(blocks, ga, max_len, r, u, belief, reverse, inward, push, shares, remaining)
         bound = blocks.factor_total() + unary_term(u)
         belief += u
-        sweep_seconds.append(time.process_time() - t0)
+        sweep_seconds.append(time.process_time() - t0)  # CPU of every worker
+        sweep_wall.append(time.perf_counter() - w0)
         iteration += 1
         bounds.append(bound)
         best_bound = max(best_bound, bound)
-        np.logical_and(observed, belief < 0.0, out=labels.view(np.bool_))
-        e = polisher.polish(labels, icm_passes)
-        if e < best_energy:
-            best_energy = e
-            best_labels[:] = labels
+        # decode and polish when due: after every sweep while that finds better labels, then at
+        # doubling intervals (up to _MAX_POLISH_INTERVAL sweeps), and after the last sweep
+        if iteration >= next_polish or tracer.out_of_budget(iteration):
+            np.logical_and(observed, belief < 0.0, out=labels.view(np.bool_))
+            e = polisher.polish(labels, icm_passes)
+            polishes += 1
+            interval = 1 if e < best_energy else min(2 * interval, _MAX_POLISH_INTERVAL)
+            next_polish = iteration + interval
+            if e < best_energy:
+                best_energy = e
+                best_labels[:] = labels
         if not tracer.record(iteration, best_energy, best_bound):
             break
     state = {"reparam": r, "unary": u, "labels": best_labels.copy(), **edge_signature(graph)}
@@ -708,6 +720,7 @@ def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) 
     info = {"sweeps": iteration, "stopped_by": tracer.stopped_by, "omega": omega, "icm_passes": icm_passes,
             "warm_start": warm, "threads": workers.threads, "strip_width": plan.width,
             "initial_bound": bound0 if warm else None, "bounds": bounds, "sweep_seconds": sweep_seconds,
+            "sweep_wall_seconds": sweep_wall, "polishes": polishes,
             "edges_per_second_median": float(np.median(edges_per_s)) if edges_per_s else math.nan}
     return Result(method="srmp", labels=best_labels, energy=float(best_energy), bound=best_bound,
                   trace=tracer.array(), info=info, state=state)

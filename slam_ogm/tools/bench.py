@@ -355,6 +355,142 @@ def bench_threads(scans, graph, repeats: int, iters: int = 4) -> dict:
     return out
 
 
+# ----------------------------------------------------------------------------------------------
+# SRMP (issue 10): first iteration warm and cold, sweep against iteration at 1 and 2 threads,
+# memory per edge
+# ----------------------------------------------------------------------------------------------
+
+_SRMP_COLD_CHILD = """
+import json, pickle, sys, time
+graph = pickle.load(open(sys.argv[1], "rb"))
+from slam_ogm.models import SensorModel
+from slam_ogm.solvers import Stop, solve
+cpu, wall = time.process_time(), time.perf_counter()
+solve("srmp", graph, SensorModel(), stop=Stop(max_iters=1, converge_tol=0.0))
+print(json.dumps([time.process_time() - cpu, time.perf_counter() - wall]))
+"""
+
+
+def _srmp_first_iteration_child(graph_file: str, cache_dir: str) -> tuple[float, float]:
+    """(CPU, wall) seconds of SRMP's first iteration from the call, in a new process whose numba
+    cache is `cache_dir` (empty: a fresh install)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+    out = subprocess.run([sys.executable, "-c", _SRMP_COLD_CHILD, graph_file], env=env, check=True,
+                         capture_output=True, text=True).stdout
+    cpu, wall = json.loads(out.strip().splitlines()[-1])
+    return cpu, wall
+
+
+def _vm_kib(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    return 0
+
+
+def _srmp_memory_child(conn, graph, iters: int) -> None:
+    """Peak resident bytes SRMP adds to a process holding the graph (Linux: VmHWM reset first)."""
+    from ..models import SensorModel
+    from ..solvers import Stop, solve
+
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # reset the peak to the current resident size
+        base = _vm_kib("VmRSS")
+        solve("srmp", graph, SensorModel(), stop=Stop(max_iters=iters, converge_tol=0.0))
+        conn.send((base * 1024, _vm_kib("VmHWM") * 1024))
+    except OSError as exc:
+        conn.send(str(exc))
+    conn.close()
+
+
+def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) -> dict:
+    """SRMP's figures on `graph` (issue 10): its first iteration's CPU from the call in a warm
+    process (kernels compiled, median of `repeats`) and in a new one with an empty and with a
+    filled numba cache; sweep against whole-iteration CPU and wall at 1 and 2 threads
+    (medians over `iters` iterations, the first left out) and whether the runs agree bit for
+    bit; the peak bytes per edge the solver adds to a process holding the graph, beside the
+    graph's own. CPU times count every thread; compare them at a load near 0."""
+    import os
+    import pickle
+    import tempfile
+
+    import numba
+
+    from ..models import SensorModel
+    from ..solvers import Stop, solve
+    from ..solvers.warmup import compile_kernels
+
+    model = SensorModel()
+    out: dict = {"edges": graph.n_edges, "rays": graph.n_rays, "cells": graph.n_cells, "load_before": _load()}
+    compile_kernels("srmp", model)
+    solve("srmp", graph, model, stop=Stop(max_iters=1, converge_tol=0.0))  # first touch of the kernels' data
+    firsts = []
+    for _ in range(repeats):
+        cpu, wall = time.process_time(), time.perf_counter()
+        solve("srmp", graph, model, stop=Stop(max_iters=1, converge_tol=0.0))
+        firsts.append((time.process_time() - cpu, time.perf_counter() - wall))
+    out["first_iteration_warm"] = {"cpu_seconds": statistics.median(c for c, _ in firsts),
+                                   "wall_seconds": statistics.median(w for _, w in firsts), "load": _load()}
+    if cold:
+        with tempfile.TemporaryDirectory() as tmp:
+            graph_file = os.path.join(tmp, "graph.pickle")
+            with open(graph_file, "wb") as f:
+                pickle.dump(graph, f)
+            cache = os.path.join(tmp, "numba-cache")
+            cpu, wall = _srmp_first_iteration_child(graph_file, cache)
+            cached_cpu, cached_wall = _srmp_first_iteration_child(graph_file, cache)
+        out["first_iteration_cold"] = {"cpu_seconds": cpu, "wall_seconds": wall,
+                                       "cpu_seconds_cache_filled": cached_cpu, "wall_seconds_cache_filled": cached_wall,
+                                       "load": _load()}
+    runs = {}
+    for threads in sorted({1, max(2, numba.config.NUMBA_NUM_THREADS)} if numba.config.NUMBA_NUM_THREADS > 1 else {1}):
+        numba.set_num_threads(threads)
+        try:
+            r = solve("srmp", graph, model, stop=Stop(max_iters=iters, converge_tol=0.0))
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        runs[threads] = r
+        cpu = np.diff(r.trace[:, 0])
+        wall = np.diff(r.trace[:, 1])
+        sweep_cpu = np.array(r.info["sweep_seconds"][1:])
+        sweep_wall = np.array(r.info["sweep_wall_seconds"][1:])
+        out[f"{threads}_thread" + ("s" if threads > 1 else "")] = {
+            "sweep_cpu_seconds": float(np.median(sweep_cpu)), "iteration_cpu_seconds": float(np.median(cpu)),
+            "sweep_wall_seconds": float(np.median(sweep_wall)), "iteration_wall_seconds": float(np.median(wall)),
+            "iteration_over_sweep_cpu": float(np.median(cpu) / np.median(sweep_cpu)),
+            "sweep_edges_per_second_wall": graph.n_edges / float(np.median(sweep_wall)),
+            "iteration_edges_per_second_wall": graph.n_edges / float(np.median(wall)),
+            "energy": r.energy, "bound": r.bound, "load": _load()}
+    if len(runs) == 2:
+        one, two = runs.values()
+        out["same_result_1_and_2_threads"] = bool(np.array_equal(one.labels, two.labels)
+                                                  and np.array_equal(one.state["reparam"], two.state["reparam"])
+                                                  and one.info["bounds"] == two.info["bounds"])
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_srmp_memory_child, args=(child, graph, 2))
+    proc.start()
+    got = parent.recv()
+    proc.join()
+    if isinstance(got, tuple):
+        base, peak = got
+        out["memory"] = {"graph_bytes_per_edge": graph.bytes_per_edge(),
+                         "solver_peak_bytes_per_edge": (peak - base) / max(1, graph.n_edges),
+                         "solver_peak_bytes": peak - base, "process_peak_bytes": peak,
+                         "state_bytes_per_edge": 4.0}  # r, float32: the only edge-sized array SRMP keeps
+    else:
+        out["memory"] = {"skipped": got}
+    out["load_after"] = _load()
+    return out
+
+
 def bench_cold_start(log_path, method: str = "ism", repeats: int = 3, extra: tuple[str, ...] = ()) -> dict:
     """Wall and CPU seconds of `slam-ogm map LOG --poses log` in a new process with an empty numba
     cache (a fresh install) and with a warm one, medians of `repeats`."""
