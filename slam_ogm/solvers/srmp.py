@@ -59,8 +59,22 @@ Primal: x_k = [b_k < 0] with b_k = u_k + sum_f (min-marginal of ray f's residual
 the reparametrised model as a whole prefers (u alone leaves most cells at exactly 0), then
 `icm_passes` rounds of iterated conditional modes over the rays: a ray-major pass gives every
 cell's single-flip energy change at once, and the cells it finds worth flipping are flipped
-one at a time with exact per-ray bookkeeping (occupied count, first occupied position). The
-best labelling seen is returned.
+one at a time with exact per-ray bookkeeping (occupied count, first occupied position), their
+rays found by one pass over the edges (no transpose is kept). The best labelling seen is
+returned. Decoding runs after every sweep while it finds better labels, then at doubling
+intervals (up to 8 sweeps) and after the last sweep.
+
+One pass per sweep. Each ray update ends with a third pass over the pushed (stored, float32)
+values that gives the updated factor's minimum and min-marginals; a ray's r does not change
+again in the sweep, so the sums of these over the rays, with sum_k min(0, u_k), are D(r) and
+b after the sweep: no separate bound pass. u is recomputed as -sum r every 16 sweeps, so that
+float64 drift in the swept u cannot build up.
+
+Both cores. The rays are split into blocks whose rays lie in one strip of the grid, phase by
+phase (solvers/rayblocks.py); the blocks of a phase touch disjoint cells, so workers sweep
+them at once, and the run is that of one sequential sweep in the blocks' order, bit for bit,
+for every thread count. Sums (the bound, the energy) are taken per block and added in block
+order, so they do not depend on the thread count either.
 
 Warm start: `init_state` from a run on a graph whose first rays are this graph's (same grid,
 new scans appended): r is reused on those edges, new edges start at 0 and u is recomputed as
