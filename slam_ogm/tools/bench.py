@@ -414,9 +414,10 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) ->
     """SRMP's figures on `graph` (issue 10): its first iteration's CPU from the call in a warm
     process (kernels compiled, median of `repeats`) and in a new one with an empty and with a
     filled numba cache; sweep against whole-iteration CPU and wall at 1 and 2 threads
-    (medians over `iters` iterations, the first left out) and whether the runs agree bit for
-    bit; the peak bytes per edge the solver adds to a process holding the graph, beside the
-    graph's own. CPU times count every thread; compare them at a load near 0."""
+    (medians over `iters` iterations, the first left out; their ratio from the totals, as
+    decoding runs after some sweeps only) and whether the runs agree bit for bit; the peak
+    bytes per edge the solver adds to a process holding the graph, beside the graph's own.
+    CPU times count every thread; compare them at a load near 0."""
     import os
     import pickle
     import tempfile
@@ -464,7 +465,7 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) ->
         out[f"{threads}_thread" + ("s" if threads > 1 else "")] = {
             "sweep_cpu_seconds": float(np.median(sweep_cpu)), "iteration_cpu_seconds": float(np.median(cpu)),
             "sweep_wall_seconds": float(np.median(sweep_wall)), "iteration_wall_seconds": float(np.median(wall)),
-            "iteration_over_sweep_cpu": float(np.median(cpu) / np.median(sweep_cpu)),
+            "iteration_over_sweep_cpu": float(cpu.sum() / sweep_cpu.sum()),
             "sweep_edges_per_second_wall": graph.n_edges / float(np.median(sweep_wall)),
             "iteration_edges_per_second_wall": graph.n_edges / float(np.median(wall)),
             "energy": r.energy, "bound": r.bound, "load": _load()}
