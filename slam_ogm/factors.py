@@ -141,6 +141,47 @@ def first_hit_energy(ga, f, m):
 
 
 @njit(cache=True, inline="always")
+def _constant_prefix(params, hit, z, ray_dist, start, n, dist_scale, g):
+    """Fill g[0:m0] for the leading cells whose theta is a constant of the ray, and return m0.
+
+    Most of a ray's cells lie far before its end, where theta_first_hit is one constant (PCSM's
+    e_other, BEAM's pass or miss-occupied energy). This loop is `theta_first_hit`'s own tests on
+    local scalars (g and params are both float64 arrays, so numba must otherwise reload params
+    and re-dispatch on the kind at every cell): the values are bit for bit the same.
+    """
+    kind = params[P_KIND]
+    if kind == BEAM:
+        cut2 = _BEAM_CUT * _BEAM_CUT
+        if hit:
+            lin = params[P_B_SIGMA0] + params[P_B_SIGMA1] * z
+            far = cut2 * (lin * lin + params[P_B_CELL2])
+            value = params[P_B_PASS]
+            for m in range(n):
+                e = z - ray_dist[start + m] * dist_scale
+                if not (e > 0.0 and e * e >= far):
+                    return m
+                g[m] = value
+            return n
+        zmax, s0, s1, c2 = params[P_B_ZMAX], params[P_B_SIGMA0], params[P_B_SIGMA1], params[P_B_CELL2]
+        value = params[P_B_MISS_OCC]
+        for m in range(n):
+            d = ray_dist[start + m] * dist_scale
+            lin = s0 + s1 * d
+            e = zmax - d
+            if not (e > 0.0 and e * e >= cut2 * (lin * lin + c2)):
+                return m
+            g[m] = value
+        return n
+    if kind == GSM:
+        return 0
+    m0 = n - 1 if hit else n
+    value = params[P_OTHER]
+    for m in range(max(m0, 0)):
+        g[m] = value
+    return max(m0, 0)
+
+
+@njit(cache=True, inline="always")
 def ray_energies(ga, f, g):
     """Fill g[0:n] with the energy of "first occupied cell is the m-th" and return A_f (all free)."""
     params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale = ga
@@ -148,9 +189,18 @@ def ray_energies(ga, f, g):
     n = ray_ptr[f + 1] - start
     h = hit[f]
     z = ray_range[f]
-    for m in range(n):
+    for m in range(_constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g), n):
         g[m] = theta_first_hit(params, h, z, ray_dist[start + m], dist_scale, n, m)
     return theta_first_hit(params, h, z, ray_dist[start], dist_scale, n, n)
+
+
+@njit(cache=True, inline="always")
+def first_occupied(ray_cells, start, n, labels):
+    """Position of the first cell of the ray at edges start:start+n that `labels` marks occupied (n: none)."""
+    for k in range(n):
+        if labels[ray_cells[start + k]] != 0:
+            return k
+    return n
 
 
 @njit(cache=True)
@@ -160,13 +210,7 @@ def labels_energy(ga, labels):
     total = 0.0
     for f in range(ray_ptr.shape[0] - 1):
         start = ray_ptr[f]
-        n = ray_ptr[f + 1] - start
-        m = n
-        for k in range(n):
-            if labels[ray_cells[start + k]] != 0:
-                m = k
-                break
-        total += first_hit_energy(ga, f, m)
+        total += first_hit_energy(ga, f, first_occupied(ray_cells, start, ray_ptr[f + 1] - start, labels))
     return total
 
 
@@ -342,14 +386,6 @@ def ray_slave_min(g, a, d, n, x):
         else:
             x[k] = 1 if d[k] < 0.0 else 0
     return base + best
-
-
-@njit(cache=True)
-def sum_edges_per_cell(ray_cells, values, out):
-    """out[i] = sum of values[e] over the edges e of cell i (out is overwritten)."""
-    out[:] = 0.0
-    for e in range(ray_cells.shape[0]):
-        out[ray_cells[e]] += values[e]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -32,30 +32,28 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from ..factors import (edge_signature, graph_args, labels_energy, max_ray_length, ray_energies, ray_min_marginals,
-                       ray_sum_messages, sum_edges_per_cell, warm_edge_values)
+from ..factors import (edge_signature, first_occupied, graph_args, labels_energy, max_ray_length, ray_energies,
+                       ray_min_marginals, ray_sum_messages, warm_edge_values)
 from .base import Callback, Options, Result, Stop, Tracer, option
+from ..parallel import cell_sums, ordered_sum, ray_blocks
 
 
 @njit(cache=True, inline="always")
 def _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work):
-    """New outgoing messages of factor f from beliefs_in; the old ones are left in prev[0:n].
+    """New outgoing messages of factor f from beliefs_in; the old ones are left in prev[0:n] and
+    the ray's first-hit table in g[0:n].
 
-    Returns (largest change, number of unsettled messages, energy of f under the labels
-    [beliefs_in < 0]). A message is unsettled when it moved by more than tol * max(1, |message|):
-    float32 messages of factors with energies in the thousands cannot settle to ~1e-4 absolute.
+    Returns (largest change, number of unsettled messages, A_f). A message is unsettled when it
+    moved by more than tol * max(1, |message|): float32 messages of factors with energies in the
+    thousands cannot settle to ~1e-4 absolute.
     """
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
     a = ray_energies(ga, f, g)
-    first = n
     for k in range(n):
         e = start + k
-        b = beliefs_in[ray_cells[e]]
-        d[k] = b - msg[e]
-        if b < 0.0 and first == n:
-            first = k
+        d[k] = beliefs_in[ray_cells[e]] - msg[e]
     if soft:
         ray_sum_messages(g, a, d, n, False, out, work)
     else:
@@ -73,7 +71,7 @@ def _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work):
         change = abs(new - old)
         worst = max(worst, change)
         unsettled += change > tol * max(1.0, abs(new))
-    return worst, unsettled, (g[first] if first < n else a)
+    return worst, unsettled, a
 
 
 @njit(cache=True, inline="always")
@@ -101,44 +99,26 @@ def _bp_sequential(ga, max_len, order, soft, damping, tol, msg, beliefs):
     return worst, unsettled
 
 
-_RAY_BLOCKS = 64  # independent blocks of rays per flood: any thread count gives the same numbers
-
-
 @njit(cache=True, parallel=True)
-def _bp_flood_factors(ga, max_len, soft, damping, tol, msg, beliefs_in, ray_energy, block_worst, block_unsettled):
-    """Every factor's new messages from the same beliefs_in, in ray blocks on all cores."""
-    n_rays = ga.ray_ptr.shape[0] - 1
-    n_blocks = block_worst.shape[0]
-    for b in prange(n_blocks):
+def _bp_flood_factors(ga, max_len, blocks, soft, damping, tol, msg, beliefs_in, labels_in, ray_energy, block_worst,
+                      block_unsettled):
+    """Every factor's new messages from the same beliefs_in, in ray blocks on all cores; ray_energy[f]
+    receives theta_f under labels_in (the labels [beliefs_in < 0])."""
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
+    for b in prange(blocks.shape[0] - 1):
         g, d, out, prev, work = _scratch(max_len)
         worst = 0.0
         unsettled = 0
-        for f in range(n_rays * b // n_blocks, n_rays * (b + 1) // n_blocks):
-            w, u, e = _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work)
+        for f in range(blocks[b], blocks[b + 1]):
+            w, u, a = _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work)
             worst = max(worst, w)
             unsettled += u
-            ray_energy[f] = e
+            start = ray_ptr[f]
+            n = ray_ptr[f + 1] - start
+            first = first_occupied(ray_cells, start, n, labels_in)
+            ray_energy[f] = g[first] if first < n else a
         block_worst[b] = worst
         block_unsettled[b] = unsettled
-
-
-@njit(cache=True, parallel=True)
-def _gather_beliefs(cell_ptr, cell_edges, msg, beliefs):
-    """beliefs[i] = sum of cell i's incoming messages, in edge order, cells on all cores."""
-    for i in prange(cell_ptr.shape[0] - 1):
-        total = 0.0
-        for s in range(cell_ptr[i], cell_ptr[i + 1]):
-            total += np.float64(msg[cell_edges[s]])
-        beliefs[i] = total
-
-
-@njit(cache=True)
-def _ordered_sum(values):
-    """A sum in index order, the same whatever the threads did."""
-    total = 0.0
-    for i in range(values.shape[0]):
-        total += values[i]
-    return total
 
 
 class _Flood:
@@ -147,19 +127,20 @@ class _Flood:
 
     def __init__(self, graph, args, max_len: int, soft: bool, damping: float, tol: float):
         self.args, self.max_len, self.soft, self.damping, self.tol = args, max_len, soft, damping, tol
-        self.cells = graph.transpose()
+        self.ray_cells = graph.ray_cells
         self.ray_energy = np.zeros(graph.n_rays)
-        n_blocks = max(1, min(_RAY_BLOCKS, graph.n_rays))
-        self.block_worst = np.zeros(n_blocks)
-        self.block_unsettled = np.zeros(n_blocks, dtype=np.int64)
+        self.blocks = ray_blocks(graph.ray_ptr)
+        self.block_worst = np.zeros(self.blocks.shape[0] - 1)
+        self.block_unsettled = np.zeros(self.blocks.shape[0] - 1, dtype=np.int64)
 
-    def sweep(self, msg: np.ndarray, beliefs_in: np.ndarray, beliefs_out: np.ndarray) -> tuple[float, int, float]:
-        """(largest change, unsettled messages, energy of the labels [beliefs_in < 0])."""
-        _bp_flood_factors(self.args, self.max_len, self.soft, self.damping, self.tol, msg, beliefs_in,
-                          self.ray_energy, self.block_worst, self.block_unsettled)
-        _gather_beliefs(self.cells[0], self.cells[1], msg, beliefs_out)
+    def sweep(self, msg: np.ndarray, beliefs_in: np.ndarray, labels_in: np.ndarray,
+              beliefs_out: np.ndarray) -> tuple[float, int, float]:
+        """(largest change, unsettled messages, energy of labels_in, the labels [beliefs_in < 0])."""
+        _bp_flood_factors(self.args, self.max_len, self.blocks, self.soft, self.damping, self.tol, msg, beliefs_in,
+                          labels_in, self.ray_energy, self.block_worst, self.block_unsettled)
+        cell_sums(self.ray_cells, msg, beliefs_out)
         return (float(self.block_worst.max()), int(self.block_unsettled.sum()),
-                float(_ordered_sum(self.ray_energy)))
+                float(ordered_sum(self.ray_energy)))
 
 
 @dataclass(frozen=True)
@@ -200,10 +181,11 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     msg = (warm_edge_values(graph, init_state, "messages") if init_state
            else np.zeros(graph.n_edges, dtype=np.float32))
     beliefs = np.zeros(graph.n_cells, dtype=np.float64)
-    sum_edges_per_cell(graph.ray_cells, msg, beliefs)
+    cell_sums(graph.ray_cells, msg, beliefs)
     spare = np.zeros_like(beliefs)
     flood = _Flood(graph, args, max_len, soft, damping, tol) if schedule == "flood" else None
     labels = np.zeros(graph.n_cells, dtype=np.uint8)
+    labels_in = labels.copy()  # a flooding sweep's labels [beliefs < 0] as it reads them
     best_labels = labels.copy()
     best_energy = math.inf  # max-product keeps the lowest-energy labels it traced
     changes: list[float] = []
@@ -224,7 +206,8 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
             rng.shuffle(order)
             change, unsettled = _bp_sequential(args, max_len, order, soft, damping, tol, msg, beliefs)
         else:
-            change, unsettled, e_before = flood.sweep(msg, beliefs, spare)
+            np.less(beliefs, 0.0, out=labels_in.view(np.bool_))
+            change, unsettled, e_before = flood.sweep(msg, beliefs, labels_in, spare)
             beliefs, spare = spare, beliefs
             if iteration > 1 and (iteration - 1) % energy_every == 0:
                 trace(iteration - 1, e_before, spare)  # spare now holds the beliefs the sweep read

@@ -30,10 +30,12 @@ in the same CPU time with either step rule.
 The best primal energy and the best bound are kept; the solver stops when no cell is
 disagreeing (the agreed labelling is then optimal) or the relative gap is below the stop rule's gap_tol.
 
-One iteration is a single pass over the edges: the kernel applies the previous step to a
-ray's multipliers, solves the slave and casts its votes for the next step. The same pass
-measures the energy of the previous primal labelling (its cells are read anyway), so that
-trace row is stamped one pass late (conservative); the last primal is evaluated separately.
+One iteration is one pass over the rays and one over the edges (slam_ogm.parallel): the first
+applies the previous step to a ray's multipliers, solves its slave and keeps its labels (and
+min-marginals, float32); the second adds them up per cell, in edge order, for the next step.
+The rays' pass also measures the energy of the previous primal labelling (its cells are read
+anyway), so that trace row is stamped one pass late (conservative); the last primal is
+evaluated separately. The numbers are the same on any thread count.
 """
 
 from __future__ import annotations
@@ -42,11 +44,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import numba
 from numba import njit, prange
 
-from ..factors import (edge_signature, graph_args, labels_energy, max_ray_length, ray_energies, ray_slave_min,
-                       ray_slave_min_marginals, sum_edges_per_cell, warm_edge_values)
+from ..factors import (edge_signature, first_occupied, graph_args, labels_energy, max_ray_length, ray_energies,
+                       ray_slave_min, ray_slave_min_marginals, warm_edge_values)
+from ..parallel import cell_tally, ordered_sum, ray_blocks
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 STEPS = ("constant", "diminishing", "polyak")
@@ -54,111 +56,56 @@ POLYAK_PATIENCE = 10
 PRIMALS = ("majority", "minmarginal")
 
 
-_RAY_BLOCKS = 64  # independent blocks of rays per pass: any thread count gives the same numbers
-
-
 @njit(cache=True, parallel=True)
-def _dd_slaves(ga, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy, n_blocks, tally):
+def _dd_slaves(ga, max_len, blocks, alpha, shift, labels_in, lam, x, mm, want_mm, ray_dual, ray_energy):
     """Step every multiplier, lambda_e += alpha * x_e - shift[cell], and solve every slave.
 
-    cell_in (N, 2) holds per cell the shift and the previous primal label (0 or 1). x (E,)
-    holds the slaves' labels of the previous iteration on entry and of this one on exit;
-    mm (E,) receives (want_mm) the slaves' min-marginal differences. ray_dual[f] and
-    ray_energy[f] receive slave f's minimum and its energy under the previous primal labels.
-    Rays run in n_blocks blocks on all cores; each writes only its own edges and rays. With one
-    block (one thread) the slaves add straight into tally (N, 3), zeroed by the caller, and mm
-    is not written: the fused pass of one core, whose sums come out in the same edge order as
-    `_dd_tally`'s (so the numbers are the same on any thread count).
+    x (E,) holds the slaves' labels of the previous iteration on entry and of this one on exit;
+    mm (E,) receives (want_mm) the slaves' min-marginal differences. ray_dual[f] and ray_energy[f]
+    receive slave f's minimum and its energy under labels_in (the previous primal labels). Rays
+    run in ray blocks on all cores; each writes only its own edges and rays.
     """
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
-    n_rays = ray_ptr.shape[0] - 1
-    fused = n_blocks == 1
-    for b in prange(n_blocks):
+    for b in prange(blocks.shape[0] - 1):
         g = np.empty(max_len)
         d = np.empty(max_len)
         xs = np.empty(max_len, dtype=np.uint8)
         out = np.empty(max_len)
         work = np.empty(2 * max_len + 2)
-        for f in range(n_rays * b // n_blocks, n_rays * (b + 1) // n_blocks):
+        for f in range(blocks[b], blocks[b + 1]):
             start = ray_ptr[f]
             n = ray_ptr[f + 1] - start
             a = ray_energies(ga, f, g)
-            first = n
             for k in range(n):
                 e = start + k
-                c = ray_cells[e]
-                v = np.float32(lam[e] + (alpha * x[e] - cell_in[c, 0]))
+                v = np.float32(lam[e] + (alpha * x[e] - shift[ray_cells[e]]))
                 lam[e] = v
                 d[k] = v
-                if cell_in[c, 1] != 0.0 and first == n:
-                    first = k
+            first = first_occupied(ray_cells, start, n, labels_in)
             ray_energy[f] = g[first] if first < n else a
             if want_mm:
                 ray_dual[f] = ray_slave_min_marginals(g, a, d, n, xs, out, work)
+                for k in range(n):
+                    mm[start + k] = out[k]
             else:
                 ray_dual[f] = ray_slave_min(g, a, d, n, xs)
             for k in range(n):
-                e = start + k
-                x[e] = xs[k]
-                if fused:
-                    c = ray_cells[e]
-                    tally[c, 0] += xs[k]
-                    tally[c, 1] += d[k]
-                    if want_mm:
-                        tally[c, 2] += out[k]
-                elif want_mm:
-                    mm[e] = out[k]
+                x[start + k] = xs[k]
 
 
-@njit(cache=True, parallel=True)
-def _dd_tally(cell_ptr, cell_edges, x, lam, mm, want_mm, tally):
-    """Per cell, over its edges in edge order: slaves saying occupied, sum of the multipliers and
-    (want_mm) of the min-marginal differences. Cells run on all cores; each writes its own row."""
-    for c in prange(cell_ptr.shape[0] - 1):
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        for s in range(cell_ptr[c], cell_ptr[c + 1]):
-            e = cell_edges[s]
-            s0 += x[e]
-            s1 += lam[e]
-            if want_mm:
-                s2 += mm[e]
-        tally[c, 0] = s0
-        tally[c, 1] = s1
-        tally[c, 2] = s2
+def _dd_iteration(ga, ray_cells, blocks, max_len, alpha, shift, labels, lam, x, mm, want_mm, ray_dual, ray_energy,
+                  tally):
+    """One iteration: multipliers stepped and slaves solved (ray blocks), then the per-cell tallies
+    (cell parts); returns (dual, energy of the previous primal labels). The same numbers on any
+    thread count."""
+    _dd_slaves(ga, max_len, blocks, alpha, shift, labels, lam, x, mm, want_mm, ray_dual, ray_energy)
+    cell_tally(ray_cells, x, lam, mm, want_mm, tally)
+    return ordered_sum(ray_dual), ordered_sum(ray_energy)
 
 
 @njit(cache=True)
-def _ordered_sums(ray_dual, ray_energy):
-    """Sums in ray order, the same whatever the threads did."""
-    dual = 0.0
-    energy = 0.0
-    for f in range(ray_dual.shape[0]):
-        dual += ray_dual[f]
-        energy += ray_energy[f]
-    return dual, energy
-
-
-def _dd_iteration(ga, cells, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy, tally):
-    """One pass: multipliers stepped, slaves solved, tallies per cell; returns (dual, energy of the
-    previous primal labels). Per-cell rows of tally (N, 3) share a cache line. On one thread the
-    tallies are added as the slaves go (one pass over the edges); on more, the slaves run in
-    independent ray blocks and each cell gathers its edges afterwards."""
-    n_blocks = 1 if numba.get_num_threads() == 1 else max(1, min(_RAY_BLOCKS, ray_dual.shape[0]))
-    if want_mm and mm.shape[0] != x.shape[0]:
-        n_blocks = 1  # the solve began on one thread: no per-edge buffer for the gather
-    if n_blocks == 1:
-        tally[:] = 0.0
-    _dd_slaves(ga, max_len, alpha, cell_in, lam, x, mm, want_mm, ray_dual, ray_energy, n_blocks, tally)
-    if n_blocks > 1:
-        _dd_tally(cells[0], cells[1], x, lam, mm, want_mm, tally)
-    return _ordered_sums(ray_dual, ray_energy)
-
-
-@njit(cache=True)
-def _dd_primal(tally, degree, use_mm, labels, cell_in):
-    """Labels from the slaves, into labels and cell_in[:, 1].
+def _dd_primal(tally, degree, use_mm, labels):
+    """Labels from the slaves, into labels.
 
     Returns (disagreeing cells, ||projected subgradient||^2, sum_i max(r_i, 0)).
     """
@@ -183,15 +130,14 @@ def _dd_primal(tally, degree, use_mm, labels, cell_in):
             else:
                 x = 1 if 2 * v >= n else 0
         labels[i] = x
-        cell_in[i, 1] = x
     return disagreeing, sq_norm, excess
 
 
 @njit(cache=True)
-def _next_shift(tally, inv_deg, alpha, cell_in):
+def _next_shift(tally, inv_deg, alpha, shift):
     """shift_i = alpha * mean vote + residual / degree: the step's projection and the drift correction."""
-    for i in range(cell_in.shape[0]):
-        cell_in[i, 0] = (alpha * tally[i, 0] + tally[i, 1]) * inv_deg[i]
+    for i in range(shift.shape[0]):
+        shift[i] = (alpha * tally[i, 0] + tally[i, 1]) * inv_deg[i]
 
 
 @dataclass(frozen=True)
@@ -233,22 +179,21 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
     args = graph_args(graph, model)
     max_len = int(max_ray_length(graph.ray_ptr))
     n_cells = graph.n_cells
-    cells = graph.transpose()  # the tally gathers each cell's edges, so cells run in parallel
-    degree = np.diff(cells[0]).astype(np.int32)
+    blocks = ray_blocks(graph.ray_ptr)
+    degree = np.bincount(graph.ray_cells, minlength=n_cells).astype(np.int32)
     inv_deg = np.zeros(n_cells, dtype=np.float64)
     np.divide(1.0, degree, out=inv_deg, where=degree > 0)
     lam = (warm_edge_values(graph, init_state, "multipliers") if init_state
            else np.zeros(graph.n_edges, dtype=np.float32))
     x = np.zeros(graph.n_edges, dtype=np.uint8)
     use_mm = primal == "minmarginal"
-    # float64, as the fused one-thread pass sums them: the same numbers on any thread count
-    mm = np.zeros(graph.n_edges if use_mm and numba.get_num_threads() > 1 else 1)  # once, not per iteration
+    mm = np.zeros(graph.n_edges if use_mm else 1, dtype=np.float32)  # once, not per iteration
     ray_dual = np.zeros(graph.n_rays)
     ray_energy = np.zeros(graph.n_rays)
     tally = np.zeros((n_cells, 3))
-    sum_edges_per_cell(graph.ray_cells, lam, tally[:, 1])
-    cell_in = np.zeros((n_cells, 2))
-    _next_shift(tally, inv_deg, 0.0, cell_in)  # a warm start's float32 residue is removed by the first pass
+    cell_tally(graph.ray_cells, x, lam, mm, False, tally)
+    shift = np.zeros(n_cells)
+    _next_shift(tally, inv_deg, 0.0, shift)  # a warm start's float32 residue is removed by the first pass
     labels = np.zeros(n_cells, dtype=np.uint8)
     best_labels = np.zeros(n_cells, dtype=np.uint8)
     best_energy = math.inf
@@ -274,11 +219,11 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
     iteration = 0
     while True:
         iteration += 1
-        dual, e_before = _dd_iteration(args, cells, max_len, alpha_t, cell_in, lam, x, mm, use_mm, ray_dual,
-                                       ray_energy, tally)
+        dual, e_before = _dd_iteration(args, graph.ray_cells, blocks, max_len, alpha_t, shift, labels, lam, x, mm,
+                                       use_mm, ray_dual, ray_energy, tally)
         if pending is not None:
             trace(pending[0], e_before, pending[1])
-        disagreeing, sq_norm, excess = _dd_primal(tally, degree, use_mm, labels, cell_in)
+        disagreeing, sq_norm, excess = _dd_primal(tally, degree, use_mm, labels)
         bound = dual - excess
         if bound > best_bound:
             best_bound = bound
@@ -301,7 +246,7 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
         else:
             pending = (iteration, bound)
         alpha_t = _step_size(step, iteration, alpha, scale, best_energy, bound, sq_norm)
-        _next_shift(tally, inv_deg, alpha_t, cell_in)
+        _next_shift(tally, inv_deg, alpha_t, shift)
     return Result(method="dd", labels=best_labels, energy=float(best_energy), bound=tracer.bound,
                   trace=tracer.array(),
                   info={"step": step, "alpha": alpha, "primal": primal, "iterations": iteration, "agreed": agreed,

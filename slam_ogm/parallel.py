@@ -1,0 +1,92 @@
+"""How the per-iteration kernels use every core and still give the same numbers on any thread count.
+
+Two splits, each independent of the number of threads:
+
+  ray blocks   a factor-side pass (BP's messages, DD's slaves) runs over RAY_BLOCKS blocks of
+               consecutive rays holding about equal numbers of edges (`ray_blocks`); each ray
+               writes only its own edges, so the blocks run in any order on any core.
+  cell parts   a per-cell sum over edges (a belief, a tally) is added in edge order, by one
+               pass over the edges per part of the cells: every part streams the whole edge
+               list and adds only into its own cells (`cell_sums`, `cell_tally`). Streaming
+               the edges costs far less than gathering them through the transpose (one cache
+               miss an edge), and each cell's sum is the one-thread sum, bit for bit.
+
+Sums over rays (energies, duals) are taken in ray order afterwards (`ordered_sum`).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+RAY_BLOCKS = 64  # enough for two to eight cores to share the work evenly
+
+
+def ray_blocks(ray_ptr: np.ndarray, n_blocks: int = RAY_BLOCKS) -> np.ndarray:
+    """(B+1,) int64 ray indices: block b is rays [out[b], out[b+1]), each about E / B edges.
+    Fewer blocks on tiny graphs (at least one ray a block). Depends on the graph alone."""
+    n_rays = ray_ptr.shape[0] - 1
+    n_blocks = max(1, min(int(n_blocks), n_rays))
+    targets = ray_ptr[-1] * np.arange(1, n_blocks, dtype=np.int64) // n_blocks
+    inner = np.searchsorted(ray_ptr, targets, side="left").astype(np.int64)
+    return np.unique(np.concatenate(([0], np.clip(inner, 0, n_rays), [n_rays])).astype(np.int64))
+
+
+@njit(cache=True, inline="always")
+def _cell_part(n_cells, p, n_parts):
+    return n_cells * p // n_parts, n_cells * (p + 1) // n_parts
+
+
+def cell_sums(ray_cells, values, out):
+    """out[i] = sum of float64(values[e]) over the edges e of cell i, in edge order (out is overwritten)."""
+    _cell_sums(ray_cells, values, out, numba.get_num_threads())
+
+
+def cell_tally(ray_cells, x, lam, mm, want_mm, tally):
+    """Per cell, in edge order: tally[i] = (sum of x, sum of lam, sum of mm if want_mm else 0) over
+    its edges (DD's votes, multiplier residues and min-marginals). tally (N, 3) is overwritten."""
+    _cell_tally(ray_cells, x, lam, mm, want_mm, tally, numba.get_num_threads())
+
+
+# The number of cell parts is an argument, not numba.get_num_threads() read inside: a kernel
+# that reads it cannot be cached. Any number of parts gives the same sums.
+
+@njit(cache=True, parallel=True)
+def _cell_sums(ray_cells, values, out, n_parts):
+    n_cells = out.shape[0]
+    for p in prange(n_parts):
+        lo, hi = _cell_part(n_cells, p, n_parts)
+        for i in range(lo, hi):
+            out[i] = 0.0
+        for e in range(ray_cells.shape[0]):
+            c = ray_cells[e]
+            if c >= lo and c < hi:
+                out[c] += np.float64(values[e])
+
+
+@njit(cache=True, parallel=True)
+def _cell_tally(ray_cells, x, lam, mm, want_mm, tally, n_parts):
+    n_cells = tally.shape[0]
+    for p in prange(n_parts):
+        lo, hi = _cell_part(n_cells, p, n_parts)
+        for i in range(lo, hi):
+            tally[i, 0] = 0.0
+            tally[i, 1] = 0.0
+            tally[i, 2] = 0.0
+        for e in range(ray_cells.shape[0]):
+            c = ray_cells[e]
+            if c >= lo and c < hi:
+                tally[c, 0] += x[e]
+                tally[c, 1] += np.float64(lam[e])
+                if want_mm:
+                    tally[c, 2] += np.float64(mm[e])
+
+
+@njit(cache=True)
+def ordered_sum(values):
+    """A sum in index order, the same whatever the threads did."""
+    total = 0.0
+    for i in range(values.shape[0]):
+        total += values[i]
+    return total
