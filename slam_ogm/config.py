@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field, fields
 from .errors import UserError
 from .grid import DEFAULT_MAX_CELLS
 from .models import SensorModel
-from .solvers.base import DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW, Options, Stop
+from .solvers.base import Options, Stop
 
 
 @dataclass
@@ -24,8 +24,8 @@ class MappingConfig:
     max_seconds: float = 60.0           # CPU seconds
     seed: int = 0                       # goes to the solvers that take one (mh, bp), and is recorded
     gap_tol: float = 0.0                # methods with a bound only (dd, srmp)
-    converge_tol: float = DEFAULT_CONVERGE_TOL   # see solvers.base.Stop
-    converge_window: int = DEFAULT_CONVERGE_WINDOW
+    converge_tol: float | None = None   # see solvers.base.Stop; None: the method's own default
+    converge_window: int | None = None
     fill_shadows: bool = True           # ties of cells no ray can see go to occupied (factors.fill_shadows)
     options: dict = field(default_factory=dict)  # the method's options that differ from its defaults
 
@@ -43,10 +43,12 @@ class MappingConfig:
                                                 **self.options}, seed=self.seed)
 
     def to_dict(self) -> dict:
-        """Everything, JSON-ready: the model as its fields, the options fully resolved."""
+        """Everything, JSON-ready: the model as its fields, the options and the convergence rule resolved."""
         d = asdict(self)
         d["model"] = asdict(self.model)
-        d["options"] = self.solver_options().to_dict()
+        options = self.solver_options()
+        d["options"] = options.to_dict()
+        d["converge_tol"], d["converge_window"] = self.stop().converge_for(options)  # what ran
         return d
 
     @classmethod

@@ -11,7 +11,8 @@ Two splits, each independent of the number of threads:
                the edges costs far less than gathering them through the transpose (one cache
                miss an edge), and each cell's sum is the one-thread sum, bit for bit.
 
-Sums over rays (energies, duals) are taken in ray order afterwards (`ordered_sum`).
+Sums over rays (energies, duals) are taken in ray order afterwards (`ordered_sum`). An update
+whose order matters per cell (the ISM's clamped sums) runs in cell parts too, rays in order.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ def ray_blocks(ray_ptr: np.ndarray, n_blocks: int = RAY_BLOCKS) -> np.ndarray:
 
 
 @njit(cache=True, inline="always")
-def _cell_part(n_cells, p, n_parts):
+def cell_part(n_cells, p, n_parts):
+    """Cells [lo, hi) of part p of n_parts."""
     return n_cells * p // n_parts, n_cells * (p + 1) // n_parts
 
 
@@ -56,7 +58,7 @@ def cell_tally(ray_cells, x, lam, mm, want_mm, tally):
 def _cell_sums(ray_cells, values, out, n_parts):
     n_cells = out.shape[0]
     for p in prange(n_parts):
-        lo, hi = _cell_part(n_cells, p, n_parts)
+        lo, hi = cell_part(n_cells, p, n_parts)
         for i in range(lo, hi):
             out[i] = 0.0
         for e in range(ray_cells.shape[0]):
@@ -69,7 +71,7 @@ def _cell_sums(ray_cells, values, out, n_parts):
 def _cell_tally(ray_cells, x, lam, mm, want_mm, tally, n_parts):
     n_cells = tally.shape[0]
     for p in prange(n_parts):
-        lo, hi = _cell_part(n_cells, p, n_parts)
+        lo, hi = cell_part(n_cells, p, n_parts)
         for i in range(lo, hi):
             tally[i, 0] = 0.0
             tally[i, 1] = 0.0

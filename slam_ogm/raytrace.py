@@ -31,6 +31,7 @@ from numba import njit, prange
 
 from .errors import UserError
 from .grid import GridSpec
+from .parallel import ray_blocks
 from .scans import LaserScans
 
 # Keep clipped end points strictly inside the grid so floor() never lands on the far edge.
@@ -278,42 +279,51 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, min_chord, cells, dist
 
 
 @njit(cache=True, inline="always")
-def _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist):
-    return _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
-                 min_chord, cells, dist, ray_ptr[f])
+def _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept):
+    """Rays blocks[b]:blocks[b+1] walk one after another from their block's first slot, each writing
+    right after the cells its predecessor kept (crossings shorter than min_chord are dropped, so a
+    ray never reaches past the end of its own slot, sized for all its cells). kept[f] receives the
+    count of ray f; returns the block's."""
+    first = ray_ptr[blocks[b]]
+    w = first
+    for f in range(blocks[b], blocks[b + 1]):
+        k = _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
+                  min_chord, cells, dist, w)
+        kept[f] = k
+        w += k
+    return w - first
 
 
 @njit(cache=True)
-def _fill_rays(seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept):
-    """Second pass: every ray walks into its own slot of the CSR (sized for all its cells) and
-    writes how many edges it kept (crossings shorter than min_chord are dropped)."""
-    for f in range(ray_ptr.shape[0] - 1):
-        kept[f] = _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist)
+def _fill_rays(seg, ray_ptr, blocks, nx, ny, inv_scale, min_chord, cells, dist, kept, block_kept):
+    """Second pass, on one core: the blocks one after another."""
+    for b in range(blocks.shape[0] - 1):
+        block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept)
 
 
 @njit(cache=True, parallel=True)
-def _fill_rays_parallel(seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept):
-    """`_fill_rays` on every core: the slots are disjoint, so the CSR is the same on any thread count."""
-    for f in prange(ray_ptr.shape[0] - 1):
-        kept[f] = _fill_ray(f, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist)
+def _fill_rays_parallel(seg, ray_ptr, blocks, nx, ny, inv_scale, min_chord, cells, dist, kept, block_kept):
+    """`_fill_rays` on every core: the blocks' slots are disjoint, so the CSR is the same on any thread count."""
+    for b in prange(blocks.shape[0] - 1):
+        block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept)
 
 
 @njit(cache=True)
-def _compact(ray_ptr, kept, cells, dist):
-    """Close the gaps the dropped crossings left: ray_ptr is rewritten to the compacted layout and
-    the number of edges kept returned. Each ray's edges move only towards the front, so it is
-    safe in place (and a memory move, cheap beside the walk)."""
+def _close_gaps(ray_ptr, blocks, block_kept, kept, cells, dist):
+    """Move every block's cells up to the end of the previous block's and rewrite ray_ptr to that
+    compacted layout; returns the number of edges kept. Cells only move towards the front, so it is
+    safe in place (a memory move, cheap beside the walk; nothing moves with a single block)."""
     w = 0
-    for f in range(ray_ptr.shape[0] - 1):
-        s = ray_ptr[f]
-        k = kept[f]
+    for b in range(blocks.shape[0] - 1):
+        s = ray_ptr[blocks[b]]
+        k = block_kept[b]
         if w != s:
             for j in range(k):
                 cells[w + j] = cells[s + j]
                 dist[w + j] = dist[s + j]
-        ray_ptr[f] = w
         w += k
-    ray_ptr[ray_ptr.shape[0] - 1] = w
+    for f in range(kept.shape[0]):
+        ray_ptr[f + 1] = ray_ptr[f] + kept[f]
     return w
 
 
@@ -334,6 +344,15 @@ def _transpose(ray_cells, n_cells, cell_ptr, cell_edges):
         c = ray_cells[e]
         cell_edges[fill[c]] = e
         fill[c] += 1
+
+
+def _shrunk(a: np.ndarray, n: int) -> np.ndarray:
+    """The first n entries of a, in its own memory shrunk in place where numpy can (else a copy)."""
+    try:
+        a.resize(n, refcheck=False)  # a is ours alone (made by trace_rays); a realloc keeps its data
+        return a
+    except ValueError:
+        return a[:n].copy()
 
 
 def dist_scale_for(reach: float) -> float:
@@ -395,12 +414,14 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
         raise ValueError(f"dist_scale {dist_scale} cannot hold a ray of {longest} m")
     cells = np.empty(n_edges, dtype=np.int32)
     dist = np.empty(n_edges, dtype=np.uint16)
-    fill = _fill_rays_parallel if n_edges >= PARALLEL_EDGES else _fill_rays
-    n_rays = ray_ptr.shape[0] - 1
-    kept_per_ray = np.empty(n_rays, dtype=np.int64)
-    fill(seg, ray_ptr, grid.nx, grid.ny, 1.0 / dist_scale, float(min_chord), cells, dist, kept_per_ray)
-    if int(kept_per_ray.sum()) < n_edges:
-        kept = _compact(ray_ptr, kept_per_ray, cells, dist)
-        cells, dist = cells[:kept].copy(), dist[:kept].copy()
+    parallel = n_edges >= PARALLEL_EDGES
+    blocks = ray_blocks(ray_ptr) if parallel else np.array([0, counts.shape[0]], dtype=np.int64)
+    kept_per_ray = np.empty(counts.shape[0], dtype=np.int64)
+    block_kept = np.empty(blocks.shape[0] - 1, dtype=np.int64)
+    (_fill_rays_parallel if parallel else _fill_rays)(seg, ray_ptr, blocks, grid.nx, grid.ny, 1.0 / dist_scale,
+                                                      float(min_chord), cells, dist, kept_per_ray, block_kept)
+    kept = _close_gaps(ray_ptr, blocks, block_kept, kept_per_ray, cells, dist)
+    if kept < n_edges:  # give the dropped crossings' tail back: a shrinking realloc, no copy
+        cells, dist = _shrunk(cells, kept), _shrunk(dist, kept)
     return RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=cells, ray_dist=dist, dist_scale=dist_scale, hit=hit,
                     ray_range=ray_range, scan_ptr=scan_ptr, max_range=float(scans.max_range))

@@ -8,7 +8,8 @@
   a help text, which the registry (`slam_ogm.solvers.registry`) and the CLI read; values outside
   the range are a one-line `UserError` when the dataclass is built. Class attributes say what the
   solver is: `solver` (its name in messages), `bounded` (it computes a lower bound, so a gap
-  tolerance applies) and `default_iters` (its iteration limit when `Stop.max_iters` is None).
+  tolerance applies), `default_iters` (its iteration limit when `Stop.max_iters` is None) and
+  `default_converge` (its convergence tolerance and window when `Stop` leaves them None).
 - `stop`: the rule every solver stops by (`Stop`): an iteration limit, a CPU-time budget, a gap
   tolerance (solvers with a bound only; any other rejects a gap tolerance rather than ignoring
   it), and convergence: the best energy (and the best bound, where there is one) moving by at most
@@ -118,6 +119,8 @@ class Options:
     solver: ClassVar[str] = "solver"
     bounded: ClassVar[bool] = False     # computes a lower bound: Stop.gap_tol applies
     default_iters: ClassVar[int] = 100  # iteration limit when Stop.max_iters is None
+    # (converge_tol, converge_window) when Stop leaves them None
+    default_converge: ClassVar[tuple[float, int]] = (DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -157,14 +160,14 @@ class Stop:
     converge_window  converge_tol * |best energy| over the last converge_window iterations (0 = off):
                      a dual solver whose bound still climbs has not converged, even when its
                      primal stalls (DD's and SRMP's best energies plateau for 10-20 iterations
-                     and then drop again on the cave)
+                     and then drop again on the cave). None: the solver's `Options.default_converge`.
     """
 
     max_iters: int | None = None
     max_seconds: float = math.inf
     gap_tol: float = 0.0
-    converge_tol: float = DEFAULT_CONVERGE_TOL
-    converge_window: int = DEFAULT_CONVERGE_WINDOW
+    converge_tol: float | None = None
+    converge_window: int | None = None
 
     def __post_init__(self) -> None:
         if self.max_iters is not None:
@@ -175,12 +178,19 @@ class Stop:
             raise UserError(f"max_seconds must be positive, got {self.max_seconds}")
         if not (self.gap_tol >= 0):
             raise UserError(f"gap tolerance must be >= 0, got {self.gap_tol}")
-        if not (self.converge_tol >= 0):
+        if self.converge_tol is not None and not (self.converge_tol >= 0):
             raise UserError(f"convergence tolerance must be >= 0, got {self.converge_tol}")
-        if isinstance(self.converge_window, bool) or not float(self.converge_window).is_integer() \
-                or self.converge_window < 1:
-            raise UserError(f"convergence window must be a whole number >= 1, got {self.converge_window}")
-        object.__setattr__(self, "converge_window", int(self.converge_window))
+        if self.converge_window is not None:
+            if isinstance(self.converge_window, bool) or not float(self.converge_window).is_integer() \
+                    or self.converge_window < 1:
+                raise UserError(f"convergence window must be a whole number >= 1, got {self.converge_window}")
+            object.__setattr__(self, "converge_window", int(self.converge_window))
+
+    def converge_for(self, options: "Options") -> tuple[float, int]:
+        """(tolerance, window) of the convergence rule for a solver with `options`."""
+        tol, window = options.default_converge
+        return (tol if self.converge_tol is None else self.converge_tol,
+                window if self.converge_window is None else self.converge_window)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -223,6 +233,7 @@ class Tracer:
             raise UserError(f"{options.solver} computes no lower bound, so a gap tolerance does not apply "
                             f"(got {stop.gap_tol:g})")
         self.stop = stop
+        self.converge_tol, self.converge_window = stop.converge_for(options)
         self.max_iters = options.default_iters if stop.max_iters is None else stop.max_iters
         self.max_seconds = stop.max_seconds
         self.callback = callback
@@ -249,12 +260,11 @@ class Tracer:
     def _converged(self, iteration: float) -> bool:
         """Neither the best energy nor (where there is one) the best bound moved by more than
         converge_tol * |best energy| since the last row at least converge_window iterations ago."""
-        stop = self.stop
-        if not (stop.converge_tol > 0 and self.converging and math.isfinite(self.best_energy)):
+        if not (self.converge_tol > 0 and self.converging and math.isfinite(self.best_energy)):
             return False
         for it, best, bound in reversed(self._history):
-            if it <= iteration - stop.converge_window:
-                tol = stop.converge_tol * abs(self.best_energy)
+            if it <= iteration - self.converge_window:
+                tol = self.converge_tol * abs(self.best_energy)
                 bound_rise = self.best_bound - bound if bound > -math.inf else 0.0  # -inf: no bound yet
                 return best - self.best_energy <= tol and bound_rise <= tol
         return False

@@ -147,6 +147,13 @@ class _Flood:
 class BPOptions(Options):
     solver = "bp"
     default_iters = 50
+    # Flooding BP's energy wanders by ~0.1 % from sweep to sweep once its map has settled, and its
+    # best energy creeps down by ~0.02 % a sweep long after: the shared 1e-5 over 10 sweeps waits
+    # for that creep. Measured (bp-max, 0.05 m): simulated hospital, 1.7 M rays, beam model, every
+    # 10th scan held out: held-out beams within one cell 0.8912 at sweep 5, 0.8917 from sweep 12
+    # to 45 (this rule stops at 14; 1e-5 over 10 at 36); simulated cave, PCSM: F1 flat from sweep
+    # 9 (stops at 14; 1e-5 over 10 at 19).
+    default_converge = (1e-3, 5)
 
     semiring: str = option("sum", "sum-product (marginals) or max-product (MAP)", choices=("sum", "max"))
     schedule: str = option("flood", "flood: every factor reads the previous sweep's beliefs; random: factors in a "

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..errors import UserError
-from ..factors import energy, graph_args
-from ..models import SensorModel
+from ..factors import energy
+from ..parallel import cell_part
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 _P = dict(low=0.0, high=1.0, low_open=True, high_open=True)
@@ -42,29 +43,36 @@ class ISMOptions(Options):
         return lo(self.p_occ) - prior, lo(self.p_free) - prior, lo(self.p_min), lo(self.p_max), prior
 
 
-@njit(cache=True)
-def ism_update(ga, l_occ, l_free, l_min, l_max, logodds):
-    """Apply every ray's inverse-sensor-model update to `logodds` in place (ga: factors.RayArgs;
-    the model parameters in it are not read)."""
-    ray_ptr, ray_cells, hit = ga.ray_ptr, ga.ray_cells, ga.hit
-    for f in range(ray_ptr.shape[0] - 1):
-        end = ray_ptr[f + 1]
-        last = end - 1 if hit[f] else end
-        for e in range(ray_ptr[f], last):
-            c = ray_cells[e]
-            v = logodds[c] + l_free
-            logodds[c] = l_min if v < l_min else v
-        if hit[f]:
-            c = ray_cells[last]
-            v = logodds[c] + l_occ
-            logodds[c] = l_max if v > l_max else v
+@njit(cache=True, parallel=True)
+def ism_update(ray_ptr, ray_cells, hit, l_occ, l_free, l_min, l_max, logodds, n_parts):
+    """Apply every ray's inverse-sensor-model update to `logodds` in place, rays in order.
+
+    The clamp makes the result depend on the order of a cell's updates, so the cells are split
+    into n_parts parts (`parallel.cell_part`), each streaming all rays and updating only its own
+    cells: the same numbers for any n_parts (and so on any thread count)."""
+    n_cells = logodds.shape[0]
+    for p in prange(n_parts):
+        lo, hi = cell_part(n_cells, p, n_parts)
+        for f in range(ray_ptr.shape[0] - 1):
+            end = ray_ptr[f + 1]
+            last = end - 1 if hit[f] else end
+            for e in range(ray_ptr[f], last):
+                c = ray_cells[e]
+                if c >= lo and c < hi:
+                    v = logodds[c] + l_free
+                    logodds[c] = l_min if v < l_min else v
+            if hit[f]:
+                c = ray_cells[last]
+                if c >= lo and c < hi:
+                    v = logodds[c] + l_occ
+                    logodds[c] = l_max if v > l_max else v
 
 
 def ism_logodds(graph, options: ISMOptions = ISMOptions()) -> np.ndarray:
     l_occ, l_free, l_min, l_max, prior = options.logodds()
     logodds = np.full(graph.n_cells, prior, dtype=np.float32)
-    ism_update(graph_args(graph, SensorModel()), np.float32(l_occ), np.float32(l_free),
-               np.float32(l_min), np.float32(l_max), logodds)
+    ism_update(graph.ray_ptr, graph.ray_cells, graph.hit, np.float32(l_occ), np.float32(l_free), np.float32(l_min),
+               np.float32(l_max), logodds, numba.get_num_threads())
     return logodds
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from .. import limits
 from ..errors import UserError
 from ..solvers import DEFAULT_METHOD, METHODS, available_methods
-from ..solvers.base import DEFAULT_CONVERGE_TOL, DEFAULT_CONVERGE_WINDOW, describe_range, in_range
+from ..solvers.base import describe_range, in_range
 
 
 def _number_type(kind, problem):
@@ -151,6 +151,17 @@ def add_min_chord_arg(p):
                    "about it; the cell a ray ends in always counts (default 0.5; 0 keeps every crossing)")
 
 
+def _method_converge_defaults() -> str:
+    """'1e-3 over 5 (bp-sum, bp-max), 1e-5 over 10 (the others)' from the registry."""
+    by_rule: dict[tuple, list[str]] = {}
+    for method in METHODS.values():
+        by_rule.setdefault(method.options_class.default_converge, []).append(method.name)
+    common = max(by_rule, key=lambda rule: len(by_rule[rule]))
+    parts = [f"{tol:g} over {window} ({', '.join(names)})" for (tol, window), names in by_rule.items()
+             if (tol, window) != common]
+    return ", ".join(parts + [f"{common[0]:g} over {common[1]} (the others)"])
+
+
 def add_solver_args(p, *, default_method=DEFAULT_METHOD):
     p.add_argument("--method", choices=available_methods(), default=default_method,
                    help=f"inference method (default {default_method})")
@@ -173,11 +184,12 @@ def add_solver_args(p, *, default_method=DEFAULT_METHOD):
     stop.add_argument("--seconds", type=_CPU_SECONDS, default=60.0, help="CPU-time budget of the solver (default 60)")
     stop.add_argument("--gap", type=_GAP, help="stop once the relative gap (energy - bound)/|energy| is at most this "
                       "(methods with a bound: " + ", ".join(m for m in METHODS if METHODS[m].bounded) + ")")
-    stop.add_argument("--converge", type=_GAP, default=DEFAULT_CONVERGE_TOL, metavar="REL",
+    converge = _method_converge_defaults()
+    stop.add_argument("--converge", type=_GAP, metavar="REL",
                       help="stop once the best energy (and bound) moved by at most REL (relative) over the last "
-                      f"--window iterations; 0 = run to the limits (default {DEFAULT_CONVERGE_TOL:g})")
-    stop.add_argument("--window", type=_ITERATIONS, default=DEFAULT_CONVERGE_WINDOW, metavar="N",
-                      help=f"iterations the convergence rule looks back (default {DEFAULT_CONVERGE_WINDOW})")
+                      f"--window iterations; 0 = run to the limits (default: the method's own, {converge})")
+    stop.add_argument("--window", type=_ITERATIONS, metavar="N",
+                      help="iterations the convergence rule looks back (default: the method's own, see --converge)")
     group = p.add_argument_group("method options (each applies only to the methods named)")
     for entry in method_option_flags().values():
         rng = f"{entry['range']}; " if entry["range"] else ""

@@ -111,3 +111,17 @@ def test_convergence_ends_a_default_run_before_its_iteration_limit():
         assert res.trace[-1, 2] < 500
         full = solve(name, graph, SOFT_PCSM, stop=Stop(max_iters=500, converge_tol=0.0))
         assert full.info["stopped_by"] != "converged", name
+
+
+def test_a_method_brings_its_own_convergence_rule_unless_the_stop_sets_one():
+    from slam_ogm.solvers.bp import BPOptions
+    from slam_ogm.solvers.dd import DDOptions
+
+    assert Stop().converge_for(BPOptions()) == (1e-3, 5)
+    assert Stop().converge_for(DDOptions()) == (1e-5, 10)
+    assert Stop(converge_tol=0.0, converge_window=3).converge_for(BPOptions()) == (0.0, 3)
+    creeping = [1000.0, 900.0] + [800.0 - 0.01 * k for k in range(30)]  # 1e-5 of it a sweep, after a drop
+    bp_rule = Tracer(Stop(max_iters=100), BPOptions())
+    assert sum(bp_rule.record(i + 1, e) for i, e in enumerate(creeping)) == 7  # stops 5 sweeps after the drop
+    shared = Tracer(Stop(max_iters=100), DDOptions())
+    assert all(shared.record(i + 1, e, 0.0) for i, e in enumerate(creeping[:12]))

@@ -1,0 +1,85 @@
+"""The splits that let kernels use every core with the same numbers on any thread count."""
+
+import numpy as np
+import pytest
+
+from slam_ogm.parallel import _cell_sums, _cell_tally, cell_sums, ordered_sum, ray_blocks
+from slam_ogm.solvers.ism import ism_update
+
+
+def _edges(seed=0, n_cells=37, n_edges=5000):
+    rng = np.random.default_rng(seed)
+    cells = rng.integers(0, n_cells, n_edges).astype(np.int32)
+    values = (rng.standard_normal(n_edges) * 10.0 ** rng.integers(-6, 6, n_edges)).astype(np.float32)
+    return cells, values, n_cells
+
+
+def _in_edge_order(cells, values, n_cells):
+    """The oracle: a plain Python loop adding each edge to its cell, edges in order."""
+    out = [0.0] * n_cells
+    for c, v in zip(cells.tolist(), values.astype(np.float64).tolist()):
+        out[c] += v
+    return np.array(out)
+
+
+@pytest.mark.parametrize("n_parts", [1, 2, 3, 8, 37, 50])
+def test_cell_sums_add_in_edge_order_whatever_the_parts(n_parts):
+    cells, values, n = _edges()
+    out = np.full(n, np.nan)
+    _cell_sums(cells, values, out, n_parts)
+    np.testing.assert_array_equal(out, _in_edge_order(cells, values, n))  # bit for bit, not approx
+
+
+def test_cell_sums_on_the_current_threads_and_tally_columns():
+    cells, values, n = _edges(1)
+    want = _in_edge_order(cells, values, n)
+    out = np.zeros(n)
+    cell_sums(cells, values, out)
+    np.testing.assert_array_equal(out, want)
+    x = (values > 0).astype(np.uint8)
+    mm = values[::-1].copy()
+    for n_parts in (1, 3):
+        tally = np.full((n, 3), np.nan)
+        _cell_tally(cells, x, values, mm, True, tally, n_parts)
+        np.testing.assert_array_equal(tally[:, 0], np.bincount(cells, weights=x, minlength=n))
+        np.testing.assert_array_equal(tally[:, 1], want)
+        np.testing.assert_array_equal(tally[:, 2], _in_edge_order(cells, mm, n))
+        _cell_tally(cells, x, values, mm, False, tally, n_parts)
+        assert not tally[:, 2].any()
+
+
+def test_ray_blocks_cover_every_ray_once_with_balanced_edges():
+    rng = np.random.default_rng(2)
+    lengths = rng.integers(1, 400, 3000)
+    lengths[:100] = 5000  # a heavy start: equal ray counts would give the first block far more work
+    ray_ptr = np.concatenate(([0], np.cumsum(lengths))).astype(np.int64)
+    blocks = ray_blocks(ray_ptr, 16)
+    assert blocks[0] == 0 and blocks[-1] == 3000 and np.all(np.diff(blocks) > 0)
+    per_block = np.diff(ray_ptr[blocks])
+    assert per_block.max() <= ray_ptr[-1] / 16 + lengths.max()
+    assert list(ray_blocks(ray_ptr[:4], 64)) == [0, 1, 2, 3]  # at most one block a ray
+
+
+def test_ordered_sum_is_the_left_to_right_sum():
+    v = np.array([1e16, 1.0, -1e16, 1.0])
+    assert ordered_sum(v) == ((1e16 + 1.0) - 1e16) + 1.0 == 1.0
+
+
+def test_ism_update_is_the_same_for_any_number_of_cell_parts():
+    rng = np.random.default_rng(3)
+    lengths = rng.integers(1, 30, 400)
+    ray_ptr = np.concatenate(([0], np.cumsum(lengths))).astype(np.int64)
+    cells = rng.integers(0, 50, ray_ptr[-1]).astype(np.int32)
+    hit = rng.random(400) < 0.7
+    args = (np.float32(0.85), np.float32(-0.4), np.float32(-2.0), np.float32(3.5))
+    ref = np.zeros(50, np.float32)
+    for f in range(400):  # the oracle: rays in order, clamped after every update
+        s, e = ray_ptr[f], ray_ptr[f + 1]
+        for c in cells[s:e - 1 if hit[f] else e]:
+            ref[c] = max(ref[c] + args[1], args[2])
+        if hit[f]:
+            ref[cells[e - 1]] = min(ref[cells[e - 1]] + args[0], args[3])
+    for n_parts in (1, 2, 7):
+        lo = np.zeros(50, np.float32)
+        ism_update(ray_ptr, cells, hit, *args, lo, n_parts)
+        np.testing.assert_array_equal(lo, ref)
