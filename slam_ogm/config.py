@@ -21,7 +21,7 @@ class MappingConfig:
     method: str = "ism"
     model: SensorModel = field(default_factory=SensorModel)
     max_iters: int | None = None        # None: the solver's own default (Options.default_iters)
-    max_seconds: float = 60.0           # CPU seconds
+    max_seconds: float = 60.0           # wall-clock seconds of the solve (solvers.base.Stop)
     seed: int = 0                       # goes to the solvers that take one (mh, bp), and is recorded
     gap_tol: float = 0.0                # methods with a bound only (dd, srmp)
     converge_tol: float | None = None   # see solvers.base.Stop; None: the method's own default

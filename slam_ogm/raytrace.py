@@ -99,8 +99,14 @@ class RayGraph:
             if self._transpose is not None:
                 self._observed = np.diff(self._transpose[0]) > 0
             else:
-                self._observed = np.bincount(self.ray_cells, minlength=self.grid.n_cells) > 0
+                self._observed = self.degree() > 0
         return self._observed
+
+    def degree(self) -> np.ndarray:
+        """(N,) int32: how many edges touch each cell (np.bincount would take an int64 copy of the edges)."""
+        out = np.zeros(self.grid.n_cells, dtype=np.int32)
+        _count_edges(self.ray_cells, out)
+        return out
 
     @property
     def ray_scan(self) -> np.ndarray:
@@ -330,6 +336,12 @@ def _close_gaps(ray_ptr, blocks, block_kept, kept, cells, dist):
 # Graphs of at least this many edges are walked on every core; smaller ones take well under a
 # second on one, and skip compiling the parallel kernel (seconds, once per install).
 PARALLEL_EDGES = 20_000_000
+
+
+@njit(cache=True)
+def _count_edges(ray_cells, out):
+    for e in range(ray_cells.shape[0]):
+        out[ray_cells[e]] += 1
 
 
 @njit(cache=True)

@@ -10,7 +10,7 @@
   solver is: `solver` (its name in messages), `bounded` (it computes a lower bound, so a gap
   tolerance applies), `default_iters` (its iteration limit when `Stop.max_iters` is None) and
   `default_converge` (its convergence tolerance and window when `Stop` leaves them None).
-- `stop`: the rule every solver stops by (`Stop`): an iteration limit, a CPU-time budget, a gap
+- `stop`: the rule every solver stops by (`Stop`): an iteration limit, a time budget (wall clock), a gap
   tolerance (solvers with a bound only; any other rejects a gap tolerance rather than ignoring
   it), and convergence: the best energy (and the best bound, where there is one) moving by at most
   `converge_tol` * |best energy| over the last `converge_window` iterations. Solvers may also
@@ -153,7 +153,10 @@ class Stop:
     """When a solver stops: the first of these that holds.
 
     max_iters        iterations (sweeps, passes); None: the solver's `Options.default_iters`
-    max_seconds      CPU seconds (process time, as the paper measured)
+    max_seconds      seconds of wall-clock time from the solver's start (kernels are compiled before
+                     it): what a user waiting for a map expects, whatever the number of cores. The
+                     trace keeps the process's CPU time beside it (the paper's measure, which adds
+                     up over threads: two cores spend 2 CPU s a second)
     gap_tol          relative gap (best energy - best bound) / |best energy| at or below this
                      (solvers with a bound only; 0 = off)
     converge_tol     the best energy, and the best bound where the solver has one, moved by at most
@@ -223,7 +226,8 @@ class Result:
 class Tracer:
     """Records (cpu s, wall s, iteration, energy, bound) and applies the `Stop` rule.
 
-    CPU time is process time, as the paper measured; wall time is kept beside it. `converging`
+    The budget is wall-clock time (`elapsed`); CPU time is process time, as the paper measured, and is
+    what the trace's first column and `Result.cpu_seconds` hold. `converging`
     may be switched off by a solver while its energies do not yet mean convergence (MH's burn-in).
     """
 
@@ -247,7 +251,8 @@ class Tracer:
         self.stopped_by: str | None = None
 
     def elapsed(self) -> float:
-        return time.process_time() - self._cpu0
+        """Wall-clock seconds since the solver started: what the time budget counts."""
+        return time.perf_counter() - self._wall0
 
     def out_of_budget(self, iteration: float) -> bool:
         """The iteration limit or the time budget is reached (for solvers deciding on a last pass)."""
@@ -271,7 +276,7 @@ class Tracer:
 
     def record(self, iteration: float, energy: float, bound: float = math.nan) -> bool:
         """Add a row; return True while the solver should go on."""
-        self.rows.append((self.elapsed(), time.perf_counter() - self._wall0, iteration, energy, bound))
+        self.rows.append((time.process_time() - self._cpu0, self.elapsed(), iteration, energy, bound))
         self.best_energy = min(self.best_energy, energy)
         if not math.isnan(bound):
             self.best_bound = max(self.best_bound, bound)

@@ -180,7 +180,7 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
     max_len = int(max_ray_length(graph.ray_ptr))
     n_cells = graph.n_cells
     blocks = ray_blocks(graph.ray_ptr)
-    degree = np.bincount(graph.ray_cells, minlength=n_cells).astype(np.int32)
+    degree = graph.degree()
     inv_deg = np.zeros(n_cells, dtype=np.float64)
     np.divide(1.0, degree, out=inv_deg, where=degree > 0)
     lam = (warm_edge_values(graph, init_state, "multipliers") if init_state

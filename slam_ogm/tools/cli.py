@@ -181,7 +181,8 @@ def add_solver_args(p, *, default_method=DEFAULT_METHOD):
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     stop = p.add_argument_group("stopping (every method; the first rule that holds stops it)")
     stop.add_argument("--iters", type=_ITERATIONS, help="iteration limit (default: the method's own)")
-    stop.add_argument("--seconds", type=_CPU_SECONDS, default=60.0, help="CPU-time budget of the solver (default 60)")
+    stop.add_argument("--seconds", type=_CPU_SECONDS, default=60.0, help="time budget of the solver in seconds of wall-clock time, "
+                      "however many cores it uses; compiling its kernels comes before it (default 60)")
     stop.add_argument("--gap", type=_GAP, help="stop once the relative gap (energy - bound)/|energy| is at most this "
                       "(methods with a bound: " + ", ".join(m for m in METHODS if METHODS[m].bounded) + ")")
     converge = _method_converge_defaults()
@@ -312,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
     p.add_argument("--method", choices=available_methods(), default="dd", help="forward-model method (default dd)")
     p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size (default 0.05)")
-    p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="CPU seconds per map (default 30)")
+    p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="seconds (wall clock) per map (default 30)")
     p.add_argument("--odometry", choices=("auto", "log", "synthetic"), default="auto",
                    help="motion prior: the log's odometry, or the reference motions with seeded noise "
                    "(auto: the log's when it is real odometry)")
@@ -344,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("demo_output"), help="output folder (default demo_output)")
     add_world_args(p)
     p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
-    p.add_argument("--budget", type=_CPU_SECONDS, default=8.0, help="CPU seconds per method (default 8)")
+    p.add_argument("--budget", type=_CPU_SECONDS, default=8.0, help="seconds (wall clock) per method (default 8)")
     p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size (default 0.05)")
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
 
@@ -354,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "held out); write traces (CSV), Figures 2, 3, 4, the paper comparison and energy against F1 "
                        "(PNG) and results/REPORT.md.")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results)")
-    p.add_argument("--budget", type=_CPU_SECONDS, default=60.0, help="CPU seconds per method and dataset "
+    p.add_argument("--budget", type=_CPU_SECONDS, default=60.0, help="seconds (wall clock) per method and dataset "
                    "(default 60; the paper gave 400)")
     p.add_argument("--quick", action="store_true", help="a short run on coarse grids (for CI)")
     p.add_argument("--datasets", help="comma-separated subset of: cave, hospital (simulated), paper-cave, "
@@ -375,11 +376,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="include pose estimation (kiss-icp + gtsam) on the cave run and intel")
     p.add_argument("--bags", action=argparse.BooleanOptionalAction, default=True,
                    help="include reading 100 k scans from an MCAP bag against the same CARMEN log")
-    p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="CPU seconds per solver (default 30)")
+    p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="seconds (wall clock) per solver (default 30)")
     p.add_argument("--online", action=argparse.BooleanOptionalAction, default=True,
                    help="include online mapping (run --online against the offline run, loop-closure updates "
                    "against cold rebuilds) on the cave run and intel")
     p.add_argument("--online-only", action="store_true", help="run the online section alone")
+    p.add_argument("--large", action="store_true",
+                   help="run the large-log section alone (the default map of a 1.7 M-ray log: wall, peak memory, "
+                   "held-out quality, cold start; per-iteration kernels on 1 thread and on all) and write it under "
+                   "'large_log' of --json, keeping the file's other keys. The log is simulated once into "
+                   "~/.cache/slam_ogm/bench (a few minutes)")
+    p.add_argument("--cold-start", action=argparse.BooleanOptionalAction, default=True,
+                   help="with --large: include the default map with an empty numba cache against a warm one")
     p.add_argument("--online-method", choices=available_methods(), default="srmp",
                    help="method of the online section (default srmp: monotone, certified bound, warm-startable)")
     return parser

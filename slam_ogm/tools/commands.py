@@ -135,12 +135,15 @@ def load_scans(args, rec=None):
     return scans.with_poses(poses)
 
 
-def summarise(result, graph, seconds: float) -> str:
+def summarise(result, graph) -> str:
     parts = [f"{result.method}: energy {result.energy:.6g}"]
     if not math.isnan(result.bound):
         parts.append(f"bound {result.bound:.6g}")
         parts.append(f"gap {100 * result.gap:.4g} %")
-    parts.append(f"{graph.n_rays} rays, {graph.n_edges} edges, {seconds:.2f} s")
+    wall = float(result.trace[-1, 1]) if len(result.trace) else 0.0
+    stopped = result.info.get("stopped_by")
+    parts.append(f"{graph.n_rays} rays, {graph.n_edges} edges, {wall:.2f} s ({result.cpu_seconds:.2f} CPU s)"
+                 + (f", stopped by {stopped}" if stopped else ""))
     return ", ".join(parts)
 
 
@@ -201,7 +204,7 @@ def cmd_map(args) -> int:
         write_map_bag_arg(args.out_bag, (graph.grid, result.labels, result.marginals, graph.observed), scans,
                           rec.mount)
     with deferred_signals(deliver=False):  # the map is complete: an interrupt now has nothing left to stop
-        print(summarise(result, graph, result.cpu_seconds))
+        print(summarise(result, graph))
         if metrics is not None:
             print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f} "
                   f"(within 1 cell {metrics['f1_tol1']:.4f}, 2 cells {metrics['f1_tol2']:.4f})")
@@ -359,6 +362,14 @@ def cmd_bench(args) -> int:
     from .bench import run_bench
 
     ensure_dir(args.json.parent)  # fail before the benchmark, not after it
+    if args.large:
+        from .bench_large import bench_large, format_large, merge_into
+
+        section = bench_large(repeats=args.repeats, cold_start=args.cold_start)
+        print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_large(section)))
+        merge_into(args.json, section)
+        print(f"wrote 'large_log' into {args.json}")
+        return 0
     if args.online_only:
         from .bench_online import bench_online, format_online
 

@@ -35,7 +35,7 @@ class MapRun:
 
 
 def solve(graph: RayGraph, config: MappingConfig, label: str | None = None, *, progress: bool | None = None) -> Result:
-    """`run_solver` under a progress bar over the CPU budget (None: only on a terminal)."""
+    """`run_solver` under a progress bar over the time budget (None: only on a terminal)."""
     with SolverProgress(label or config.method, config.max_seconds,
                         disable=None if progress is None else not progress) as bar:
         return run_solver(graph, config, callback=bar.update)

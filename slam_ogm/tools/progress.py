@@ -10,7 +10,7 @@ from tqdm import tqdm
 
 
 class SolverProgress:
-    """A bar over the solver's CPU-time budget, showing iteration, energy and gap.
+    """A bar over the solver's time budget (wall clock, as `Stop.max_seconds`), showing iteration, energy and gap.
 
     Use its `update` as the solver callback.
     """
@@ -23,13 +23,13 @@ class SolverProgress:
         self._t0 = None
 
     def __enter__(self):
-        self._t0 = time.process_time()
+        self._t0 = time.perf_counter()
         self._bar = tqdm(total=self.total, desc=self.method, unit="s", disable=self.disable, leave=False,
                          bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.0f} s {postfix}")
         return self
 
     def update(self, iteration: int, energy: float, bound: float):
-        now = time.process_time() - self._t0
+        now = time.perf_counter() - self._t0
         if self.total is not None:
             now = min(now, self.total)
         self._bar.n = now
