@@ -214,20 +214,6 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
     return out
 
 
-def bench_cold_start_large(log: Path, repeats: int) -> dict:
-    """The default map with an empty numba cache (a fresh install) against a warm cache, medians."""
-    cold, warm = [], []
-    for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
-            env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-            args = [str(log), "--poses", "log", "--out", os.path.join(out, "m")]
-            cold.append(_run_map(args, env)["wall_seconds"])
-            warm.append(_run_map(args, env)["wall_seconds"])
-    c, w = statistics.median(cold), statistics.median(warm)
-    return {"cold_wall_seconds": c, "warm_wall_seconds": w, "cold_over_warm": c / w, "runs": repeats,
-            "load": load_average(), "target": "<= 2"}
-
-
 def _commit() -> str:
     root = Path(__file__).resolve().parents[2]
     try:
@@ -257,7 +243,10 @@ def bench_large(*, repeats: int = 5, folder: Path | None = None, cold_start: boo
     if quality:
         out["quality"] = bench_quality(log, first.parent)
     if cold_start:
-        out["cold_start"] = bench_cold_start_large(log, max(1, min(repeats, 3)))
+        from ..solvers import DEFAULT_METHOD
+        from .bench import bench_cold_start
+
+        out["cold_start"] = {**bench_cold_start(log, DEFAULT_METHOD, repeats=max(1, min(repeats, 3))), "target": "<= 2"}
     out["load_end"] = load_average()
     return out
 
@@ -286,7 +275,7 @@ def format_large(f: dict) -> list[str]:
     c = f.get("cold_start")
     if c:
         lines.append(f"| default map cold / warm numba cache (wall) | {c['cold_wall_seconds']:.1f} / "
-                     f"{c['warm_wall_seconds']:.1f} s = {c['cold_over_warm']:.2f} x | <= 2 x |")
+                     f"{c['warm_wall_seconds']:.1f} s = {c['cold_over_warm_wall']:.2f} x | <= 2 x |")
     return lines
 
 
