@@ -11,6 +11,9 @@ The log: 380 s of `simulate` on the Stage hospital section with 361 beams (4750 
   and on all (numba.set_num_threads), as edges (cells) per second of CPU time per thread: CPU
   time survives a shared machine better than wall time. The energies must be equal on any
   thread count. The model is the one the default map calibrated (read from its record).
+- `srmp`: SRMP's sweep against its whole iteration at 1 and all threads, and its bytes per edge,
+  on this log's graph; `srmp_cave`: its first iteration on the Stage cave (120 s simulated,
+  0.05 m) in a warm process and in a cold one (`bench.bench_srmp`).
 - `cold_start`: the default map in a fresh process with an empty numba cache (a fresh install)
   against a warm one.
 
@@ -223,12 +226,24 @@ def _commit() -> str:
         return "unknown"
 
 
+def _cave_graph():
+    """The Stage cave's graph as `slam-ogm bench` builds it: 120 s simulated, 0.05 m cells."""
+    from ..datasets.simulated import simulate
+    from ..grid import GridSpec
+    from ..raytrace import trace_rays
+    from .bench import cave_world
+
+    scans = simulate(cave_world(), seconds=120.0, seed=0)
+    return trace_rays(scans, GridSpec.from_scans(scans, RESOLUTION))
+
+
 def bench_large(*, repeats: int = 5, folder: Path | None = None, cold_start: bool = True,
                 quality: bool = True) -> dict:
     """Every section above, in this order, into one dict (what `bench --large` writes under 'large_log')."""
     from ..datasets.recorded import read_recording
     from ..maprecord import load_map_record
     from ..pipeline import build_graph
+    from .bench import bench_srmp
 
     out: dict = {"commit": _commit(), "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                  "load_start": load_average(), "repeats": repeats}
@@ -239,7 +254,9 @@ def bench_large(*, repeats: int = 5, folder: Path | None = None, cold_start: boo
     scans = read_recording(log).scans
     graph = build_graph(scans, record.config)
     out["kernels"] = bench_kernels(scans, graph, record.model, repeats=min(repeats, 3))
+    out["srmp"] = bench_srmp(graph, repeats=min(repeats, 3), cold=False)
     del graph
+    out["srmp_cave"] = bench_srmp(_cave_graph(), repeats=repeats, cold=True)
     if quality:
         out["quality"] = bench_quality(log, first.parent)
     if cold_start:
@@ -272,6 +289,25 @@ def format_large(f: dict) -> list[str]:
     if q:
         lines.append(f"| held-out within 1 cell: default / BP-max 60 s | {q['default']['within1']:.4f} / "
                      f"{q['bp_max_60s']['within1']:.4f} | within 0.01 |")
+    for key, what in (("srmp", "SRMP on this log"), ("srmp_cave", "SRMP on the Stage cave")):
+        sr = f.get(key)
+        if not sr:
+            continue
+        for threads in ("1_thread", "2_threads"):
+            if threads in sr:
+                t = sr[threads]
+                lines.append(f"| {what}, {threads.replace('_', ' ')}: sweep / iteration CPU s, iteration over sweep "
+                             f"(load {t['load']}) | {t['sweep_cpu_seconds']:.2f} / {t['iteration_cpu_seconds']:.2f}, "
+                             f"{t['iteration_over_sweep_cpu']:.2f} | iteration near its sweep |")
+        if "first_iteration_warm" in sr and key == "srmp_cave":
+            w = sr["first_iteration_warm"]
+            cold = sr.get("first_iteration_cold", {})
+            lines.append(f"| {what} ({sr['edges'] / 1e6:.1f} M edges): first iteration CPU s warm / cold | "
+                         f"{w['cpu_seconds']:.2f} / {cold.get('cpu_seconds', math.nan):.2f} | <= 1.0 / 3 |")
+        if "memory" in sr and "solver_peak_bytes_per_edge" in sr["memory"]:
+            lines.append(f"| {what}: solver peak bytes per edge (graph's own) | "
+                         f"{sr['memory']['solver_peak_bytes_per_edge']:.1f} ({sr['memory']['graph_bytes_per_edge']:.1f})"
+                         f" | 600 M edges within 16 GB |")
     c = f.get("cold_start")
     if c:
         lines.append(f"| default map cold / warm numba cache (wall) | {c['cold_wall_seconds']:.1f} / "

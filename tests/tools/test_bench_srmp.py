@@ -21,3 +21,13 @@ def test_bench_srmp_reports_every_figure():
         assert out["same_result_1_and_2_threads"] is True
     memory = out["memory"]
     assert "skipped" in memory or (memory["state_bytes_per_edge"] == 4.0 and memory["graph_bytes_per_edge"] > 0)
+
+
+def test_the_large_bench_table_shows_srmps_figures():
+    from slam_ogm.tools.bench_large import format_large
+
+    rays = [[i, i + 1, i + 2] for i in range(0, 40, 2)]
+    out = bench_srmp(graph_from_rays(rays, 48, hit=[True] * len(rays)), repeats=1, iters=3, cold=False)
+    lines = format_large({"srmp_cave": out})
+    assert any("first iteration CPU s warm / cold" in line for line in lines)
+    assert any("iteration over sweep" in line for line in lines)
