@@ -78,8 +78,16 @@ def model_defaults(method: str, model, options: dict) -> dict:
     log-likelihoods a few units apart, where that step overshoots by two orders of magnitude
     and a Polyak step (scaled by the measured gap) converges instead. Measured on the built-in
     cave (0.05 m, 8 CPU s): beam DD F1 0.815 with step 50, 0.876 with 1.0, 0.915 with Polyak.
-    A step size the user chose (alpha) keeps the constant rule.
+    A step size the user chose (alpha) keeps the constant rule. Even the Polyak step needs tens
+    of passes to come near BP-max's map, so DD starts from BP-max's labels (warm_start, 5 sweeps;
+    Stage cave 0.05 m, 4 CPU s: F1 0.958 cold, 0.971 warm, the ISM 0.942). BP-sum starts from 5
+    max-product sweeps (`BPOptions.warm_sweeps`: from uniform messages it cannot see the walls).
     """
-    if method == "dd" and model.kind == "beam" and not {"step", "alpha"} & set(options):
-        return {"step": "polyak"}
-    return {}
+    if model.kind != "beam":
+        return {}
+    if method == "bp-sum":
+        return {} if "warm_sweeps" in options else {"warm_sweeps": 5}
+    if method != "dd":
+        return {}
+    defaults = {} if {"step", "alpha"} & set(options) else {"step": "polyak"}
+    return defaults if "warm_start" in options else {**defaults, "warm_start": "bp-max"}

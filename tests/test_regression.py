@@ -199,8 +199,8 @@ def test_forward_model_maps_have_higher_occupied_f1_than_ism(cave05, method):
     assert cave05[method] > cave05["ism"] + 0.01
 
 
-@pytest.mark.xfail(strict=True, reason="BP-sum's marginal map (P > 0.5) with the beam model: F1 0.832 vs ISM 0.929 "
-                   "(seed 0, 0.05 m, 25 s); its marginals stay below 0.5 on wall cells the MAP methods keep")
+# BP-sum's marginal map (P > 0.5), started from 5 max-product sweeps (the beam model's default): from uniform
+# messages its wall cells kept marginals of exactly 0.5 (F1 0.832); measured ISM 0.929 vs BP-sum 0.949.
 def test_bp_sum_map_has_higher_occupied_f1_than_ism(cave05):
     assert cave05["bp-sum"] > cave05["ism"]
 

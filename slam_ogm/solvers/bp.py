@@ -176,6 +176,8 @@ class BPOptions(Options):
                         low=0.0, flag="message-tol")
     energy_every: int = option(1, "trace the energy of every k-th sweep's labels (and of the last one)", low=1)
     seed: int = option(0, "seed of the random schedule's orders", low=0)
+    warm_sweeps: int = option(0, "sum-product only: max-product sweeps first (0: none), whose messages it then "
+                              "refines; not with init_state", low=0)
 
 
 def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = None, *,
@@ -187,6 +189,14 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     (the same first rays, more appended); its messages are reused, new edges start at 0.
     Labels: sum-product returns the labels of its final marginals; max-product, an any-time
     MAP method, the lowest-energy labels of any traced sweep.
+
+    warm_sweeps (sum-product): from uniform messages, every cell before a ray's return is
+    unknown, so the sum over labellings makes a first hit somewhere among those k cells ~2^k
+    times likelier than one at the return, and the return cell's message rounds to 0. Flooding
+    then needs more sweeps than a long ray has cells to carry the free space out to the walls
+    (built-in cave, 0.05 m, beam model: 3,034 wall edges still at exactly 0 after 40 sweeps,
+    F1 0.832 against the ISM's 0.929). Max-product has no such entropy term; after a few of
+    its sweeps, sum-product starts from messages that already see the walls (F1 0.95).
     """
     options = BPOptions() if options is None else options
     semiring, schedule, damping, tol = options.semiring, options.schedule, options.damping, options.tol
@@ -203,6 +213,7 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     sum_edges_per_cell(graph.ray_cells, msg, beliefs)
     spare = np.zeros_like(beliefs)
     flood = _Flood(graph, args, max_len, soft, damping, tol) if schedule == "flood" else None
+    warm = options.warm_sweeps if soft and not init_state else 0  # sweeps of max-product first
     labels = np.zeros(graph.n_cells, dtype=np.uint8)
     best_labels = labels.copy()
     best_energy = math.inf  # max-product keeps the lowest-energy labels it traced
@@ -220,17 +231,21 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     iteration = 0
     while True:
         iteration += 1
+        sweep_soft = soft and iteration > warm
         if schedule == "random":
             rng.shuffle(order)
-            change, unsettled = _bp_sequential(args, max_len, order, soft, damping, tol, msg, beliefs)
+            change, unsettled = _bp_sequential(args, max_len, order, sweep_soft, damping, tol, msg, beliefs)
         else:
+            flood.soft = sweep_soft
             change, unsettled, e_before = flood.sweep(msg, beliefs, spare)
             beliefs, spare = spare, beliefs
             if iteration > 1 and (iteration - 1) % energy_every == 0:
                 trace(iteration - 1, e_before, spare)  # spare now holds the beliefs the sweep read
         changes.append(change)
         unsettled_counts.append(unsettled)
-        converged = unsettled == 0
+        converged = unsettled == 0 and sweep_soft == soft
+        if unsettled == 0 and not converged:
+            warm = iteration  # max-product settled: on to sum-product
         if converged:
             tracer.stopped_by = tracer.stopped_by or "messages settled"
         last = converged or not go_on or tracer.out_of_budget(iteration)

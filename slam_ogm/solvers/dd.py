@@ -50,6 +50,7 @@ from ..factors import (edge_signature, graph_args, labels_energy, max_ray_length
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 STEPS = ("constant", "diminishing", "polyak")
+WARM_STARTS = ("none", "bp-max")
 POLYAK_PATIENCE = 10
 PRIMALS = ("majority", "minmarginal")
 
@@ -205,6 +206,10 @@ class DDOptions(Options):
     alpha: float = option(50.0, "step size (the paper's 50 with PCSM)", low=0.0, low_open=True, flag="step")
     polyak_scale: float = option(1.0, "initial scale of the Polyak step", low=0.0, low_open=True)
     primal: str = option("minmarginal", "how a cell the slaves disagree on is labelled", choices=PRIMALS)
+    warm_start: str = option("none", "first primal candidate: none, or the labels of warm_iters BP-max sweeps "
+                             "(their CPU time counted), which also gives the Polyak step its first target",
+                             choices=WARM_STARTS)
+    warm_iters: int = option(5, "BP-max sweeps of warm_start bp-max", low=1)
 
 
 def _step_size(rule: str, t: int, alpha: float, polyak_scale: float, best_energy: float, bound: float,
@@ -216,6 +221,26 @@ def _step_size(rule: str, t: int, alpha: float, polyak_scale: float, best_energy
     if sq_norm <= 0.0 or not math.isfinite(best_energy):
         return alpha
     return polyak_scale * max(best_energy - bound, 0.0) / sq_norm
+
+
+def _bp_warm_start(graph, model, sweeps: int, tracer: Tracer, labels: np.ndarray) -> float:
+    """BP-max's labels after `sweeps` sweeps (or the budget) into `labels`; returns their energy, traced
+    as iteration 0 on DD's clock.
+
+    Why: with the beam model's small energy gaps the subgradient steps need tens of passes before
+    DD's own primal comes near BP-max's (Stage cave, 0.05 m: E 96,333 / F1 0.951 after 10 passes,
+    91,001 / 0.958 after 30, against BP-max's 89,425 / 0.971 after 5 sweeps), and a Polyak step
+    aimed at a far-off first primal overshoots. (BP-max's messages as DD multipliers, lambda_fi =
+    mean_g m_gi - m_fi, were tried: first-hit slaves exploit them, the bound fell to -5e6.)
+    """
+    from .bp import BPOptions, solve as bp_solve
+
+    left = tracer.max_seconds - tracer.elapsed()
+    warm = bp_solve(graph, model, BPOptions(semiring="max"),
+                    Stop(max_iters=sweeps, max_seconds=left if left > 0 else 1e-9, converge_tol=0.0))
+    labels[:] = warm.labels
+    tracer.record(0, warm.energy)
+    return float(warm.energy)
 
 
 def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = None, *,
@@ -255,6 +280,8 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
     if init_state and np.shape(init_state.get("labels")) == (n_cells,):
         best_labels[:] = init_state["labels"]
         best_energy = labels_energy(args, best_labels)
+    elif options.warm_start == "bp-max":
+        best_energy = _bp_warm_start(graph, model, options.warm_iters, tracer, best_labels)
     best_bound = -math.inf
     scale = polyak_scale
     bound_rose_at = 0

@@ -171,3 +171,24 @@ def test_flooding_is_the_same_on_one_thread_and_on_all(semiring):
     np.testing.assert_array_equal(one.state["messages"], both.state["messages"])
     np.testing.assert_array_equal(one.labels, both.labels)
     assert one.energy == both.energy
+
+
+def test_warm_sweeps_are_max_product_sweeps_then_sum_product_from_their_messages():
+    graph = loopy_graph()
+    opts = {"tol": 0.0}
+    warm = solve(graph, SOFT_PCSM, BPOptions(semiring="sum", warm_sweeps=3, **opts), Stop(max_iters=10, converge_tol=0.0))
+    first = solve(graph, SOFT_PCSM, BPOptions(semiring="max", **opts), Stop(max_iters=3, converge_tol=0.0))
+    rest = solve(graph, SOFT_PCSM, BPOptions(semiring="sum", **opts), Stop(max_iters=7, converge_tol=0.0),
+                 init_state=first.state)
+    np.testing.assert_allclose(warm.state["messages"], rest.state["messages"], atol=1e-5)
+    np.testing.assert_allclose(warm.marginals, rest.marginals, atol=1e-6)
+    cold = solve(graph, SOFT_PCSM, BPOptions(semiring="sum", **opts), Stop(max_iters=10, converge_tol=0.0))
+    assert not np.allclose(warm.state["messages"], cold.state["messages"], atol=1e-5)
+
+
+def test_warm_sweeps_reach_the_exact_marginals_on_a_tree():
+    graph = graph_from_rays([[0, 1, 2], [3, 4, 2], [5, 2, 6]], 7, hit=[True, True, False])
+    res = solve(graph, SOFT_PCSM, BPOptions(semiring="sum", warm_sweeps=2, damping=0.0, tol=1e-7),
+                Stop(max_iters=200, converge_tol=0.0))
+    assert res.info["converged"] and res.info["iterations"] > 2
+    np.testing.assert_allclose(res.marginals, exact_marginals(graph, SOFT_PCSM), atol=2e-6)

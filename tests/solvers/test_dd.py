@@ -205,3 +205,16 @@ def test_dd_is_the_same_on_one_thread_and_on_all():
     np.testing.assert_array_equal(one.labels, both.labels)
     np.testing.assert_array_equal(one.state["multipliers"], both.state["multipliers"])
     assert one.bound == both.bound and one.energy == both.energy
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_bp_max_warm_start_is_the_first_primal_and_dd_only_improves_on_it(seed):
+    graph = random_graph(seed)
+    model = tiny_beam_model()
+    bp_max = bp.solve(graph, model, BPOptions(semiring="max"), Stop(max_iters=2, converge_tol=0.0))
+    res = solve(graph, model, DDOptions(step="polyak", warm_start="bp-max", warm_iters=2),
+                Stop(max_iters=4, converge_tol=0.0))
+    assert res.trace[0, 2] == 0 and res.trace[0, 3] == pytest.approx(bp_max.energy)
+    assert res.energy <= bp_max.energy + 1e-9
+    assert res.energy == pytest.approx(energy(graph, model, res.labels))
+    assert res.bound <= exact_minimum(graph, model)[0] + 1e-6

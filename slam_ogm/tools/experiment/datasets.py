@@ -1,6 +1,7 @@
 """The experiment's datasets: what each is, where it comes from, and its ray graph.
 
 simulated  Stage bitmaps "cave" and "hospital section" wandered by the simulator for two minutes;
+noisy      the cave again with 5 % multiplicative range noise, and with pose noise (0.02 m, 0.5 deg);
 paper      the paper authors' own Player/Stage recordings of the same worlds (data root
            `paper/`), at the paper's cell size 16/111 m, scored against the Stage bitmaps;
 radish     Radish corrected logs with their poses held fixed, every HOLD_OUT-th scan left out of
@@ -23,6 +24,11 @@ from ...scans import LaserScans
 log = logging.getLogger(__name__)
 
 SIMULATED = {"cave": "cave", "hospital": "hospital_section"}     # dataset -> Stage bitmap
+# The Stage cave again with the errors of real data (issue 12): dataset -> (bitmap, what differs, simulate() kw)
+NOISY = {"cave-noise5": ("cave", "multiplicative range noise 5 % (Stage's lasernoise)",
+                         {"laser_noise_frac": 0.05}),
+         "cave-posenoise": ("cave", "pose noise 0.02 m, 0.5 deg (scans from the true poses)",
+                            {"pose_noise": (0.02, 0.5)})}
 BUILTIN_FALLBACK = {"cave": "cave", "hospital": "office"}        # when the Stage bitmap is absent
 # dataset -> (folder under paper/, log, Stage bitmap, world size in m of the paper's .world files)
 PAPER = {"paper-cave": ("cave", "cave-paper.log.gz", "cave", (16.0, 16.0)),
@@ -35,7 +41,8 @@ PAPER_IMAGES = (("ground truth", "paper-gt-final.png"), ("ism", "paper-TwoAssump
 RADISH_LOGS = {"freiburg": "freiburg-101-corrected", "intel": "intel-corrected", "aces": "aces-corrected",
                "csail": "csail-corrected"}
 HOLD_OUT = 10  # Radish logs: every 10th scan is held out of the map and predicted from it
-DATASETS = ("cave", "hospital", "paper-cave", "paper-hospital", "intel", "aces", "csail", "freiburg")
+DATASETS = ("cave", "hospital", "cave-noise5", "cave-posenoise", "paper-cave", "paper-hospital", "intel", "aces",
+            "csail", "freiburg")
 QUICK_DATASETS = ("cave", "hospital", "freiburg")
 
 SIM_SECONDS = 120.0
@@ -76,23 +83,28 @@ def _dataset(name, scans: LaserScans, cell_size: float, source: str, **kw) -> Da
 
 
 def simulated_dataset(name: str, *, seconds: float, resolution: float, seed: int) -> Dataset:
-    """The Stage bitmap (or the built-in stand-in) wandered for `seconds`, traced at `resolution`."""
-    from ...datasets.simulated import simulate
+    """The Stage bitmap (or the built-in stand-in) wandered for `seconds`, traced at `resolution`;
+    a NOISY dataset's errors added."""
+    from ...datasets.simulated import LaserConfig, simulate
     from ...datasets.worlds import load_world, stage_world_path
 
     notes = []
-    stage = stage_world_path(SIMULATED[name])
+    bitmap, errors, kw = NOISY.get(name, (SIMULATED.get(name), None, {}))
+    kw = dict(kw)
+    if "laser_noise_frac" in kw:
+        kw["laser"] = LaserConfig(noise_frac=kw.pop("laser_noise_frac"))
+    stage = stage_world_path(bitmap)
     if stage is not None:
         world = load_world(stage)
         source = f"Stage bitmap {stage.name} ({world.size[0]:g} x {world.size[1]:g} m)"
     else:
-        world = load_world(BUILTIN_FALLBACK[name])
+        world = load_world(BUILTIN_FALLBACK[bitmap])
         source = f"built-in world {world.name!r} ({world.size[0]:g} x {world.size[1]:g} m)"
-        notes.append(f"Stage bitmap {SIMULATED[name]}.png not found under {shared_data_dir() / 'stage'}: "
+        notes.append(f"Stage bitmap {bitmap}.png not found under {shared_data_dir() / 'stage'}: "
                      f"used the built-in {world.name!r} world instead")
-    scans = simulate(world, seconds=seconds, seed=seed)
-    return _dataset(name, scans, resolution, source + f", wander driver {seconds:g} s, seed {seed}", world=world,
-                    notes=notes)
+    scans = simulate(world, seconds=seconds, seed=seed, progress=False, **kw)
+    source += f", wander driver {seconds:g} s, seed {seed}" + (f", {errors}" if errors else "")
+    return _dataset(name, scans, resolution, source, world=world, notes=notes)
 
 
 def paper_dataset(name: str) -> Dataset | None:
@@ -152,7 +164,7 @@ def load_reference_png(path: Path, *, colour: bool = False) -> np.ndarray:
 
 
 def load_dataset(name: str, *, quick: bool, resolution: float, seed: int, notes: list[str]) -> Dataset | None:
-    if name in SIMULATED:
+    if name in SIMULATED or name in NOISY:
         return simulated_dataset(name, seconds=QUICK_SIM_SECONDS if quick else SIM_SECONDS,
                                  resolution=resolution, seed=seed)
     if name in PAPER:

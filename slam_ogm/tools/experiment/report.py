@@ -6,7 +6,7 @@ from ...metrics import format_metrics_table
 from .figures import CROP_MARGIN_M, FIG4_METHODS
 from .findings import _ok_rows, _pct
 from .datasets import HOLD_OUT, PAPER_RESOLUTION, QUICK_SIM_SECONDS, SIM_SECONDS
-from .runs import DD_STEPS, ITERATION_POINTS, METHOD_OPTIONS, PAPER_MODEL, STEP_STUDY_DATASET, UNLIMITED_ITERS
+from .runs import DD_STEPS, ITERATION_POINTS, PAPER_MODEL, STEP_STUDY_DATASET, UNLIMITED_ITERS, method_options
 
 TABLE = (
     ("status", "status", ""),
@@ -39,7 +39,7 @@ def settings(*, budget: float, quick: bool, resolution: float, seed: int, method
         "budget_cpu_seconds": budget, "quick": quick, "resolution_m": resolution, "seed": seed,
         "simulated_seconds": QUICK_SIM_SECONDS if quick else SIM_SECONDS,
         "methods": methods,
-        "method_options": {k: METHOD_OPTIONS.get(k, {}) for k in methods},
+        "method_options": {k: method_options(k, model) for k in methods},
         "max_iters": f"{UNLIMITED_ITERS} (time ends the runs; ism: 1 pass); BP and DD may stop earlier on "
                      "convergence (BP message change < 1e-4, DD all slaves agree / gap closed)",
         "sensor_model": {"kind": m.kind, "hit_last (R1)": m.e_hit_last, "all_free (R2)": m.e_hit_free,

@@ -61,11 +61,22 @@ class MethodRun:
 
 def method_config(method: str, *, budget: float, seed: int, options: dict | None = None,
                   model: SensorModel | None = None) -> MappingConfig:
-    """The paper's settings for `method` (its PCSM unless `model` is given), ended by `budget` CPU seconds."""
-    opts = dict(METHOD_OPTIONS.get(method, {}))
+    """The paper's settings for `method` (its PCSM unless `model` is given), ended by `budget` CPU seconds.
+    The paper's solver options (DD's step 50) go with its PCSM; another model gets the options it calls
+    for (`config.model_defaults`: the beam model's Polyak step)."""
+    paper = model is None or model.kind == "pcsm"
+    opts = dict(METHOD_OPTIONS.get(method, {})) if paper else {}
     opts.update(options or {})
     return MappingConfig(method=method, model=model or PAPER_MODEL, max_seconds=budget, seed=seed,
                          max_iters=None if method == "ism" else UNLIMITED_ITERS, converge_tol=0.0, options=opts)
+
+
+def method_options(method: str, model: SensorModel | None = None) -> dict:
+    """The options `method` runs with here beyond its defaults: the paper's, or those the model calls for."""
+    from ...config import model_defaults
+
+    config = method_config(method, budget=1.0, seed=0, model=model)
+    return {**model_defaults(method, config.model, config.options), **config.options}
 
 
 def run_method(graph, config: MappingConfig, label: str | None = None, *, prefix: Path | None = None,
@@ -153,7 +164,7 @@ def step_study(ds, main_dd: MethodRun | None, *, budget: float, seed: int, out: 
     runs: list[MethodRun] = []
     for alpha in DD_STEPS:
         label = f"dd step {alpha:g}"
-        if alpha == DD_ALPHA and main_dd is not None and main_dd.ok:
+        if main_dd is not None and main_dd.ok and main_dd.options == {"step": "constant", "alpha": alpha}:
             run = MethodRun(label=label, method="dd", options=main_dd.options, result=main_dd.result,
                             call_seconds=main_dd.call_seconds, quality=main_dd.quality)
         else:
