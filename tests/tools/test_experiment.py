@@ -75,3 +75,26 @@ def test_warm_up_runs_under_the_beam_model_on_the_toy_graph():
     from slam_ogm.tools.experiment import runs
 
     assert runs.warm_up(["ism", "bp-max", "dd"], 0, SensorModel("beam")) == {}
+
+
+def test_noisy_caves_carry_their_errors():
+    clean = datasets.simulated_dataset("cave", seconds=4.0, resolution=0.2, seed=0)
+    posed = datasets.simulated_dataset("cave-posenoise", seconds=4.0, resolution=0.2, seed=0)
+    noisy = datasets.simulated_dataset("cave-noise5", seconds=4.0, resolution=0.2, seed=0)
+    err = posed.trajectory - clean.trajectory  # the same wander: only the logged poses moved
+    assert np.std(err[:, :2]) == pytest.approx(0.02, rel=0.2)
+    assert np.degrees(np.std(err[:, 2])) == pytest.approx(0.5, rel=0.2)
+    assert np.array_equal(noisy.trajectory, clean.trajectory)
+    # 5 % range noise moves returns off the walls: different rays, and the source says which noise
+    assert noisy.graph.n_edges != clean.graph.n_edges
+    assert "5 %" in noisy.source and "0.02 m" in posed.source
+
+
+def test_the_paper_options_go_with_pcsm_and_the_beam_model_gets_its_own():
+    from slam_ogm.models import SensorModel
+    from slam_ogm.tools.experiment import runs
+
+    assert runs.method_options("dd") == {"step": "constant", "alpha": runs.DD_ALPHA}
+    assert runs.method_options("dd", SensorModel("beam")) == {"step": "polyak", "warm_start": "bp-max"}
+    assert runs.method_options("bp-sum", SensorModel("beam")) == {"warm_sweeps": 5}
+    assert runs.method_options("bp-sum") == {}
