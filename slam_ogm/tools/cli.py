@@ -345,7 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", type=_CPU_SECONDS, default=60.0, help="CPU seconds per method and dataset "
                    "(default 60; the paper gave 400)")
     p.add_argument("--quick", action="store_true", help="a short run on coarse grids (for CI)")
-    p.add_argument("--datasets", help="comma-separated subset of: cave, hospital (simulated), paper-cave, "
+    p.add_argument("--datasets", help="comma-separated subset of: cave, hospital (simulated), cave-noise5 (5 %% "
+                   "multiplicative range noise), cave-posenoise (pose noise 0.02 m, 0.5 deg), paper-cave, "
                    "paper-hospital (the paper's recordings), intel, aces, csail, freiburg (Radish)")
     p.add_argument("--methods", help="comma-separated subset of the methods (default all)")
     p.add_argument("--resolution", type=_RESOLUTION, help="cell size (default 0.05, quick 0.1)")
