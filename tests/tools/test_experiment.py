@@ -98,3 +98,17 @@ def test_the_paper_options_go_with_pcsm_and_the_beam_model_gets_its_own():
     assert runs.method_options("dd", SensorModel("beam")) == {"step": "polyak", "warm_start": "bp-max"}
     assert runs.method_options("bp-sum", SensorModel("beam")) == {"warm_sweeps": 5}
     assert runs.method_options("bp-sum") == {}
+
+
+def test_target_checks_compare_each_solver_with_the_ism():
+    ok = {"status": "ok"}
+    floor = {"ism": {**ok, "f1": 0.90, "f1_tol1": 0.95}, "dd": {**ok, "f1": 0.93, "f1_tol1": 0.95},
+             "bp-max": {**ok, "f1": 0.915, "f1_tol1": 0.97}, "srmp": {"status": "failed"}, "mh": {**ok, "f1": 0.5}}
+    assert scoring.target_checks(floor) == [("dd", "f1", 0.93, 0.90, True), ("dd", "f1_tol1", 0.95, 0.95, True),
+                                            ("bp-max", "f1", 0.915, 0.90, False),
+                                            ("bp-max", "f1_tol1", 0.97, 0.95, True)]
+    log = {"ism": {**ok, "within1": 0.60}, "bp-sum": {**ok, "within1": 0.64}, "mh": {**ok, "within1": 0.9},
+           "dd": {**ok, "within1": 0.62}}
+    assert scoring.target_checks(log) == [("bp-sum", "within1", 0.64, 0.60, True),
+                                          ("dd", "within1", 0.62, 0.60, False)]
+    assert scoring.target_checks({"dd": {**ok, "f1": 1.0}}) == []

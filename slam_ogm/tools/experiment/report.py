@@ -6,6 +6,7 @@ from ...metrics import format_metrics_table
 from .figures import CROP_MARGIN_M, FIG4_METHODS
 from .findings import _ok_rows, _pct
 from .datasets import HOLD_OUT, PAPER_RESOLUTION, QUICK_SIM_SECONDS, SIM_SECONDS
+from .scoring import TARGET_F1_MARGIN, TARGET_WITHIN_MARGIN, target_checks
 from .runs import DD_STEPS, ITERATION_POINTS, PAPER_MODEL, STEP_STUDY_DATASET, UNLIMITED_ITERS, method_options
 
 TABLE = (
@@ -185,9 +186,27 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
         for where, a in list(agreement.get("across", {}).items()) + list(agreement.get("along", {}).items()):
             lines.append(f"| {where} | {a['n']} | {a['rho']:+.3f} | {a['rho_tol1']:+.3f} | {a['n_disagreements']} |")
         lines.append("")
+    lines += _target_lines(outcomes)
     lines += ["## Findings", "", "Computed from the numbers above (one run per method, one seed).", ""]
     lines += [f"- {f}" for f in summary["findings"]] + [""]
     return "\n".join(lines)
+
+
+def _target_lines(outcomes: list) -> list[str]:
+    """issue 12's quality targets, one row per dataset and solver: its figure against the ISM's."""
+    rows = [(o.name, c) for o in outcomes for c in target_checks(o.rows)]
+    if not rows:
+        return []
+    lines = ["### Targets (issue 12)", "",
+             f"Floor plans: DD, BP-max and SRMP each at least the ISM + {TARGET_F1_MARGIN:g} in F1 at tolerance 0 "
+             "and not below it at tolerance 1. Radish logs: every forward-model solver's held-out within-one-cell "
+             f"share at least the ISM's + {TARGET_WITHIN_MARGIN:g}.", "",
+             "| dataset | method | measure | value | ISM | difference | met |", "|:---|:---|:---|---:|---:|---:|:---|"]
+    for name, (method, measure, value, ism, met) in rows:
+        lines.append(f"| {name} | {method} | {measure} | {value:.4f} | {ism:.4f} | {value - ism:+.4f} | "
+                     f"{'yes' if met else '**no**'} |")
+    n_met = sum(c[4] for _, c in rows)
+    return lines + ["", f"{n_met} of {len(rows)} met.", ""]
 
 
 def _command(s: dict, outcomes: list) -> str:

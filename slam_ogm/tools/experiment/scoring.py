@@ -125,3 +125,30 @@ def energy_quality(rows: dict[str, dict], key: str = "f1") -> dict:
            if v.get("status") == "ok" and key in v and math.isfinite(v[key])]
     return {"n": len(pts), "rho": rank_correlation([p[1] for p in pts], [p[2] for p in pts]),
             "disagreements": disagreements(pts)}
+
+
+TARGET_METHODS = ("dd", "bp-max", "srmp")  # issue 12: these beat the ISM on every floor plan
+TARGET_F1_MARGIN = 0.02                   # ... by this much at tolerance 0, and are not below it at tolerance 1
+TARGET_WITHIN_MARGIN = 0.03               # on Radish logs, every forward-model solver's within-one-cell share
+
+
+def target_checks(rows: dict[str, dict]) -> list[tuple[str, str, float, float, bool]]:
+    """issue 12's targets on one dataset: (method, measure, value, ISM's, met) per solver that ran.
+    Floor plans: F1 at tolerance 0 >= ISM + 0.02 and at tolerance 1 >= ISM (DD, BP-max, SRMP);
+    Radish logs: held-out within-one-cell share >= ISM + 0.03 (every method but the ISM and MH)."""
+    ism = rows.get("ism", {})
+    if ism.get("status") != "ok":
+        return []
+    out = []
+    if "f1" in ism:
+        for m in TARGET_METHODS:
+            r = rows.get(m, {})
+            if r.get("status") == "ok":
+                out.append((m, "f1", r["f1"], ism["f1"], r["f1"] >= ism["f1"] + TARGET_F1_MARGIN))
+                out.append((m, "f1_tol1", r["f1_tol1"], ism["f1_tol1"], r["f1_tol1"] >= ism["f1_tol1"]))
+    elif "within1" in ism:
+        for m, r in rows.items():
+            if m != "ism" and not m.startswith("mh") and r.get("status") == "ok" and "within1" in r:
+                out.append((m, "within1", r["within1"], ism["within1"],
+                            r["within1"] >= ism["within1"] + TARGET_WITHIN_MARGIN))
+    return out
