@@ -112,8 +112,16 @@ def _normalised(w: dict) -> dict:
     return w
 
 
-def _fit_sigma(e, z, r, s0, s1, cell) -> tuple[float, float]:
-    """Weighted ML of sigma(z) = sqrt((s0 + s1 z)^2 + cell^2) for residuals e (Nelder-Mead on log s0, log s1)."""
+def neighbour_pairs(scan_of_ray: np.ndarray, usable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j): rays i and j = the next usable ray of the same scan (neighbouring beams), both usable."""
+    idx = np.nonzero(usable)[0]
+    same = scan_of_ray[idx[1:]] == scan_of_ray[idx[:-1]]
+    return idx[:-1][same], idx[1:][same]
+
+
+def _fit_spread(e, z, r, s0, s1, cell) -> tuple[float, float]:
+    """Weighted ML of the residuals' spread sigma(z) = s0 + s1 z (cell term in quadrature): what the
+    E-step needs to tell hits from other readings (Nelder-Mead on log s0, log s1)."""
     if r.sum() <= 0:
         return s0, s1
 
@@ -121,6 +129,35 @@ def _fit_sigma(e, z, r, s0, s1, cell) -> tuple[float, float]:
         a, b = math.exp(p[0]), math.exp(p[1])
         s = np.maximum(np.sqrt((a + b * z) ** 2 + cell * cell), _SIGMA_FLOOR)
         return float(np.sum(r * (np.log(s) + 0.5 * (e / s) ** 2)))
+
+    x = _nelder_mead(nll, np.log([max(s0, 1e-3), max(s1, 1e-4)]), step=0.7)
+    a, b = math.exp(x[0]), math.exp(x[1])
+    return a if a > 1e-5 else 0.0, b if b > 1e-6 else 0.0
+
+
+def _fit_sigma(e, z, r, pairs, s0, s1, cell) -> tuple[float, float]:
+    """Weighted ML of the sensor's sigma(z) = s0 + s1 z from the DIFFERENCES of neighbouring beams'
+    residuals e (Nelder-Mead on log s0, log s1).
+
+    A residual is the beam's own noise plus what its whole scan shares: the pose's error, which moves
+    every beam of a scan together. The model's rays are independent given the map, so only the first
+    part belongs in sigma; a sigma that also holds the pose error lets every scan's misplaced wall
+    stand beside the others, and the map's walls thicken towards the sensor (measured: held-out
+    prediction within one cell on aces 0.467 with sigma fitted to the residuals, 0.548 with 0).
+    Neighbouring beams (0.25-1 deg apart) share the pose error almost exactly, so
+    e_i - e_j ~ N(0, v_i + v_j), v = sigma(z)^2 + cell^2, holds only the independent part.
+    """
+    i, j = pairs
+    w = r[i] * r[j]
+    if w.sum() <= 0:
+        return s0, s1
+    de, zi, zj = e[i] - e[j], z[i], z[j]
+
+    def nll(p):
+        a, b = math.exp(p[0]), math.exp(p[1])
+        v = (a + b * zi) ** 2 + (a + b * zj) ** 2 + 2.0 * cell * cell
+        v = np.maximum(v, _SIGMA_FLOOR ** 2)
+        return float(np.sum(w * (0.5 * np.log(v) + 0.5 * de * de / v)))
 
     x = _nelder_mead(nll, np.log([max(s0, 1e-3), max(s1, 1e-4)]), step=0.7)
     a, b = math.exp(x[0]), math.exp(x[1])
@@ -157,12 +194,20 @@ def _nelder_mead(f, x0, *, step: float, iters: int = 120, tol: float = 1e-7) -> 
     return pts[int(np.argmin(vals))]
 
 
-def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, *, iters: int = 15) -> SensorModel:
+def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, *, residuals=None,
+                iters: int = 15) -> SensorModel:
     """EM for the beam mixture with the first-hit distances d fixed (one map); the model's
-    cell term (cell_sigma cells of `resolution`) is kept, sigma0 and sigma1 fitted on top."""
+    cell term (cell_sigma cells of `resolution`) is kept, sigma0 and sigma1 fitted on top from
+    neighbouring beams' residual differences (`_fit_sigma`) of `residuals` = (e, z, scan index) per
+    returning beam in beam order (default: these rays' own, as one scan)."""
     w = _normalised(model.beam_params())
     cell = model.cell_sigma * resolution
     n = z.shape[0]
+    a = hit & np.isfinite(d)
+    e = np.where(a, z - np.nan_to_num(d), 0.0)
+    # the E-step's sigma is the residuals' whole spread (pose error included), so that a hit is told
+    # from a random reading; the model keeps only the part neighbouring beams do not share (_fit_sigma)
+    w["sigma0"], w["sigma1"] = max(w["sigma0"], model.spread0), max(w["sigma1"], model.spread1)
     for _ in range(iters):
         c = _components(w, z, d, hit, z_max, cell)
         tot = np.maximum(c.sum(axis=0), 1e-300)
@@ -175,9 +220,61 @@ def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, 
         rs = r[1]
         if rs.sum() > 0:
             w["lambda_short"] = float(np.clip(rs.sum() / max(float((rs * z).sum()), 1e-9), 1e-3, 1e3))
-        a = hit & np.isfinite(d)
-        w["sigma0"], w["sigma1"] = _fit_sigma(z[a] - d[a], z[a], r[0, a], w["sigma0"], w["sigma1"], cell)
-    return replace(model, kind="beam", z_max=float(z_max), **{k: float(w[k]) for k in BEAM_FIELDS})
+        w["sigma0"], w["sigma1"] = _fit_spread(e[a], z[a], r[0, a], w["sigma0"], w["sigma1"], cell)
+    spread = {"spread0": float(w["sigma0"]), "spread1": float(w["sigma1"])}
+    if residuals is None:
+        residuals = (z[a], d[a], np.zeros(int(a.sum()), np.int64))
+    w["sigma0"], w["sigma1"] = sensor_sigma(*residuals, w["sigma0"], w["sigma1"], cell, resolution)
+    return replace(model, kind="beam", z_max=float(z_max), **spread, **{k: float(w[k]) for k in BEAM_FIELDS})
+
+
+def sensor_sigma(z, d, scan, spread0: float, spread1: float, cell: float, resolution: float) -> tuple[float, float]:
+    """The sensor's (sigma0, sigma1) from readings z and the map's first-hit distances d (NaN/inf: none)
+    of returning beams in beam order, `scan` their scan index. A pair of neighbours counts when their
+    first hits are in one cell's reach of each other (one wall: the map's own error there is shared and
+    cancels; measured on the test's cave, without this rule sigma1 came out 0.028 for 0.02) and their
+    difference is within 4 spreads (an outlier is not noise). Responsibilities, or a cut on each
+    residual, would shave the hit's tails off (the map's first hit is not centred on the readings)
+    and bias sigma low."""
+    e = np.asarray(z, np.float64) - np.asarray(d, np.float64)
+    ok = np.isfinite(e)
+    i, j = neighbour_pairs(np.asarray(scan), ok)
+    e = np.where(ok, e, 0.0)
+    spread_z = np.sqrt((spread0 + spread1 * z) ** 2 + cell * cell)
+    keep = (np.abs(e[i] - e[j]) <= 4.0 * np.hypot(spread_z[i], spread_z[j])) & (np.abs(d[i] - d[j]) <= resolution)
+    return _fit_sigma(e, z, np.ones(e.shape[0]), (i[keep], j[keep]), spread0, spread1, cell)
+
+
+@njit(cache=True)
+def _gather_rays(ray_ptr, ray_cells, ray_dist, rays, new_ptr, cells, dist):
+    for i in range(rays.shape[0]):
+        a = ray_ptr[rays[i]]
+        for k in range(new_ptr[i + 1] - new_ptr[i]):
+            cells[new_ptr[i] + k] = ray_cells[a + k]
+            dist[new_ptr[i] + k] = ray_dist[a + k]
+
+
+def scan_subgraph(graph, scans: np.ndarray):
+    """The ray graph of the scans `scans` (sorted indices) of `graph`, on the same grid."""
+    from .raytrace import RayGraph
+
+    scans = np.asarray(scans, dtype=np.int64)
+    counts = np.diff(graph.scan_ptr)[scans]
+    scan_ptr = np.concatenate(([0], np.cumsum(counts))).astype(graph.scan_ptr.dtype)
+    rays = (np.repeat(graph.scan_ptr[scans] - scan_ptr[:-1], counts) + np.arange(scan_ptr[-1])).astype(np.int64)
+    lengths = graph.ray_ptr[rays + 1] - graph.ray_ptr[rays]
+    ray_ptr = np.concatenate(([0], np.cumsum(lengths))).astype(graph.ray_ptr.dtype)
+    cells = np.empty(int(ray_ptr[-1]), dtype=graph.ray_cells.dtype)
+    dist = np.empty(int(ray_ptr[-1]), dtype=graph.ray_dist.dtype)
+    _gather_rays(graph.ray_ptr, graph.ray_cells, graph.ray_dist, rays, ray_ptr, cells, dist)
+    return RayGraph(graph.grid, ray_ptr, cells, dist, graph.dist_scale, graph.hit[rays], graph.ray_range[rays],
+                    scan_ptr, max_range=graph.max_range)
+
+
+def every_kth_scan(graph, max_rays: int) -> np.ndarray:
+    """Indices of every k-th scan, k the smallest that keeps about `max_rays` rays."""
+    k = max(1, int(math.ceil(graph.n_rays / max(max_rays, 1))))
+    return np.arange(0, graph.n_scans, k)
 
 
 @dataclass
@@ -189,31 +286,57 @@ class Calibration:
         return {"model": "beam", **self.model.beam_params(), **extra, "rounds": self.rounds}
 
 
-def calibrate(graph, *, rounds: int = 2, solver: str = "bp-max", solver_iters: int = 10, seed: int = 0,
-              model: SensorModel | None = None, progress=None) -> Calibration:
-    """Alternate map and mixture fit `rounds` times on `graph`; returns the fitted beam model."""
+# The fit is a few parameters: a few hundred thousand readings pin them down, and a map of that many
+# rays is one that the calibration's BP-max round builds in about a second. (Calibrating on every ray
+# of the 1.7 M-ray simulated hospital log took 34 s of a 75-s default map.)
+CALIBRATION_RAYS = 250_000
+
+
+def calibrate(graph, *, scans=None, rounds: int = 2, solver: str = "bp-max", solver_iters: int = 10, seed: int = 0,
+              model: SensorModel | None = None, progress=None, max_rays: int = CALIBRATION_RAYS) -> Calibration:
+    """Fit the beam model to `graph` (at most about `max_rays` rays of it: every k-th scan): maps from
+    its even scans, the mixture from its odd ones, alternated `rounds` times.
+
+    `scans`, the LaserScans `graph` was traced from, let the sensor's sigma come from readings marched
+    past their measured range to the map's first wall (`scan_prediction.predicted_ranges`): a ray of the
+    graph ends at its reading, so one that falls short of the map's wall sees none, and its residual,
+    the early side of the noise, would be left out (sigma0 0.026 instead of 0.05 on the test's cave).
+    """
     from .config import MappingConfig
     from .pipeline import run_solver
+    from .scan_prediction import predicted_ranges
 
     if rounds < 1:
         raise UserError(f"calibration needs at least one round, got {rounds}")
+    if scans is not None and scans.n_scans != graph.n_scans:
+        raise ValueError(f"calibrate: {scans.n_scans} scans for a graph of {graph.n_scans}")
     z_max = float(graph.max_range) if math.isfinite(graph.max_range) else float(
         graph.ray_range.max())
     model = SensorModel("beam", z_max=z_max) if model is None else replace(model, kind="beam", z_max=z_max)
     res = float(graph.grid.resolution)
-    z = graph.ray_range.astype(np.float64)
-    hit = np.asarray(graph.hit, dtype=bool)
-    labels = run_solver(graph, MappingConfig(method="ism", seed=seed)).labels
+    picked = every_kth_scan(graph, max_rays)
+    # a reading that helped build a wall sits on it whatever the sensor's noise: fit on other scans
+    map_scans, fit_scans = (picked[0::2], picked[1::2]) if picked.size >= 2 else (picked, picked)
+    map_graph, fit_graph = scan_subgraph(graph, map_scans), scan_subgraph(graph, fit_scans)
+    z = fit_graph.ray_range.astype(np.float64)
+    hit = np.asarray(fit_graph.hit, dtype=bool)
+    held = scans.subset(fit_scans) if scans is not None else None
+    labels = run_solver(map_graph, MappingConfig(method="ism", seed=seed)).labels
     out = Calibration(model)
     for k in range(rounds):
-        d = first_hit_distances(graph, labels)
-        model = fit_mixture(model, z, d, hit, z_max, res)
+        d = first_hit_distances(fit_graph, labels)
+        residuals = None
+        if held is not None:
+            occupied = (labels.reshape(-1) == 1) & map_graph.observed
+            measured, predicted = predicted_ranges(held, graph.grid, occupied)
+            residuals = (measured, predicted, np.nonzero(held.hit)[0])
+        model = fit_mixture(model, z, d, hit, z_max, res, residuals=residuals)
         out.rounds.append({**model.beam_params(), "log_likelihood": log_likelihood(model, z, d, hit, z_max, res)})
         if progress is not None:
             progress(k + 1, out.rounds[-1])
         if k + 1 < rounds:
             config = MappingConfig(method=solver, model=model, max_iters=solver_iters, seed=seed)
-            labels = run_solver(graph, config).labels
+            labels = run_solver(map_graph, config).labels
     out.model = model
     return out
 

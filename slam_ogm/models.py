@@ -63,6 +63,11 @@ P_KIND, P_HIT_LAST, P_HIT_FREE, P_OTHER, P_MISS_FREE, P_INV2VAR, P_LOGNORM, P_GS
 (P_B_HIT, P_B_SHORT, P_B_MAX, P_B_RANDD, P_B_SIGMA0, P_B_SIGMA1, P_B_LAMBDA, P_B_ZMAX, P_B_PASS,
  P_B_MISS_OCC, P_B_MISS_FREE, P_B_SIGMA_ZMAX, P_B_OFFSET, P_B_CELL2) = range(8, 22)
 N_PARAMS = 22
+# Where in its cell a surface lies is unknown: uniform over the cell, whose standard deviation is
+# 1 / sqrt(12) = 0.29 of its width. Measured (bp-max, 4 CPU s, 0.05 m): held-out prediction within one
+# cell on intel 0.596 / 0.693 / 0.710 and aces 0.413 / 0.467 / 0.476 with 1 / 0.29 / 0 cells; floor-plan
+# F1 on the Stage cave 0.972 / 0.965 / 0.928, paper cave 0.785 / 0.786 / 0.782.
+CELL_SIGMA = 1.0 / math.sqrt(12.0)
 BEAM_FIELDS = ("w_hit", "w_short", "w_max", "w_rand", "sigma0", "sigma1", "lambda_short")
 
 
@@ -84,7 +89,9 @@ class SensorModel:
     sigma1: float = 0.01
     lambda_short: float = 1.0
     z_max: float = 0.0  # sensor's no-return range; 0: the scans' (taken from the ray graph)
-    cell_sigma: float = 1.0  # cells added to sigma(r): where in its cell the surface lies is unknown
+    spread0: float = 0.0  # calibration's record: the residuals' whole spread (pose error included), which
+    spread1: float = 0.0  # the E-step uses; sigma0, sigma1 are the part neighbouring beams do not share
+    cell_sigma: float = CELL_SIGMA  # cells added to sigma(r): where in its cell the surface lies is unknown
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:

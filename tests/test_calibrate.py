@@ -23,7 +23,7 @@ def calibration():
     laser = LaserConfig(noise_sigma=SIGMA0, noise_frac=SIGMA1)
     scans = simulate("cave", seconds=12.0, seed=3, laser=laser, progress=False)
     graph = build_graph(scans, MappingConfig(resolution=0.02))
-    return calibrate(graph)
+    return calibrate(graph, scans=scans)
 
 
 def test_calibration_recovers_the_simulated_range_noise(calibration):

@@ -181,7 +181,7 @@ def cave05(cave):
     from slam_ogm.calibrate import calibrate
 
     graph = build_graph(cave.scans, MappingConfig(resolution=0.05))
-    model = calibrate(graph).model
+    model = calibrate(graph, scans=cave.scans).model
     runs = {"ism": run_solver(graph, MappingConfig(method="ism"))}
     for method, iters in (("dd", DD_ITERS), ("bp-sum", N_ITERS), ("bp-max", N_ITERS), ("srmp", 20)):
         config = MappingConfig(method=method, model=model, max_iters=iters, max_seconds=math.inf, seed=SEED,

@@ -182,7 +182,7 @@ def cmd_map(args) -> int:
     grid = grid_from_yaml(args.grid) if args.grid else None
     graph = build_graph(scans, config, grid)
     if config.model.kind == "beam" and args.model_params is None and config.method != "ism":
-        config.model = run_calibration(graph, seed=args.seed).model
+        config.model = run_calibration(graph, scans, seed=args.seed).model
         print("calibrated the beam model on this log: " + describe_model(config.model))
     result = solve(graph, config)
     metrics = None
@@ -213,13 +213,13 @@ def describe_model(model) -> str:
     return ", ".join(f"{k} {v:.4g}" for k, v in model.beam_params().items())
 
 
-def run_calibration(graph, *, rounds: int = 2, seed: int = 0):
+def run_calibration(graph, scans, *, rounds: int = 2, seed: int = 0):
     from tqdm import tqdm
 
     from ..calibrate import calibrate
 
     with tqdm(total=rounds, desc="calibrating", unit="round", leave=False, delay=1.0) as bar:
-        return calibrate(graph, rounds=rounds, seed=seed, progress=lambda k, row: bar.update(1))
+        return calibrate(graph, scans=scans, rounds=rounds, seed=seed, progress=lambda k, row: bar.update(1))
 
 
 def cmd_calibrate(args) -> int:
@@ -231,7 +231,7 @@ def cmd_calibrate(args) -> int:
     config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
                            max_cells=args.max_cells, min_chord=args.min_chord)
     graph = build_graph(scans, config)
-    cal = run_calibration(graph, rounds=args.rounds, seed=args.seed)
+    cal = run_calibration(graph, scans, rounds=args.rounds, seed=args.seed)
     write_json(args.out, cal.to_json(log=str(args.log), resolution=args.resolution, min_chord=args.min_chord,
                                      cell_sigma=cal.model.cell_sigma))
     print(f"beam model of {args.log} at {args.resolution:g} m: {describe_model(cal.model)}")

@@ -26,7 +26,7 @@ def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.
     scans = simulate(world, seconds=sim_seconds, seed=seed)
     config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed)
     graph = build_graph(scans, config)
-    config.model = calibrate(graph, seed=seed).model  # the forward-model methods' default model, fitted to this run
+    config.model = calibrate(graph, scans=scans, seed=seed).model  # the forward-model methods' default model, fitted to this run
     print("beam model calibrated on the run: " + ", ".join(f"{k} {v:.3g}" for k, v in
                                                            config.model.beam_params().items()))
     truth = world.rasterise(graph.grid)

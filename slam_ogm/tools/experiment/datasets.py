@@ -55,6 +55,7 @@ class Dataset:
     truth: np.ndarray | None = None           # (ny, nx) bool ground truth (simulated and paper data)
     reference: np.ndarray | None = None       # Radish reference rendering, grey in [0, 1], row 0 at the bottom
     held: LaserScans | None = None            # held-out scans (Radish): scored by scan prediction
+    scans: LaserScans | None = None           # the scans the graph was traced from (calibration reads them)
     paper_images: list = field(default_factory=list)  # [(method, RGB image in [0, 1], row 0 at the bottom)]
     resolution: float | None = None           # when the dataset fixes its own cell size (paper data)
     notes: list[str] = field(default_factory=list)
@@ -71,7 +72,7 @@ def _dataset(name, scans: LaserScans, cell_size: float, source: str, **kw) -> Da
     graph = build_graph(scans, MappingConfig(resolution=cell_size))
     world = kw.pop("world", None)
     truth = world.rasterise(graph.grid) if world is not None else None
-    return Dataset(name=name, graph=graph, source=source, n_scans=scans.n_scans,
+    return Dataset(name=name, graph=graph, scans=scans, source=source, n_scans=scans.n_scans,
                    n_measurements=int(np.count_nonzero(scans.valid)), trajectory=scans.poses, truth=truth, **kw)
 
 

@@ -159,7 +159,7 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                 from ...calibrate import calibrate
 
                 bar.set_postfix_str(f"{name}: calibrating the beam model")
-                ds_model = calibrate(ds.graph, seed=seed).model
+                ds_model = calibrate(ds.graph, scans=ds.scans, seed=seed).model
                 ds.notes.append("beam model calibrated on this dataset: " + ", ".join(
                     f"{k} {v:.4g}" for k, v in ds_model.beam_params().items()))
             description = _describe(ds, ds.resolution or resolution)
