@@ -4,16 +4,25 @@ After Thrun, "Learning occupancy grid maps with forward sensor models" (Autonomo
 2003): with a map fixed, every ray's first occupied cell is known, so each reading is a
 draw from the mixture at a known distance d and the mixture's parameters follow by EM
 (responsibilities of the hit, short, max-range and random components; weights, the
-short-reading rate and the noise sigma(r) = sigma0 + sigma1 r refitted from them). Then
-the map is rebuilt with the refitted model, and the two steps alternate.
+short-reading rate and the readings' spread). Then the map is rebuilt with the refitted
+model, and the two steps alternate (two rounds; the first map is the ISM's, the next BP-max's).
 
-The first map is the log-odds ISM's (no sensor model needed), later ones come from a few
-BP-max sweeps (the fast solver). Two rounds are the default: this is hard EM (the MAP map,
-not a distribution over maps), and later rounds let sigma creep up, because a wider sigma
-lets the map's walls start at the earliest noisy return, which widens the residuals in turn.
-Measured on the cave with sigma(r) = 0.05 + 0.02 r at 0.02 m: rounds 1, 2, 3, 6 fit
-(sigma0, sigma1) = (0.039, 0.011), (0.059, 0.023), (0.096, 0.027), (0.105, 0.025). The model's cell term (cell_sigma cells, in quadrature) is held
-fixed and the sensor's sigma0, sigma1 are fitted beside it.
+What keeps it honest and cheap:
+- Held out: maps come from the even scans of the sample, the fit from the odd ones. A reading that
+  helped build a wall sits on it whatever the sensor's noise.
+- The sensor's sigma(r) = sigma0 + sigma1 r comes from the DIFFERENCES of neighbouring beams'
+  residuals, each beam marched past its reading to the map's first wall (scan_prediction), pairs in
+  one cell of each other. Neighbours share the pose's error and the map's error at that wall, which
+  a residual holds besides the sensor's noise, and the model's rays are independent given the map:
+  only the unshared part belongs in its sigma. The EM's own spread (everything) tells hits from other
+  readings and is recorded as spread0, spread1. Before, sigma was fitted to the residuals on the map's
+  own rays and crept up with the rounds (0.039 -> 0.105 over 6 rounds on the cave); now rounds 1-4
+  give sigma0 0.047-0.050, sigma1 0.021-0.021 on the test's cave (true 0.05, 0.02).
+- A sample: every k-th scan, at most CALIBRATION_RAYS rays (3.3 CPU s instead of 34 s on the
+  1.7 M-ray simulated hospital log).
+The model's cell term (cell_sigma cells, in quadrature) is held fixed and the sensor's sigma0,
+sigma1 are fitted beside it; a sensor below the cell's resolution fits 0, 0 and the cell term
+is then the hit's whole width.
 """
 
 from __future__ import annotations
@@ -359,7 +368,7 @@ def read_model_params(path: str | Path) -> SensorModel:
     if missing:
         raise UserError(f"{path}: model parameters lack {', '.join(missing)}")
     values = {}
-    for k in BEAM_FIELDS + ("z_max", "cell_sigma"):
+    for k in BEAM_FIELDS + ("z_max", "cell_sigma", "hit_scale"):
         if k not in doc:
             continue
         v = doc[k]

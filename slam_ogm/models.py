@@ -17,6 +17,7 @@ length, so its all-free case costs log(sqrt(2 pi) sigma), a perfect match.
 BEAM, a calibrated mixture in the spirit of Thrun's beam model (Probabilistic Robotics
 Sec. 6.3; Thrun 2003, "Learning occupancy grid maps with forward sensor models"), energies
 -log p(z | first occupied cell at distance d), with range noise sigma(r) = sigma0 + sigma1 r
+(the sensor's, as `calibrate` fits it; the hit term uses hit_scale sigma(r), see HIT_SCALE)
 (combined with a cell term c = cell_sigma * resolution as sqrt(sigma(r)^2 + c^2) wherever
 sigma appears below) and phi(x; mu, s) the normal density:
     ray with a return z, first occupied cell at d:
@@ -68,6 +69,16 @@ N_PARAMS = 22
 # cell on intel 0.596 / 0.693 / 0.710 and aces 0.413 / 0.467 / 0.476 with 1 / 0.29 / 0 cells; floor-plan
 # F1 on the Stage cave 0.972 / 0.965 / 0.928, paper cave 0.785 / 0.786 / 0.782.
 CELL_SIGMA = 1.0 / math.sqrt(12.0)
+# The hit term is narrower than the sensor's own noise: sigma(r) = hit_scale (sigma0 + sigma1 r). A ray is
+# traced only up to its reading, so a reading that noise made short demands a wall at its own end,
+# while a long one pays little, by the hit term's width, for a wall before it: the MAP map's walls
+# thicken towards the sensor by about that width, and a map predicts new scans short. Measured with
+# the calibrated sigma (bp-max, 4 CPU s; held-out within one cell / floor-plan F1 at tolerance 0) at
+# hit_scale 1 / 0.5 / 0.25 / 0: intel 0.693 / 0.708 / 0.714 / 0.712, aces 0.478 / 0.531 / 0.546 / 0.548,
+# csail 0.622 / 0.630 / 0.638 / 0.638, freiburg-101 0.571 / 0.595 / 0.602 / 0.608; the paper's cave
+# recording (5 % range noise) 0.786 / 0.788 / 0.758 / 0.746, its hospital 0.616 / 0.623 / 0.612 / 0.608.
+# 0.5 is the one that keeps both kinds of data above the ISM (0.669, 0.525, 0.613, 0.572; 0.740, 0.587).
+HIT_SCALE = 0.5
 BEAM_FIELDS = ("w_hit", "w_short", "w_max", "w_rand", "sigma0", "sigma1", "lambda_short")
 
 
@@ -89,6 +100,7 @@ class SensorModel:
     sigma1: float = 0.01
     lambda_short: float = 1.0
     z_max: float = 0.0  # sensor's no-return range; 0: the scans' (taken from the ray graph)
+    hit_scale: float = HIT_SCALE  # the hit term's width as a share of the sensor's sigma (see HIT_SCALE)
     spread0: float = 0.0  # calibration's record: the residuals' whole spread (pose error included), which
     spread1: float = 0.0  # the E-step uses; sigma0, sigma1 are the part neighbouring beams do not share
     cell_sigma: float = CELL_SIGMA  # cells added to sigma(r): where in its cell the surface lies is unknown
@@ -101,7 +113,7 @@ class SensorModel:
             if not math.isfinite(getattr(self, name)):
                 raise UserError(f"sensor model energy {name} must be finite, got {getattr(self, name)}")
         if self.kind == "beam":
-            for name in BEAM_FIELDS + ("z_max", "cell_sigma"):
+            for name in BEAM_FIELDS + ("z_max", "cell_sigma", "hit_scale"):
                 v = getattr(self, name)
                 if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                     raise UserError(f"beam model {name} must be a number >= 0, got {v!r}")
@@ -130,8 +142,8 @@ class SensorModel:
 
 
 def beam_sigma(model: SensorModel, r, resolution: float):
-    """The beam model's noise at range r on a grid of `resolution`: sqrt(sigma(r)^2 + cell term^2)."""
-    return np.sqrt((model.sigma0 + model.sigma1 * np.asarray(r, dtype=np.float64)) ** 2
+    """The beam model's hit width at range r on a grid of `resolution`: sqrt((hit_scale sigma(r))^2 + cell term^2)."""
+    return np.sqrt((model.hit_scale * (model.sigma0 + model.sigma1 * np.asarray(r, dtype=np.float64))) ** 2
                    + (model.cell_sigma * float(resolution)) ** 2)
 
 
@@ -145,11 +157,11 @@ def _beam_params(model: SensorModel, max_range: float, resolution: float, p: np.
     p[P_B_SHORT] = w_short * model.lambda_short
     p[P_B_MAX] = w_max
     p[P_B_RANDD] = w_rand / z_max
-    p[P_B_SIGMA0] = model.sigma0
+    p[P_B_SIGMA0] = model.hit_scale * model.sigma0
     p[P_B_CELL2] = (model.cell_sigma * float(resolution)) ** 2
-    if not (model.sigma0 > 0 or model.sigma1 > 0 or p[P_B_CELL2] > 0):
-        raise UserError("beam model needs sigma0 > 0, sigma1 > 0 or cell_sigma > 0")
-    p[P_B_SIGMA1] = model.sigma1
+    if not (p[P_B_SIGMA0] > 0 or model.hit_scale * model.sigma1 > 0 or p[P_B_CELL2] > 0):
+        raise UserError("beam model needs sigma0 > 0, sigma1 > 0 or cell_sigma > 0 (and hit_scale > 0 for the first two)")
+    p[P_B_SIGMA1] = model.hit_scale * model.sigma1
     p[P_B_LAMBDA] = model.lambda_short
     p[P_B_ZMAX] = z_max
     p[P_B_SIGMA_ZMAX] = float(beam_sigma(model, z_max, resolution))

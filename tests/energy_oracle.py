@@ -54,14 +54,14 @@ def gsm_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray) 
 
 
 def beam_energy(hit: bool, z: float, d: float | None, *, w_hit, w_short, w_max, w_rand, sigma0, sigma1, lambda_short,
-           z_max, cell_sigma, resolution=1.0) -> float:
+           z_max, cell_sigma, hit_scale=1.0, resolution=1.0) -> float:
     """-log p(z | first occupied cell at d) + the offset, from the beam model's equations (models.py's docstring)."""
     total = w_hit + w_short + w_max + w_rand
     w_hit, w_short, w_max, w_rand = (w / total for w in (w_hit, w_short, w_max, w_rand))
     cell = cell_sigma * resolution
 
     def sigma(r):
-        return math.sqrt((sigma0 + sigma1 * r) ** 2 + cell ** 2)
+        return math.sqrt((hit_scale * (sigma0 + sigma1 * r)) ** 2 + cell ** 2)
 
     def normal(x, s):
         return math.exp(-x * x / (2 * s * s)) / (math.sqrt(2 * math.pi) * s)
@@ -90,7 +90,7 @@ def beam_energy(hit: bool, z: float, d: float | None, *, w_hit, w_short, w_max, 
 def beam_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray, resolution: float = 1.0) -> float:
     occupied = [i for i, v in enumerate(x) if v]
     fields = {k: getattr(model, k) for k in ("w_hit", "w_short", "w_max", "w_rand", "sigma0", "sigma1",
-                                            "lambda_short", "z_max", "cell_sigma")}
+                                            "lambda_short", "z_max", "cell_sigma", "hit_scale")}
     return beam_energy(hit, z, dist[occupied[0]] if occupied else None, resolution=resolution, **fields)
 
 

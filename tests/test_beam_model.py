@@ -17,7 +17,7 @@ from tests.energy_oracle import beam_energy as oracle
 # Weights that sum to 1, broad noise and a 1 m grid (tinygraph's): every density stays below 1,
 # so the energy offset (log of an upper bound on p, floored at 0) is 0 and energies are -log p.
 W = dict(w_hit=0.8, w_short=0.05, w_max=0.1, w_rand=0.05, sigma0=1.0, sigma1=0.1, lambda_short=1.0, z_max=10.0,
-         cell_sigma=0.0)
+         cell_sigma=0.0, hit_scale=1.0)
 
 
 def energies(model, hit: bool, z: float, dists: list[float]) -> list[float]:
@@ -38,6 +38,9 @@ def test_hand_computed_cases():
         -math.log(0.05 / 50), abs=1e-9)
     # no-return ray, all free: p = w_hit + w_max = 0.9
     assert energies(model, False, 10.0, [1.0, 2.0])[-1] == pytest.approx(-math.log(0.9), abs=1e-9)
+    # the hit term at half the sensor's width: sigma = 0.5 * 1.5 at the range
+    half = energies(SensorModel("beam", **{**W, "hit_scale": 0.5}), True, 5.0, [0.5, 1.5, 5.0, 5.5])
+    assert half[2] == pytest.approx(-math.log(0.8 / (math.sqrt(2 * math.pi) * 0.75) + 0.005), abs=1e-6)
 
 
 @pytest.mark.parametrize("case", range(40))
@@ -45,7 +48,8 @@ def test_energies_match_the_equations(case):
     rng = np.random.default_rng(case)
     params = dict(W, w_hit=rng.uniform(0.3, 1), w_short=rng.uniform(0, 0.2), w_max=rng.uniform(0, 0.2),
                   w_rand=rng.uniform(0.01, 0.2), sigma0=rng.uniform(0, 0.3), sigma1=rng.uniform(0, 0.05),
-                  lambda_short=rng.uniform(0.2, 3), z_max=8.0, cell_sigma=rng.choice([0.0, 0.5, 1.0]))
+                  lambda_short=rng.uniform(0.2, 3), z_max=8.0, cell_sigma=rng.choice([0.0, 0.5, 1.0]),
+                  hit_scale=rng.choice([1.0, 0.5]))
     model = SensorModel("beam", **params)
     hit = bool(case % 3)
     z = float(np.float32(rng.uniform(0.5, 7.9))) if hit else 8.0  # ranges are float32 in the graph

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from slam_ogm.calibrate import calibrate, first_hit_distances, read_model_params
+from slam_ogm.calibrate import (calibrate, every_kth_scan, first_hit_distances, read_model_params, scan_subgraph,
+                                sensor_sigma)
 from slam_ogm.config import MappingConfig
 from slam_ogm.datasets.simulated import LaserConfig, simulate
 from slam_ogm.errors import UserError
@@ -30,10 +31,52 @@ def test_calibration_recovers_the_simulated_range_noise(calibration):
     m = calibration.model
     assert m.sigma0 == pytest.approx(SIGMA0, rel=0.2)
     assert m.sigma1 == pytest.approx(SIGMA1, rel=0.2)
-    # the cave is closed and noise never fakes a no-return here: hits dominate the mixture
-    # (measured 0.78; the short component takes what the first rounds' maps still explain badly)
-    assert m.w_hit > 0.7 and m.w_hit > max(m.w_short, m.w_max, m.w_rand)
+    # the cave is closed and noise never fakes a no-return here: hits dominate the mixture (measured
+    # 0.61; the short component takes the held-out readings that noise made short of the map's wall,
+    # whose rays, traced only up to the reading, see no wall)
+    assert m.w_hit > 0.5 and m.w_hit > max(m.w_short, m.w_max, m.w_rand)
     assert m.z_max == 8.0
+
+
+def test_the_fit_does_not_creep_with_the_rounds():
+    """Hard EM on the map's own rays let sigma grow round after round (0.039 -> 0.105 over 6 rounds);
+    the held-out, neighbour-differenced fit stays where it is."""
+    laser = LaserConfig(noise_sigma=SIGMA0, noise_frac=SIGMA1)
+    scans = simulate("cave", seconds=12.0, seed=3, laser=laser, progress=False)
+    graph = build_graph(scans, MappingConfig(resolution=0.02))
+    rounds = calibrate(graph, scans=scans, rounds=4).rounds
+    for r in rounds[1:]:
+        assert r["sigma0"] == pytest.approx(SIGMA0, rel=0.2) and r["sigma1"] == pytest.approx(SIGMA1, rel=0.2)
+
+
+def test_a_large_log_is_calibrated_on_a_sample():
+    scans = simulate("cave", seconds=12.0, seed=3, progress=False)
+    graph = build_graph(scans, MappingConfig(resolution=0.05))
+    picked = every_kth_scan(graph, graph.n_rays // 4)
+    rays = int(np.diff(graph.scan_ptr)[picked].sum())
+    assert graph.n_rays // 8 <= rays <= 1.1 * graph.n_rays // 4 and picked[0] == 0
+    assert np.all(np.diff(picked) == picked[1] - picked[0])  # evenly spread
+    sub = scan_subgraph(graph, picked[1::2])
+    assert sub.n_scans == picked[1::2].size
+    for k, s in enumerate(picked[1::2]):  # the subgraph's scans are the picked ones, ray for ray
+        a, b = graph.scan_ptr[s], graph.scan_ptr[s + 1]
+        sa, sb = sub.scan_ptr[k], sub.scan_ptr[k + 1]
+        assert np.array_equal(graph.ray_range[a:b], sub.ray_range[sa:sb])
+        assert np.array_equal(graph.ray_cells[graph.ray_ptr[a]:graph.ray_ptr[b]],
+                              sub.ray_cells[sub.ray_ptr[sa]:sub.ray_ptr[sb]])
+    calibrate(graph, scans=scans, max_rays=graph.n_rays // 4)  # runs on the sample
+
+
+def test_neighbour_differences_leave_out_what_a_scan_shares():
+    """Residuals = independent noise (sigma 0.03) + a per-scan offset (sigma 0.2, the pose's error): the
+    sensor's sigma is the first alone."""
+    rng = np.random.default_rng(0)
+    n_scans, n_beams = 400, 100
+    z = rng.uniform(1.0, 5.0, (n_scans, n_beams))
+    d = z - rng.normal(0, 0.03, z.shape) - rng.normal(0, 0.2, (n_scans, 1))
+    scan = np.repeat(np.arange(n_scans), n_beams)
+    s0, s1 = sensor_sigma(z.ravel(), d.ravel(), scan, 0.2, 0.0, 0.0, 100.0)
+    assert s0 + 3 * s1 == pytest.approx(0.03, rel=0.1)
 
 
 def test_each_round_raises_the_likelihood(calibration):

@@ -233,7 +233,7 @@ def cmd_calibrate(args) -> int:
     graph = build_graph(scans, config)
     cal = run_calibration(graph, scans, rounds=args.rounds, seed=args.seed)
     write_json(args.out, cal.to_json(log=str(args.log), resolution=args.resolution, min_chord=args.min_chord,
-                                     cell_sigma=cal.model.cell_sigma))
+                                     cell_sigma=cal.model.cell_sigma, hit_scale=cal.model.hit_scale))
     print(f"beam model of {args.log} at {args.resolution:g} m: {describe_model(cal.model)}")
     print(f"wrote {args.out}")
     return 0
