@@ -119,7 +119,8 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
 
     configs = {m: method_config(m, budget=budget, seed=seed, model=model) for m in chosen_methods}
-    configs.update({f"dd step {a:g}": method_config("dd", budget=budget, seed=seed, options={"alpha": a}, model=model)
+    configs.update({f"dd step {a:g}": method_config("dd", budget=budget, seed=seed,
+                                                   options={"alpha": a, "warm_start": "none"}, model=model)
                     for a in DD_STEPS if "dd" in chosen_methods})
     write_config_json(out, {"command": "experiment", "datasets": names, "methods": chosen_methods,
                             "budget_cpu_seconds": budget, "quick": quick, "resolution_m": resolution, "seed": seed,

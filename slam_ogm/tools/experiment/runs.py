@@ -164,12 +164,14 @@ def step_study(ds, main_dd: MethodRun | None, *, budget: float, seed: int, out: 
     runs: list[MethodRun] = []
     for alpha in DD_STEPS:
         label = f"dd step {alpha:g}"
-        if main_dd is not None and main_dd.ok and main_dd.options == {"step": "constant", "alpha": alpha}:
+        if main_dd is not None and main_dd.ok and method_options("dd", model) == {"step": "constant", "alpha": alpha}:
             run = MethodRun(label=label, method="dd", options=main_dd.options, result=main_dd.result,
                             call_seconds=main_dd.call_seconds, quality=main_dd.quality)
         else:
             bar.set_postfix_str(f"{ds.name}/{label}")
-            config = method_config("dd", budget=budget, seed=seed, options={"alpha": alpha}, model=model)
+            # cold, as the paper ran it: a warm start (the beam model's default) would hide the step's effect
+            config = method_config("dd", budget=budget, seed=seed, options={"alpha": alpha, "warm_start": "none"},
+                                   model=model)
             run = run_method(ds.graph, config, label, truth=ds.truth)
             bar.update(1)
         runs.append(run)
