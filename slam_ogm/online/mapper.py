@@ -124,14 +124,15 @@ class OnlineMapper:
         self._keys: list[int] = []            # gtsam key of every slot
         self._variables: dict[int, int] = {}  # key -> index of the variable (first registration order)
         self._variable_of: list[int] = []     # slot -> its variable's index
-        self._relative = np.zeros((0, 3))     # slot -> scan pose in its variable's frame
+        # per-slot arrays, grown by doubling (amortised O(1) per add_scan); only [:n_scans] is in use
+        self._relative_buf = np.zeros((0, 3))      # scan pose in its variable's frame
+        self._traced_buf = np.zeros((0, 3))        # sensor pose each scan was traced at (NaN: not yet)
+        self._reach_buf = np.zeros(0)              # longest traced ray of each scan
+        self._clipped_buf = np.zeros(0, dtype=bool)  # some ray of the scan left the grid
         self._ranges = np.zeros((0, 0), dtype=np.float32)
         self._angles: np.ndarray | None = None
         self._max_range = math.nan
         self._min_range = 0.0
-        self._traced_pose = np.zeros((0, 3))  # sensor pose each scan was traced at (NaN: not yet)
-        self._reach = np.zeros(0)             # longest traced ray of each scan
-        self._clipped = np.zeros(0, dtype=bool)  # some ray of the scan left the grid
         self._table: RayTable | None = None
         self._edge_state: dict[str, np.ndarray] = {}
         self._cell_state: dict[str, np.ndarray] = {}
@@ -180,7 +181,7 @@ class OnlineMapper:
             probe = LaserScans(poses=np.zeros((1, 3)), ranges=ranges[None], angles=angles, max_range=float(max_range),
                                min_range=float(min_range), name=f"scan {describe_key(key)}")  # checks them
             self._angles, self._max_range, self._min_range = probe.angles, probe.max_range, probe.min_range
-            self._ranges = np.zeros((16, ranges.shape[0]), dtype=np.float32)
+            self._ranges = np.zeros((0, ranges.shape[0]), dtype=np.float32)
         elif (angles.shape != self._angles.shape or not np.allclose(angles, self._angles)
               or float(max_range) != self._max_range or float(min_range) != self._min_range):
             raise UserError(f"scan {describe_key(key)}: beam angles / range limits differ from the first scan's; "
@@ -189,14 +190,32 @@ class OnlineMapper:
             raise UserError(f"scan {describe_key(key)}: {ranges.shape[0]} ranges for {self._angles.shape[0]} beams")
         slot = len(self._keys)
         if slot == self._ranges.shape[0]:
-            self._ranges = np.concatenate([self._ranges, np.zeros_like(self._ranges)])
+            self._ranges = _with_room(self._ranges, 0.0)
+            self._relative_buf = _with_room(self._relative_buf, 0.0)
+            self._traced_buf = _with_room(self._traced_buf, np.nan)
+            self._reach_buf = _with_room(self._reach_buf, 0.0)
+            self._clipped_buf = _with_room(self._clipped_buf, False)
         self._ranges[slot] = ranges
+        self._relative_buf[slot] = rel
         self._keys.append(key)
         self._variable_of.append(self._variables.setdefault(key, len(self._variables)))
-        self._relative = np.concatenate([self._relative, rel[None]])
-        self._traced_pose = np.concatenate([self._traced_pose, np.full((1, 3), np.nan)])
-        self._reach = np.append(self._reach, 0.0)
-        self._clipped = np.append(self._clipped, False)
+
+    # views of the per-slot arrays in use (writes go through to the buffers)
+    @property
+    def _relative(self) -> np.ndarray:
+        return self._relative_buf[:self.n_scans]
+
+    @property
+    def _traced_pose(self) -> np.ndarray:
+        return self._traced_buf[:self.n_scans]
+
+    @property
+    def _reach(self) -> np.ndarray:
+        return self._reach_buf[:self.n_scans]
+
+    @property
+    def _clipped(self) -> np.ndarray:
+        return self._clipped_buf[:self.n_scans]
 
     # ------------------------------------------------------------------------------------------
     # Following the estimate
@@ -439,6 +458,13 @@ class OnlineMapper:
         keys, poses = self.traced_poses()
         return save_map(prefix, m.grid, m.labels, m.observed, probabilities=m.marginals, result=m.result,
                         extra={"poses": poses, "keys": keys})
+
+
+def _with_room(a: np.ndarray, fill) -> np.ndarray:
+    """`a` in an array with twice its rows (at least 16), the new rows set to `fill`."""
+    out = np.full((max(16, 2 * a.shape[0]),) + a.shape[1:], fill, dtype=a.dtype)
+    out[:a.shape[0]] = a
+    return out
 
 
 def _per_scan_max(values: np.ndarray, scan_ptr: np.ndarray) -> np.ndarray:

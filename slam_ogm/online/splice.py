@@ -30,18 +30,24 @@ class RayTable:
         return self.slot.astype(np.int64) * n_beams + self.beam
 
 
+def grid_offset(inner: GridSpec, outer: GridSpec) -> tuple[int, int]:
+    """(columns, rows) from `outer`'s first cell to `inner`'s, for a grid `outer` that contains
+    `inner` cell for cell (the same resolution, origins a whole number of cells apart)."""
+    dx = int(round((inner.origin[0] - outer.origin[0]) / inner.resolution))
+    dy = int(round((inner.origin[1] - outer.origin[1]) / inner.resolution))
+    return dx, dy
+
+
 def shift_cells(cells: np.ndarray, old: GridSpec, new: GridSpec) -> np.ndarray:
     """Flat cell indices of `old` re-expressed in `new`, a grid that contains it cell for cell."""
-    dx = int(round((old.origin[0] - new.origin[0]) / old.resolution))
-    dy = int(round((old.origin[1] - new.origin[1]) / old.resolution))
+    dx, dy = grid_offset(old, new)
     iy, ix = np.divmod(cells.astype(np.int64), old.nx)
     return ((iy + dy) * new.nx + (ix + dx)).astype(np.int32)
 
 
 def shift_cell_values(values: np.ndarray, old: GridSpec, new: GridSpec) -> np.ndarray:
     """A per-cell array of `old` placed in `new` (new cells get 0)."""
-    dx = int(round((old.origin[0] - new.origin[0]) / old.resolution))
-    dy = int(round((old.origin[1] - new.origin[1]) / old.resolution))
+    dx, dy = grid_offset(old, new)
     out = np.zeros(new.shape, dtype=values.dtype)
     out[dy:dy + old.ny, dx:dx + old.nx] = np.asarray(values).reshape(old.shape)
     return out.reshape(-1)

@@ -36,6 +36,7 @@ from ..atomic import atomic_output, ensure_dir, write_json
 from ..config import MappingConfig
 from ..mapio import grey_image, save_map
 from ..online import OnlineMapper
+from ..online.splice import grid_offset
 from ..scans import LaserScans
 from ..se2 import se2_between
 
@@ -138,8 +139,7 @@ class Snapshots:
         pictures = []
         for grid, image in self.frames:
             canvas = np.full(final.shape, 205, dtype=np.uint8)  # unknown grey
-            dx = int(round((grid.origin[0] - final.origin[0]) / grid.resolution))
-            dy = int(round((grid.origin[1] - final.origin[1]) / grid.resolution))
+            dx, dy = grid_offset(grid, final)
             top = final.ny - (dy + grid.ny)  # image rows run top-down
             canvas[top:top + grid.ny, dx:dx + grid.nx] = image
             pictures.append(Image.fromarray(canvas).resize(size, Image.NEAREST))
