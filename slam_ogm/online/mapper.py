@@ -244,20 +244,24 @@ class OnlineMapper:
             poses = se2_compose(poses, self.sensor_pose)
         return poses
 
-    def moved(self, poses: np.ndarray) -> np.ndarray:
-        """(T,) bool: scans never traced, or whose traced points may have moved more than `tolerance`."""
+    def moved(self, poses: np.ndarray, tolerance: float | None = None) -> np.ndarray:
+        """(T,) bool: scans never traced, or whose traced points may have moved more than
+        `tolerance` (default self.tolerance; 0: moved at all)."""
+        tolerance = self.tolerance if tolerance is None else tolerance
         old = self._traced_pose
         shift = np.hypot(poses[:, 0] - old[:, 0], poses[:, 1] - old[:, 1])
         turn = np.abs(wrap_angle(poses[:, 2] - old[:, 2]))
         with np.errstate(invalid="ignore"):
-            return ~(shift + self._reach * turn <= self.tolerance)  # NaN (never traced) counts as moved
+            return ~(shift + self._reach * turn <= tolerance)  # NaN (never traced) counts as moved
 
     def update(self, values, *, full: bool = False) -> UpdateReport:
         """Follow the estimate `values` (e.g. iSAM2's calculateEstimate()): re-trace, splice, solve.
 
         The first update solves cold with the config's budget, later ones warm-start with the
-        update budget. full=True solves this one from scratch with the config's budget, as an
-        offline run would on these poses (e.g. the last map of a run): on the simulated cave and
+        update budget. full=True re-traces every scan that moved at all (tolerance 0), so the graph
+        is ray for ray the one a batch trace of these poses gives, and solves it from scratch with
+        the config's budget: the map an offline run makes from these poses (e.g. the last map of
+        a run). Why not warm: on the simulated cave and
         intel, warm solves settle 0.01-2 % above the cold energy in maps whose occupied cells
         differ by 8-20 % (F1 0.78-0.94), while the cold solve on the spliced graph gives the
         offline map (F1 1.0); its state warm-starts the updates after it. When nothing moved and
@@ -266,7 +270,7 @@ class OnlineMapper:
         cpu0 = time.process_time()
         poses = self.sensor_poses(values)
         self._fix_usable_range(poses)
-        moved = self.moved(poses)
+        moved = self.moved(poses, 0.0 if full else None)
         grid, grown = self._fitted_grid(poses, moved)
         if grown:
             moved |= self._clipped  # rays cut at the old edge reach further now
@@ -443,6 +447,12 @@ class OnlineMapper:
         keys = np.asarray(self._keys, dtype=np.uint64)
         order = np.argsort(keys, kind="stable")
         return keys[order], self._traced_pose[order]
+
+    def traced_scans(self) -> LaserScans:
+        """The registered scans at the poses their rays were traced at, in the graph's (key) order:
+        `trace_rays` of these on the mapper's grid is the graph traced from scratch."""
+        order = np.argsort(np.asarray(self._keys, dtype=np.uint64), kind="stable")
+        return self._scans_at(self._traced_pose, order)
 
     def map(self) -> OnlineMap:
         """The current labels, marginals (where the method has them), observed cells and grid."""

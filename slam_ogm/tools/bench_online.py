@@ -61,8 +61,13 @@ def f1_where_seen(graph, a: np.ndarray, b: np.ndarray) -> float:
     return occupied_f1(a, b, seen_cells(graph, a) & seen_cells(graph, b))
 
 
+HOLD_OUT = 10  # without ground truth, every 10th scan is kept out of the maps and predicted by them
+
+
 def bench_online_log(scans, *, method: str, budget: float, resolution: float, update_every: int = 10,
                      truth_world=None, seed: int = 0) -> dict:
+    """The online figures of one log (see the module docstring). Without `truth_world`, maps are
+    scored by held-out scan prediction (every HOLD_OUT-th scan out of the online maps)."""
     from ..pipeline import run_solver
     from ..raytrace import trace_rays
     from .online_run import online_scan_to_map
@@ -72,24 +77,24 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
     events: list[dict] = []
     spent = [0.0]  # CPU seconds of the measurements made inside the online run, taken out of its figure
 
-    def on_update(row: dict, mapper) -> None:
+    hold_out = 0 if truth_world is not None else HOLD_OUT
+
+    def on_update(row: dict, mapper, held) -> None:
         t_hook = time.process_time()
         try:
-            measure(row, mapper)
+            measure(row, mapper, held)
         finally:
             spent[0] += time.process_time() - t_hook
 
-    def measure(row: dict, mapper) -> None:
+    def measure(row: dict, mapper, held) -> None:
         if row["final"] or len(events) >= MAX_COLD_REBUILDS:
             return
         if row["scans_retraced"] < CLOSURE_SHARE * row["scans"] or row["scans_retraced"] == row["scans"]:
             return
         m = mapper.map()
         t0 = time.process_time()
-        keys, poses = mapper.traced_poses()
-        graph = trace_rays(scans.subset(np.arange(row["scans"])).with_poses(poses), m.grid,
-                           usable_range=mapper.usable_range, dist_scale=mapper.graph.dist_scale,
-                           min_chord=config.min_chord)
+        graph = trace_rays(mapper.traced_scans(), m.grid, usable_range=mapper.usable_range,
+                           dist_scale=mapper.graph.dist_scale, min_chord=config.min_chord)
         trace_cpu = time.process_time() - t0
         cold = run_solver(graph, config)
         cold_cpu = time.process_time() - t0
@@ -109,6 +114,14 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
             event["f1_update_truth"] = occupied_f1(m.labels, truth, m.observed)
             event["f1_cold_truth"] = occupied_f1(cold.labels, truth, m.observed)
             event["f1_difference"] = abs(event["f1_update_truth"] - event["f1_cold_truth"])
+        else:
+            event["held_out_update"] = row["held_out"]
+            event["held_out_cold"] = held.score(m.grid, cold.labels, m.observed)
+            # the share of held-out beams predicted within one cell: the F1-like score of a map without truth
+            event["held_out_within1_difference"] = abs(event["held_out_update"]["within1"]
+                                                       - event["held_out_cold"]["within1"])
+        event["update_solver"] = {k: m.result.info.get(k) for k in ("sweeps", "stopped_by")}
+        event["cold_solver"] = {k: cold.info.get(k) for k in ("sweeps", "stopped_by")}
         events.append(event)
 
     with tempfile.TemporaryDirectory(prefix="bench-online-") as tmp:
@@ -119,12 +132,13 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
         t0 = time.process_time()
         run = online_scan_to_map(scans, out=Path(tmp) / "online", method=method, resolution=resolution,
                                  budget=budget, seed=seed, update_every=update_every, progress=False,
-                                 on_update=on_update)
+                                 hold_out=hold_out, on_update=on_update)
         online_cpu = time.process_time() - t0 - spent[0]
     cpu = [u["cpu_seconds"] for u in run.updates if not u["final"]]
     final = run.mapper.map()
     # the offline map from the same final poses, on the same grid, same method and budget
-    graph = trace_rays(scans.with_poses(run.poses), final.grid, usable_range=run.mapper.usable_range,
+    mapped = ~run.held_out.is_held
+    graph = trace_rays(scans.with_poses(run.poses).subset(mapped), final.grid, usable_range=run.mapper.usable_range,
                        min_chord=config.min_chord)
     offline = run_solver(graph, config)
     out = {"scans": scans.n_scans, "method": method, "budget_seconds": budget, "resolution": resolution,
@@ -137,15 +151,27 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
            "f1_online_vs_offline_final": occupied_f1(final.labels, offline.labels, graph.observed),
            "f1_online_vs_offline_final_seen": f1_where_seen(graph, final.labels, offline.labels),
            "energy_online_final": final.energy, "energy_offline_final": offline.energy,
+           "solver_online_final": {k: final.result.info.get(k) for k in ("sweeps", "stopped_by")},
+           "solver_offline_final": {k: offline.info.get(k) for k in ("sweeps", "stopped_by")},
+           "held_out_every": hold_out or None,
            "loop_closure_updates": events}
     if events:
         out["worst_update_over_cold"] = max(e["update_over_cold"] for e in events)
+        to_energy = [e["update_over_cold_to_same_energy"] for e in events]
+        out["worst_update_over_cold_to_same_energy"] = None if None in to_energy else max(to_energy)
         if truth_world is not None:
             out["worst_f1_difference"] = max(e["f1_difference"] for e in events)
+        else:
+            out["worst_held_out_within1_difference"] = max(e["held_out_within1_difference"] for e in events)
     return out
 
 
+LONG_RUN_SECONDS = 1200.0  # the "20-minute simulated run with loop closures" of issue 11
+
+
 def bench_online(*, quick: bool = False, method: str = "srmp", budget: float = 30.0) -> dict:
+    """The online figures: the cave (120 s simulated), intel-corrected with seeded synthetic odometry
+    noise, and a 20-minute simulated cave run (many loop closures); --quick: a 30 s cave alone."""
     from ..datasets.simulated import simulate
     from .bench import _shared_data, cave_world
 
@@ -162,9 +188,33 @@ def bench_online(*, quick: bool = False, method: str = "srmp", budget: float = 3
 
         out["intel"] = bench_online_log(read_carmen(intel, progress=False).scans, method=method, budget=budget,
                                         resolution=0.1)
+        out["intel"]["odometry"] = "synthetic, seeded (poses.estimate.blind_log, seed 0)"
     else:
         out["intel"] = {"skipped": f"{intel} not found"}
+    if quick:
+        out["cave_20min"] = {"skipped": "--quick"}
+    else:
+        long_run = simulate(world, seconds=LONG_RUN_SECONDS, seed=1, progress=False)
+        out["cave_20min"] = bench_online_log(long_run, method=method, budget=budget, resolution=0.05,
+                                             truth_world=world)
+    for r in out.values():
+        if "skipped" not in r:
+            r["load_average"] = _load_average()
     return out
+
+
+def _load_average() -> list[float] | None:
+    try:
+        import os
+
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _worst_to_energy(r: dict) -> str:
+    worst = r["worst_update_over_cold_to_same_energy"]
+    return "n/a: the cold rebuild never reached an update's energy" if worst is None else f"{worst:.3f}"
 
 
 def format_online(figures: dict) -> list[str]:
@@ -180,11 +230,16 @@ def format_online(figures: dict) -> list[str]:
         lines.append(f"| online {name}: occupied F1 online vs offline map, same final poses (seen cells) | "
                      f"{r['f1_online_vs_offline_final']:.4f} ({r['f1_online_vs_offline_final_seen']:.4f}) | >= 0.98 |")
         if r["loop_closure_updates"]:
-            lines.append(f"| online {name}: loop-closure update CPU over cold rebuild (worst of "
+            lines.append(f"| online {name}: loop-closure update CPU over full-budget cold rebuild (worst of "
                          f"{len(r['loop_closure_updates'])}) | {r['worst_update_over_cold']:.3f} | <= 0.20 |")
+            lines.append(f"| online {name}: loop-closure update CPU over cold solve run to the update's energy "
+                         f"(worst of {len(r['loop_closure_updates'])}) | {_worst_to_energy(r)} | <= 0.20 |")
             if "worst_f1_difference" in r:
                 lines.append(f"| online {name}: F1 (truth) loop-closure update vs cold rebuild, worst difference | "
                              f"{r['worst_f1_difference']:.4f} | <= 0.005 |")
+            if "worst_held_out_within1_difference" in r:
+                lines.append(f"| online {name}: held-out beams within 1 cell, loop-closure update vs cold rebuild, "
+                             f"worst difference | {r['worst_held_out_within1_difference']:.4f} | <= 0.005 |")
         else:
             lines.append(f"| online {name}: no update moved >= 30 % of the scans | | |")
     return lines

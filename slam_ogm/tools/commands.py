@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 
@@ -316,7 +317,7 @@ def cmd_run(args) -> int:
 
         updates = []  # one OccupancyGrid per map update, one byte per cell each
 
-        def keep(row, mapper):
+        def keep(row, mapper, _held_out):
             m = mapper.map()
             updates.append(snapshot(m.grid, m.labels, m.marginals, m.observed, n_scans=row["scans"]))
 
@@ -373,8 +374,11 @@ def cmd_bench(args) -> int:
     if args.online_only:
         from .bench_online import bench_online, format_online
 
-        figures = {"online": bench_online(quick=args.quick, method=args.online_method, budget=args.budget)}
-        print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_online(figures["online"])))
+        online = bench_online(quick=args.quick, method=args.online_method, budget=args.budget)
+        print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_online(online)))
+        # the other sections of an existing figures file are kept: only "online" is replaced
+        figures = json.loads(args.json.read_text()) if args.json.is_file() else {}
+        figures["online"] = online
     else:
         figures = run_bench(repeats=args.repeats, quick=args.quick, solvers=args.solvers, budget=args.budget,
                             poses=args.poses, bags=args.bags, online=args.online, online_method=args.online_method)

@@ -153,6 +153,40 @@ class Snapshots:
 # The run
 # ----------------------------------------------------------------------------------------------
 
+class HeldOut:
+    """Scans kept out of the map (every `every`-th of the log) and posed by the same estimate, to
+    score a map where there is no ground truth (slam_ogm.scan_prediction)."""
+
+    def __init__(self, scans: LaserScans, every: int):
+        from ..scan_prediction import held_out_index
+
+        self.log = scans
+        self.is_held = np.zeros(scans.n_scans, dtype=bool)
+        if every:
+            self.is_held[held_out_index(scans.n_scans, every)] = True
+        self._index: list[int] = []
+        self._poses = OnlineMapper()  # its pose bookkeeping only (key + offset per scan); never updated
+        self.values: gtsam.Values | None = None  # the estimate of the last map update
+
+    def add(self, step: FrontEndStep) -> None:
+        self._index.append(step.scan)
+        self._poses.add_scan(step.key, self.log.ranges[step.scan], self.log.angles, max_range=self.log.max_range,
+                             min_range=self.log.min_range, relative=step.relative)
+
+    def scans(self) -> LaserScans | None:
+        """The held-out scans so far, at the poses of the last map update's estimate (None: none yet)."""
+        if not self._index or self.values is None:
+            return None
+        return self.log.subset(np.asarray(self._index)).with_poses(self._poses.sensor_poses(self.values))
+
+    def score(self, grid, labels, observed) -> dict | None:
+        """Held-out scan prediction of a map (within1 / within2 / median_err / n_beams), None without scans."""
+        from ..scan_prediction import held_out_prediction
+
+        held = self.scans()
+        return None if held is None else held_out_prediction(held, grid, labels, observed)
+
+
 @dataclass
 class OnlineRunResult:
     poses: np.ndarray
@@ -160,15 +194,20 @@ class OnlineRunResult:
     mapper: OnlineMapper
     out: Path
     cpu_seconds: float
+    held_out: HeldOut
 
 
 def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution: float = 0.05,
                        budget: float = 30.0, seed: int = 0, odometry: str = "auto", update_every: int = 10,
                        update_iters: int = 10, progress: bool = True, front_end: FrontEnd | None = None,
-                       on_update: Callable[[dict, OnlineMapper], None] | None = None) -> OnlineRunResult:
+                       hold_out: int = 0,
+                       on_update: Callable[[dict, OnlineMapper, HeldOut], None] | None = None) -> OnlineRunResult:
     """Run the front end over `scans`, update an OnlineMapper every `update_every` key scans, write `out`.
 
-    on_update(row, mapper) is called after each update's files are written (row: its online.json entry).
+    hold_out K > 0: every K-th scan goes through the front end but not into the map, and every
+    update's row scores the map on them ("held_out": held-out scan prediction).
+    on_update(row, mapper, held_out) is called after each update's files are written (row: its
+    online.json entry).
     """
     from ..datasets.trajectory import write_trajectory
     from ..pipeline import build_graph, run_solver
@@ -180,6 +219,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
     config = MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed)
     mapper = OnlineMapper(config, update_iters=update_iters, update_seconds=budget / 10.0)
     snapshots = Snapshots(out / "online")
+    held = HeldOut(scans, hold_out)
     updates: list[dict] = []
     bar = tqdm(total=scans.n_scans, desc="online", unit="scan", disable=not progress, leave=False)
     last_update_at = 0
@@ -193,25 +233,31 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
                "trace_cpu_seconds": report.trace_seconds, "solve_cpu_seconds": report.solve_seconds,
                "energy": report.energy, "bound": report.bound, "closures": step.closures,
                "grid": [m.grid.nx, m.grid.ny], "final": full}
+        held.values = step.estimate
+        if hold_out:
+            row["held_out"] = held.score(m.grid, m.labels, m.observed)
         snapshots.add(m.grid, m.labels, m.observed)
         mapper.save(out / f"{method}_estimated")
         updates.append(row)
         write_json(out / "online.json", {"method": method, "update_every": update_every, "updates": updates})
         bar.set_postfix_str(f"closures {step.closures} updates {len(updates)} E {report.energy:.4g}", refresh=False)
         if on_update is not None:
-            on_update(row, mapper)
+            on_update(row, mapper, held)
 
     try:
         for step in front_end.steps:
-            mapper.add_scan(step.key, np.where(scans.valid[step.scan], scans.ranges[step.scan], np.nan),
-                            scans.angles, max_range=scans.max_range, min_range=scans.min_range,
-                            relative=None if step.is_key else step.relative)
             bar.update(1)
+            if held.is_held[step.scan]:
+                held.add(step)
+            else:
+                mapper.add_scan(step.key, np.where(scans.valid[step.scan], scans.ranges[step.scan], np.nan),
+                                scans.angles, max_range=scans.max_range, min_range=scans.min_range,
+                                relative=None if step.is_key else step.relative)
             if step.is_key and step.key_scans - last_update_at >= update_every:
                 last_update_at = step.key_scans
                 do_update(step)
         if step is None:
-            return OnlineRunResult(np.zeros((0, 3)), [], mapper, out, 0.0)
+            return OnlineRunResult(np.zeros((0, 3)), [], mapper, out, 0.0, held)
         do_update(step, full=True)  # the last map: solved cold with the offline budget, as `run` would
     finally:
         bar.close()
@@ -220,9 +266,10 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
     snapshots.write_gif(out / "online.gif")
     m = mapper.map()
     ism_config = MappingConfig(method="ism", resolution=resolution, seed=seed, usable_range=mapper.usable_range)
-    ism = run_solver(build_graph(scans.with_poses(poses), ism_config, m.grid), ism_config)
+    mapped = ~held.is_held
+    ism = run_solver(build_graph(scans.with_poses(poses).subset(mapped), ism_config, m.grid), ism_config)
     save_map(out / "ism_estimated", m.grid, ism.labels, m.observed, probabilities=ism.marginals, result=ism,
-             extra={"poses": poses})
+             extra={"poses": poses[mapped]})
     cpu = time.process_time() - cpu0
     cpu_updates = [u["cpu_seconds"] for u in updates]
     report = {"online": {"updates": len(updates), "update_every": update_every, "cpu_seconds": cpu,
@@ -239,4 +286,4 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
           f"{m.energy:.6g}" + ("" if math.isnan(m.bound) else f", bound {m.bound:.6g}"))
     print(f"wrote {out}/: online.json, online/*.png, online.gif, trajectory_estimated.txt, "
           f"{method}_estimated.*, ism_estimated.*, report.json")
-    return OnlineRunResult(poses=poses, updates=updates, mapper=mapper, out=out, cpu_seconds=cpu)
+    return OnlineRunResult(poses=poses, updates=updates, mapper=mapper, out=out, cpu_seconds=cpu, held_out=held)

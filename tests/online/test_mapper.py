@@ -232,7 +232,11 @@ def test_a_full_update_is_the_offline_map_of_the_spliced_graph(cave):
     moved = cave.poses.copy()
     moved[::3] += (0.1, 0.05, 0.01)
     assert m.update(values_of(moved, keys)).warm
+    # moves below the re-trace tolerance: left alone by an update, re-traced by a full one
+    moved[1::3, 0] += 1e-4
+    assert m.update(values_of(moved, keys)).rays_retraced == 0
     report = m.update(values_of(moved, keys), full=True)
-    assert not report.warm and report.rays_retraced == 0
+    assert not report.warm and report.scans_retraced == len(moved[1::3])
+    assert_same_graph(m.graph, scratch(cave, moved, m))
     offline = run_solver(scratch(cave, moved, m), MappingConfig(method="srmp", resolution=0.2, max_iters=15))
     assert np.array_equal(m.map().labels, offline.labels) and m.map().energy == offline.energy

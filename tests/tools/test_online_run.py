@@ -63,7 +63,7 @@ def test_interrupted_online_run_leaves_the_last_complete_update(cave, tmp_path):
     out = tmp_path / "interrupted"
     seen = []
 
-    def stop_after_two(row, mapper):
+    def stop_after_two(row, mapper, _held_out):
         seen.append(row)
         if len(seen) == 2:
             raise KeyboardInterrupt
