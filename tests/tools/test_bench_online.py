@@ -18,3 +18,17 @@ def test_seen_cells_stop_at_each_rays_first_occupied_cell():
     assert f1_where_seen(graph, labels, other) == 1.0
     other[6] = 1
     assert f1_where_seen(graph, labels, other) < 1.0
+
+
+def test_bench_online_only_replaces_only_the_online_figures(tmp_path, monkeypatch, capsys):
+    import json
+
+    from slam_ogm.tools import bench_online
+    from slam_ogm.tools.cli import main
+
+    monkeypatch.setattr(bench_online, "bench_online", lambda **kwargs: {"cave": {"skipped": "test"}})
+    path = tmp_path / "bench.json"
+    path.write_text(json.dumps({"tracing": {"rays_per_second_trace": 1.0}, "online": {"old": {"skipped": "old"}}}))
+    assert main(["bench", "--online-only", "--json", str(path)]) == 0
+    assert json.loads(path.read_text()) == {"tracing": {"rays_per_second_trace": 1.0},
+                                            "online": {"cave": {"skipped": "test"}}}

@@ -76,3 +76,24 @@ def test_interrupted_online_run_leaves_the_last_complete_update(cave, tmp_path):
     assert load_map_npz(out / "bp-sum_estimated.npz")["extra"]["poses"].shape == (seen[-1]["scans"], 3)
     assert not (out / "online.gif").exists() and not (out / "trajectory_estimated.txt").exists()
     assert_only_complete_files(out)
+
+
+def test_held_out_scans_stay_out_of_the_map_and_score_it(cave, tmp_path):
+    seen = []
+
+    def stop_after_two(row, mapper, held_out):
+        seen.append((row, mapper.n_scans, held_out.scans()))
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        online_scan_to_map(cave, out=tmp_path / "held", method="bp-sum", resolution=0.1, budget=1.0, update_every=3,
+                           hold_out=3, progress=False, on_update=stop_after_two)
+    row, n_mapped, held = seen[-1]
+    n_seen = n_mapped + held.n_scans  # every scan the front end has seen is in the map or held out
+    assert row["scans"] == n_mapped and held.n_scans == n_seen // 3  # scans 2, 5, 8, ... of the log
+    expected = cave.subset(np.arange(2, n_seen, 3))
+    assert np.array_equal(held.valid, expected.valid) and np.array_equal(held.ranges[held.valid],
+                                                                         expected.ranges[expected.valid])
+    assert row["held_out"]["n_beams"] == int(expected.hit.sum())
+    assert 0.5 < row["held_out"]["within2"] <= 1.0  # the map of the other scans predicts them
