@@ -38,11 +38,19 @@ def grid_offset(inner: GridSpec, outer: GridSpec) -> tuple[int, int]:
     return dx, dy
 
 
+@njit(cache=True)
+def _shift_cells(cells, old_nx, new_nx, dx, dy, out):
+    for e in range(cells.shape[0]):
+        iy = cells[e] // old_nx
+        out[e] = (iy + dy) * new_nx + (cells[e] - iy * old_nx + dx)
+
+
 def shift_cells(cells: np.ndarray, old: GridSpec, new: GridSpec) -> np.ndarray:
     """Flat cell indices of `old` re-expressed in `new`, a grid that contains it cell for cell."""
     dx, dy = grid_offset(old, new)
-    iy, ix = np.divmod(cells.astype(np.int64), old.nx)
-    return ((iy + dy) * new.nx + (ix + dx)).astype(np.int32)
+    out = np.empty(cells.shape[0], dtype=np.int32)
+    _shift_cells(np.ascontiguousarray(cells, dtype=np.int32), old.nx, new.nx, dx, dy, out)
+    return out
 
 
 def shift_cell_values(values: np.ndarray, old: GridSpec, new: GridSpec) -> np.ndarray:
@@ -53,13 +61,23 @@ def shift_cell_values(values: np.ndarray, old: GridSpec, new: GridSpec) -> np.nd
     return out.reshape(-1)
 
 
-def edge_gather(ray_ptr: np.ndarray, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(edge indices, new ray_ptr) that lay out the edges of `rays` (ray indices) one after another."""
-    lengths = (ray_ptr[1:] - ray_ptr[:-1])[rays]
-    new_ptr = np.zeros(rays.shape[0] + 1, dtype=np.int64)
-    np.cumsum(lengths, out=new_ptr[1:])
-    idx = np.repeat(ray_ptr[:-1][rays] - new_ptr[:-1], lengths) + np.arange(new_ptr[-1], dtype=np.int64)
-    return idx, new_ptr
+@njit(cache=True)
+def _gather_rays(ptr_a, vals_a, ptr_b, vals_b, from_b, src_ray, out_ptr, out):
+    """out's ray f = ray src_ray[f] of graph b (from_b[f]) or of graph a, edge values copied in order.
+
+    Ray by ray, so no (E,) index array is built: a splice moves each edge value once."""
+    for f in range(out_ptr.shape[0] - 1):
+        o = out_ptr[f]
+        n = out_ptr[f + 1] - o
+        j = src_ray[f]
+        if from_b[f]:
+            s = ptr_b[j]
+            for i in range(n):
+                out[o + i] = vals_b[s + i]
+        else:
+            s = ptr_a[j]
+            for i in range(n):
+                out[o + i] = vals_a[s + i]
 
 
 @njit(cache=True)
@@ -110,37 +128,37 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     per-edge arrays (solver state) of each, laid out alongside. Returns the table and them.
     """
     grid, scale = fresh.graph.grid, fresh.graph.dist_scale
-    g0 = kept.graph
+    g0, g1 = kept.graph, fresh.graph
     keep_idx = np.flatnonzero(keep_ray)
-    e_keep, ptr_keep = edge_gather(g0.ray_ptr, keep_idx)
+    n_keep = keep_idx.shape[0]
     slot = np.concatenate([kept.slot[keep_idx], fresh.slot])
     beam = np.concatenate([kept.beam[keep_idx], fresh.beam])
-    order_key = slot_rank[slot].astype(np.int64) * n_beams + beam
-    order = np.argsort(order_key, kind="stable")
-    lengths = np.concatenate([np.diff(ptr_keep), np.diff(fresh.graph.ray_ptr)])
-    both_ptr = np.zeros(lengths.shape[0] + 1, dtype=np.int64)
-    np.cumsum(lengths, out=both_ptr[1:])
-    idx, ray_ptr = edge_gather(both_ptr, order)
-    n_kept_edges = int(ptr_keep[-1])
-    is_fresh = idx >= n_kept_edges
-    from_old = e_keep[idx[~is_fresh]]  # where each output edge is read, in the one graph or the other
-    from_new = idx[is_fresh] - n_kept_edges
+    order = np.argsort(slot_rank[slot].astype(np.int64) * n_beams + beam, kind="stable")
+    from_fresh = order >= n_keep
+    src_ray = order.copy()  # each output ray's index in the graph it comes from
+    src_ray[~from_fresh] = keep_idx[order[~from_fresh]]
+    src_ray[from_fresh] -= n_keep
+    lengths = np.empty(order.shape[0], dtype=np.int64)
+    lengths[~from_fresh] = np.diff(g0.ray_ptr)[src_ray[~from_fresh]]
+    lengths[from_fresh] = np.diff(g1.ray_ptr)[src_ray[from_fresh]]
+    ray_ptr = np.zeros(order.shape[0] + 1, dtype=np.int64)
+    np.cumsum(lengths, out=ray_ptr[1:])
 
     def pick(a_old, a_new):
-        out = np.empty(idx.shape[0], dtype=a_new.dtype)
-        out[~is_fresh] = a_old[from_old]
-        out[is_fresh] = a_new[from_new]
+        a_new = np.ascontiguousarray(a_new)
+        out = np.empty(int(ray_ptr[-1]), dtype=a_new.dtype)
+        _gather_rays(g0.ray_ptr, np.ascontiguousarray(a_old, dtype=a_new.dtype), g1.ray_ptr, a_new, from_fresh,
+                     src_ray, ray_ptr, out)
         return out
 
     def pick_ray(a_old, a_new):
         return np.concatenate([a_old[keep_idx], a_new])[order]
 
-    out = RayGraph(grid=grid, ray_ptr=ray_ptr,
-                   ray_cells=pick(g0.ray_cells, fresh.graph.ray_cells),
-                   ray_dist=pick(g0.ray_dist, fresh.graph.ray_dist), dist_scale=scale,
-                   hit=pick_ray(g0.hit, fresh.graph.hit), ray_range=pick_ray(g0.ray_range, fresh.graph.ray_range),
+    out = RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=pick(g0.ray_cells, g1.ray_cells),
+                   ray_dist=pick(g0.ray_dist, g1.ray_dist), dist_scale=scale,
+                   hit=pick_ray(g0.hit, g1.hit), ray_range=pick_ray(g0.ray_range, g1.ray_range),
                    scan_ptr=_scan_ptr(slot_rank[slot[order]], slot_rank.shape[0]),
-                   max_range=float(np.fmax(g0.max_range, fresh.graph.max_range)))  # either may be empty (NaN)
+                   max_range=float(np.fmax(g0.max_range, g1.max_range)))  # either may be empty (NaN)
     table = RayTable(out, slot[order].astype(np.int32), beam[order].astype(np.int32))
     edges = {k: pick(kept_edges[k], fresh_edges[k]) for k in fresh_edges}
     return table, edges
