@@ -6,8 +6,8 @@ odometry noise when the data is there) it runs, in this process, with the same m
 - the offline `slam-ogm run` (batch poses, then the maps), for its CPU seconds;
 - the online run (`slam-ogm run --online`, an update every 10 key scans): per-update CPU seconds,
   median and 95th percentile, and the whole run's CPU seconds over the offline run's;
-- at every update whose re-trace moved >= 30 % of the scans (a loop closure), a cold rebuild on the
-  same poses (trace every scan, solve from scratch with the full budget): the update's CPU over
+- at up to three updates whose re-trace moved >= 30 % of the scans (a loop closure), spread over
+  the run (a quarter of the log apart), a cold rebuild on the same poses (trace every scan, solve from scratch with the full budget): the update's CPU over
   the rebuild's, and the F1 of both maps against the ground truth (simulations);
 - after the last update (solved from scratch on the spliced graph, as `run --online` ends), an
   offline map traced afresh from the same final poses on the same grid (same method and budget):
@@ -86,11 +86,18 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
         finally:
             spent[0] += time.process_time() - t_hook
 
+    # the measured closures are spread over the run (the first not before a quarter of the log, then a
+    # quarter apart), not the first three of a small map at its start
+    n_mapped = scans.n_scans - (scans.n_scans // hold_out if hold_out else 0)  # row["scans"] counts these
+    spacing = n_mapped / (MAX_COLD_REBUILDS + 1)
+    next_at = [spacing]
+
     def measure(row: dict, mapper, held) -> None:
-        if row["final"] or len(events) >= MAX_COLD_REBUILDS:
+        if row["final"] or len(events) >= MAX_COLD_REBUILDS or row["scans"] < next_at[0]:
             return
         if row["scans_retraced"] < CLOSURE_SHARE * row["scans"] or row["scans_retraced"] == row["scans"]:
             return
+        next_at[0] = row["scans"] + spacing
         m = mapper.map()
         t0 = time.process_time()
         graph = trace_rays(mapper.traced_scans(), m.grid, usable_range=mapper.usable_range,
@@ -157,8 +164,10 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
            "loop_closure_updates": events}
     if events:
         out["worst_update_over_cold"] = max(e["update_over_cold"] for e in events)
-        to_energy = [e["update_over_cold_to_same_energy"] for e in events]
-        out["worst_update_over_cold_to_same_energy"] = None if None in to_energy else max(to_energy)
+        # None: even the full-budget cold rebuild never got down to the update's energy
+        to_energy = [e["update_over_cold_to_same_energy"] for e in events if e["update_over_cold_to_same_energy"]]
+        out["worst_update_over_cold_to_same_energy"] = max(to_energy) if to_energy else None
+        out["updates_below_the_cold_rebuilds_energy"] = len(events) - len(to_energy)
         if truth_world is not None:
             out["worst_f1_difference"] = max(e["f1_difference"] for e in events)
         else:
@@ -213,8 +222,9 @@ def _load_average() -> list[float] | None:
 
 
 def _worst_to_energy(r: dict) -> str:
-    worst = r["worst_update_over_cold_to_same_energy"]
-    return "n/a: the cold rebuild never reached an update's energy" if worst is None else f"{worst:.3f}"
+    worst, below = r["worst_update_over_cold_to_same_energy"], r["updates_below_the_cold_rebuilds_energy"]
+    text = "n/a" if worst is None else f"{worst:.3f}"
+    return text + (f" ({below} update(s) below the full cold rebuild's energy)" if below else "")
 
 
 def format_online(figures: dict) -> list[str]:
