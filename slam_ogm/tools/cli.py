@@ -325,6 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "writes online.json, a PNG per map update, online.gif, the trajectory and the final maps")
     p.add_argument("--update-every", type=_ITERATIONS, default=10, metavar="N",
                    help="with --online: update the map every N key scans (default 10)")
+    p.add_argument("--hold-out", type=_hold_out, metavar="K",
+                   help="with --online: keep every K-th scan out of the map and score every update on them "
+                   "(held-out scan prediction, 'held_out' in online.json)")
     add_bag_args(p)
     add_out_bag_arg(p)
 

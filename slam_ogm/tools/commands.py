@@ -294,6 +294,8 @@ def cmd_convert(args) -> int:
 def cmd_run(args) -> int:
     from .scan_to_map import scan_to_map
 
+    if args.hold_out and not args.online:
+        raise UserError("--hold-out applies to 'run --online' (use 'slam-ogm map --hold-out K' for one map)")
     truth_world = None
     odometry, mount = args.odometry, (0.0, 0.0, 0.0)
     if args.log is None:
@@ -323,7 +325,8 @@ def cmd_run(args) -> int:
 
         online = online_scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution,
                                     budget=args.budget, seed=args.seed, odometry=odometry,
-                                    update_every=args.update_every, on_update=keep if args.out_bag else None)
+                                    update_every=args.update_every, hold_out=args.hold_out or 0,
+                                    on_update=keep if args.out_bag else None)
         if args.out_bag is not None:
             write_map_bag_arg(args.out_bag, updates, scans, mount, trajectory=online.poses)
         return 0

@@ -97,3 +97,9 @@ def test_held_out_scans_stay_out_of_the_map_and_score_it(cave, tmp_path):
                                                                          expected.ranges[expected.valid])
     assert row["held_out"]["n_beams"] == int(expected.hit.sum())
     assert 0.5 < row["held_out"]["within2"] <= 1.0  # the map of the other scans predicts them
+
+
+def test_hold_out_without_online_is_a_one_line_error(tmp_path, capsys):
+    assert main(["run", "--world", "cave", "--sim-seconds", "5", "--hold-out", "3", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--hold-out applies to 'run --online'" in err and "Traceback" not in err
