@@ -94,6 +94,15 @@ def _parse(text: str, where: Path) -> dict:
     return record
 
 
+# Model fields newer than some records, with the value every model had before the field existed, so an
+# older map's energy is recomputed under the model that made it (not under today's default).
+_MODEL_FIELDS_ADDED = {"hit_scale": 1.0}
+
+
+def _as_recorded(model: dict) -> dict:
+    return {**_MODEL_FIELDS_ADDED, **model} if model.get("kind") == "beam" else model
+
+
 def _from_record(record: dict, where: Path) -> MapRecord:
     if record.get("format", RECORD_FORMAT) > RECORD_FORMAT:
         raise UserError(f"{where}: map record format {record['format']} is newer than this slam_ogm reads "
@@ -105,6 +114,7 @@ def _from_record(record: dict, where: Path) -> MapRecord:
         unknown = sorted(set(model) - known)
         if unknown:
             raise UserError(f"{where}: recorded model has unknown fields {', '.join(unknown)}")
+        cfg["model"] = _as_recorded(model)
     try:
         config = MappingConfig.from_dict(cfg)
     except TypeError as e:
@@ -122,7 +132,7 @@ def _legacy(extra: dict, grid: GridSpec, method: str | None) -> MapRecord:
     extra = {k: scalar(v) for k, v in extra.items()}
     notes = []
     if isinstance(extra.get("model"), dict):
-        model = SensorModel(**extra["model"])
+        model = SensorModel(**_as_recorded(extra["model"]))
     else:
         model = SensorModel()
         notes.append("records no sensor model: energy under PCSM 1/900/1000")

@@ -90,3 +90,17 @@ def test_older_maps_and_damaged_records(tmp_path):
         load_map_record(yaml)
     with pytest.raises(UserError, match="no map there"):
         load_map_record(tmp_path / "nothing")
+
+
+def test_a_beam_map_recorded_before_hit_scale_keeps_the_full_width_it_was_made_with(tmp_path):
+    from slam_ogm.grid import GridSpec
+
+    grid = GridSpec(origin=(0.0, 0.0), resolution=0.1, shape=(2, 2))
+    record = map_record(MappingConfig(model=SensorModel("beam")), grid)
+    del record["config"]["model"]["hit_scale"]  # as a map written before the field existed
+    yaml = tmp_path / "old_beam.yaml"
+    yaml.write_text("# slam_ogm record: " + json.dumps(record) + "\nimage: old_beam.pgm\n")
+    assert load_map_record(yaml).model.hit_scale == 1.0
+    record["config"]["model"]["hit_scale"] = 0.25
+    yaml.write_text("# slam_ogm record: " + json.dumps(record) + "\nimage: old_beam.pgm\n")
+    assert load_map_record(yaml).model.hit_scale == 0.25
