@@ -161,11 +161,12 @@ class BPOptions(Options):
     damping: float = option(0.5, "new message = (1 - damping) update + damping old", low=0.0, high=1.0,
                             high_open=True)
     tol: float = option(1e-4, "converged when no message moves by more than tol * max(1, |message|) in a sweep",
-                        low=0.0, flag="message-tol")
-    energy_every: int = option(1, "trace the energy of every k-th sweep's labels (and of the last one)", low=1)
-    seed: int = option(0, "seed of the random schedule's orders", low=0)
+                        low=0.0, high=1e6, flag="message-tol")
+    energy_every: int = option(1, "trace the energy of every k-th sweep's labels (and of the last one)", low=1,
+                               high=10**9)
+    seed: int = option(0, "seed of the random schedule's orders", low=0, high=2**32 - 1)
     warm_sweeps: int = option(0, "sum-product only: max-product sweeps first (0: none), whose messages it then "
-                              "refines; not with init_state", low=0)
+                              "refines; not with init_state", low=0, high=10**6)
 
 
 def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = None, *,

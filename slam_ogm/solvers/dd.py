@@ -149,13 +149,15 @@ class DDOptions(Options):
 
     step: str = option("constant", "step rule: constant alpha, diminishing alpha / sqrt(t), or polyak",
                        choices=STEPS, flag="step-rule")
-    alpha: float = option(50.0, "step size (the paper's 50 with PCSM)", low=0.0, low_open=True, flag="step")
-    polyak_scale: float = option(1.0, "initial scale of the Polyak step", low=0.0, low_open=True)
+    alpha: float = option(50.0, "step size (the paper's 50 with PCSM)", low=0.0, low_open=True, high=1e9,
+                          flag="step")
+    polyak_scale: float = option(1.0, "initial scale of the Polyak step", low=0.0, low_open=True,
+                                 high=1e6)
     primal: str = option("minmarginal", "how a cell the slaves disagree on is labelled", choices=PRIMALS)
     warm_start: str = option("none", "first primal candidate: none, or the labels of warm_iters BP-max sweeps "
                              "(their CPU time counted), which also gives the Polyak step its first target",
                              choices=WARM_STARTS)
-    warm_iters: int = option(5, "BP-max sweeps of warm_start bp-max", low=1)
+    warm_iters: int = option(5, "BP-max sweeps of warm_start bp-max", low=1, high=10**6)
 
 
 def _step_size(rule: str, t: int, alpha: float, polyak_scale: float, best_energy: float, bound: float,

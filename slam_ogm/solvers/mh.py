@@ -337,15 +337,15 @@ class MHOptions(Options):
 
     heat_map: bool = option(False, "propose the last cell of every ray heat_ratio times as often (Sec. IV-A)")
     heat_ratio: float = option(4.0, "proposal weight of a heat-map cell against any other observed cell", low=0.0,
-                               low_open=True)
+                               low_open=True, high=1e6)
     burn_in: float = option(0.5, "share of max_iters (or of max_seconds, whichever ends first) before the "
                             "marginals collect samples", low=0.0, high=1.0, high_open=True)
-    trace_every: int = option(1, "sweeps between trace rows", low=1)
+    trace_every: int = option(1, "sweeps between trace rows", low=1, high=10**9)
     init: str = option("random", "initial sample: each observed cell occupied with probability 1/2 (Alg. 1), or "
                        "all free; a warm start (init_state) overrides it", choices=("random", "free"))
     labels_from: str = option("marginals", "labels returned: marginal > 0.5, the final sample, or the lowest-energy "
                               "sample seen at a trace row", choices=LABEL_SOURCES)
-    seed: int = option(0, "seed of the chain (same seed, same options: the same chain)", low=0)
+    seed: int = option(0, "seed of the chain (same seed, same options: the same chain)", low=0, high=2**32 - 1)
 
 
 def _initial_map(graph, options: MHOptions, init_state: dict | None, rng: np.random.Generator) -> np.ndarray:

@@ -617,7 +617,7 @@ class SRMPOptions(Options):
 
     omega: float = option(0.8, "scale of the push fractions from sweep 10 on (smaller climbs slower, stalls "
                           "later; PCSM suits 0.8, GSM about 0.5)", low=0.0, high=1.0, low_open=True)
-    icm_passes: int = option(2, "rounds of iterated conditional modes on each sweep's decoded labels", low=0)
+    icm_passes: int = option(2, "rounds of iterated conditional modes on each sweep's decoded labels", low=0, high=1000)
 
 
 def warm_reparam(graph, state: dict) -> np.ndarray:
