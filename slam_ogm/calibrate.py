@@ -207,7 +207,7 @@ def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, 
                 iters: int = 15) -> SensorModel:
     """EM for the beam mixture with the first-hit distances d fixed (one map); the model's
     cell term (cell_sigma cells of `resolution`) is kept, sigma0 and sigma1 fitted on top from
-    neighbouring beams' residual differences (`_fit_sigma`) of `residuals` = (e, z, scan index) per
+    neighbouring beams' residual differences (`_fit_sigma`) of `residuals` = (z, d, scan index): readings and the map's first-hit distances, per
     returning beam in beam order (default: these rays' own, as one scan)."""
     w = _normalised(model.beam_params())
     cell = model.cell_sigma * resolution

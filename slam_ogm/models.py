@@ -78,7 +78,7 @@ CELL_SIGMA = 1.0
 # while a long one pays little, by the hit term's width, for a wall before it: the MAP map's walls
 # thicken towards the sensor by about that width, and a map predicts new scans short. Measured with
 # the calibrated sigma and cell_sigma 0.29 (bp-max, 4 CPU s; held-out within one cell / floor-plan F1 at
-# tolerance 0) at # hit_scale 1 / 0.5 / 0.25 / 0: intel 0.693 / 0.708 / 0.714 / 0.712, aces 0.478 / 0.531 / 0.546 / 0.548,
+# tolerance 0) at hit_scale 1 / 0.5 / 0.25 / 0: intel 0.693 / 0.708 / 0.714 / 0.712, aces 0.478 / 0.531 / 0.546 / 0.548,
 # csail 0.622 / 0.630 / 0.638 / 0.638, freiburg-101 0.571 / 0.595 / 0.602 / 0.608; the paper's cave
 # recording (5 % range noise) 0.786 / 0.788 / 0.758 / 0.746, its hospital 0.616 / 0.623 / 0.612 / 0.608.
 # 0.5 is the one that keeps both kinds of data above the ISM (0.669, 0.525, 0.613, 0.572; 0.740, 0.587).

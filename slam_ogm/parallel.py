@@ -28,6 +28,8 @@ def ray_blocks(ray_ptr: np.ndarray, n_blocks: int = RAY_BLOCKS) -> np.ndarray:
     """(B+1,) int64 ray indices: block b is rays [out[b], out[b+1]), each about E / B edges.
     Fewer blocks on tiny graphs (at least one ray a block). Depends on the graph alone."""
     n_rays = ray_ptr.shape[0] - 1
+    if n_rays == 0:
+        return np.zeros(2, dtype=np.int64)  # one empty block: the sweeps' per-block arrays stay non-empty
     n_blocks = max(1, min(int(n_blocks), n_rays))
     targets = ray_ptr[-1] * np.arange(1, n_blocks, dtype=np.int64) // n_blocks
     inner = np.searchsorted(ray_ptr, targets, side="left").astype(np.int64)

@@ -83,3 +83,7 @@ def test_ism_update_is_the_same_for_any_number_of_cell_parts():
         lo = np.zeros(50, np.float32)
         ism_update(ray_ptr, cells, hit, *args, lo, n_parts)
         np.testing.assert_array_equal(lo, ref)
+
+
+def test_a_graph_with_no_rays_gets_one_empty_block():
+    assert ray_blocks(np.zeros(1, dtype=np.int64)).tolist() == [0, 0]

@@ -94,7 +94,7 @@ class OnlineMapper:
     config: the mapping settings (method, model, resolution, margin, usable range, budget of
         the first solve: max_iters / max_seconds). Default: SRMP at 5 cm.
     update_iters / update_seconds: budget of every later, warm-started solve (default 10
-        iterations, and config.max_seconds / 10 of CPU). Fixed rather than by convergence: at loop
+        iterations, and config.max_seconds / 10 of wall-clock time). Fixed rather than by convergence: at loop
         closures of the cave that re-trace 40-80 % of the scans, SRMP's energy falls in steps 5-17
         sweeps apart, warm or cold, and its bound after the first warm sweep is the cold one's, so
         no stall rule tried stopped at a better energy per CPU second than 10 sweeps.

@@ -642,7 +642,7 @@ def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = 
     yields the bound and the beliefs; then, when due, the decoded labels and `icm_passes` ICM
     passes (after every sweep while they improve, then at doubling intervals of up to 8
     sweeps, and after the last one, so that the primal does not cost more than the sweeps). Stops
-    by `stop` (sweeps, CPU time, gap (best energy - best bound) <= gap_tol * |energy|,
+    by `stop` (sweeps, wall-clock time, gap (best energy - best bound) <= gap_tol * |energy|,
     convergence). omega: scale of the push fractions omega (1 - 1/degree) (`push_fractions`)
     from sweep 10 on (the first 10 push with scale 1): smaller climbs slower and stalls later.
     On the cave world 0.8 suits PCSM; GSM does better with about 0.5.

@@ -379,9 +379,11 @@ def cmd_bench(args) -> int:
 
         online = bench_online(quick=args.quick, method=args.online_method, budget=args.budget)
         print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_online(online)))
-        # the other sections of an existing figures file are kept: only "online" is replaced
-        figures = json.loads(args.json.read_text()) if args.json.is_file() else {}
-        figures["online"] = online
+        from .bench_large import merge_into
+
+        merge_into(args.json, online, key="online")  # the file's other sections are kept
+        print(f"wrote {args.json}")
+        return 0
     else:
         figures = run_bench(repeats=args.repeats, quick=args.quick, solvers=args.solvers, budget=args.budget,
                             poses=args.poses, bags=args.bags, online=args.online, online_method=args.online_method)

@@ -45,7 +45,7 @@ def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.
                         out / "maps.png", trajectories=[scans.poses, None])
     table = format_metrics_table({f"{k} (default)" if k == DEFAULT_METHOD else k: v for k, v in rows.items()})
     with atomic_output(out / "metrics.md", "w") as fh:
-        fh.write(f"# Demo: {world.name}, {sim_seconds:g} s simulated, {resolution} m, {budget:g} CPU s per method\n\n")
+        fh.write(f"# Demo: {world.name}, {sim_seconds:g} s simulated, {resolution} m, {budget:g} s (wall clock) per method\n\n")
         fh.write("Forward-model methods use the beam model calibrated on this run; ism is the log-odds baseline; "
                  "(default) is what `slam-ogm map` runs without --method.\n\n")
         fh.write(table + "\n")

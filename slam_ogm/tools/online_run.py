@@ -226,14 +226,15 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
     step = None
 
     def do_update(step: FrontEndStep, full: bool = False) -> None:
-        report = mapper.update(step.estimate, full=full)
+        values = step.estimate  # a read costs O(key scans): once per update
+        report = mapper.update(values, full=full)
         m = mapper.map()
         row = {"scans": report.scans, "key_scans": step.key_scans, "cpu_seconds": report.cpu_seconds,
                "rays_retraced": report.rays_retraced, "scans_retraced": report.scans_retraced,
                "trace_cpu_seconds": report.trace_seconds, "solve_cpu_seconds": report.solve_seconds,
                "energy": report.energy, "bound": report.bound, "closures": step.closures,
                "grid": [m.grid.nx, m.grid.ny], "final": full}
-        held.values = step.estimate
+        held.values = values
         if hold_out:
             row["held_out"] = held.score(m.grid, m.labels, m.observed)
         snapshots.add(m.grid, m.labels, m.observed)

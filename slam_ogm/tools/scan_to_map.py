@@ -58,7 +58,7 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
 
     config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed)
     write_config_json(out, {"command": "run", "scans": scans.name, "n_scans": scans.n_scans, "method": method,
-                            "resolution_m": resolution, "budget_cpu_seconds": budget, "seed": seed,
+                            "resolution_m": resolution, "budget_seconds": budget, "seed": seed,
                             "odometry": odometry, "truth": getattr(truth_world, "name", None)},
                       {m: dataclasses.replace(config, method=m) for m in dict.fromkeys(("ism", method))})
     reference_scans = scans.with_poses(reference)

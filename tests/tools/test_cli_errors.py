@@ -68,7 +68,7 @@ CASES = {
     "max-cells 0": (["map", "{log}", "--max-cells", "0"], "--max-cells must be positive"),
     "usable-range nan": (["map", "{log}", "--usable-range", "nan"], "--usable-range must be a number, got nan"),
     "gap -1": (["map", "{log}", "--gap", "-1"], "--gap must be 0 to 1, got -1"),
-    "step 0": (["map", "{log}", "--method", "dd", "--step", "0"], "--step must be > 0, got 0"),
+    "step 0": (["map", "{log}", "--method", "dd", "--step", "0"], "--step must be in (0, 1e+09], got 0"),
     "step text": (["map", "{log}", "--method", "dd", "--step", "abc"], "--step must be a number, got 'abc'"),
     "trace-every 1e3": (["map", "{log}", "--method", "mh", "--trace-every", "1e3"],
                         "--trace-every must be a whole number, got '1e3'"),

@@ -93,7 +93,7 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                    model=None) -> dict:
     """Run every method on every dataset; write traces, figures, results.json and REPORT.md under `out`.
 
-    budget: CPU seconds per method and dataset (--quick caps it at QUICK_BUDGET).
+    budget: seconds (wall clock) per method and dataset (--quick caps it at QUICK_BUDGET).
     quick: 0.1 m grid, 30 s of simulation, cave + hospital (+ freiburg when present).
     datasets: subset of DATASETS (default all; quick: QUICK_DATASETS); methods: default every
     available one. A method that raises is reported as failed; the others still run.
@@ -102,7 +102,7 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
     Returns the content of results.json.
     """
     if not (budget > 0):
-        raise UserError(f"budget must be a positive number of CPU seconds, got {budget}")
+        raise UserError(f"budget must be a positive number of seconds, got {budget}")
     if resolution is not None and not (resolution > 0 and math.isfinite(resolution)):
         raise UserError(f"resolution must be a positive number of metres, got {resolution}")
     out = Path(out)
@@ -110,7 +110,7 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
     names = _choose(datasets, QUICK_DATASETS if quick else DATASETS, DATASETS, "dataset")
     chosen_methods = _choose_methods(methods, notes)
     if quick and budget > QUICK_BUDGET:
-        notes.append(f"--quick: budget capped at {QUICK_BUDGET:g} CPU s per method (asked {budget:g})")
+        notes.append(f"--quick: budget capped at {QUICK_BUDGET:g} s per method (asked {budget:g})")
         budget = QUICK_BUDGET
     resolution = resolution or (QUICK_RESOLUTION if quick else RESOLUTION)
     ensure_dir(out)
@@ -123,7 +123,7 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                                                    options={"alpha": a, "warm_start": "none"}, model=model)
                     for a in DD_STEPS if "dd" in chosen_methods})
     write_config_json(out, {"command": "experiment", "datasets": names, "methods": chosen_methods,
-                            "budget_cpu_seconds": budget, "quick": quick, "resolution_m": resolution, "seed": seed,
+                            "budget_seconds": budget, "quick": quick, "resolution_m": resolution, "seed": seed,
                             "simulated_seconds": QUICK_SIM_SECONDS if quick else SIM_SECONDS,
                             "paper_resolution_m": PAPER_RESOLUTION, "radish_hold_out": HOLD_OUT,
                             "dd_step_study": {"dataset": STEP_STUDY_DATASET, "alphas": list(DD_STEPS)},

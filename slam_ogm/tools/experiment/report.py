@@ -37,7 +37,7 @@ def settings(*, budget: float, quick: bool, resolution: float, seed: int, method
     m = model or PAPER_MODEL
     return {
         "model": dataclasses.asdict(m), "paper_model": m == PAPER_MODEL,
-        "budget_cpu_seconds": budget, "quick": quick, "resolution_m": resolution, "seed": seed,
+        "budget_seconds": budget, "quick": quick, "resolution_m": resolution, "seed": seed,
         "simulated_seconds": QUICK_SIM_SECONDS if quick else SIM_SECONDS,
         "methods": methods,
         "method_options": {k: method_options(k, model) for k in methods},
@@ -83,7 +83,7 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
         "",
         "## Settings",
         "",
-        f"- budget: {s['budget_cpu_seconds']:g} CPU s per method and dataset (the paper ran 400 s); "
+        f"- budget: {s['budget_seconds']:g} s of wall-clock time per method and dataset (the paper ran 400 s of CPU); "
         f"iteration limit {s['max_iters']}",
         f"- grid: {s['resolution_m']:g} m; simulated runs: {s['simulated_seconds']:g} s of the wander driver, "
         f"seed {s['seed']}",
@@ -210,6 +210,6 @@ def _target_lines(outcomes: list) -> list[str]:
 
 
 def _command(s: dict, outcomes: list) -> str:
-    return (f"slam-ogm experiment --budget {s['budget_cpu_seconds']:g}{' --quick' if s['quick'] else ''} "
+    return (f"slam-ogm experiment --budget {s['budget_seconds']:g}{' --quick' if s['quick'] else ''} "
             f"--resolution {s['resolution_m']:g} --seed {s['seed']} --datasets {','.join(o.name for o in outcomes)} "
             f"--methods {','.join(s['methods'])}")

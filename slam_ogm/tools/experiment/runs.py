@@ -61,7 +61,7 @@ class MethodRun:
 
 def method_config(method: str, *, budget: float, seed: int, options: dict | None = None,
                   model: SensorModel | None = None) -> MappingConfig:
-    """The paper's settings for `method` (its PCSM unless `model` is given), ended by `budget` CPU seconds.
+    """The paper's settings for `method` (its PCSM unless `model` is given), ended by `budget` seconds of wall-clock time.
     The paper's solver options (DD's step 50) go with its PCSM; another model gets the options it calls
     for (`config.model_defaults`: the beam model's Polyak step)."""
     paper = model is None or model.kind == "pcsm"
