@@ -141,7 +141,7 @@ def first_hit_energy(ga, f, m):
 
 
 @njit(cache=True, inline="always")
-def _constant_prefix(params, hit, z, ray_dist, start, n, dist_scale, g):
+def constant_prefix(params, hit, z, ray_dist, start, n, dist_scale, g):
     """Fill g[0:m0] for the leading cells whose theta is a constant of the ray, and return m0.
 
     Most of a ray's cells lie far before its end, where theta_first_hit is one constant (PCSM's
@@ -189,7 +189,7 @@ def ray_energies(ga, f, g):
     n = ray_ptr[f + 1] - start
     h = hit[f]
     z = ray_range[f]
-    for m in range(_constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g), n):
+    for m in range(constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g), n):
         g[m] = theta_first_hit(params, h, z, ray_dist[start + m], dist_scale, n, m)
     return theta_first_hit(params, h, z, ray_dist[start], dist_scale, n, n)
 

@@ -165,7 +165,7 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("energy", "energy", ".6g"),
     ("bound", "bound", ".6g"),
     ("gap", "gap", ".3g"),
-    ("seconds", "seconds", ".3g"),
+    ("seconds", "CPU s", ".3g"),  # the process's CPU time: above the wall-clock budget on 2 threads
 )
 
 

@@ -95,7 +95,7 @@ def test_table_keeps_present_columns_in_order():
         "dd|lp": {"accuracy": 0.95, "bound": -3, "gap": 0.001},
     }
     assert format_metrics_table(rows) == (
-        "| method | accuracy | F1 | energy | bound | gap | seconds |\n"
+        "| method | accuracy | F1 | energy | bound | gap | CPU s |\n"
         "|:---|---:|---:|---:|---:|---:|---:|\n"
         "| ism | 0.9000 | n/a | 12.5 |  |  | 0.0123 |\n"
         "| dd\\|lp | 0.9500 |  |  | -3 | 0.001 |  |\n")

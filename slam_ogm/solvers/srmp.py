@@ -90,7 +90,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..factors import edge_signature, graph_args, max_ray_length, theta_first_hit, warm_edge_values
+from ..factors import (constant_prefix, edge_signature, graph_args, max_ray_length, theta_first_hit,
+                       warm_edge_values)
 from .base import Callback, Options, Result, Stop, Tracer, option
 from .rayblocks import Workers, plan_blocks
 
@@ -163,7 +164,7 @@ def _ray_table(ga, f, g):
     n = ray_ptr[f + 1] - start
     h = hit[f]
     z = ray_range[f]
-    for m in range(n):
+    for m in range(constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g), n):
         g[m] = theta_first_hit(params, h, z, ray_dist[start + m], dist_scale, n, m)
     return _theta(params, h, z, ray_dist[start], dist_scale, n, n)
 
@@ -405,17 +406,6 @@ def _bound_blocks(ga, max_len, r, u, belief, part, order, block_ptr, blocks):
         part[b] = total
 
 
-@njit(cache=True, nogil=True)
-def _count_blocks(ray_ptr, ray_cells, order, block_ptr, blocks, degree):
-    """degree[k] += rays of `blocks` through cell k."""
-    for j in range(blocks.shape[0]):
-        b = blocks[j]
-        for t in range(block_ptr[b], block_ptr[b + 1]):
-            f = order[t]
-            for e in range(ray_ptr[f], ray_ptr[f + 1]):
-                degree[ray_cells[e]] += 1
-
-
 def unary_term(u: np.ndarray) -> float:
     """sum_k min(0, u_k): the cells' side of D."""
     return float(np.minimum(u, 0.0).sum())
@@ -625,14 +615,6 @@ def warm_reparam(graph, state: dict) -> np.ndarray:
     return warm_edge_values(graph, state, "reparam")
 
 
-def cell_degree(graph, blocks: _Blocks) -> np.ndarray:
-    """(N,) int32 rays through each cell, counted block by block on every core."""
-    degree = np.zeros(graph.n_cells, dtype=np.int32)
-    plan = blocks.plan
-    blocks.run(lambda bl: _count_blocks(graph.ray_ptr, graph.ray_cells, plan.order, plan.block_ptr, bl, degree))
-    return degree
-
-
 def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = None, *,
           callback: Callback = None, init_state: dict | None = None, trail: list | None = None,
           threads: int | None = None) -> Result:
@@ -668,7 +650,7 @@ def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) 
     belief = np.zeros(n_cells, dtype=np.float64)
     # A warm start's bound (which also sets u = -sum r); a cold start's r and u are 0.
     bound0 = _exact_bound(blocks, ga, max_len, r, u, belief) if init_state else -math.inf
-    degree = cell_degree(graph, blocks)
+    degree = graph.degree()  # edges through each cell: rays, since a ray crosses a cell once
     observed = degree > 0
     share_of = 1.0 / np.maximum(np.arange(int(degree.max(initial=0)) + 1, dtype=np.float64), 1.0)
     whole = np.ones_like(share_of)  # full absorption: every factor takes all of u_k
