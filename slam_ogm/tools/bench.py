@@ -317,7 +317,7 @@ def bench_warm_start(scans, quick: bool) -> dict:
     return warm_start_fraction(scans, max_iters=5 if quick else 20)
 
 
-def _load() -> str:
+def load_average() -> str:
     """The machine's load averages (1, 5, 15 min): other jobs share these cores."""
     try:
         return " ".join(f"{v:.2f}" for v in __import__("os").getloadavg())
@@ -333,7 +333,7 @@ def bench_threads(scans, graph, repeats: int, iters: int = 4) -> dict:
     from ..models import SensorModel
     from ..solvers import Stop, solve
 
-    out = {"threads": numba.config.NUMBA_NUM_THREADS, "load_before": _load()}
+    out = {"threads": numba.config.NUMBA_NUM_THREADS, "load_before": load_average()}
     graph.transpose()
     for n in sorted({1, numba.config.NUMBA_NUM_THREADS}):
         numba.set_num_threads(n)
@@ -351,7 +351,7 @@ def bench_threads(scans, graph, repeats: int, iters: int = 4) -> dict:
         one, all_ = out["1_thread"], out[f"{numba.config.NUMBA_NUM_THREADS}_threads"]
         out["speedup"] = {k: one[k] / all_[k] for k in one if k.endswith("seconds") or k.endswith("per_iteration")}
         out["same_energies"] = all(one[f"{m}_energy"] == all_[f"{m}_energy"] for m in ("dd", "bp-max"))
-    out["load_after"] = _load()
+    out["load_after"] = load_average()
     return out
 
 
@@ -429,7 +429,7 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) ->
     from ..solvers.warmup import compile_kernels
 
     model = SensorModel()
-    out: dict = {"edges": graph.n_edges, "rays": graph.n_rays, "cells": graph.n_cells, "load_before": _load()}
+    out: dict = {"edges": graph.n_edges, "rays": graph.n_rays, "cells": graph.n_cells, "load_before": load_average()}
     compile_kernels("srmp", model)
     solve("srmp", graph, model, stop=Stop(max_iters=1, converge_tol=0.0))  # first touch of the kernels' data
     firsts = []
@@ -438,7 +438,7 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) ->
         solve("srmp", graph, model, stop=Stop(max_iters=1, converge_tol=0.0))
         firsts.append((time.process_time() - cpu, time.perf_counter() - wall))
     out["first_iteration_warm"] = {"cpu_seconds": statistics.median(c for c, _ in firsts),
-                                   "wall_seconds": statistics.median(w for _, w in firsts), "load": _load()}
+                                   "wall_seconds": statistics.median(w for _, w in firsts), "load": load_average()}
     if cold:
         with tempfile.TemporaryDirectory() as tmp:
             graph_file = os.path.join(tmp, "graph.pickle")
@@ -449,7 +449,7 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) ->
             cached_cpu, cached_wall = _srmp_first_iteration_child(graph_file, cache)
         out["first_iteration_cold"] = {"cpu_seconds": cpu, "wall_seconds": wall,
                                        "cpu_seconds_cache_filled": cached_cpu, "wall_seconds_cache_filled": cached_wall,
-                                       "load": _load()}
+                                       "load": load_average()}
     runs = {}
     for threads in sorted({1, max(2, numba.config.NUMBA_NUM_THREADS)} if numba.config.NUMBA_NUM_THREADS > 1 else {1}):
         numba.set_num_threads(threads)
@@ -468,7 +468,7 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) ->
             "iteration_over_sweep_cpu": float(cpu.sum() / sweep_cpu.sum()),
             "sweep_edges_per_second_wall": graph.n_edges / float(np.median(sweep_wall)),
             "iteration_edges_per_second_wall": graph.n_edges / float(np.median(wall)),
-            "energy": r.energy, "bound": r.bound, "load": _load()}
+            "energy": r.energy, "bound": r.bound, "load": load_average()}
     if len(runs) == 2:
         one, two = runs.values()
         out["same_result_1_and_2_threads"] = bool(np.array_equal(one.labels, two.labels)
@@ -488,7 +488,7 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) ->
                          "state_bytes_per_edge": 4.0}  # r, float32: the only edge-sized array SRMP keeps
     else:
         out["memory"] = {"skipped": got}
-    out["load_after"] = _load()
+    out["load_after"] = load_average()
     return out
 
 
@@ -517,7 +517,7 @@ def bench_cold_start(log_path, method: str = "ism", repeats: int = 3, extra: tup
             cold.append(run(cache))
             warm.append(run(cache))
     med = lambda xs, i: statistics.median(x[i] for x in xs)  # noqa: E731
-    return {"log": str(log_path), "method": method, "options": list(extra), "load": _load(),
+    return {"log": str(log_path), "method": method, "options": list(extra), "load": load_average(),
             "cold_wall_seconds": med(cold, 0), "warm_wall_seconds": med(warm, 0),
             "cold_cpu_seconds": med(cold, 1), "warm_cpu_seconds": med(warm, 1),
             "cold_over_warm_wall": med(cold, 0) / med(warm, 0), "cold_over_warm_cpu": med(cold, 1) / med(warm, 1)}

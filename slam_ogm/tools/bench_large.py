@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserError
+from .bench import load_average
 
 LOG_NAME = "hospital-380s-361.log.gz"
 SIM = {"world": "hospital_section", "seconds": 380.0, "beams": 361, "seed": 0}
@@ -45,11 +46,6 @@ QUALITY_SECONDS = 60.0
 KERNEL_ITERS = {"bp-max": 4, "bp-sum": 4, "dd": 4}
 
 
-def load_average() -> str:
-    try:
-        return " ".join(f"{v:.2f}" for v in os.getloadavg())
-    except OSError:
-        return "n/a"
 
 
 def cache_folder() -> Path:

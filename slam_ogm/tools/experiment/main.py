@@ -25,7 +25,7 @@ from .figures import fig4_panels, paper_rows, write_figures
 from .findings import dataset_findings, iteration_findings, step_findings
 from .report import report_text, settings
 from .runs import DD_ALPHA, DD_STEPS, ITERATION_METHODS, ITERATION_POINTS, STEP_STUDY_DATASET, iteration_study, \
-    method_config, method_options, run_dataset, step_study, warm_up
+    main_dd_is_step_run, method_config, run_dataset, step_study, warm_up
 from .scoring import energy_quality, oscillation_pct, rank_correlation, disagreements, score_runs
 
 RESOLUTION = 0.05
@@ -138,7 +138,7 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
         notes.append(f"Fig. 2 skipped: it needs the {STEP_STUDY_DATASET} dataset and the dd method")
     iteration_dataset = next((d for d in ITERATION_DATASETS if d in names), None)
     iteration_methods = [m for m in ITERATION_METHODS if m in chosen_methods]
-    reuse_main_dd = DD_ALPHA in DD_STEPS and method_options("dd", model) == {"step": "constant", "alpha": DD_ALPHA}
+    reuse_main_dd = DD_ALPHA in DD_STEPS and main_dd_is_step_run(DD_ALPHA, model)
     n_step_runs = len(DD_STEPS) - reuse_main_dd if do_steps else 0
     n_iteration_runs = len(iteration_methods) if iteration_dataset else 0
     outcomes: list[DatasetOutcome] = []

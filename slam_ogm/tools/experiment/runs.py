@@ -158,13 +158,18 @@ def run_dataset(ds, methods: list[str], *, budget: float, seed: int, out: Path, 
     return runs, traces
 
 
+def main_dd_is_step_run(alpha: float, model: SensorModel | None) -> bool:
+    """The main DD run already is Fig. 2's run at step `alpha` (its options are that constant step)."""
+    return method_options("dd", model) == {"step": "constant", "alpha": alpha}
+
+
 def step_study(ds, main_dd: MethodRun | None, *, budget: float, seed: int, out: Path, bar,
                model: SensorModel | None = None) -> list[MethodRun]:
     """DD at every step size of Fig. 2 on `ds` (the main run stands in for the paper's step)."""
     runs: list[MethodRun] = []
     for alpha in DD_STEPS:
         label = f"dd step {alpha:g}"
-        if main_dd is not None and main_dd.ok and method_options("dd", model) == {"step": "constant", "alpha": alpha}:
+        if main_dd is not None and main_dd.ok and main_dd_is_step_run(alpha, model):
             run = MethodRun(label=label, method="dd", options=main_dd.options, result=main_dd.result,
                             call_seconds=main_dd.call_seconds, quality=main_dd.quality)
         else:
