@@ -131,6 +131,11 @@ def theta_first_hit(params, hit, z, dist, dist_scale, n, m):
     return params[P_OTHER]
 
 
+# theta_first_hit as a called function, for a term needed once a ray (where a call costs nothing): a
+# kernel that inlines ray_energies then compiles one copy of theta, its per-cell loop's, not two.
+theta_first_hit_called = njit(cache=True, nogil=True)(theta_first_hit.py_func)
+
+
 @njit(cache=True, inline="always")
 def first_hit_energy(ga, f, m):
     """theta_f when the first occupied cell of ray f is the m-th (m = n: all free), in O(1)."""
@@ -191,7 +196,7 @@ def ray_energies(ga, f, g):
     z = ray_range[f]
     for m in range(constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g), n):
         g[m] = theta_first_hit(params, h, z, ray_dist[start + m], dist_scale, n, m)
-    return theta_first_hit(params, h, z, ray_dist[start], dist_scale, n, n)
+    return theta_first_hit_called(params, h, z, ray_dist[start], dist_scale, n, n)
 
 
 @njit(cache=True, inline="always")

@@ -90,8 +90,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..factors import (constant_prefix, edge_signature, graph_args, max_ray_length, theta_first_hit,
-                       warm_edge_values)
+from ..factors import edge_signature, first_hit_energy, graph_args, max_ray_length, ray_energies, warm_edge_values
 from .base import Callback, Options, Result, Stop, Tracer, option
 from .rayblocks import Workers, plan_blocks
 
@@ -150,32 +149,11 @@ def _final_marginal(g, lead, d, qr):
     return min(g, lead) + d - min(lead, qr)
 
 
-# The model's theta compiled once as a function (factors.theta_first_hit is inline="always"):
-# inlined at every call site, it is compiled once per site, a second or more each, most of a
-# cold first run. Only the table loop, the hot one, inlines it (a call there costs 2.5x).
-_theta = njit(cache=True, nogil=True)(theta_first_hit.py_func)
-
-
-@njit(cache=True, nogil=True)
-def _ray_table(ga, f, g):
-    """`factors.ray_energies` with one inlined copy of theta: g[0:n] and A_f."""
-    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale = ga
-    start = ray_ptr[f]
-    n = ray_ptr[f + 1] - start
-    h = hit[f]
-    z = ray_range[f]
-    for m in range(constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g), n):
-        g[m] = theta_first_hit(params, h, z, ray_dist[start + m], dist_scale, n, m)
-    return _theta(params, h, z, ray_dist[start], dist_scale, n, n)
-
-
-@njit(cache=True, nogil=True)
-def _first_hit(ga, f, m):
-    """`factors.first_hit_energy` over the shared `_theta`."""
-    start = ga.ray_ptr[f]
-    n = ga.ray_ptr[f + 1] - start
-    dist = ga.ray_dist[start + m] if m < n else ga.ray_dist[start]
-    return _theta(ga.params, ga.hit[f], ga.ray_range[f], dist, ga.dist_scale, n, m)
+# factors' ray_energies and first_hit_energy as called functions: they are inline="always", and inlined
+# at every call site theta would be compiled once per site, a second or more each, most of a cold first
+# run. The table's per-cell loop keeps theta inlined (a call there costs 2.5x).
+_ray_table = njit(cache=True, nogil=True)(ray_energies.py_func)
+_first_hit = njit(cache=True, nogil=True)(first_hit_energy.py_func)
 
 
 @njit(cache=True, nogil=True)
