@@ -36,7 +36,7 @@ import numpy as np
 from numba import njit
 
 from .errors import UserError
-from .models import BEAM_FIELDS, SensorModel
+from .models import BEAM_FIELDS, SensorModel, hit_shape_fields
 
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _SIGMA_FLOOR = 1e-4  # metres: keeps the density finite when residuals vanish
@@ -254,36 +254,10 @@ def sensor_sigma(z, d, scan, spread0: float, spread1: float, cell: float, resolu
     return _fit_sigma(e, z, np.ones(e.shape[0]), (i[keep], j[keep]), spread0, spread1, cell)
 
 
-@njit(cache=True)
-def _gather_rays(ray_ptr, ray_cells, ray_dist, rays, new_ptr, cells, dist):
-    for i in range(rays.shape[0]):
-        a = ray_ptr[rays[i]]
-        for k in range(new_ptr[i + 1] - new_ptr[i]):
-            cells[new_ptr[i] + k] = ray_cells[a + k]
-            dist[new_ptr[i] + k] = ray_dist[a + k]
-
-
-def scan_subgraph(graph, scans: np.ndarray):
-    """The ray graph of the scans `scans` (sorted indices) of `graph`, on the same grid."""
-    from .raytrace import RayGraph
-
-    scans = np.asarray(scans, dtype=np.int64)
-    counts = np.diff(graph.scan_ptr)[scans]
-    scan_ptr = np.concatenate(([0], np.cumsum(counts))).astype(graph.scan_ptr.dtype)
-    rays = (np.repeat(graph.scan_ptr[scans] - scan_ptr[:-1], counts) + np.arange(scan_ptr[-1])).astype(np.int64)
-    lengths = graph.ray_ptr[rays + 1] - graph.ray_ptr[rays]
-    ray_ptr = np.concatenate(([0], np.cumsum(lengths))).astype(graph.ray_ptr.dtype)
-    cells = np.empty(int(ray_ptr[-1]), dtype=graph.ray_cells.dtype)
-    dist = np.empty(int(ray_ptr[-1]), dtype=graph.ray_dist.dtype)
-    _gather_rays(graph.ray_ptr, graph.ray_cells, graph.ray_dist, rays, ray_ptr, cells, dist)
-    return RayGraph(graph.grid, ray_ptr, cells, dist, graph.dist_scale, graph.hit[rays], graph.ray_range[rays],
-                    scan_ptr, max_range=graph.max_range)
-
-
-def every_kth_scan(graph, max_rays: int) -> np.ndarray:
-    """Indices of every k-th scan, k the smallest that keeps about `max_rays` rays."""
-    k = max(1, int(math.ceil(graph.n_rays / max(max_rays, 1))))
-    return np.arange(0, graph.n_scans, k)
+def every_kth_scan(scans, max_rays: int) -> np.ndarray:
+    """Indices of every k-th scan, k the smallest that keeps about `max_rays` beams."""
+    k = max(1, int(math.ceil(scans.n_rays / max(max_rays, 1))))
+    return np.arange(0, scans.n_scans, k)
 
 
 @dataclass
@@ -301,49 +275,57 @@ class Calibration:
 CALIBRATION_RAYS = 250_000
 
 
-def calibrate(graph, *, scans=None, rounds: int = 2, solver: str = "bp-max", solver_iters: int = 10, seed: int = 0,
-              model: SensorModel | None = None, progress=None, max_rays: int = CALIBRATION_RAYS) -> Calibration:
-    """Fit the beam model to `graph` (at most about `max_rays` rays of it: every k-th scan): maps from
-    its even scans, the mixture from its odd ones, alternated `rounds` times.
+def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, rounds: int = 2, solver: str = "bp-max",
+              solver_iters: int = 10, seed: int = 0, model: SensorModel | None = None, progress=None,
+              max_rays: int = CALIBRATION_RAYS) -> Calibration:
+    """Fit the beam model to `scans` (at most about `max_rays` beams of them: every k-th scan) on `grid`:
+    maps from the even scans of the sample, the mixture from its odd ones, alternated `rounds` times.
+    Each round traces its sample as the model of the round wants (SensorModel.overshoot), with the
+    usable range and min_chord of the map to come.
 
-    `scans`, the LaserScans `graph` was traced from, let the sensor's sigma come from readings marched
-    past their measured range to the map's first wall (`scan_prediction.predicted_ranges`): a ray of the
-    graph ends at its reading, so one that falls short of the map's wall sees none, and its residual,
-    the early side of the noise, would be left out (sigma0 0.026 instead of 0.05 on the test's cave).
+    The sensor's sigma comes from readings marched past their measured range to the map's first wall
+    (`scan_prediction.predicted_ranges`): a ray of the graph ends near its reading, so one that falls
+    short of the map's wall sees none, and its residual, the early side of the noise, would be left out
+    (sigma0 0.026 instead of 0.05 on the test's cave).
     """
     from .config import MappingConfig
-    from .pipeline import run_solver
+    from .pipeline import check_crosses, run_solver
+    from .raytrace import trace_rays
     from .scan_prediction import predicted_ranges
 
     if rounds < 1:
         raise UserError(f"calibration needs at least one round, got {rounds}")
-    if scans is not None and scans.n_scans != graph.n_scans:
-        raise ValueError(f"calibrate: {scans.n_scans} scans for a graph of {graph.n_scans}")
-    z_max = float(graph.max_range) if math.isfinite(graph.max_range) else float(
-        graph.ray_range.max())
+    z_max = float(scans.max_range) if math.isfinite(scans.max_range) else float(np.nanmax(scans.ranges))
     model = SensorModel("beam", z_max=z_max) if model is None else replace(model, kind="beam", z_max=z_max)
-    res = float(graph.grid.resolution)
-    picked = every_kth_scan(graph, max_rays)
+    res = float(grid.resolution)
+    picked = every_kth_scan(scans, max_rays)
     # a reading that helped build a wall sits on it whatever the sensor's noise: fit on other scans
-    map_scans, fit_scans = (picked[0::2], picked[1::2]) if picked.size >= 2 else (picked, picked)
-    map_graph, fit_graph = scan_subgraph(graph, map_scans), scan_subgraph(graph, fit_scans)
-    z = fit_graph.ray_range.astype(np.float64)
-    hit = np.asarray(fit_graph.hit, dtype=bool)
-    held = scans.subset(fit_scans) if scans is not None else None
+    map_idx, fit_idx = (picked[0::2], picked[1::2]) if picked.size >= 2 else (picked, picked)
+    mapped, held = scans.subset(map_idx), scans.subset(fit_idx)
+
+    def traced(part, for_model):
+        graph = trace_rays(part, grid, usable_range=usable_range, min_chord=min_chord,
+                           overshoot=for_model.overshoot())
+        check_crosses(graph, scans)
+        return graph
+
+    map_graph = traced(mapped, SensorModel())
     labels = run_solver(map_graph, MappingConfig(method="ism", seed=seed)).labels
     out = Calibration(model)
     for k in range(rounds):
+        fit_graph = traced(held, model)
+        z = fit_graph.ray_range.astype(np.float64)
+        hit = np.asarray(fit_graph.hit, dtype=bool)
         d = first_hit_distances(fit_graph, labels)
-        residuals = None
-        if held is not None:
-            occupied = (labels.reshape(-1) == 1) & map_graph.observed
-            measured, predicted = predicted_ranges(held, graph.grid, occupied)
-            residuals = (measured, predicted, np.nonzero(held.hit)[0])
+        occupied = (labels.reshape(-1) == 1) & map_graph.observed
+        measured, predicted = predicted_ranges(held, grid, occupied)
+        residuals = (measured, predicted, np.nonzero(held.hit)[0])
         model = fit_mixture(model, z, d, hit, z_max, res, residuals=residuals)
         out.rounds.append({**model.beam_params(), "log_likelihood": log_likelihood(model, z, d, hit, z_max, res)})
         if progress is not None:
             progress(k + 1, out.rounds[-1])
         if k + 1 < rounds:
+            map_graph = traced(mapped, model)
             config = MappingConfig(method=solver, model=model, max_iters=solver_iters, seed=seed)
             labels = run_solver(map_graph, config).labels
     out.model = model
@@ -368,6 +350,9 @@ def read_model_params(path: str | Path) -> SensorModel:
     if missing:
         raise UserError(f"{path}: model parameters lack {', '.join(missing)}")
     values = {}
+    if "hit_shape" in doc:
+        values.update(hit_shape_fields(doc["hit_shape"]) if isinstance(doc["hit_shape"], str) else
+                      {"hit_shape": doc["hit_shape"]})  # not a string: SensorModel says what is wrong
     for k in BEAM_FIELDS + ("z_max", "cell_sigma", "hit_scale"):
         if k not in doc:
             continue

@@ -25,7 +25,7 @@ from numba import njit
 
 from .errors import UserError
 from .models import (BEAM, GSM, P_B_HIT, P_B_LAMBDA, P_B_MAX, P_B_MISS_FREE, P_B_MISS_OCC, P_B_OFFSET, P_B_PASS, P_B_RANDD,
-                     P_B_SHORT, P_B_CELL2, P_B_SIGMA0, P_B_SIGMA1, P_B_SIGMA_ZMAX, P_B_ZMAX, P_GSM_FREE, P_HIT_FREE, P_HIT_LAST,
+                     P_B_SHORT, P_B_CELL2, P_B_CHORD, P_B_CHORD_MIN, P_B_FLOOR2, P_B_HALF_DIAG, P_B_SHAPE, P_B_SIGMA0, P_B_SIGMA1, P_B_SIGMA_ZMAX, P_B_ZMAX, P_GSM_FREE, P_HIT_FREE, P_HIT_LAST,
                      P_INV2VAR, P_KIND, P_LOGNORM, P_MISS_FREE, P_OTHER)
 
 
@@ -58,12 +58,26 @@ class RayArgs(NamedTuple):
     ray_range: np.ndarray
     ray_dist: np.ndarray
     dist_scale: float
+    ray_chord: np.ndarray
 
 
 def graph_args(graph, model) -> RayArgs:
-    """The kernels' argument `ga` for `graph` under `model`."""
+    """The kernels' argument `ga` for `graph` under `model`, which must be the model it was traced for."""
+    check_traced_for(graph, model)
     return RayArgs(model.params(graph.max_range, graph.grid.resolution), graph.ray_ptr, graph.ray_cells, graph.hit,
-                   graph.ray_range, graph.ray_dist, float(graph.dist_scale))
+                   graph.ray_range, graph.ray_dist, float(graph.dist_scale), graph.ray_chord)
+
+
+def check_traced_for(graph, model) -> None:
+    """A graph traced past the readings holds cells the paper's models have no pattern for, and one traced
+    for another beam model's sigma ends its rays elsewhere: refuse both (trace with model.overshoot())."""
+    want = model.overshoot()
+    if graph.overshoot is None:  # built by hand: its rays end where its maker says
+        return
+    if not np.allclose(graph.overshoot, want, rtol=1e-6, atol=1e-9):
+        raise ValueError(f"the ray graph was traced {graph.overshoot[0]:.4g} + {graph.overshoot[1]:.4g} r m past the "
+                         f"readings, the {model.kind} model wants {want[0]:.4g} + {want[1]:.4g} r: trace it with "
+                         f"overshoot=model.overshoot()")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -74,11 +88,31 @@ _BEAM_CUT = 8.0  # beyond 8 sigma the hit density is below 1e-14 of its peak: le
 
 
 @njit(cache=True, inline="always")
-def _beam_theta(params, hit, z, d, at_end):
-    """BEAM's energy (models.py) of a ray whose first occupied cell is at distance d (or none: at_end).
+def _beam_far(params):
+    """(shift, width^2) of BEAM's test for a cell far before a hit ray's reading: the chord shape's cell
+    may reach half a diagonal past its middle, and its width has no cell term."""
+    if params[P_B_SHAPE] != 0.0:
+        return params[P_B_HALF_DIAG], params[P_B_FLOOR2]
+    return 0.0, params[P_B_CELL2]
 
-    Far from the end (beyond _BEAM_CUT sigmas) the energy is a constant and costs one compare;
-    exp and log are paid only for the few cells near the end.
+
+@njit(cache=True, inline="always")
+def _beam_far_before(params, z, d):
+    """True when a cell whose chord has its middle at d lies more than _BEAM_CUT sigmas before the reading z
+    of a hit ray: there BEAM's energy is the constant P_B_PASS (`constant_prefix` makes the same test)."""
+    shift, c2 = _beam_far(params)
+    lin = params[P_B_SIGMA0] + params[P_B_SIGMA1] * z
+    e = z - d - shift
+    return e > 0.0 and e * e >= _BEAM_CUT * _BEAM_CUT * (lin * lin + c2)
+
+
+@njit(cache=True, inline="always")
+def _beam_theta(params, hit, z, d, chord, at_end):
+    """BEAM's energy (models.py) of a ray whose first occupied cell has its chord's middle at d and
+    `chord` units of chord (or none: at_end).
+
+    Far before the end (beyond _BEAM_CUT sigmas) the energy is a constant and costs one compare;
+    erfc and log are paid only for the few cells near the end.
     """
     if hit:
         if at_end:
@@ -88,16 +122,26 @@ def _beam_theta(params, hit, z, d, at_end):
             if abs(u) < _BEAM_CUT:
                 p += params[P_B_MAX] * np.exp(-0.5 * u * u) / (2.5066282746310002 * s)
             return params[P_B_OFFSET] - np.log(p)
+        if _beam_far_before(params, z, d):  # only a random reading explains it
+            return params[P_B_PASS]
         lin = params[P_B_SIGMA0] + params[P_B_SIGMA1] * z
+        p = params[P_B_RANDD]
+        if params[P_B_SHAPE] != 0.0:
+            half = 0.5 * chord * params[P_B_CHORD]
+            a = d - half
+            if z < a:
+                p += params[P_B_SHORT] * np.exp(-params[P_B_LAMBDA] * z)
+            # the chord's uniform blurred by the noise: (Phi((z - a) / s) - Phi((z - b) / s)) / (b - a)
+            s = np.sqrt(2.0 * (lin * lin + params[P_B_FLOOR2]))
+            inside = 0.5 * (math.erfc((a - z) / s) - math.erfc((d + half - z) / s))
+            p += params[P_B_HIT] * inside / max(2.0 * half, params[P_B_CHORD_MIN])
+            return params[P_B_OFFSET] - np.log(p)
         s2 = lin * lin + params[P_B_CELL2]
         e = z - d
-        if e > 0.0 and e * e >= _BEAM_CUT * _BEAM_CUT * s2:  # far before the end: only a random reading explains it
-            return params[P_B_PASS]
-        p = params[P_B_RANDD]
         if e < 0.0:
             p += params[P_B_SHORT] * np.exp(-params[P_B_LAMBDA] * z)
         if e * e < _BEAM_CUT * _BEAM_CUT * s2:
-            p += params[P_B_HIT] * np.exp(-0.5 * e * e / s2) / np.sqrt(s2)
+            p += params[P_B_HIT] * 0.3989422804014327 * np.exp(-0.5 * e * e / s2) / np.sqrt(s2)
         return params[P_B_OFFSET] - np.log(p)
     if at_end:
         return params[P_B_MISS_FREE]
@@ -107,18 +151,18 @@ def _beam_theta(params, hit, z, d, at_end):
     if e > 0.0 and e * e >= _BEAM_CUT * _BEAM_CUT * s2:
         return params[P_B_MISS_OCC]
     # a hit at d read at or past z_max: the normal upper tail Q(v) = erfc(v / sqrt 2) / 2
-    return params[P_B_OFFSET] - np.log(params[P_B_MAX] + params[P_B_HIT] * 1.2533141373155001
-                                       * math.erfc(e / np.sqrt(2.0 * s2)))
+    return params[P_B_OFFSET] - np.log(params[P_B_MAX] + params[P_B_HIT] * 0.5 * math.erfc(e / np.sqrt(2.0 * s2)))
 
 
 @njit(cache=True, inline="always")
-def theta_first_hit(params, hit, z, dist, dist_scale, n, m):
+def theta_first_hit(params, hit, z, dist, chord, dist_scale, n, m):
     """theta_f from values at hand: the ray's return flag `hit`, range `z` and length `n`, and
-    `dist` (fixed point) of its m-th edge, read only by GSM and BEAM when m < n. The one place
-    that turns a first-occupied position into an energy; `ray_energies` fills a whole table of it.
+    `dist` (fixed point) and `chord` (raytrace's units) of its m-th edge, read only by GSM and BEAM
+    when m < n. The one place that turns a first-occupied position into an energy; `ray_energies`
+    fills a whole table of it.
     """
     if params[P_KIND] == BEAM:
-        return _beam_theta(params, hit, z, dist * dist_scale, m == n)
+        return _beam_theta(params, hit, z, dist * dist_scale, chord, m == n)
     if params[P_KIND] == GSM:
         if m == n:
             return params[P_GSM_FREE] if hit else params[P_LOGNORM]
@@ -141,8 +185,8 @@ def first_hit_energy(ga, f, m):
     """theta_f when the first occupied cell of ray f is the m-th (m = n: all free), in O(1)."""
     start = ga.ray_ptr[f]
     n = ga.ray_ptr[f + 1] - start
-    dist = ga.ray_dist[start + m] if m < n else ga.ray_dist[start]
-    return theta_first_hit(ga.params, ga.hit[f], ga.ray_range[f], dist, ga.dist_scale, n, m)
+    e = start + m if m < n else start
+    return theta_first_hit(ga.params, ga.hit[f], ga.ray_range[f], ga.ray_dist[e], ga.ray_chord[e], ga.dist_scale, n, m)
 
 
 @njit(cache=True, inline="always")
@@ -158,11 +202,12 @@ def constant_prefix(params, hit, z, ray_dist, start, n, dist_scale, g):
     if kind == BEAM:
         cut2 = _BEAM_CUT * _BEAM_CUT
         if hit:
+            shift, c2 = _beam_far(params)
             lin = params[P_B_SIGMA0] + params[P_B_SIGMA1] * z
-            far = cut2 * (lin * lin + params[P_B_CELL2])
+            far = cut2 * (lin * lin + c2)
             value = params[P_B_PASS]
             for m in range(n):
-                e = z - ray_dist[start + m] * dist_scale
+                e = z - ray_dist[start + m] * dist_scale - shift
                 if not (e > 0.0 and e * e >= far):
                     return m
                 g[m] = value
@@ -189,14 +234,14 @@ def constant_prefix(params, hit, z, ray_dist, start, n, dist_scale, g):
 @njit(cache=True, inline="always")
 def ray_energies(ga, f, g):
     """Fill g[0:n] with the energy of "first occupied cell is the m-th" and return A_f (all free)."""
-    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale = ga
+    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
     h = hit[f]
     z = ray_range[f]
     for m in range(constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g), n):
-        g[m] = theta_first_hit(params, h, z, ray_dist[start + m], dist_scale, n, m)
-    return theta_first_hit_called(params, h, z, ray_dist[start], dist_scale, n, n)
+        g[m] = theta_first_hit(params, h, z, ray_dist[start + m], ray_chord[start + m], dist_scale, n, m)
+    return theta_first_hit_called(params, h, z, ray_dist[start], ray_chord[start], dist_scale, n, n)
 
 
 @njit(cache=True, inline="always")

@@ -96,7 +96,7 @@ def _parse(text: str, where: Path) -> dict:
 
 # Model fields newer than some records, with the value every model had before the field existed, so an
 # older map's energy is recomputed under the model that made it (not under today's default).
-_MODEL_FIELDS_ADDED = {"hit_scale": 1.0}
+_MODEL_FIELDS_ADDED = {"hit_scale": 1.0, "hit_shape": "normal"}
 
 
 def _as_recorded(model: dict) -> dict:

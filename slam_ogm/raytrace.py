@@ -6,11 +6,17 @@ The result, `RayGraph`, is the one CSR structure every solver reads:
     ray_cells  (E,)   int32    flat cell index of each edge, ordered from the sensor outward;
                                for a hit ray the last one is the cell the beam ended in
     ray_dist   (E,)   uint16   distance from the sensor to the middle of the ray's chord in that cell,
-                               in units of `dist_scale` metres (fixed point: 10 bytes an edge in all,
-                               and at most max-length/65535 of error, about 1 mm for an 80 m beam)
+                               in units of `dist_scale` metres (fixed point, at most max-length/65535
+                               of error, about 1 mm for an 80 m beam)
+    ray_chord  (E,)   uint8    length of the ray's chord in that cell, in units of `chord_scale`
+                               (resolution sqrt 2 / 255: the longest chord a cell has): 11 bytes an edge
     hit        (F,)   bool     False for no-return beams (traced to the usable range) and for
-                               beams whose end point lies outside the grid
+                               beams whose reading lies outside the grid
     ray_range  (F,)   float32  measured range (hits) or traced length (no return)
+    overshoot  (2,)            a hit ray is traced past its reading by overshoot[0] + overshoot[1] * range
+                               metres (a sensor model with range noise wants the cells just behind
+                               the reading in the factor: see models.SensorModel.overshoot); (0, 0):
+                               a hit ray ends in the cell of its reading
     scan_ptr   (T+1,) int64    rays of scan t are scan_ptr[t]:scan_ptr[t+1] (rays keep scan order)
     cell_ptr   (N+1,) int64    transpose: edges touching cell i are cell_edges[cell_ptr[i]:cell_ptr[i+1]]
     cell_edges (E,)   int32    edge indices grouped by cell (ascending within a cell)
@@ -39,6 +45,13 @@ _EDGE_EPS = 1e-9
 
 
 _DIST_UNITS = 65534  # one below the uint16 maximum, so rounding never wraps
+_CHORD_UNITS = 255.0
+CHORD_CELL = 180  # a chord of one cell side, in chord units (255 / sqrt 2)
+
+
+def chord_scale_for(resolution: float) -> float:
+    """Metres per unit of `ray_chord` on a grid of `resolution`: the cell's diagonal is 255 units."""
+    return float(resolution) * np.sqrt(2.0) / _CHORD_UNITS
 
 
 @dataclass
@@ -52,8 +65,25 @@ class RayGraph:
     ray_range: np.ndarray
     scan_ptr: np.ndarray
     max_range: float = float("nan")  # the sensor's no-return range (what a sensor model may need)
+    ray_chord: np.ndarray | None = None  # None: every chord a whole cell (graphs built by hand)
+    overshoot: tuple[float, float] | None = None  # None: built by hand, rays end in the cell of their reading
     _transpose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _observed: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.ray_chord is None:
+            self.ray_chord = np.full(self.ray_cells.shape[0], CHORD_CELL, dtype=np.uint8)
+        if self.overshoot is not None:
+            self.overshoot = (float(self.overshoot[0]), float(self.overshoot[1]))
+
+    @property
+    def past_readings(self) -> bool:
+        """True when hit rays were traced past their readings (their last cell is not the reading's)."""
+        return self.overshoot is not None and max(self.overshoot) > 0
+
+    @property
+    def chord_scale(self) -> float:
+        return chord_scale_for(self.grid.resolution)
 
     @property
     def cell_ptr(self) -> np.ndarray:
@@ -94,13 +124,26 @@ class RayGraph:
 
     @property
     def observed(self) -> np.ndarray:
-        """(N,) bool: cells that at least one ray touched (computed once)."""
+        """(N,) bool: cells that at least one ray touched up to its reading (computed once): the cells a
+        ray traced past its reading reaches only there are not counted, as the map's quality is not."""
         if self._observed is None:
-            if self._transpose is not None:
+            if self.past_readings:
+                self._observed = np.zeros(self.grid.n_cells, dtype=np.bool_)
+                _mark_observed(self.ray_ptr, self.ray_cells, self.hit, self.free_ends(), self._observed)
+            elif self._transpose is not None:
                 self._observed = np.diff(self._transpose[0]) > 0
             else:
                 self._observed = self.degree() > 0
         return self._observed
+
+    def free_ends(self) -> np.ndarray:
+        """(F,) int64: each ray's first edge past its free space: a hit ray's reading edge (its last, unless
+        traced past the readings: then its last whose chord begins at or before the reading), a no-return
+        ray's end."""
+        out = np.empty(self.n_rays, dtype=np.int64)
+        _free_ends(self.ray_ptr, self.hit, self.past_readings, self.ray_dist, float(self.dist_scale), self.ray_chord,
+                   float(self.chord_scale), self.ray_range, out)
+        return out
 
     def degree(self) -> np.ndarray:
         """(N,) int32: how many edges touch each cell (np.bincount would take an int64 copy of the edges)."""
@@ -120,8 +163,8 @@ class RayGraph:
 
     def nbytes(self) -> int:
         """Bytes of the whole structure, the transpose included (built if need be)."""
-        fixed = sum(getattr(self, k).nbytes for k in ("ray_ptr", "ray_cells", "ray_dist", "hit", "ray_range",
-                                                      "scan_ptr"))
+        fixed = sum(getattr(self, k).nbytes for k in ("ray_ptr", "ray_cells", "ray_dist", "ray_chord", "hit",
+                                                      "ray_range", "scan_ptr"))
         return fixed + sum(a.nbytes for a in self.transpose())
 
     def bytes_per_edge(self) -> float:
@@ -172,9 +215,10 @@ def _cell_of(u, n):
 
 
 @njit(cache=True)
-def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, ox, oy, res, nx, ny,
+def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, over0, over1, ox, oy, res, nx, ny,
                scan_first, seg, counts, hit, ray_range, ray_scan):
-    """First pass: clipped segment (in cell units) and cell count of every valid beam.
+    """First pass: clipped segment (in cell units) and cell count of every valid beam, a hit traced
+    over0 + over1 * range past its reading.
 
     Scan t writes its rays from scan_first[t] on (the number of valid beams before it). One
     thread: this pass costs a few per cent of the walk, and a serial kernel compiles in half
@@ -189,19 +233,20 @@ def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, ox, oy, re
                 continue
             r = ranges[t, k]
             is_hit = r < max_range and r <= usable_range
-            length = r if is_hit else usable_range
+            past = over0 + over1 * r if is_hit else 0.0
+            length = (r + past) if is_hit else usable_range
             a = poses[t, 2] + angles[k]
             u1 = px + length * np.cos(a) / res
             v1 = py + length * np.sin(a) / res
             ok, t_in, t_out = _clip_segment(px, py, u1, v1, nx, ny)
             ray_scan[f] = t
-            ray_range[f] = length
+            ray_range[f] = length - past
             if not ok:
                 counts[f] = 0
                 hit[f] = False
             else:
-                if t_out < 1.0:
-                    is_hit = False  # the beam ended outside the grid: what it hit is not a cell of ours
+                if t_out * length < length - past:
+                    is_hit = False  # the reading lies outside the grid: what it hit is not a cell of ours
                 su = px + t_in * (u1 - px)
                 sv = py + t_in * (v1 - py)
                 eu = px + t_out * (u1 - px)
@@ -222,7 +267,7 @@ def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, ox, oy, re
 
 
 @njit(cache=True, inline="always")
-def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, min_chord, cells, dist, start):
+def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, start):
     """Amanatides–Woo walk from (su,sv) to (eu,ev) over its |dix|+|diy|+1 cells; returns how many it wrote.
 
     A cell whose chord (the length of the ray inside it, in cells) is below `min_chord` is
@@ -254,6 +299,7 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, min_chord, cells, dist
     # distance in fixed-point units at parameter sum s = t_enter + t_exit: a + b * s (+0.5 rounds)
     a = d0 * inv_scale + 0.5
     b = 0.5 * seg_len * inv_scale
+    c = seg_len * chord_inv  # chord units per unit of t (+0.5 rounds)
     # chord below min_chord cells <=> parameter interval below t_min
     length_cells = np.sqrt(du * du + dv * dv)
     t_min = min_chord / length_cells if length_cells > 0 else 0.0
@@ -276,16 +322,18 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, min_chord, cells, dist
         if t_exit - t_enter >= t_min:
             cells[w] = cell
             dist[w] = np.uint16(a + b * (t_enter + t_exit))
+            chord[w] = np.uint8(min(c * (t_exit - t_enter) + 0.5, _CHORD_UNITS))
             w += 1
         cell = nxt
         t_enter = t_exit
     cells[w] = cell
     dist[w] = np.uint16(a + b * (t_enter + 1.0))
+    chord[w] = np.uint8(min(c * (1.0 - t_enter) + 0.5, _CHORD_UNITS))
     return w + 1 - start
 
 
 @njit(cache=True, inline="always")
-def _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept):
+def _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept):
     """Rays blocks[b]:blocks[b+1] walk one after another from their block's first slot, each writing
     right after the cells its predecessor kept (crossings shorter than min_chord are dropped, so a
     ray never reaches past the end of its own slot, sized for all its cells). kept[f] receives the
@@ -294,28 +342,31 @@ def _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, di
     w = first
     for f in range(blocks[b], blocks[b + 1]):
         k = _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
-                  min_chord, cells, dist, w)
+                  chord_inv, min_chord, cells, dist, chord, w)
         kept[f] = k
         w += k
     return w - first
 
 
 @njit(cache=True)
-def _fill_rays(seg, ray_ptr, blocks, nx, ny, inv_scale, min_chord, cells, dist, kept, block_kept):
+def _fill_rays(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept, block_kept):
     """Second pass, on one core: the blocks one after another."""
     for b in range(blocks.shape[0] - 1):
-        block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept)
+        block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist,
+                                    chord, kept)
 
 
 @njit(cache=True, parallel=True)
-def _fill_rays_parallel(seg, ray_ptr, blocks, nx, ny, inv_scale, min_chord, cells, dist, kept, block_kept):
+def _fill_rays_parallel(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept,
+                        block_kept):
     """`_fill_rays` on every core: the blocks' slots are disjoint, so the CSR is the same on any thread count."""
     for b in prange(blocks.shape[0] - 1):
-        block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, min_chord, cells, dist, kept)
+        block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist,
+                                    chord, kept)
 
 
 @njit(cache=True)
-def _close_gaps(ray_ptr, blocks, block_kept, kept, cells, dist):
+def _close_gaps(ray_ptr, blocks, block_kept, kept, cells, dist, chord):
     """Move every block's cells up to the end of the previous block's and rewrite ray_ptr to that
     compacted layout; returns the number of edges kept. Cells only move towards the front, so it is
     safe in place (a memory move, cheap beside the walk; nothing moves with a single block)."""
@@ -327,6 +378,7 @@ def _close_gaps(ray_ptr, blocks, block_kept, kept, cells, dist):
             for j in range(k):
                 cells[w + j] = cells[s + j]
                 dist[w + j] = dist[s + j]
+                chord[w + j] = chord[s + j]
         w += k
     for f in range(kept.shape[0]):
         ray_ptr[f + 1] = ray_ptr[f] + kept[f]
@@ -336,6 +388,35 @@ def _close_gaps(ray_ptr, blocks, block_kept, kept, cells, dist):
 # Graphs of at least this many edges are walked on every core; smaller ones take well under a
 # second on one, and skip compiling the parallel kernel (seconds, once per install).
 PARALLEL_EDGES = 20_000_000
+
+
+@njit(cache=True, inline="always")
+def reading_edge(ray_ptr, ray_dist, dist_scale, ray_chord, chord_scale, ray_range, f):
+    """The edge of hit ray f's reading in a graph traced past the readings: its last edge whose chord
+    begins at or before the measured range."""
+    e = ray_ptr[f + 1] - 1
+    z = ray_range[f]
+    while e > ray_ptr[f] and ray_dist[e] * dist_scale - 0.5 * chord_scale * ray_chord[e] > z:
+        e -= 1
+    return e
+
+
+@njit(cache=True)
+def _free_ends(ray_ptr, hit, past, ray_dist, dist_scale, ray_chord, chord_scale, ray_range, out):
+    for f in range(ray_ptr.shape[0] - 1):
+        if not hit[f]:
+            out[f] = ray_ptr[f + 1]
+        elif past:
+            out[f] = reading_edge(ray_ptr, ray_dist, dist_scale, ray_chord, chord_scale, ray_range, f)
+        else:
+            out[f] = ray_ptr[f + 1] - 1
+
+
+@njit(cache=True)
+def _mark_observed(ray_ptr, ray_cells, hit, free_end, out):
+    for f in range(ray_ptr.shape[0] - 1):
+        for e in range(ray_ptr[f], free_end[f] + (1 if hit[f] else 0)):
+            out[ray_cells[e]] = True
 
 
 @njit(cache=True)
@@ -373,9 +454,10 @@ def dist_scale_for(reach: float) -> float:
 
 
 def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np.ndarray | None = None,
-                  valid: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+                  valid: np.ndarray | None = None, overshoot=(0.0, 0.0)) -> tuple[np.ndarray, ...]:
     """First pass of the traversal for the beams `valid` marks (default scans.valid), in scan order:
-    (seg (F, 6), counts (F,), hit (F,), ray_range (F,), ray_scan (F,)); `ranges` replaces the readings."""
+    (seg (F, 6), counts (F,), hit (F,), ray_range (F,), ray_scan (F,)); `ranges` replaces the readings;
+    a hit is traced overshoot[0] + overshoot[1] * range metres past its reading."""
     valid = scans.valid if valid is None else valid
     ranges = scans.ranges if ranges is None else ranges
     f_all = int(np.count_nonzero(valid))
@@ -388,12 +470,12 @@ def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np
     scan_first = np.zeros(valid.shape[0], dtype=np.int64)
     np.cumsum(np.count_nonzero(valid, axis=1)[:-1], out=scan_first[1:])
     _plan_rays(scans.poses, scans.angles, ranges, valid, float(scans.max_range), float(reach),
-               ox, oy, grid.resolution, grid.nx, grid.ny, scan_first, seg, counts, hit, ray_range, ray_scan)
+               float(overshoot[0]), float(overshoot[1]), ox, oy, grid.resolution, grid.nx, grid.ny, scan_first, seg, counts, hit, ray_range, ray_scan)
     return seg, counts, hit, ray_range, ray_scan
 
 
 def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
-               dist_scale: float | None = None, min_chord: float = 0.0) -> RayGraph:
+               dist_scale: float | None = None, min_chord: float = 0.0, overshoot=(0.0, 0.0)) -> RayGraph:
     """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
 
     Hits farther than `usable_range` (default: max_range) are treated as no-return
@@ -403,11 +485,15 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     traced apart and spliced together (slam_ogm.online) share one, at least reach / 65534.
     min_chord: crossings shorter than this many cells are left out, except each ray's last
     cell (see `_walk`; MappingConfig's default is 0.5).
+    overshoot: (a, b), a hit ray is traced a + b * range metres past its reading (RayGraph.overshoot).
     """
     reach = scans.max_range if usable_range is None else float(usable_range)
     if not (np.isfinite(reach) and reach > 0):
         raise UserError(f"usable range must be a positive number of metres, got {usable_range}")
-    seg, counts, hit, ray_range, ray_scan = plan_segments(scans, grid, reach)
+    overshoot = (float(overshoot[0]), float(overshoot[1]))
+    if not (min(overshoot) >= 0 and np.isfinite(overshoot).all()):
+        raise ValueError(f"overshoot must be two finite numbers >= 0, got {overshoot}")
+    seg, counts, hit, ray_range, ray_scan = plan_segments(scans, grid, reach, overshoot=overshoot)
     keep = counts > 0
     if not keep.all():
         seg, counts, hit, ray_range, ray_scan = seg[keep], counts[keep], hit[keep], ray_range[keep], ray_scan[keep]
@@ -420,20 +506,24 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     scan_ptr = np.zeros(scans.n_scans + 1, dtype=np.int64)
     np.cumsum(np.bincount(ray_scan, minlength=scans.n_scans), out=scan_ptr[1:])
     longest = float(ray_range.max()) if ray_range.size else 1.0
+    longest += overshoot[0] + overshoot[1] * longest
     if dist_scale is None:
         dist_scale = dist_scale_for(longest)
     elif not longest <= dist_scale * _DIST_UNITS * (1 + 1e-6):
         raise ValueError(f"dist_scale {dist_scale} cannot hold a ray of {longest} m")
     cells = np.empty(n_edges, dtype=np.int32)
     dist = np.empty(n_edges, dtype=np.uint16)
+    chord = np.empty(n_edges, dtype=np.uint8)
     parallel = n_edges >= PARALLEL_EDGES
     blocks = ray_blocks(ray_ptr) if parallel else np.array([0, counts.shape[0]], dtype=np.int64)
     kept_per_ray = np.empty(counts.shape[0], dtype=np.int64)
     block_kept = np.empty(blocks.shape[0] - 1, dtype=np.int64)
     (_fill_rays_parallel if parallel else _fill_rays)(seg, ray_ptr, blocks, grid.nx, grid.ny, 1.0 / dist_scale,
-                                                      float(min_chord), cells, dist, kept_per_ray, block_kept)
-    kept = _close_gaps(ray_ptr, blocks, block_kept, kept_per_ray, cells, dist)
+                                                      1.0 / chord_scale_for(grid.resolution), float(min_chord),
+                                                      cells, dist, chord, kept_per_ray, block_kept)
+    kept = _close_gaps(ray_ptr, blocks, block_kept, kept_per_ray, cells, dist, chord)
     if kept < n_edges:  # give the dropped crossings' tail back: a shrinking realloc, no copy
-        cells, dist = _shrunk(cells, kept), _shrunk(dist, kept)
+        cells, dist, chord = _shrunk(cells, kept), _shrunk(dist, kept), _shrunk(chord, kept)
     return RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=cells, ray_dist=dist, dist_scale=dist_scale, hit=hit,
-                    ray_range=ray_range, scan_ptr=scan_ptr, max_range=float(scans.max_range))
+                    ray_range=ray_range, scan_ptr=scan_ptr, max_range=float(scans.max_range), ray_chord=chord,
+                    overshoot=overshoot)

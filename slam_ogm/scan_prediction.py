@@ -49,14 +49,15 @@ def split_hold_out(scans: LaserScans, every: int) -> tuple[LaserScans, LaserScan
 
 
 @njit(cache=True)
-def _first_occupied_ranges(seg, counts, nx, ny, inv_scale, occupied, cells, dist, out):
+def _first_occupied_ranges(seg, counts, nx, ny, inv_scale, occupied, cells, dist, chord, out):
     """out[f] = distance (m) to the middle of ray f's first occupied cell; inf when there is none."""
     for f in range(seg.shape[0]):
         out[f] = np.inf
         n = counts[f]
         if n == 0:
             continue
-        _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale, 0.0, cells, dist, 0)
+        _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale, 0.0, 0.0, cells, dist,
+              chord, 0)
         for j in range(n):
             if occupied[cells[j]]:
                 out[f] = dist[j] / inv_scale
@@ -83,9 +84,10 @@ def predicted_ranges(scans: LaserScans, grid: GridSpec, occupied: np.ndarray, *,
     longest = int(counts.max()) if n else 0
     cells = np.empty(max(longest, 1), dtype=np.int32)
     dist = np.empty(max(longest, 1), dtype=np.uint16)
+    chord = np.empty(max(longest, 1), dtype=np.uint8)  # the walk writes chords; the march needs none
     predicted = np.empty(n, dtype=np.float64)
     inv_scale = _DIST_UNITS / max(reach, 1e-6)
-    _first_occupied_ranges(seg, counts, grid.nx, grid.ny, inv_scale, occupied, cells, dist, predicted)
+    _first_occupied_ranges(seg, counts, grid.nx, grid.ny, inv_scale, occupied, cells, dist, chord, predicted)
     return measured, predicted
 
 

@@ -7,13 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from slam_ogm.calibrate import (calibrate, every_kth_scan, first_hit_distances, read_model_params, scan_subgraph,
-                                sensor_sigma)
+from slam_ogm.calibrate import every_kth_scan, first_hit_distances, read_model_params, sensor_sigma
 from slam_ogm.config import MappingConfig
 from slam_ogm.datasets.simulated import LaserConfig, simulate
 from slam_ogm.errors import UserError
 from slam_ogm.models import BEAM_FIELDS
-from slam_ogm.pipeline import build_graph
+from slam_ogm.models import SensorModel, hit_shape_fields
+from slam_ogm.pipeline import build_graph, calibrate_model, grid_for
 from slam_ogm.tinygraph import graph_from_rays
 
 SIGMA0, SIGMA1 = 0.05, 0.02
@@ -23,8 +23,8 @@ SIGMA0, SIGMA1 = 0.05, 0.02
 def calibration():
     laser = LaserConfig(noise_sigma=SIGMA0, noise_frac=SIGMA1)
     scans = simulate("cave", seconds=12.0, seed=3, laser=laser, progress=False)
-    graph = build_graph(scans, MappingConfig(resolution=0.02))
-    return calibrate(graph, scans=scans)
+    config = MappingConfig(resolution=0.02)
+    return calibrate_model(scans, config, grid_for(scans, config))
 
 
 def test_calibration_recovers_the_simulated_range_noise(calibration):
@@ -43,28 +43,33 @@ def test_the_fit_does_not_creep_with_the_rounds():
     the held-out, neighbour-differenced fit stays where it is."""
     laser = LaserConfig(noise_sigma=SIGMA0, noise_frac=SIGMA1)
     scans = simulate("cave", seconds=12.0, seed=3, laser=laser, progress=False)
-    graph = build_graph(scans, MappingConfig(resolution=0.02))
-    rounds = calibrate(graph, scans=scans, rounds=4).rounds
+    config = MappingConfig(resolution=0.02)
+    rounds = calibrate_model(scans, config, grid_for(scans, config), rounds=4).rounds
     for r in rounds[1:]:
         assert r["sigma0"] == pytest.approx(SIGMA0, rel=0.2) and r["sigma1"] == pytest.approx(SIGMA1, rel=0.2)
 
 
 def test_a_large_log_is_calibrated_on_a_sample():
     scans = simulate("cave", seconds=12.0, seed=3, progress=False)
-    graph = build_graph(scans, MappingConfig(resolution=0.05))
-    picked = every_kth_scan(graph, graph.n_rays // 4)
-    rays = int(np.diff(graph.scan_ptr)[picked].sum())
-    assert graph.n_rays // 8 <= rays <= 1.1 * graph.n_rays // 4 and picked[0] == 0
+    picked = every_kth_scan(scans, scans.n_rays // 4)
+    rays = int(scans.valid[picked].sum())
+    assert scans.n_rays // 8 <= rays <= 1.1 * scans.n_rays // 4 and picked[0] == 0
     assert np.all(np.diff(picked) == picked[1] - picked[0])  # evenly spread
-    sub = scan_subgraph(graph, picked[1::2])
-    assert sub.n_scans == picked[1::2].size
-    for k, s in enumerate(picked[1::2]):  # the subgraph's scans are the picked ones, ray for ray
-        a, b = graph.scan_ptr[s], graph.scan_ptr[s + 1]
-        sa, sb = sub.scan_ptr[k], sub.scan_ptr[k + 1]
-        assert np.array_equal(graph.ray_range[a:b], sub.ray_range[sa:sb])
-        assert np.array_equal(graph.ray_cells[graph.ray_ptr[a]:graph.ray_ptr[b]],
-                              sub.ray_cells[sub.ray_ptr[sa]:sub.ray_ptr[sb]])
-    calibrate(graph, scans=scans, max_rays=graph.n_rays // 4)  # runs on the sample
+    config = MappingConfig(resolution=0.05)
+    calibrate_model(scans, config, grid_for(scans, config), max_rays=scans.n_rays // 4)  # runs on the sample
+
+
+def test_the_chord_shape_is_calibrated_on_rays_traced_past_their_readings():
+    """With the sensor's own sigma (no cell term of a whole cell to absorb it) the chord shape recovers it too,
+    and its rounds' maps are solved on graphs traced as the model of the round wants (else graph_args refuses)."""
+    laser = LaserConfig(noise_sigma=SIGMA0, noise_frac=SIGMA1)
+    scans = simulate("cave", seconds=12.0, seed=3, laser=laser, progress=False)
+    config = MappingConfig(resolution=0.02, model=SensorModel("beam", **hit_shape_fields("chord")))
+    m = calibrate_model(scans, config, grid_for(scans, config)).model
+    assert m.hit_shape == "chord" and m.hit_scale == 1.0
+    assert m.sigma0 == pytest.approx(SIGMA0, rel=0.25) and m.sigma1 == pytest.approx(SIGMA1, rel=0.25)
+    a, b = m.overshoot()
+    assert a == pytest.approx(3 * m.sigma0) and b == pytest.approx(3 * m.sigma1)
 
 
 def test_neighbour_differences_leave_out_what_a_scan_shares():

@@ -127,7 +127,7 @@ def test_first_hit_energy_and_labels_energy_agree_with_the_table(kind):
     graph = graph_from_rays(rays, 12, hit=[bool(b) for b in rng.random(9) < 0.6])
     model = MODELS[kind]
     args = graph_args(graph, model)
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, scale = args
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, scale, ray_chord = args
     g = np.empty(max_ray_length(ray_ptr))
     for f in range(graph.n_rays):
         a = ray_energies(args, f, g)

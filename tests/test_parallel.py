@@ -81,7 +81,7 @@ def test_ism_update_is_the_same_for_any_number_of_cell_parts():
             ref[cells[e - 1]] = min(ref[cells[e - 1]] + args[0], args[3])
     for n_parts in (1, 2, 7):
         lo = np.zeros(50, np.float32)
-        ism_update(ray_ptr, cells, hit, *args, lo, n_parts)
+        ism_update(ray_ptr, cells, hit, ray_ptr[1:] - hit, *args, lo, n_parts)
         np.testing.assert_array_equal(lo, ref)
 
 

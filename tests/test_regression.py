@@ -178,10 +178,13 @@ def test_srmp_bound_is_valid_and_tighter_than_dds(results):
 def cave05(cave):
     """The same run on the demo's 0.05 m grid, traced with the defaults (min_chord 0.5), the ISM and the
     forward-model methods with the default sensor model calibrated on it (what `slam-ogm map` does)."""
-    from slam_ogm.calibrate import calibrate
+    from slam_ogm.pipeline import calibrate_model, grid_for
 
-    graph = build_graph(cave.scans, MappingConfig(resolution=0.05))
-    model = calibrate(graph, scans=cave.scans).model
+    config = MappingConfig(resolution=0.05)
+    grid = grid_for(cave.scans, config)
+    model = calibrate_model(cave.scans, config, grid).model
+    config.model = model
+    graph = build_graph(cave.scans, config, grid)
     runs = {"ism": run_solver(graph, MappingConfig(method="ism"))}
     for method, iters in (("dd", DD_ITERS), ("bp-sum", N_ITERS), ("bp-max", N_ITERS), ("srmp", 20)):
         config = MappingConfig(method=method, model=model, max_iters=iters, max_seconds=math.inf, seed=SEED,

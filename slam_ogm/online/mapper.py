@@ -329,7 +329,8 @@ class OnlineMapper:
         if math.isnan(self._usable):
             scans = self._scans_at(poses, np.arange(self.n_scans))
             self._usable = self.config.usable_range_for(scans)
-            self._dist_scale = dist_scale_for(self._usable)
+            a, b = self.config.model.overshoot()  # a hit ray reaches this far past its reading
+            self._dist_scale = dist_scale_for(self._usable + a + b * self._usable)
 
     def _fitted_grid(self, poses: np.ndarray, moved: np.ndarray) -> tuple[GridSpec, bool]:
         """The current grid, grown (cell-aligned, with slack) if the moved scans do not fit it."""
@@ -365,7 +366,7 @@ class OnlineMapper:
         scans = self._scans_at(poses, slots)
         reach = self._usable
         fresh_graph = trace_rays(scans, grid, usable_range=reach, dist_scale=self._dist_scale,
-                                 min_chord=self.config.min_chord)
+                                 min_chord=self.config.min_chord, overshoot=self.config.model.overshoot())
         t_idx, beam = np.nonzero(scans.valid)
         if fresh_graph.n_rays != t_idx.shape[0]:  # the grid holds every pose, so no ray can fall outside it
             raise AssertionError("a ray of a scan inside the grid was dropped")

@@ -155,7 +155,8 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
         return np.concatenate([a_old[keep_idx], a_new])[order]
 
     out = RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=pick(g0.ray_cells, g1.ray_cells),
-                   ray_dist=pick(g0.ray_dist, g1.ray_dist), dist_scale=scale,
+                   ray_dist=pick(g0.ray_dist, g1.ray_dist), ray_chord=pick(g0.ray_chord, g1.ray_chord),
+                   dist_scale=scale, overshoot=g1.overshoot,
                    hit=pick_ray(g0.hit, g1.hit), ray_range=pick_ray(g0.ray_range, g1.ray_range),
                    scan_ptr=_scan_ptr(slot_rank[slot[order]], slot_rank.shape[0]),
                    max_range=float(np.fmax(g0.max_range, g1.max_range)))  # either may be empty (NaN)

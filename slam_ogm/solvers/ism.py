@@ -1,8 +1,10 @@
 """The log-odds inverse sensor model: the baseline every forward-model solver is measured against.
 
 Each ray lowers the log-odds of the cells it passes through by `l_free` and, if it
-has a return, raises its last cell by `l_occ`; the sum is clamped after every
-update, as OctoMap does, so that a cell can change its mind.
+has a return, raises the cell of its reading by `l_occ`; the sum is clamped after every
+update, as OctoMap does, so that a cell can change its mind. The cell of the reading is a
+hit ray's last one, unless the graph was traced past the readings (for the beam model):
+then it is the last whose chord starts before the reading, and the cells after it are left alone.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ class ISMOptions(Options):
 
 
 @njit(cache=True, parallel=True)
-def ism_update(ray_ptr, ray_cells, hit, l_occ, l_free, l_min, l_max, logodds, n_parts):
+def ism_update(ray_ptr, ray_cells, hit, free_end, l_occ, l_free, l_min, l_max, logodds, n_parts):
     """Apply every ray's inverse-sensor-model update to `logodds` in place, rays in order.
 
     The clamp makes the result depend on the order of a cell's updates, so the cells are split
@@ -54,8 +56,7 @@ def ism_update(ray_ptr, ray_cells, hit, l_occ, l_free, l_min, l_max, logodds, n_
     for p in prange(n_parts):
         lo, hi = cell_part(n_cells, p, n_parts)
         for f in range(ray_ptr.shape[0] - 1):
-            end = ray_ptr[f + 1]
-            last = end - 1 if hit[f] else end
+            last = free_end[f]
             for e in range(ray_ptr[f], last):
                 c = ray_cells[e]
                 if c >= lo and c < hi:
@@ -71,8 +72,8 @@ def ism_update(ray_ptr, ray_cells, hit, l_occ, l_free, l_min, l_max, logodds, n_
 def ism_logodds(graph, options: ISMOptions = ISMOptions()) -> np.ndarray:
     l_occ, l_free, l_min, l_max, prior = options.logodds()
     logodds = np.full(graph.n_cells, prior, dtype=np.float32)
-    ism_update(graph.ray_ptr, graph.ray_cells, graph.hit, np.float32(l_occ), np.float32(l_free), np.float32(l_min),
-               np.float32(l_max), logodds, numba.get_num_threads())
+    ism_update(graph.ray_ptr, graph.ray_cells, graph.hit, graph.free_ends(), np.float32(l_occ), np.float32(l_free),
+               np.float32(l_min), np.float32(l_max), logodds, numba.get_num_threads())
     return logodds
 
 

@@ -76,10 +76,12 @@ RAY_STATE = np.dtype([("count", np.int32), ("first", np.int32), ("start", np.int
 # ----------------------------------------------------------------------------------------------
 
 @njit(cache=True, inline="always")
-def _theta_at(params, hit, z, ray_dist, dist_scale, start, n, m):
-    """factors.theta_first_hit, looking the distance up (GSM and BEAM only) from the ray's edges start:start+n."""
-    dist = ray_dist[start + m] if (m < n and params[P_KIND] != PCSM) else np.uint16(0)
-    return theta_first_hit(params, hit, z, dist, dist_scale, n, m)
+def _theta_at(params, hit, z, ray_dist, ray_chord, dist_scale, start, n, m):
+    """factors.theta_first_hit, looking the distance and chord up (GSM and BEAM only) from the ray's edges
+    start:start+n."""
+    if m < n and params[P_KIND] != PCSM:
+        return theta_first_hit(params, hit, z, ray_dist[start + m], ray_chord[start + m], dist_scale, n, m)
+    return theta_first_hit(params, hit, z, np.uint16(0), np.uint8(0), dist_scale, n, m)
 
 
 @njit(cache=True)
@@ -102,7 +104,7 @@ def _slot_tables(ray_ptr, ray_dist, cell_edges):
 @njit(cache=True)
 def _init_rays(ga, x, rays):
     """Fill every ray's row: occupied count, first occupied position (n if none), extent, energy."""
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
     for f in range(ray_ptr.shape[0] - 1):
         r = rays[f]
         start = ray_ptr[f]
@@ -134,7 +136,7 @@ def _total_energy(rays):
 @njit(cache=True, inline="always")
 def _flip_delta(ga, cg, x, rays, i, new_first, new_theta, counters):
     """dE of flipping cell i; leaves each of its rays' new first-hit position and energy in the buffers."""
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale = ga
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
     cell_ptr, cell_edges, slot_ray, slot_dist = cg
     turn_on = x[i] == 0
     k0 = cell_ptr[i]
@@ -162,9 +164,9 @@ def _flip_delta(ga, cg, x, rays, i, new_first, new_theta, counters):
         new_first[k - k0] = nf
         if nf != first:
             if turn_on:  # the new first hit is this very edge: its distance is at hand, in cell order
-                t = theta_first_hit(params, r.hit, r.z, slot_dist[k], dist_scale, r.n, nf)
+                t = theta_first_hit(params, r.hit, r.z, slot_dist[k], ray_chord[cell_edges[k]], dist_scale, r.n, nf)
             else:
-                t = _theta_at(params, r.hit, r.z, ray_dist, dist_scale, start, r.n, nf)
+                t = _theta_at(params, r.hit, r.z, ray_dist, ray_chord, dist_scale, start, r.n, nf)
             new_theta[k - k0] = t
             de += t - r.theta
         else:

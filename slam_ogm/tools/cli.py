@@ -151,6 +151,13 @@ def add_min_chord_arg(p):
                    "about it; the cell a ray ends in always counts (default 0.5; 0 keeps every crossing)")
 
 
+def add_hit_shape_arg(p):
+    p.add_argument("--hit-shape", choices=("normal", "chord"), default=None,
+                   help="beam model's hit term: normal (about the middle of the cell, rays end at their reading; "
+                   "default, the best floor-plan F1) or chord (the cell's own chord blurred by the sensor's noise, "
+                   "rays traced 3 sigma past their reading; predicts new scans of real logs best)")
+
+
 def _method_converge_defaults() -> str:
     """'1e-3 over 5 (bp-sum, bp-max), 1e-5 over 10 (the others)' from the registry."""
     by_rule: dict[tuple, list[str]] = {}
@@ -170,6 +177,7 @@ def add_solver_args(p, *, default_method=DEFAULT_METHOD):
                    "pcsm (piecewise constant, paper eq. 26) or gsm (Gaussian, eq. 25)")
     p.add_argument("--model-params", type=Path, metavar="FILE",
                    help="beam model parameters from 'slam-ogm calibrate' (default: calibrate on the log first)")
+    add_hit_shape_arg(p)
     p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size in metres (default 0.05)")
     add_min_chord_arg(p)
     p.add_argument("--sigma", type=_SIGMA, default=0.05, help="GSM range noise in metres (default 0.05)")
@@ -281,6 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--usable-range", type=_RANGE, help="as for 'map'")
     p.add_argument("--max-cells", type=_MAX_CELLS, default=50_000_000, help="refuse larger grids (default 50 M)")
     p.add_argument("--margin", type=_MARGIN, default=1.0, help="metres of grid around the data (default 1)")
+    add_hit_shape_arg(p)
     p.add_argument("--rounds", type=_ROUNDS, default=2, help="map-and-fit rounds (default 2)")
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     add_bag_args(p)

@@ -34,7 +34,7 @@ def method_options(args) -> dict:
 def mapping_config(args):
     """The MappingConfig of a `map`-like command, checked before any data is read."""
     from ..config import MappingConfig
-    from ..models import SensorModel
+    from ..models import SensorModel, hit_shape_fields
     from ..solvers import bounded_methods, get_method
 
     if args.gap is not None and not get_method(args.method).bounded:
@@ -46,7 +46,14 @@ def mapping_config(args):
         from ..calibrate import read_model_params
 
         model = read_model_params(args.model_params)
+        if args.hit_shape is not None and args.hit_shape != model.hit_shape:
+            raise UserError(f"--hit-shape {args.hit_shape}: {args.model_params} was calibrated for the "
+                            f"{model.hit_shape} shape; calibrate again with --hit-shape {args.hit_shape}")
+    elif args.model == "beam":
+        model = SensorModel(kind="beam", **hit_shape_fields(args.hit_shape or "normal"))
     else:
+        if args.hit_shape is not None:
+            raise UserError(f"--hit-shape is a beam model option: it does not apply to --model {args.model}")
         model = SensorModel(kind=args.model, sigma=args.sigma)
     config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
                            max_cells=args.max_cells, min_chord=args.min_chord, method=args.method,
@@ -169,7 +176,7 @@ def publish_map(prefix, *args, **kwargs) -> dict:
 def cmd_map(args) -> int:
     from ..atomic import deferred_signals
     from ..mapio import grid_from_yaml
-    from ..pipeline import build_graph
+    from ..pipeline import build_graph, grid_for
     from .maprun import solve
     from ..maprecord import map_record
 
@@ -183,11 +190,11 @@ def cmd_map(args) -> int:
         scans, held = split_hold_out(scans, args.hold_out)
         print(f"holding out every {args.hold_out}th scan: mapping {scans.n_scans}, {held.n_scans} held out "
               f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
-    grid = grid_from_yaml(args.grid) if args.grid else None
-    graph = build_graph(scans, config, grid)
+    grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
     if config.model.kind == "beam" and args.model_params is None and config.method != "ism":
-        config.model = run_calibration(graph, scans, seed=args.seed).model
+        config.model = run_calibration(scans, config, grid).model
         print("calibrated the beam model on this log: " + describe_model(config.model))
+    graph = build_graph(scans, config, grid)
     result = solve(graph, config)
     metrics = None
     if truth_world is not None:
@@ -217,27 +224,29 @@ def describe_model(model) -> str:
     return ", ".join(f"{k} {v:.4g}" for k, v in model.beam_params().items())
 
 
-def run_calibration(graph, scans, *, rounds: int = 2, seed: int = 0):
+def run_calibration(scans, config, grid, *, rounds: int = 2):
     from tqdm import tqdm
 
-    from ..calibrate import calibrate
+    from ..pipeline import calibrate_model
 
     with tqdm(total=rounds, desc="calibrating", unit="round", leave=False, delay=1.0) as bar:
-        return calibrate(graph, scans=scans, rounds=rounds, seed=seed, progress=lambda k, row: bar.update(1))
+        return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, row: bar.update(1))
 
 
 def cmd_calibrate(args) -> int:
     from ..atomic import write_json
     from ..config import MappingConfig
-    from ..pipeline import build_graph
+    from ..models import SensorModel, hit_shape_fields
+    from ..pipeline import grid_for
 
     scans = load_scans(args)
     config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
-                           max_cells=args.max_cells, min_chord=args.min_chord)
-    graph = build_graph(scans, config)
-    cal = run_calibration(graph, scans, rounds=args.rounds, seed=args.seed)
+                           max_cells=args.max_cells, min_chord=args.min_chord, seed=args.seed,
+                           model=SensorModel("beam", **hit_shape_fields(args.hit_shape or "normal")))
+    cal = run_calibration(scans, config, grid_for(scans, config), rounds=args.rounds)
     write_json(args.out, cal.to_json(log=str(args.log), resolution=args.resolution, min_chord=args.min_chord,
-                                     cell_sigma=cal.model.cell_sigma, hit_scale=cal.model.hit_scale))
+                                     cell_sigma=cal.model.cell_sigma, hit_scale=cal.model.hit_scale,
+                                     hit_shape=cal.model.hit_shape))
     print(f"beam model of {args.log} at {args.resolution:g} m: {describe_model(cal.model)}")
     print(f"wrote {args.out}")
     return 0

@@ -10,9 +10,8 @@ from tqdm import tqdm
 from ..config import MappingConfig
 from ..atomic import atomic_output, ensure_dir, write_json
 from ..metrics import format_metrics_table
-from ..pipeline import build_graph
+from ..pipeline import build_graph, calibrate_model, grid_for
 from ..plots import map_image, plot_map_rows
-from ..calibrate import calibrate
 from ..solvers import DEFAULT_METHOD, available_methods
 from .maprun import map_once, panel_title
 
@@ -25,8 +24,9 @@ def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.
     print(f"simulating {sim_seconds:g} s of wandering in {world.name!r} ({world.size[0]:g} x {world.size[1]:g} m)")
     scans = simulate(world, seconds=sim_seconds, seed=seed)
     config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed)
-    graph = build_graph(scans, config)
-    config.model = calibrate(graph, scans=scans, seed=seed).model  # the forward-model methods' default model, fitted to this run
+    grid = grid_for(scans, config)
+    config.model = calibrate_model(scans, config, grid).model  # the forward-model methods' default model, fitted to this run
+    graph = build_graph(scans, config, grid)  # as the calibrated model wants the rays traced
     print("beam model calibrated on the run: " + ", ".join(f"{k} {v:.3g}" for k, v in
                                                            config.model.beam_params().items()))
     truth = world.rasterise(graph.grid)

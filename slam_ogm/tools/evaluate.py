@@ -71,8 +71,8 @@ def evaluate_map(map_yaml: Path | str, scans: LaserScans, *, hold_out: int | Non
         check_hold_out(k, scans.n_scans)
         train, held = split_hold_out(scans, k)
     figures: dict = {}
-    graph = build_graph(train, MappingConfig(resolution=grid.resolution, usable_range=record.config.usable_range),
-                        grid)
+    graph = build_graph(train, MappingConfig(resolution=grid.resolution, usable_range=record.config.usable_range,
+                                             min_chord=record.config.min_chord, model=model), grid)
     figures["energy"] = energy(graph, model, labels.reshape(-1))
     if held is not None:
         figures.update(held_out_prediction(held, grid, labels, observed))

@@ -158,10 +158,14 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                 continue
             ds_model = model
             if model is not None and model.kind == "beam":  # the beam model is fitted to each dataset's log
-                from ...calibrate import calibrate
+                from ...config import MappingConfig
+                from ...pipeline import build_graph, calibrate_model
 
                 bar.set_postfix_str(f"{name}: calibrating the beam model")
-                ds_model = calibrate(ds.graph, scans=ds.scans, seed=seed).model
+                ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed)
+                ds_model = calibrate_model(ds.scans, ds_config, ds.graph.grid).model
+                ds_config.model = ds_model
+                ds.graph = build_graph(ds.scans, ds_config, ds.graph.grid)  # as the fitted model wants it traced
                 ds.notes.append("beam model calibrated on this dataset: " + ", ".join(
                     f"{k} {v:.4g}" for k, v in ds_model.beam_params().items()))
             description = _describe(ds, ds.resolution or resolution)
