@@ -69,14 +69,13 @@ def graph_args(graph, model) -> RayArgs:
 
 
 def check_traced_for(graph, model) -> None:
-    """A graph traced past the readings holds cells the paper's models have no pattern for, and one traced
-    for another beam model's sigma ends its rays elsewhere: refuse both (trace with model.overshoot())."""
-    want = model.overshoot()
-    if graph.overshoot is None:  # built by hand: its rays end where its maker says
-        return
-    if not np.allclose(graph.overshoot, want, rtol=1e-6, atol=1e-9):
-        raise ValueError(f"the ray graph was traced {graph.overshoot[0]:.4g} + {graph.overshoot[1]:.4g} r m past the "
-                         f"readings, the {model.kind} model wants {want[0]:.4g} + {want[1]:.4g} r: trace it with "
+    """A graph traced past the readings holds cells behind them that only the chord shape's hit term reads:
+    the paper's models would take the last one for the reading's (PCSM's "all free but the last"), the normal
+    shape would see a wall behind a reading as one before it. Refuse those. (The chord shape takes any graph:
+    on one whose rays end at their readings it is the same model with fewer cells in each factor.)"""
+    if graph.past_readings and not (model.kind == "beam" and model.hit_shape == "chord"):
+        raise ValueError(f"the ray graph was traced {graph.overshoot[0]:.4g} + {graph.overshoot[1]:.4g} r m past its "
+                         f"readings, which the {model.kind} model ({model.hit_shape} hit) cannot read: trace it with "
                          f"overshoot=model.overshoot()")
 
 

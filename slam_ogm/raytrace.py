@@ -13,6 +13,7 @@ The result, `RayGraph`, is the one CSR structure every solver reads:
     hit        (F,)   bool     False for no-return beams (traced to the usable range) and for
                                beams whose reading lies outside the grid
     ray_range  (F,)   float32  measured range (hits) or traced length (no return)
+    ray_past   (F,)   uint16   edges of a hit ray after its reading's cell (0 unless traced past it)
     overshoot  (2,)            a hit ray is traced past its reading by overshoot[0] + overshoot[1] * range
                                metres (a sensor model with range noise wants the cells just behind
                                the reading in the factor: see models.SensorModel.overshoot); (0, 0):
@@ -66,6 +67,7 @@ class RayGraph:
     scan_ptr: np.ndarray
     max_range: float = float("nan")  # the sensor's no-return range (what a sensor model may need)
     ray_chord: np.ndarray | None = None  # None: every chord a whole cell (graphs built by hand)
+    ray_past: np.ndarray | None = None   # (F,) uint16 edges after the reading's (hit rays); None: none
     overshoot: tuple[float, float] | None = None  # None: built by hand, rays end in the cell of their reading
     _transpose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _observed: np.ndarray | None = field(default=None, repr=False)
@@ -73,6 +75,8 @@ class RayGraph:
     def __post_init__(self) -> None:
         if self.ray_chord is None:
             self.ray_chord = np.full(self.ray_cells.shape[0], CHORD_CELL, dtype=np.uint8)
+        if self.ray_past is None:
+            self.ray_past = np.zeros(self.ray_ptr.shape[0] - 1, dtype=np.uint16)
         if self.overshoot is not None:
             self.overshoot = (float(self.overshoot[0]), float(self.overshoot[1]))
 
@@ -138,12 +142,9 @@ class RayGraph:
 
     def free_ends(self) -> np.ndarray:
         """(F,) int64: each ray's first edge past its free space: a hit ray's reading edge (its last, unless
-        traced past the readings: then its last whose chord begins at or before the reading), a no-return
-        ray's end."""
-        out = np.empty(self.n_rays, dtype=np.int64)
-        _free_ends(self.ray_ptr, self.hit, self.past_readings, self.ray_dist, float(self.dist_scale), self.ray_chord,
-                   float(self.chord_scale), self.ray_range, out)
-        return out
+        traced past the readings: then the one of the reading's cell), a no-return ray's end."""
+        ends = self.ray_ptr[1:]
+        return np.where(self.hit, ends - 1 - self.ray_past.astype(np.int64), ends)
 
     def degree(self) -> np.ndarray:
         """(N,) int32: how many edges touch each cell (np.bincount would take an int64 copy of the edges)."""
@@ -164,7 +165,7 @@ class RayGraph:
     def nbytes(self) -> int:
         """Bytes of the whole structure, the transpose included (built if need be)."""
         fixed = sum(getattr(self, k).nbytes for k in ("ray_ptr", "ray_cells", "ray_dist", "ray_chord", "hit",
-                                                      "ray_range", "scan_ptr"))
+                                                      "ray_range", "ray_past", "scan_ptr"))
         return fixed + sum(a.nbytes for a in self.transpose())
 
     def bytes_per_edge(self) -> float:
@@ -257,6 +258,12 @@ def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, over0, ove
                 seg[f, 3] = ev
                 seg[f, 4] = t_in * length
                 seg[f, 5] = (t_out - t_in) * length
+                # the reading's cell (flat index): kept whatever its chord; -1: none (no return, or outside)
+                seg[f, 6] = -1.0
+                if is_hit:
+                    ru = px + (length - past) / length * (u1 - px)
+                    rv = py + (length - past) / length * (v1 - py)
+                    seg[f, 6] = _cell_of(rv, ny) * nx + _cell_of(ru, nx)
                 ix0 = _cell_of(su, nx)
                 iy0 = _cell_of(sv, ny)
                 ix1 = _cell_of(eu, nx)
@@ -267,11 +274,13 @@ def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, over0, ove
 
 
 @njit(cache=True, inline="always")
-def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, start):
-    """Amanatides–Woo walk from (su,sv) to (eu,ev) over its |dix|+|diy|+1 cells; returns how many it wrote.
+def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, chord_inv, min_chord, keep, cells, dist, chord, start):
+    """Amanatides–Woo walk from (su,sv) to (eu,ev) over its |dix|+|diy|+1 cells; returns how many it wrote
+    and how many of them come after the cell `keep` (0 if the walk does not meet it).
 
     A cell whose chord (the length of the ray inside it, in cells) is below `min_chord` is
-    skipped, except the cell the ray ends in: a ray that only clips a cell's corner says
+    skipped, except the cell the ray ends in and the cell `keep` (the reading's, for a ray traced
+    past it): a ray that only clips a cell's corner says
     next to nothing about that cell, and counting it as "free" like a ray through its
     centre is what erases walls that grazing rays cross.
     The step count is fixed in advance and an axis with no steps left is parked at
@@ -307,6 +316,7 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, chord_inv, min_chord, 
     n = left_x + left_y + 1
     t_enter = 0.0
     w = start
+    at_keep = -1
     for j in range(n - 1):
         if t_max_x < t_max_y:
             t_exit = t_max_x
@@ -319,21 +329,25 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, chord_inv, min_chord, 
             t_max_y = t_max_y + t_delta_y if left_y > 0 else np.inf
             nxt = cell + step_y
         t_exit = min(max(t_exit, t_enter), 1.0)
-        if t_exit - t_enter >= t_min:
+        if cell == keep:
+            at_keep = w
+        if t_exit - t_enter >= t_min or cell == keep:
             cells[w] = cell
             dist[w] = np.uint16(a + b * (t_enter + t_exit))
             chord[w] = np.uint8(min(c * (t_exit - t_enter) + 0.5, _CHORD_UNITS))
             w += 1
         cell = nxt
         t_enter = t_exit
+    if cell == keep:
+        at_keep = w
     cells[w] = cell
     dist[w] = np.uint16(a + b * (t_enter + 1.0))
     chord[w] = np.uint8(min(c * (1.0 - t_enter) + 0.5, _CHORD_UNITS))
-    return w + 1 - start
+    return w + 1 - start, (w - at_keep if at_keep >= 0 else 0)
 
 
 @njit(cache=True, inline="always")
-def _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept):
+def _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept, past):
     """Rays blocks[b]:blocks[b+1] walk one after another from their block's first slot, each writing
     right after the cells its predecessor kept (crossings shorter than min_chord are dropped, so a
     ray never reaches past the end of its own slot, sized for all its cells). kept[f] receives the
@@ -341,28 +355,29 @@ def _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord
     first = ray_ptr[blocks[b]]
     w = first
     for f in range(blocks[b], blocks[b + 1]):
-        k = _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
-                  chord_inv, min_chord, cells, dist, chord, w)
+        k, past[f] = _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
+                           chord_inv, min_chord, np.int64(seg[f, 6]), cells, dist, chord, w)
         kept[f] = k
         w += k
     return w - first
 
 
 @njit(cache=True)
-def _fill_rays(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept, block_kept):
+def _fill_rays(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept, past,
+               block_kept):
     """Second pass, on one core: the blocks one after another."""
     for b in range(blocks.shape[0] - 1):
         block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist,
-                                    chord, kept)
+                                    chord, kept, past)
 
 
 @njit(cache=True, parallel=True)
 def _fill_rays_parallel(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept,
-                        block_kept):
+                        past, block_kept):
     """`_fill_rays` on every core: the blocks' slots are disjoint, so the CSR is the same on any thread count."""
     for b in prange(blocks.shape[0] - 1):
         block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist,
-                                    chord, kept)
+                                    chord, kept, past)
 
 
 @njit(cache=True)
@@ -388,28 +403,6 @@ def _close_gaps(ray_ptr, blocks, block_kept, kept, cells, dist, chord):
 # Graphs of at least this many edges are walked on every core; smaller ones take well under a
 # second on one, and skip compiling the parallel kernel (seconds, once per install).
 PARALLEL_EDGES = 20_000_000
-
-
-@njit(cache=True, inline="always")
-def reading_edge(ray_ptr, ray_dist, dist_scale, ray_chord, chord_scale, ray_range, f):
-    """The edge of hit ray f's reading in a graph traced past the readings: its last edge whose chord
-    begins at or before the measured range."""
-    e = ray_ptr[f + 1] - 1
-    z = ray_range[f]
-    while e > ray_ptr[f] and ray_dist[e] * dist_scale - 0.5 * chord_scale * ray_chord[e] > z:
-        e -= 1
-    return e
-
-
-@njit(cache=True)
-def _free_ends(ray_ptr, hit, past, ray_dist, dist_scale, ray_chord, chord_scale, ray_range, out):
-    for f in range(ray_ptr.shape[0] - 1):
-        if not hit[f]:
-            out[f] = ray_ptr[f + 1]
-        elif past:
-            out[f] = reading_edge(ray_ptr, ray_dist, dist_scale, ray_chord, chord_scale, ray_range, f)
-        else:
-            out[f] = ray_ptr[f + 1] - 1
 
 
 @njit(cache=True)
@@ -456,12 +449,12 @@ def dist_scale_for(reach: float) -> float:
 def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np.ndarray | None = None,
                   valid: np.ndarray | None = None, overshoot=(0.0, 0.0)) -> tuple[np.ndarray, ...]:
     """First pass of the traversal for the beams `valid` marks (default scans.valid), in scan order:
-    (seg (F, 6), counts (F,), hit (F,), ray_range (F,), ray_scan (F,)); `ranges` replaces the readings;
+    (seg (F, 7), counts (F,), hit (F,), ray_range (F,), ray_scan (F,)); `ranges` replaces the readings;
     a hit is traced overshoot[0] + overshoot[1] * range metres past its reading."""
     valid = scans.valid if valid is None else valid
     ranges = scans.ranges if ranges is None else ranges
     f_all = int(np.count_nonzero(valid))
-    seg = np.empty((f_all, 6), dtype=np.float64)
+    seg = np.empty((f_all, 7), dtype=np.float64)
     counts = np.empty(f_all, dtype=np.int64)
     hit = np.empty(f_all, dtype=np.bool_)
     ray_range = np.empty(f_all, dtype=np.float32)
@@ -517,13 +510,14 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     parallel = n_edges >= PARALLEL_EDGES
     blocks = ray_blocks(ray_ptr) if parallel else np.array([0, counts.shape[0]], dtype=np.int64)
     kept_per_ray = np.empty(counts.shape[0], dtype=np.int64)
+    past = np.zeros(counts.shape[0], dtype=np.uint16)
     block_kept = np.empty(blocks.shape[0] - 1, dtype=np.int64)
     (_fill_rays_parallel if parallel else _fill_rays)(seg, ray_ptr, blocks, grid.nx, grid.ny, 1.0 / dist_scale,
                                                       1.0 / chord_scale_for(grid.resolution), float(min_chord),
-                                                      cells, dist, chord, kept_per_ray, block_kept)
+                                                      cells, dist, chord, kept_per_ray, past, block_kept)
     kept = _close_gaps(ray_ptr, blocks, block_kept, kept_per_ray, cells, dist, chord)
     if kept < n_edges:  # give the dropped crossings' tail back: a shrinking realloc, no copy
         cells, dist, chord = _shrunk(cells, kept), _shrunk(dist, kept), _shrunk(chord, kept)
     return RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=cells, ray_dist=dist, dist_scale=dist_scale, hit=hit,
                     ray_range=ray_range, scan_ptr=scan_ptr, max_range=float(scans.max_range), ray_chord=chord,
-                    overshoot=overshoot)
+                    overshoot=overshoot, ray_past=past)

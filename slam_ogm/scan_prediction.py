@@ -56,8 +56,8 @@ def _first_occupied_ranges(seg, counts, nx, ny, inv_scale, occupied, cells, dist
         n = counts[f]
         if n == 0:
             continue
-        _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale, 0.0, 0.0, cells, dist,
-              chord, 0)
+        _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale, 0.0, 0.0, -1, cells,
+              dist, chord, 0)
         for j in range(n):
             if occupied[cells[j]]:
                 out[f] = dist[j] / inv_scale

@@ -54,8 +54,9 @@ def gsm_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray) 
 
 
 def beam_energy(hit: bool, z: float, d: float | None, *, w_hit, w_short, w_max, w_rand, sigma0, sigma1, lambda_short,
-           z_max, cell_sigma, hit_scale=1.0, resolution=1.0) -> float:
-    """-log p(z | first occupied cell at d) + the offset, from the beam model's equations (models.py's docstring)."""
+           z_max, cell_sigma, hit_scale=1.0, resolution=1.0, hit_shape="normal", chord=0.0) -> float:
+    """-log p(z | first occupied cell at d, its chord `chord` metres long) + the offset, from the beam
+    model's equations (models.py's docstring)."""
     total = w_hit + w_short + w_max + w_rand
     w_hit, w_short, w_max, w_rand = (w / total for w in (w_hit, w_short, w_max, w_rand))
     cell = cell_sigma * resolution
@@ -66,17 +67,26 @@ def beam_energy(hit: bool, z: float, d: float | None, *, w_hit, w_short, w_max, 
     def normal(x, s):
         return math.exp(-x * x / (2 * s * s)) / (math.sqrt(2 * math.pi) * s)
 
+    def phi_cdf(x):
+        return 0.5 * (1.0 + math.erf(x / math.sqrt(2.0)))
+
     s_min = sigma(0.0) or sigma(0.1)
-    top = w_hit / (math.sqrt(2 * math.pi) * s_min) + w_short * lambda_short + w_rand / z_max \
-        + w_max / (math.sqrt(2 * math.pi) * sigma(z_max))
+    hit_top = 1 / (math.sqrt(2 * math.pi) * s_min) if hit_shape == "normal" else 1 / (0.25 * resolution)
+    top = w_hit * hit_top + w_short * lambda_short + w_rand / z_max + w_max / (math.sqrt(2 * math.pi) * sigma(z_max))
     offset = max(math.log(top), 0.0)
     if hit:
         if d is None:
             p = w_short * lambda_short * math.exp(-lambda_short * z) + w_rand / z_max + w_max * normal(z - z_max,
                                                                                                       sigma(z_max))
-        else:
+        elif hit_shape == "normal":
             p = w_hit * normal(z - d, sigma(z)) + w_rand / z_max
             if z < d:
+                p += w_short * lambda_short * math.exp(-lambda_short * z)
+        else:  # the chord [a, b] of the first occupied cell, a uniform blurred by the sensor's noise
+            a, b = d - chord / 2, d + chord / 2
+            s = math.sqrt((hit_scale * (sigma0 + sigma1 * z)) ** 2 + (0.05 * resolution) ** 2)
+            p = w_hit * (phi_cdf((z - a) / s) - phi_cdf((z - b) / s)) / max(b - a, 0.25 * resolution) + w_rand / z_max
+            if z < a:
                 p += w_short * lambda_short * math.exp(-lambda_short * z)
     else:
         if d is None:
@@ -87,11 +97,13 @@ def beam_energy(hit: bool, z: float, d: float | None, *, w_hit, w_short, w_max, 
 
 
 
-def beam_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray, resolution: float = 1.0) -> float:
+def beam_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray, resolution: float = 1.0,
+                    chords: np.ndarray | None = None) -> float:
     occupied = [i for i, v in enumerate(x) if v]
     fields = {k: getattr(model, k) for k in ("w_hit", "w_short", "w_max", "w_rand", "sigma0", "sigma1",
-                                            "lambda_short", "z_max", "cell_sigma", "hit_scale")}
-    return beam_energy(hit, z, dist[occupied[0]] if occupied else None, resolution=resolution, **fields)
+                                            "lambda_short", "z_max", "cell_sigma", "hit_scale", "hit_shape")}
+    chord = float(chords[occupied[0]]) if (occupied and chords is not None) else 0.0
+    return beam_energy(hit, z, dist[occupied[0]] if occupied else None, resolution=resolution, chord=chord, **fields)
 
 
 RAY_ENERGY = {"pcsm": pcsm_ray_energy, "gsm": gsm_ray_energy, "beam": beam_ray_energy}
@@ -104,11 +116,18 @@ def ray_inputs(graph, f: int) -> tuple[np.ndarray, bool, float, np.ndarray]:
     return graph.ray_cells[start:end], bool(graph.hit[f]), float(graph.ray_range[f]), dist
 
 
+def ray_chords(graph, f: int) -> np.ndarray:
+    """Chord lengths (m) of ray f's cells: 255 units are a cell's diagonal (raytrace's fixed point)."""
+    start, end = int(graph.ray_ptr[f]), int(graph.ray_ptr[f + 1])
+    return graph.ray_chord[start:end].astype(np.float64) * graph.grid.resolution * math.sqrt(2.0) / 255.0
+
+
 def ray_energy(graph, model, f: int, x_ray: np.ndarray) -> float:
     """theta_f of ray f for the labelling x_ray of its own cells (sensor first)."""
     _, hit, z, dist = ray_inputs(graph, f)
     if model.kind == "beam":  # its cell term is in cells: the grid's resolution is part of the model
-        return beam_ray_energy(model, np.asarray(x_ray), hit, z, dist, float(graph.grid.resolution))
+        return beam_ray_energy(model, np.asarray(x_ray), hit, z, dist, float(graph.grid.resolution),
+                               ray_chords(graph, f))
     return RAY_ENERGY[model.kind](model, np.asarray(x_ray), hit, z, dist)
 
 

@@ -46,3 +46,10 @@ def tiny_beam_model():
     from slam_ogm.models import SensorModel
 
     return SensorModel("beam", sigma0=0.6, sigma1=0.05, z_max=12.0, cell_sigma=0.0)
+
+
+def tiny_chord_model():
+    """tiny_beam_model with the chord hit shape (models.HIT_SHAPES): the sensor's own width."""
+    from slam_ogm.models import SensorModel
+
+    return SensorModel("beam", sigma0=0.3, sigma1=0.05, z_max=12.0, cell_sigma=0.0, hit_shape="chord", hit_scale=1.0)

@@ -13,10 +13,10 @@ from slam_ogm.models import SensorModel
 from slam_ogm.tinygraph import graph_from_rays
 
 from tests.energy_oracle import oracle_energy
-from tests.oracle import all_labellings, tiny_beam_model
+from tests.oracle import all_labellings, tiny_beam_model, tiny_chord_model
 
 MODELS = {"pcsm": SensorModel("pcsm"), "gsm": SensorModel("gsm", sigma=0.7, gsm_free_energy=6.0),
-          "beam": tiny_beam_model()}
+          "beam": tiny_beam_model(), "beam-chord": tiny_chord_model()}
 
 
 def ray_table(model: SensorModel, n: int, hit: bool, rng: np.random.Generator) -> tuple[np.ndarray, float]:

@@ -71,10 +71,13 @@ def check_ray(graph, f, grid, x0, y0, x1, y1, length):
         assert abs(ay - by) + abs(ax - bx) == 1, "consecutive cells must share a side"
     dist = graph.edge_distance()[graph.ray_ptr[f]:graph.ray_ptr[f + 1]]
     assert np.all(np.diff(dist) >= -1e-3)
-    for c, d in zip(cells, dist):
+    chords = graph.ray_chord[graph.ray_ptr[f]:graph.ray_ptr[f + 1]] * grid.resolution * np.sqrt(2.0) / 255.0
+    for c, d, chord in zip(cells, dist, chords):
         if c in span:
             lo, hi = span[c]
             assert abs(d - 0.5 * (lo + hi) * length) <= 2.0 / SAMPLES * length + length / 65534 + 1e-4
+            # the chord: the length of the segment inside the cell (dense samples, and half a unit of rounding)
+            assert abs(chord - (hi - lo) * length) <= 2.0 / SAMPLES * length + grid.resolution * np.sqrt(2) / 510 + 1e-9
 
 
 @pytest.fixture
@@ -279,3 +282,37 @@ def test_tracing_is_the_same_on_one_thread_and_on_all():
     for name in ("ray_ptr", "ray_cells", "ray_dist", "hit", "ray_range", "scan_ptr"):
         np.testing.assert_array_equal(getattr(one, name), getattr(both, name))
         np.testing.assert_array_equal(getattr(serial, name), getattr(both, name))
+
+
+def test_hit_rays_traced_past_their_readings(grid):
+    """overshoot (a, b): a hit ray's cells are those of the segment to r + a + b r (dense sampling), its range
+    is still r, its reading's cell is `free_ends`' edge, and the cells only the overshoot reaches are not
+    counted as observed. No-return rays are traced as before."""
+    rng = np.random.default_rng(4)
+    n = 60
+    starts = np.column_stack([rng.uniform(-0.9, 3.9, n), rng.uniform(-1.9, 3.9, n)])
+    angles = rng.uniform(-np.pi, np.pi, n)
+    ranges = rng.uniform(0.3, 3.0, n)
+    ranges[:5] = 10.0  # no return
+    a, b = 0.2, 0.1
+    scans = scans_from_rays(starts, angles, ranges)
+    g = trace_rays(scans, grid, overshoot=(a, b), usable_range=2.0)
+    plain = trace_rays(scans, grid, usable_range=2.0)
+    assert g.past_readings and not plain.past_readings
+    np.testing.assert_array_equal(g.ray_range, plain.ray_range)
+    ends = g.free_ends()
+    for f in range(n):
+        hit = ranges[f] <= 2.0  # farther hits count as no return at this usable range
+        traced = ranges[f] + a + b * ranges[f] if hit else 2.0
+        x1 = starts[f, 0] + traced * np.cos(angles[f])
+        y1 = starts[f, 1] + traced * np.sin(angles[f])
+        check_ray(g, f, grid, starts[f, 0], starts[f, 1], *clip(grid, starts[f], x1, y1),
+                  traced * clip_frac(grid, starts[f], x1, y1))
+        zx, zy = starts[f, 0] + ranges[f] * np.cos(angles[f]), starts[f, 1] + ranges[f] * np.sin(angles[f])
+        inside = -1 < zx < 4 and -2 < zy < 4
+        assert g.hit[f] == (hit and inside)  # the reading, not the overshoot's end, decides
+        if g.hit[f]:
+            iy, ix = grid.world_to_cell(np.array([[zx, zy]]))
+            assert g.ray_cells[ends[f]] == grid.flat_index(iy, ix)[0]
+    np.testing.assert_array_equal(g.observed, plain.observed)
+    assert g.n_edges > plain.n_edges

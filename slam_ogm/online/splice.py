@@ -158,6 +158,7 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
                    ray_dist=pick(g0.ray_dist, g1.ray_dist), ray_chord=pick(g0.ray_chord, g1.ray_chord),
                    dist_scale=scale, overshoot=g1.overshoot,
                    hit=pick_ray(g0.hit, g1.hit), ray_range=pick_ray(g0.ray_range, g1.ray_range),
+                   ray_past=pick_ray(g0.ray_past, g1.ray_past),
                    scan_ptr=_scan_ptr(slot_rank[slot[order]], slot_rank.shape[0]),
                    max_range=float(np.fmax(g0.max_range, g1.max_range)))  # either may be empty (NaN)
     table = RayTable(out, slot[order].astype(np.int32), beam[order].astype(np.int32))

@@ -11,12 +11,12 @@ from slam_ogm.models import SensorModel
 from slam_ogm.solvers import Stop, get_method
 from slam_ogm.solvers.bp import BPOptions, solve
 from slam_ogm.tinygraph import graph_from_rays
-from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model
+from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model, tiny_chord_model
 
 # Small energies keep every labelling's probability visible, so marginals are a real test.
 SOFT_PCSM = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
 SOFT_GSM = SensorModel("gsm", sigma=1.2, gsm_free_energy=3.0)
-MODELS = {"pcsm": SensorModel("pcsm"), "soft-pcsm": SOFT_PCSM, "soft-gsm": SOFT_GSM, "beam": tiny_beam_model()}
+MODELS = {"pcsm": SensorModel("pcsm"), "soft-pcsm": SOFT_PCSM, "soft-gsm": SOFT_GSM, "beam": tiny_beam_model(), "beam-chord": tiny_chord_model()}
 
 TREES = {
     "one-ray": lambda: graph_from_rays([[0, 1, 2, 3, 4]], 5),

@@ -12,12 +12,12 @@ from slam_ogm.solvers import Stop, bp, get_method
 from slam_ogm.solvers.bp import BPOptions
 from slam_ogm.solvers.dd import DDOptions, solve
 from slam_ogm.tinygraph import graph_from_rays
-from tests.oracle import exact_minimum, tiny_beam_model
+from tests.oracle import exact_minimum, tiny_beam_model, tiny_chord_model
 
 SOFT_PCSM = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
 SOFT_GSM = SensorModel("gsm", sigma=1.2, gsm_free_energy=3.0)
 MODELS = {"pcsm": SensorModel("pcsm"), "soft-pcsm": SOFT_PCSM, "gsm": SensorModel("gsm", sigma=0.4),
-          "soft-gsm": SOFT_GSM, "beam": tiny_beam_model()}
+          "soft-gsm": SOFT_GSM, "beam": tiny_beam_model(), "beam-chord": tiny_chord_model()}
 STEPS = {"constant": {"step": "constant", "alpha": 1.0}, "diminishing": {"step": "diminishing", "alpha": 2.0},
          "polyak": {"step": "polyak"}}
 

@@ -16,14 +16,14 @@ from slam_ogm.solvers.dd import DDOptions
 from slam_ogm.solvers.srmp import SRMPOptions
 from slam_ogm.tinygraph import graph_from_rays
 from tests.energy_oracle import ray_table
-from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model
+from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model, tiny_chord_model
 
 import gtsam  # noqa: E402,F401 - a dependency: a missing gtsam fails here, it does not skip
 
 # Small energies (PCSM 1/3/5): exp(-theta) stays far from underflow, so GTSAM's products are exact enough.
 PCSM_135 = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
 GSM_SOFT = SensorModel("gsm", sigma=1.0, gsm_free_energy=3.0)
-MODELS = {"pcsm-1-3-5": PCSM_135, "gsm": GSM_SOFT, "beam": tiny_beam_model()}
+MODELS = {"pcsm-1-3-5": PCSM_135, "gsm": GSM_SOFT, "beam": tiny_beam_model(), "beam-chord": tiny_chord_model()}
 
 TREES = {
     "one-ray": lambda: graph_from_rays([[0, 1, 2, 3, 4]], 5),

@@ -50,3 +50,20 @@ def test_ism_on_simulated_cave_reaches_stated_f1(cave_run):
     assert m["f1"] > 0.88
     assert m["accuracy"] > 0.97
     assert np.isfinite(out.result.energy)
+
+
+def test_a_graph_traced_past_the_readings_gives_the_same_ism():
+    """The ISM updates up to each hit ray's reading, whatever lies behind it in the graph: the same log-odds
+    as on the graph whose rays end there. PCSM, which takes a ray's last cell for its reading's, refuses
+    such a graph."""
+    from slam_ogm.pipeline import build_graph
+
+    scans = simulate(load_world("cave"), seconds=6.0, seed=2, progress=False)
+    chord = SensorModel("beam", sigma0=0.05, sigma1=0.02, z_max=8.0, hit_shape="chord", hit_scale=1.0)
+    past = build_graph(scans, MappingConfig(resolution=0.05, model=chord))
+    plain = build_graph(scans, MappingConfig(resolution=0.05), past.grid)
+    assert past.past_readings and past.n_edges > plain.n_edges
+    np.testing.assert_array_equal(ism_logodds(past), ism_logodds(plain))
+    np.testing.assert_array_equal(past.observed, plain.observed)
+    with pytest.raises(ValueError, match="past its readings"):
+        energy(past, SensorModel("pcsm"), np.zeros(past.n_cells, np.uint8))

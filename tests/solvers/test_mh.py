@@ -14,7 +14,7 @@ from slam_ogm.scans import LaserScans
 from slam_ogm.solvers import Stop, get_method
 from slam_ogm.solvers.mh import C_RESCANS, RAY_STATE, Chain, MHOptions, _init_rays, _theta_at, solve
 from slam_ogm.tinygraph import graph_from_rays
-from tests.oracle import exact_marginals, tiny_beam_model
+from tests.oracle import exact_marginals, tiny_beam_model, tiny_chord_model
 
 SOFT_PCSM = SensorModel("pcsm", e_hit_last=0.5, e_hit_free=1.5, e_other=2.0, e_miss_free=0.5)
 SOFT_GSM = SensorModel("gsm", sigma=1.5, gsm_free_energy=2.0)
@@ -40,7 +40,7 @@ def traced_graph(seed=3, n_rays=60):
 
 GRAPHS = {"tiny": tiny_graph, "traced": traced_graph}
 MODELS = {"pcsm": SensorModel("pcsm"), "soft-pcsm": SOFT_PCSM, "gsm": SensorModel("gsm", sigma=0.2),
-          "soft-gsm": SOFT_GSM, "beam": tiny_beam_model()}
+          "soft-gsm": SOFT_GSM, "beam": tiny_beam_model(), "beam-chord": tiny_chord_model()}
 
 
 def cached_energies_match_factors(graph, model, chain):

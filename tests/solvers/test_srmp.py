@@ -14,10 +14,10 @@ from slam_ogm.solvers import Stop, get_method, srmp
 from slam_ogm.solvers.srmp import SRMPOptions
 from slam_ogm.tinygraph import graph_from_rays
 
-from tests.oracle import all_labellings, exact_minimum, tiny_beam_model
+from tests.oracle import all_labellings, exact_minimum, tiny_beam_model, tiny_chord_model
 
 MODELS = {"pcsm": SensorModel("pcsm"), "gsm": SensorModel("gsm", sigma=0.7, gsm_free_energy=6.0),
-          "beam": tiny_beam_model()}
+          "beam": tiny_beam_model(), "beam-chord": tiny_chord_model()}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -114,6 +114,24 @@ def test_more_user_errors(argv, message, capsys):
     assert message in err and "Traceback" not in err
 
 
+def test_hit_shape_is_checked_against_the_model(sim_log, tmp_path, capsys):
+    import json
+
+    code, _, err = run(["map", str(sim_log), "--model", "pcsm", "--hit-shape", "chord", "--out", str(tmp_path / "x")],
+                       capsys)
+    assert code == 2 and "--hit-shape is a beam model option" in err
+    params = tmp_path / "normal.json"
+    params.write_text(json.dumps({"w_hit": 0.8, "w_short": 0.05, "w_max": 0.1, "w_rand": 0.05, "sigma0": 0.01,
+                                  "sigma1": 0.01, "lambda_short": 1.0, "hit_shape": "normal"}))
+    code, _, err = run(["map", str(sim_log), "--model-params", str(params), "--hit-shape", "chord",
+                        "--out", str(tmp_path / "x")], capsys)
+    assert code == 2 and "calibrated for the normal shape" in err
+    params.write_text(json.dumps({**json.loads(params.read_text()), "hit_shape": "round"}))
+    code, _, err = run(["map", str(sim_log), "--model-params", str(params), "--out", str(tmp_path / "x")], capsys)
+    assert code == 2 and "unknown hit shape 'round'" in err
+    assert not list(tmp_path.glob("x.*"))
+
+
 def test_grid_that_misses_the_scans_is_an_error(sim_log, tmp_path, capsys):
     from slam_ogm.grid import GridSpec
     from slam_ogm.mapio import save_map
