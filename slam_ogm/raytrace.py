@@ -261,8 +261,9 @@ def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, over0, ove
                 # the reading's cell (flat index): kept whatever its chord; -1: none (no return, or outside)
                 seg[f, 6] = -1.0
                 if is_hit:
-                    ru = px + (length - past) / length * (u1 - px)
-                    rv = py + (length - past) / length * (v1 - py)
+                    at = (length - past) / length if length > 0.0 else 0.0  # a zero reading is at the sensor
+                    ru = px + at * (u1 - px)
+                    rv = py + at * (v1 - py)
                     seg[f, 6] = _cell_of(rv, ny) * nx + _cell_of(ru, nx)
                 ix0 = _cell_of(su, nx)
                 iy0 = _cell_of(sv, ny)
