@@ -17,17 +17,20 @@ length, so its all-free case costs log(sqrt(2 pi) sigma), a perfect match.
 BEAM, a calibrated mixture in the spirit of Thrun's beam model (Probabilistic Robotics
 Sec. 6.3; Thrun 2003, "Learning occupancy grid maps with forward sensor models"), energies
 -log p(z | first occupied cell m), with range noise sigma(r) = sigma0 + sigma1 r (the sensor's,
-as `calibrate` fits it) and phi(x; mu, s) the normal density. A cell is occupied when some part
-of it is, so the beam stops somewhere along its chord [a, b] through the first occupied cell,
-anywhere alike: the hit term is that uniform blurred by the sensor's noise,
-    h(z; a, b) = (Phi((z - a) / s) - Phi((z - b) / s)) / (b - a),   s = sigma(z) (floored at res / 20),
-which for a noise-free sensor is 1 / chord inside the cell of the reading and 0 elsewhere, as the
-ISM has it, and for a noisy one is symmetric about z. A hit ray is traced HIT_REACH sigma(z) past
-its reading (`SensorModel.overshoot`), so the cells behind the reading, where a reading that
-noise made short has its wall, are in the factor: traced only up to the reading, the MAP map's
-walls thicken towards the sensor and predict new scans short.
-    ray with a return z, first occupied cell m with chord [a, b] (d its middle):
-        p = w_hit h(z; a, b) + w_short lambda e^(-lambda z) [z < a] + w_rand / z_max
+as `calibrate` fits it) and phi(x; mu, s) the normal density. The hit term h has two shapes
+(`hit_shape`, HIT_SHAPES):
+  "normal" (default): h = phi(z; d, s), d the middle of m's chord, s = sqrt((hit_scale sigma(z))^2 +
+    (cell_sigma res)^2) (see CELL_SIGMA, HIT_SCALE); rays end at their reading.
+  "chord": a cell is occupied when some part of it is, so the beam stops somewhere along its chord
+    [a, b] through the first occupied cell, anywhere alike; h is that uniform blurred by the noise,
+        h(z; a, b) = (Phi((z - a) / s) - Phi((z - b) / s)) / (b - a),   s = sigma(z) (floored at res / 20),
+    which for a noise-free sensor is 1 / chord inside the cell of the reading and 0 elsewhere, as the
+    ISM has it, and for a noisy one is symmetric about z. A hit ray is traced HIT_REACH sigma(z) past
+    its reading (`SensorModel.overshoot`), so the cells behind the reading, where a reading that
+    noise made short has its wall, are in the factor: traced only up to the reading, the MAP map's
+    walls thicken towards the sensor and predict new scans short.
+    ray with a return z, first occupied cell m (chord [a, b], d its middle; "normal": a = b = d):
+        p = w_hit h + w_short lambda e^(-lambda z) [z < a] + w_rand / z_max
     ray with a return z, all free (whatever stopped it lies beyond the ray's last cell):
         p = w_short lambda e^(-lambda z) + w_rand / z_max + w_max phi(z; z_max, sigma(z_max))
         (the last term: a no-return read short by noise, as Stage's lasernoise makes them)
