@@ -373,7 +373,8 @@ class OnlineMapper:
         fresh = RayTable(fresh_graph, slots[t_idx].astype(np.int32), beam.astype(np.int32))
         # what the splice needs to know about these scans from now on
         self._traced_pose[slots] = poses[slots]
-        self._reach[slots] = _per_scan_max(fresh_graph.ray_range, fresh_graph.scan_ptr)
+        over_a, over_b = fresh_graph.overshoot  # a hit ray is traced that far past its reading
+        self._reach[slots] = _per_scan_max(fresh_graph.ray_range, fresh_graph.scan_ptr) * (1.0 + over_b) + over_a
         ends = scans.endpoints(reach)
         iy, ix = grid.world_to_cell(ends)
         outside = ~grid.contains(iy, ix)

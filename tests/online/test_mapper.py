@@ -31,9 +31,11 @@ def values_of(poses, keys) -> gtsam.Values:
     return v
 
 
-def mapper_for(scans, order=None, *, method="ism", resolution=0.2, **kwargs) -> OnlineMapper:
-    m = OnlineMapper(MappingConfig(method=method, resolution=resolution, max_iters=kwargs.pop("max_iters", 20)),
-                     **kwargs)
+def mapper_for(scans, order=None, *, method="ism", resolution=0.2, model=None, **kwargs) -> OnlineMapper:
+    config = MappingConfig(method=method, resolution=resolution, max_iters=kwargs.pop("max_iters", 20))
+    if model is not None:
+        config.model = model
+    m = OnlineMapper(config, **kwargs)
     for i in (range(scans.n_scans) if order is None else order):
         m.add_scan(X(i), np.where(scans.valid[i], scans.ranges[i], np.nan), scans.angles, max_range=scans.max_range)
     return m
@@ -43,19 +45,23 @@ def scratch(scans, poses, mapper) -> RayGraph:
     """The graph a batch trace of every scan at `poses` gives on the mapper's grid."""
     g = mapper.graph
     return trace_rays(scans.with_poses(poses), g.grid, usable_range=mapper.usable_range, dist_scale=g.dist_scale,
-                      min_chord=mapper.config.min_chord)
+                      min_chord=mapper.config.min_chord, overshoot=mapper.config.model.overshoot())
 
 
 def assert_same_graph(a: RayGraph, b: RayGraph) -> None:
     assert a.grid == b.grid
-    for name in ("ray_ptr", "ray_cells", "ray_dist", "hit", "ray_range", "scan_ptr"):
+    for name in ("ray_ptr", "ray_cells", "ray_dist", "ray_chord", "ray_past", "hit", "ray_range", "scan_ptr"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert a.max_range == b.max_range  # the beam model reads it
 
 
-def test_moving_one_scan_retraces_exactly_its_rays(cave):
+@pytest.mark.parametrize("shape", ["normal", "chord"])
+def test_moving_one_scan_retraces_exactly_its_rays(cave, shape):
+    """Also for the beam model's chord shape, whose rays are traced past their readings."""
+    from slam_ogm.models import SensorModel, hit_shape_fields
+
     keys = [X(i) for i in range(cave.n_scans)]
-    m = mapper_for(cave)
+    m = mapper_for(cave, model=SensorModel("beam", sigma0=0.05, sigma1=0.02, **hit_shape_fields(shape)))
     m.update(values_of(cave.poses, keys))
     assert_same_graph(m.graph, scratch(cave, cave.poses, m))
     moved = cave.poses.copy()
