@@ -377,6 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=_RESOLUTION, help="cell size (default 0.05, quick 0.1)")
     p.add_argument("--model", default="paper", help="sensor model of every run: 'paper' (PCSM 1/900/1000, the "
                    "paper's settings; default) or a model name as for 'map --model', with its defaults")
+    add_hit_shape_arg(p)
     p.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
 
     p = sub.add_parser("bench", help="benchmark ray tracing, the ISM, the solvers and OctoMap",

@@ -359,15 +359,25 @@ def cmd_experiment(args) -> int:
     import shlex
     import sys
 
-    from ..models import SensorModel
     from .experiment import run_experiment
 
     split = lambda text: None if text is None else [t.strip() for t in text.split(",") if t.strip()]  # noqa: E731
     command = "slam-ogm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["experiment"] else None
     run_experiment(out=args.out, budget=args.budget, quick=args.quick, datasets=split(args.datasets),
                    methods=split(args.methods), resolution=args.resolution, seed=args.seed, command=command,
-                   model=None if args.model == "paper" else SensorModel(kind=args.model))
+                   model=experiment_model(args.model, args.hit_shape))
     return 0
+
+
+def experiment_model(name: str, hit_shape: str | None):
+    """The experiment's --model and --hit-shape as a SensorModel (None: the paper's PCSM)."""
+    from ..models import SensorModel, hit_shape_fields
+
+    if hit_shape is not None and name != "beam":
+        raise UserError(f"--hit-shape is a beam model option: it does not apply to --model {name}")
+    if name == "paper":
+        return None
+    return SensorModel(kind="beam", **hit_shape_fields(hit_shape or "normal")) if name == "beam" else SensorModel(kind=name)
 
 
 def cmd_bench(args) -> int:

@@ -107,6 +107,7 @@ def test_step_option_reaches_dd_and_is_refused_elsewhere(sim_log, tmp_path, caps
     (["simulate", "--seed", "-1", "--out", "x.log"], "--seed must be 0 to 4294967295, got -1"),
     (["demo", "--out", "/dev/null/demo"], "cannot create the output folder"),
     (["experiment", "--out", "/dev/null/results", "--quick"], "cannot create the output folder"),
+    (["experiment", "--model", "pcsm", "--hit-shape", "chord", "--out", "x"], "--hit-shape is a beam model option"),
 ])
 def test_more_user_errors(argv, message, capsys):
     code, _, err = run(argv, capsys)

@@ -162,11 +162,11 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                 from ...pipeline import build_graph, calibrate_model
 
                 bar.set_postfix_str(f"{name}: calibrating the beam model")
-                ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed)
+                ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed, model=model)
                 ds_model = calibrate_model(ds.scans, ds_config, ds.graph.grid).model
                 ds_config.model = ds_model
                 ds.graph = build_graph(ds.scans, ds_config, ds.graph.grid)  # as the fitted model wants it traced
-                ds.notes.append("beam model calibrated on this dataset: " + ", ".join(
+                ds.notes.append(f"beam model ({ds_model.hit_shape} hit shape) calibrated on this dataset: " + ", ".join(
                     f"{k} {v:.4g}" for k, v in ds_model.beam_params().items()))
             description = _describe(ds, ds.resolution or resolution)
             tqdm.write(f"{name}: {description['rays']} rays, {description['edges']} edges, grid "
