@@ -21,7 +21,7 @@ import zlib
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .errors import UserError
 from .models import (BEAM, GSM, P_B_HIT, P_B_LAMBDA, P_B_MAX, P_B_MISS_FREE, P_B_MISS_OCC, P_B_OFFSET, P_B_PASS, P_B_RANDD,
@@ -59,13 +59,43 @@ class RayArgs(NamedTuple):
     ray_dist: np.ndarray
     dist_scale: float
     ray_chord: np.ndarray
+    table: np.ndarray       # (E,) float32 every edge's g_f(m), stored (`energy_tables`), or empty: computed
+    table_free: np.ndarray  # (F,) float32 every ray's A_f, beside it
 
 
-def graph_args(graph, model) -> RayArgs:
-    """The kernels' argument `ga` for `graph` under `model`, which must be the model it was traced for."""
+# The GSM's and beam model's per-cell energies cost exp and log near each ray's end, every sweep of every
+# solver (beam BP-max 1.49x, SRMP 1.45x, DD 1.57x PCSM's iteration on the built-in cave, one thread); on
+# graphs of at least TABLE_MIN_EDGES edges they are computed once and stored as float32 (4 bytes an
+# edge), within TABLE_MAX_BYTES. PCSM's are constants, and stay computed. Smaller graphs (the oracle tests'
+# among them) keep the exact float64 path.
+TABLE_MIN_EDGES = 2_000_000
+TABLE_MAX_BYTES = 3 * 2**30
+
+
+def graph_args(graph, model, *, tables: bool | None = None) -> RayArgs:
+    """The kernels' argument `ga` for `graph` under `model`; `tables`: store the ray energies (default:
+    GSM and BEAM on graphs of TABLE_MIN_EDGES edges or more, within TABLE_MAX_BYTES)."""
     check_traced_for(graph, model)
-    return RayArgs(model.params(graph.max_range, graph.grid.resolution), graph.ray_ptr, graph.ray_cells, graph.hit,
-                   graph.ray_range, graph.ray_dist, float(graph.dist_scale), graph.ray_chord)
+    params = model.params(graph.max_range, graph.grid.resolution)
+    ga = RayArgs(params, graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
+                 float(graph.dist_scale), graph.ray_chord, _NO_TABLE, _NO_TABLE)
+    if tables is None:
+        tables = (model.kind != "pcsm" and graph.n_edges >= TABLE_MIN_EDGES
+                  and 4 * (graph.n_edges + graph.n_rays) <= TABLE_MAX_BYTES)
+    if not tables:
+        return ga
+    key = params.tobytes()
+    cache = graph.__dict__.setdefault("_energy_tables", {})
+    if key not in cache:
+        cache.clear()  # one model's tables at a time: a graph is solved under one model
+        table = np.empty(graph.n_edges, dtype=np.float32)
+        free = np.empty(graph.n_rays, dtype=np.float32)
+        _fill_tables(ga, table, free)
+        cache[key] = (table, free)
+    return ga._replace(table=cache[key][0], table_free=cache[key][1])
+
+
+_NO_TABLE = np.zeros(0, dtype=np.float32)
 
 
 def check_traced_for(graph, model) -> None:
@@ -232,8 +262,28 @@ def constant_prefix(params, hit, z, ray_dist, start, n, dist_scale, g):
 
 @njit(cache=True, inline="always")
 def ray_energies(ga, f, g):
-    """Fill g[0:n] with the energy of "first occupied cell is the m-th" and return A_f (all free)."""
-    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
+    """Fill g[0:n] with the energy of "first occupied cell is the m-th" and return A_f (all free):
+    from the stored tables where `graph_args` made them, else computed."""
+    if ga.table.shape[0] > 0:
+        start = ga.ray_ptr[f]
+        for m in range(ga.ray_ptr[f + 1] - start):
+            g[m] = ga.table[start + m]
+        return np.float64(ga.table_free[f])
+    return computed_energies(ga, f, g)
+
+
+@njit(cache=True, parallel=True)
+def _fill_tables(ga, table, free):
+    """Every ray's computed energies into its slice of `table` and its A_f into `free` (rays apart: the
+    same values on any thread count)."""
+    for f in prange(ga.ray_ptr.shape[0] - 1):
+        free[f] = computed_energies(ga, f, table[ga.ray_ptr[f]:ga.ray_ptr[f + 1]])
+
+
+@njit(cache=True, inline="always")
+def computed_energies(ga, f, g):
+    """`ray_energies` computed from the model (g may be float64 or float32)."""
+    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale, ray_chord, _, _ = ga
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
     h = hit[f]

@@ -127,7 +127,7 @@ def test_first_hit_energy_and_labels_energy_agree_with_the_table(kind):
     graph = graph_from_rays(rays, 12, hit=[bool(b) for b in rng.random(9) < 0.6])
     model = MODELS[kind]
     args = graph_args(graph, model)
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, scale, ray_chord = args
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, scale, ray_chord = args[:8]
     g = np.empty(max_ray_length(ray_ptr))
     for f in range(graph.n_rays):
         a = ray_energies(args, f, g)
@@ -169,3 +169,50 @@ def test_fill_shadows_occupies_only_cells_no_ray_sees_and_keeps_the_energy():
     # and so does one more than reach_cells (2 cells of 1 m here) before the return
     graph = graph_from_rays([[0, 1, 2, 3, 4]], 5, hit=[True])
     np.testing.assert_array_equal(fill_shadows(graph, np.array([1, 0, 0, 0, 0], np.uint8)), [1, 0, 1, 1, 1])
+
+
+@pytest.mark.parametrize("shape", ["normal", "chord"])
+def test_stored_tables_hold_the_computed_energies_and_solve_alike(shape):
+    """graph_args' float32 tables (the default on large GSM and beam graphs) hold ray_energies' own values
+    to float32 rounding, on any thread count, and a solver run on them ends where the computed path does."""
+    import math
+
+    import numba
+
+    from slam_ogm.config import MappingConfig
+    from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.models import hit_shape_fields
+    from slam_ogm.pipeline import build_graph, run_solver
+
+    model = SensorModel("beam", sigma0=0.02, sigma1=0.01, z_max=8.0, **hit_shape_fields(shape))
+    scans = simulate("cave", seconds=8.0, seed=5, progress=False)
+    graph = build_graph(scans, MappingConfig(resolution=0.05, model=model))
+    computed = graph_args(graph, model, tables=False)
+    stored = graph_args(graph, model, tables=True)
+    assert computed.table.size == 0 and stored.table.size == graph.n_edges
+    g = np.empty(max_ray_length(graph.ray_ptr))
+    for f in range(0, graph.n_rays, 97):
+        n = graph.ray_ptr[f + 1] - graph.ray_ptr[f]
+        a = ray_energies(computed, f, g)
+        want = g[:n].copy()
+        assert ray_energies(stored, f, g) == pytest.approx(a, rel=1e-6)
+        np.testing.assert_allclose(g[:n], want, rtol=1e-6)
+    graph.__dict__.pop("_energy_tables")
+    numba.set_num_threads(1)
+    try:
+        one = graph_args(graph, model, tables=True).table.copy()
+    finally:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    graph.__dict__.pop("_energy_tables")
+    np.testing.assert_array_equal(graph_args(graph, model, tables=True).table, one)
+    config = MappingConfig(method="bp-max", model=model, max_iters=15, max_seconds=math.inf, converge_tol=0.0)
+    with_tables = run_solver(graph, config).energy
+    from slam_ogm import factors
+
+    old = factors.TABLE_MIN_EDGES
+    factors.TABLE_MIN_EDGES = graph.n_edges + 1  # the computed path
+    try:
+        without = run_solver(graph, config).energy
+    finally:
+        factors.TABLE_MIN_EDGES = old
+    assert with_tables == pytest.approx(without, rel=1e-4)

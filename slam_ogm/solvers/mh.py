@@ -104,7 +104,7 @@ def _slot_tables(ray_ptr, ray_dist, cell_edges):
 @njit(cache=True)
 def _init_rays(ga, x, rays):
     """Fill every ray's row: occupied count, first occupied position (n if none), extent, energy."""
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
     for f in range(ray_ptr.shape[0] - 1):
         r = rays[f]
         start = ray_ptr[f]
@@ -136,7 +136,7 @@ def _total_energy(rays):
 @njit(cache=True, inline="always")
 def _flip_delta(ga, cg, x, rays, i, new_first, new_theta, counters):
     """dE of flipping cell i; leaves each of its rays' new first-hit position and energy in the buffers."""
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
     cell_ptr, cell_edges, slot_ray, slot_dist = cg
     turn_on = x[i] == 0
     k0 = cell_ptr[i]

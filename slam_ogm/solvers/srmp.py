@@ -174,7 +174,7 @@ def _ray_outward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared,
     before k in the stored (float32) values, and a backward pass over them gives the updated
     factor's minimum (the bound) and min-marginals (the beliefs): no separate pass over r.
     """
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
     a = _ray_table(ga, f, g)
@@ -237,7 +237,7 @@ def _ray_inward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, 
     Returns the factor's minimum before and after the push (the latter from the stored values)
     and adds the updated factor's min-marginals to belief.
     """
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
     a = _ray_table(ga, f, g)
@@ -432,7 +432,7 @@ def _screen_blocks(ga, max_len, x, count, first, gain, part, order, block_ptr, b
     on a cell before it moves the first hit there, turning off the first one moves it to the
     second. gain (N,) is zeroed by the caller; part[b] = block b's energy under x.
     """
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
     g = np.empty(max_len)
     for j in range(blocks.shape[0]):
         b = blocks[j]
@@ -483,7 +483,7 @@ def _gather(ray_ptr, ray_cells, slot, cand_ptr, slot_ray, slot_pos):
 def _flip_candidates(ga, candidates, cand_ptr, slot_ray, slot_pos, x, count, first, new_first, tol):
     """Sequential single-cell ICM over `candidates`: each flip is re-evaluated exactly and kept
     when it lowers the energy by more than tol. Returns (flips, energy change)."""
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
+    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
     flips = 0
     total = 0.0
     for t in range(candidates.shape[0]):

@@ -56,7 +56,7 @@ def cached_energies_match_factors(graph, model, chain):
 def test_theta_matches_first_hit_energy_for_every_position(make_graph, model):
     graph = make_graph()
     ga = graph_args(graph, model)
-    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale, ray_chord = ga
+    params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
     for f in range(graph.n_rays):
         start, n = ray_ptr[f], ray_ptr[f + 1] - ray_ptr[f]
         for m in range(n + 1):
