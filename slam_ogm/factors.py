@@ -66,10 +66,11 @@ class RayArgs(NamedTuple):
 # The GSM's and beam model's per-cell energies cost exp and log near each ray's end, every sweep of every
 # solver (beam BP-max 1.49x, SRMP 1.45x, DD 1.57x PCSM's iteration on the built-in cave, one thread); on
 # graphs of at least TABLE_MIN_EDGES edges they are computed once and stored as float32 (4 bytes an
-# edge), within TABLE_MAX_BYTES. PCSM's are constants, and stay computed. Smaller graphs (the oracle tests'
-# among them) keep the exact float64 path.
+# edge), within TABLE_MAX_BYTES: up to about 390 M edges, so that a 600 M-edge DD run (24.5 bytes an edge
+# with the graph's 11) stays within 16 GB. PCSM's are constants, and stay computed. Smaller graphs (the
+# oracle tests' among them) keep the exact float64 path.
 TABLE_MIN_EDGES = 2_000_000
-TABLE_MAX_BYTES = 3 * 2**30
+TABLE_MAX_BYTES = 3 * 2**29
 
 
 def graph_args(graph, model, *, tables: bool | None = None) -> RayArgs:
