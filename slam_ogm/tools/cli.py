@@ -400,6 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "held-out quality, cold start; per-iteration kernels on 1 thread and on all) and write it under "
                    "'large_log' of --json, keeping the file's other keys. The log is simulated once into "
                    "~/.cache/slam_ogm/bench (a few minutes)")
+    p.add_argument("--model-cost", action="store_true",
+                   help="run the sensor-model section alone (every solver's CPU per iteration under the beam model's "
+                   "two hit shapes against PCSM's, one thread, the Stage cave) and write it under 'model_cost' of --json")
     p.add_argument("--cold-start", action=argparse.BooleanOptionalAction, default=True,
                    help="with --large: include the default map with an empty numba cache against a warm one")
     p.add_argument("--online-method", choices=available_methods(), default="srmp",

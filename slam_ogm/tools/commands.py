@@ -393,6 +393,15 @@ def cmd_bench(args) -> int:
         merge_into(args.json, section)
         print(f"wrote 'large_log' into {args.json}")
         return 0
+    if args.model_cost:
+        from .bench_large import merge_into
+        from .bench_models import bench_model_cost, format_model_cost
+
+        section = bench_model_cost(repeats=min(args.repeats, 3) if args.quick else args.repeats)
+        print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_model_cost(section)))
+        merge_into(args.json, section, key="model_cost")
+        print(f"wrote 'model_cost' into {args.json}")
+        return 0
     if args.online_only:
         from .bench_online import bench_online, format_online
 
