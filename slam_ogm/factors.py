@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import UserError
-from .models import (BEAM, GSM, P_B_HIT, P_B_LAMBDA, P_B_MAX, P_B_MISS_FREE, P_B_MISS_OCC, P_B_OFFSET, P_B_PASS, P_B_RANDD,
+from .models import (BEAM, GSM, PCSM, P_B_HIT, P_B_LAMBDA, P_B_MAX, P_B_MISS_FREE, P_B_MISS_OCC, P_B_OFFSET, P_B_PASS, P_B_RANDD,
                      P_B_SHORT, P_B_CELL2, P_B_CHORD, P_B_CHORD_MIN, P_B_FLOOR2, P_B_HALF_DIAG, P_B_SHAPE, P_B_SIGMA0, P_B_SIGMA1, P_B_SIGMA_ZMAX, P_B_ZMAX, P_GSM_FREE, P_HIT_FREE, P_HIT_LAST,
                      P_INV2VAR, P_KIND, P_LOGNORM, P_MISS_FREE, P_OTHER)
 
@@ -117,7 +117,7 @@ def check_traced_for(graph, model) -> None:
 _BEAM_CUT = 8.0  # beyond 8 sigma the hit density is below 1e-14 of its peak: left out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _beam_far(params):
     """(shift, width^2) of BEAM's test for a cell far before a hit ray's reading: the chord shape's cell
     may reach half a diagonal past its middle, and its width has no cell term."""
@@ -126,7 +126,7 @@ def _beam_far(params):
     return 0.0, params[P_B_CELL2]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _beam_far_before(params, z, d):
     """True when a cell whose chord has its middle at d lies more than _BEAM_CUT sigmas before the reading z
     of a hit ray: there BEAM's energy is the constant P_B_PASS (`constant_prefix` makes the same test)."""
@@ -136,8 +136,8 @@ def _beam_far_before(params, z, d):
     return e > 0.0 and e * e >= _BEAM_CUT * _BEAM_CUT * (lin * lin + c2)
 
 
-@njit(cache=True, inline="always")
-def _beam_theta(params, hit, z, d, chord, at_end):
+@njit(cache=True)  # a call, not inlined: compiled once, not into every kernel (3 s of a cold start); the
+def _beam_theta(params, hit, z, d, chord, at_end):  # solvers read its values from tables on large graphs
     """BEAM's energy (models.py) of a ray whose first occupied cell has its chord's middle at d and
     `chord` units of chord (or none: at_end).
 
@@ -289,7 +289,12 @@ def computed_energies(ga, f, g):
     n = ray_ptr[f + 1] - start
     h = hit[f]
     z = ray_range[f]
-    for m in range(constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g), n):
+    m0 = constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g)
+    if params[P_KIND] == PCSM:  # theta's own three patterns, at hand: no call in the paper's hot path
+        if m0 < n:
+            g[m0] = params[P_HIT_LAST]  # a hit ray's last cell (constant_prefix filled the others)
+        return params[P_HIT_FREE] if h else params[P_MISS_FREE]
+    for m in range(m0, n):
         g[m] = theta_first_hit(params, h, z, ray_dist[start + m], ray_chord[start + m], dist_scale, n, m)
     return theta_first_hit_called(params, h, z, ray_dist[start], ray_chord[start], dist_scale, n, n)
 
