@@ -144,9 +144,9 @@ def _fit_spread(e, z, r, s0, s1, cell) -> tuple[float, float]:
     return a if a > 1e-5 else 0.0, b if b > 1e-6 else 0.0
 
 
-def _fit_sigma(e, z, r, pairs, s0, s1, cell) -> tuple[float, float]:
-    """Weighted ML of the sensor's sigma(z) = s0 + s1 z from the DIFFERENCES of neighbouring beams'
-    residuals e (Nelder-Mead on log s0, log s1).
+def _fit_sigma(e, z, pairs, s0, s1, cell) -> tuple[float, float]:
+    """ML of the sensor's sigma(z) = s0 + s1 z from the DIFFERENCES of neighbouring beams' residuals e
+    (Nelder-Mead on log s0, log s1), starting from (s0, s1).
 
     A residual is the beam's own noise plus what its whole scan shares: the pose's error, which moves
     every beam of a scan together. The model's rays are independent given the map, so only the first
@@ -157,8 +157,7 @@ def _fit_sigma(e, z, r, pairs, s0, s1, cell) -> tuple[float, float]:
     e_i - e_j ~ N(0, v_i + v_j), v = sigma(z)^2 + cell^2, holds only the independent part.
     """
     i, j = pairs
-    w = r[i] * r[j]
-    if w.sum() <= 0:
+    if i.size == 0:
         return s0, s1
     de, zi, zj = e[i] - e[j], z[i], z[j]
 
@@ -166,7 +165,7 @@ def _fit_sigma(e, z, r, pairs, s0, s1, cell) -> tuple[float, float]:
         a, b = math.exp(p[0]), math.exp(p[1])
         v = (a + b * zi) ** 2 + (a + b * zj) ** 2 + 2.0 * cell * cell
         v = np.maximum(v, _SIGMA_FLOOR ** 2)
-        return float(np.sum(w * (0.5 * np.log(v) + 0.5 * de * de / v)))
+        return float(np.sum(0.5 * np.log(v) + 0.5 * de * de / v))
 
     x = _nelder_mead(nll, np.log([max(s0, 1e-3), max(s1, 1e-4)]), step=0.7)
     a, b = math.exp(x[0]), math.exp(x[1])
@@ -251,7 +250,7 @@ def sensor_sigma(z, d, scan, spread0: float, spread1: float, cell: float, resolu
     e = np.where(ok, e, 0.0)
     spread_z = np.sqrt((spread0 + spread1 * z) ** 2 + cell * cell)
     keep = (np.abs(e[i] - e[j]) <= 4.0 * np.hypot(spread_z[i], spread_z[j])) & (np.abs(d[i] - d[j]) <= resolution)
-    return _fit_sigma(e, z, np.ones(e.shape[0]), (i[keep], j[keep]), spread0, spread1, cell)
+    return _fit_sigma(e, z, (i[keep], j[keep]), spread0, spread1, cell)
 
 
 def every_kth_scan(scans, max_rays: int) -> np.ndarray:

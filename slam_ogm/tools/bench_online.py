@@ -26,6 +26,7 @@ from numba import njit
 
 from ..config import MappingConfig
 from ..metrics import map_metrics
+from .bench import load_average
 
 CLOSURE_SHARE = 0.30     # an update re-tracing at least this share of the scans counts as a loop closure
 MAX_COLD_REBUILDS = 3    # cold rebuilds measured per log (each costs a full budget)
@@ -208,17 +209,10 @@ def bench_online(*, quick: bool = False, method: str = "srmp", budget: float = 3
                                              truth_world=world)
     for r in out.values():
         if "skipped" not in r:
-            r["load_average"] = _load_average()
+            r["load_average"] = load_average()
     return out
 
 
-def _load_average() -> list[float] | None:
-    try:
-        import os
-
-        return [round(v, 2) for v in os.getloadavg()]
-    except OSError:
-        return None
 
 
 def _worst_to_energy(r: dict) -> str:
