@@ -302,11 +302,15 @@ def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, round
     map_idx, fit_idx = (picked[0::2], picked[1::2]) if picked.size >= 2 else (picked, picked)
     mapped, held = scans.subset(map_idx), scans.subset(fit_idx)
 
+    graphs: dict = {}  # the normal shape's rounds all want the same graphs: trace each once
+
     def traced(part, for_model):
-        graph = trace_rays(part, grid, usable_range=usable_range, min_chord=min_chord,
-                           overshoot=for_model.overshoot())
-        check_crosses(graph, scans)
-        return graph
+        key = (id(part), for_model.overshoot())
+        if key not in graphs:
+            graphs[key] = trace_rays(part, grid, usable_range=usable_range, min_chord=min_chord,
+                                     overshoot=for_model.overshoot())
+            check_crosses(graphs[key], scans)
+        return graphs[key]
 
     map_graph = traced(mapped, SensorModel())
     labels = run_solver(map_graph, MappingConfig(method="ism", seed=seed)).labels

@@ -44,7 +44,7 @@ def energy(graph, model, labels: np.ndarray) -> float:
     labels = np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1)
     if labels.shape[0] != graph.n_cells:
         raise ValueError(f"labels have {labels.shape[0]} cells, the graph has {graph.n_cells}")
-    return float(labels_energy(graph_args(graph, model), labels))
+    return float(labels_energy(graph_args(graph, model, tables=False), labels))  # reads no table
 
 
 class RayArgs(NamedTuple):
@@ -532,7 +532,8 @@ def warm_edge_values(graph, state: dict, key: str) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 @njit(cache=True)
-def _shadow_marks(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, reach, labels, seen_free, shadowed):
+def _shadow_marks(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_past, reach, labels, seen_free,
+                  shadowed):
     for f in range(ray_ptr.shape[0] - 1):
         start = ray_ptr[f]
         n = ray_ptr[f + 1] - start
@@ -545,7 +546,7 @@ def _shadow_marks(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, reac
             seen_free[c] = True
         if hit[f]:
             near = ray_range[f] - reach
-            for k in range(m + 1, n):
+            for k in range(m + 1, n - ray_past[f]):  # up to the reading's cell, not the cells traced past it
                 if ray_dist[start + k] * dist_scale >= near:
                     shadowed[ray_cells[start + k]] = True
 
@@ -570,7 +571,7 @@ def fill_shadows(graph, labels: np.ndarray, *, reach_cells: float = SHADOW_REACH
     seen_free = np.zeros(graph.n_cells, dtype=np.bool_)
     shadowed = np.zeros(graph.n_cells, dtype=np.bool_)
     _shadow_marks(graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist, float(graph.dist_scale),
-                  float(reach_cells) * graph.grid.resolution, labels, seen_free, shadowed)
+                  graph.ray_past, float(reach_cells) * graph.grid.resolution, labels, seen_free, shadowed)
     out = labels.copy()
     out[shadowed & ~seen_free] = 1
     return out

@@ -132,14 +132,17 @@ class LaserScans:
         reach = math.ceil(USABLE_FACTOR * float(np.quantile(hits, USABLE_QUANTILE)) * 10.0) / 10.0
         return float(min(self.max_range, reach))
 
-    def endpoints(self, usable_range: float | None = None, *, hits_only: bool = False) -> np.ndarray:
+    def endpoints(self, usable_range: float | None = None, *, hits_only: bool = False,
+                  overshoot: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
         """(M, 2) world coordinates of the end of every valid beam (or of every hit).
 
-        Hits end at their range; no-return beams at `usable_range` (default max_range).
+        Hits end at their range (plus overshoot[0] + overshoot[1] * range, as raytrace traces them past
+        their reading); no-return beams at `usable_range` (default max_range).
         """
         reach = self.max_range if usable_range is None else usable_range
         mask = self.hit if hits_only else self.valid
-        r = np.where(self.hit, np.minimum(self.ranges, reach), reach)[mask]
+        hit = self.hit & (self.ranges <= reach)
+        r = np.where(hit, self.ranges + overshoot[0] + overshoot[1] * self.ranges, reach)[mask]
         t_idx, k_idx = np.nonzero(mask)
         a = self.poses[t_idx, 2] + self.angles[k_idx]
         x = self.poses[t_idx, 0] + r * np.cos(a)

@@ -169,10 +169,17 @@ def test_fill_shadows_occupies_only_cells_no_ray_sees_and_keeps_the_energy():
     # and so does one more than reach_cells (2 cells of 1 m here) before the return
     graph = graph_from_rays([[0, 1, 2, 3, 4]], 5, hit=[True])
     np.testing.assert_array_equal(fill_shadows(graph, np.array([1, 0, 0, 0, 0], np.uint8)), [1, 0, 1, 1, 1])
+    # a ray traced past its reading (cell 3 of 0-7): the cells behind the reading are not the obstacle's
+    graph = graph_from_rays([list(range(8))], 8, hit=[True])
+    graph.ray_past = np.array([4], np.uint16)
+    graph.ray_range = np.array([3.5], np.float32)
+    graph.overshoot = (4.0, 0.0)
+    np.testing.assert_array_equal(fill_shadows(graph, np.array([0, 0, 1, 0, 0, 0, 0, 0], np.uint8)),
+                                  [0, 0, 1, 1, 0, 0, 0, 0])
 
 
 @pytest.mark.parametrize("shape", ["normal", "chord"])
-def test_stored_tables_hold_the_computed_energies_and_solve_alike(shape):
+def test_stored_tables_hold_the_computed_energies_and_solve_alike(shape, monkeypatch):
     """graph_args' float32 tables (the default on large GSM and beam graphs) hold ray_energies' own values
     to float32 rounding, on any thread count, and a solver run on them ends where the computed path does."""
     import math
@@ -205,14 +212,12 @@ def test_stored_tables_hold_the_computed_energies_and_solve_alike(shape):
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     graph.__dict__.pop("_energy_tables")
     np.testing.assert_array_equal(graph_args(graph, model, tables=True).table, one)
-    config = MappingConfig(method="bp-max", model=model, max_iters=15, max_seconds=math.inf, converge_tol=0.0)
-    with_tables = run_solver(graph, config).energy
     from slam_ogm import factors
 
-    old = factors.TABLE_MIN_EDGES
-    factors.TABLE_MIN_EDGES = graph.n_edges + 1  # the computed path
-    try:
-        without = run_solver(graph, config).energy
-    finally:
-        factors.TABLE_MIN_EDGES = old
+    config = MappingConfig(method="bp-max", model=model, max_iters=15, max_seconds=math.inf, converge_tol=0.0)
+    assert graph.n_edges < factors.TABLE_MIN_EDGES  # so that this run takes the computed path
+    without = run_solver(graph, config).energy
+    monkeypatch.setattr(factors, "TABLE_MIN_EDGES", 0)  # and this one the tables
+    assert graph_args(graph, model).table.size == graph.n_edges
+    with_tables = run_solver(graph, config).energy
     assert with_tables == pytest.approx(without, rel=1e-4)

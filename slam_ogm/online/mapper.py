@@ -375,7 +375,7 @@ class OnlineMapper:
         self._traced_pose[slots] = poses[slots]
         over_a, over_b = fresh_graph.overshoot  # a hit ray is traced that far past its reading
         self._reach[slots] = _per_scan_max(fresh_graph.ray_range, fresh_graph.scan_ptr) * (1.0 + over_b) + over_a
-        ends = scans.endpoints(reach)
+        ends = scans.endpoints(reach, overshoot=fresh_graph.overshoot)  # where each traced ray ends
         iy, ix = grid.world_to_cell(ends)
         outside = ~grid.contains(iy, ix)
         self._clipped[slots] = np.bincount(t_idx, weights=outside, minlength=slots.shape[0]) > 0

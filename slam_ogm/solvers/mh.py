@@ -242,7 +242,7 @@ class Chain:
     marginal accumulators. `energy` is tracked incrementally by every move."""
 
     def __init__(self, graph, model, x0: np.ndarray, *, heat_map: bool = False, heat_ratio: float = 4.0):
-        self.ga = graph_args(graph, model)
+        self.ga = graph_args(graph, model, tables=False)  # MH computes theta per move: it reads no table
         cell_ptr, cell_edges = graph.transpose()
         self.cg = (cell_ptr, cell_edges) + _slot_tables(graph.ray_ptr, graph.ray_dist, cell_edges)
         degree = np.diff(cell_ptr)
@@ -250,7 +250,8 @@ class Chain:
         cells = np.flatnonzero(self.observed).astype(np.int32)
         if heat_map:
             in_heat = np.zeros(graph.n_cells, dtype=bool)
-            in_heat[graph.last_cells] = True
+            # every ray's end: a hit's reading cell (not the cells traced past it), a no-return's last cell
+            in_heat[graph.ray_cells[np.minimum(graph.free_ends(), graph.ray_ptr[1:] - 1)]] = True
             self.heat, self.other = cells[in_heat[cells]], cells[~in_heat[cells]]
         else:
             self.heat, self.other = cells[:0], cells

@@ -34,7 +34,6 @@ def method_options(args) -> dict:
 def mapping_config(args):
     """The MappingConfig of a `map`-like command, checked before any data is read."""
     from ..config import MappingConfig
-    from ..models import SensorModel, hit_shape_fields
     from ..solvers import bounded_methods, get_method
 
     if args.gap is not None and not get_method(args.method).bounded:
@@ -49,12 +48,8 @@ def mapping_config(args):
         if args.hit_shape is not None and args.hit_shape != model.hit_shape:
             raise UserError(f"--hit-shape {args.hit_shape}: {args.model_params} was calibrated for the "
                             f"{model.hit_shape} shape; calibrate again with --hit-shape {args.hit_shape}")
-    elif args.model == "beam":
-        model = SensorModel(kind="beam", **hit_shape_fields(args.hit_shape or "normal"))
     else:
-        if args.hit_shape is not None:
-            raise UserError(f"--hit-shape is a beam model option: it does not apply to --model {args.model}")
-        model = SensorModel(kind=args.model, sigma=args.sigma)
+        model = sensor_model_arg(args.model, args.hit_shape, sigma=args.sigma)
     config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
                            max_cells=args.max_cells, min_chord=args.min_chord, method=args.method,
                            model=model, max_iters=args.iters,
@@ -236,13 +231,12 @@ def run_calibration(scans, config, grid, *, rounds: int = 2):
 def cmd_calibrate(args) -> int:
     from ..atomic import write_json
     from ..config import MappingConfig
-    from ..models import SensorModel, hit_shape_fields
     from ..pipeline import grid_for
 
     scans = load_scans(args)
     config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
                            max_cells=args.max_cells, min_chord=args.min_chord, seed=args.seed,
-                           model=SensorModel("beam", **hit_shape_fields(args.hit_shape or "normal")))
+                           model=sensor_model_arg("beam", args.hit_shape))
     cal = run_calibration(scans, config, grid_for(scans, config), rounds=args.rounds)
     write_json(args.out, cal.to_json(log=str(args.log), resolution=args.resolution, min_chord=args.min_chord,
                                      cell_sigma=cal.model.cell_sigma, hit_scale=cal.model.hit_scale,
@@ -369,15 +363,24 @@ def cmd_experiment(args) -> int:
     return 0
 
 
-def experiment_model(name: str, hit_shape: str | None):
-    """The experiment's --model and --hit-shape as a SensorModel (None: the paper's PCSM)."""
+def sensor_model_arg(kind: str, hit_shape: str | None, *, sigma: float | None = None):
+    """--model and --hit-shape (and GSM's --sigma) as a SensorModel; --hit-shape is the beam model's alone."""
     from ..models import SensorModel, hit_shape_fields
 
-    if hit_shape is not None and name != "beam":
-        raise UserError(f"--hit-shape is a beam model option: it does not apply to --model {name}")
+    if hit_shape is not None and kind != "beam":
+        raise UserError(f"--hit-shape is a beam model option: it does not apply to --model {kind}")
+    if kind == "beam":
+        return SensorModel(kind="beam", **hit_shape_fields(hit_shape or "normal"))
+    return SensorModel(kind=kind) if sigma is None else SensorModel(kind=kind, sigma=sigma)
+
+
+def experiment_model(name: str, hit_shape: str | None):
+    """The experiment's --model and --hit-shape as a SensorModel (None: 'paper', the paper's PCSM)."""
     if name == "paper":
+        if hit_shape is not None:
+            raise UserError("--hit-shape is a beam model option: it does not apply to --model paper")
         return None
-    return SensorModel(kind="beam", **hit_shape_fields(hit_shape or "normal")) if name == "beam" else SensorModel(kind=name)
+    return sensor_model_arg(name, hit_shape)
 
 
 def cmd_bench(args) -> int:

@@ -77,11 +77,15 @@ def test_moving_one_scan_retraces_exactly_its_rays(cave, shape):
     assert m.update(values_of(nudged, keys)).rays_retraced == 0
 
 
-def test_growing_grid_keeps_rays_and_retraces_clipped_scans(cave):
+@pytest.mark.parametrize("shape", ["normal", "chord"])
+def test_growing_grid_keeps_rays_and_retraces_clipped_scans(cave, shape):
+    """With the chord shape a ray is clipped when its overshoot, not only its reading, leaves the grid."""
+    from slam_ogm.models import SensorModel, hit_shape_fields
+
     keys = [X(i) for i in range(cave.n_scans)]
     half = cave.n_scans // 2
     # first half only, then everything, then everything shifted far away: the grid grows twice
-    m = mapper_for(cave, range(half))
+    m = mapper_for(cave, range(half), model=SensorModel("beam", sigma0=0.3, sigma1=0.05, **hit_shape_fields(shape)))
     m.update(values_of(cave.poses[:half], keys[:half]))
     for i in range(half, cave.n_scans):
         m.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles, max_range=cave.max_range)

@@ -26,7 +26,7 @@ def returns_box(graph: RayGraph, *, quantile: float = CROP_QUANTILE, margin: flo
     Fig. 4 shows the part the returns describe, not the rays' far ends.
     """
     grid = graph.grid
-    last = graph.last_cells[graph.hit]
+    last = graph.ray_cells[graph.free_ends()[graph.hit]]  # the readings' cells
     if last.size == 0:
         return slice(0, grid.ny), slice(0, grid.nx)
     iy, ix = np.divmod(last, grid.nx)

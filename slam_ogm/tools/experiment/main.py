@@ -165,7 +165,8 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                 ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed, model=model)
                 ds_model = calibrate_model(ds.scans, ds_config, ds.graph.grid).model
                 ds_config.model = ds_model
-                ds.graph = build_graph(ds.scans, ds_config, ds.graph.grid)  # as the fitted model wants it traced
+                if ds_model.overshoot() != ds.graph.overshoot:  # traced as the fitted model wants it
+                    ds.graph = build_graph(ds.scans, ds_config, ds.graph.grid)
                 ds.notes.append(f"beam model ({ds_model.hit_shape} hit shape) calibrated on this dataset: " + ", ".join(
                     f"{k} {v:.4g}" for k, v in ds_model.beam_params().items()))
             description = _describe(ds, ds.resolution or resolution)
