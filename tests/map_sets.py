@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from slam_ogm import atomic, mapio
@@ -115,6 +116,15 @@ def signal_at_step(k: int, signum: int):
     finally:
         for module, name, real in saved:
             setattr(module, name, real)
+
+
+@pytest.fixture
+def python_sigint():
+    """Python's own SIGINT handler, as a terminal's job has it: a job started in the background by a
+    non-interactive shell (nohup ... &) inherits SIGINT ignored, and Python then installs none."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 def signal_sweep(folder: Path, signum: int) -> Counter:

@@ -12,10 +12,10 @@ import pytest
 from slam_ogm import atomic, mapio
 from slam_ogm.errors import UserError
 from slam_ogm.tools import cli
-from tests.map_sets import leftovers, race_two_writers, save, set_state, signal_sweep
+from tests.map_sets import leftovers, python_sigint, race_two_writers, save, set_state, signal_sweep  # noqa: F401
 
 @pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
-def test_a_signal_at_any_step_of_a_save_leaves_the_old_set_or_the_new_one(tmp_path, signame):
+def test_a_signal_at_any_step_of_a_save_leaves_the_old_set_or_the_new_one(tmp_path, signame, python_sigint):
     previous = cli._handle_termination()  # SIGTERM raises Terminated, as in the CLI
     try:
         outcomes = signal_sweep(tmp_path, getattr(signal, signame))

@@ -214,7 +214,7 @@ def test_time_limit_stops_the_chain_and_times_the_burn_in():
     result = solve(graph, SOFT_PCSM, MHOptions(seed=0, trace_every=5),
                    Stop(max_iters=10**9, max_seconds=0.2, converge_tol=0.0))
     wall = result.trace[:, 1]  # the budget is wall-clock time
-    assert 0.2 <= wall[-1] < 2.0
+    assert 0.2 <= wall[-1] + 1e-3 < 2.0  # the row is stamped just before the stop rule reads the clock
     assert result.info["burn_in_sweeps"] > 0 and result.marginals is not None
     # burn-in ended at the first sweep boundary after half the time budget
     row = int(np.flatnonzero(result.trace[:, 2] == result.info["burn_in_sweeps"])[0])

@@ -11,6 +11,8 @@ import warnings
 import numpy as np
 import pytest
 
+from tests.map_sets import python_sigint  # noqa: F401
+
 from slam_ogm.tools.cli import main
 
 BEAMS = 90
@@ -142,7 +144,7 @@ def test_sigterm_is_handled_like_ctrl_c(files, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["big.log.gz"]
 
 
-def test_interrupt_during_the_final_commit_keeps_the_complete_map(files, tmp_path, monkeypatch, capsys):
+def test_interrupt_during_the_final_commit_keeps_the_complete_map(files, tmp_path, monkeypatch, capsys, python_sigint):
     """SIGINT held while the map is published, delivered after: exit 0, not 'interrupted'."""
     real = os.replace
     calls = []
