@@ -24,8 +24,9 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import UserError
-from .models import (BEAM, GSM, PCSM, P_B_HIT, P_B_LAMBDA, P_B_MAX, P_B_MISS_FREE, P_B_MISS_OCC, P_B_OFFSET, P_B_PASS, P_B_RANDD,
-                     P_B_SHORT, P_B_CELL2, P_B_CHORD, P_B_CHORD_MIN, P_B_FLOOR2, P_B_HALF_DIAG, P_B_SHAPE, P_B_SIGMA0, P_B_SIGMA1, P_B_SIGMA_ZMAX, P_B_ZMAX, P_GSM_FREE, P_HIT_FREE, P_HIT_LAST,
+from .models import (BEAM, GSM, PCSM, P_B_CELL2, P_B_CHORD, P_B_CHORD_MIN, P_B_FLOOR2, P_B_HALF_DIAG, P_B_HIT,
+                     P_B_LAMBDA, P_B_MAX, P_B_MISS_FREE, P_B_MISS_OCC, P_B_OFFSET, P_B_PASS, P_B_RANDD, P_B_SHAPE,
+                     P_B_SHORT, P_B_SIGMA0, P_B_SIGMA1, P_B_SIGMA_ZMAX, P_B_ZMAX, P_GSM_FREE, P_HIT_FREE, P_HIT_LAST,
                      P_INV2VAR, P_KIND, P_LOGNORM, P_MISS_FREE, P_OTHER)
 
 
