@@ -60,7 +60,7 @@ class RayArgs(NamedTuple):
     ray_dist: np.ndarray
     dist_scale: float
     ray_chord: np.ndarray
-    table: np.ndarray       # (E,) float32 every edge's g_f(m), stored (`energy_tables`), or empty: computed
+    table: np.ndarray       # (E,) float32 every edge's g_f(m), stored (`graph_args`), or empty: computed
     table_free: np.ndarray  # (F,) float32 every ray's A_f, beside it
 
 

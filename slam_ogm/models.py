@@ -59,6 +59,7 @@ import numpy as np
 
 from . import limits
 from .errors import UserError
+from .raytrace import chord_scale_for
 
 PCSM = 0
 GSM = 1
@@ -210,7 +211,7 @@ def _beam_params(model: SensorModel, max_range: float, resolution: float, p: np.
         raise UserError("beam model needs sigma0 > 0, sigma1 > 0 or cell_sigma > 0 (and hit_scale > 0 for the first two)")
     p[P_B_SHAPE] = 1.0 if chord else 0.0
     p[P_B_FLOOR2] = (HIT_FLOOR * res) ** 2
-    p[P_B_CHORD] = res * np.sqrt(2.0) / 255.0  # raytrace.chord_scale_for
+    p[P_B_CHORD] = chord_scale_for(res)  # metres per unit of the graph's ray_chord
     p[P_B_CHORD_MIN] = CHORD_MIN * res
     p[P_B_HALF_DIAG] = 0.5 * np.sqrt(2.0) * res
     p[P_B_SIGMA1] = model.hit_scale * model.sigma1

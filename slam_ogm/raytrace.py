@@ -464,7 +464,8 @@ def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np
     scan_first = np.zeros(valid.shape[0], dtype=np.int64)
     np.cumsum(np.count_nonzero(valid, axis=1)[:-1], out=scan_first[1:])
     _plan_rays(scans.poses, scans.angles, ranges, valid, float(scans.max_range), float(reach),
-               float(overshoot[0]), float(overshoot[1]), ox, oy, grid.resolution, grid.nx, grid.ny, scan_first, seg, counts, hit, ray_range, ray_scan)
+               float(overshoot[0]), float(overshoot[1]), ox, oy, grid.resolution, grid.nx, grid.ny, scan_first, seg,
+               counts, hit, ray_range, ray_scan)
     return seg, counts, hit, ray_range, ray_scan
 
 

@@ -88,6 +88,11 @@ class OnlineMap:
     result: Result | None = field(default=None, repr=False)
 
 
+
+def _in_use(buffer: str) -> property:
+    """The first n_scans slots of the per-slot array `buffer`, as a view (writes go through)."""
+    return property(lambda self: getattr(self, buffer)[:self.n_scans])
+
 class OnlineMapper:
     """A map beside a user's gtsam estimate; see the module docstring.
 
@@ -204,21 +209,10 @@ class OnlineMapper:
         self._variable_of.append(self._variables.setdefault(key, len(self._variables)))
 
     # views of the per-slot arrays in use (writes go through to the buffers)
-    @property
-    def _relative(self) -> np.ndarray:
-        return self._relative_buf[:self.n_scans]
-
-    @property
-    def _traced_pose(self) -> np.ndarray:
-        return self._traced_buf[:self.n_scans]
-
-    @property
-    def _reach(self) -> np.ndarray:
-        return self._reach_buf[:self.n_scans]
-
-    @property
-    def _clipped(self) -> np.ndarray:
-        return self._clipped_buf[:self.n_scans]
+    _relative = _in_use("_relative_buf")
+    _traced_pose = _in_use("_traced_buf")
+    _reach = _in_use("_reach_buf")
+    _clipped = _in_use("_clipped_buf")
 
     # ------------------------------------------------------------------------------------------
     # Following the estimate

@@ -3,8 +3,8 @@
 Each ray lowers the log-odds of the cells it passes through by `l_free` and, if it
 has a return, raises the cell of its reading by `l_occ`; the sum is clamped after every
 update, as OctoMap does, so that a cell can change its mind. The cell of the reading is a
-hit ray's last one, unless the graph was traced past the readings (for the beam model):
-then it is the last whose chord starts before the reading, and the cells after it are left alone.
+hit ray's last one, unless the graph was traced past the readings (the beam model's chord shape):
+then it is the one `RayGraph.free_ends` names, and the cells after it are left alone.
 """
 
 from __future__ import annotations

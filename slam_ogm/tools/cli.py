@@ -152,7 +152,9 @@ def add_min_chord_arg(p):
 
 
 def add_hit_shape_arg(p):
-    p.add_argument("--hit-shape", choices=("normal", "chord"), default=None,
+    from ..models import HIT_SHAPES
+
+    p.add_argument("--hit-shape", choices=HIT_SHAPES, default=None,
                    help="beam model's hit term: normal (about the middle of the cell, rays end at their reading; "
                    "default, the best floor-plan F1) or chord (the cell's own chord blurred by the sensor's noise, "
                    "rays traced 3 sigma past their reading; predicts new scans of real logs best)")
