@@ -92,7 +92,7 @@ def graph_args(graph, model, *, tables: bool | None = None) -> RayArgs:
         cache.clear()  # one model's tables at a time: a graph is solved under one model
         table = np.empty(graph.n_edges, dtype=np.float32)
         free = np.empty(graph.n_rays, dtype=np.float32)
-        _fill_tables(ga, table, free)
+        _fill_tables(ga, max_ray_length(graph.ray_ptr), table, free)
         cache[key] = (table, free)
     return ga._replace(table=cache[key][0], table_free=cache[key][1])
 
@@ -224,8 +224,8 @@ def first_hit_energy(ga, f, m):
 def constant_prefix(params, hit, z, ray_dist, start, n, dist_scale, g):
     """Fill g[0:m0] for the leading cells whose theta is a constant of the ray, and return m0.
 
-    Most of a ray's cells lie far before its end, where theta_first_hit is one constant (PCSM's
-    e_other, BEAM's pass or miss-occupied energy). This loop is `theta_first_hit`'s own tests on
+    Most of a ray's cells lie far before its end, where the beam model's theta_first_hit is one
+    constant (its pass or miss-occupied energy). This loop is `theta_first_hit`'s own tests on
     local scalars (g and params are both float64 arrays, so numba must otherwise reload params
     and re-dispatch on the kind at every cell): the values are bit for bit the same.
     """
@@ -253,19 +253,13 @@ def constant_prefix(params, hit, z, ray_dist, start, n, dist_scale, g):
                 return m
             g[m] = value
         return n
-    if kind == GSM:
-        return 0
-    m0 = n - 1 if hit else n
-    value = params[P_OTHER]
-    for m in range(max(m0, 0)):
-        g[m] = value
-    return max(m0, 0)
+    return 0  # GSM: no constant stretch (PCSM is all constants: `_pcsm_energies`)
 
 
 @njit(cache=True, inline="always")
 def ray_energies(ga, f, g):
-    """Fill g[0:n] with the energy of "first occupied cell is the m-th" and return A_f (all free):
-    from the stored tables where `graph_args` made them, else computed."""
+    """Fill g[0:n] (float64) with the energy of "first occupied cell is the m-th" and return A_f (all
+    free): from the stored tables where `graph_args` made them, else computed."""
     if ga.table.shape[0] > 0:
         start = ga.ray_ptr[f]
         for m in range(ga.ray_ptr[f + 1] - start):
@@ -274,30 +268,58 @@ def ray_energies(ga, f, g):
     return computed_energies(ga, f, g)
 
 
-@njit(cache=True, parallel=True)
-def _fill_tables(ga, table, free):
-    """Every ray's computed energies into its slice of `table` and its A_f into `free` (rays apart: the
-    same values on any thread count)."""
-    for f in prange(ga.ray_ptr.shape[0] - 1):
-        free[f] = computed_energies(ga, f, table[ga.ray_ptr[f]:ga.ray_ptr[f + 1]])
-
-
 @njit(cache=True, inline="always")
 def computed_energies(ga, f, g):
-    """`ray_energies` computed from the model (g may be float64 or float32)."""
+    """`ray_energies` computed from the model. PCSM's three constants are written here; the GSM and
+    beam model are a call, once a ray: inlined into every kernel that reads ray energies, their code
+    was compiled once per kernel, a second or more each, most of a cold first run."""
     params, ray_ptr, _, hit, ray_range, ray_dist, dist_scale, ray_chord, _, _ = ga
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
-    h = hit[f]
-    z = ray_range[f]
+    if params[P_KIND] == PCSM:
+        return _pcsm_energies(params, hit[f], n, g)
+    return model_energies(params, hit[f], ray_range[f], ray_dist, ray_chord, start, n, dist_scale, g)
+
+
+@njit(cache=True, inline="always")
+def _pcsm_energies(params, hit, n, g):
+    """PCSM's g[0:n] and A_f: e_other everywhere, a hit ray's last cell e_hit_last (theta's own patterns)."""
+    value = params[P_OTHER]
+    for m in range(n):
+        g[m] = value
+    if hit and n > 0:
+        g[n - 1] = params[P_HIT_LAST]
+    return params[P_HIT_FREE] if hit else params[P_MISS_FREE]
+
+
+@njit(cache=True, nogil=True)
+def model_energies(params, h, z, ray_dist, ray_chord, start, n, dist_scale, g):
+    """g[0:n] and A_f of a ray at edges start:start+n whose return flag is h and range z (any model).
+    The per-cell loop keeps theta inlined: a call there costs 2.5x."""
+    if params[P_KIND] == PCSM:
+        return _pcsm_energies(params, h, n, g)
     m0 = constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g)
-    if params[P_KIND] == PCSM:  # theta's own three patterns, at hand: no call in the paper's hot path
-        if m0 < n:
-            g[m0] = params[P_HIT_LAST]  # a hit ray's last cell (constant_prefix filled the others)
-        return params[P_HIT_FREE] if h else params[P_MISS_FREE]
     for m in range(m0, n):
         g[m] = theta_first_hit(params, h, z, ray_dist[start + m], ray_chord[start + m], dist_scale, n, m)
     return theta_first_hit_called(params, h, z, ray_dist[start], ray_chord[start], dist_scale, n, n)
+
+
+_TABLE_BLOCK = 4096  # rays a thread fills between two looks at the work queue
+
+
+@njit(cache=True, parallel=True)
+def _fill_tables(ga, max_len, table, free):
+    """Every ray's computed energies into its slice of `table` and its A_f into `free` (rays apart: the
+    same values on any thread count). Through a float64 buffer: `model_energies` then has one
+    specialisation, the solvers'."""
+    n_rays = ga.ray_ptr.shape[0] - 1
+    for b in prange((n_rays + _TABLE_BLOCK - 1) // _TABLE_BLOCK):
+        g = np.empty(max_len)
+        for f in range(b * _TABLE_BLOCK, min(n_rays, (b + 1) * _TABLE_BLOCK)):
+            start = ga.ray_ptr[f]
+            free[f] = computed_energies(ga, f, g)
+            for m in range(ga.ray_ptr[f + 1] - start):
+                table[start + m] = g[m]
 
 
 @njit(cache=True, inline="always")

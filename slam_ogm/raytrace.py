@@ -347,7 +347,9 @@ def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, chord_inv, min_chord, 
     return w + 1 - start, (w - at_keep if at_keep >= 0 else 0)
 
 
-@njit(cache=True, inline="always")
+# A called function, not inlined into the two kernels below: the walk is then compiled once, not once
+# in each (a second and more of the first run after an install); a call per block costs nothing.
+@njit(cache=True, nogil=True)
 def _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept, past):
     """Rays blocks[b]:blocks[b+1] walk one after another from their block's first slot, each writing
     right after the cells its predecessor kept (crossings shorter than min_chord are dropped, so a
@@ -376,8 +378,8 @@ def _fill_rays(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_chord, ce
 def _fill_rays_parallel(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept,
                         past, block_kept):
     """`_fill_rays` on every core: the blocks' slots are disjoint, so the CSR is the same on any thread count."""
-    for b in prange(blocks.shape[0] - 1):
-        block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist,
+    for b in prange(blocks.shape[0] - 1):  # b is unsigned here: cast, or `_fill_block` compiles twice
+        block_kept[b] = _fill_block(np.int64(b), blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist,
                                     chord, kept, past)
 
 

@@ -137,11 +137,13 @@ def plan_blocks(graph) -> RayBlocks:
     widths = widths or [side]
     key = np.empty(n_rays, dtype=np.int64)
     step = max(1, n_rays // _PLAN_SAMPLE)  # the width is chosen on a sample of the rays
+    # contiguous copies: a strided view would compile `_plan` a second time (a quarter second, per install)
+    sample_boxes, sample_lengths = np.ascontiguousarray(boxes[::step]), np.ascontiguousarray(lengths[::step])
     best = None
     for width in widths:
         stride = side // width + 2
         for y_first in (0, 1):
-            cost = _plan(boxes[::step], lengths[::step], width, y_first, stride, key, False)
+            cost = _plan(sample_boxes, sample_lengths, width, y_first, stride, key, False)
             if best is None or cost < best[0]:
                 best = (cost, width, y_first, stride)
     _, width, y_first, stride = best

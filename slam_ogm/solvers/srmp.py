@@ -149,10 +149,8 @@ def _final_marginal(g, lead, d, qr):
     return min(g, lead) + d - min(lead, qr)
 
 
-# factors' ray_energies and first_hit_energy as called functions: they are inline="always", and inlined
-# at every call site theta would be compiled once per site, a second or more each, most of a cold first
-# run. The table's per-cell loop keeps theta inlined (a call there costs 2.5x).
-_ray_table = njit(cache=True, nogil=True)(ray_energies.py_func)
+# factors' first_hit_energy as a called function: it is inline="always", and inlined at every call site
+# theta would be compiled once per site.
 _first_hit = njit(cache=True, nogil=True)(first_hit_energy.py_func)
 
 
@@ -177,7 +175,7 @@ def _ray_outward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared,
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
-    a = _ray_table(ga, f, g)
+    a = ray_energies(ga, f, g)
     best = a
     s = 0.0
     for k in range(n - 1, -1, -1):
@@ -240,7 +238,7 @@ def _ray_inward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, 
     params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
-    a = _ray_table(ga, f, g)
+    a = ray_energies(ga, f, g)
     best = _FAR
     for k in range(n):
         dk = _absorb(ray_cells, start + k, r, u, share_of, remaining, absorb, shared)
@@ -441,7 +439,7 @@ def _screen_blocks(ga, max_len, x, count, first, gain, part, order, block_ptr, b
             f = order[t]
             start = ray_ptr[f]
             n = ray_ptr[f + 1] - start
-            a = _ray_table(ga, f, g)
+            a = ray_energies(ga, f, g)
             fm = n
             sm = n
             cnt = 0
