@@ -111,12 +111,20 @@ class OnlineMapper:
     transfer: carry a re-traced ray's solver state by distance along the ray instead of restarting it
         at 0. Off by default: on the cave world (SRMP, 40 % of the scans moved by a few cm) restarting
         gave lower energies and maps closer to a cold solve's (occupied F1 0.97 against 0.96).
+    calibrate: fit config's beam model to the scans of the first update at their poses then
+        (`calibrate.calibrate`, as `slam-ogm map` fits it to its log) and keep it from then on, like
+        the usable range; `calibration` holds the fit. Off by default: the model is config's as given.
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None = DEFAULT_UPDATE_ITERS,
                  update_seconds: float | None = None, tolerance: float | None = None,
-                 sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool = False):
+                 sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool = False,
+                 calibrate: bool = False):
         self.config = config if config is not None else MappingConfig(method="srmp")
+        if calibrate and self.config.model.kind != "beam":
+            raise UserError(f"calibrate fits the beam model; config's model is {self.config.model.kind}")
+        self.calibrate = bool(calibrate)
+        self.calibration = None  # calibrate.Calibration of the first update's scans, with calibrate
         res = self.config.resolution
         self.tolerance = res / 4.0 if tolerance is None else float(tolerance)
         if not (self.tolerance >= 0 and math.isfinite(self.tolerance)):
@@ -320,9 +328,16 @@ class OnlineMapper:
         return self._usable
 
     def _fix_usable_range(self, poses: np.ndarray) -> None:
+        """At the first update: the usable range, and the model with calibrate, from the scans so far."""
         if math.isnan(self._usable):
             scans = self._scans_at(poses, np.arange(self.n_scans))
             self._usable = self.config.usable_range_for(scans)
+            if self.calibrate:
+                from ..pipeline import calibrate_model, grid_for
+
+                config = dataclasses.replace(self.config, usable_range=self._usable)
+                self.calibration = calibrate_model(scans, config, grid_for(scans, config))
+                self.config = dataclasses.replace(self.config, model=self.calibration.model)
             a, b = self.config.model.overshoot()  # a hit ray reaches this far past its reading
             self._dist_scale = dist_scale_for(self._usable + a + b * self._usable)
 

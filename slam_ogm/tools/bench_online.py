@@ -102,9 +102,10 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
         m = mapper.map()
         t0 = time.process_time()
         graph = trace_rays(mapper.traced_scans(), m.grid, usable_range=mapper.usable_range,
-                           dist_scale=mapper.graph.dist_scale, min_chord=config.min_chord)
+                           dist_scale=mapper.graph.dist_scale, min_chord=config.min_chord,
+                           overshoot=mapper.config.model.overshoot())
         trace_cpu = time.process_time() - t0
-        cold = run_solver(graph, config)
+        cold = run_solver(graph, mapper.config)  # the mapper's config: its model, calibrated at the first update
         cold_cpu = time.process_time() - t0
         reached = np.flatnonzero(cold.trace[:, 3] <= row["energy"])
         cold_to_energy = (trace_cpu + float(cold.trace[reached[0], 0])) if reached.size else None
@@ -147,8 +148,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
     # the offline map from the same final poses, on the same grid, same method and budget
     mapped = ~run.held_out.is_held
     graph = trace_rays(scans.with_poses(run.poses).subset(mapped), final.grid, usable_range=run.mapper.usable_range,
-                       min_chord=config.min_chord)
-    offline = run_solver(graph, config)
+                       min_chord=config.min_chord, overshoot=run.mapper.config.model.overshoot())
+    offline = run_solver(graph, run.mapper.config)
     out = {"scans": scans.n_scans, "method": method, "budget_seconds": budget, "resolution": resolution,
            "update_every_key_scans": update_every, "updates": len(run.updates),
            "update_cpu_median": float(np.median(cpu)) if cpu else None,

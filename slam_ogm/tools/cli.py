@@ -171,18 +171,22 @@ def _method_converge_defaults() -> str:
     return ", ".join(parts + [f"{common[0]:g} over {common[1]} (the others)"])
 
 
-def add_solver_args(p, *, default_method=DEFAULT_METHOD):
-    p.add_argument("--method", choices=available_methods(), default=default_method,
-                   help=f"inference method (default {default_method})")
+def add_model_args(p):
     p.add_argument("--model", choices=("beam", "pcsm", "gsm"), default="beam",
                    help="forward sensor model: beam (a mixture fitted to the log, see 'calibrate'; default), "
                    "pcsm (piecewise constant, paper eq. 26) or gsm (Gaussian, eq. 25)")
     p.add_argument("--model-params", type=Path, metavar="FILE",
                    help="beam model parameters from 'slam-ogm calibrate' (default: calibrate on the log first)")
     add_hit_shape_arg(p)
+    p.add_argument("--sigma", type=_SIGMA, default=0.05, help="GSM range noise in metres (default 0.05)")
+
+
+def add_solver_args(p, *, default_method=DEFAULT_METHOD):
+    p.add_argument("--method", choices=available_methods(), default=default_method,
+                   help=f"inference method (default {default_method})")
+    add_model_args(p)
     p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size in metres (default 0.05)")
     add_min_chord_arg(p)
-    p.add_argument("--sigma", type=_SIGMA, default=0.05, help="GSM range noise in metres (default 0.05)")
     p.add_argument("--usable-range", type=_RANGE,
                    help="trace free space this far for no-return beams; farther hits count as no return "
                    "(default: 1.25 x the range of 99.9 %% of the hits, at most the max range)")
@@ -318,11 +322,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="end to end: estimate poses (kiss-icp + gtsam), then map",
                        description="Estimate the trajectory from the scans (kiss-icp odometry with the wheel "
                        "odometry as motion prior, gtsam pose graph with loop closures), build the forward-model "
-                       "map and the ISM map, and score poses and maps against the reference where there is one.")
+                       "map and the ISM map, and score poses and maps against the reference where there is one. "
+                       "The beam model is calibrated on the scans at their estimated poses first (online: on the "
+                       "scans of the first map update), as 'map' calibrates on its log.")
     p.add_argument("log", nargs="?", type=Path, help="CARMEN log or ROS bag; omit to simulate --world instead")
     add_world_args(p)
     p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")
-    p.add_argument("--method", choices=available_methods(), default="dd", help="forward-model method (default dd)")
+    p.add_argument("--method", choices=available_methods(), default=DEFAULT_METHOD,
+                   help=f"forward-model method (default {DEFAULT_METHOD})")
+    add_model_args(p)
     p.add_argument("--resolution", type=_RESOLUTION, default=0.05, help="cell size (default 0.05)")
     p.add_argument("--budget", type=_CPU_SECONDS, default=30.0, help="seconds (wall clock) per map (default 30)")
     p.add_argument("--odometry", choices=("auto", "log", "synthetic"), default="auto",

@@ -31,6 +31,22 @@ def method_options(args) -> dict:
     return options
 
 
+def model_arg(args):
+    """The sensor model of --model, --hit-shape, --sigma and --model-params (a file's parameters as they are;
+    a beam model without one is calibrated on the log by the command, `maprun.calibrates`)."""
+    if args.model_params is not None and args.model != "beam":
+        raise UserError(f"--model-params holds beam model parameters: it does not apply to --model {args.model}")
+    if args.model_params is None:
+        return sensor_model_arg(args.model, args.hit_shape, sigma=args.sigma)
+    from ..calibrate import read_model_params
+
+    model = read_model_params(args.model_params)
+    if args.hit_shape is not None and args.hit_shape != model.hit_shape:
+        raise UserError(f"--hit-shape {args.hit_shape}: {args.model_params} was calibrated for the "
+                        f"{model.hit_shape} shape; calibrate again with --hit-shape {args.hit_shape}")
+    return model
+
+
 def mapping_config(args):
     """The MappingConfig of a `map`-like command, checked before any data is read."""
     from ..config import MappingConfig
@@ -39,17 +55,7 @@ def mapping_config(args):
     if args.gap is not None and not get_method(args.method).bounded:
         raise UserError(f"--gap does not apply to method {args.method}: it has no lower bound "
                         f"(methods with one: {', '.join(bounded_methods())})")
-    if args.model_params is not None and args.model != "beam":
-        raise UserError(f"--model-params holds beam model parameters: it does not apply to --model {args.model}")
-    if args.model_params is not None:
-        from ..calibrate import read_model_params
-
-        model = read_model_params(args.model_params)
-        if args.hit_shape is not None and args.hit_shape != model.hit_shape:
-            raise UserError(f"--hit-shape {args.hit_shape}: {args.model_params} was calibrated for the "
-                            f"{model.hit_shape} shape; calibrate again with --hit-shape {args.hit_shape}")
-    else:
-        model = sensor_model_arg(args.model, args.hit_shape, sigma=args.sigma)
+    model = model_arg(args)
     config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
                            max_cells=args.max_cells, min_chord=args.min_chord, method=args.method,
                            model=model, max_iters=args.iters,
@@ -172,7 +178,7 @@ def cmd_map(args) -> int:
     from ..atomic import deferred_signals
     from ..mapio import grid_from_yaml
     from ..pipeline import build_graph, grid_for
-    from .maprun import solve
+    from .maprun import calibrates, describe_model, run_calibration, solve
     from ..maprecord import map_record
 
     config = mapping_config(args)
@@ -186,7 +192,7 @@ def cmd_map(args) -> int:
         print(f"holding out every {args.hold_out}th scan: mapping {scans.n_scans}, {held.n_scans} held out "
               f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
     grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
-    if config.model.kind == "beam" and args.model_params is None and config.method != "ism":
+    if calibrates(config) and args.model_params is None:
         config.model = run_calibration(scans, config, grid).model
         print("calibrated the beam model on this log: " + describe_model(config.model))
     graph = build_graph(scans, config, grid)
@@ -215,23 +221,11 @@ def cmd_map(args) -> int:
     return 0
 
 
-def describe_model(model) -> str:
-    return ", ".join(f"{k} {v:.4g}" for k, v in model.beam_params().items())
-
-
-def run_calibration(scans, config, grid, *, rounds: int = 2):
-    from tqdm import tqdm
-
-    from ..pipeline import calibrate_model
-
-    with tqdm(total=rounds, desc="calibrating", unit="round", leave=False, delay=1.0) as bar:
-        return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, row: bar.update(1))
-
-
 def cmd_calibrate(args) -> int:
     from ..atomic import write_json
     from ..config import MappingConfig
     from ..pipeline import grid_for
+    from .maprun import describe_model, run_calibration
 
     scans = load_scans(args)
     config = MappingConfig(resolution=args.resolution, margin=args.margin, usable_range=args.usable_range,
@@ -299,6 +293,7 @@ def cmd_run(args) -> int:
 
     if args.hold_out and not args.online:
         raise UserError("--hold-out applies to 'run --online' (use 'slam-ogm map --hold-out K' for one map)")
+    model = model_arg(args)  # bad model options fail here, before the log is read
     truth_world = None
     odometry, mount = args.odometry, (0.0, 0.0, 0.0)
     if args.log is None:
@@ -327,14 +322,16 @@ def cmd_run(args) -> int:
             updates.append(snapshot(m.grid, m.labels, m.marginals, m.observed, n_scans=row["scans"]))
 
         online = online_scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution,
-                                    budget=args.budget, seed=args.seed, odometry=odometry,
+                                    budget=args.budget, seed=args.seed, odometry=odometry, model=model,
+                                    calibrate=args.model_params is None,
                                     update_every=args.update_every, hold_out=args.hold_out or 0,
                                     on_update=keep if args.out_bag else None)
         if args.out_bag is not None:
             write_map_bag_arg(args.out_bag, updates, scans, mount, trajectory=online.poses)
         return 0
     result = scan_to_map(scans, out=args.out, method=args.method, resolution=args.resolution, budget=args.budget,
-                         seed=args.seed, odometry=odometry, truth_world=truth_world)
+                         seed=args.seed, odometry=odometry, truth_world=truth_world, model=model,
+                         calibrate=args.model_params is None)
     if args.out_bag is not None:
         write_map_bag_arg(args.out_bag, result.map_arrays[f"{args.method}_estimated"], scans, mount,
                           trajectory=result.poses)

@@ -71,3 +71,22 @@ def map_once(graph: RayGraph, config: MappingConfig, prefix: Path | str | None, 
 def panel_title(run: MapRun) -> str:
     f1 = run.row.get("f1")
     return f"{run.label}  F1 {f1:.3f}" if f1 is not None else run.label
+
+
+def describe_model(model) -> str:
+    return ", ".join(f"{k} {v:.4g}" for k, v in model.beam_params().items())
+
+
+def run_calibration(scans, config: MappingConfig, grid, *, rounds: int = 2, progress: bool = True):
+    """`pipeline.calibrate_model` with a progress bar (after a second)."""
+    from tqdm import tqdm
+
+    from ..pipeline import calibrate_model
+
+    with tqdm(total=rounds, desc="calibrating", unit="round", leave=False, delay=1.0, disable=not progress) as bar:
+        return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, row: bar.update(1))
+
+
+def calibrates(config: MappingConfig) -> bool:
+    """Whether a run of `config` fits its model to the log first: a beam model for a forward-model method."""
+    return config.model.kind == "beam" and config.method != "ism"

@@ -35,10 +35,13 @@ if TYPE_CHECKING:
 from ..atomic import atomic_output, ensure_dir, write_json
 from ..config import MappingConfig
 from ..mapio import grey_image, save_map
+from ..models import SensorModel
 from ..online import OnlineMapper
 from ..online.splice import grid_offset
 from ..scans import LaserScans
 from ..se2 import se2_between
+from ..solvers import DEFAULT_METHOD
+from .maprun import calibrates, describe_model
 
 GIF_MAX_SIDE = 512
 
@@ -197,12 +200,16 @@ class OnlineRunResult:
     held_out: HeldOut
 
 
-def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution: float = 0.05,
+def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, resolution: float = 0.05,
                        budget: float = 30.0, seed: int = 0, odometry: str = "auto", update_every: int = 10,
                        update_iters: int = 10, progress: bool = True, front_end: FrontEnd | None = None,
-                       hold_out: int = 0,
+                       hold_out: int = 0, model: SensorModel | None = None, calibrate: bool = True,
                        on_update: Callable[[dict, OnlineMapper, HeldOut], None] | None = None) -> OnlineRunResult:
     """Run the front end over `scans`, update an OnlineMapper every `update_every` key scans, write `out`.
+
+    model: the forward sensor model (default: the beam model); a beam model is calibrated on the scans
+    of the first update (`OnlineMapper(calibrate=True)`: what an online run has by then) unless
+    calibrate is False.
 
     hold_out K > 0: every K-th scan goes through the front end but not into the map, and every
     update's row scores the map on them ("held_out": held-out scan prediction).
@@ -216,8 +223,10 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
     out = ensure_dir(Path(out))
     print(f"{scans.name}: {scans.n_scans} scans; online: map updated every {update_every} key scans")
     front_end = front_end or incremental_front_end(scans, seed, odometry=odometry)
-    config = MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed)
-    mapper = OnlineMapper(config, update_iters=update_iters, update_seconds=budget / 10.0)
+    config = MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed,
+                           model=model if model is not None else SensorModel(kind="beam"))
+    mapper = OnlineMapper(config, update_iters=update_iters, update_seconds=budget / 10.0,
+                          calibrate=calibrate and calibrates(config))
     snapshots = Snapshots(out / "online")
     held = HeldOut(scans, hold_out)
     updates: list[dict] = []
@@ -227,7 +236,11 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", reso
 
     def do_update(step: FrontEndStep, full: bool = False) -> None:
         values = step.estimate  # a read costs O(key scans): once per update
+        calibrated = mapper.calibration
         report = mapper.update(values, full=full)
+        if mapper.calibration is not None and calibrated is None:
+            tqdm.write(f"calibrated the beam model on the {report.scans} scans of the first update: "
+                       + describe_model(mapper.config.model))
         m = mapper.map()
         row = {"scans": report.scans, "key_scans": step.key_scans, "cpu_seconds": report.cpu_seconds,
                "rays_retraced": report.rays_retraced, "scans_retraced": report.scans_retraced,

@@ -19,10 +19,12 @@ from ..config import MappingConfig
 from ..atomic import atomic_output, ensure_dir, write_json
 from ..maprecord import write_config_json
 from ..metrics import format_metrics_table
-from ..pipeline import build_graph
+from ..models import SensorModel
+from ..pipeline import build_graph, grid_for
 from ..plots import map_image, plot_map_rows
 from ..scans import LaserScans
-from .maprun import map_once
+from ..solvers import DEFAULT_METHOD
+from .maprun import calibrates, describe_model, map_once, run_calibration
 
 
 @dataclass
@@ -36,10 +38,14 @@ class ScanToMapResult:
     map_arrays: dict = field(default_factory=dict)
 
 
-def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution: float = 0.05,
+def scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, resolution: float = 0.05,
                 budget: float = 30.0, seed: int = 0, odometry: str = "auto", truth_world=None,
-                progress: bool = True) -> ScanToMapResult:
-    """Estimate the trajectory of `scans`, map with `method` and the ISM, write everything to `out`."""
+                progress: bool = True, model: SensorModel | None = None, calibrate: bool = True) -> ScanToMapResult:
+    """Estimate the trajectory of `scans`, map with `method` and the ISM, write everything to `out`.
+
+    model: the forward sensor model (default: the beam model); a beam model is first calibrated on the
+    scans at their estimated poses (what a user without the reference has), unless calibrate is False,
+    and both maps, estimated and reference poses, use that one model."""
     from ..datasets.trajectory import write_trajectory
     from ..poses.estimate import evaluate_on_log
 
@@ -56,13 +62,17 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = "dd", resolution:
                    "rpe_estimate_rad": ev.rpe_estimate[1], "loop_closures": ev.n_loop_closures,
                    "loop_closures_rejected": ev.n_loop_rejected, "seconds": ev.timings.get("total")}
 
-    config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed)
+    config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed, method=method,
+                           model=model if model is not None else SensorModel(kind="beam"))
+    reference_scans = scans.with_poses(reference)
+    grid = grid_for(reference_scans, config)  # one grid for every map, so they compare cell by cell
+    if calibrate and calibrates(config):
+        config.model = run_calibration(scans.with_poses(est), config, grid, progress=progress).model
+        print("calibrated the beam model on the scans at their estimated poses: " + describe_model(config.model))
     write_config_json(out, {"command": "run", "scans": scans.name, "n_scans": scans.n_scans, "method": method,
                             "resolution_m": resolution, "budget_seconds": budget, "seed": seed,
                             "odometry": odometry, "truth": getattr(truth_world, "name", None)},
                       {m: dataclasses.replace(config, method=m) for m in dict.fromkeys(("ism", method))})
-    reference_scans = scans.with_poses(reference)
-    grid = build_graph(reference_scans, config).grid  # one grid for every map, so they compare cell by cell
     maps: dict[str, dict] = {}
     map_arrays: dict[str, tuple] = {}
     panels = []

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gtsam
 import numpy as np
 import pytest
@@ -250,3 +252,24 @@ def test_a_full_update_is_the_offline_map_of_the_spliced_graph(cave):
     assert_same_graph(m.graph, scratch(cave, moved, m))
     offline = run_solver(scratch(cave, moved, m), MappingConfig(method="srmp", resolution=0.2, max_iters=15))
     assert np.array_equal(m.map().labels, offline.labels) and m.map().energy == offline.energy
+
+
+def test_calibrate_fits_the_beam_model_to_the_first_updates_scans_and_keeps_it(cave):
+    from slam_ogm.calibrate import calibrate
+    from slam_ogm.models import SensorModel
+    from slam_ogm.pipeline import grid_for
+
+    keys = [X(i) for i in range(cave.n_scans)]
+    first = mapper_for(cave, method="bp-max", model=SensorModel(kind="beam"), calibrate=True, max_iters=3)
+    first.update(values_of(cave.poses, keys))
+    # the fit of calibrate() itself on the same scans and settings
+    config = dataclasses.replace(first.config, usable_range=first.usable_range)
+    expected = calibrate(cave, grid_for(cave, config), usable_range=first.usable_range, min_chord=config.min_chord,
+                         seed=config.seed, model=SensorModel(kind="beam")).model
+    assert first.calibration is not None and first.config.model == expected != SensorModel(kind="beam")
+    moved = cave.poses.copy()
+    moved[:, 0] += 0.3
+    first.update(values_of(moved, keys))
+    assert first.config.model == expected  # fixed from the first update on, like the usable range
+    with pytest.raises(UserError, match="calibrate fits the beam model"):
+        mapper_for(cave, calibrate=True)

@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 
+from slam_ogm.models import SensorModel
 from slam_ogm.tools.cli import main
 
 
@@ -167,6 +168,24 @@ def test_run_end_to_end_on_a_short_simulation(tmp_path, capsys):
 
     record = load_map_record(out / "dd_estimated.yaml")
     assert record.config.method == "dd" and record.config.max_seconds == 1.0
+    # the beam model, fitted to the scans at their estimated poses, as 'map' fits it to its log
+    assert "calibrated the beam model on the scans at their estimated poses" in stdout
+    assert record.config.model.kind == "beam" and record.config.model != SensorModel(kind="beam")
+    assert load_map_record(out / "dd_reference.yaml").config.model == record.config.model
+
+
+@pytest.mark.slow
+def test_run_with_another_model_maps_with_it_as_given(tmp_path, capsys):
+    out = tmp_path / "run"
+    code, stdout, err = run(["run", "--world", "cave", "--sim-seconds", "8", "--model", "pcsm", "--resolution", "0.1",
+                             "--budget", "0.5", "--out", str(out)], capsys)
+    assert code == 0, err
+    assert "calibrated" not in stdout
+    from slam_ogm.maprecord import load_map_record
+    from slam_ogm.solvers import DEFAULT_METHOD
+
+    record = load_map_record(out / f"{DEFAULT_METHOD}_estimated.yaml")  # the default method, as for 'map'
+    assert record.config.model == SensorModel()
 
 
 @pytest.mark.slow

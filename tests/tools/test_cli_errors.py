@@ -82,6 +82,8 @@ CASES = {
     "simulate seconds inf": (["simulate", "--seconds", "inf"], "--seconds must be positive, at most 100000 s"),
     "noise -1": (["simulate", "--noise", "-1"], "--noise must be 0 to 100 m, got -1"),
     "run sim-seconds 0": (["run", "--sim-seconds", "0"], "--sim-seconds must be positive"),
+    "run model-params pcsm": (["run", "{log}", "--model", "pcsm", "--model-params", "{grid}"],
+                              "--model-params holds beam model parameters: it does not apply to --model pcsm"),
     "demo budget 0": (["demo", "--budget", "0"], "--budget must be positive"),
     "bench repeats 0": (["bench", "--repeats", "0"], "--repeats must be positive, got 0"),
     "unknown command": (["nonsense"], "slam-ogm: error: command must be one of simulate, map"),
