@@ -379,8 +379,8 @@ def _fill_rays_parallel(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_
                         past, block_kept):
     """`_fill_rays` on every core: the blocks' slots are disjoint, so the CSR is the same on any thread count."""
     for b in prange(blocks.shape[0] - 1):  # b is unsigned here: cast, or `_fill_block` compiles twice
-        block_kept[b] = _fill_block(np.int64(b), blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist,
-                                    chord, kept, past)
+        block_kept[b] = _fill_block(np.int64(b), blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord,
+                                    cells, dist, chord, kept, past)
 
 
 @njit(cache=True)
