@@ -48,6 +48,7 @@ from .splice import RayTable, match_rays, shift_cell_values, shift_cells, splice
 EDGE_STATE_KEYS = ("reparam", "multipliers", "messages")  # per-edge solver state (Result.state)
 SIGNATURE_KEYS = ("n_rays", "n_edges", "edge_crc")
 DEFAULT_UPDATE_ITERS = 10
+CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
 
 
 def describe_key(key: int) -> str:
@@ -111,9 +112,13 @@ class OnlineMapper:
     transfer: carry a re-traced ray's solver state by distance along the ray instead of restarting it
         at 0. Off by default: on the cave world (SRMP, 40 % of the scans moved by a few cm) restarting
         gave lower energies and maps closer to a cold solve's (occupied F1 0.97 against 0.96).
-    calibrate: fit config's beam model to the scans of the first update at their poses then
-        (`calibrate.calibrate`, as `slam-ogm map` fits it to its log) and keep it from then on, like
-        the usable range; `calibration` holds the fit. Off by default: the model is config's as given.
+    calibrate: fit config's beam model to the scans at their current poses (`calibrate.calibrate`,
+        as `slam-ogm map` fits it to its log): at the first update, and again whenever the scans have
+        grown CALIBRATE_GROWTH-fold since the last fit (10, 100, 1000 scans...), so that a model fitted
+        to a run's first few scans does not stay. `calibration` holds the last fit. A new fit changes
+        the energies, not the graph (warm starts carry over), unless it moves how far hit rays are
+        traced past their readings (the chord shape): then every scan is re-traced. Off by default:
+        the model is config's as given.
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None = DEFAULT_UPDATE_ITERS,
@@ -124,7 +129,8 @@ class OnlineMapper:
         if calibrate and self.config.model.kind != "beam":
             raise UserError(f"calibrate fits the beam model; config's model is {self.config.model.kind}")
         self.calibrate = bool(calibrate)
-        self.calibration = None  # calibrate.Calibration of the first update's scans, with calibrate
+        self.calibration = None  # calibrate.Calibration of the last fit, with calibrate
+        self._calibrated_scans = 0  # scans the last fit saw
         res = self.config.resolution
         self.tolerance = res / 4.0 if tolerance is None else float(tolerance)
         if not (self.tolerance >= 0 and math.isfinite(self.tolerance)):
@@ -153,7 +159,6 @@ class OnlineMapper:
         self._edge_state: dict[str, np.ndarray] = {}
         self._cell_state: dict[str, np.ndarray] = {}
         self._result: Result | None = None
-        self._dist_scale = math.nan
         self._usable = math.nan  # usable range: fixed at the first update (config, or the first scans' own)
         self.history: list[UpdateReport] = []
 
@@ -275,7 +280,11 @@ class OnlineMapper:
         cpu0 = time.process_time()
         poses = self.sensor_poses(values)
         self._fix_usable_range(poses)
+        retrace_all = self.calibrate and self.n_scans >= CALIBRATE_GROWTH * self._calibrated_scans and \
+            self._fit_model(poses)
         moved = self.moved(poses, 0.0 if full else None)
+        if retrace_all:
+            moved[:] = True
         grid, grown = self._fitted_grid(poses, moved)
         if grown:
             moved |= self._clipped  # rays cut at the old edge reach further now
@@ -328,18 +337,28 @@ class OnlineMapper:
         return self._usable
 
     def _fix_usable_range(self, poses: np.ndarray) -> None:
-        """At the first update: the usable range, and the model with calibrate, from the scans so far."""
         if math.isnan(self._usable):
             scans = self._scans_at(poses, np.arange(self.n_scans))
             self._usable = self.config.usable_range_for(scans)
-            if self.calibrate:
-                from ..pipeline import calibrate_model, grid_for
 
-                config = dataclasses.replace(self.config, usable_range=self._usable)
-                self.calibration = calibrate_model(scans, config, grid_for(scans, config))
-                self.config = dataclasses.replace(self.config, model=self.calibration.model)
-            a, b = self.config.model.overshoot()  # a hit ray reaches this far past its reading
-            self._dist_scale = dist_scale_for(self._usable + a + b * self._usable)
+    def _fit_model(self, poses: np.ndarray) -> bool:
+        """Calibrate the model on every scan at `poses`; True when hit rays must now be traced to another
+        length past their readings (then the distance scale is set anew, and every scan is re-traced)."""
+        from ..pipeline import calibrate_model, grid_for
+
+        scans = self._scans_at(poses, np.arange(self.n_scans))
+        config = dataclasses.replace(self.config, usable_range=self._usable)
+        before = self.config.model.overshoot() if self._calibrated_scans else None
+        self.calibration = calibrate_model(scans, config, grid_for(scans, config))
+        self.config = dataclasses.replace(self.config, model=self.calibration.model)
+        self._calibrated_scans = self.n_scans
+        return before is not None and self.config.model.overshoot() != before
+
+    @property
+    def _dist_scale(self) -> float:
+        """Metres per unit of the graph's ray_dist: what holds the usable range and the model's overshoot."""
+        a, b = self.config.model.overshoot()  # a hit ray reaches this far past its reading
+        return dist_scale_for(self._usable + a + b * self._usable)
 
     def _fitted_grid(self, poses: np.ndarray, moved: np.ndarray) -> tuple[GridSpec, bool]:
         """The current grid, grown (cell-aligned, with slack) if the moved scans do not fit it."""

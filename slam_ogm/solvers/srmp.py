@@ -494,7 +494,7 @@ def _flip_candidates(ga, candidates, cand_ptr, slot_ray, slot_pos, x, count, fir
             f = slot_ray[s]
             start = ray_ptr[f]
             p = slot_pos[s]
-            fm = first[f]
+            fm = np.int64(first[f])  # int64 like nf: one specialisation of `_first_hit`, not two
             nf = fm
             if turn_on:
                 if p < fm:

@@ -17,6 +17,8 @@ odometry noise when the data is there) it runs, in this process, with the same m
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -145,11 +147,15 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
         online_cpu = time.process_time() - t0 - spent[0]
     cpu = [u["cpu_seconds"] for u in run.updates if not u["final"]]
     final = run.mapper.map()
-    # the offline map from the same final poses, on the same grid, same method and budget
+    # the offline map from the same final poses, on the same grid, same method and model, for as many
+    # iterations as the online run's last solve made: a wall-clock budget stops two equal solves at
+    # different iterations on a shared machine (SRMP, beam model, intel: F1 0.94 between them)
     mapped = ~run.held_out.is_held
     graph = trace_rays(scans.with_poses(run.poses).subset(mapped), final.grid, usable_range=run.mapper.usable_range,
                        min_chord=config.min_chord, overshoot=run.mapper.config.model.overshoot())
-    offline = run_solver(graph, run.mapper.config)
+    final_iterations = int(final.result.trace[-1, 2])
+    offline = run_solver(graph, dataclasses.replace(run.mapper.config, max_iters=final_iterations,
+                                                    max_seconds=math.inf))
     out = {"scans": scans.n_scans, "method": method, "budget_seconds": budget, "resolution": resolution,
            "update_every_key_scans": update_every, "updates": len(run.updates),
            "update_cpu_median": float(np.median(cpu)) if cpu else None,
@@ -160,6 +166,7 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
            "f1_online_vs_offline_final": occupied_f1(final.labels, offline.labels, graph.observed),
            "f1_online_vs_offline_final_seen": f1_where_seen(graph, final.labels, offline.labels),
            "energy_online_final": final.energy, "energy_offline_final": offline.energy,
+           "offline_final_iterations": final_iterations,
            "solver_online_final": {k: final.result.info.get(k) for k in ("sweeps", "stopped_by")},
            "solver_offline_final": {k: offline.info.get(k) for k in ("sweeps", "stopped_by")},
            "held_out_every": hold_out or None,

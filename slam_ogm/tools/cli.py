@@ -324,7 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "odometry as motion prior, gtsam pose graph with loop closures), build the forward-model "
                        "map and the ISM map, and score poses and maps against the reference where there is one. "
                        "The beam model is calibrated on the scans at their estimated poses first (online: on the "
-                       "scans of the first map update), as 'map' calibrates on its log.")
+                       "scans of the first map update, and again as they grow tenfold), as 'map' calibrates on "
+                       "its log.")
     p.add_argument("log", nargs="?", type=Path, help="CARMEN log or ROS bag; omit to simulate --world instead")
     add_world_args(p)
     p.add_argument("--sim-seconds", type=_SIM_SECONDS, default=120.0, help="simulated time (default 120)")

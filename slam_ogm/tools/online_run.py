@@ -208,8 +208,8 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_ME
     """Run the front end over `scans`, update an OnlineMapper every `update_every` key scans, write `out`.
 
     model: the forward sensor model (default: the beam model); a beam model is calibrated on the scans
-    of the first update (`OnlineMapper(calibrate=True)`: what an online run has by then) unless
-    calibrate is False.
+    of the first update, and again as they grow tenfold (`OnlineMapper(calibrate=True)`: what an online
+    run has by then), unless calibrate is False.
 
     hold_out K > 0: every K-th scan goes through the front end but not into the map, and every
     update's row scores the map on them ("held_out": held-out scan prediction).
@@ -238,8 +238,8 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_ME
         values = step.estimate  # a read costs O(key scans): once per update
         calibrated = mapper.calibration
         report = mapper.update(values, full=full)
-        if mapper.calibration is not None and calibrated is None:
-            tqdm.write(f"calibrated the beam model on the {report.scans} scans of the first update: "
+        if mapper.calibration is not calibrated:
+            tqdm.write(f"calibrated the beam model on the {report.scans} scans so far: "
                        + describe_model(mapper.config.model))
         m = mapper.map()
         row = {"scans": report.scans, "key_scans": step.key_scans, "cpu_seconds": report.cpu_seconds,

@@ -254,22 +254,46 @@ def test_a_full_update_is_the_offline_map_of_the_spliced_graph(cave):
     assert np.array_equal(m.map().labels, offline.labels) and m.map().energy == offline.energy
 
 
-def test_calibrate_fits_the_beam_model_to_the_first_updates_scans_and_keeps_it(cave):
+@pytest.fixture(scope="module")
+def noisy_cave():
+    from slam_ogm.datasets.simulated import LaserConfig
+
+    return simulate("cave", seconds=12, seed=3, laser=LaserConfig(noise_sigma=0.03, noise_frac=0.01), progress=False)
+
+
+@pytest.mark.parametrize("shape", ["normal", "chord"])
+def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_grow(noisy_cave, shape):
     from slam_ogm.calibrate import calibrate
-    from slam_ogm.models import SensorModel
+    from slam_ogm.models import SensorModel, hit_shape_fields
+    from slam_ogm.online.mapper import CALIBRATE_GROWTH
     from slam_ogm.pipeline import grid_for
 
-    keys = [X(i) for i in range(cave.n_scans)]
-    first = mapper_for(cave, method="bp-max", model=SensorModel(kind="beam"), calibrate=True, max_iters=3)
-    first.update(values_of(cave.poses, keys))
-    # the fit of calibrate() itself on the same scans and settings
-    config = dataclasses.replace(first.config, usable_range=first.usable_range)
-    expected = calibrate(cave, grid_for(cave, config), usable_range=first.usable_range, min_chord=config.min_chord,
-                         seed=config.seed, model=SensorModel(kind="beam")).model
-    assert first.calibration is not None and first.config.model == expected != SensorModel(kind="beam")
-    moved = cave.poses.copy()
+    scans = noisy_cave
+    start = SensorModel(kind="beam", **hit_shape_fields(shape))
+    few = 10
+    assert scans.n_scans >= CALIBRATE_GROWTH * few
+    keys = [X(i) for i in range(scans.n_scans)]
+    mapper = mapper_for(scans, range(few), method="bp-max", model=start, calibrate=True, max_iters=3)
+
+    def fit_of(part, model):  # calibrate() itself on the same scans and settings
+        config = dataclasses.replace(mapper.config, usable_range=mapper.usable_range)
+        return calibrate(part, grid_for(part, config), usable_range=mapper.usable_range,
+                         min_chord=config.min_chord, seed=config.seed, model=model).model
+
+    mapper.update(values_of(scans.poses[:few], keys[:few]))
+    first = fit_of(scans.subset(np.arange(few)), start)
+    assert mapper.config.model == first != start
+    moved = scans.poses.copy()
     moved[:, 0] += 0.3
-    first.update(values_of(moved, keys))
-    assert first.config.model == expected  # fixed from the first update on, like the usable range
+    mapper.update(values_of(moved[:few], keys[:few]))
+    assert mapper.config.model == first  # too few new scans for a new fit
+    for i in range(few, scans.n_scans):
+        mapper.add_scan(keys[i], np.where(scans.valid[i], scans.ranges[i], np.nan), scans.angles,
+                        max_range=scans.max_range)
+    mapper.update(values_of(moved, keys))
+    assert mapper.config.model == fit_of(scans.with_poses(moved), first) != first
+    if shape == "chord":  # the new fit moved how far hit rays go past their readings
+        assert mapper.config.model.overshoot() != first.overshoot()
+    assert_same_graph(mapper.graph, scratch(scans, moved, mapper))  # every scan traced with the new fit
     with pytest.raises(UserError, match="calibrate fits the beam model"):
-        mapper_for(cave, calibrate=True)
+        mapper_for(scans, calibrate=True)
