@@ -48,6 +48,17 @@ from .splice import RayTable, match_rays, shift_cell_values, shift_cells, splice
 EDGE_STATE_KEYS = ("reparam", "multipliers", "messages")  # per-edge solver state (Result.state)
 SIGNATURE_KEYS = ("n_rays", "n_edges", "edge_crc")
 DEFAULT_UPDATE_ITERS = 10
+# BP's warm-started messages settle in a few sweeps. Measured with `run --online`, bp-max, the beam model,
+# an update every 10 key scans: intel (every 10th scan held out), held-out beams within one cell averaged
+# over the updates 0.7298 / 0.7282 / 0.7272 with 10 / 5 / 3 sweeps an update, for 63 / 30 / 22 CPU s of
+# updates; the simulated cave (120 s), F1 against the floor plan averaged over the updates 0.9129 / 0.9128
+# with 10 / 5 sweeps, for 20.1 / 14.4 CPU s.
+UPDATE_ITERS = {"bp-max": 5, "bp-sum": 5}
+
+
+def default_update_iters(method: str) -> int:
+    """Sweeps of a warm-started update by default: UPDATE_ITERS, else DEFAULT_UPDATE_ITERS (10; see OnlineMapper)."""
+    return UPDATE_ITERS.get(method, DEFAULT_UPDATE_ITERS)
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
 
 
@@ -99,8 +110,9 @@ class OnlineMapper:
 
     config: the mapping settings (method, model, resolution, margin, usable range, budget of
         the first solve: max_iters / max_seconds). Default: SRMP at 5 cm.
-    update_iters / update_seconds: budget of every later, warm-started solve (default 10
-        iterations, and config.max_seconds / 10 of wall-clock time). Fixed rather than by convergence: at loop
+    update_iters / update_seconds: budget of every later, warm-started solve (default
+        `default_update_iters(method)`: 5 sweeps for BP, 10 iterations for the others; and config.max_seconds / 10
+        of wall-clock time). Fixed rather than by convergence: at loop
         closures of the cave that re-trace 40-80 % of the scans, SRMP's energy falls in steps 5-17
         sweeps apart, warm or cold, and its bound after the first warm sweep is the cold one's, so
         no stall rule tried stopped at a better energy per CPU second than 10 sweeps.
@@ -121,7 +133,7 @@ class OnlineMapper:
         the model is config's as given.
     """
 
-    def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None = DEFAULT_UPDATE_ITERS,
+    def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
                  update_seconds: float | None = None, tolerance: float | None = None,
                  sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool = False,
                  calibrate: bool = False):
@@ -135,6 +147,8 @@ class OnlineMapper:
         self.tolerance = res / 4.0 if tolerance is None else float(tolerance)
         if not (self.tolerance >= 0 and math.isfinite(self.tolerance)):
             raise UserError(f"tolerance must be a non-negative number of metres, got {tolerance}")
+        if update_iters == "auto":
+            update_iters = default_update_iters(self.config.method)
         if update_iters is not None and update_iters < 1:
             raise UserError(f"update_iters must be at least 1, got {update_iters}")
         self.update_iters = update_iters

@@ -147,12 +147,13 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
         online_cpu = time.process_time() - t0 - spent[0]
     cpu = [u["cpu_seconds"] for u in run.updates if not u["final"]]
     final = run.mapper.map()
-    # the offline map from the same final poses, on the same grid, same method and model, for as many
-    # iterations as the online run's last solve made: a wall-clock budget stops two equal solves at
-    # different iterations on a shared machine (SRMP, beam model, intel: F1 0.94 between them)
+    # the offline map from the same final poses, on the same grid and distance scale (the beam model reads
+    # distances), same method and model, for as many iterations as the online run's last solve made: a
+    # wall-clock budget stops two equal solves at different iterations on a shared machine
     mapped = ~run.held_out.is_held
     graph = trace_rays(scans.with_poses(run.poses).subset(mapped), final.grid, usable_range=run.mapper.usable_range,
-                       min_chord=config.min_chord, overshoot=run.mapper.config.model.overshoot())
+                       dist_scale=run.mapper.graph.dist_scale, min_chord=config.min_chord,
+                       overshoot=run.mapper.config.model.overshoot())
     final_iterations = int(final.result.trace[-1, 2])
     offline = run_solver(graph, dataclasses.replace(run.mapper.config, max_iters=final_iterations,
                                                     max_seconds=math.inf))

@@ -202,7 +202,7 @@ class OnlineRunResult:
 
 def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, resolution: float = 0.05,
                        budget: float = 30.0, seed: int = 0, odometry: str = "auto", update_every: int = 10,
-                       update_iters: int = 10, progress: bool = True, front_end: FrontEnd | None = None,
+                       update_iters: int | None | str = "auto", progress: bool = True, front_end: FrontEnd | None = None,
                        hold_out: int = 0, model: SensorModel | None = None, calibrate: bool = True,
                        on_update: Callable[[dict, OnlineMapper, HeldOut], None] | None = None) -> OnlineRunResult:
     """Run the front end over `scans`, update an OnlineMapper every `update_every` key scans, write `out`.

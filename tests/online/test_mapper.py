@@ -297,3 +297,11 @@ def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_gro
     assert_same_graph(mapper.graph, scratch(scans, moved, mapper))  # every scan traced with the new fit
     with pytest.raises(UserError, match="calibrate fits the beam model"):
         mapper_for(scans, calibrate=True)
+
+
+def test_warm_updates_default_to_fewer_sweeps_for_bp():
+    from slam_ogm.online.mapper import DEFAULT_UPDATE_ITERS
+
+    assert OnlineMapper(MappingConfig(method="bp-max")).update_iters == 5
+    assert OnlineMapper(MappingConfig(method="srmp")).update_iters == DEFAULT_UPDATE_ITERS == 10
+    assert OnlineMapper(MappingConfig(method="bp-max"), update_iters=None).update_iters is None  # time only
