@@ -220,6 +220,22 @@ def first_hit_energy(ga, f, m):
     return theta_first_hit(ga.params, ga.hit[f], ga.ray_range[f], ga.ray_dist[e], ga.ray_chord[e], ga.dist_scale, n, m)
 
 
+# first_hit_energy as a called function, for kernels that need one ray's theta now and then: inlined
+# at every call site, theta would be compiled once per site.
+first_hit_energy_called = njit(cache=True, nogil=True)(first_hit_energy.py_func)
+
+
+@njit(cache=True, inline="always")
+def labelled_energy(ga, f, first):
+    """theta_f when its first occupied cell is the `first`-th, as `ray_energies` gives it: from the stored
+    tables where there are some (so that a sum over rays mixes no two precisions), else computed."""
+    if ga.table.shape[0] > 0:
+        start = ga.ray_ptr[f]
+        return np.float64(ga.table[start + first]) if first < ga.ray_ptr[f + 1] - start \
+            else np.float64(ga.table_free[f])
+    return first_hit_energy_called(ga, f, first)
+
+
 @njit(cache=True, inline="always")
 def constant_prefix(params, hit, z, ray_dist, start, n, dist_scale, g):
     """Fill g[0:m0] for the leading cells whose theta is a constant of the ray, and return m0.

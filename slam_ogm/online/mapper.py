@@ -54,6 +54,7 @@ DEFAULT_UPDATE_ITERS = 10
 # updates; the simulated cave (120 s), F1 against the floor plan averaged over the updates 0.9129 / 0.9128
 # with 10 / 5 sweeps, for 20.1 / 14.4 CPU s.
 UPDATE_ITERS = {"bp-max": 5, "bp-sum": 5}
+LOCAL_METHODS = ("bp-max", "bp-sum")  # the methods whose warm updates can sweep the re-traced rays alone
 
 
 def default_update_iters(method: str) -> int:
@@ -131,16 +132,20 @@ class OnlineMapper:
         the energies, not the graph (warm starts carry over), unless it moves how far hit rays are
         traced past their readings (the chord shape): then every scan is re-traced. Off by default:
         the model is config's as given.
+    local: BP's warm updates sweep only the rays re-traced since the last update (new scans, moved
+        ones); the other rays keep their messages (`bp.solve`'s init_state["active_rays"]), so an
+        update costs what changed, not the whole graph. The other methods sweep every ray.
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
                  update_seconds: float | None = None, tolerance: float | None = None,
                  sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool = False,
-                 calibrate: bool = False):
+                 calibrate: bool = False, local: bool = True):
         self.config = config if config is not None else MappingConfig(method="srmp")
         if calibrate and self.config.model.kind != "beam":
             raise UserError(f"calibrate fits the beam model; config's model is {self.config.model.kind}")
         self.calibrate = bool(calibrate)
+        self.local = bool(local)
         self.calibration = None  # calibrate.Calibration of the last fit, with calibrate
         self._calibrated_scans = 0  # scans the last fit saw
         res = self.config.resolution
@@ -317,6 +322,8 @@ class OnlineMapper:
         if self._result is not None and not full:
             config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=self.update_seconds)
         init_state = self._init_state(table.graph) if warm else None
+        if init_state is not None and self.local and self.config.method in LOCAL_METHODS:
+            init_state["active_rays"] = np.isin(table.slot, retraced_scans)  # the others keep their messages
         t_solve = time.process_time()
         result = run_solver(table.graph, config, **({"init_state": init_state} if init_state else {}))
         solve_cpu = time.process_time() - t_solve

@@ -32,8 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from ..factors import (edge_signature, first_occupied, graph_args, labels_energy, max_ray_length, ray_energies,
-                       ray_min_marginals, ray_sum_messages, warm_edge_values)
+from ..errors import UserError
+from ..factors import (edge_signature, first_occupied, graph_args, labelled_energy, labels_energy, max_ray_length,
+                       ray_energies, ray_min_marginals, ray_sum_messages, warm_edge_values)
 from .base import Callback, Options, Result, Stop, Tracer, option
 from ..parallel import cell_sums, ordered_sum, ray_blocks
 
@@ -100,33 +101,45 @@ def _bp_sequential(ga, max_len, order, soft, damping, tol, msg, beliefs):
 
 
 @njit(cache=True, parallel=True)
-def _bp_flood_factors(ga, max_len, blocks, soft, damping, tol, msg, beliefs_in, labels_in, ray_energy, block_worst,
-                      block_unsettled):
-    """Every factor's new messages from the same beliefs_in, in ray blocks on all cores; ray_energy[f]
-    receives theta_f under labels_in (the labels [beliefs_in < 0])."""
+def _bp_flood_factors(ga, max_len, blocks, active, soft, damping, tol, msg, beliefs_in, labels_in, ray_energy,
+                      block_worst, block_unsettled):
+    """Every active factor's new messages from the same beliefs_in, in ray blocks on all cores (the others'
+    are kept); ray_energy[f] receives theta_f under labels_in (the labels [beliefs_in < 0]) for every f."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     for b in prange(blocks.shape[0] - 1):
         g, d, out, prev, work = _scratch(max_len)
         worst = 0.0
         unsettled = 0
         for f in range(blocks[b], blocks[b + 1]):
-            w, u, a = _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work)
-            worst = max(worst, w)
-            unsettled += u
             start = ray_ptr[f]
             n = ray_ptr[f + 1] - start
             first = first_occupied(ray_cells, start, n, labels_in)
+            if not active[f]:
+                ray_energy[f] = labelled_energy(ga, f, first)
+                continue
+            w, u, a = _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work)
+            worst = max(worst, w)
+            unsettled += u
             ray_energy[f] = g[first] if first < n else a
         block_worst[b] = worst
         block_unsettled[b] = unsettled
+
+
+@njit(cache=True)
+def _activate_through(cell_ptr, cell_edges, ray_ptr, cells, active):
+    """active[f] = 1 for every ray f through one of `cells`."""
+    for c in cells:
+        for k in range(cell_ptr[c], cell_ptr[c + 1]):
+            active[np.searchsorted(ray_ptr, cell_edges[k], side="right") - 1] = 1
 
 
 class _Flood:
     """Flooding sweeps: all factors from the same beliefs, then each cell sums its messages.
     Buffers are allocated once per solve (none is edge-sized)."""
 
-    def __init__(self, graph, args, max_len: int, soft: bool, damping: float, tol: float):
+    def __init__(self, graph, args, max_len: int, soft: bool, damping: float, tol: float, active: np.ndarray):
         self.args, self.max_len, self.soft, self.damping, self.tol = args, max_len, soft, damping, tol
+        self.active = active
         self.ray_cells = graph.ray_cells
         self.ray_energy = np.zeros(graph.n_rays)
         self.blocks = ray_blocks(graph.ray_ptr)
@@ -136,8 +149,8 @@ class _Flood:
     def sweep(self, msg: np.ndarray, beliefs_in: np.ndarray, labels_in: np.ndarray,
               beliefs_out: np.ndarray) -> tuple[float, int, float]:
         """(largest change, unsettled messages, energy of labels_in, the labels [beliefs_in < 0])."""
-        _bp_flood_factors(self.args, self.max_len, self.blocks, self.soft, self.damping, self.tol, msg, beliefs_in,
-                          labels_in, self.ray_energy, self.block_worst, self.block_unsettled)
+        _bp_flood_factors(self.args, self.max_len, self.blocks, self.active, self.soft, self.damping, self.tol, msg,
+                          beliefs_in, labels_in, self.ray_energy, self.block_worst, self.block_unsettled)
         cell_sums(self.ray_cells, msg, beliefs_out)
         return (float(self.block_worst.max()), int(self.block_unsettled.sum()),
                 float(ordered_sum(self.ray_energy)))
@@ -169,13 +182,27 @@ class BPOptions(Options):
                               "refines; not with init_state", low=0, high=10**6)
 
 
+def _active_rays(graph, init_state: dict | None) -> np.ndarray:
+    """(F,) uint8: the factors a flooding sweep updates (init_state's "active_rays", else all)."""
+    if not init_state or init_state.get("active_rays") is None:
+        return np.ones(graph.n_rays, dtype=np.uint8)
+    active = np.array(init_state["active_rays"], dtype=np.bool_).reshape(-1)  # a copy: the sweeps add to it
+    if active.shape[0] != graph.n_rays:
+        raise UserError(f"init_state 'active_rays' marks {active.shape[0]} rays; the graph has {graph.n_rays}")
+    return active.view(np.uint8)
+
+
 def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = None, *,
           callback: Callback = None, init_state: dict | None = None) -> Result:
     """Run BP until no message moves by more than tol * max(1, |message|) in a sweep, or `stop` holds.
 
     BP has no bound: a `stop` with a gap tolerance is an error.
     init_state: `Result.state` of an earlier BP run on this graph or on a prefix of it
-    (the same first rays, more appended); its messages are reused, new edges start at 0.
+    (the same first rays, more appended); its messages are reused, new edges start at 0. With
+    init_state["active_rays"] ((F,) bool; flooding only), only those factors are updated, and after
+    each sweep the factors through every cell whose label the sweep flipped; the others keep their
+    messages as given: an incremental solve after some rays were added or moved (`OnlineMapper`'s
+    warm updates), whose work follows what changed. Every factor's energy still counts.
     Labels: sum-product returns the labels of its final marginals; max-product, an any-time
     MAP method, the lowest-energy labels of any traced sweep.
 
@@ -201,7 +228,10 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     beliefs = np.zeros(graph.n_cells, dtype=np.float64)
     cell_sums(graph.ray_cells, msg, beliefs)
     spare = np.zeros_like(beliefs)
-    flood = _Flood(graph, args, max_len, soft, damping, tol) if schedule == "flood" else None
+    flood = _Flood(graph, args, max_len, soft, damping, tol, _active_rays(graph, init_state)) \
+        if schedule == "flood" else None
+    spreads = flood is not None and bool(init_state) and init_state.get("active_rays") is not None
+    cell_ptr, cell_edges = graph.transpose() if spreads else (None, None)
     warm = options.warm_sweeps if soft and not init_state else 0  # sweeps of max-product first
     labels = np.zeros(graph.n_cells, dtype=np.uint8)
     labels_in = labels.copy()  # a flooding sweep's labels [beliefs < 0] as it reads them
@@ -230,6 +260,9 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
             flood.soft = sweep_soft
             change, unsettled, e_before = flood.sweep(msg, beliefs, labels_in, spare)
             beliefs, spare = spare, beliefs
+            if spreads:  # the factors through a cell this sweep flipped take part from the next sweep on
+                flipped = np.flatnonzero((beliefs < 0.0) != labels_in.view(np.bool_))
+                _activate_through(cell_ptr, cell_edges, graph.ray_ptr, flipped, flood.active)
             if iteration > 1 and (iteration - 1) % energy_every == 0:
                 trace(iteration - 1, e_before, spare)  # spare now holds the beliefs the sweep read
         changes.append(change)

@@ -90,7 +90,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..factors import edge_signature, first_hit_energy, graph_args, max_ray_length, ray_energies, warm_edge_values
+from ..factors import (edge_signature, first_hit_energy_called, graph_args, max_ray_length, ray_energies,
+                       warm_edge_values)
 from .base import Callback, Options, Result, Stop, Tracer, option
 from .rayblocks import Workers, plan_blocks
 
@@ -147,11 +148,6 @@ def _final_marginal(g, lead, d, qr):
     """The residual's min-marginal difference at a cell from the best first hit before it (lead),
     after it relative to the suffix (qr), its own first-hit energy g and value d."""
     return min(g, lead) + d - min(lead, qr)
-
-
-# factors' first_hit_energy as a called function: it is inline="always", and inlined at every call site
-# theta would be compiled once per site.
-_first_hit = njit(cache=True, nogil=True)(first_hit_energy.py_func)
 
 
 @njit(cache=True, nogil=True)
@@ -494,7 +490,7 @@ def _flip_candidates(ga, candidates, cand_ptr, slot_ray, slot_pos, x, count, fir
             f = slot_ray[s]
             start = ray_ptr[f]
             p = slot_pos[s]
-            fm = np.int64(first[f])  # int64 like nf: one specialisation of `_first_hit`, not two
+            fm = np.int64(first[f])  # int64 like nf: one specialisation of the call, not two
             nf = fm
             if turn_on:
                 if p < fm:
@@ -508,7 +504,7 @@ def _flip_candidates(ga, candidates, cand_ptr, slot_ray, slot_pos, x, count, fir
                         nf += 1
             new_first[s - lo] = nf
             if nf != fm:
-                de += _first_hit(ga, f, nf) - _first_hit(ga, f, fm)
+                de += first_hit_energy_called(ga, f, nf) - first_hit_energy_called(ga, f, fm)
         if de < -tol:
             x[i] = 1 if turn_on else 0
             step = 1 if turn_on else -1

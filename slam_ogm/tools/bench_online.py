@@ -188,19 +188,26 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
 LONG_RUN_SECONDS = 1200.0  # the "20-minute simulated run with loop closures" of issue 11
 
 
-def bench_online(*, quick: bool = False, method: str = "srmp", budget: float = 30.0) -> dict:
-    """The online figures: the cave (120 s simulated), intel-corrected with seeded synthetic odometry
-    noise, and a 20-minute simulated cave run (many loop closures); --quick: a 30 s cave alone."""
+ONLINE_LOGS = ("cave", "intel", "cave_20min")
+
+
+def bench_online(*, quick: bool = False, method: str = "srmp", budget: float = 30.0,
+                 logs: tuple[str, ...] = ONLINE_LOGS) -> dict:
+    """The online figures of `logs`: the cave (120 s simulated), intel-corrected with seeded synthetic
+    odometry noise, and a 20-minute simulated cave run (many loop closures); --quick: a 30 s cave alone."""
     from ..datasets.simulated import simulate
     from .bench import _shared_data, cave_world
 
     world = cave_world()
-    seconds = 30.0 if quick else 120.0
-    scans = simulate(world, seconds=seconds, seed=0, progress=False)
-    out = {"cave": bench_online_log(scans, method=method, budget=5.0 if quick else budget, resolution=0.05,
-                                    truth_world=world)}
+    out = {}
+    if "cave" in logs:
+        scans = simulate(world, seconds=30.0 if quick else 120.0, seed=0, progress=False)
+        out["cave"] = bench_online_log(scans, method=method, budget=5.0 if quick else budget, resolution=0.05,
+                                       truth_world=world)
     intel = _shared_data() / "radish" / "intel-corrected.log.gz"
-    if quick:
+    if "intel" not in logs:
+        pass
+    elif quick:
         out["intel"] = {"skipped": "--quick"}
     elif intel.exists():
         from ..datasets.carmen import read_carmen
@@ -210,7 +217,9 @@ def bench_online(*, quick: bool = False, method: str = "srmp", budget: float = 3
         out["intel"]["odometry"] = "synthetic, seeded (poses.estimate.blind_log, seed 0)"
     else:
         out["intel"] = {"skipped": f"{intel} not found"}
-    if quick:
+    if "cave_20min" not in logs:
+        pass
+    elif quick:
         out["cave_20min"] = {"skipped": "--quick"}
     else:
         long_run = simulate(world, seconds=LONG_RUN_SECONDS, seed=1, progress=False)

@@ -98,6 +98,16 @@ class _Parser(argparse.ArgumentParser):
         return super().add_argument(*args, **kwargs)
 
 
+def _online_logs(text: str) -> tuple[str, ...]:
+    from .bench_online import ONLINE_LOGS
+
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    bad = [n for n in names if n not in ONLINE_LOGS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"must be a comma-separated list of {', '.join(ONLINE_LOGS)}, got {text!r}")
+    return names
+
+
 def add_world_args(p):
     p.add_argument("--world", default="cave",
                    help="a black/white bitmap (black = obstacle) or a built-in world: cave, office (default cave)")
@@ -406,6 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="include online mapping (run --online against the offline run, loop-closure updates "
                    "against cold rebuilds) on the cave run and intel")
     p.add_argument("--online-only", action="store_true", help="run the online section alone")
+    p.add_argument("--online-logs", type=_online_logs, default=("cave", "intel", "cave_20min"), metavar="LIST",
+                   help="with --online-only: the logs to run, comma-separated, of cave, intel, cave_20min (default "
+                   "all; the 20-minute run takes hours); the others keep their figures in --json")
     p.add_argument("--large", action="store_true",
                    help="run the large-log section alone (the default map of a 1.7 M-ray log: wall, peak memory, "
                    "held-out quality, cold start; per-iteration kernels on 1 thread and on all) and write it under "

@@ -403,13 +403,17 @@ def cmd_bench(args) -> int:
         print(f"wrote 'model_cost' into {args.json}")
         return 0
     if args.online_only:
-        from .bench_online import bench_online, format_online
+        from .bench_online import ONLINE_LOGS, bench_online, format_online
 
-        online = bench_online(quick=args.quick, method=args.online_method, budget=args.budget)
+        online = bench_online(quick=args.quick, method=args.online_method, budget=args.budget, logs=args.online_logs)
         print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_online(online)))
         from .bench_large import merge_into
 
-        merge_into(args.json, online, key="online")  # the file's other sections are kept
+        try:  # the logs not run this time keep their figures, as the file's other sections do
+            kept = json.loads(args.json.read_text()).get("online", {})
+        except (OSError, ValueError, AttributeError):
+            kept = {}
+        merge_into(args.json, {**kept, **online} if args.online_logs != ONLINE_LOGS else online, key="online")
         print(f"wrote {args.json}")
         return 0
     else:

@@ -305,3 +305,28 @@ def test_warm_updates_default_to_fewer_sweeps_for_bp():
     assert OnlineMapper(MappingConfig(method="bp-max")).update_iters == 5
     assert OnlineMapper(MappingConfig(method="srmp")).update_iters == DEFAULT_UPDATE_ITERS == 10
     assert OnlineMapper(MappingConfig(method="bp-max"), update_iters=None).update_iters is None  # time only
+
+
+@pytest.mark.parametrize("local", [True, False])
+def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, local):
+    import slam_ogm.online.mapper as mapper_module
+
+    seen = []
+
+    def spy(graph, config, **kwargs):
+        seen.append(kwargs.get("init_state"))
+        return run_solver(graph, config, **kwargs)
+
+    monkeypatch.setattr(mapper_module, "run_solver", spy)
+    keys = [X(i) for i in range(cave.n_scans)]
+    m = mapper_for(cave, method="bp-max", local=local, max_iters=5)
+    m.update(values_of(cave.poses, keys))
+    moved = cave.poses.copy()
+    moved[7] += (0.2, 0.1, 0.02)
+    m.update(values_of(moved, keys))
+    assert seen[0] is None  # the first solve is cold
+    if not local:
+        assert "active_rays" not in seen[1]
+        return
+    rays_of_scan = np.repeat(np.arange(m.graph.n_scans), np.diff(m.graph.scan_ptr))
+    np.testing.assert_array_equal(seen[1]["active_rays"], rays_of_scan == 7)

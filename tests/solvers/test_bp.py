@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from slam_ogm.errors import UserError
-from slam_ogm.factors import energy
+from slam_ogm.factors import edge_signature, energy
 from slam_ogm.models import SensorModel
 from slam_ogm.solvers import Stop, get_method
 from slam_ogm.solvers.bp import BPOptions, solve
@@ -192,3 +192,52 @@ def test_warm_sweeps_reach_the_exact_marginals_on_a_tree():
                 Stop(max_iters=200, converge_tol=0.0))
     assert res.info["converged"] and res.info["iterations"] > 2
     np.testing.assert_allclose(res.marginals, exact_marginals(graph, SOFT_PCSM), atol=2e-6)
+
+
+def _ray_of_edges(graph) -> np.ndarray:
+    return np.repeat(np.arange(graph.n_rays), np.diff(graph.ray_ptr))
+
+
+@pytest.mark.parametrize("semiring", ["max", "sum"])
+def test_active_rays_update_those_factors_alone_and_then_those_through_flipped_cells(semiring):
+    graph = loopy_graph()
+    first = solve(graph, SOFT_PCSM, BPOptions(semiring=semiring), Stop(max_iters=3, converge_tol=0.0))
+    every = np.ones(graph.n_rays, dtype=bool)
+    one = Stop(max_iters=1, converge_tol=0.0)
+    plain = solve(graph, SOFT_PCSM, BPOptions(semiring=semiring), one, init_state=first.state)
+    all_active = solve(graph, SOFT_PCSM, BPOptions(semiring=semiring), one,
+                       init_state={**first.state, "active_rays": every})
+    np.testing.assert_array_equal(all_active.state["messages"], plain.state["messages"])
+    active = np.zeros(graph.n_rays, dtype=bool)
+    active[[0, 3]] = True
+    res = solve(graph, SOFT_PCSM, BPOptions(semiring=semiring, tol=0.0), one,
+                init_state={**first.state, "active_rays": active})
+    kept = ~active[_ray_of_edges(graph)]
+    np.testing.assert_array_equal(res.state["messages"][kept], first.state["messages"][kept])  # untouched
+    assert not np.array_equal(res.state["messages"][~kept], first.state["messages"][~kept])
+    assert res.energy == pytest.approx(energy(graph, SOFT_PCSM, res.labels))  # every factor's energy counts
+    assert active.sum() == 2  # the caller's array is left as it was
+
+
+def test_active_rays_spread_through_the_cells_a_sweep_flips():
+    # ray 0 alone is active; its reading at cell 3 flips that cell, which ray 1 crosses: ray 1 takes part
+    # from the second sweep on; ray 2 shares no cell with either and keeps its messages
+    graph = graph_from_rays([[0, 1, 2, 3], [4, 3, 5], [6, 7, 8]], 9)
+    state = {"messages": np.zeros(graph.n_edges, dtype=np.float32), "n_rays": graph.n_rays,
+             "n_edges": graph.n_edges, **edge_signature(graph)}
+    active = np.array([True, False, False])
+    one = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=1, converge_tol=0.0),
+                init_state={**state, "active_rays": active})
+    two = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=2, converge_tol=0.0),
+                init_state={**state, "active_rays": active})
+    ray = _ray_of_edges(graph)
+    assert one.labels[3] == 1 and not one.state["messages"][ray == 1].any()  # flipped by the first sweep
+    assert two.state["messages"][ray == 1].any() and not two.state["messages"][ray == 2].any()
+
+
+def test_active_rays_of_the_wrong_length_are_one_line():
+    graph = loopy_graph()
+    with pytest.raises(UserError, match="marks 2 rays; the graph has"):
+        solve(graph, SOFT_PCSM, init_state={"messages": np.zeros(graph.n_edges, dtype=np.float32),
+                                            "n_rays": graph.n_rays, "n_edges": graph.n_edges,
+                                            **edge_signature(graph), "active_rays": np.ones(2, dtype=bool)})

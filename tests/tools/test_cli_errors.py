@@ -86,6 +86,8 @@ CASES = {
                               "--model-params holds beam model parameters: it does not apply to --model pcsm"),
     "demo budget 0": (["demo", "--budget", "0"], "--budget must be positive"),
     "bench repeats 0": (["bench", "--repeats", "0"], "--repeats must be positive, got 0"),
+    "bench online logs": (["bench", "--online-only", "--online-logs", "cave,paris"],
+                          "--online-logs must be a comma-separated list of cave, intel, cave_20min"),
     "unknown command": (["nonsense"], "slam-ogm: error: command must be one of simulate, map"),
 }
 
