@@ -310,10 +310,8 @@ def _pcsm_energies(params, hit, n, g):
 
 @njit(cache=True, nogil=True)
 def model_energies(params, h, z, ray_dist, ray_chord, start, n, dist_scale, g):
-    """g[0:n] and A_f of a ray at edges start:start+n whose return flag is h and range z (any model).
-    The per-cell loop keeps theta inlined: a call there costs 2.5x."""
-    if params[P_KIND] == PCSM:
-        return _pcsm_energies(params, h, n, g)
+    """g[0:n] and A_f of a ray at edges start:start+n whose return flag is h and range z (GSM and beam;
+    PCSM: `_pcsm_energies`). The per-cell loop keeps theta inlined: a call there costs 2.5x."""
     m0 = constant_prefix(params, h, z, ray_dist, start, n, dist_scale, g)
     for m in range(m0, n):
         g[m] = theta_first_hit(params, h, z, ray_dist[start + m], ray_chord[start + m], dist_scale, n, m)

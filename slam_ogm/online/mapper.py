@@ -55,12 +55,12 @@ DEFAULT_UPDATE_ITERS = 10
 # with 10 / 5 sweeps, for 20.1 / 14.4 CPU s.
 UPDATE_ITERS = {"bp-max": 5, "bp-sum": 5}
 LOCAL_METHODS = ("bp-max", "bp-sum")  # the methods whose warm updates can sweep the re-traced rays alone
+CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
 
 
 def default_update_iters(method: str) -> int:
     """Sweeps of a warm-started update by default: UPDATE_ITERS, else DEFAULT_UPDATE_ITERS (10; see OnlineMapper)."""
     return UPDATE_ITERS.get(method, DEFAULT_UPDATE_ITERS)
-CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
 
 
 def describe_key(key: int) -> str:
@@ -132,9 +132,12 @@ class OnlineMapper:
         the energies, not the graph (warm starts carry over), unless it moves how far hit rays are
         traced past their readings (the chord shape): then every scan is re-traced. Off by default:
         the model is config's as given.
-    local: BP's warm updates sweep only the rays re-traced since the last update (new scans, moved
-        ones); the other rays keep their messages (`bp.solve`'s init_state["active_rays"]), so an
-        update costs what changed, not the whole graph. The other methods sweep every ray.
+    local: BP's warm updates sweep the rays re-traced since the last update (new scans, moved ones),
+        and from each sweep on the rays through the cells it flipped; the other rays keep their messages
+        (`bp.solve`'s init_state["active_rays"]), so that an update's sweeps cost what changed. Measured
+        (intel, `run --online`, bp-max): 20 % less CPU in the updates, held-out beams within one cell
+        averaged over the updates 0.7266 against 0.7282 with every ray swept; the simulated cave: 11 %
+        less, the same F1. The other methods sweep every ray.
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
@@ -299,8 +302,8 @@ class OnlineMapper:
         cpu0 = time.process_time()
         poses = self.sensor_poses(values)
         self._fix_usable_range(poses)
-        retrace_all = self.calibrate and self.n_scans >= CALIBRATE_GROWTH * self._calibrated_scans and \
-            self._fit_model(poses)
+        refit = self.calibrate and self.n_scans >= CALIBRATE_GROWTH * self._calibrated_scans
+        retrace_all = refit and self._fit_model(poses)
         moved = self.moved(poses, 0.0 if full else None)
         if retrace_all:
             moved[:] = True
@@ -322,7 +325,8 @@ class OnlineMapper:
         if self._result is not None and not full:
             config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=self.update_seconds)
         init_state = self._init_state(table.graph) if warm else None
-        if init_state is not None and self.local and self.config.method in LOCAL_METHODS:
+        if init_state is not None and self.local and not refit and self.config.method in LOCAL_METHODS:
+            # (after a new fit every ray's energies changed: every ray is swept)
             init_state["active_rays"] = np.isin(table.slot, retraced_scans)  # the others keep their messages
         t_solve = time.process_time()
         result = run_solver(table.graph, config, **({"init_state": init_state} if init_state else {}))
@@ -364,7 +368,7 @@ class OnlineMapper:
 
     def _fit_model(self, poses: np.ndarray) -> bool:
         """Calibrate the model on every scan at `poses`; True when hit rays must now be traced to another
-        length past their readings (then the distance scale is set anew, and every scan is re-traced)."""
+        length past their readings (then every scan is re-traced, on the distance scale that follows)."""
         from ..pipeline import calibrate_model, grid_for
 
         scans = self._scans_at(poses, np.arange(self.n_scans))

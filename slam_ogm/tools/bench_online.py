@@ -107,7 +107,7 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
                            dist_scale=mapper.graph.dist_scale, min_chord=config.min_chord,
                            overshoot=mapper.config.model.overshoot())
         trace_cpu = time.process_time() - t0
-        cold = run_solver(graph, mapper.config)  # the mapper's config: its model, calibrated at the first update
+        cold = run_solver(graph, mapper.config)  # the mapper's config: the model it maps with now
         cold_cpu = time.process_time() - t0
         reached = np.flatnonzero(cold.trace[:, 3] <= row["energy"])
         cold_to_energy = (trace_cpu + float(cold.trace[reached[0], 0])) if reached.size else None

@@ -416,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="include online mapping (run --online against the offline run, loop-closure updates "
                    "against cold rebuilds) on the cave run and intel")
     p.add_argument("--online-only", action="store_true", help="run the online section alone")
-    p.add_argument("--online-logs", type=_online_logs, default=("cave", "intel", "cave_20min"), metavar="LIST",
+    p.add_argument("--online-logs", type=_online_logs, metavar="LIST",
                    help="with --online-only: the logs to run, comma-separated, of cave, intel, cave_20min (default "
                    "all; the 20-minute run takes hours); the others keep their figures in --json")
     p.add_argument("--large", action="store_true",

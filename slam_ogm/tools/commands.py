@@ -385,6 +385,8 @@ def cmd_bench(args) -> int:
     from .bench import run_bench
 
     ensure_dir(args.json.parent)  # fail before the benchmark, not after it
+    if args.online_logs is not None and not args.online_only:
+        raise UserError("--online-logs applies to --online-only (the full bench runs every online log)")
     if args.large:
         from .bench_large import bench_large, format_large, merge_into
 
@@ -405,7 +407,8 @@ def cmd_bench(args) -> int:
     if args.online_only:
         from .bench_online import ONLINE_LOGS, bench_online, format_online
 
-        online = bench_online(quick=args.quick, method=args.online_method, budget=args.budget, logs=args.online_logs)
+        online = bench_online(quick=args.quick, method=args.online_method, budget=args.budget,
+                              logs=args.online_logs or ONLINE_LOGS)
         print("\n".join(["| figure | value | target |", "|---|---|---|"] + format_online(online)))
         from .bench_large import merge_into
 
@@ -413,7 +416,7 @@ def cmd_bench(args) -> int:
             kept = json.loads(args.json.read_text()).get("online", {})
         except (OSError, ValueError, AttributeError):
             kept = {}
-        merge_into(args.json, {**kept, **online} if args.online_logs != ONLINE_LOGS else online, key="online")
+        merge_into(args.json, {**kept, **online} if args.online_logs else online, key="online")
         print(f"wrote {args.json}")
         return 0
     else:

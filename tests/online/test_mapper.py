@@ -15,7 +15,7 @@ from slam_ogm.errors import UserError
 from slam_ogm.mapio import load_map_npz
 from slam_ogm.online import OnlineMapper
 from slam_ogm.pipeline import run_solver
-from slam_ogm.raytrace import RayGraph, trace_rays
+from slam_ogm.raytrace import RayGraph, dist_scale_for, trace_rays
 from slam_ogm.se2 import se2_between, se2_compose
 from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import exact_minimum
@@ -262,7 +262,8 @@ def noisy_cave():
 
 
 @pytest.mark.parametrize("shape", ["normal", "chord"])
-def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_grow(noisy_cave, shape):
+def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_grow(noisy_cave, shape, monkeypatch):
+    import slam_ogm.online.mapper as mapper_module
     from slam_ogm.calibrate import calibrate
     from slam_ogm.models import SensorModel, hit_shape_fields
     from slam_ogm.online.mapper import CALIBRATE_GROWTH
@@ -290,11 +291,23 @@ def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_gro
     for i in range(few, scans.n_scans):
         mapper.add_scan(keys[i], np.where(scans.valid[i], scans.ranges[i], np.nan), scans.angles,
                         max_range=scans.max_range)
-    mapper.update(values_of(moved, keys))
+    states = []
+
+    def spy(graph, config, **kwargs):
+        states.append(kwargs.get("init_state"))
+        return run_solver(graph, config, **kwargs)
+
+    monkeypatch.setattr(mapper_module, "run_solver", spy)
+    report = mapper.update(values_of(moved, keys))
+    assert "active_rays" not in states[0]  # new energies on every ray: a local update would keep stale messages
     assert mapper.config.model == fit_of(scans.with_poses(moved), first) != first
     if shape == "chord":  # the new fit moved how far hit rays go past their readings
         assert mapper.config.model.overshoot() != first.overshoot()
-    assert_same_graph(mapper.graph, scratch(scans, moved, mapper))  # every scan traced with the new fit
+    # the chord shape re-traced every scan with the new fit; the normal shape's old rays stand
+    assert report.scans_retraced == (scans.n_scans if shape == "chord" else scans.n_scans - few)
+    a, b = mapper.config.model.overshoot()
+    assert mapper.graph.dist_scale == dist_scale_for(mapper.usable_range + a + b * mapper.usable_range)
+    assert_same_graph(mapper.graph, scratch(scans, moved, mapper))
     with pytest.raises(UserError, match="calibrate fits the beam model"):
         mapper_for(scans, calibrate=True)
 

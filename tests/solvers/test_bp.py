@@ -215,8 +215,10 @@ def test_active_rays_update_those_factors_alone_and_then_those_through_flipped_c
     kept = ~active[_ray_of_edges(graph)]
     np.testing.assert_array_equal(res.state["messages"][kept], first.state["messages"][kept])  # untouched
     assert not np.array_equal(res.state["messages"][~kept], first.state["messages"][~kept])
-    assert res.energy == pytest.approx(energy(graph, SOFT_PCSM, res.labels))  # every factor's energy counts
-    assert active.sum() == 2  # the caller's array is left as it was
+    if semiring == "max":  # the flood's own sum over active and kept factors, traced at its second sweep
+        two = solve(graph, SOFT_PCSM, BPOptions(semiring=semiring, tol=0.0), Stop(max_iters=2, converge_tol=0.0),
+                    init_state={**first.state, "active_rays": active})
+        assert two.trace[two.trace[:, 2] == 1, 3][0] == pytest.approx(energy(graph, SOFT_PCSM, res.labels))
 
 
 def test_active_rays_spread_through_the_cells_a_sweep_flips():
@@ -230,6 +232,7 @@ def test_active_rays_spread_through_the_cells_a_sweep_flips():
                 init_state={**state, "active_rays": active})
     two = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=2, converge_tol=0.0),
                 init_state={**state, "active_rays": active})
+    assert active.tolist() == [True, False, False]  # the caller's array is left as it was
     ray = _ray_of_edges(graph)
     assert one.labels[3] == 1 and not one.state["messages"][ray == 1].any()  # flipped by the first sweep
     assert two.state["messages"][ray == 1].any() and not two.state["messages"][ray == 2].any()

@@ -88,6 +88,8 @@ CASES = {
     "bench repeats 0": (["bench", "--repeats", "0"], "--repeats must be positive, got 0"),
     "bench online logs": (["bench", "--online-only", "--online-logs", "cave,paris"],
                           "--online-logs must be a comma-separated list of cave, intel, cave_20min"),
+    "bench online logs alone": (["bench", "--online-logs", "cave"],
+                                "--online-logs applies to --online-only"),
     "unknown command": (["nonsense"], "slam-ogm: error: command must be one of simulate, map"),
 }
 
