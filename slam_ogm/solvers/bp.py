@@ -101,16 +101,19 @@ def _bp_sequential(ga, max_len, order, soft, damping, tol, msg, beliefs):
 
 
 @njit(cache=True, parallel=True)
-def _bp_flood_factors(ga, max_len, blocks, active, soft, damping, tol, msg, beliefs_in, labels_in, ray_energy,
-                      block_worst, block_unsettled):
+def _bp_flood_factors(ga, max_len, blocks, active, every_energy, soft, damping, tol, msg, beliefs_in, labels_in,
+                      ray_energy, block_worst, block_unsettled):
     """Every active factor's new messages from the same beliefs_in, in ray blocks on all cores (the others'
-    are kept); ray_energy[f] receives theta_f under labels_in (the labels [beliefs_in < 0]) for every f."""
+    are kept); ray_energy[f] receives theta_f under labels_in (the labels [beliefs_in < 0]): for every f
+    with every_energy, else for the active ones (an inactive ray's cells kept their labels since its last)."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     for b in prange(blocks.shape[0] - 1):
         g, d, out, prev, work = _scratch(max_len)
         worst = 0.0
         unsettled = 0
         for f in range(blocks[b], blocks[b + 1]):
+            if not (active[f] or every_energy):
+                continue
             start = ray_ptr[f]
             n = ray_ptr[f + 1] - start
             first = first_occupied(ray_cells, start, n, labels_in)
@@ -147,10 +150,13 @@ class _Flood:
         self.block_unsettled = np.zeros(self.blocks.shape[0] - 1, dtype=np.int64)
 
     def sweep(self, msg: np.ndarray, beliefs_in: np.ndarray, labels_in: np.ndarray,
-              beliefs_out: np.ndarray) -> tuple[float, int, float]:
-        """(largest change, unsettled messages, energy of labels_in, the labels [beliefs_in < 0])."""
-        _bp_flood_factors(self.args, self.max_len, self.blocks, self.active, self.soft, self.damping, self.tol, msg,
-                          beliefs_in, labels_in, self.ray_energy, self.block_worst, self.block_unsettled)
+              beliefs_out: np.ndarray, every_energy: bool = True) -> tuple[float, int, float]:
+        """(largest change, unsettled messages, energy of labels_in, the labels [beliefs_in < 0]).
+        every_energy False: the inactive rays' energies are the last sweep's (valid when no cell of theirs
+        changed label since, as the spreading of active rays through flipped cells ensures)."""
+        _bp_flood_factors(self.args, self.max_len, self.blocks, self.active, every_energy, self.soft, self.damping,
+                          self.tol, msg, beliefs_in, labels_in, self.ray_energy, self.block_worst,
+                          self.block_unsettled)
         cell_sums(self.ray_cells, msg, beliefs_out)
         return (float(self.block_worst.max()), int(self.block_unsettled.sum()),
                 float(ordered_sum(self.ray_energy)))
@@ -180,6 +186,9 @@ class BPOptions(Options):
     seed: int = option(0, "seed of the random schedule's orders", low=0, high=2**32 - 1)
     warm_sweeps: int = option(0, "sum-product only: max-product sweeps first (0: none), whose messages it then "
                               "refines; not with init_state", low=0, high=10**6)
+
+
+SPARSE_ACTIVE = 0.5  # below this share of active factors, energies are computed rather than stored
 
 
 def _active_rays(graph, init_state: dict | None) -> np.ndarray:
@@ -219,7 +228,11 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     energy_every = options.energy_every
     tracer = Tracer(stop, options, callback=callback)
     soft = semiring == "sum"
-    args = graph_args(graph, model)
+    active = _active_rays(graph, init_state)
+    # a few active factors read their energies computed: the stored tables would cost a pass over every edge
+    # (the 20-minute cave online, 49 M edges: most of an update's solve) for the few rays that sweep
+    sparse = active.size > 0 and active.mean(dtype=np.float64) < SPARSE_ACTIVE
+    args = graph_args(graph, model, tables=False if sparse else None)
     max_len = int(max_ray_length(graph.ray_ptr))
     rng = np.random.default_rng(options.seed)
     order = np.arange(graph.n_rays, dtype=np.int32)
@@ -228,8 +241,7 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     beliefs = np.zeros(graph.n_cells, dtype=np.float64)
     cell_sums(graph.ray_cells, msg, beliefs)
     spare = np.zeros_like(beliefs)
-    flood = _Flood(graph, args, max_len, soft, damping, tol, _active_rays(graph, init_state)) \
-        if schedule == "flood" else None
+    flood = _Flood(graph, args, max_len, soft, damping, tol, active) if schedule == "flood" else None
     spreads = flood is not None and bool(init_state) and init_state.get("active_rays") is not None
     cell_ptr, cell_edges = graph.transpose() if spreads else (None, None)
     warm = options.warm_sweeps if soft and not init_state else 0  # sweeps of max-product first
@@ -258,7 +270,10 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
         else:
             np.less(beliefs, 0.0, out=labels_in.view(np.bool_))
             flood.soft = sweep_soft
-            change, unsettled, e_before = flood.sweep(msg, beliefs, labels_in, spare)
+            # with spreading, every ray through a cell whose label changed is active: only the first sweep
+            # needs every ray's energy
+            change, unsettled, e_before = flood.sweep(msg, beliefs, labels_in, spare,
+                                                      every_energy=not spreads or iteration == 1)
             beliefs, spare = spare, beliefs
             if spreads:  # the factors through a cell this sweep flipped take part from the next sweep on
                 flipped = np.flatnonzero((beliefs < 0.0) != labels_in.view(np.bool_))

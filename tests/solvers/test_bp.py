@@ -244,3 +244,25 @@ def test_active_rays_of_the_wrong_length_are_one_line():
         solve(graph, SOFT_PCSM, init_state={"messages": np.zeros(graph.n_edges, dtype=np.float32),
                                             "n_rays": graph.n_rays, "n_edges": graph.n_edges,
                                             **edge_signature(graph), "active_rays": np.ones(2, dtype=bool)})
+
+
+def test_the_traced_energy_of_an_incremental_solve_is_the_labels_energy_at_every_sweep():
+    # only the first sweep sums every ray's energy; later ones re-sum the active rays alone: the trace must
+    # still be each sweep's labels' energy (checked against the exact energy a run ending there traces last)
+    from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.grid import GridSpec
+
+    scans = simulate("cave", seconds=6, seed=1, progress=False)
+    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.2))
+    model = tiny_beam_model()
+    cold = solve(graph, model, BPOptions(), Stop(max_iters=3, converge_tol=0.0))
+    active = np.zeros(graph.n_rays, dtype=bool)
+    active[graph.scan_ptr[-3]:] = True  # the last two scans' rays, as after adding them
+    state = {**cold.state, "active_rays": active}
+    for sweeps in range(1, 6):
+        ends = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=sweeps, converge_tol=0.0), init_state=state)
+        longer = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=sweeps + 1, converge_tol=0.0),
+                       init_state=state)
+        assert ends.trace[-1, 2] == sweeps  # its last row: factors.labels_energy of that sweep's labels
+        assert longer.trace[longer.trace[:, 2] == sweeps, 3][0] == pytest.approx(ends.trace[-1, 3], rel=1e-12)
