@@ -191,10 +191,10 @@ class BPOptions(Options):
 SPARSE_ACTIVE = 0.5  # below this share of active factors, energies are computed rather than stored
 
 
-def _active_rays(graph, init_state: dict | None) -> np.ndarray:
-    """(F,) uint8: the factors a flooding sweep updates (init_state's "active_rays", else all)."""
+def _active_rays(graph, init_state: dict | None) -> np.ndarray | None:
+    """(F,) uint8: the factors a flooding sweep updates, init_state's "active_rays" (None: all)."""
     if not init_state or init_state.get("active_rays") is None:
-        return np.ones(graph.n_rays, dtype=np.uint8)
+        return None
     active = np.array(init_state["active_rays"], dtype=np.bool_).reshape(-1)  # a copy: the sweeps add to it
     if active.shape[0] != graph.n_rays:
         raise UserError(f"init_state 'active_rays' marks {active.shape[0]} rays; the graph has {graph.n_rays}")
@@ -228,10 +228,11 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     energy_every = options.energy_every
     tracer = Tracer(stop, options, callback=callback)
     soft = semiring == "sum"
-    active = _active_rays(graph, init_state)
+    given = _active_rays(graph, init_state)
+    active = given if given is not None else np.ones(graph.n_rays, dtype=np.uint8)
     # a few active factors read their energies computed: the stored tables would cost a pass over every edge
     # (the 20-minute cave online, 49 M edges: most of an update's solve) for the few rays that sweep
-    sparse = active.size > 0 and active.mean(dtype=np.float64) < SPARSE_ACTIVE
+    sparse = given is not None and given.size > 0 and given.mean(dtype=np.float64) < SPARSE_ACTIVE
     args = graph_args(graph, model, tables=False if sparse else None)
     max_len = int(max_ray_length(graph.ray_ptr))
     rng = np.random.default_rng(options.seed)
@@ -242,7 +243,7 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     cell_sums(graph.ray_cells, msg, beliefs)
     spare = np.zeros_like(beliefs)
     flood = _Flood(graph, args, max_len, soft, damping, tol, active) if schedule == "flood" else None
-    spreads = flood is not None and bool(init_state) and init_state.get("active_rays") is not None
+    spreads = flood is not None and given is not None
     cell_ptr, cell_edges = graph.transpose() if spreads else (None, None)
     warm = options.warm_sweeps if soft and not init_state else 0  # sweeps of max-product first
     labels = np.zeros(graph.n_cells, dtype=np.uint8)

@@ -205,26 +205,24 @@ def bench_online(*, quick: bool = False, method: str = "srmp", budget: float = 3
         out["cave"] = bench_online_log(scans, method=method, budget=5.0 if quick else budget, resolution=0.05,
                                        truth_world=world)
     intel = _shared_data() / "radish" / "intel-corrected.log.gz"
-    if "intel" not in logs:
-        pass
-    elif quick:
-        out["intel"] = {"skipped": "--quick"}
-    elif intel.exists():
-        from ..datasets.carmen import read_carmen
+    if "intel" in logs:
+        if quick:
+            out["intel"] = {"skipped": "--quick"}
+        elif intel.exists():
+            from ..datasets.carmen import read_carmen
 
-        out["intel"] = bench_online_log(read_carmen(intel, progress=False).scans, method=method, budget=budget,
-                                        resolution=0.1)
-        out["intel"]["odometry"] = "synthetic, seeded (poses.estimate.blind_log, seed 0)"
-    else:
-        out["intel"] = {"skipped": f"{intel} not found"}
-    if "cave_20min" not in logs:
-        pass
-    elif quick:
-        out["cave_20min"] = {"skipped": "--quick"}
-    else:
-        long_run = simulate(world, seconds=LONG_RUN_SECONDS, seed=1, progress=False)
-        out["cave_20min"] = bench_online_log(long_run, method=method, budget=budget, resolution=0.05,
-                                             truth_world=world)
+            out["intel"] = bench_online_log(read_carmen(intel, progress=False).scans, method=method, budget=budget,
+                                            resolution=0.1)
+            out["intel"]["odometry"] = "synthetic, seeded (poses.estimate.blind_log, seed 0)"
+        else:
+            out["intel"] = {"skipped": f"{intel} not found"}
+    if "cave_20min" in logs:
+        if quick:
+            out["cave_20min"] = {"skipped": "--quick"}
+        else:
+            long_run = simulate(world, seconds=LONG_RUN_SECONDS, seed=1, progress=False)
+            out["cave_20min"] = bench_online_log(long_run, method=method, budget=budget, resolution=0.05,
+                                                 truth_world=world)
     for r in out.values():
         if "skipped" not in r:
             r["load_average"] = load_average()

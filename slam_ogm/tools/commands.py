@@ -414,7 +414,7 @@ def cmd_bench(args) -> int:
 
         try:  # the logs not run this time keep their figures, as the file's other sections do
             kept = json.loads(args.json.read_text()).get("online", {})
-        except (OSError, ValueError, AttributeError):
+        except (OSError, ValueError):
             kept = {}
         merge_into(args.json, {**kept, **online} if args.online_logs else online, key="online")
         print(f"wrote {args.json}")
