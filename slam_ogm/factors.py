@@ -538,7 +538,13 @@ def edge_signature(graph, n_rays: int | None = None) -> dict:
     """What identifies the first `n_rays` rays of `graph`: counts and a CRC of their cell lists."""
     f = graph.n_rays if n_rays is None else n_rays
     e = int(graph.ray_ptr[f])
-    return {"n_rays": f, "n_edges": e, "edge_crc": zlib.crc32(memoryview(graph.ray_cells[:e]))}
+    whole = f == graph.n_rays
+    crc = getattr(graph, "_edge_crc", None) if whole else None
+    if crc is None:
+        crc = zlib.crc32(memoryview(graph.ray_cells[:e]))
+        if whole and hasattr(graph, "_edge_crc"):
+            graph._edge_crc = crc  # a graph's cells do not change once it is built
+    return {"n_rays": f, "n_edges": e, "edge_crc": crc}
 
 
 def warm_edge_values(graph, state: dict, key: str) -> np.ndarray:
@@ -546,7 +552,9 @@ def warm_edge_values(graph, state: dict, key: str) -> np.ndarray:
 
     The earlier run's graph must be this graph or a prefix of it: the same first rays
     (same cells, same order), new rays only appended (e.g. more scans). That is checked
-    through the signature `edge_signature` stored in the state.
+    through the signature `edge_signature` stored in the state. With state["in_place"] the
+    caller hands its array over: when it is already this graph's float32 edge array it is
+    returned itself, to be overwritten (no edge-sized copy; `OnlineMapper`'s updates).
     """
     if key not in state:
         raise UserError(f"init_state has no {key!r}: it comes from another solver")
@@ -559,6 +567,8 @@ def warm_edge_values(graph, state: dict, key: str) -> np.ndarray:
     if edge_signature(graph, f0)["edge_crc"] != state.get("edge_crc"):
         raise UserError(f"init_state {key!r} comes from a graph whose first {f0} rays cross other cells than "
                         f"this graph's")
+    if state.get("in_place") and e0 == graph.n_edges and values.flags.c_contiguous:
+        return values
     out = np.zeros(graph.n_edges, dtype=np.float32)
     out[:e0] = values
     return out

@@ -88,6 +88,17 @@ def _cell_tally(ray_cells, x, lam, mm, want_mm, tally, n_parts):
 
 
 @njit(cache=True)
+def add_ray_sums(ray_ptr, ray_cells, values, rays, sign, out):
+    """out[c] += sign * float64(values[e]) over the edges e of the rays f with rays[f] (in ray order, one
+    thread: the same sums whatever the threads): the cell sums of `values` kept up to date when only those
+    rays' values change, at the cost of their edges."""
+    for f in range(ray_ptr.shape[0] - 1):
+        if rays[f]:
+            for e in range(ray_ptr[f], ray_ptr[f + 1]):
+                out[ray_cells[e]] += sign * np.float64(values[e])
+
+
+@njit(cache=True)
 def ordered_sum(values):
     """A sum in index order, the same whatever the threads did."""
     total = 0.0

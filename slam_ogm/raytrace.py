@@ -71,6 +71,7 @@ class RayGraph:
     overshoot: tuple[float, float] | None = None  # None: built by hand, rays end in the cell of their reading
     _transpose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _observed: np.ndarray | None = field(default=None, repr=False)
+    _edge_crc: int | None = field(default=None, repr=False)  # CRC-32 of ray_cells, once known (edge_signature)
 
     def __post_init__(self) -> None:
         if self.ray_chord is None:

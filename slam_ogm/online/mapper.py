@@ -38,6 +38,7 @@ from ..errors import UserError
 from ..factors import edge_signature
 from ..grid import GridSpec, check_cell_budget
 from ..mapio import save_map
+from ..parallel import add_ray_sums
 from ..pipeline import run_solver
 from ..raytrace import dist_scale_for, trace_rays
 from ..scans import LaserScans
@@ -47,6 +48,10 @@ from .splice import RayTable, match_rays, shift_cell_values, shift_cells, splice
 
 EDGE_STATE_KEYS = ("reparam", "multipliers", "messages")  # per-edge solver state (Result.state)
 SIGNATURE_KEYS = ("n_rays", "n_edges", "edge_crc")
+# per-cell state that is the sum of a per-edge state over each cell's edges (BP's beliefs, of its messages):
+# kept so through every splice, the rays taken out subtracted and the fresh ones added, so that a warm solve
+# need not sum every edge again
+SUMMED_STATE = {"beliefs": "messages"}
 DEFAULT_UPDATE_ITERS = 10
 # BP's warm-started messages settle in a few sweeps. Measured with `run --online`, bp-max, the beam model,
 # an update every 10 key scans: intel (every 10th scan held out), held-out beams within one cell averaged
@@ -449,7 +454,13 @@ class OnlineMapper:
             match = (match_rays(kept.identity(n_beams), fresh.identity(n_beams)) if self.transfer
                      else np.full(fresh.graph.n_rays, -1, dtype=np.int64))
             fresh_edges = {k: transfer_edge_values(kept, v, fresh, match) for k, v in kept_edges.items()}
-        table, edges = splice(kept, keep_ray, fresh, rank, n_beams, kept_edges, fresh_edges)
+        for cell_key, edge_key in SUMMED_STATE.items():
+            if cell_key in self._cell_state and edge_key in kept_edges:
+                sums = self._cell_state[cell_key]
+                add_ray_sums(kept.graph.ray_ptr, kept.graph.ray_cells, kept_edges[edge_key], ~keep_ray, -1.0, sums)
+                add_ray_sums(fresh.graph.ray_ptr, fresh.graph.ray_cells, fresh_edges[edge_key],
+                             np.ones(fresh.graph.n_rays, dtype=np.bool_), 1.0, sums)
+        table, edges = splice(kept, keep_ray, fresh, rank, n_beams, kept_edges, fresh_edges)  # consumes kept
         self._table = table
         self._edge_state = edges
         return table, fresh_graph.n_rays
@@ -460,7 +471,7 @@ class OnlineMapper:
         if old.grid == grid:
             return table, dict(self._edge_state)
         g = dataclasses.replace(old, grid=grid, ray_cells=shift_cells(old.ray_cells, old.grid, grid),
-                                _transpose=None, _observed=None)
+                                _transpose=None, _observed=None, _edge_crc=None)
         self._cell_state = {k: shift_cell_values(v, old.grid, grid) for k, v in self._cell_state.items()}
         return RayTable(g, table.slot, table.beam), dict(self._edge_state)
 
@@ -483,7 +494,8 @@ class OnlineMapper:
     def _init_state(self, graph) -> dict | None:
         if not self._edge_state and not self._cell_state:
             return None
-        return {**self._edge_state, **self._cell_state, **edge_signature(graph)}
+        # handed over: the solver works in the splice's buffers, whose next splice moves only what changed
+        return {**self._edge_state, **self._cell_state, **edge_signature(graph), "in_place": True}
 
     # ------------------------------------------------------------------------------------------
     # Results

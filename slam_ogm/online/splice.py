@@ -9,7 +9,8 @@ ray it belongs to.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import zlib
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -25,6 +26,8 @@ class RayTable:
     graph: RayGraph
     slot: np.ndarray  # (F,) int32
     beam: np.ndarray  # (F,) int32
+    buffers: dict = field(default_factory=dict)  # name -> the buffer (with room) an edge array is the start of
+    checkpoints: tuple | None = None  # (edge offsets, CRC-32 of ray_cells up to each): see splice
 
     def identity(self, n_beams: int) -> np.ndarray:
         return self.slot.astype(np.int64) * n_beams + self.beam
@@ -119,6 +122,10 @@ def transfer_edge_values(old: RayTable, old_values: np.ndarray, new: RayTable, m
     return out
 
 
+EDGE_FIELDS = ("ray_cells", "ray_dist", "ray_chord")  # the RayGraph arrays with one value per edge
+ROOM = 1.25  # a new edge buffer holds this many times the edges it must, so that appends rarely reallocate
+
+
 def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.ndarray, n_beams: int,
            kept_edges: dict[str, np.ndarray], fresh_edges: dict[str, np.ndarray]) -> tuple[RayTable, dict]:
     """The rays of `kept` selected by `keep_ray`, and all of `fresh`, in one graph ordered by
@@ -126,44 +133,107 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
 
     Both graphs must be on the same grid with the same dist_scale. kept_edges / fresh_edges:
     per-edge arrays (solver state) of each, laid out alongside. Returns the table and them.
-    """
-    grid, scale = fresh.graph.grid, fresh.graph.dist_scale
-    g0, g1 = kept.graph, fresh.graph
-    keep_idx = np.flatnonzero(keep_ray)
-    n_keep = keep_idx.shape[0]
-    slot = np.concatenate([kept.slot[keep_idx], fresh.slot])
-    beam = np.concatenate([kept.beam[keep_idx], fresh.beam])
-    order = np.argsort(slot_rank[slot].astype(np.int64) * n_beams + beam, kind="stable")
-    from_fresh = order >= n_keep
-    src_ray = order.copy()  # each output ray's index in the graph it comes from
-    src_ray[~from_fresh] = keep_idx[order[~from_fresh]]
-    src_ray[from_fresh] -= n_keep
-    lengths = np.empty(order.shape[0], dtype=np.int64)
-    lengths[~from_fresh] = np.diff(g0.ray_ptr)[src_ray[~from_fresh]]
-    lengths[from_fresh] = np.diff(g1.ray_ptr)[src_ray[from_fresh]]
-    ray_ptr = np.zeros(order.shape[0] + 1, dtype=np.int64)
-    np.cumsum(lengths, out=ray_ptr[1:])
 
-    def pick(a_old, a_new):
+    Work follows what changed: the rays of `kept` before the first one removed or passed by a fresh
+    ray stay where they are. Their edges are neither moved nor read: every edge array of the result
+    is a view of a buffer with room to grow (kept.buffers, reused when it is big enough), and only the
+    edges after them are written. So `kept`'s own arrays may be overwritten: the splice consumes it.
+    """
+    g0, g1 = kept.graph, fresh.graph
+    kept_key = slot_rank[kept.slot].astype(np.int64) * n_beams + kept.beam
+    fresh_key = slot_rank[fresh.slot].astype(np.int64) * n_beams + fresh.beam
+    p = _unchanged_prefix(kept_key, keep_ray, fresh_key)
+    e_p = int(g0.ray_ptr[p])
+    # the rest, merged: kept rays from p on that stay, and every fresh ray
+    tail = p + np.flatnonzero(keep_ray[p:])
+    n_tail = tail.shape[0]
+    order = np.argsort(np.concatenate([kept_key[tail], fresh_key]), kind="stable")
+    from_fresh = order >= n_tail
+    src_ray = order.copy()  # each merged ray's index among kept's rays from p on, or among fresh's
+    src_ray[~from_fresh] = tail[order[~from_fresh]] - p
+    src_ray[from_fresh] -= n_tail
+    lengths = np.empty(order.shape[0], dtype=np.int64)
+    lengths[~from_fresh] = np.diff(g0.ray_ptr)[p + src_ray[~from_fresh]]
+    lengths[from_fresh] = np.diff(g1.ray_ptr)[src_ray[from_fresh]]
+    ray_ptr = np.empty(p + order.shape[0] + 1, dtype=np.int64)
+    ray_ptr[:p + 1] = g0.ray_ptr[:p + 1]
+    np.cumsum(lengths, out=ray_ptr[p + 1:])
+    ray_ptr[p + 1:] += e_p
+    n_edges = int(ray_ptr[-1])
+    old_tail_ptr = g0.ray_ptr[p:] - e_p
+    new_tail_ptr = ray_ptr[p:] - e_p
+    buffers = {}
+
+    def pick(name, a_old, a_new):
         a_new = np.ascontiguousarray(a_new)
-        out = np.empty(int(ray_ptr[-1]), dtype=a_new.dtype)
-        _gather_rays(g0.ray_ptr, np.ascontiguousarray(a_old, dtype=a_new.dtype), g1.ray_ptr, a_new, from_fresh,
-                     src_ray, ray_ptr, out)
-        return out
+        a_old = np.ascontiguousarray(a_old, dtype=a_new.dtype)
+        old_tail = a_old[e_p:].copy()  # read before the buffer it lives in is written
+        buf = _room(kept.buffers.get(name), a_old, e_p, n_edges)
+        _gather_rays(old_tail_ptr, old_tail, g1.ray_ptr, a_new, from_fresh, src_ray, new_tail_ptr, buf[e_p:n_edges])
+        buffers[name] = buf
+        return buf[:n_edges]
 
     def pick_ray(a_old, a_new):
-        return np.concatenate([a_old[keep_idx], a_new])[order]
+        return np.concatenate([a_old[:p], np.concatenate([a_old[tail], a_new])[order]])
 
-    out = RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=pick(g0.ray_cells, g1.ray_cells),
-                   ray_dist=pick(g0.ray_dist, g1.ray_dist), ray_chord=pick(g0.ray_chord, g1.ray_chord),
-                   dist_scale=scale, overshoot=g1.overshoot,
+    slot = pick_ray(kept.slot, fresh.slot).astype(np.int32)
+    ranks = slot_rank[slot]
+    out = RayGraph(grid=g1.grid, ray_ptr=ray_ptr, ray_cells=pick("ray_cells", g0.ray_cells, g1.ray_cells),
+                   ray_dist=pick("ray_dist", g0.ray_dist, g1.ray_dist),
+                   ray_chord=pick("ray_chord", g0.ray_chord, g1.ray_chord),
+                   dist_scale=g1.dist_scale, overshoot=g1.overshoot,
                    hit=pick_ray(g0.hit, g1.hit), ray_range=pick_ray(g0.ray_range, g1.ray_range),
-                   ray_past=pick_ray(g0.ray_past, g1.ray_past),
-                   scan_ptr=_scan_ptr(slot_rank[slot[order]], slot_rank.shape[0]),
+                   ray_past=pick_ray(g0.ray_past, g1.ray_past), scan_ptr=_scan_ptr(ranks, slot_rank.shape[0]),
                    max_range=float(np.fmax(g0.max_range, g1.max_range)))  # either may be empty (NaN)
-    table = RayTable(out, slot[order].astype(np.int32), beam[order].astype(np.int32))
-    edges = {k: pick(kept_edges[k], fresh_edges[k]) for k in fresh_edges}
+    edges = {k: pick(f"state:{k}", kept_edges[k], fresh_edges[k]) for k in fresh_edges}
+    checkpoints = _checkpoints(kept.checkpoints, e_p, out.ray_cells, out.ray_ptr[out.scan_ptr])
+    out._edge_crc = int(checkpoints[1][-1])
+    table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers,
+                     checkpoints=checkpoints)
     return table, edges
+
+
+def _unchanged_prefix(kept_key: np.ndarray, keep_ray: np.ndarray, fresh_key: np.ndarray) -> int:
+    """How many of kept's first rays are in order, kept, and before every fresh ray (they stay in place)."""
+    p = kept_key.shape[0]
+    if p == 0:
+        return 0
+    unordered = np.flatnonzero(np.diff(kept_key) <= 0)
+    if unordered.size:
+        p = int(unordered[0]) + 1
+    removed = np.flatnonzero(~keep_ray[:p])
+    if removed.size:
+        p = int(removed[0])
+    rest = np.concatenate([kept_key[p:], fresh_key])  # every ray after the prefix must sort after it
+    return int(np.searchsorted(kept_key[:p], rest.min())) if rest.size else p
+
+
+def _room(buf: np.ndarray | None, a_old: np.ndarray, e_p: int, n_edges: int) -> np.ndarray:
+    """A buffer of at least n_edges whose first e_p values are a_old's: `buf` itself when a_old is its
+    start and it is big enough, else a new one with room to grow (ROOM) and a_old[:e_p] copied in."""
+    if (buf is not None and buf.shape[0] >= n_edges and a_old.base is buf
+            and a_old.__array_interface__["data"][0] == buf.__array_interface__["data"][0]):
+        return buf
+    out = np.empty(max(16, int(ROOM * n_edges)), dtype=a_old.dtype)
+    out[:e_p] = a_old[:e_p]
+    return out
+
+
+def _checkpoints(old: tuple[np.ndarray, np.ndarray] | None, e_p: int, ray_cells: np.ndarray,
+                 scan_edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(edge offsets, CRC-32 of ray_cells up to each offset) at every scan boundary of the new graph (scan_edges:
+    each scan's first edge): those up
+    to e_p carried from `old` (its edges there are unchanged), the others computed, so that the signature
+    `factors.edge_signature` checks costs what the splice changed."""
+    offsets, crcs = [0], [0]
+    if old is not None:
+        keep = np.searchsorted(old[0], e_p, side="right")  # old's checkpoints within the unchanged edges
+        offsets, crcs = [int(o) for o in old[0][:keep]], [int(c) for c in old[1][:keep]]
+    view = memoryview(ray_cells)
+    for end in np.unique(scan_edges[scan_edges > offsets[-1]]):  # a loop over the new scans: few per update
+        crcs.append(zlib.crc32(view[offsets[-1]:end], crcs[-1]))
+        offsets.append(int(end))
+    return np.asarray(offsets, dtype=np.int64), np.asarray(crcs, dtype=np.int64)
 
 
 def _scan_ptr(ranks: np.ndarray, n_scans: int) -> np.ndarray:

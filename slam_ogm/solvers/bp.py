@@ -36,7 +36,7 @@ from ..errors import UserError
 from ..factors import (edge_signature, first_occupied, graph_args, labelled_energy, labels_energy, max_ray_length,
                        ray_energies, ray_min_marginals, ray_sum_messages, warm_edge_values)
 from .base import Callback, Options, Result, Stop, Tracer, option
-from ..parallel import cell_sums, ordered_sum, ray_blocks
+from ..parallel import add_ray_sums, cell_sums, ordered_sum, ray_blocks
 
 
 @njit(cache=True, inline="always")
@@ -128,6 +128,18 @@ def _bp_flood_factors(ga, max_len, blocks, active, every_energy, soft, damping, 
         block_unsettled[b] = unsettled
 
 
+@njit(cache=True, parallel=True)
+def _refresh_energies(ga, blocks, active, labels, ray_energy):
+    """ray_energy[f] = theta_f(labels) for the active rays (the others' cells kept their labels)."""
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
+    for b in prange(blocks.shape[0] - 1):
+        for f in range(blocks[b], blocks[b + 1]):
+            if active[f]:
+                start = ray_ptr[f]
+                ray_energy[f] = labelled_energy(ga, f, first_occupied(ray_cells, start, ray_ptr[f + 1] - start,
+                                                                      labels))
+
+
 @njit(cache=True)
 def _activate_through(cell_ptr, cell_edges, ray_ptr, cells, active):
     """active[f] = 1 for every ray f through one of `cells`."""
@@ -138,11 +150,18 @@ def _activate_through(cell_ptr, cell_edges, ray_ptr, cells, active):
 
 class _Flood:
     """Flooding sweeps: all factors from the same beliefs, then each cell sums its messages.
-    Buffers are allocated once per solve (none is edge-sized)."""
+    Buffers are allocated once per solve (none is edge-sized).
 
-    def __init__(self, graph, args, max_len: int, soft: bool, damping: float, tol: float, active: np.ndarray):
+    incremental: few factors are active, so a sweep's beliefs are its input's with the active factors'
+    old messages taken out and their new ones added (at the cost of their edges), not every cell's
+    messages summed anew."""
+
+    def __init__(self, graph, args, max_len: int, soft: bool, damping: float, tol: float, active: np.ndarray,
+                 incremental: bool = False):
         self.args, self.max_len, self.soft, self.damping, self.tol = args, max_len, soft, damping, tol
         self.active = active
+        self.incremental = incremental
+        self.ray_ptr = graph.ray_ptr
         self.ray_cells = graph.ray_cells
         self.ray_energy = np.zeros(graph.n_rays)
         self.blocks = ray_blocks(graph.ray_ptr)
@@ -154,12 +173,24 @@ class _Flood:
         """(largest change, unsettled messages, energy of labels_in, the labels [beliefs_in < 0]).
         every_energy False: the inactive rays' energies are the last sweep's (valid when no cell of theirs
         changed label since, as the spreading of active rays through flipped cells ensures)."""
+        if self.incremental:
+            beliefs_out[:] = beliefs_in
+            add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, -1.0, beliefs_out)
         _bp_flood_factors(self.args, self.max_len, self.blocks, self.active, every_energy, self.soft, self.damping,
                           self.tol, msg, beliefs_in, labels_in, self.ray_energy, self.block_worst,
                           self.block_unsettled)
-        cell_sums(self.ray_cells, msg, beliefs_out)
+        if self.incremental:
+            add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, 1.0, beliefs_out)
+        else:
+            cell_sums(self.ray_cells, msg, beliefs_out)
         return (float(self.block_worst.max()), int(self.block_unsettled.sum()),
                 float(ordered_sum(self.ray_energy)))
+
+    def energy(self, labels: np.ndarray) -> float:
+        """theta(labels) from the last sweep's ray energies, the active factors' computed anew: valid when
+        only cells on active factors changed label since that sweep read its labels (the spreading)."""
+        _refresh_energies(self.args, self.blocks, self.active, labels, self.ray_energy)
+        return float(ordered_sum(self.ray_energy))
 
 
 @dataclass(frozen=True)
@@ -212,6 +243,9 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     each sweep the factors through every cell whose label the sweep flipped; the others keep their
     messages as given: an incremental solve after some rays were added or moved (`OnlineMapper`'s
     warm updates), whose work follows what changed. Every factor's energy still counts.
+    With init_state["in_place"] its arrays are handed over: the messages are updated where they
+    are, and its "beliefs" ((N,) float64), when given, are taken for their cell sums (no pass over
+    every edge); few active factors then update the beliefs by their own edges alone.
     Labels: sum-product returns the labels of its final marginals; max-product, an any-time
     MAP method, the lowest-energy labels of any traced sweep.
 
@@ -239,10 +273,12 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     order = np.arange(graph.n_rays, dtype=np.int32)
     msg = (warm_edge_values(graph, init_state, "messages") if init_state
            else np.zeros(graph.n_edges, dtype=np.float32))
-    beliefs = np.zeros(graph.n_cells, dtype=np.float64)
-    cell_sums(graph.ray_cells, msg, beliefs)
-    spare = np.zeros_like(beliefs)
-    flood = _Flood(graph, args, max_len, soft, damping, tol, active) if schedule == "flood" else None
+    beliefs = _given_beliefs(graph, init_state)
+    if beliefs is None:
+        beliefs = np.zeros(graph.n_cells, dtype=np.float64)
+        cell_sums(graph.ray_cells, msg, beliefs)
+    spare = np.empty_like(beliefs)
+    flood = _Flood(graph, args, max_len, soft, damping, tol, active, incremental=sparse) if schedule == "flood" else None
     spreads = flood is not None and given is not None
     cell_ptr, cell_edges = graph.transpose() if spreads else (None, None)
     warm = options.warm_sweeps if soft and not init_state else 0  # sweeps of max-product first
@@ -291,7 +327,7 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
         last = converged or not go_on or tracer.out_of_budget(iteration)
         if last or (schedule == "random" and iteration % energy_every == 0):
             np.less(beliefs, 0.0, out=labels.view(np.bool_))
-            e = labels_energy(args, labels)
+            e = flood.energy(labels) if spreads else labels_energy(args, labels)
             trace(iteration, e, beliefs)
         if last:
             break
@@ -308,4 +344,17 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
                         "converged": converged, "stopped_by": tracer.stopped_by or "max_iters",
                         "max_change": np.array(changes),
                         "unsettled": np.array(unsettled_counts)},
-                  state={"messages": msg, "labels": final_labels.copy(), **edge_signature(graph)})
+                  state={"messages": msg, "beliefs": beliefs, "labels": final_labels.copy(), **edge_signature(graph)})
+
+
+def _given_beliefs(graph, init_state: dict | None) -> np.ndarray | None:
+    """init_state's "beliefs" when it hands its arrays over ("in_place"): the caller vouches that they are the
+    cell sums of its messages (`OnlineMapper` keeps them so through its splices), which saves a pass over
+    every edge."""
+    if not init_state or not init_state.get("in_place") or init_state.get("beliefs") is None:
+        return None
+    beliefs = np.asarray(init_state["beliefs"])
+    if beliefs.shape != (graph.n_cells,) or beliefs.dtype != np.float64:
+        raise UserError(f"init_state 'beliefs' must be ({graph.n_cells},) float64, got {beliefs.shape} "
+                        f"{beliefs.dtype}")
+    return beliefs

@@ -343,3 +343,35 @@ def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, loc
         return
     rays_of_scan = np.repeat(np.arange(m.graph.n_scans), np.diff(m.graph.scan_ptr))
     np.testing.assert_array_equal(seen[1]["active_rays"], rays_of_scan == 7)
+
+
+@pytest.mark.parametrize("transfer", [False, True])
+def test_the_beliefs_handed_to_a_warm_bp_solve_are_the_cell_sums_of_its_messages(cave, monkeypatch, transfer):
+    # the mapper keeps BP's beliefs through its splices (rays out subtracted, fresh ones added): what it hands
+    # the solver must be what summing every edge gives, after moves, new scans and a grown grid
+    import slam_ogm.online.mapper as mapper_module
+    from slam_ogm.parallel import cell_sums
+
+    checked = []
+
+    def spy(graph, config, **kwargs):
+        state = kwargs.get("init_state")
+        if state is not None:
+            sums = np.zeros(graph.n_cells)
+            cell_sums(graph.ray_cells, state["messages"], sums)
+            np.testing.assert_allclose(state["beliefs"], sums, rtol=1e-9, atol=1e-6)
+            assert state["in_place"] and np.abs(sums).max() > 0
+            checked.append(graph.n_rays)
+        return run_solver(graph, config, **kwargs)
+
+    monkeypatch.setattr(mapper_module, "run_solver", spy)
+    keys = [X(i) for i in range(cave.n_scans)]
+    m = OnlineMapper(MappingConfig(method="bp-max", resolution=0.2, max_iters=5), transfer=transfer, grow=0.5)
+    half = cave.n_scans // 2
+    for i in range(cave.n_scans):
+        m.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles, max_range=cave.max_range)
+        if i + 1 in (half // 2, half, cave.n_scans):
+            poses = cave.poses[:i + 1].copy()
+            poses[::3] += np.multiply(len(checked) + 1, (0.15, -0.1, 0.03))  # a third of the scans moved again
+            m.update(values_of(poses, keys[:i + 1]))
+    assert len(checked) == 2 and any(r.grid_grown for r in m.history[1:])

@@ -21,6 +21,26 @@ def random_table(rng, ids) -> RayTable:
     return RayTable(graph, np.array([i[0] for i in ids], np.int32), np.array([i[1] for i in ids], np.int32))
 
 
+def reference_rays(kept, kept_values, keep, fresh, fresh_values, rank, n_beams):
+    """(order key, cells, values, hit) of every ray a splice must hold, sorted, each a copy."""
+    reference = []
+    for source, values, rays in ((kept, kept_values, np.flatnonzero(keep)),
+                                 (fresh, fresh_values, range(fresh.graph.n_rays))):
+        for j in rays:
+            a, b = source.graph.ray_ptr[j], source.graph.ray_ptr[j + 1]
+            reference.append((rank[source.slot[j]] * n_beams + source.beam[j], source.graph.ray_cells[a:b].copy(),
+                              values[a:b].copy(), bool(source.graph.hit[j])))
+    reference.sort(key=lambda r: r[0])
+    return reference
+
+
+def assert_holds(table, edges, reference):
+    assert np.array_equal(table.graph.ray_cells, np.concatenate([r[1] for r in reference]))
+    assert np.array_equal(edges["x"], np.concatenate([r[2] for r in reference]))
+    assert table.graph.hit.tolist() == [r[3] for r in reference]
+    assert np.array_equal(np.diff(table.graph.ray_ptr), [len(r[1]) for r in reference])
+
+
 def test_splice_keeps_unmoved_rays_adds_fresh_ones_in_rank_order_with_their_edge_values():
     rng = np.random.default_rng(0)
     n_scans, n_beams = 6, 4
@@ -31,19 +51,41 @@ def test_splice_keeps_unmoved_rays_adds_fresh_ones_in_rank_order_with_their_edge
         rank = rng.permutation(n_scans)
         kept_x = {"x": rng.random(kept.graph.n_edges).astype(np.float32)}
         fresh_x = {"x": rng.random(fresh.graph.n_edges).astype(np.float32)}
+        reference = reference_rays(kept, kept_x["x"], ~moved[kept.slot], fresh, fresh_x["x"], rank, n_beams)
         table, edges = splice(kept, ~moved[kept.slot], fresh, rank, n_beams, kept_x, fresh_x)
-        reference = []  # (order key, cells, values, hit) of every ray the result must hold
-        for source, values, rays in ((kept, kept_x["x"], np.flatnonzero(~moved[kept.slot])),
-                                     (fresh, fresh_x["x"], range(fresh.graph.n_rays))):
-            for j in rays:
-                a, b = source.graph.ray_ptr[j], source.graph.ray_ptr[j + 1]
-                reference.append((rank[source.slot[j]] * n_beams + source.beam[j], source.graph.ray_cells[a:b],
-                                  values[a:b], source.graph.hit[j]))
-        reference.sort(key=lambda r: r[0])
-        assert np.array_equal(table.graph.ray_cells, np.concatenate([r[1] for r in reference]))
-        assert np.array_equal(edges["x"], np.concatenate([r[2] for r in reference]))
-        assert table.graph.hit.tolist() == [r[3] for r in reference]
-        assert np.array_equal(np.diff(table.graph.ray_ptr), [len(r[1]) for r in reference])
+        assert_holds(table, edges, reference)
+
+
+def test_splices_in_a_row_rewrite_only_what_follows_the_first_change_in_their_buffers():
+    """An online run's pattern: new scans appended, recent ones moved, now and then an old one. Each splice
+    must hold what a splice from scratch holds, reuse its buffers while they have room (so the rays before
+    the first change were not moved) and know the CRC of its cells without reading them all."""
+    import zlib
+
+    rng = np.random.default_rng(1)
+    n_beams = 3
+    table = RayTable(random_table(rng, []).graph, np.zeros(0, np.int32), np.zeros(0, np.int32))
+    values = {"x": np.zeros(0, np.float32)}
+    n_scans, reused = 0, 0
+    for step in range(60):
+        new = int(rng.integers(0, 4))
+        n_scans += new
+        moved = np.zeros(n_scans, dtype=bool)
+        moved[n_scans - new:] = True
+        moved[max(0, n_scans - new - 3):n_scans - new] = rng.random(min(3, n_scans - new)) < 0.5
+        if step % 7 == 6:
+            moved[rng.integers(0, n_scans)] = True  # a loop closure moves an old scan
+        fresh = random_table(rng, [(s, b) for s in np.flatnonzero(moved) for b in range(n_beams) if rng.random() < 0.9])
+        fresh_x = {"x": rng.random(fresh.graph.n_edges).astype(np.float32)}
+        rank = np.arange(n_scans)
+        keep = ~moved[table.slot]
+        reference = reference_rays(table, values["x"], keep, fresh, fresh_x["x"], rank, n_beams)
+        before = table.buffers.get("ray_cells")
+        table, values = splice(table, keep, fresh, rank, n_beams, values, fresh_x)
+        assert_holds(table, values, reference)
+        reused += before is not None and np.shares_memory(table.graph.ray_cells, before)
+        assert table.graph._edge_crc == zlib.crc32(memoryview(table.graph.ray_cells))
+    assert reused > 30
 
 
 def test_cells_and_cell_values_move_by_the_grid_offset():

@@ -264,5 +264,36 @@ def test_the_traced_energy_of_an_incremental_solve_is_the_labels_energy_at_every
         ends = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=sweeps, converge_tol=0.0), init_state=state)
         longer = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=sweeps + 1, converge_tol=0.0),
                        init_state=state)
-        assert ends.trace[-1, 2] == sweeps  # its last row: factors.labels_energy of that sweep's labels
+        last_labels = (ends.state["beliefs"] < 0).astype(np.uint8)  # the labels of its last sweep
+        assert ends.trace[-1, 2] == sweeps
+        assert ends.trace[-1, 3] == pytest.approx(energy(graph, model, last_labels), rel=1e-12)
         assert longer.trace[longer.trace[:, 2] == sweeps, 3][0] == pytest.approx(ends.trace[-1, 3], rel=1e-12)
+
+
+@pytest.mark.parametrize("semiring", ["max", "sum"])
+def test_an_in_place_solve_keeps_its_given_beliefs_the_cell_sums_of_its_messages(semiring):
+    # handed over (in_place), the messages are updated where they are and the beliefs by the active rays' edges
+    # alone: the same solve as one that copies the messages and sums every cell anew
+    from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.grid import GridSpec
+    from slam_ogm.parallel import cell_sums
+    from slam_ogm.raytrace import trace_rays
+
+    scans = simulate("cave", seconds=6, seed=1, progress=False)
+    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.2))
+    model = tiny_beam_model()
+    options = BPOptions(semiring=semiring, tol=0.0)
+    cold = solve(graph, model, options, Stop(max_iters=3, converge_tol=0.0))
+    active = np.zeros(graph.n_rays, dtype=bool)
+    active[graph.scan_ptr[-3]:] = True
+    five = Stop(max_iters=5, converge_tol=0.0)
+    copied = solve(graph, model, options, five, init_state={**cold.state, "active_rays": active})
+    given = {**cold.state, "messages": cold.state["messages"].copy(), "beliefs": cold.state["beliefs"].copy(),
+             "active_rays": active, "in_place": True}
+    in_place = solve(graph, model, options, five, init_state=given)
+    assert np.shares_memory(in_place.state["messages"], given["messages"])  # updated where they are
+    np.testing.assert_allclose(in_place.state["messages"], copied.state["messages"], rtol=1e-5, atol=1e-5)
+    sums = np.zeros(graph.n_cells)
+    cell_sums(graph.ray_cells, in_place.state["messages"], sums)
+    np.testing.assert_allclose(in_place.state["beliefs"], sums, rtol=1e-9, atol=1e-9)
+    assert in_place.energy == pytest.approx(copied.energy, rel=1e-9)
