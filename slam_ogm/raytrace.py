@@ -72,6 +72,10 @@ class RayGraph:
     _transpose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _observed: np.ndarray | None = field(default=None, repr=False)
     _edge_crc: int | None = field(default=None, repr=False)  # CRC-32 of ray_cells, once known (edge_signature)
+    # (cell_ptr, cell_edges, limit): a transpose of another graph whose edges before `limit` are this graph's
+    # (the one it was spliced from), so that `rays_through` need only sort the edges after them
+    _transpose_prefix: tuple[np.ndarray, np.ndarray, int] | None = field(default=None, repr=False)
+    _transpose_tail: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.ray_chord is None:
@@ -106,6 +110,36 @@ class RayGraph:
             _transpose(self.ray_cells, self.grid.n_cells, cell_ptr, cell_edges)
             self._transpose = (cell_ptr, cell_edges)
         return self._transpose
+
+    def rays_through(self, cells: np.ndarray, marks: np.ndarray) -> None:
+        """marks[f] = 1 for every ray f through one of `cells` (marks: (F,) uint8, others left alone).
+
+        From a carried transpose prefix while the edges after it are at most TAIL_SHARE of those before: only
+        those are sorted (once), so a graph spliced from one whose transpose was built costs what changed."""
+        cells = np.ascontiguousarray(cells, dtype=np.int64)
+        prefix = self._transpose_prefix
+        if self._transpose is None and prefix is not None and self.n_edges - prefix[2] <= TAIL_SHARE * prefix[2]:
+            cell_ptr, cell_edges, limit = prefix
+            _mark_rays(cell_ptr, cell_edges, 0, limit, self.ray_ptr, cells, marks)
+            if self._transpose_tail is None:
+                tail_ptr = np.zeros(self.grid.n_cells + 1, dtype=np.int64)
+                tail_edges = np.empty(self.n_edges - limit, dtype=np.int32)
+                _transpose(self.ray_cells[limit:], self.grid.n_cells, tail_ptr, tail_edges)
+                self._transpose_tail = (tail_ptr, tail_edges)
+            _mark_rays(self._transpose_tail[0], self._transpose_tail[1], limit, self.n_edges, self.ray_ptr, cells,
+                       marks)
+        else:
+            cell_ptr, cell_edges = self.transpose()
+            _mark_rays(cell_ptr, cell_edges, 0, self.n_edges, self.ray_ptr, cells, marks)
+
+    def transpose_prefix(self, limit: int) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """What a graph whose first `limit` edges are this one's can carry of this graph's transpose."""
+        if self._transpose is not None:
+            return self._transpose[0], self._transpose[1], int(limit)
+        if self._transpose_prefix is not None:
+            p = self._transpose_prefix
+            return p[0], p[1], min(p[2], int(limit))
+        return None
 
     def edge_distance(self) -> np.ndarray:
         """(E,) float32 distance of every edge's cell from the sensor, in metres."""
@@ -420,6 +454,19 @@ def _mark_observed(ray_ptr, ray_cells, hit, free_end, out):
 def _count_edges(ray_cells, out):
     for e in range(ray_cells.shape[0]):
         out[ray_cells[e]] += 1
+
+
+TAIL_SHARE = 0.2  # see RayGraph.rays_through: beyond this the whole transpose is built anew
+
+
+@njit(cache=True)
+def _mark_rays(cell_ptr, cell_edges, offset, limit, ray_ptr, cells, marks):
+    """marks[f] = 1 for the rays f of the edges offset + cell_edges[k] (below limit) of `cells`."""
+    for c in cells:
+        for k in range(cell_ptr[c], cell_ptr[c + 1]):
+            e = offset + np.int64(cell_edges[k])
+            if e < limit:
+                marks[np.searchsorted(ray_ptr, e, side="right") - 1] = 1
 
 
 @njit(cache=True)

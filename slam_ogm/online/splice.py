@@ -188,6 +188,7 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     edges = {k: pick(f"state:{k}", kept_edges[k], fresh_edges[k]) for k in fresh_edges}
     checkpoints = _checkpoints(kept.checkpoints, e_p, out.ray_cells, out.ray_ptr[out.scan_ptr])
     out._edge_crc = int(checkpoints[1][-1])
+    out._transpose_prefix = g0.transpose_prefix(e_p)
     table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers,
                      checkpoints=checkpoints)
     return table, edges

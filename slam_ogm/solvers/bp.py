@@ -140,14 +140,6 @@ def _refresh_energies(ga, blocks, active, labels, ray_energy):
                                                                       labels))
 
 
-@njit(cache=True)
-def _activate_through(cell_ptr, cell_edges, ray_ptr, cells, active):
-    """active[f] = 1 for every ray f through one of `cells`."""
-    for c in cells:
-        for k in range(cell_ptr[c], cell_ptr[c + 1]):
-            active[np.searchsorted(ray_ptr, cell_edges[k], side="right") - 1] = 1
-
-
 class _Flood:
     """Flooding sweeps: all factors from the same beliefs, then each cell sums its messages.
     Buffers are allocated once per solve (none is edge-sized).
@@ -280,7 +272,6 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     spare = np.empty_like(beliefs)
     flood = _Flood(graph, args, max_len, soft, damping, tol, active, incremental=sparse) if schedule == "flood" else None
     spreads = flood is not None and given is not None
-    cell_ptr, cell_edges = graph.transpose() if spreads else (None, None)
     warm = options.warm_sweeps if soft and not init_state else 0  # sweeps of max-product first
     labels = np.zeros(graph.n_cells, dtype=np.uint8)
     labels_in = labels.copy()  # a flooding sweep's labels [beliefs < 0] as it reads them
@@ -314,7 +305,7 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
             beliefs, spare = spare, beliefs
             if spreads:  # the factors through a cell this sweep flipped take part from the next sweep on
                 flipped = np.flatnonzero((beliefs < 0.0) != labels_in.view(np.bool_))
-                _activate_through(cell_ptr, cell_edges, graph.ray_ptr, flipped, flood.active)
+                graph.rays_through(flipped, flood.active)
             if iteration > 1 and (iteration - 1) % energy_every == 0:
                 trace(iteration - 1, e_before, spare)  # spare now holds the beliefs the sweep read
         changes.append(change)

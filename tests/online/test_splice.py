@@ -59,14 +59,15 @@ def test_splice_keeps_unmoved_rays_adds_fresh_ones_in_rank_order_with_their_edge
 def test_splices_in_a_row_rewrite_only_what_follows_the_first_change_in_their_buffers():
     """An online run's pattern: new scans appended, recent ones moved, now and then an old one. Each splice
     must hold what a splice from scratch holds, reuse its buffers while they have room (so the rays before
-    the first change were not moved) and know the CRC of its cells without reading them all."""
+    the first change were not moved), know the CRC of its cells without reading them all, and find the rays
+    through a cell from the last graph's transpose and a sort of its own new edges."""
     import zlib
 
     rng = np.random.default_rng(1)
     n_beams = 3
     table = RayTable(random_table(rng, []).graph, np.zeros(0, np.int32), np.zeros(0, np.int32))
     values = {"x": np.zeros(0, np.float32)}
-    n_scans, reused = 0, 0
+    n_scans, reused, carried = 0, 0, 0
     for step in range(60):
         new = int(rng.integers(0, 4))
         n_scans += new
@@ -85,7 +86,14 @@ def test_splices_in_a_row_rewrite_only_what_follows_the_first_change_in_their_bu
         assert_holds(table, values, reference)
         reused += before is not None and np.shares_memory(table.graph.ray_cells, before)
         assert table.graph._edge_crc == zlib.crc32(memoryview(table.graph.ray_cells))
-    assert reused > 30
+        cells = rng.integers(0, GRID.n_cells, 5)
+        marks = np.zeros(table.graph.n_rays, dtype=np.uint8)
+        table.graph.rays_through(cells, marks)  # from the transpose carried from the last graph, where it can
+        carried += table.graph._transpose is None
+        through = [f for f in range(table.graph.n_rays)
+                   if np.isin(table.graph.ray_cells[table.graph.ray_ptr[f]:table.graph.ray_ptr[f + 1]], cells).any()]
+        assert np.flatnonzero(marks).tolist() == through
+    assert reused > 30 and carried > 10
 
 
 def test_cells_and_cell_values_move_by_the_grid_offset():
