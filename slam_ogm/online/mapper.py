@@ -47,6 +47,7 @@ from ..solvers.base import Result
 from .splice import RayTable, match_rays, shift_cell_values, shift_cells, splice, transfer_edge_values
 
 EDGE_STATE_KEYS = ("reparam", "multipliers", "messages")  # per-edge solver state (Result.state)
+RAY_STATE_KEYS = ("ray_energy",)  # per-ray solver state (a re-traced ray's starts unknown: NaN)
 SIGNATURE_KEYS = ("n_rays", "n_edges", "edge_crc")
 # per-cell state that is the sum of a per-edge state over each cell's edges (BP's beliefs, of its messages):
 # kept so through every splice, the rays taken out subtracted and the fresh ones added, so that a warm solve
@@ -185,6 +186,7 @@ class OnlineMapper:
         self._table: RayTable | None = None
         self._edge_state: dict[str, np.ndarray] = {}
         self._cell_state: dict[str, np.ndarray] = {}
+        self._ray_state: dict[str, np.ndarray] = {}
         self._result: Result | None = None
         self._usable = math.nan  # usable range: fixed at the first update (config, or the first scans' own)
         self.history: list[UpdateReport] = []
@@ -460,9 +462,12 @@ class OnlineMapper:
                 add_ray_sums(kept.graph.ray_ptr, kept.graph.ray_cells, kept_edges[edge_key], ~keep_ray, -1.0, sums)
                 add_ray_sums(fresh.graph.ray_ptr, fresh.graph.ray_cells, fresh_edges[edge_key],
                              np.ones(fresh.graph.n_rays, dtype=np.bool_), 1.0, sums)
-        table, edges = splice(kept, keep_ray, fresh, rank, n_beams, kept_edges, fresh_edges)  # consumes kept
+        fresh_rays = {k: np.full(fresh.graph.n_rays, np.nan) for k in self._ray_state}
+        table, edges, rays = splice(kept, keep_ray, fresh, rank, n_beams, kept_edges, fresh_edges,  # consumes kept
+                                    self._ray_state, fresh_rays)
         self._table = table
         self._edge_state = edges
+        self._ray_state = rays
         return table, fresh_graph.n_rays
 
     def _on_grid(self, table: RayTable, grid: GridSpec) -> tuple[RayTable, dict]:
@@ -482,13 +487,15 @@ class OnlineMapper:
 
     def _keep_state(self, result: Result, graph) -> None:
         """Split `result.state` into per-edge arrays (carried by ray) and per-cell arrays (by cell)."""
-        self._edge_state, self._cell_state = {}, {}
+        self._edge_state, self._cell_state, self._ray_state = {}, {}, {}
         for k, v in result.state.items():
             if k in SIGNATURE_KEYS:
                 continue
             arr = np.asarray(v)
             if arr.shape == (graph.n_edges,) and (k in EDGE_STATE_KEYS or graph.n_edges != graph.n_cells):
                 self._edge_state[k] = arr.astype(np.float32, copy=False)
+            elif k in RAY_STATE_KEYS and arr.shape == (graph.n_rays,):
+                self._ray_state[k] = arr
             elif arr.shape == (graph.n_cells,):
                 self._cell_state[k] = arr
 
@@ -496,7 +503,7 @@ class OnlineMapper:
         if not self._edge_state and not self._cell_state:
             return None
         # handed over: the solver works in the splice's buffers, whose next splice moves only what changed
-        return {**self._edge_state, **self._cell_state, **edge_signature(graph), "in_place": True}
+        return {**self._edge_state, **self._cell_state, **self._ray_state, **edge_signature(graph), "in_place": True}
 
     # ------------------------------------------------------------------------------------------
     # Results

@@ -127,12 +127,15 @@ ROOM = 1.25  # a new edge buffer holds this many times the edges it must, so tha
 
 
 def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.ndarray, n_beams: int,
-           kept_edges: dict[str, np.ndarray], fresh_edges: dict[str, np.ndarray]) -> tuple[RayTable, dict]:
+           kept_edges: dict[str, np.ndarray], fresh_edges: dict[str, np.ndarray],
+           kept_rays: dict[str, np.ndarray] | None = None,
+           fresh_rays: dict[str, np.ndarray] | None = None) -> tuple[RayTable, dict, dict]:
     """The rays of `kept` selected by `keep_ray`, and all of `fresh`, in one graph ordered by
     (slot_rank[slot], beam), so that the result does not depend on the history of splices.
 
     Both graphs must be on the same grid with the same dist_scale. kept_edges / fresh_edges:
-    per-edge arrays (solver state) of each, laid out alongside. Returns the table and them.
+    per-edge arrays (solver state) of each, laid out alongside; kept_rays / fresh_rays: per-ray ones.
+    Returns the table, the edge arrays and the ray arrays.
 
     Work follows what changed: the rays of `kept` before the first one removed or passed by a fresh
     ray stay where they are. Their edges are neither moved nor read: every edge array of the result
@@ -186,12 +189,13 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
                    ray_past=pick_ray(g0.ray_past, g1.ray_past), scan_ptr=_scan_ptr(ranks, slot_rank.shape[0]),
                    max_range=float(np.fmax(g0.max_range, g1.max_range)))  # either may be empty (NaN)
     edges = {k: pick(f"state:{k}", kept_edges[k], fresh_edges[k]) for k in fresh_edges}
+    rays = {k: pick_ray(kept_rays[k], v) for k, v in (fresh_rays or {}).items()}
     checkpoints = _checkpoints(kept.checkpoints, e_p, out.ray_cells, out.ray_ptr[out.scan_ptr])
     out._edge_crc = int(checkpoints[1][-1])
     out._transpose_prefix = g0.transpose_prefix(e_p)
     table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers,
                      checkpoints=checkpoints)
-    return table, edges
+    return table, edges, rays
 
 
 def _unchanged_prefix(kept_key: np.ndarray, keep_ray: np.ndarray, fresh_key: np.ndarray) -> int:

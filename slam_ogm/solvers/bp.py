@@ -237,7 +237,9 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     warm updates), whose work follows what changed. Every factor's energy still counts.
     With init_state["in_place"] its arrays are handed over: the messages are updated where they
     are, and its "beliefs" ((N,) float64), when given, are taken for their cell sums (no pass over
-    every edge); few active factors then update the beliefs by their own edges alone.
+    every edge); few active factors then update the beliefs by their own edges alone. With active
+    rays, an earlier solve's "ray_energy" and "energy_labels" (in its state: every ray's energy under
+    those labels, this model) spare the first sweep a walk of every ray.
     Labels: sum-product returns the labels of its final marginals; max-product, an any-time
     MAP method, the lowest-energy labels of any traced sweep.
 
@@ -272,6 +274,12 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     spare = np.empty_like(beliefs)
     flood = _Flood(graph, args, max_len, soft, damping, tol, active, incremental=sparse) if schedule == "flood" else None
     spreads = flood is not None and given is not None
+    # with the energies of an earlier solve, the first sweep need not walk every ray: the rays through a cell
+    # whose label changed since those energies were summed take part, the others' energies stand
+    known = _given_ray_energies(graph, init_state, given) if spreads else None
+    if known is not None:
+        flood.ray_energy[:] = known[0]
+        graph.rays_through(np.flatnonzero((beliefs < 0.0) != known[1].view(np.bool_)), flood.active)
     warm = options.warm_sweeps if soft and not init_state else 0  # sweeps of max-product first
     labels = np.zeros(graph.n_cells, dtype=np.uint8)
     labels_in = labels.copy()  # a flooding sweep's labels [beliefs < 0] as it reads them
@@ -301,7 +309,7 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
             # with spreading, every ray through a cell whose label changed is active: only the first sweep
             # needs every ray's energy
             change, unsettled, e_before = flood.sweep(msg, beliefs, labels_in, spare,
-                                                      every_energy=not spreads or iteration == 1)
+                                                      every_energy=not spreads or (iteration == 1 and known is None))
             beliefs, spare = spare, beliefs
             if spreads:  # the factors through a cell this sweep flipped take part from the next sweep on
                 flipped = np.flatnonzero((beliefs < 0.0) != labels_in.view(np.bool_))
@@ -335,7 +343,24 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
                         "converged": converged, "stopped_by": tracer.stopped_by or "max_iters",
                         "max_change": np.array(changes),
                         "unsettled": np.array(unsettled_counts)},
-                  state={"messages": msg, "beliefs": beliefs, "labels": final_labels.copy(), **edge_signature(graph)})
+                  state={"messages": msg, "beliefs": beliefs, "labels": final_labels.copy(), **edge_signature(graph),
+                         **({} if flood is None else  # the ray energies and the labels they are of
+                            {"ray_energy": flood.ray_energy, "energy_labels": labels if spreads else labels_in})})
+
+
+def _given_ray_energies(graph, init_state: dict, active: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """init_state's (F,) "ray_energy" and the (N,) "energy_labels" they are the energies of (an earlier solve's,
+    under this model), when both fit the graph and every inactive ray's is known (new rays are active)."""
+    energy, labels = init_state.get("ray_energy"), init_state.get("energy_labels")
+    if energy is None or labels is None:
+        return None
+    energy = np.asarray(energy, dtype=np.float64).reshape(-1)
+    labels = np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1)
+    if energy.shape != (graph.n_rays,) or labels.shape != (graph.n_cells,):
+        return None
+    if not np.isfinite(energy[active == 0]).all():
+        return None
+    return energy, labels
 
 
 def _given_beliefs(graph, init_state: dict | None) -> np.ndarray | None:

@@ -17,6 +17,7 @@ from slam_ogm.online import OnlineMapper
 from slam_ogm.pipeline import run_solver
 from slam_ogm.raytrace import RayGraph, dist_scale_for, trace_rays
 from slam_ogm.se2 import se2_between, se2_compose
+from slam_ogm.factors import energy
 from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import exact_minimum
 
@@ -346,7 +347,7 @@ def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, loc
 
 
 @pytest.mark.parametrize("transfer", [False, True])
-def test_the_beliefs_handed_to_a_warm_bp_solve_are_the_cell_sums_of_its_messages(cave, monkeypatch, transfer):
+def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypatch, transfer):
     # the mapper keeps BP's beliefs through its splices (rays out subtracted, fresh ones added): what it hands
     # the solver must be what summing every edge gives, after moves, new scans and a grown grid
     import slam_ogm.online.mapper as mapper_module
@@ -374,4 +375,6 @@ def test_the_beliefs_handed_to_a_warm_bp_solve_are_the_cell_sums_of_its_messages
             poses = cave.poses[:i + 1].copy()
             poses[::3] += np.multiply(len(checked) + 1, (0.15, -0.1, 0.03))  # a third of the scans moved again
             m.update(values_of(poses, keys[:i + 1]))
+            # and the energy of a warm update, from ray energies carried by the splice, is its labels' energy
+            assert m.map().energy == pytest.approx(energy(m.graph, m.config.model, m.map().labels), rel=1e-9)
     assert len(checked) == 2 and any(r.grid_grown for r in m.history[1:])

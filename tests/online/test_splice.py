@@ -52,7 +52,7 @@ def test_splice_keeps_unmoved_rays_adds_fresh_ones_in_rank_order_with_their_edge
         kept_x = {"x": rng.random(kept.graph.n_edges).astype(np.float32)}
         fresh_x = {"x": rng.random(fresh.graph.n_edges).astype(np.float32)}
         reference = reference_rays(kept, kept_x["x"], ~moved[kept.slot], fresh, fresh_x["x"], rank, n_beams)
-        table, edges = splice(kept, ~moved[kept.slot], fresh, rank, n_beams, kept_x, fresh_x)
+        table, edges, _ = splice(kept, ~moved[kept.slot], fresh, rank, n_beams, kept_x, fresh_x)
         assert_holds(table, edges, reference)
 
 
@@ -82,7 +82,7 @@ def test_splices_in_a_row_rewrite_only_what_follows_the_first_change_in_their_bu
         keep = ~moved[table.slot]
         reference = reference_rays(table, values["x"], keep, fresh, fresh_x["x"], rank, n_beams)
         before = table.buffers.get("ray_cells")
-        table, values = splice(table, keep, fresh, rank, n_beams, values, fresh_x)
+        table, values, _ = splice(table, keep, fresh, rank, n_beams, values, fresh_x)
         assert_holds(table, values, reference)
         reused += before is not None and np.shares_memory(table.graph.ray_cells, before)
         assert table.graph._edge_crc == zlib.crc32(memoryview(table.graph.ray_cells))
