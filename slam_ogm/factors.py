@@ -535,14 +535,15 @@ def ray_slave_min(g, a, d, n, x):
 # ----------------------------------------------------------------------------------------------
 
 def edge_signature(graph, n_rays: int | None = None) -> dict:
-    """What identifies the first `n_rays` rays of `graph`: counts and a CRC of their cell lists."""
+    """What identifies the first `n_rays` rays of `graph`: counts and a CRC of their cell lists' hashes
+    (RayGraph.ray_hashes: a splice signs its graph at the cost of its new rays)."""
     f = graph.n_rays if n_rays is None else n_rays
     e = int(graph.ray_ptr[f])
     whole = f == graph.n_rays
-    crc = getattr(graph, "_edge_crc", None) if whole else None
+    crc = graph._edge_crc if whole else None
     if crc is None:
-        crc = zlib.crc32(memoryview(graph.ray_cells[:e]))
-        if whole and hasattr(graph, "_edge_crc"):
+        crc = zlib.crc32(memoryview(graph.ray_hashes()[:f]))
+        if whole:
             graph._edge_crc = crc  # a graph's cells do not change once it is built
     return {"n_rays": f, "n_edges": e, "edge_crc": crc}
 

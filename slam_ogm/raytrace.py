@@ -71,7 +71,8 @@ class RayGraph:
     overshoot: tuple[float, float] | None = None  # None: built by hand, rays end in the cell of their reading
     _transpose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _observed: np.ndarray | None = field(default=None, repr=False)
-    _edge_crc: int | None = field(default=None, repr=False)  # CRC-32 of ray_cells, once known (edge_signature)
+    _edge_crc: int | None = field(default=None, repr=False)  # the whole graph's edge_signature CRC, once known
+    _ray_hash: np.ndarray | None = field(default=None, repr=False)  # see ray_hashes
     # (cell_ptr, cell_edges, limit): a transpose of another graph whose edges before `limit` are this graph's
     # (the one it was spliced from), so that `rays_through` need only sort the edges after them
     _transpose_prefix: tuple[np.ndarray, np.ndarray, int] | None = field(default=None, repr=False)
@@ -131,6 +132,15 @@ class RayGraph:
         else:
             cell_ptr, cell_edges = self.transpose()
             _mark_rays(cell_ptr, cell_edges, 0, self.n_edges, self.ray_ptr, cells, marks)
+
+    def ray_hashes(self) -> np.ndarray:
+        """(F,) uint64 hash of each ray's cell list (FNV-1a over its cells; computed once): what
+        `factors.edge_signature` is made of, so that a graph spliced from rays whose hashes are known costs
+        only its new rays' edges to sign."""
+        if self._ray_hash is None:
+            self._ray_hash = np.empty(self.n_rays, dtype=np.uint64)
+            _hash_rays(self.ray_ptr, self.ray_cells, self._ray_hash)
+        return self._ray_hash
 
     def transpose_prefix(self, limit: int) -> tuple[np.ndarray, np.ndarray, int] | None:
         """What a graph whose first `limit` edges are this one's can carry of this graph's transpose."""
@@ -457,6 +467,15 @@ def _count_edges(ray_cells, out):
 
 
 TAIL_SHARE = 0.2  # see RayGraph.rays_through: beyond this the whole transpose is built anew
+
+
+@njit(cache=True, parallel=True)
+def _hash_rays(ray_ptr, ray_cells, out):
+    for f in prange(ray_ptr.shape[0] - 1):
+        h = np.uint64(14695981039346656037)
+        for e in range(ray_ptr[f], ray_ptr[f + 1]):
+            h = (h ^ np.uint64(np.uint32(ray_cells[e]))) * np.uint64(1099511628211)
+        out[f] = h
 
 
 @njit(cache=True)

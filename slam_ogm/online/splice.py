@@ -9,7 +9,6 @@ ray it belongs to.
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,7 +26,6 @@ class RayTable:
     slot: np.ndarray  # (F,) int32
     beam: np.ndarray  # (F,) int32
     buffers: dict = field(default_factory=dict)  # name -> the buffer (with room) an edge array is the start of
-    checkpoints: tuple | None = None  # (edge offsets, CRC-32 of ray_cells up to each): see splice
 
     def identity(self, n_beams: int) -> np.ndarray:
         return self.slot.astype(np.int64) * n_beams + self.beam
@@ -190,11 +188,9 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
                    max_range=float(np.fmax(g0.max_range, g1.max_range)))  # either may be empty (NaN)
     edges = {k: pick(f"state:{k}", kept_edges[k], fresh_edges[k]) for k in fresh_edges}
     rays = {k: pick_ray(kept_rays[k], v) for k, v in (fresh_rays or {}).items()}
-    checkpoints = _checkpoints(kept.checkpoints, e_p, out.ray_cells, out.ray_ptr[out.scan_ptr])
-    out._edge_crc = int(checkpoints[1][-1])
+    out._ray_hash = pick_ray(g0.ray_hashes(), g1.ray_hashes())  # the kept rays' carried, the fresh ones' computed
     out._transpose_prefix = g0.transpose_prefix(e_p)
-    table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers,
-                     checkpoints=checkpoints)
+    table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers)
     return table, edges, rays
 
 
@@ -222,23 +218,6 @@ def _room(buf: np.ndarray | None, a_old: np.ndarray, e_p: int, n_edges: int) -> 
     out = np.empty(max(16, int(ROOM * n_edges)), dtype=a_old.dtype)
     out[:e_p] = a_old[:e_p]
     return out
-
-
-def _checkpoints(old: tuple[np.ndarray, np.ndarray] | None, e_p: int, ray_cells: np.ndarray,
-                 scan_edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(edge offsets, CRC-32 of ray_cells up to each offset) at every scan boundary of the new graph (scan_edges:
-    each scan's first edge): those up
-    to e_p carried from `old` (its edges there are unchanged), the others computed, so that the signature
-    `factors.edge_signature` checks costs what the splice changed."""
-    offsets, crcs = [0], [0]
-    if old is not None:
-        keep = np.searchsorted(old[0], e_p, side="right")  # old's checkpoints within the unchanged edges
-        offsets, crcs = [int(o) for o in old[0][:keep]], [int(c) for c in old[1][:keep]]
-    view = memoryview(ray_cells)
-    for end in np.unique(scan_edges[scan_edges > offsets[-1]]):  # a loop over the new scans: few per update
-        crcs.append(zlib.crc32(view[offsets[-1]:end], crcs[-1]))
-        offsets.append(int(end))
-    return np.asarray(offsets, dtype=np.int64), np.asarray(crcs, dtype=np.int64)
 
 
 def _scan_ptr(ranks: np.ndarray, n_scans: int) -> np.ndarray:

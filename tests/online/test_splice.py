@@ -59,9 +59,9 @@ def test_splice_keeps_unmoved_rays_adds_fresh_ones_in_rank_order_with_their_edge
 def test_splices_in_a_row_rewrite_only_what_follows_the_first_change_in_their_buffers():
     """An online run's pattern: new scans appended, recent ones moved, now and then an old one. Each splice
     must hold what a splice from scratch holds, reuse its buffers while they have room (so the rays before
-    the first change were not moved), know the CRC of its cells without reading them all, and find the rays
+    the first change were not moved), sign its cells without reading them all, and find the rays
     through a cell from the last graph's transpose and a sort of its own new edges."""
-    import zlib
+    from slam_ogm.factors import edge_signature
 
     rng = np.random.default_rng(1)
     n_beams = 3
@@ -85,7 +85,10 @@ def test_splices_in_a_row_rewrite_only_what_follows_the_first_change_in_their_bu
         table, values, _ = splice(table, keep, fresh, rank, n_beams, values, fresh_x)
         assert_holds(table, values, reference)
         reused += before is not None and np.shares_memory(table.graph.ray_cells, before)
-        assert table.graph._edge_crc == zlib.crc32(memoryview(table.graph.ray_cells))
+        g = table.graph  # signed from the hashes the splice carried, as a graph signed from scratch is
+        anew = RayGraph(grid=g.grid, ray_ptr=g.ray_ptr.copy(), ray_cells=g.ray_cells.copy(), ray_dist=g.ray_dist,
+                        dist_scale=g.dist_scale, hit=g.hit, ray_range=g.ray_range, scan_ptr=g.scan_ptr)
+        assert edge_signature(g) == edge_signature(anew)
         cells = rng.integers(0, GRID.n_cells, 5)
         marks = np.zeros(table.graph.n_rays, dtype=np.uint8)
         table.graph.rays_through(cells, marks)  # from the transpose carried from the last graph, where it can
