@@ -62,23 +62,26 @@ def shift_cell_values(values: np.ndarray, old: GridSpec, new: GridSpec) -> np.nd
     return out.reshape(-1)
 
 
-@njit(cache=True)
-def _gather_rays(ptr_a, vals_a, ptr_b, vals_b, from_b, src_ray, out_ptr, out):
-    """out's ray f = ray src_ray[f] of graph b (from_b[f]) or of graph a, edge values copied in order.
+def _move_runs(src: np.ndarray, dst: np.ndarray, run_src: np.ndarray, run_dst: np.ndarray,
+               run_len: np.ndarray) -> None:
+    """dst[run_dst[i]:+run_len[i]] = src[run_src[i]:+run_len[i]] for every run; src may be dst itself.
+    Then those moving left go in ascending order and those moving right in descending order: runs in
+    order with disjoint sources and targets (a splice's kept rays) so never overwrite a source not yet
+    moved. A slice copy per run (numpy's memmove: a few runs of many edges each, in most splices)."""
+    left = run_dst <= run_src
+    for i in np.concatenate([np.flatnonzero(left), np.flatnonzero(~left)[::-1]]):
+        s, d, n = run_src[i], run_dst[i], run_len[i]
+        dst[d:d + n] = src[s:s + n]
 
-    Ray by ray, so no (E,) index array is built: a splice moves each edge value once."""
-    for f in range(out_ptr.shape[0] - 1):
-        o = out_ptr[f]
-        n = out_ptr[f + 1] - o
-        j = src_ray[f]
-        if from_b[f]:
-            s = ptr_b[j]
-            for i in range(n):
-                out[o + i] = vals_b[s + i]
-        else:
-            s = ptr_a[j]
-            for i in range(n):
-                out[o + i] = vals_a[s + i]
+
+@njit(cache=True)
+def _place_rays(ptr, vals, rays, starts, out):
+    """The edges of ray rays[i] of (ptr, vals) written at out[starts[i]:]."""
+    for i in range(rays.shape[0]):
+        s = ptr[rays[i]]
+        d = starts[i]
+        for k in range(ptr[rays[i] + 1] - s):
+            out[d + k] = vals[s + k]
 
 
 @njit(cache=True)
@@ -120,7 +123,6 @@ def transfer_edge_values(old: RayTable, old_values: np.ndarray, new: RayTable, m
     return out
 
 
-EDGE_FIELDS = ("ray_cells", "ray_dist", "ray_chord")  # the RayGraph arrays with one value per edge
 ROOM = 1.25  # a new edge buffer holds this many times the edges it must, so that appends rarely reallocate
 
 
@@ -138,7 +140,8 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     Work follows what changed: the rays of `kept` before the first one removed or passed by a fresh
     ray stay where they are. Their edges are neither moved nor read: every edge array of the result
     is a view of a buffer with room to grow (kept.buffers, reused when it is big enough), and only the
-    edges after them are written. So `kept`'s own arrays may be overwritten: the splice consumes it.
+    edges after them are written, the kept ones moved where they lie. So `kept`'s own arrays may be
+    overwritten: the splice consumes it.
     """
     g0, g1 = kept.graph, fresh.graph
     kept_key = slot_rank[kept.slot].astype(np.int64) * n_beams + kept.beam
@@ -161,16 +164,24 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     np.cumsum(lengths, out=ray_ptr[p + 1:])
     ray_ptr[p + 1:] += e_p
     n_edges = int(ray_ptr[-1])
-    old_tail_ptr = g0.ray_ptr[p:] - e_p
-    new_tail_ptr = ray_ptr[p:] - e_p
+    # the kept rays after p as runs of rays that stay together (moved as one), and where each fresh ray goes
+    at = np.flatnonzero(~from_fresh)
+    src = src_ray[at]
+    cut = np.flatnonzero((np.diff(at) != 1) | (np.diff(src) != 1)) + 1
+    first, last = np.concatenate([[0], cut]), np.concatenate([cut, [at.shape[0]]]) - 1
+    run_src = g0.ray_ptr[p + src[first]] if at.size else np.zeros(0, np.int64)
+    run_dst = ray_ptr[p + at[first]] if at.size else np.zeros(0, np.int64)
+    run_len = (g0.ray_ptr[p + src[last] + 1] - run_src) if at.size else np.zeros(0, np.int64)
+    fresh_at = np.flatnonzero(from_fresh)
+    fresh_rays_src, fresh_starts = src_ray[fresh_at], ray_ptr[p + fresh_at]
     buffers = {}
 
     def pick(name, a_old, a_new):
         a_new = np.ascontiguousarray(a_new)
         a_old = np.ascontiguousarray(a_old, dtype=a_new.dtype)
-        old_tail = a_old[e_p:].copy()  # read before the buffer it lives in is written
         buf = _room(kept.buffers.get(name), a_old, e_p, n_edges)
-        _gather_rays(old_tail_ptr, old_tail, g1.ray_ptr, a_new, from_fresh, src_ray, new_tail_ptr, buf[e_p:n_edges])
+        _move_runs(buf if np.may_share_memory(buf, a_old) else a_old, buf, run_src, run_dst, run_len)
+        _place_rays(g1.ray_ptr, a_new, fresh_rays_src, fresh_starts, buf)  # after the moves: they may free its room
         buffers[name] = buf
         return buf[:n_edges]
 

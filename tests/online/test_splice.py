@@ -107,3 +107,19 @@ def test_cells_and_cell_values_move_by_the_grid_offset():
     values = np.arange(100.0)
     placed = shift_cell_values(values, GRID, grown).reshape(15, 14)
     assert placed[2, 3] == 0 and placed[11, 8] == 95 and placed.sum() == values.sum()
+
+
+def test_runs_moved_within_one_buffer_land_as_copied_from_the_original():
+    from slam_ogm.online.splice import _move_runs
+
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        n = int(rng.integers(1, 8))
+        lengths = rng.integers(1, 6, n)
+        src = np.cumsum(rng.integers(0, 4, n)) + np.concatenate([[0], np.cumsum(lengths)[:-1]])  # in order, apart
+        dst = np.cumsum(rng.integers(0, 4, n)) + np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        original = rng.integers(0, 1000, int(max(src[-1], dst[-1]) + lengths[-1] + 3)).astype(np.int32)
+        buf = original.copy()
+        _move_runs(buf, buf, src, dst, lengths)
+        for s, d, k in zip(src, dst, lengths):
+            assert np.array_equal(buf[d:d + k], original[s:s + k])
