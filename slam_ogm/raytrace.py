@@ -177,13 +177,23 @@ class RayGraph:
         ray traced past its reading reaches only there are not counted, as the map's quality is not."""
         if self._observed is None:
             if self.past_readings:
-                self._observed = np.zeros(self.grid.n_cells, dtype=np.bool_)
-                _mark_observed(self.ray_ptr, self.ray_cells, self.hit, self.free_ends(), self._observed)
+                self._observed = self.observation_counts() > 0
             elif self._transpose is not None:
                 self._observed = np.diff(self._transpose[0]) > 0
             else:
                 self._observed = self.degree() > 0
         return self._observed
+
+    def observation_counts(self, rays: np.ndarray | None = None, sign: int = 1,
+                           out: np.ndarray | None = None) -> np.ndarray:
+        """(N,) int32: how many edges up to their ray's reading touch each cell (`observed` is counts > 0), of
+        the rays marked in `rays` (default all), added with `sign` to `out` (default zeros): kept up to date
+        through a splice by the rays taken out and put in (`OnlineMapper`)."""
+        out = np.zeros(self.grid.n_cells, dtype=np.int32) if out is None else out
+        rays = np.ones(self.n_rays, dtype=np.bool_) if rays is None else rays
+        ends = np.where(self.hit, self.free_ends() + 1, self.ray_ptr[1:]) if self.past_readings else self.ray_ptr[1:]
+        _add_observations(self.ray_ptr, self.ray_cells, ends, rays, sign, out)
+        return out
 
     def free_ends(self) -> np.ndarray:
         """(F,) int64: each ray's first edge past its free space: a hit ray's reading edge (its last, unless
@@ -454,10 +464,11 @@ PARALLEL_EDGES = 20_000_000
 
 
 @njit(cache=True)
-def _mark_observed(ray_ptr, ray_cells, hit, free_end, out):
+def _add_observations(ray_ptr, ray_cells, ends, rays, sign, out):
     for f in range(ray_ptr.shape[0] - 1):
-        for e in range(ray_ptr[f], free_end[f] + (1 if hit[f] else 0)):
-            out[ray_cells[e]] = True
+        if rays[f]:
+            for e in range(ray_ptr[f], ends[f]):
+                out[ray_cells[e]] += sign
 
 
 @njit(cache=True)

@@ -187,6 +187,7 @@ class OnlineMapper:
         self._edge_state: dict[str, np.ndarray] = {}
         self._cell_state: dict[str, np.ndarray] = {}
         self._ray_state: dict[str, np.ndarray] = {}
+        self._observations: np.ndarray | None = None  # (N,) observing edges of each cell (RayGraph.observation_counts)
         self._result: Result | None = None
         self._usable = math.nan  # usable range: fixed at the first update (config, or the first scans' own)
         self.history: list[UpdateReport] = []
@@ -462,9 +463,14 @@ class OnlineMapper:
                 add_ray_sums(kept.graph.ray_ptr, kept.graph.ray_cells, kept_edges[edge_key], ~keep_ray, -1.0, sums)
                 add_ray_sums(fresh.graph.ray_ptr, fresh.graph.ray_cells, fresh_edges[edge_key],
                              np.ones(fresh.graph.n_rays, dtype=np.bool_), 1.0, sums)
+        if self._observations is None:  # the first update (on a grown grid they were moved by _on_grid)
+            self._observations = np.zeros(grid.n_cells, dtype=np.int32)
+        kept.graph.observation_counts(~keep_ray, -1, self._observations)
+        fresh.graph.observation_counts(None, 1, self._observations)
         fresh_rays = {k: np.full(fresh.graph.n_rays, np.nan) for k in self._ray_state}
         table, edges, rays = splice(kept, keep_ray, fresh, rank, n_beams, kept_edges, fresh_edges,  # consumes kept
                                     self._ray_state, fresh_rays)
+        table.graph._observed = self._observations > 0  # what a pass over every edge would find
         self._table = table
         self._edge_state = edges
         self._ray_state = rays
@@ -479,6 +485,7 @@ class OnlineMapper:
                                 _transpose=None, _observed=None, _edge_crc=None, _ray_hash=None,
                                 _transpose_prefix=None, _transpose_tail=None)
         self._cell_state = {k: shift_cell_values(v, old.grid, grid) for k, v in self._cell_state.items()}
+        self._observations = shift_cell_values(self._observations, old.grid, grid)
         return RayTable(g, table.slot, table.beam), dict(self._edge_state)
 
     # ------------------------------------------------------------------------------------------

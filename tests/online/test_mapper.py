@@ -56,6 +56,7 @@ def assert_same_graph(a: RayGraph, b: RayGraph) -> None:
     for name in ("ray_ptr", "ray_cells", "ray_dist", "ray_chord", "ray_past", "hit", "ray_range", "scan_ptr"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert a.max_range == b.max_range  # the beam model reads it
+    assert np.array_equal(a.observed, b.observed)  # the mapper's kept through its splices
 
 
 @pytest.mark.parametrize("shape", ["normal", "chord"])
