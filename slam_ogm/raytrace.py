@@ -37,6 +37,7 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import UserError
+from .edgemap import EdgeMap, mark_rays_through
 from .grid import GridSpec
 from .parallel import ray_blocks
 from .scans import LaserScans
@@ -73,10 +74,10 @@ class RayGraph:
     _observed: np.ndarray | None = field(default=None, repr=False)
     _edge_crc: int | None = field(default=None, repr=False)  # the whole graph's edge_signature CRC, once known
     _ray_hash: np.ndarray | None = field(default=None, repr=False)  # see ray_hashes
-    # (cell_ptr, cell_edges, limit): a transpose of another graph whose edges before `limit` are this graph's
-    # (the one it was spliced from), so that `rays_through` need only sort the edges after them
-    _transpose_prefix: tuple[np.ndarray, np.ndarray, int] | None = field(default=None, repr=False)
-    _transpose_tail: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    # (cell_ptr, cell_edges, edge map, its source's edges): the transpose of a graph this one was spliced from,
+    # with where its edges are now (edgemap.EdgeMap), so that `rays_through` need only sort the other edges
+    _transpose_carried: tuple | None = field(default=None, repr=False)
+    _transpose_rest: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.ray_chord is None:
@@ -115,23 +116,41 @@ class RayGraph:
     def rays_through(self, cells: np.ndarray, marks: np.ndarray) -> None:
         """marks[f] = 1 for every ray f through one of `cells` (marks: (F,) uint8, others left alone).
 
-        From a carried transpose prefix while the edges after it are at most TAIL_SHARE of those before: only
-        those are sorted (once), so a graph spliced from one whose transpose was built costs what changed."""
+        From a carried transpose (see `transpose_carried_through`) while the edges it does not cover are at
+        most TAIL_SHARE of those it does: only those are sorted (once), so that a graph spliced from one whose
+        transpose was built costs what changed. Else from the whole transpose, built once."""
         cells = np.ascontiguousarray(cells, dtype=np.int64)
-        prefix = self._transpose_prefix
-        if self._transpose is None and prefix is not None and self.n_edges - prefix[2] <= TAIL_SHARE * prefix[2]:
-            cell_ptr, cell_edges, limit = prefix
-            _mark_rays(cell_ptr, cell_edges, 0, limit, self.ray_ptr, cells, marks)
-            if self._transpose_tail is None:
-                tail_ptr = np.zeros(self.grid.n_cells + 1, dtype=np.int64)
-                tail_edges = np.empty(self.n_edges - limit, dtype=np.int32)
-                _transpose(self.ray_cells[limit:], self.grid.n_cells, tail_ptr, tail_edges)
-                self._transpose_tail = (tail_ptr, tail_edges)
-            _mark_rays(self._transpose_tail[0], self._transpose_tail[1], limit, self.n_edges, self.ray_ptr, cells,
-                       marks)
-        else:
-            cell_ptr, cell_edges = self.transpose()
-            _mark_rays(cell_ptr, cell_edges, 0, self.n_edges, self.ray_ptr, cells, marks)
+        carried = self._transpose_carried
+        if self._transpose is None and carried is not None:
+            cell_ptr, cell_edges, moved, n_source = carried
+            lo, hi = moved.live_ranges(n_source)
+            covered = int((hi - lo).sum())
+            if self.n_edges - covered <= TAIL_SHARE * covered:
+                mark_rays_through(cell_ptr, cell_edges, moved.starts, moved.shifts, self.ray_ptr, cells, marks)
+                if self._transpose_rest is None:  # the edges between the covered ranges
+                    starts, ends = np.append(0, hi), np.append(lo, self.n_edges)
+                    gap = ends > starts
+                    rest_ptr = np.zeros(self.grid.n_cells + 1, dtype=np.int64)
+                    rest_edges = np.empty(int((ends - starts)[gap].sum()), dtype=np.int64)
+                    _transpose_ranges(self.ray_cells, starts[gap], ends[gap], rest_ptr, rest_edges)
+                    self._transpose_rest = (rest_ptr, rest_edges)
+                whole = EdgeMap.identity()
+                mark_rays_through(self._transpose_rest[0], self._transpose_rest[1], whole.starts, whole.shifts,
+                                  self.ray_ptr, cells, marks)
+                return
+        whole = EdgeMap.identity()
+        cell_ptr, cell_edges = self.transpose()
+        mark_rays_through(cell_ptr, cell_edges, whole.starts, whole.shifts, self.ray_ptr, cells, marks)
+
+    def transpose_carried_through(self, moved: EdgeMap) -> tuple | None:
+        """What a graph spliced from this one, whose edges are this one's taken through `moved`, can carry of
+        this graph's transpose (the whole one, or the one it carries itself)."""
+        if self._transpose is not None:
+            return self._transpose[0], self._transpose[1], moved, self.n_edges
+        if self._transpose_carried is not None:
+            cell_ptr, cell_edges, before, n_source = self._transpose_carried
+            return cell_ptr, cell_edges, before.then(moved), n_source
+        return None
 
     def ray_hashes(self) -> np.ndarray:
         """(F,) uint64 hash of each ray's cell list (FNV-1a over its cells; computed once): what
@@ -141,15 +160,6 @@ class RayGraph:
             self._ray_hash = np.empty(self.n_rays, dtype=np.uint64)
             _hash_rays(self.ray_ptr, self.ray_cells, self._ray_hash)
         return self._ray_hash
-
-    def transpose_prefix(self, limit: int) -> tuple[np.ndarray, np.ndarray, int] | None:
-        """What a graph whose first `limit` edges are this one's can carry of this graph's transpose."""
-        if self._transpose is not None:
-            return self._transpose[0], self._transpose[1], int(limit)
-        if self._transpose_prefix is not None:
-            p = self._transpose_prefix
-            return p[0], p[1], min(p[2], int(limit))
-        return None
 
     def edge_distance(self) -> np.ndarray:
         """(E,) float32 distance of every edge's cell from the sensor, in metres."""
@@ -490,13 +500,19 @@ def _hash_rays(ray_ptr, ray_cells, out):
 
 
 @njit(cache=True)
-def _mark_rays(cell_ptr, cell_edges, offset, limit, ray_ptr, cells, marks):
-    """marks[f] = 1 for the rays f of the edges offset + cell_edges[k] (below limit) of `cells`."""
-    for c in cells:
-        for k in range(cell_ptr[c], cell_ptr[c + 1]):
-            e = offset + np.int64(cell_edges[k])
-            if e < limit:
-                marks[np.searchsorted(ray_ptr, e, side="right") - 1] = 1
+def _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges):
+    """`_transpose` of the edges in [starts[i], ends[i]) alone, listing them by their index in ray_cells."""
+    for i in range(starts.shape[0]):
+        for e in range(starts[i], ends[i]):
+            cell_ptr[ray_cells[e] + 1] += 1
+    for c in range(cell_ptr.shape[0] - 1):
+        cell_ptr[c + 1] += cell_ptr[c]
+    fill = cell_ptr[:-1].copy()
+    for i in range(starts.shape[0]):
+        for e in range(starts[i], ends[i]):
+            c = ray_cells[e]
+            cell_edges[fill[c]] = e
+            fill[c] += 1
 
 
 @njit(cache=True)

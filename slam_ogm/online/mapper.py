@@ -483,7 +483,7 @@ class OnlineMapper:
             return table, dict(self._edge_state)
         g = dataclasses.replace(old, grid=grid, ray_cells=shift_cells(old.ray_cells, old.grid, grid),
                                 _transpose=None, _observed=None, _edge_crc=None, _ray_hash=None,
-                                _transpose_prefix=None, _transpose_tail=None)
+                                _transpose_carried=None, _transpose_rest=None)
         self._cell_state = {k: shift_cell_values(v, old.grid, grid) for k, v in self._cell_state.items()}
         self._observations = shift_cell_values(self._observations, old.grid, grid)
         return RayTable(g, table.slot, table.beam), dict(self._edge_state)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from ..edgemap import EdgeMap
 from ..grid import GridSpec
 from ..raytrace import RayGraph
 
@@ -200,7 +201,8 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     edges = {k: pick(f"state:{k}", kept_edges[k], fresh_edges[k]) for k in fresh_edges}
     rays = {k: pick_ray(kept_rays[k], v) for k, v in (fresh_rays or {}).items()}
     out._ray_hash = pick_ray(g0.ray_hashes(), g1.ray_hashes())  # the kept rays' carried, the fresh ones' computed
-    out._transpose_prefix = g0.transpose_prefix(e_p)
+    moved = EdgeMap.of_runs(np.append(0, run_src), np.append(0, run_dst), np.append(e_p, run_len))
+    out._transpose_carried = g0.transpose_carried_through(moved)
     table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers)
     return table, edges, rays
 
