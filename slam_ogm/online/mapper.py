@@ -481,12 +481,14 @@ class OnlineMapper:
         old = table.graph
         if old.grid == grid:
             return table, dict(self._edge_state)
-        g = dataclasses.replace(old, grid=grid, ray_cells=shift_cells(old.ray_cells, old.grid, grid),
+        # the cells shifted where they lie (the table is consumed by the splice that follows), so that its
+        # buffers stay in use
+        g = dataclasses.replace(old, grid=grid, ray_cells=shift_cells(old.ray_cells, old.grid, grid, out=old.ray_cells),
                                 _transpose=None, _observed=None, _edge_crc=None, _ray_hash=None,
                                 _transpose_carried=None, _transpose_rest=None)
         self._cell_state = {k: shift_cell_values(v, old.grid, grid) for k, v in self._cell_state.items()}
         self._observations = shift_cell_values(self._observations, old.grid, grid)
-        return RayTable(g, table.slot, table.beam), dict(self._edge_state)
+        return RayTable(g, table.slot, table.beam, buffers=table.buffers), dict(self._edge_state)
 
     # ------------------------------------------------------------------------------------------
     # Solver state

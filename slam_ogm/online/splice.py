@@ -47,10 +47,11 @@ def _shift_cells(cells, old_nx, new_nx, dx, dy, out):
         out[e] = (iy + dy) * new_nx + (cells[e] - iy * old_nx + dx)
 
 
-def shift_cells(cells: np.ndarray, old: GridSpec, new: GridSpec) -> np.ndarray:
-    """Flat cell indices of `old` re-expressed in `new`, a grid that contains it cell for cell."""
+def shift_cells(cells: np.ndarray, old: GridSpec, new: GridSpec, out: np.ndarray | None = None) -> np.ndarray:
+    """Flat cell indices of `old` re-expressed in `new`, a grid that contains it cell for cell (into `out`,
+    which may be `cells` itself)."""
     dx, dy = grid_offset(old, new)
-    out = np.empty(cells.shape[0], dtype=np.int32)
+    out = np.empty(cells.shape[0], dtype=np.int32) if out is None else out
     _shift_cells(np.ascontiguousarray(cells, dtype=np.int32), old.nx, new.nx, dx, dy, out)
     return out
 
@@ -124,7 +125,7 @@ def transfer_edge_values(old: RayTable, old_values: np.ndarray, new: RayTable, m
     return out
 
 
-ROOM = 1.25  # a new edge buffer holds this many times the edges it must, so that appends rarely reallocate
+ROOM = 1.5  # a new edge buffer holds this many times the edges it must, so that appends rarely reallocate
 
 
 def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.ndarray, n_beams: int,

@@ -272,7 +272,8 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
         beliefs = np.zeros(graph.n_cells, dtype=np.float64)
         cell_sums(graph.ray_cells, msg, beliefs)
     spare = np.empty_like(beliefs)
-    flood = _Flood(graph, args, max_len, soft, damping, tol, active, incremental=sparse) if schedule == "flood" else None
+    flood = (_Flood(graph, args, max_len, soft, damping, tol, active, incremental=sparse) if schedule == "flood"
+             else None)
     spreads = flood is not None and given is not None
     # with the energies of an earlier solve, the first sweep need not walk every ray: the rays through a cell
     # whose label changed since those energies were summed take part, the others' energies stand
