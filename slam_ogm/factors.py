@@ -579,27 +579,53 @@ def warm_edge_values(graph, state: dict, key: str) -> np.ndarray:
 # Ties: cells no ray can see
 # ----------------------------------------------------------------------------------------------
 
+SHADOW_REACH_CELLS = 2.0
+
+
 @njit(cache=True)
-def _shadow_marks(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_past, reach, labels, seen_free,
-                  shadowed):
-    for f in range(ray_ptr.shape[0] - 1):
+def _shadow_tally(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_past, reach, labels, rays, first,
+                  sign, seen_free, shadowed):
+    """`_shadow_marks` as counts, for the rays listed: sign 1 finds each one's first occupied cell under
+    labels (into first[f]) and adds what it sees; sign -1 takes out what it saw from first[f]."""
+    for i in range(rays.shape[0]):
+        f = rays[i]
         start = ray_ptr[f]
         n = ray_ptr[f + 1] - start
-        m = n
-        for k in range(n):
-            c = ray_cells[start + k]
-            if labels[c] != 0:
-                m = k
-                break
-            seen_free[c] = True
+        if sign > 0:
+            first[f] = first_occupied(ray_cells, start, n, labels)
+        m = first[f]
+        for k in range(m):
+            seen_free[ray_cells[start + k]] += sign
         if hit[f]:
             near = ray_range[f] - reach
-            for k in range(m + 1, n - ray_past[f]):  # up to the reading's cell, not the cells traced past it
+            for k in range(m + 1, n - ray_past[f]):
                 if ray_dist[start + k] * dist_scale >= near:
-                    shadowed[ray_cells[start + k]] = True
+                    shadowed[ray_cells[start + k]] += sign
 
 
-SHADOW_REACH_CELLS = 2.0
+class ShadowTally:
+    """`fill_shadows` kept up to date while rays come and go and labels change (`OnlineMapper`): per cell, how
+    many rays see it free and how many returns shadow it; per ray (`first`, (F,) int32, the caller's to keep
+    in step with the graph), the first occupied cell it was counted at. A ray is taken out with the labels it
+    was counted under, and counted again when cells on it changed label."""
+
+    def __init__(self, n_cells: int, *, reach_cells: float = SHADOW_REACH_CELLS):
+        self.seen_free = np.zeros(n_cells, dtype=np.int32)
+        self.shadowed = np.zeros(n_cells, dtype=np.int32)
+        self.reach_cells = float(reach_cells)
+
+    def count(self, graph, rays: np.ndarray, labels: np.ndarray, first: np.ndarray, sign: int) -> None:
+        """Add (sign 1, under `labels`) or take out (sign -1) what the rays listed in `rays` see."""
+        _shadow_tally(graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
+                      float(graph.dist_scale), graph.ray_past, self.reach_cells * graph.grid.resolution,
+                      np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1),
+                      np.ascontiguousarray(rays, dtype=np.int64), first, int(sign), self.seen_free, self.shadowed)
+
+    def filled(self, labels: np.ndarray) -> np.ndarray:
+        """`fill_shadows` of the labels every counted ray was counted under."""
+        out = np.array(labels, dtype=np.uint8).reshape(-1)
+        out[(self.shadowed > 0) & (self.seen_free == 0)] = 1
+        return out
 
 
 def fill_shadows(graph, labels: np.ndarray, *, reach_cells: float = SHADOW_REACH_CELLS) -> np.ndarray:
@@ -615,11 +641,6 @@ def fill_shadows(graph, labels: np.ndarray, *, reach_cells: float = SHADOW_REACH
     an occupied cell long before its end, e.g. through a thin wall, says nothing about the
     room behind).
     """
-    labels = np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1)
-    seen_free = np.zeros(graph.n_cells, dtype=np.bool_)
-    shadowed = np.zeros(graph.n_cells, dtype=np.bool_)
-    _shadow_marks(graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist, float(graph.dist_scale),
-                  graph.ray_past, float(reach_cells) * graph.grid.resolution, labels, seen_free, shadowed)
-    out = labels.copy()
-    out[shadowed & ~seen_free] = 1
-    return out
+    tally = ShadowTally(graph.n_cells, reach_cells=reach_cells)
+    tally.count(graph, np.arange(graph.n_rays), labels, np.empty(graph.n_rays, dtype=np.int32), 1)
+    return tally.filled(labels)

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..config import MappingConfig
 from ..errors import UserError
-from ..factors import edge_signature
+from ..factors import ShadowTally, edge_signature
 from ..grid import GridSpec, check_cell_budget
 from ..mapio import save_map
 from ..parallel import add_ray_sums
@@ -188,6 +188,10 @@ class OnlineMapper:
         self._cell_state: dict[str, np.ndarray] = {}
         self._ray_state: dict[str, np.ndarray] = {}
         self._observations: np.ndarray | None = None  # (N,) observing edges of each cell (RayGraph.observation_counts)
+        # fill_shadows kept up to date: the tally, the labels it counted (the solver's), each ray's first occupied cell
+        self._shadows: ShadowTally | None = None
+        self._counted_labels: np.ndarray | None = None
+        self._shadow_first = np.zeros(0, dtype=np.int32)
         self._result: Result | None = None
         self._usable = math.nan  # usable range: fixed at the first update (config, or the first scans' own)
         self.history: list[UpdateReport] = []
@@ -333,12 +337,17 @@ class OnlineMapper:
         if self._result is not None and not full:
             config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=self.update_seconds)
         init_state = self._init_state(table.graph) if warm else None
+        retraced_rays = np.isin(table.slot, retraced_scans)
         if init_state is not None and self.local and not refit and self.config.method in LOCAL_METHODS:
             # (after a new fit every ray's energies changed: every ray is swept)
-            init_state["active_rays"] = np.isin(table.slot, retraced_scans)  # the others keep their messages
+            init_state["active_rays"] = retraced_rays  # the others keep their messages
+        shadows = config.fill_shadows and config.method != "ism"
         t_solve = time.process_time()
-        result = run_solver(table.graph, config, **({"init_state": init_state} if init_state else {}))
+        result = run_solver(table.graph, dataclasses.replace(config, fill_shadows=False) if shadows else config,
+                            **({"init_state": init_state} if init_state else {}))
         solve_cpu = time.process_time() - t_solve
+        if shadows:
+            result.labels = self._fill_shadows(table.graph, result.labels, retraced_rays)
         self._keep_state(result, table.graph)
         self._result = result
         report = self._report(len(retraced_scans), n_new, grown, time.process_time() - cpu0, trace_cpu, solve_cpu,
@@ -467,9 +476,15 @@ class OnlineMapper:
             self._observations = np.zeros(grid.n_cells, dtype=np.int32)
         kept.graph.observation_counts(~keep_ray, -1, self._observations)
         fresh.graph.observation_counts(None, 1, self._observations)
+        kept_rays = dict(self._ray_state)
         fresh_rays = {k: np.full(fresh.graph.n_rays, np.nan) for k in self._ray_state}
+        if self._shadows is not None:  # the rays taken out, out of the tally (with the labels they were counted at)
+            self._shadows.count(kept.graph, np.flatnonzero(~keep_ray), self._counted_labels, self._shadow_first, -1)
+            kept_rays["shadow_first"] = self._shadow_first
+            fresh_rays["shadow_first"] = np.zeros(fresh.graph.n_rays, dtype=np.int32)  # counted after the solve
         table, edges, rays = splice(kept, keep_ray, fresh, rank, n_beams, kept_edges, fresh_edges,  # consumes kept
-                                    self._ray_state, fresh_rays)
+                                    kept_rays, fresh_rays)
+        self._shadow_first = rays.pop("shadow_first", np.zeros(table.graph.n_rays, dtype=np.int32))
         table.graph._observed = self._observations > 0  # what a pass over every edge would find
         self._table = table
         self._edge_state = edges
@@ -488,7 +503,27 @@ class OnlineMapper:
                                 _transpose_carried=None, _transpose_rest=None)
         self._cell_state = {k: shift_cell_values(v, old.grid, grid) for k, v in self._cell_state.items()}
         self._observations = shift_cell_values(self._observations, old.grid, grid)
+        if self._shadows is not None:
+            for name in ("seen_free", "shadowed"):
+                setattr(self._shadows, name, shift_cell_values(getattr(self._shadows, name), old.grid, grid))
+            self._counted_labels = shift_cell_values(self._counted_labels, old.grid, grid)
         return RayTable(g, table.slot, table.beam, buffers=table.buffers), dict(self._edge_state)
+
+    def _fill_shadows(self, graph, labels: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+        """`factors.fill_shadows(graph, labels)`, from the tally of the last update: the rays taken out were
+        taken out by the splice, the fresh ones and those through a cell whose label changed counted anew."""
+        if self._shadows is None:
+            self._shadows = ShadowTally(graph.n_cells)
+            recount = np.ones(graph.n_rays, dtype=np.uint8)
+        else:
+            recount = np.zeros(graph.n_rays, dtype=np.uint8)
+            graph.rays_through(np.flatnonzero(labels != self._counted_labels), recount)
+            recount[fresh] = 0  # not counted yet
+            self._shadows.count(graph, np.flatnonzero(recount), self._counted_labels, self._shadow_first, -1)
+            recount[fresh] = 1
+        self._shadows.count(graph, np.flatnonzero(recount), labels, self._shadow_first, 1)
+        self._counted_labels = np.array(labels, dtype=np.uint8)
+        return self._shadows.filled(labels)
 
     # ------------------------------------------------------------------------------------------
     # Solver state

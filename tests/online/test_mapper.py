@@ -17,7 +17,7 @@ from slam_ogm.online import OnlineMapper
 from slam_ogm.pipeline import run_solver
 from slam_ogm.raytrace import RayGraph, dist_scale_for, trace_rays
 from slam_ogm.se2 import se2_between, se2_compose
-from slam_ogm.factors import energy
+from slam_ogm.factors import energy, fill_shadows
 from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import exact_minimum
 
@@ -354,7 +354,7 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
     import slam_ogm.online.mapper as mapper_module
     from slam_ogm.parallel import cell_sums
 
-    checked = []
+    checked, raw = [], []
 
     def spy(graph, config, **kwargs):
         state = kwargs.get("init_state")
@@ -364,7 +364,9 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
             np.testing.assert_allclose(state["beliefs"], sums, rtol=1e-9, atol=1e-6)
             assert state["in_place"] and np.abs(sums).max() > 0
             checked.append(graph.n_rays)
-        return run_solver(graph, config, **kwargs)
+        result = run_solver(graph, config, **kwargs)
+        raw.append(result.labels.copy())  # the mapper fills their shadows itself, from a tally it keeps
+        return result
 
     monkeypatch.setattr(mapper_module, "run_solver", spy)
     keys = [X(i) for i in range(cave.n_scans)]
@@ -378,4 +380,5 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
             m.update(values_of(poses, keys[:i + 1]))
             # and the energy of a warm update, from ray energies carried by the splice, is its labels' energy
             assert m.map().energy == pytest.approx(energy(m.graph, m.config.model, m.map().labels), rel=1e-9)
+            np.testing.assert_array_equal(m.map().labels, fill_shadows(m.graph, raw[-1]))
     assert len(checked) == 2 and any(r.grid_grown for r in m.history[1:])
