@@ -524,7 +524,7 @@ def bench_cold_start(log_path, method: str = "ism", repeats: int = 3, extra: tup
 
 
 def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, budget: float = 30.0,
-              poses: bool = True, bags: bool = True, online: bool = True, online_method: str = "srmp") -> dict:
+              poses: bool = True, bags: bool = True, online: bool = True, online_method: str | None = None) -> dict:
     from ..datasets.simulated import simulate
 
     world = cave_world()

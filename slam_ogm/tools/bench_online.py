@@ -191,10 +191,14 @@ LONG_RUN_SECONDS = 1200.0  # the "20-minute simulated run with loop closures" of
 ONLINE_LOGS = ("cave", "intel", "cave_20min")
 
 
-def bench_online(*, quick: bool = False, method: str = "srmp", budget: float = 30.0,
+def bench_online(*, quick: bool = False, method: str | None = None, budget: float = 30.0,
                  logs: tuple[str, ...] = ONLINE_LOGS) -> dict:
     """The online figures of `logs`: the cave (120 s simulated), intel-corrected with seeded synthetic
-    odometry noise, and a 20-minute simulated cave run (many loop closures); --quick: a 30 s cave alone."""
+    odometry noise, and a 20-minute simulated cave run (many loop closures); --quick: a 30 s cave alone.
+    method: default the default method, what `run --online` maps with."""
+    from ..solvers import DEFAULT_METHOD
+
+    method = DEFAULT_METHOD if method is None else method
     from ..datasets.simulated import simulate
     from .bench import _shared_data, cave_world
 

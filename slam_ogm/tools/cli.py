@@ -429,8 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "two hit shapes against PCSM's, one thread, the Stage cave) and write it under 'model_cost' of --json")
     p.add_argument("--cold-start", action=argparse.BooleanOptionalAction, default=True,
                    help="with --large: include the default map with an empty numba cache against a warm one")
-    p.add_argument("--online-method", choices=available_methods(), default="srmp",
-                   help="method of the online section (default srmp: monotone, certified bound, warm-startable)")
+    p.add_argument("--online-method", choices=available_methods(), default=DEFAULT_METHOD,
+                   help=f"method of the online section (default {DEFAULT_METHOD}, what `run --online` maps with)")
     return parser
 
 
