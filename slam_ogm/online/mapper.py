@@ -17,6 +17,14 @@ map is the solution of an inference problem over rays, so following the estimate
    valid whatever the carried values (SRMP recomputes its unaries from them, DD removes their
    residual on its first pass). The previous labels are the solver's first primal candidate.
 
+An update costs what changed, not the size of the map: besides the splice (see splice.py), the
+mapper keeps through it what would otherwise take a pass over every edge: BP's beliefs as the
+cell sums of its messages (handed to the solver in place), every ray's energy under the labels it
+was summed at, each cell's observing edges, and fill_shadows' tally (factors.ShadowTally). The
+20-minute simulated cave run (15,000 scans, 158 updates, 173 M edges at the end, bp-max): median
+update 0.62 CPU s, the whole online run 2.8x the offline run's CPU (9.9x when every update
+summed, copied and sorted every edge).
+
 Tolerance: a scan is re-traced when some point it traced may have moved more than
 `tolerance` metres, bounded by |delta t| + reach |delta theta| (reach = its longest traced ray).
 The default, a quarter of a cell, keeps every stale ray within a quarter cell of where it should
@@ -555,7 +563,8 @@ class OnlineMapper:
 
     @property
     def graph(self):
-        """The current ray graph (scans in key order, beams in order), None before the first update."""
+        """The current ray graph (scans in key order, beams in order), None before the first update. Its
+        arrays are the mapper's working buffers: the next update rewrites them (copy what must outlive it)."""
         return None if self._table is None else self._table.graph
 
     @property
@@ -577,7 +586,8 @@ class OnlineMapper:
         return self._scans_at(self._traced_pose, order)
 
     def map(self) -> OnlineMap:
-        """The current labels, marginals (where the method has them), observed cells and grid."""
+        """The current labels, marginals (where the method has them), observed cells and grid. The arrays of
+        `result.state` are the mapper's own (the next update's solve works in them)."""
         if self._result is None:
             raise UserError("the mapper has no map yet: call update(values) first")
         g, r = self._table.graph, self._result

@@ -1,10 +1,12 @@
 """Splicing ray graphs: rays out, rays in, grid grown, per-edge solver state carried along.
 
-Every operation here is a whole-array numpy pass or a numba kernel over the CSR (see
-raytrace.RayGraph), O(E) memory traffic and never a Python loop over rays. A ray is known by
-its identity (scan slot, beam index), which survives any number of splices, so solver state
-(SRMP's reparametrisation, DD's multipliers, BP's messages: one float32 per edge) follows the
-ray it belongs to.
+A ray is known by its identity (scan slot, beam index), which survives any number of splices,
+so solver state (SRMP's reparametrisation, DD's multipliers, BP's messages: one float32 per
+edge) follows the ray it belongs to. A splice costs what changed: the rays before its first
+change stay where they lie in buffers with room to grow, the kept rays after it move as runs
+(slice copies), and what the graph knows of itself (ray hashes, its transpose through an
+EdgeMap) is carried, not recomputed. Per-ray work is whole-array numpy; no Python loop over
+rays.
 """
 
 from __future__ import annotations
