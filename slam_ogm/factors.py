@@ -544,7 +544,7 @@ def edge_signature(graph, n_rays: int | None = None) -> dict:
     if crc is None:
         crc = zlib.crc32(memoryview(graph.ray_hashes()[:f]))
         if whole:
-            graph._edge_crc = crc  # a graph's cells do not change once it is built
+            graph._edge_crc = crc  # its cells stay (but an OnlineMapper's graph only until its next update)
     return {"n_rays": f, "n_edges": e, "edge_crc": crc}
 
 
@@ -585,8 +585,9 @@ SHADOW_REACH_CELLS = 2.0
 @njit(cache=True)
 def _shadow_tally(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_past, reach, labels, rays, first,
                   sign, seen_free, shadowed):
-    """`_shadow_marks` as counts, for the rays listed: sign 1 finds each one's first occupied cell under
-    labels (into first[f]) and adds what it sees; sign -1 takes out what it saw from first[f]."""
+    """For each ray f listed: the cells before its first occupied one (seen free) and, for a return, the cells
+    after it up to the reading's and within `reach` of it (shadowed), counted with `sign` into seen_free and
+    shadowed. sign 1 finds the first occupied cell under labels (into first[f]); sign -1 uses first[f]."""
     for i in range(rays.shape[0]):
         f = rays[i]
         start = ray_ptr[f]

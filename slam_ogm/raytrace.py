@@ -109,7 +109,8 @@ class RayGraph:
         if self._transpose is None:
             cell_ptr = np.zeros(self.grid.n_cells + 1, dtype=np.int64)
             cell_edges = np.empty(self.n_edges, dtype=np.int32)
-            _transpose(self.ray_cells, self.grid.n_cells, cell_ptr, cell_edges)
+            _transpose_ranges(self.ray_cells, np.zeros(1, np.int64), np.full(1, self.n_edges, np.int64), cell_ptr,
+                              cell_edges)
             self._transpose = (cell_ptr, cell_edges)
         return self._transpose
 
@@ -117,8 +118,9 @@ class RayGraph:
         """marks[f] = 1 for every ray f through one of `cells` (marks: (F,) uint8, others left alone).
 
         From a carried transpose (see `transpose_carried_through`) while the edges it does not cover are at
-        most TAIL_SHARE of those it does: only those are sorted (once), so that a graph spliced from one whose
-        transpose was built costs what changed. Else from the whole transpose, built once."""
+        most TAIL_SHARE of those it does: only those are sorted (once per graph), so that a graph spliced from
+        one whose transpose was built costs the edges put in since, not all of them. Else from the whole
+        transpose, built once."""
         cells = np.ascontiguousarray(cells, dtype=np.int64)
         carried = self._transpose_carried
         if self._transpose is None and carried is not None:
@@ -131,7 +133,7 @@ class RayGraph:
                     starts, ends = np.append(0, hi), np.append(lo, self.n_edges)
                     gap = ends > starts
                     rest_ptr = np.zeros(self.grid.n_cells + 1, dtype=np.int64)
-                    rest_edges = np.empty(int((ends - starts)[gap].sum()), dtype=np.int64)
+                    rest_edges = np.empty(int((ends - starts)[gap].sum()), dtype=np.int32)
                     _transpose_ranges(self.ray_cells, starts[gap], ends[gap], rest_ptr, rest_edges)
                     self._transpose_rest = (rest_ptr, rest_edges)
                 whole = EdgeMap.identity()
@@ -501,7 +503,8 @@ def _hash_rays(ray_ptr, ray_cells, out):
 
 @njit(cache=True)
 def _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges):
-    """`_transpose` of the edges in [starts[i], ends[i]) alone, listing them by their index in ray_cells."""
+    """Counting sort by cell of the edges in [starts[i], ends[i]) (the variable side of the factor graph):
+    cell c's edges, by their index in ray_cells, are cell_edges[cell_ptr[c]:cell_ptr[c + 1]]."""
     for i in range(starts.shape[0]):
         for e in range(starts[i], ends[i]):
             cell_ptr[ray_cells[e] + 1] += 1
@@ -513,20 +516,6 @@ def _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges):
             c = ray_cells[e]
             cell_edges[fill[c]] = e
             fill[c] += 1
-
-
-@njit(cache=True)
-def _transpose(ray_cells, n_cells, cell_ptr, cell_edges):
-    """Counting sort of edges by cell: the variable side of the factor graph."""
-    for e in range(ray_cells.shape[0]):
-        cell_ptr[ray_cells[e] + 1] += 1
-    for i in range(n_cells):
-        cell_ptr[i + 1] += cell_ptr[i]
-    fill = cell_ptr[:-1].copy()
-    for e in range(ray_cells.shape[0]):
-        c = ray_cells[e]
-        cell_edges[fill[c]] = e
-        fill[c] += 1
 
 
 def _shrunk(a: np.ndarray, n: int) -> np.ndarray:

@@ -148,6 +148,7 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     overwritten: the splice consumes it.
     """
     g0, g1 = kept.graph, fresh.graph
+    kept_hash = g0.ray_hashes()  # before the moves below rewrite g0's cells (a grown grid left them unhashed)
     kept_key = slot_rank[kept.slot].astype(np.int64) * n_beams + kept.beam
     fresh_key = slot_rank[fresh.slot].astype(np.int64) * n_beams + fresh.beam
     p = _unchanged_prefix(kept_key, keep_ray, fresh_key)
@@ -203,7 +204,7 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
                    max_range=float(np.fmax(g0.max_range, g1.max_range)))  # either may be empty (NaN)
     edges = {k: pick(f"state:{k}", kept_edges[k], fresh_edges[k]) for k in fresh_edges}
     rays = {k: pick_ray(kept_rays[k], v) for k, v in (fresh_rays or {}).items()}
-    out._ray_hash = pick_ray(g0.ray_hashes(), g1.ray_hashes())  # the kept rays' carried, the fresh ones' computed
+    out._ray_hash = pick_ray(kept_hash, g1.ray_hashes())  # the kept rays' carried, the fresh ones' computed
     moved = EdgeMap.of_runs(np.append(0, run_src), np.append(0, run_dst), np.append(e_p, run_len))
     out._transpose_carried = g0.transpose_carried_through(moved)
     table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers)

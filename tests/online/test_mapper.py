@@ -17,7 +17,7 @@ from slam_ogm.online import OnlineMapper
 from slam_ogm.pipeline import run_solver
 from slam_ogm.raytrace import RayGraph, dist_scale_for, trace_rays
 from slam_ogm.se2 import se2_between, se2_compose
-from slam_ogm.factors import energy, fill_shadows
+from slam_ogm.factors import edge_signature, energy, fill_shadows
 from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import exact_minimum
 
@@ -57,6 +57,7 @@ def assert_same_graph(a: RayGraph, b: RayGraph) -> None:
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert a.max_range == b.max_range  # the beam model reads it
     assert np.array_equal(a.observed, b.observed)  # the mapper's kept through its splices
+    assert edge_signature(a) == edge_signature(b)  # from ray hashes carried through them
 
 
 @pytest.mark.parametrize("shape", ["normal", "chord"])

@@ -82,6 +82,8 @@ def test_splices_in_a_row_rewrite_only_what_follows_the_first_change_in_their_bu
         keep = ~moved[table.slot]
         reference = reference_rays(table, values["x"], keep, fresh, fresh_x["x"], rank, n_beams)
         before = table.buffers.get("ray_cells")
+        if step % 5 == 4:
+            table.graph._ray_hash = None  # as after the grid grew: the splice must hash the cells it is about to move
         table, values, _ = splice(table, keep, fresh, rank, n_beams, values, fresh_x)
         assert_holds(table, values, reference)
         reused += before is not None and np.shares_memory(table.graph.ray_cells, before)
