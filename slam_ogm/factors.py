@@ -76,18 +76,18 @@ TABLE_MAX_BYTES = 3 * 2**29
 
 def graph_args(graph, model, *, tables: bool | None = None) -> RayArgs:
     """The kernels' argument `ga` for `graph` under `model`; `tables`: store the ray energies (default:
-    GSM and BEAM on graphs of TABLE_MIN_EDGES edges or more, within TABLE_MAX_BYTES)."""
+    GSM and BEAM on graphs of TABLE_MIN_EDGES edges or more, within TABLE_MAX_BYTES, or where the graph
+    has them already: a spliced graph carries its rays' tables, online/splice.py)."""
     check_traced_for(graph, model)
     params = model.params(graph.max_range, graph.grid.resolution)
     ga = RayArgs(params, graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
                  float(graph.dist_scale), graph.ray_chord, _NO_TABLE, _NO_TABLE)
-    if tables is None:
-        tables = (model.kind != "pcsm" and graph.n_edges >= TABLE_MIN_EDGES
-                  and 4 * (graph.n_edges + graph.n_rays) <= TABLE_MAX_BYTES)
-    if not tables:
-        return ga
     key = params.tobytes()
     cache = graph.__dict__.setdefault("_energy_tables", {})
+    if tables is None:
+        tables = key in cache or tables_pay(graph, model)
+    if not tables:
+        return ga
     if key not in cache:
         cache.clear()  # one model's tables at a time: a graph is solved under one model
         table = np.empty(graph.n_edges, dtype=np.float32)
@@ -98,6 +98,18 @@ def graph_args(graph, model, *, tables: bool | None = None) -> RayArgs:
 
 
 _NO_TABLE = np.zeros(0, dtype=np.float32)
+
+
+def tables_pay(graph, model) -> bool:
+    """Whether `graph_args` stores the ray energies of `graph` under `model` by default: GSM and BEAM (PCSM's
+    are three constants) on graphs of TABLE_MIN_EDGES edges or more, within TABLE_MAX_BYTES."""
+    return (model.kind != "pcsm" and graph.n_edges >= TABLE_MIN_EDGES
+            and 4 * (graph.n_edges + graph.n_rays) <= TABLE_MAX_BYTES)
+
+
+def has_tables(graph, model) -> bool:
+    """Whether `graph` holds its ray energies under `model` (graph_args would read them, not fill them)."""
+    return model.params(graph.max_range, graph.grid.resolution).tobytes() in graph.__dict__.get("_energy_tables", {})
 
 
 def check_traced_for(graph, model) -> None:

@@ -43,7 +43,7 @@ import numpy as np
 
 from ..config import MappingConfig
 from ..errors import UserError
-from ..factors import ShadowTally, edge_signature
+from ..factors import ShadowTally, edge_signature, graph_args, has_tables, tables_pay
 from ..grid import GridSpec, check_cell_budget
 from ..mapio import save_map
 from ..parallel import add_ray_sums
@@ -449,6 +449,8 @@ class OnlineMapper:
         if fresh_graph.n_rays != t_idx.shape[0]:  # the grid holds every pose, so no ray can fall outside it
             raise AssertionError("a ray of a scan inside the grid was dropped")
         fresh = RayTable(fresh_graph, slots[t_idx].astype(np.int32), beam.astype(np.int32))
+        if self._table is not None and has_tables(self._table.graph, self.config.model):
+            graph_args(fresh_graph, self.config.model, tables=True)  # its rays' tables, for the splice to carry
         # what the splice needs to know about these scans from now on
         self._traced_pose[slots] = poses[slots]
         over_a, over_b = fresh_graph.overshoot  # a hit ray is traced that far past its reading
@@ -494,6 +496,8 @@ class OnlineMapper:
                                     kept_rays, fresh_rays)
         self._shadow_first = rays.pop("shadow_first", np.zeros(table.graph.n_rays, dtype=np.int32))
         table.graph._observed = self._observations > 0  # what a pass over every edge would find
+        if tables_pay(table.graph, self.config.model) and not has_tables(table.graph, self.config.model):
+            graph_args(table.graph, self.config.model)  # filled once: the splices carry them from now on
         self._table = table
         self._edge_state = edges
         self._ray_state = rays
@@ -509,6 +513,7 @@ class OnlineMapper:
         g = dataclasses.replace(old, grid=grid, ray_cells=shift_cells(old.ray_cells, old.grid, grid, out=old.ray_cells),
                                 _transpose=None, _observed=None, _edge_crc=None, _ray_hash=None,
                                 _transpose_carried=None, _transpose_rest=None)
+        g.__dict__["_energy_tables"] = old.__dict__.get("_energy_tables", {})  # a ray's energies stay its own
         self._cell_state = {k: shift_cell_values(v, old.grid, grid) for k, v in self._cell_state.items()}
         self._observations = shift_cell_values(self._observations, old.grid, grid)
         if self._shadows is not None:

@@ -205,6 +205,12 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     edges = {k: pick(f"state:{k}", kept_edges[k], fresh_edges[k]) for k in fresh_edges}
     rays = {k: pick_ray(kept_rays[k], v) for k, v in (fresh_rays or {}).items()}
     out._ray_hash = pick_ray(kept_hash, g1.ray_hashes())  # the kept rays' carried, the fresh ones' computed
+    # the ray energies (factors.graph_args' tables) where both graphs hold them under one model: a ray's do not
+    # depend on where it lies
+    tables0, tables1 = g0.__dict__.get("_energy_tables", {}), g1.__dict__.get("_energy_tables", {})
+    for key in tables0.keys() & tables1.keys():
+        out.__dict__["_energy_tables"] = {key: (pick("table", tables0[key][0], tables1[key][0]),
+                                                pick_ray(tables0[key][1], tables1[key][1]))}
     moved = EdgeMap.of_runs(np.append(0, run_src), np.append(0, run_dst), np.append(e_p, run_len))
     out._transpose_carried = g0.transpose_carried_through(moved)
     table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers)

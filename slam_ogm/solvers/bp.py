@@ -33,8 +33,8 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import UserError
-from ..factors import (edge_signature, first_occupied, graph_args, labelled_energy, labels_energy, max_ray_length,
-                       ray_energies, ray_min_marginals, ray_sum_messages, warm_edge_values)
+from ..factors import (edge_signature, first_occupied, graph_args, has_tables, labelled_energy, labels_energy,
+                       max_ray_length, ray_energies, ray_min_marginals, ray_sum_messages, warm_edge_values)
 from .base import Callback, Options, Result, Stop, Tracer, option
 from ..parallel import add_ray_sums, cell_sums, ordered_sum, ray_blocks
 
@@ -261,7 +261,7 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     # a few active factors read their energies computed: the stored tables would cost a pass over every edge
     # (the 20-minute cave online, 49 M edges: most of an update's solve) for the few rays that sweep
     sparse = given is not None and given.size > 0 and given.mean(dtype=np.float64) < SPARSE_ACTIVE
-    args = graph_args(graph, model, tables=False if sparse else None)
+    args = graph_args(graph, model, tables=False if sparse and not has_tables(graph, model) else None)
     max_len = int(max_ray_length(graph.ray_ptr))
     rng = np.random.default_rng(options.seed)
     order = np.arange(graph.n_rays, dtype=np.int32)

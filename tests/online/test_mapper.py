@@ -383,3 +383,38 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
             assert m.map().energy == pytest.approx(energy(m.graph, m.config.model, m.map().labels), rel=1e-9)
             np.testing.assert_array_equal(m.map().labels, fill_shadows(m.graph, raw[-1]))
     assert len(checked) == 2 and any(r.grid_grown for r in m.history[1:])
+
+
+def test_the_ray_energy_tables_a_splice_carries_are_those_the_graph_would_fill(cave, monkeypatch):
+    import slam_ogm.factors as factors
+    from slam_ogm.factors import graph_args
+    from slam_ogm.models import SensorModel
+
+    monkeypatch.setattr(factors, "TABLE_MIN_EDGES", 0)  # tables on this small map too
+    fills = []
+    fill = factors._fill_tables
+    monkeypatch.setattr(factors, "_fill_tables", lambda ga, n, table, free: (fills.append(table.shape[0]),
+                                                                              fill(ga, n, table, free)))
+    keys = [X(i) for i in range(cave.n_scans)]
+    m = OnlineMapper(MappingConfig(method="bp-max", resolution=0.2, max_iters=5, model=SensorModel("beam", z_max=8.0)),
+                     grow=0.5)
+    half = cave.n_scans // 2
+    for step, n in enumerate((half // 2, half, cave.n_scans)):
+        for i in range(m.n_scans, n):
+            m.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles, max_range=cave.max_range)
+        poses = cave.poses[:n].copy()
+        poses[::3] += np.multiply(step + 1, (0.15, -0.1, 0.03))
+        fills.clear()
+        m.update(values_of(poses, keys[:n]))
+        g = m.graph
+        carried = graph_args(g, m.config.model)
+        if step > 0:  # after the first update only the fresh rays' tables are filled: the others are carried
+            assert fills and max(fills) < g.n_edges
+        anew = RayGraph(grid=g.grid, ray_ptr=g.ray_ptr.copy(), ray_cells=g.ray_cells.copy(), ray_dist=g.ray_dist.copy(),
+                        dist_scale=g.dist_scale, hit=g.hit.copy(), ray_range=g.ray_range.copy(), scan_ptr=g.scan_ptr,
+                        max_range=g.max_range, ray_chord=g.ray_chord.copy(), ray_past=g.ray_past.copy(),
+                        overshoot=g.overshoot)
+        filled = graph_args(anew, m.config.model, tables=True)
+        np.testing.assert_array_equal(carried.table, filled.table)
+        np.testing.assert_array_equal(carried.table_free, filled.table_free)
+    assert any(r.grid_grown for r in m.history[1:]) and len(carried.table) == g.n_edges
