@@ -55,7 +55,8 @@ from ..solvers.base import Result
 from .splice import RayTable, match_rays, shift_cell_values, shift_cells, splice, transfer_edge_values
 
 EDGE_STATE_KEYS = ("reparam", "multipliers", "messages")  # per-edge solver state (Result.state)
-RAY_STATE_KEYS = ("ray_energy",)  # per-ray solver state (a re-traced ray's starts unknown: NaN)
+# per-ray solver state, and what a re-traced ray's starts at: its energy unknown, its messages unsettled
+RAY_STATE_KEYS = {"ray_energy": np.nan, "unsettled_rays": True}
 SIGNATURE_KEYS = ("n_rays", "n_edges", "edge_crc")
 # per-cell state that is the sum of a per-edge state over each cell's edges (BP's beliefs, of its messages):
 # kept so through every splice, the rays taken out subtracted and the fresh ones added, so that a warm solve
@@ -348,7 +349,9 @@ class OnlineMapper:
         retraced_rays = np.isin(table.slot, retraced_scans)
         if init_state is not None and self.local and not refit and self.config.method in LOCAL_METHODS:
             # (after a new fit every ray's energies changed: every ray is swept)
-            init_state["active_rays"] = retraced_rays  # the others keep their messages
+            # the others keep their messages, but for those still settling at their last update (a loop closure's
+            # re-traced rays, given an update's few sweeps): they go on until they settle
+            init_state["active_rays"] = retraced_rays | self._ray_state.get("unsettled_rays", False)
         shadows = config.fill_shadows and config.method != "ism"
         t_solve = time.process_time()
         result = run_solver(table.graph, dataclasses.replace(config, fill_shadows=False) if shadows else config,
@@ -487,7 +490,8 @@ class OnlineMapper:
         kept.graph.observation_counts(~keep_ray, -1, self._observations)
         fresh.graph.observation_counts(None, 1, self._observations)
         kept_rays = dict(self._ray_state)
-        fresh_rays = {k: np.full(fresh.graph.n_rays, np.nan) for k in self._ray_state}
+        fresh_rays = {k: np.full(fresh.graph.n_rays, RAY_STATE_KEYS[k], dtype=self._ray_state[k].dtype)
+                      for k in self._ray_state}
         if self._shadows is not None:  # the rays taken out, out of the tally (with the labels they were counted at)
             self._shadows.count(kept.graph, np.flatnonzero(~keep_ray), self._counted_labels, self._shadow_first, -1)
             kept_rays["shadow_first"] = self._shadow_first

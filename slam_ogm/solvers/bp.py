@@ -39,14 +39,22 @@ from .base import Callback, Options, Result, Stop, Tracer, option
 from ..parallel import add_ray_sums, cell_sums, ordered_sum, ray_blocks
 
 
+# A factor whose messages still move by more than this share of their size is still settling: an incremental
+# solve's state marks it ("unsettled_rays"), for the next one to update again. After a cold BP-max solve that
+# converged (simulated cave 60 s, 0.05 m, beam model), the share of rays moving by more than tol * max(1, |m|)
+# in their last sweep: tol 1e-4 (BP's own message tol) 100 %, 1e-3 46 %, 1e-2 4 %, 1e-1 0.8 %.
+SETTLING_TOL = 1e-2
+
+
 @njit(cache=True, inline="always")
 def _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work):
     """New outgoing messages of factor f from beliefs_in; the old ones are left in prev[0:n] and
     the ray's first-hit table in g[0:n].
 
-    Returns (largest change, number of unsettled messages, A_f). A message is unsettled when it
-    moved by more than tol * max(1, |message|): float32 messages of factors with energies in the
-    thousands cannot settle to ~1e-4 absolute.
+    Returns (largest change, number of unsettled messages, A_f, number of messages still settling). A
+    message is unsettled when it moved by more than tol * max(1, |message|): float32 messages of
+    factors with energies in the thousands cannot settle to ~1e-4 absolute; still settling, by more
+    than SETTLING_TOL * max(1, |message|).
     """
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     start = ray_ptr[f]
@@ -62,6 +70,7 @@ def _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work):
     take = 1.0 - damping
     worst = 0.0
     unsettled = 0
+    settling = 0
     for k in range(n):
         e = start + k
         old = np.float64(msg[e])
@@ -71,8 +80,10 @@ def _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work):
         msg[e] = new32
         change = abs(new - old)
         worst = max(worst, change)
-        unsettled += change > tol * max(1.0, abs(new))
-    return worst, unsettled, a
+        scale = max(1.0, abs(new))
+        unsettled += change > tol * scale
+        settling += change > SETTLING_TOL * scale
+    return worst, unsettled, a, settling
 
 
 @njit(cache=True, inline="always")
@@ -91,7 +102,7 @@ def _bp_sequential(ga, max_len, order, soft, damping, tol, msg, beliefs):
     unsettled = 0
     for t in range(order.shape[0]):
         f = order[t]
-        w, u, _ = _bp_ray(ga, f, soft, damping, tol, msg, beliefs, prev, g, d, out, work)
+        w, u, _, _ = _bp_ray(ga, f, soft, damping, tol, msg, beliefs, prev, g, d, out, work)
         worst = max(worst, w)
         unsettled += u
         start = ray_ptr[f]
@@ -102,10 +113,11 @@ def _bp_sequential(ga, max_len, order, soft, damping, tol, msg, beliefs):
 
 @njit(cache=True, parallel=True)
 def _bp_flood_factors(ga, max_len, blocks, active, every_energy, soft, damping, tol, msg, beliefs_in, labels_in,
-                      ray_energy, block_worst, block_unsettled):
+                      ray_energy, ray_unsettled, block_worst, block_unsettled):
     """Every active factor's new messages from the same beliefs_in, in ray blocks on all cores (the others'
     are kept); ray_energy[f] receives theta_f under labels_in (the labels [beliefs_in < 0]): for every f
-    with every_energy, else for the active ones (an inactive ray's cells kept their labels since its last)."""
+    with every_energy, else for the active ones (an inactive ray's cells kept their labels since its last);
+    ray_unsettled[f]: whether an active factor's messages are still settling (SETTLING_TOL)."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     for b in prange(blocks.shape[0] - 1):
         g, d, out, prev, work = _scratch(max_len)
@@ -120,9 +132,10 @@ def _bp_flood_factors(ga, max_len, blocks, active, every_energy, soft, damping, 
             if not active[f]:
                 ray_energy[f] = labelled_energy(ga, f, first)
                 continue
-            w, u, a = _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work)
+            w, u, a, settling = _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work)
             worst = max(worst, w)
             unsettled += u
+            ray_unsettled[f] = settling > 0
             ray_energy[f] = g[first] if first < n else a
         block_worst[b] = worst
         block_unsettled[b] = unsettled
@@ -156,6 +169,7 @@ class _Flood:
         self.ray_ptr = graph.ray_ptr
         self.ray_cells = graph.ray_cells
         self.ray_energy = np.zeros(graph.n_rays)
+        self.ray_unsettled = np.zeros(graph.n_rays, dtype=np.uint8)  # as of each factor's last update
         self.blocks = ray_blocks(graph.ray_ptr)
         self.block_worst = np.zeros(self.blocks.shape[0] - 1)
         self.block_unsettled = np.zeros(self.blocks.shape[0] - 1, dtype=np.int64)
@@ -169,8 +183,8 @@ class _Flood:
             beliefs_out[:] = beliefs_in
             add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, -1.0, beliefs_out)
         _bp_flood_factors(self.args, self.max_len, self.blocks, self.active, every_energy, self.soft, self.damping,
-                          self.tol, msg, beliefs_in, labels_in, self.ray_energy, self.block_worst,
-                          self.block_unsettled)
+                          self.tol, msg, beliefs_in, labels_in, self.ray_energy, self.ray_unsettled,
+                          self.block_worst, self.block_unsettled)
         if self.incremental:
             add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, 1.0, beliefs_out)
         else:
@@ -239,7 +253,10 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     are, and its "beliefs" ((N,) float64), when given, are taken for their cell sums (no pass over
     every edge); few active factors then update the beliefs by their own edges alone. With active
     rays, an earlier solve's "ray_energy" and "energy_labels" (in its state: every ray's energy under
-    those labels, this model) spare the first sweep a walk of every ray.
+    those labels, this model) spare the first sweep a walk of every ray. Its state's "unsettled_rays"
+    marks the factors whose messages still moved at their last update (carried from
+    init_state for those this solve left alone) by more than SETTLING_TOL of their size: what a next
+    incremental solve should update again.
     Labels: sum-product returns the labels of its final marginals; max-product, an any-time
     MAP method, the lowest-energy labels of any traced sweep.
 
@@ -278,6 +295,10 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     # with the energies of an earlier solve, the first sweep need not walk every ray: the rays through a cell
     # whose label changed since those energies were summed take part, the others' energies stand
     known = _given_ray_energies(graph, init_state, given) if spreads else None
+    if spreads and init_state.get("unsettled_rays") is not None:  # a factor not updated here keeps its flag
+        flags = np.asarray(init_state["unsettled_rays"], dtype=np.bool_).reshape(-1)
+        if flags.shape == (graph.n_rays,):
+            flood.ray_unsettled[:] = flags
     if known is not None:
         flood.ray_energy[:] = known[0]
         graph.rays_through(np.flatnonzero((beliefs < 0.0) != known[1].view(np.bool_)), flood.active)
@@ -346,7 +367,8 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
                         "unsettled": np.array(unsettled_counts)},
                   state={"messages": msg, "beliefs": beliefs, "labels": final_labels.copy(), **edge_signature(graph),
                          **({} if flood is None else  # the ray energies and the labels they are of
-                            {"ray_energy": flood.ray_energy, "energy_labels": labels if spreads else labels_in})})
+                            {"ray_energy": flood.ray_energy, "energy_labels": labels if spreads else labels_in,
+                             "unsettled_rays": flood.ray_unsettled.view(np.bool_)})})
 
 
 def _given_ray_energies(graph, init_state: dict, active: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:

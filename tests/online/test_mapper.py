@@ -327,15 +327,16 @@ def test_warm_updates_default_to_fewer_sweeps_for_bp():
 def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, local):
     import slam_ogm.online.mapper as mapper_module
 
-    seen = []
+    seen, solved = [], []
 
     def spy(graph, config, **kwargs):
         seen.append(kwargs.get("init_state"))
-        return run_solver(graph, config, **kwargs)
+        solved.append(run_solver(graph, config, **kwargs))
+        return solved[-1]
 
     monkeypatch.setattr(mapper_module, "run_solver", spy)
     keys = [X(i) for i in range(cave.n_scans)]
-    m = mapper_for(cave, method="bp-max", local=local, max_iters=5)
+    m = mapper_for(cave, method="bp-max", local=local, max_iters=40)  # the cold solve settles most rays
     m.update(values_of(cave.poses, keys))
     moved = cave.poses.copy()
     moved[7] += (0.2, 0.1, 0.02)
@@ -345,7 +346,10 @@ def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, loc
         assert "active_rays" not in seen[1]
         return
     rays_of_scan = np.repeat(np.arange(m.graph.n_scans), np.diff(m.graph.scan_ptr))
-    np.testing.assert_array_equal(seen[1]["active_rays"], rays_of_scan == 7)
+    # and the rays whose messages had not settled yet (scan 7's rays lie where they lay: the same count)
+    unsettled = solved[0].state["unsettled_rays"]
+    assert 0 < unsettled.sum() < unsettled.size
+    np.testing.assert_array_equal(seen[1]["active_rays"], (rays_of_scan == 7) | unsettled)
 
 
 @pytest.mark.parametrize("transfer", [False, True])

@@ -297,3 +297,21 @@ def test_an_in_place_solve_keeps_its_given_beliefs_the_cell_sums_of_its_messages
     cell_sums(graph.ray_cells, in_place.state["messages"], sums)
     np.testing.assert_allclose(in_place.state["beliefs"], sums, rtol=1e-9, atol=1e-9)
     assert in_place.energy == pytest.approx(copied.energy, rel=1e-9)
+
+
+def test_an_incremental_solve_marks_the_rays_still_settling_and_keeps_the_others_flags():
+    from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.grid import GridSpec
+    from slam_ogm.raytrace import trace_rays
+
+    scans = simulate("cave", seconds=6, seed=1, progress=False)
+    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.2))
+    model = tiny_beam_model()
+    cold = solve(graph, model, BPOptions(), Stop(max_iters=60, converge_tol=0.0))
+    active = np.zeros(graph.n_rays, dtype=bool)
+    active[graph.scan_ptr[-3]:] = True
+    state = {**cold.state, "active_rays": active, "unsettled_rays": np.ones(graph.n_rays, dtype=bool)}
+    res = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=20, converge_tol=0.0), init_state=state)
+    flags = res.state["unsettled_rays"]
+    assert flags[active].mean() < 0.2  # updated 20 times from settled messages: settled
+    assert flags[~active].mean() > 0.8  # most were never updated: their flags are the ones given
