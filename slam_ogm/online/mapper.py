@@ -101,6 +101,7 @@ class UpdateReport:
     energy: float
     bound: float
     warm: bool
+    refit: bool = False        # the model was fitted (calibrate) at this update: every ray swept under it
 
 
 @dataclass
@@ -331,7 +332,7 @@ class OnlineMapper:
         grid, grown = self._fitted_grid(poses, moved)
         if grown:
             moved |= self._clipped  # rays cut at the old edge reach further now
-        if not moved.any() and not full and self._result is not None:
+        if not moved.any() and not full and not refit and self._result is not None:
             report = self._report(0, 0, False, time.process_time() - cpu0, 0.0, 0.0, False)
             self.history.append(report)
             return report
@@ -362,16 +363,17 @@ class OnlineMapper:
         self._keep_state(result, table.graph)
         self._result = result
         report = self._report(len(retraced_scans), n_new, grown, time.process_time() - cpu0, trace_cpu, solve_cpu,
-                              warm)
+                              warm, refit)
         self.history.append(report)
         return report
 
-    def _report(self, scans, rays, grown, cpu, trace_cpu, solve_cpu, warm) -> UpdateReport:
+    def _report(self, scans, rays, grown, cpu, trace_cpu, solve_cpu, warm, refit=False) -> UpdateReport:
         g = self._table.graph
         r = self._result
         return UpdateReport(scans=self.n_scans, scans_retraced=int(scans), rays_retraced=int(rays), rays=g.n_rays,
                             edges=g.n_edges, grid_grown=bool(grown), cpu_seconds=cpu, trace_seconds=trace_cpu,
-                            solve_seconds=solve_cpu, energy=float(r.energy), bound=float(r.bound), warm=bool(warm))
+                            solve_seconds=solve_cpu, energy=float(r.energy), bound=float(r.bound), warm=bool(warm),
+                            refit=bool(refit))
 
     # ------------------------------------------------------------------------------------------
     # Grid, tracing, splicing

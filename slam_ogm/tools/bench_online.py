@@ -100,6 +100,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
             return
         if row["scans_retraced"] < CLOSURE_SHARE * row["scans"] or row["scans_retraced"] == row["scans"]:
             return
+        if row["refit"]:  # a new model re-solves every ray: not a loop closure's cost (its own figure: refits)
+            return
         next_at[0] = row["scans"] + spacing
         m = mapper.map()
         t0 = time.process_time()
@@ -171,6 +173,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
            "solver_online_final": {k: final.result.info.get(k) for k in ("sweeps", "stopped_by")},
            "solver_offline_final": {k: offline.info.get(k) for k in ("sweeps", "stopped_by")},
            "held_out_every": hold_out or None,
+           "refit_updates": [{k: u[k] for k in ("scans", "scans_retraced", "cpu_seconds")}
+                             for u in run.updates if u.get("refit") and not u["final"]],
            "loop_closure_updates": events}
     if events:
         out["worst_update_over_cold"] = max(e["update_over_cold"] for e in events)

@@ -5,7 +5,7 @@ they are confirmed); an `OnlineMapper` beside it is updated every `update_every`
 (warm-started, bounded budget) and once more at the end from scratch with the full budget (the
 map `run` would make from these poses). The output folder receives, as each update completes:
 `online.json` ({"updates": [{"scans", "key_scans", "cpu_seconds", "rays_retraced", "energy",
-"bound", "closures"}, ...]}), `online/update_NNNN.png` (a snapshot of the map) and the map itself
+"bound", "closures", "refit"}, ...]}), `online/update_NNNN.png` (a snapshot of the map) and the map itself
 (`METHOD_estimated.*`, the four files of `mapio.save_map`, as the offline `run` names them); at
 the end `online.gif` (every snapshot on the final grid), `trajectory_estimated.txt`,
 `ism_estimated.*` and `report.json`. Every file is written atomically, so a Ctrl-C
@@ -246,7 +246,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_ME
                "rays_retraced": report.rays_retraced, "scans_retraced": report.scans_retraced,
                "trace_cpu_seconds": report.trace_seconds, "solve_cpu_seconds": report.solve_seconds,
                "energy": report.energy, "bound": report.bound, "closures": step.closures,
-               "grid": [m.grid.nx, m.grid.ny], "final": full}
+               "grid": [m.grid.nx, m.grid.ny], "refit": report.refit, "final": full}
         held.values = values
         if hold_out:
             row["held_out"] = held.score(m.grid, m.labels, m.observed)

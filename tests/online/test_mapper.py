@@ -310,6 +310,7 @@ def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_gro
     assert report.scans_retraced == (scans.n_scans if shape == "chord" else scans.n_scans - few)
     a, b = mapper.config.model.overshoot()
     assert mapper.graph.dist_scale == dist_scale_for(mapper.usable_range + a + b * mapper.usable_range)
+    assert [r.refit for r in mapper.history] == [True, False, True]  # what online.json and the bench read
     assert_same_graph(mapper.graph, scratch(scans, moved, mapper))
     with pytest.raises(UserError, match="calibrate fits the beam model"):
         mapper_for(scans, calibrate=True)
