@@ -154,17 +154,24 @@ class OnlineMapper:
         (intel, `run --online`, bp-max): 20 % less CPU in the updates, held-out beams within one cell
         averaged over the updates 0.7266 against 0.7282 with every ray swept; the simulated cave: 11 %
         less, the same F1. The other methods sweep every ray.
+    settle: local BP updates also sweep the rays whose messages were still settling at their last update
+        (bp.SETTLING_TOL), e.g. those a loop closure re-traced, so that they go on until they settle instead
+        of keeping what one update's few sweeps gave them. Off by default: on the 20-minute simulated cave run
+        it cost 31 % more CPU in the updates (the whole run 3.10x the offline run's against 2.76x) for a mean
+        F1 over the updates of 0.9300 against 0.9267; at its largest loop closure (54 % of the scans moved) the
+        update's F1 differed from a cold rebuild's by 0.016 against 0.063.
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
                  update_seconds: float | None = None, tolerance: float | None = None,
                  sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool = False,
-                 calibrate: bool = False, local: bool = True):
+                 calibrate: bool = False, local: bool = True, settle: bool = False):
         self.config = config if config is not None else MappingConfig(method="srmp")
         if calibrate and self.config.model.kind != "beam":
             raise UserError(f"calibrate fits the beam model; config's model is {self.config.model.kind}")
         self.calibrate = bool(calibrate)
         self.local = bool(local)
+        self.settle = bool(settle)
         self.calibration = None  # calibrate.Calibration of the last fit, with calibrate
         self._calibrated_scans = 0  # scans the last fit saw
         res = self.config.resolution
@@ -350,9 +357,9 @@ class OnlineMapper:
         retraced_rays = np.isin(table.slot, retraced_scans)
         if init_state is not None and self.local and not refit and self.config.method in LOCAL_METHODS:
             # (after a new fit every ray's energies changed: every ray is swept)
-            # the others keep their messages, but for those still settling at their last update (a loop closure's
-            # re-traced rays, given an update's few sweeps): they go on until they settle
-            init_state["active_rays"] = retraced_rays | self._ray_state.get("unsettled_rays", False)
+            init_state["active_rays"] = retraced_rays  # the others keep their messages
+            if self.settle:  # but for those still settling at their last update: they go on until they settle
+                init_state["active_rays"] = retraced_rays | self._ray_state.get("unsettled_rays", False)
         shadows = config.fill_shadows and config.method != "ism"
         t_solve = time.process_time()
         result = run_solver(table.graph, dataclasses.replace(config, fill_shadows=False) if shadows else config,

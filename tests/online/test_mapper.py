@@ -324,8 +324,8 @@ def test_warm_updates_default_to_fewer_sweeps_for_bp():
     assert OnlineMapper(MappingConfig(method="bp-max"), update_iters=None).update_iters is None  # time only
 
 
-@pytest.mark.parametrize("local", [True, False])
-def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, local):
+@pytest.mark.parametrize("local, settle", [(True, False), (True, True), (False, False)])
+def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, local, settle):
     import slam_ogm.online.mapper as mapper_module
 
     seen, solved = [], []
@@ -337,7 +337,7 @@ def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, loc
 
     monkeypatch.setattr(mapper_module, "run_solver", spy)
     keys = [X(i) for i in range(cave.n_scans)]
-    m = mapper_for(cave, method="bp-max", local=local, max_iters=40)  # the cold solve settles most rays
+    m = mapper_for(cave, method="bp-max", local=local, settle=settle, max_iters=40)  # the cold solve settles most
     m.update(values_of(cave.poses, keys))
     moved = cave.poses.copy()
     moved[7] += (0.2, 0.1, 0.02)
@@ -347,10 +347,10 @@ def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, loc
         assert "active_rays" not in seen[1]
         return
     rays_of_scan = np.repeat(np.arange(m.graph.n_scans), np.diff(m.graph.scan_ptr))
-    # and the rays whose messages had not settled yet (scan 7's rays lie where they lay: the same count)
+    # and with settle, the rays whose messages had not settled yet (scan 7's rays lie where they lay)
     unsettled = solved[0].state["unsettled_rays"]
     assert 0 < unsettled.sum() < unsettled.size
-    np.testing.assert_array_equal(seen[1]["active_rays"], (rays_of_scan == 7) | unsettled)
+    np.testing.assert_array_equal(seen[1]["active_rays"], (rays_of_scan == 7) | (unsettled & settle))
 
 
 @pytest.mark.parametrize("transfer", [False, True])
