@@ -158,8 +158,8 @@ class OnlineMapper:
         (bp.SETTLING_TOL), e.g. those a loop closure re-traced, so that they go on until they settle instead
         of keeping what one update's few sweeps gave them. Off by default: on the 20-minute simulated cave run
         it cost 31 % more CPU in the updates (the whole run 3.10x the offline run's against 2.76x) for a mean
-        F1 over the updates of 0.9300 against 0.9267; at its largest loop closure (54 % of the scans moved) the
-        update's F1 differed from a cold rebuild's by 0.016 against 0.063.
+        F1 over the updates of 0.9300 against 0.9267; without it, the update at its largest loop closure (54 %
+        of the scans moved) comes within 0.0023 F1 of a cold rebuild.
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
