@@ -246,19 +246,26 @@ def test_active_rays_of_the_wrong_length_are_one_line():
                                             **edge_signature(graph), "active_rays": np.ones(2, dtype=bool)})
 
 
-def test_the_traced_energy_of_an_incremental_solve_is_the_labels_energy_at_every_sweep():
-    # only the first sweep sums every ray's energy; later ones re-sum the active rays alone: the trace must
-    # still be each sweep's labels' energy (checked against the exact energy a run ending there traces last)
+@pytest.fixture(scope="module")
+def small_cave():
+    """A small simulated cave's ray graph (0.2 m cells) and the rays of its last two scans, as after adding them."""
     from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.raytrace import trace_rays
     from slam_ogm.grid import GridSpec
+    from slam_ogm.raytrace import trace_rays
 
     scans = simulate("cave", seconds=6, seed=1, progress=False)
     graph = trace_rays(scans, GridSpec.from_scans(scans, 0.2))
+    active = np.zeros(graph.n_rays, dtype=bool)
+    active[graph.scan_ptr[-3]:] = True
+    return graph, active
+
+
+def test_the_traced_energy_of_an_incremental_solve_is_the_labels_energy_at_every_sweep(small_cave):
+    # only the first sweep sums every ray's energy; later ones re-sum the active rays alone: the trace must
+    # still be each sweep's labels' energy (checked against the exact energy a run ending there traces last)
+    graph, active = small_cave
     model = tiny_beam_model()
     cold = solve(graph, model, BPOptions(), Stop(max_iters=3, converge_tol=0.0))
-    active = np.zeros(graph.n_rays, dtype=bool)
-    active[graph.scan_ptr[-3]:] = True  # the last two scans' rays, as after adding them
     state = {**cold.state, "active_rays": active}
     for sweeps in range(1, 6):
         ends = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=sweeps, converge_tol=0.0), init_state=state)
@@ -271,21 +278,15 @@ def test_the_traced_energy_of_an_incremental_solve_is_the_labels_energy_at_every
 
 
 @pytest.mark.parametrize("semiring", ["max", "sum"])
-def test_an_in_place_solve_keeps_its_given_beliefs_the_cell_sums_of_its_messages(semiring):
+def test_an_in_place_solve_keeps_its_given_beliefs_the_cell_sums_of_its_messages(small_cave, semiring):
     # handed over (in_place), the messages are updated where they are and the beliefs by the active rays' edges
     # alone: the same solve as one that copies the messages and sums every cell anew
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.grid import GridSpec
     from slam_ogm.parallel import cell_sums
-    from slam_ogm.raytrace import trace_rays
 
-    scans = simulate("cave", seconds=6, seed=1, progress=False)
-    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.2))
+    graph, active = small_cave
     model = tiny_beam_model()
     options = BPOptions(semiring=semiring, tol=0.0)
     cold = solve(graph, model, options, Stop(max_iters=3, converge_tol=0.0))
-    active = np.zeros(graph.n_rays, dtype=bool)
-    active[graph.scan_ptr[-3]:] = True
     five = Stop(max_iters=5, converge_tol=0.0)
     copied = solve(graph, model, options, five, init_state={**cold.state, "active_rays": active})
     given = {**cold.state, "messages": cold.state["messages"].copy(), "beliefs": cold.state["beliefs"].copy(),
@@ -299,17 +300,10 @@ def test_an_in_place_solve_keeps_its_given_beliefs_the_cell_sums_of_its_messages
     assert in_place.energy == pytest.approx(copied.energy, rel=1e-9)
 
 
-def test_an_incremental_solve_marks_the_rays_still_settling_and_keeps_the_others_flags():
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.grid import GridSpec
-    from slam_ogm.raytrace import trace_rays
-
-    scans = simulate("cave", seconds=6, seed=1, progress=False)
-    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.2))
+def test_an_incremental_solve_marks_the_rays_still_settling_and_keeps_the_others_flags(small_cave):
+    graph, active = small_cave
     model = tiny_beam_model()
     cold = solve(graph, model, BPOptions(), Stop(max_iters=60, converge_tol=0.0))
-    active = np.zeros(graph.n_rays, dtype=bool)
-    active[graph.scan_ptr[-3]:] = True
     state = {**cold.state, "active_rays": active, "unsettled_rays": np.ones(graph.n_rays, dtype=bool)}
     res = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=20, converge_tol=0.0), init_state=state)
     flags = res.state["unsettled_rays"]
