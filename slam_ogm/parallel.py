@@ -24,15 +24,24 @@ from numba import njit, prange
 RAY_BLOCKS = 64  # enough for two to eight cores to share the work evenly
 
 
-def ray_blocks(ray_ptr: np.ndarray, n_blocks: int = RAY_BLOCKS) -> np.ndarray:
+def ray_blocks(ray_ptr: np.ndarray, n_blocks: int = RAY_BLOCKS, rays: np.ndarray | None = None) -> np.ndarray:
     """(B+1,) int64 ray indices: block b is rays [out[b], out[b+1]), each about E / B edges.
-    Fewer blocks on tiny graphs (at least one ray a block). Depends on the graph alone."""
+    Fewer blocks on tiny graphs (at least one ray a block). Depends on the graph alone.
+
+    rays ((F,) bool or uint8): only the edges of those rays count, for a pass that skips the others. The
+    threads share a parallel loop's blocks as equal runs of consecutive blocks, so blocks of equal edges
+    would leave a thread idle while the rays that work lie in the other's half (an online update's newest
+    scans)."""
     n_rays = ray_ptr.shape[0] - 1
     if n_rays == 0:
         return np.zeros(2, dtype=np.int64)  # one empty block: the sweeps' per-block arrays stay non-empty
     n_blocks = max(1, min(int(n_blocks), n_rays))
-    targets = ray_ptr[-1] * np.arange(1, n_blocks, dtype=np.int64) // n_blocks
-    inner = np.searchsorted(ray_ptr, targets, side="left").astype(np.int64)
+    weight = ray_ptr
+    if rays is not None:
+        weight = np.zeros(n_rays + 1, dtype=np.int64)
+        np.cumsum(np.diff(ray_ptr) * (np.asarray(rays) != 0), out=weight[1:])
+    targets = weight[-1] * np.arange(1, n_blocks, dtype=np.int64) // n_blocks
+    inner = np.searchsorted(weight, targets, side="left").astype(np.int64)
     return np.unique(np.concatenate(([0], np.clip(inner, 0, n_rays), [n_rays])).astype(np.int64))
 
 

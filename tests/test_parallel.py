@@ -60,6 +60,21 @@ def test_ray_blocks_cover_every_ray_once_with_balanced_edges():
     assert list(ray_blocks(ray_ptr[:4], 64)) == [0, 1, 2, 3]  # at most one block a ray
 
 
+def test_ray_blocks_of_some_rays_balance_their_edges_alone():
+    rng = np.random.default_rng(3)
+    lengths = rng.integers(1, 400, 3000)
+    ray_ptr = np.concatenate(([0], np.cumsum(lengths))).astype(np.int64)
+    working = np.zeros(3000, dtype=np.uint8)
+    working[2000:] = 1  # the last third works (an online update's newest scans), the others are skipped
+    blocks = ray_blocks(ray_ptr, 16, rays=working)
+    assert blocks[0] == 0 and blocks[-1] == 3000 and np.all(np.diff(blocks) > 0)
+    work = np.array([(lengths[lo:hi] * working[lo:hi]).sum() for lo, hi in zip(blocks[:-1], blocks[1:])])
+    assert work.max() <= work.sum() / 16 + lengths.max()
+    # the first of the threads' halves of the blocks gets half the work, not none of it
+    assert work[:len(work) // 2].sum() >= 0.4 * work.sum()
+    assert np.array_equal(ray_blocks(ray_ptr, 16, rays=np.ones(3000, bool)), ray_blocks(ray_ptr, 16))
+
+
 def test_ordered_sum_is_the_left_to_right_sum():
     v = np.array([1e16, 1.0, -1e16, 1.0])
     assert ordered_sum(v) == ((1e16 + 1.0) - 1e16) + 1.0 == 1.0

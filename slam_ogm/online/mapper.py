@@ -11,9 +11,9 @@ map is the solution of an inference problem over rays, so following the estimate
    trace of the same poses would give, ray for ray);
 3. warm-start the solver from its previous state for a bounded budget: every per-edge array of
    `Result.state` (SRMP's reparametrisation, DD's multipliers, BP's messages) is carried by ray
-   identity (scan key, beam). Kept rays keep theirs; re-traced and new rays start at 0 (with
-   `transfer=True` a re-traced ray gets its old values by distance from the sensor: its range
-   does not change, so free space stays free space and the hit stays the hit). Dual bounds stay
+   identity (scan key, beam). Kept rays keep theirs; new rays start at 0, and so do re-traced ones
+   unless `transfer` (BP's default) gives them their old values by distance from the sensor: its range
+   does not change, so free space stays free space and the hit stays the hit. Dual bounds stay
    valid whatever the carried values (SRMP recomputes its unaries from them, DD removes their
    residual on its first pass). The previous labels are the solver's first primal candidate.
 
@@ -63,12 +63,14 @@ SIGNATURE_KEYS = ("n_rays", "n_edges", "edge_crc")
 # need not sum every edge again
 SUMMED_STATE = {"beliefs": "messages"}
 DEFAULT_UPDATE_ITERS = 10
-# BP's warm-started messages settle in a few sweeps. Measured with `run --online`, bp-max, the beam model,
-# an update every 10 key scans: intel (every 10th scan held out), held-out beams within one cell averaged
-# over the updates 0.7298 / 0.7282 / 0.7272 with 10 / 5 / 3 sweeps an update, for 63 / 30 / 22 CPU s of
-# updates; the simulated cave (120 s), F1 against the floor plan averaged over the updates 0.9129 / 0.9128
-# with 10 / 5 sweeps, for 20.1 / 14.4 CPU s.
-UPDATE_ITERS = {"bp-max": 5, "bp-sum": 5}
+# BP's warm-started messages settle in a few sweeps, the re-traced rays' first one undamped (bp.solve's
+# "fresh_rays"). Measured with `run --online`, bp-max, the beam model, an update every 10 key scans, 3 / 5
+# sweeps an update: intel (every 10th scan held out), held-out beams within one cell averaged over the
+# updates 0.7250 / 0.7281, for 20.9 / 24.7 CPU s of the whole run; the simulated cave (300 s), F1 against the
+# floor plan averaged over the updates 0.8670 / 0.8645. (With every sweep damped, 5 sweeps: 0.7269 and
+# 0.8650.) At a loop closure that re-traced half the scans of the cave, 3 sweeps came within 0.09 % of the
+# cold solve's energy, 5 damped ones within 0.1 %.
+UPDATE_ITERS = {"bp-max": 3, "bp-sum": 3}
 LOCAL_METHODS = ("bp-max", "bp-sum")  # the methods whose warm updates can sweep the re-traced rays alone
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
 
@@ -128,7 +130,7 @@ class OnlineMapper:
     config: the mapping settings (method, model, resolution, margin, usable range, budget of
         the first solve: max_iters / max_seconds). Default: SRMP at 5 cm.
     update_iters / update_seconds: budget of every later, warm-started solve (default
-        `default_update_iters(method)`: 5 sweeps for BP, 10 iterations for the others; and config.max_seconds / 10
+        `default_update_iters(method)`: 3 sweeps for BP, 10 iterations for the others; and config.max_seconds / 10
         of wall-clock time). Fixed rather than by convergence: at loop
         closures of the cave that re-trace 40-80 % of the scans, SRMP's energy falls in steps 5-17
         sweeps apart, warm or cold, and its bound after the first warm sweep is the cold one's, so
@@ -139,8 +141,14 @@ class OnlineMapper:
     grow: metres added beyond what is needed when the grid must grow (at least a quarter of
         its extent), so that a robot exploring new ground re-grows it rarely.
     transfer: carry a re-traced ray's solver state by distance along the ray instead of restarting it
-        at 0. Off by default: on the cave world (SRMP, 40 % of the scans moved by a few cm) restarting
-        gave lower energies and maps closer to a cold solve's (occupied F1 0.97 against 0.96).
+        at 0. "auto" (default): for BP, whose warm updates also take a re-traced ray's first update whole
+        (undamped: `bp.solve`'s init_state["undamped_rays"]), and not for the others: on the cave world
+        (SRMP, 40 % of the scans moved by a few cm) restarting gave lower energies and maps closer to a
+        cold solve's (occupied F1 0.97 against 0.96). For BP, at the loop closures of the 20-minute cave
+        run that re-trace 44 % and 54 % of the scans, 3 sweeps end 0.26 % and 0.01 % above the cold
+        rebuild's energy (occupied F1 0.991 and 0.9997 against it), against 3.3 % and 3.2 % (0.985 and
+        0.991) without transfer; intel's (44 % and 95 % re-traced): 0.01 % and 0.35 % against 0.21 % and
+        6.9 %.
     calibrate: fit config's beam model to the scans at their current poses (`calibrate.calibrate`,
         as `slam-ogm map` fits it to its log): at the first update, and again whenever the scans have
         grown CALIBRATE_GROWTH-fold since the last fit (10, 100, 1000 scans...), so that a model fitted
@@ -164,7 +172,7 @@ class OnlineMapper:
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
                  update_seconds: float | None = None, tolerance: float | None = None,
-                 sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool = False,
+                 sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool | str = "auto",
                  calibrate: bool = False, local: bool = True, settle: bool = False):
         self.config = config if config is not None else MappingConfig(method="srmp")
         if calibrate and self.config.model.kind != "beam":
@@ -186,7 +194,7 @@ class OnlineMapper:
         self.update_seconds = self.config.max_seconds / 10.0 if update_seconds is None else float(update_seconds)
         self.sensor_pose = np.asarray(sensor_pose, dtype=np.float64).reshape(3)
         self.grow = float(grow)
-        self.transfer = bool(transfer)
+        self.transfer = self.config.method in LOCAL_METHODS if transfer == "auto" else bool(transfer)
         # the scans, in registration order (their slot)
         self._keys: list[int] = []            # gtsam key of every slot
         self._variables: dict[int, int] = {}  # key -> index of the variable (first registration order)
@@ -355,6 +363,8 @@ class OnlineMapper:
             config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=self.update_seconds)
         init_state = self._init_state(table.graph) if warm else None
         retraced_rays = np.isin(table.slot, retraced_scans)
+        if init_state is not None and self.config.method in LOCAL_METHODS:
+            init_state["undamped_rays"] = retraced_rays  # their messages are a guess: BP takes their first update whole
         if init_state is not None and self.local and not refit and self.config.method in LOCAL_METHODS:
             # (after a new fit every ray's energies changed: every ray is swept)
             init_state["active_rays"] = retraced_rays  # the others keep their messages
@@ -485,15 +495,20 @@ class OnlineMapper:
         keep_ray = ~is_retraced[kept.slot]
         fresh_edges = {}
         if kept_edges:
-            match = (match_rays(kept.identity(n_beams), fresh.identity(n_beams)) if self.transfer
-                     else np.full(fresh.graph.n_rays, -1, dtype=np.int64))
+            match = np.full(fresh.graph.n_rays, -1, dtype=np.int64)
+            if self.transfer:  # a fresh ray's namesake is among the rays it replaces (not a sort of every ray)
+                replaced = np.flatnonzero(~keep_ray)
+                found = match_rays(kept.slot[replaced].astype(np.int64) * n_beams + kept.beam[replaced],
+                                   fresh.identity(n_beams))
+                match[found >= 0] = replaced[found[found >= 0]]
             fresh_edges = {k: transfer_edge_values(kept, v, fresh, match) for k, v in kept_edges.items()}
         for cell_key, edge_key in SUMMED_STATE.items():
             if cell_key in self._cell_state and edge_key in kept_edges:
                 sums = self._cell_state[cell_key]
                 add_ray_sums(kept.graph.ray_ptr, kept.graph.ray_cells, kept_edges[edge_key], ~keep_ray, -1.0, sums)
-                add_ray_sums(fresh.graph.ray_ptr, fresh.graph.ray_cells, fresh_edges[edge_key],
-                             np.ones(fresh.graph.n_rays, dtype=np.bool_), 1.0, sums)
+                if self.transfer:  # else the fresh values are 0
+                    add_ray_sums(fresh.graph.ray_ptr, fresh.graph.ray_cells, fresh_edges[edge_key],
+                                 np.ones(fresh.graph.n_rays, dtype=np.bool_), 1.0, sums)
         if self._observations is None:  # the first update (on a grown grid they were moved by _on_grid)
             self._observations = np.zeros(grid.n_cells, dtype=np.int32)
         kept.graph.observation_counts(~keep_ray, -1, self._observations)

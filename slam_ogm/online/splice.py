@@ -14,10 +14,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..edgemap import EdgeMap
 from ..grid import GridSpec
+from ..parallel import ray_blocks
 from ..raytrace import RayGraph
 
 
@@ -88,25 +89,27 @@ def _place_rays(ptr, vals, rays, starts, out):
             out[d + k] = vals[s + k]
 
 
-@njit(cache=True)
-def _transfer_along_rays(old_ptr, old_dist, old_values, new_ptr, new_dist, match, out):
-    """out[e] = old_values of the old edge at the nearest distance from the sensor, ray by ray.
+@njit(cache=True, parallel=True)
+def _transfer_along_rays(old_ptr, old_dist, old_values, new_ptr, new_dist, match, blocks, out):
+    """out[e] = old_values of the old edge at the nearest distance from the sensor, ray by ray
+    (the new rays in `blocks` on every core: each writes its own edges).
 
     match[f] is the old ray of new ray f (-1: none, out is left alone). A re-traced ray keeps
     its range, so distances line its edges up with the old ones: free space stays free space
     and the hit stays the hit, only the cells under them change.
     """
-    for f in range(new_ptr.shape[0] - 1):
-        j = match[f]
-        if j < 0:
-            continue
-        p = old_ptr[j]
-        last = old_ptr[j + 1] - 1
-        for e in range(new_ptr[f], new_ptr[f + 1]):
-            d = np.int64(new_dist[e])
-            while p < last and abs(np.int64(old_dist[p + 1]) - d) <= abs(np.int64(old_dist[p]) - d):
-                p += 1
-            out[e] = old_values[p]
+    for b in prange(blocks.shape[0] - 1):
+        for f in range(blocks[b], blocks[b + 1]):
+            j = match[f]
+            if j < 0:
+                continue
+            p = old_ptr[j]
+            last = old_ptr[j + 1] - 1
+            for e in range(new_ptr[f], new_ptr[f + 1]):
+                d = np.int64(new_dist[e])
+                while p < last and abs(np.int64(old_dist[p + 1]) - d) <= abs(np.int64(old_dist[p]) - d):
+                    p += 1
+                out[e] = old_values[p]
 
 
 def match_rays(old_ids: np.ndarray, new_ids: np.ndarray) -> np.ndarray:
@@ -123,7 +126,7 @@ def transfer_edge_values(old: RayTable, old_values: np.ndarray, new: RayTable, m
     """(E_new,) float32 edge values for `new`'s rays from their namesakes in `old` (0 where none)."""
     out = np.zeros(new.graph.n_edges, dtype=np.float32)
     _transfer_along_rays(old.graph.ray_ptr, old.graph.ray_dist, np.asarray(old_values, dtype=np.float32),
-                         new.graph.ray_ptr, new.graph.ray_dist, match, out)
+                         new.graph.ray_ptr, new.graph.ray_dist, match, ray_blocks(new.graph.ray_ptr), out)
     return out
 
 

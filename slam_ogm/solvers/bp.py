@@ -113,11 +113,12 @@ def _bp_sequential(ga, max_len, order, soft, damping, tol, msg, beliefs):
 
 @njit(cache=True, parallel=True)
 def _bp_flood_factors(ga, max_len, blocks, active, every_energy, soft, damping, tol, msg, beliefs_in, labels_in,
-                      ray_energy, ray_unsettled, block_worst, block_unsettled):
+                      ray_energy, ray_unsettled, block_worst, block_unsettled, undamped):
     """Every active factor's new messages from the same beliefs_in, in ray blocks on all cores (the others'
     are kept); ray_energy[f] receives theta_f under labels_in (the labels [beliefs_in < 0]): for every f
     with every_energy, else for the active ones (an inactive ray's cells kept their labels since its last);
-    ray_unsettled[f]: whether an active factor's messages are still settling (SETTLING_TOL)."""
+    ray_unsettled[f]: whether an active factor's messages are still settling (SETTLING_TOL). The factors
+    with undamped[f] (an empty undamped: none) take their update whole, and the flag is cleared."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
     for b in prange(blocks.shape[0] - 1):
         g, d, out, prev, work = _scratch(max_len)
@@ -132,7 +133,11 @@ def _bp_flood_factors(ga, max_len, blocks, active, every_energy, soft, damping, 
             if not active[f]:
                 ray_energy[f] = labelled_energy(ga, f, first)
                 continue
-            w, u, a, settling = _bp_ray(ga, f, soft, damping, tol, msg, beliefs_in, prev, g, d, out, work)
+            whole = undamped.shape[0] > 0 and undamped[f] != 0
+            if whole:
+                undamped[f] = 0
+            w, u, a, settling = _bp_ray(ga, f, soft, 0.0 if whole else damping, tol, msg, beliefs_in, prev, g, d,
+                                        out, work)
             worst = max(worst, w)
             unsettled += u
             ray_unsettled[f] = settling > 0
@@ -162,7 +167,7 @@ class _Flood:
     messages summed anew."""
 
     def __init__(self, graph, args, max_len: int, soft: bool, damping: float, tol: float, active: np.ndarray,
-                 incremental: bool = False):
+                 incremental: bool = False, undamped: np.ndarray | None = None):
         self.args, self.max_len, self.soft, self.damping, self.tol = args, max_len, soft, damping, tol
         self.active = active
         self.incremental = incremental
@@ -171,8 +176,7 @@ class _Flood:
         self.ray_energy = np.zeros(graph.n_rays)
         self.ray_unsettled = np.zeros(graph.n_rays, dtype=np.uint8)  # as of each factor's last update
         self.blocks = ray_blocks(graph.ray_ptr)
-        self.block_worst = np.zeros(self.blocks.shape[0] - 1)
-        self.block_unsettled = np.zeros(self.blocks.shape[0] - 1, dtype=np.int64)
+        self.undamped = np.zeros(0, dtype=np.uint8) if undamped is None else undamped  # cleared as they update
 
     def sweep(self, msg: np.ndarray, beliefs_in: np.ndarray, labels_in: np.ndarray,
               beliefs_out: np.ndarray, every_energy: bool = True) -> tuple[float, int, float]:
@@ -182,9 +186,12 @@ class _Flood:
         if self.incremental:
             beliefs_out[:] = beliefs_in
             add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, -1.0, beliefs_out)
-        _bp_flood_factors(self.args, self.max_len, self.blocks, self.active, every_energy, self.soft, self.damping,
+        blocks = self.blocks if every_energy else self._active_blocks()
+        self.block_worst = np.zeros(blocks.shape[0] - 1)
+        self.block_unsettled = np.zeros(blocks.shape[0] - 1, dtype=np.int64)
+        _bp_flood_factors(self.args, self.max_len, blocks, self.active, every_energy, self.soft, self.damping,
                           self.tol, msg, beliefs_in, labels_in, self.ray_energy, self.ray_unsettled,
-                          self.block_worst, self.block_unsettled)
+                          self.block_worst, self.block_unsettled, self.undamped)
         if self.incremental:
             add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, 1.0, beliefs_out)
         else:
@@ -195,8 +202,12 @@ class _Flood:
     def energy(self, labels: np.ndarray) -> float:
         """theta(labels) from the last sweep's ray energies, the active factors' computed anew: valid when
         only cells on active factors changed label since that sweep read its labels (the spreading)."""
-        _refresh_energies(self.args, self.blocks, self.active, labels, self.ray_energy)
+        _refresh_energies(self.args, self._active_blocks(), self.active, labels, self.ray_energy)
         return float(ordered_sum(self.ray_energy))
+
+    def _active_blocks(self) -> np.ndarray:
+        """Blocks of equal active edges, for the passes that skip the other rays."""
+        return ray_blocks(self.ray_ptr, rays=self.active)
 
 
 @dataclass(frozen=True)
@@ -228,14 +239,19 @@ class BPOptions(Options):
 SPARSE_ACTIVE = 0.5  # below this share of active factors, energies are computed rather than stored
 
 
+def _ray_flags(graph, init_state: dict | None, key: str) -> np.ndarray | None:
+    """(F,) uint8 copy of init_state[key] (a per-ray bool; the sweeps change the copy), None without one."""
+    if not init_state or init_state.get(key) is None:
+        return None
+    flags = np.array(init_state[key], dtype=np.bool_).reshape(-1)
+    if flags.shape[0] != graph.n_rays:
+        raise UserError(f"init_state '{key}' marks {flags.shape[0]} rays; the graph has {graph.n_rays}")
+    return flags.view(np.uint8)
+
+
 def _active_rays(graph, init_state: dict | None) -> np.ndarray | None:
     """(F,) uint8: the factors a flooding sweep updates, init_state's "active_rays" (None: all)."""
-    if not init_state or init_state.get("active_rays") is None:
-        return None
-    active = np.array(init_state["active_rays"], dtype=np.bool_).reshape(-1)  # a copy: the sweeps add to it
-    if active.shape[0] != graph.n_rays:
-        raise UserError(f"init_state 'active_rays' marks {active.shape[0]} rays; the graph has {graph.n_rays}")
-    return active.view(np.uint8)
+    return _ray_flags(graph, init_state, "active_rays")
 
 
 def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = None, *,
@@ -256,7 +272,12 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     those labels, this model) spare the first sweep a walk of every ray. Its state's "unsettled_rays"
     marks the factors whose messages still moved at their last update (carried from
     init_state for those this solve left alone) by more than SETTLING_TOL of their size: what a next
-    incremental solve should update again.
+    incremental solve should update again. init_state["undamped_rays"] ((F,) bool; flooding only) marks
+    factors whose messages are a guess among settled ones (rays just re-traced: at 0, or carried from
+    where they lay by distance along the ray): their first update is taken whole, not damped, since
+    damping blends an update with what the old message knew. See `OnlineMapper` for what it buys after a
+    loop closure. A cold solve keeps its first sweep damped: there no message knows anything, and
+    undamped it ended 0.03 % higher (simulated cave, 300 s).
     Labels: sum-product returns the labels of its final marginals; max-product, an any-time
     MAP method, the lowest-energy labels of any traced sweep.
 
@@ -289,7 +310,8 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
         beliefs = np.zeros(graph.n_cells, dtype=np.float64)
         cell_sums(graph.ray_cells, msg, beliefs)
     spare = np.empty_like(beliefs)
-    flood = (_Flood(graph, args, max_len, soft, damping, tol, active, incremental=sparse) if schedule == "flood"
+    flood = (_Flood(graph, args, max_len, soft, damping, tol, active, incremental=sparse,
+                    undamped=_ray_flags(graph, init_state, "undamped_rays")) if schedule == "flood"
              else None)
     spreads = flood is not None and given is not None
     # with the energies of an earlier solve, the first sweep need not walk every ray: the rays through a cell

@@ -115,6 +115,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
         cold_to_energy = (trace_cpu + float(cold.trace[reached[0], 0])) if reached.size else None
         event = {"scans": row["scans"], "scans_retraced": row["scans_retraced"],
                  "share_retraced": row["scans_retraced"] / row["scans"], "update_cpu_seconds": row["cpu_seconds"],
+                 "update_trace_cpu_seconds": row["trace_cpu_seconds"], "update_solve_cpu_seconds": row["solve_cpu_seconds"],
+                 "cold_trace_cpu_seconds": trace_cpu,
                  "cold_rebuild_cpu_seconds": cold_cpu, "update_over_cold": row["cpu_seconds"] / cold_cpu,
                  "cold_cpu_seconds_to_update_energy": cold_to_energy,
                  "update_over_cold_to_same_energy": (row["cpu_seconds"] / cold_to_energy

@@ -316,10 +316,13 @@ def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_gro
         mapper_for(scans, calibrate=True)
 
 
-def test_warm_updates_default_to_fewer_sweeps_for_bp():
+def test_warm_bp_updates_default_to_fewer_sweeps_and_carried_messages():
     from slam_ogm.online.mapper import DEFAULT_UPDATE_ITERS
 
-    assert OnlineMapper(MappingConfig(method="bp-max")).update_iters == 5
+    assert OnlineMapper(MappingConfig(method="bp-max")).update_iters == 3
+    # and carry a re-traced ray's messages by distance along it, which SRMP's duals are better without
+    assert OnlineMapper(MappingConfig(method="bp-max")).transfer and not OnlineMapper(MappingConfig()).transfer
+    assert not OnlineMapper(MappingConfig(method="bp-max"), transfer=False).transfer
     assert OnlineMapper(MappingConfig(method="srmp")).update_iters == DEFAULT_UPDATE_ITERS == 10
     assert OnlineMapper(MappingConfig(method="bp-max"), update_iters=None).update_iters is None  # time only
 
@@ -351,6 +354,8 @@ def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, loc
     unsettled = solved[0].state["unsettled_rays"]
     assert 0 < unsettled.sum() < unsettled.size
     np.testing.assert_array_equal(seen[1]["active_rays"], (rays_of_scan == 7) | (unsettled & settle))
+    # scan 7's rays were traced anew, their messages a guess: their first update is taken whole
+    np.testing.assert_array_equal(seen[1]["undamped_rays"], rays_of_scan == 7)
 
 
 @pytest.mark.parametrize("transfer", [False, True])
@@ -369,6 +374,7 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
             cell_sums(graph.ray_cells, state["messages"], sums)
             np.testing.assert_allclose(state["beliefs"], sums, rtol=1e-9, atol=1e-6)
             assert state["in_place"] and np.abs(sums).max() > 0
+            assert "undamped_rays" in state
             checked.append(graph.n_rays)
         result = run_solver(graph, config, **kwargs)
         raw.append(result.labels.copy())  # the mapper fills their shadows itself, from a tally it keeps

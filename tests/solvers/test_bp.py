@@ -238,6 +238,32 @@ def test_active_rays_spread_through_the_cells_a_sweep_flips():
     assert two.state["messages"][ray == 1].any() and not two.state["messages"][ray == 2].any()
 
 
+def test_undamped_rays_take_their_first_update_whole_and_are_damped_after(small_cave):
+    graph, last_two = small_cave
+    model = SensorModel("pcsm")
+    before = solve(graph, model, BPOptions(semiring="max"), Stop(max_iters=4, converge_tol=0.0))
+    msg = before.state["messages"].copy()
+    ray = _ray_of_edges(graph)
+    fresh = last_two[ray]
+    msg[fresh] = 0.0  # the last two scans' rays just traced: their messages know nothing
+    state = {"messages": msg, **edge_signature(graph)}
+    run = lambda damping, iters, **extra: solve(graph, model, BPOptions(semiring="max", damping=damping),
+                                                Stop(max_iters=iters, converge_tol=0.0),
+                                                init_state={**state, "messages": msg.copy(), **extra})
+    damped, whole = run(0.5, 1), run(0.0, 1)
+    undamped_given = last_two.sum()
+    mixed = run(0.5, 1, undamped_rays=last_two)
+    assert not np.array_equal(damped.state["messages"][fresh], whole.state["messages"][fresh])
+    np.testing.assert_array_equal(mixed.state["messages"][fresh], whole.state["messages"][fresh])
+    np.testing.assert_array_equal(mixed.state["messages"][~fresh], damped.state["messages"][~fresh])
+    # from the second sweep on they are damped like the others: the second sweep starts from the first's state
+    two = run(0.5, 2, undamped_rays=last_two)
+    again = solve(graph, model, BPOptions(semiring="max", damping=0.5), Stop(max_iters=1, converge_tol=0.0),
+                  init_state={**mixed.state, "messages": mixed.state["messages"].copy()})
+    np.testing.assert_array_equal(two.state["messages"], again.state["messages"])
+    assert last_two.sum() == undamped_given  # the caller's flags are left as they were
+
+
 def test_active_rays_of_the_wrong_length_are_one_line():
     graph = loopy_graph()
     with pytest.raises(UserError, match="marks 2 rays; the graph has"):
