@@ -22,8 +22,8 @@ mapper keeps through it what would otherwise take a pass over every edge: BP's b
 cell sums of its messages (handed to the solver in place), every ray's energy under the labels it
 was summed at, each cell's observing edges, and fill_shadows' tally (factors.ShadowTally). The
 20-minute simulated cave run (15,000 scans, 158 updates, 173 M edges at the end, bp-max): median
-update 0.62 CPU s, the whole online run 2.8x the offline run's CPU (9.9x when every update
-summed, copied and sorted every edge).
+update 0.5-0.65 CPU s, the whole online run 2.4-3.0x the offline run's CPU over four runs of the bench
+(9.9x when every update summed, copied and sorted every edge).
 
 Tolerance: a scan is re-traced when some point it traced may have moved more than
 `tolerance` metres, bounded by |delta t| + reach |delta theta| (reach = its longest traced ray).
@@ -63,13 +63,12 @@ SIGNATURE_KEYS = ("n_rays", "n_edges", "edge_crc")
 # need not sum every edge again
 SUMMED_STATE = {"beliefs": "messages"}
 DEFAULT_UPDATE_ITERS = 10
-# BP's warm-started messages settle in a few sweeps, the re-traced rays' first one undamped (bp.solve's
-# "fresh_rays"). Measured with `run --online`, bp-max, the beam model, an update every 10 key scans, 3 / 5
-# sweeps an update: intel (every 10th scan held out), held-out beams within one cell averaged over the
-# updates 0.7250 / 0.7281, for 20.9 / 24.7 CPU s of the whole run; the simulated cave (300 s), F1 against the
-# floor plan averaged over the updates 0.8670 / 0.8645. (With every sweep damped, 5 sweeps: 0.7269 and
-# 0.8650.) At a loop closure that re-traced half the scans of the cave, 3 sweeps came within 0.09 % of the
-# cold solve's energy, 5 damped ones within 0.1 %.
+# BP's warm-started messages settle in a few sweeps: re-traced rays keep theirs by distance (transfer) and
+# take their first update undamped (bp.solve's init_state["undamped_rays"]). Measured with `run --online`,
+# bp-max, the beam model, an update every 10 key scans, 3 / 2 sweeps an update: intel (every 10th scan
+# held out), held-out beams within one cell averaged over the updates 0.7293 / 0.7264, for 20.3 / 19.0 CPU s
+# of the whole run; the simulated cave (300 s), F1 against the floor plan averaged over the updates
+# 0.8678 / 0.8661. Before (5 damped sweeps, re-traced rays from 0): 0.7269 for 26.5 CPU s, and 0.8650.
 UPDATE_ITERS = {"bp-max": 3, "bp-sum": 3}
 LOCAL_METHODS = ("bp-max", "bp-sum")  # the methods whose warm updates can sweep the re-traced rays alone
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
@@ -493,14 +492,13 @@ class OnlineMapper:
         is_retraced = np.zeros(self.n_scans, dtype=bool)
         is_retraced[slots] = True
         keep_ray = ~is_retraced[kept.slot]
-        fresh_edges = {}
-        if kept_edges:
+        fresh_edges = {k: np.zeros(fresh.graph.n_edges, dtype=np.float32) for k in kept_edges}
+        if kept_edges and self.transfer:
+            # a fresh ray's namesake is among the rays it replaces (not a sort of every ray)
+            replaced = np.flatnonzero(~keep_ray)
+            found = match_rays(kept.identity(n_beams)[replaced], fresh.identity(n_beams))
             match = np.full(fresh.graph.n_rays, -1, dtype=np.int64)
-            if self.transfer:  # a fresh ray's namesake is among the rays it replaces (not a sort of every ray)
-                replaced = np.flatnonzero(~keep_ray)
-                found = match_rays(kept.slot[replaced].astype(np.int64) * n_beams + kept.beam[replaced],
-                                   fresh.identity(n_beams))
-                match[found >= 0] = replaced[found[found >= 0]]
+            match[found >= 0] = replaced[found[found >= 0]]
             fresh_edges = {k: transfer_edge_values(kept, v, fresh, match) for k, v in kept_edges.items()}
         for cell_key, edge_key in SUMMED_STATE.items():
             if cell_key in self._cell_state and edge_key in kept_edges:

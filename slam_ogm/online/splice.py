@@ -126,7 +126,8 @@ def transfer_edge_values(old: RayTable, old_values: np.ndarray, new: RayTable, m
     """(E_new,) float32 edge values for `new`'s rays from their namesakes in `old` (0 where none)."""
     out = np.zeros(new.graph.n_edges, dtype=np.float32)
     _transfer_along_rays(old.graph.ray_ptr, old.graph.ray_dist, np.asarray(old_values, dtype=np.float32),
-                         new.graph.ray_ptr, new.graph.ray_dist, match, ray_blocks(new.graph.ray_ptr), out)
+                         new.graph.ray_ptr, new.graph.ray_dist, match, ray_blocks(new.graph.ray_ptr, rays=match >= 0),
+                         out)
     return out
 
 

@@ -160,7 +160,7 @@ def _refresh_energies(ga, blocks, active, labels, ray_energy):
 
 class _Flood:
     """Flooding sweeps: all factors from the same beliefs, then each cell sums its messages.
-    Buffers are allocated once per solve (none is edge-sized).
+    No buffer is edge-sized; the per-block ones are sized per sweep (blocks follow the active rays).
 
     incremental: few factors are active, so a sweep's beliefs are its input's with the active factors'
     old messages taken out and their new ones added (at the cost of their edges), not every cell's
@@ -187,16 +187,16 @@ class _Flood:
             beliefs_out[:] = beliefs_in
             add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, -1.0, beliefs_out)
         blocks = self.blocks if every_energy else self._active_blocks()
-        self.block_worst = np.zeros(blocks.shape[0] - 1)
-        self.block_unsettled = np.zeros(blocks.shape[0] - 1, dtype=np.int64)
+        block_worst = np.zeros(blocks.shape[0] - 1)
+        block_unsettled = np.zeros(blocks.shape[0] - 1, dtype=np.int64)
         _bp_flood_factors(self.args, self.max_len, blocks, self.active, every_energy, self.soft, self.damping,
                           self.tol, msg, beliefs_in, labels_in, self.ray_energy, self.ray_unsettled,
-                          self.block_worst, self.block_unsettled, self.undamped)
+                          block_worst, block_unsettled, self.undamped)
         if self.incremental:
             add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, 1.0, beliefs_out)
         else:
             cell_sums(self.ray_cells, msg, beliefs_out)
-        return (float(self.block_worst.max()), int(self.block_unsettled.sum()),
+        return (float(block_worst.max()), int(block_unsettled.sum()),
                 float(ordered_sum(self.ray_energy)))
 
     def energy(self, labels: np.ndarray) -> float:
