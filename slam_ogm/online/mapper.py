@@ -22,7 +22,7 @@ mapper keeps through it what would otherwise take a pass over every edge: BP's b
 cell sums of its messages (handed to the solver in place), every ray's energy under the labels it
 was summed at, each cell's observing edges, and fill_shadows' tally (factors.ShadowTally). The
 20-minute simulated cave run (15,000 scans, 158 updates, 173 M edges at the end, bp-max): median
-update 0.5-0.65 CPU s, the whole online run 2.4-3.0x the offline run's CPU over four runs of the bench
+update 0.5-0.65 CPU s, the whole online run 2.5-3.0x the offline run's CPU over three runs of the bench
 (9.9x when every update summed, copied and sorted every edge).
 
 Tolerance: a scan is re-traced when some point it traced may have moved more than
