@@ -146,7 +146,7 @@ class OnlineMapper:
         cold solve's (occupied F1 0.97 against 0.96). For BP, at the loop closures of the 20-minute cave
         run that re-trace 44 % and 54 % of the scans, 3 sweeps end 0.26 % and 0.01 % above the cold
         rebuild's energy (occupied F1 0.991 and 0.9997 against it), against 3.3 % and 3.2 % (0.985 and
-        0.991) without transfer; intel's (44 % and 95 % re-traced): 0.01 % and 0.35 % against 0.21 % and
+        0.991) without transfer; two of intel's (69 % and 95 % re-traced): 0.01 % and 0.35 % against 0.21 % and
         6.9 %.
     calibrate: fit config's beam model to the scans at their current poses (`calibrate.calibrate`,
         as `slam-ogm map` fits it to its log): at the first update, and again whenever the scans have
