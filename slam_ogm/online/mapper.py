@@ -492,7 +492,6 @@ class OnlineMapper:
         is_retraced = np.zeros(self.n_scans, dtype=bool)
         is_retraced[slots] = True
         keep_ray = ~is_retraced[kept.slot]
-        fresh_edges = {k: np.zeros(fresh.graph.n_edges, dtype=np.float32) for k in kept_edges}
         if kept_edges and self.transfer:
             # a fresh ray's namesake is among the rays it replaces (not a sort of every ray)
             replaced = np.flatnonzero(~keep_ray)
@@ -500,6 +499,8 @@ class OnlineMapper:
             match = np.full(fresh.graph.n_rays, -1, dtype=np.int64)
             match[found >= 0] = replaced[found[found >= 0]]
             fresh_edges = {k: transfer_edge_values(kept, v, fresh, match) for k, v in kept_edges.items()}
+        else:
+            fresh_edges = {k: np.zeros(fresh.graph.n_edges, dtype=np.float32) for k in kept_edges}
         for cell_key, edge_key in SUMMED_STATE.items():
             if cell_key in self._cell_state and edge_key in kept_edges:
                 sums = self._cell_state[cell_key]
