@@ -24,6 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import UserError
+from .workspace import empty
 from .models import (BEAM, GSM, PCSM, P_B_CELL2, P_B_CHORD, P_B_CHORD_MIN, P_B_FLOOR2, P_B_HALF_DIAG, P_B_HIT,
                      P_B_LAMBDA, P_B_MAX, P_B_MISS_FREE, P_B_MISS_OCC, P_B_OFFSET, P_B_PASS, P_B_RANDD, P_B_SHAPE,
                      P_B_SHORT, P_B_SIGMA0, P_B_SIGMA1, P_B_SIGMA_ZMAX, P_B_ZMAX, P_GSM_FREE, P_HIT_FREE, P_HIT_LAST,
@@ -74,10 +75,11 @@ TABLE_MIN_EDGES = 2_000_000
 TABLE_MAX_BYTES = 3 * 2**29
 
 
-def graph_args(graph, model, *, tables: bool | None = None) -> RayArgs:
+def graph_args(graph, model, *, tables: bool | None = None, workspace=None) -> RayArgs:
     """The kernels' argument `ga` for `graph` under `model`; `tables`: store the ray energies (default:
     GSM and BEAM on graphs of TABLE_MIN_EDGES edges or more, within TABLE_MAX_BYTES, or where the graph
-    has them already: a spliced graph carries its rays' tables, online/splice.py)."""
+    has them already: a spliced graph carries its rays' tables, online/splice.py), in `workspace`'s
+    buffers "tables:*" when one is given (for a graph that is done with before the next is)."""
     check_traced_for(graph, model)
     params = model.params(graph.max_range, graph.grid.resolution)
     ga = RayArgs(params, graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
@@ -90,14 +92,20 @@ def graph_args(graph, model, *, tables: bool | None = None) -> RayArgs:
         return ga
     if key not in cache:
         cache.clear()  # one model's tables at a time: a graph is solved under one model
-        table = np.empty(graph.n_edges, dtype=np.float32)
-        free = np.empty(graph.n_rays, dtype=np.float32)
+        table = empty(workspace, "tables:edges", graph.n_edges, np.float32)
+        free = empty(workspace, "tables:rays", graph.n_rays, np.float32)
         _fill_tables(ga, max_ray_length(graph.ray_ptr), table, free)
         cache[key] = (table, free)
     return ga._replace(table=cache[key][0], table_free=cache[key][1])
 
 
 _NO_TABLE = np.zeros(0, dtype=np.float32)
+
+
+def reserve_tables(workspace, n_rays: int, n_edges: int) -> None:
+    """Room in `workspace` for the tables `graph_args` makes there for a graph of n_rays rays, n_edges edges."""
+    workspace.reserve("tables:edges", n_edges, np.float32)
+    workspace.reserve("tables:rays", n_rays, np.float32)
 
 
 def tables_pay(graph, model) -> bool:

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -40,6 +41,7 @@ from .errors import UserError
 from .edgemap import EdgeMap, mark_rays_through
 from .grid import GridSpec
 from .parallel import ray_blocks
+from .workspace import Workspace, empty, zeros
 from .scans import LaserScans
 
 # Keep clipped end points strictly inside the grid so floor() never lands on the far edge.
@@ -78,6 +80,9 @@ class RayGraph:
     # with where its edges are now (edgemap.EdgeMap), so that `rays_through` need only sort the other edges
     _transpose_carried: tuple | None = field(default=None, repr=False)
     _transpose_rest: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    # where the transposes are made (workspace.Workspace; None: new arrays): a graph made again and again
+    # (an online mapper's) builds them in memory it holds
+    _workspace: object | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.ray_chord is None:
@@ -107,10 +112,10 @@ class RayGraph:
     def transpose(self) -> tuple[np.ndarray, np.ndarray]:
         """(cell_ptr, cell_edges), built once on first use."""
         if self._transpose is None:
-            cell_ptr = np.zeros(self.grid.n_cells + 1, dtype=np.int64)
-            cell_edges = np.empty(self.n_edges, dtype=np.int32)
-            _transpose_ranges(self.ray_cells, np.zeros(1, np.int64), np.full(1, self.n_edges, np.int64), cell_ptr,
-                              cell_edges)
+            self._transpose_carried = None  # superseded, and its arrays may be the workspace buffers used here
+            cell_ptr = empty(self._workspace, "transpose:cell_ptr", self.grid.n_cells + 1, np.int64)
+            cell_edges = empty(self._workspace, "transpose:cell_edges", self.n_edges, np.int32)
+            transpose_ranges(self.ray_cells, [0], [self.n_edges], cell_ptr, cell_edges)
             self._transpose = (cell_ptr, cell_edges)
         return self._transpose
 
@@ -132,9 +137,10 @@ class RayGraph:
                 if self._transpose_rest is None:  # the edges between the covered ranges
                     starts, ends = np.append(0, hi), np.append(lo, self.n_edges)
                     gap = ends > starts
-                    rest_ptr = np.zeros(self.grid.n_cells + 1, dtype=np.int64)
-                    rest_edges = np.empty(int((ends - starts)[gap].sum()), dtype=np.int32)
-                    _transpose_ranges(self.ray_cells, starts[gap], ends[gap], rest_ptr, rest_edges)
+                    rest_ptr = empty(self._workspace, "transpose_rest:cell_ptr", self.grid.n_cells + 1, np.int64)
+                    rest_edges = empty(self._workspace, "transpose_rest:cell_edges", int((ends - starts)[gap].sum()),
+                                       np.int32)
+                    transpose_ranges(self.ray_cells, starts[gap], ends[gap], rest_ptr, rest_edges)
                     self._transpose_rest = (rest_ptr, rest_edges)
                 whole = EdgeMap.identity()
                 mark_rays_through(self._transpose_rest[0], self._transpose_rest[1], whole.starts, whole.shifts,
@@ -501,21 +507,57 @@ def _hash_rays(ray_ptr, ray_cells, out):
         out[f] = h
 
 
-@njit(cache=True)
-def _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges):
-    """Counting sort by cell of the edges in [starts[i], ends[i]) (the variable side of the factor graph):
-    cell c's edges, by their index in ray_cells, are cell_edges[cell_ptr[c]:cell_ptr[c + 1]]."""
-    for i in range(starts.shape[0]):
-        for e in range(starts[i], ends[i]):
-            cell_ptr[ray_cells[e] + 1] += 1
-    for c in range(cell_ptr.shape[0] - 1):
-        cell_ptr[c + 1] += cell_ptr[c]
-    fill = cell_ptr[:-1].copy()
-    for i in range(starts.shape[0]):
-        for e in range(starts[i], ends[i]):
+@njit(cache=True, inline="always")
+def _visit_part(ray_cells, starts, offsets, lo, hi, scatter, at, cell_edges):
+    """Edges lo..hi-1 of the ranges taken one after another (offsets: where each range starts in that
+    list): at[cell] += 1 for each (count), or each written at cell_edges[at[cell]] and at[cell] += 1."""
+    i = np.searchsorted(offsets, lo, side="right") - 1
+    k = lo
+    while k < hi:
+        e0 = starts[i] + (k - offsets[i])
+        e1 = starts[i] + (min(hi, offsets[i + 1]) - offsets[i])
+        for e in range(e0, e1):
             c = ray_cells[e]
-            cell_edges[fill[c]] = e
-            fill[c] += 1
+            if scatter:
+                cell_edges[at[c]] = e
+            at[c] += 1
+        k = offsets[i + 1]
+        i += 1
+
+
+@njit(cache=True, parallel=True)
+def _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, n_parts):
+    """Counting sort by cell of the edges in [starts[i], ends[i]) (the variable side of the factor graph):
+    cell c's edges, by their index in ray_cells, are cell_edges[cell_ptr[c]:cell_ptr[c + 1]], in order.
+
+    On every core: the edges are cut into n_parts runs, each counted, then written, by one thread, run
+    p's edges of a cell after run p-1's. The result is the one-run sort's whatever n_parts."""
+    n_cells = cell_ptr.shape[0] - 1
+    offsets = np.zeros(starts.shape[0] + 1, dtype=np.int64)
+    for i in range(starts.shape[0]):
+        offsets[i + 1] = offsets[i] + ends[i] - starts[i]
+    total = offsets[-1]
+    at = np.zeros((n_parts, n_cells), dtype=np.int64)
+    for p in prange(n_parts):
+        _visit_part(ray_cells, starts, offsets, total * p // n_parts, total * (p + 1) // n_parts, False, at[p],
+                    cell_edges)
+    cell_ptr[0] = 0
+    for c in range(n_cells):  # cell_ptr, and where each run's edges of the cell go
+        base = cell_ptr[c]
+        for p in range(n_parts):
+            k = at[p, c]
+            at[p, c] = base
+            base += k
+        cell_ptr[c + 1] = base
+    for p in prange(n_parts):
+        _visit_part(ray_cells, starts, offsets, total * p // n_parts, total * (p + 1) // n_parts, True, at[p],
+                    cell_edges)
+
+
+def transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges) -> None:
+    """`_transpose_ranges` on every core (cell_ptr: (N+1,) int64, cell_edges: as many as the ranges' edges)."""
+    _transpose_ranges(ray_cells, np.ascontiguousarray(starts, dtype=np.int64),
+                      np.ascontiguousarray(ends, dtype=np.int64), cell_ptr, cell_edges, numba.get_num_threads())
 
 
 def _shrunk(a: np.ndarray, n: int) -> np.ndarray:
@@ -533,18 +575,20 @@ def dist_scale_for(reach: float) -> float:
 
 
 def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np.ndarray | None = None,
-                  valid: np.ndarray | None = None, overshoot=(0.0, 0.0)) -> tuple[np.ndarray, ...]:
+                  valid: np.ndarray | None = None, overshoot=(0.0, 0.0),
+                  workspace: Workspace | None = None) -> tuple[np.ndarray, ...]:
     """First pass of the traversal for the beams `valid` marks (default scans.valid), in scan order:
     (seg (F, 7), counts (F,), hit (F,), ray_range (F,), ray_scan (F,)); `ranges` replaces the readings;
-    a hit is traced overshoot[0] + overshoot[1] * range metres past its reading."""
+    a hit is traced overshoot[0] + overshoot[1] * range metres past its reading. The arrays are
+    `workspace`'s (names "trace:*") when one is given."""
     valid = scans.valid if valid is None else valid
     ranges = scans.ranges if ranges is None else ranges
     f_all = int(np.count_nonzero(valid))
-    seg = np.empty((f_all, 7), dtype=np.float64)
-    counts = np.empty(f_all, dtype=np.int64)
-    hit = np.empty(f_all, dtype=np.bool_)
-    ray_range = np.empty(f_all, dtype=np.float32)
-    ray_scan = np.empty(f_all, dtype=np.int32)
+    seg = empty(workspace, "trace:seg", (f_all, 7), np.float64)
+    counts = empty(workspace, "trace:counts", f_all, np.int64)
+    hit = empty(workspace, "trace:hit", f_all, np.bool_)
+    ray_range = empty(workspace, "trace:ray_range", f_all, np.float32)
+    ray_scan = empty(workspace, "trace:ray_scan", f_all, np.int32)
     ox, oy = grid.origin
     scan_first = np.zeros(valid.shape[0], dtype=np.int64)
     np.cumsum(np.count_nonzero(valid, axis=1)[:-1], out=scan_first[1:])
@@ -554,8 +598,24 @@ def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np
     return seg, counts, hit, ray_range, ray_scan
 
 
+# trace_rays' arrays in a workspace: per ray (name, entries a ray, dtype), and per planned edge
+_TRACE_RAY_ARRAYS = (("trace:seg", 7, np.float64), ("trace:counts", 1, np.int64), ("trace:hit", 1, np.bool_),
+                     ("trace:ray_range", 1, np.float32), ("trace:ray_scan", 1, np.int32),
+                     ("trace:ray_ptr", 1, np.int64), ("trace:kept", 1, np.int64), ("trace:past", 1, np.uint16))
+_TRACE_EDGE_ARRAYS = (("trace:cells", np.int32), ("trace:dist", np.uint16), ("trace:chord", np.uint8))
+
+
+def reserve_tracing(workspace: Workspace, n_rays: int, n_edges: int) -> None:
+    """Room in `workspace` for a `trace_rays` of n_rays rays over n_edges cells (before min_chord drops any)."""
+    for name, per_ray, dtype in _TRACE_RAY_ARRAYS:
+        workspace.reserve(name, per_ray * n_rays + 1, dtype)
+    for name, dtype in _TRACE_EDGE_ARRAYS:
+        workspace.reserve(name, n_edges, dtype)
+
+
 def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
-               dist_scale: float | None = None, min_chord: float = 0.0, overshoot=(0.0, 0.0)) -> RayGraph:
+               dist_scale: float | None = None, min_chord: float = 0.0, overshoot=(0.0, 0.0),
+               workspace: Workspace | None = None) -> RayGraph:
     """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
 
     Hits farther than `usable_range` (default: max_range) are treated as no-return
@@ -566,6 +626,8 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     min_chord: crossings shorter than this many cells are left out, except each ray's last
     cell (see `_walk`; MappingConfig's default is 0.5).
     overshoot: (a, b), a hit ray is traced a + b * range metres past its reading (RayGraph.overshoot).
+    workspace: where the graph's arrays and the tracing's own are made (names "trace:*"), for a caller
+    that traces again and again (an online update) and is done with each graph before the next.
     """
     reach = scans.max_range if usable_range is None else float(usable_range)
     if not (np.isfinite(reach) and reach > 0):
@@ -573,11 +635,12 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     overshoot = (float(overshoot[0]), float(overshoot[1]))
     if not (min(overshoot) >= 0 and np.isfinite(overshoot).all()):
         raise ValueError(f"overshoot must be two finite numbers >= 0, got {overshoot}")
-    seg, counts, hit, ray_range, ray_scan = plan_segments(scans, grid, reach, overshoot=overshoot)
+    seg, counts, hit, ray_range, ray_scan = plan_segments(scans, grid, reach, overshoot=overshoot, workspace=workspace)
     keep = counts > 0
     if not keep.all():
         seg, counts, hit, ray_range, ray_scan = seg[keep], counts[keep], hit[keep], ray_range[keep], ray_scan[keep]
-    ray_ptr = np.zeros(counts.shape[0] + 1, dtype=np.int64)
+    ray_ptr = empty(workspace, "trace:ray_ptr", counts.shape[0] + 1, np.int64)
+    ray_ptr[0] = 0
     np.cumsum(counts, out=ray_ptr[1:])
     n_edges = int(ray_ptr[-1])
     if n_edges >= 2**31 - 1:
@@ -591,19 +654,21 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
         dist_scale = dist_scale_for(longest)
     elif not longest <= dist_scale * _DIST_UNITS * (1 + 1e-6):
         raise ValueError(f"dist_scale {dist_scale} cannot hold a ray of {longest} m")
-    cells = np.empty(n_edges, dtype=np.int32)
-    dist = np.empty(n_edges, dtype=np.uint16)
-    chord = np.empty(n_edges, dtype=np.uint8)
+    cells = empty(workspace, "trace:cells", n_edges, np.int32)
+    dist = empty(workspace, "trace:dist", n_edges, np.uint16)
+    chord = empty(workspace, "trace:chord", n_edges, np.uint8)
     parallel = n_edges >= PARALLEL_EDGES
     blocks = ray_blocks(ray_ptr) if parallel else np.array([0, counts.shape[0]], dtype=np.int64)
-    kept_per_ray = np.empty(counts.shape[0], dtype=np.int64)
-    past = np.zeros(counts.shape[0], dtype=np.uint16)
+    kept_per_ray = empty(workspace, "trace:kept", counts.shape[0], np.int64)
+    past = zeros(workspace, "trace:past", counts.shape[0], np.uint16)
     block_kept = np.empty(blocks.shape[0] - 1, dtype=np.int64)
     (_fill_rays_parallel if parallel else _fill_rays)(seg, ray_ptr, blocks, grid.nx, grid.ny, 1.0 / dist_scale,
                                                       1.0 / chord_scale_for(grid.resolution), float(min_chord),
                                                       cells, dist, chord, kept_per_ray, past, block_kept)
     kept = _close_gaps(ray_ptr, blocks, block_kept, kept_per_ray, cells, dist, chord)
-    if kept < n_edges:  # give the dropped crossings' tail back: a shrinking realloc, no copy
+    if kept < n_edges and workspace is not None:
+        cells, dist, chord = cells[:kept], dist[:kept], chord[:kept]
+    elif kept < n_edges:  # give the dropped crossings' tail back: a shrinking realloc, no copy
         cells, dist, chord = _shrunk(cells, kept), _shrunk(dist, kept), _shrunk(chord, kept)
     return RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=cells, ray_dist=dist, dist_scale=dist_scale, hit=hit,
                     ray_range=ray_range, scan_ptr=scan_ptr, max_range=float(scans.max_range), ray_chord=chord,

@@ -43,15 +43,16 @@ import numpy as np
 
 from ..config import MappingConfig
 from ..errors import UserError
-from ..factors import ShadowTally, edge_signature, graph_args, has_tables, tables_pay
+from ..factors import ShadowTally, edge_signature, graph_args, has_tables, reserve_tables, tables_pay
 from ..grid import GridSpec, check_cell_budget
 from ..mapio import save_map
 from ..parallel import add_ray_sums
 from ..pipeline import run_solver
-from ..raytrace import dist_scale_for, trace_rays
+from ..raytrace import dist_scale_for, reserve_tracing, trace_rays
 from ..scans import LaserScans
 from ..se2 import se2_compose, wrap_angle
 from ..solvers.base import Result
+from ..workspace import Workspace
 from .splice import RayTable, match_rays, shift_cell_values, shift_cells, splice, transfer_edge_values
 
 EDGE_STATE_KEYS = ("reparam", "multipliers", "messages")  # per-edge solver state (Result.state)
@@ -70,6 +71,10 @@ DEFAULT_UPDATE_ITERS = 10
 # of the whole run; the simulated cave (300 s), F1 against the floor plan averaged over the updates
 # 0.8678 / 0.8661. Before (5 damped sweeps, re-traced rays from 0): 0.7269 for 26.5 CPU s, and 0.8650.
 UPDATE_ITERS = {"bp-max": 3, "bp-sum": 3}
+# Room kept for a loop closure's trace (OnlineMapper's reserve): the share of the graph, and the cells a trace
+# plans over those it keeps (min_chord drops corner clips: 1.31 on the hospital world at 5 cm)
+RESERVE = 0.6
+PLANNED_OVER_KEPT = 1.35
 LOCAL_METHODS = ("bp-max", "bp-sum")  # the methods whose warm updates can sweep the re-traced rays alone
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
 
@@ -167,16 +172,27 @@ class OnlineMapper:
         it cost 31 % more CPU in the updates (the whole run 3.10x the offline run's against 2.76x) for a mean
         F1 over the updates of 0.9300 against 0.9267; without it, the update at its largest loop closure (54 %
         of the scans moved) comes within 0.0023 F1 of a cold rebuild.
+    reserve: share of the graph an update can re-trace into memory the mapper already holds (default
+        RESERVE). An update traces, and fills its rays' tables and carried state, in a `Workspace` kept from
+        one update to the next, grown (and touched) as the graph grows so that it holds `reserve` of the
+        graph's rays and edges: a loop closure that moves up to that share then asks for no new memory.
+        What it saves is first touches: memory freed for 2 s costs ~4 ms a MB to touch again on the
+        project's machine (its host takes back free guest memory); a 54 % closure of the 20-minute run
+        traced into 0.7 GB of it. What it costs: about 9 bytes an edge more, held (0 keeps only what the
+        updates have asked for).
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
                  update_seconds: float | None = None, tolerance: float | None = None,
                  sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool | str = "auto",
-                 calibrate: bool = False, local: bool = True, settle: bool = False):
+                 calibrate: bool = False, local: bool = True, settle: bool = False, reserve: float | None = None):
         self.config = config if config is not None else MappingConfig(method="srmp")
         if calibrate and self.config.model.kind != "beam":
             raise UserError(f"calibrate fits the beam model; config's model is {self.config.model.kind}")
         self.calibrate = bool(calibrate)
+        self.reserve = RESERVE if reserve is None else float(reserve)
+        if not 0.0 <= self.reserve <= 1.0:
+            raise UserError(f"reserve must be a share of the graph between 0 and 1, got {reserve}")
         self.local = bool(local)
         self.settle = bool(settle)
         self.calibration = None  # calibrate.Calibration of the last fit, with calibrate
@@ -217,6 +233,8 @@ class OnlineMapper:
         self._counted_labels: np.ndarray | None = None
         self._shadow_first = np.zeros(0, dtype=np.int32)
         self._result: Result | None = None
+        # what an update traces, and the transposes, are made in memory kept from one update to the next
+        self._workspace = Workspace()
         self._usable = math.nan  # usable range: fixed at the first update (config, or the first scans' own)
         self.history: list[UpdateReport] = []
 
@@ -377,6 +395,7 @@ class OnlineMapper:
         if shadows:
             result.labels = self._fill_shadows(table.graph, result.labels, retraced_rays)
         self._keep_state(result, table.graph)
+        self._reserve()
         self._result = result
         report = self._report(len(retraced_scans), n_new, grown, time.process_time() - cpu0, trace_cpu, solve_cpu,
                               warm, refit)
@@ -465,13 +484,15 @@ class OnlineMapper:
         scans = self._scans_at(poses, slots)
         reach = self._usable
         fresh_graph = trace_rays(scans, grid, usable_range=reach, dist_scale=self._dist_scale,
-                                 min_chord=self.config.min_chord, overshoot=self.config.model.overshoot())
+                                 min_chord=self.config.min_chord, overshoot=self.config.model.overshoot(),
+                                 workspace=self._workspace)  # spliced in below, then done with
         t_idx, beam = np.nonzero(scans.valid)
         if fresh_graph.n_rays != t_idx.shape[0]:  # the grid holds every pose, so no ray can fall outside it
             raise AssertionError("a ray of a scan inside the grid was dropped")
         fresh = RayTable(fresh_graph, slots[t_idx].astype(np.int32), beam.astype(np.int32))
         if self._table is not None and has_tables(self._table.graph, self.config.model):
-            graph_args(fresh_graph, self.config.model, tables=True)  # its rays' tables, for the splice to carry
+            graph_args(fresh_graph, self.config.model, tables=True,  # its rays' tables, for the splice to carry
+                       workspace=self._workspace)
         # what the splice needs to know about these scans from now on
         self._traced_pose[slots] = poses[slots]
         over_a, over_b = fresh_graph.overshoot  # a hit ray is traced that far past its reading
@@ -486,6 +507,7 @@ class OnlineMapper:
         old = self._table
         if old is None:
             kept = RayTable(_empty_graph(grid, self._dist_scale), np.zeros(0, np.int32), np.zeros(0, np.int32))
+            kept.graph._workspace = self._workspace  # the splices pass it on
             kept_edges = {}
         else:
             kept, kept_edges = self._on_grid(old, grid)
@@ -498,9 +520,13 @@ class OnlineMapper:
             found = match_rays(kept.identity(n_beams)[replaced], fresh.identity(n_beams))
             match = np.full(fresh.graph.n_rays, -1, dtype=np.int64)
             match[found >= 0] = replaced[found[found >= 0]]
-            fresh_edges = {k: transfer_edge_values(kept, v, fresh, match) for k, v in kept_edges.items()}
+            fresh_edges = {k: transfer_edge_values(kept, v, fresh, match,
+                                                   self._workspace.empty(f"transfer:{k}", fresh.graph.n_edges,
+                                                                         np.float32))
+                           for k, v in kept_edges.items()}
         else:
-            fresh_edges = {k: np.zeros(fresh.graph.n_edges, dtype=np.float32) for k in kept_edges}
+            fresh_edges = {k: self._workspace.zeros(f"transfer:{k}", fresh.graph.n_edges, np.float32)
+                           for k in kept_edges}
         for cell_key, edge_key in SUMMED_STATE.items():
             if cell_key in self._cell_state and edge_key in kept_edges:
                 sums = self._cell_state[cell_key]
@@ -529,6 +555,19 @@ class OnlineMapper:
         self._edge_state = edges
         self._ray_state = rays
         return table, fresh_graph.n_rays
+
+    def _reserve(self) -> None:
+        """Room in the workspace for an update that re-traces `reserve` of the graph (see the class doc)."""
+        if self.reserve <= 0.0:
+            return
+        g = self._table.graph
+        n_rays = int(self.reserve * g.n_rays)
+        n_edges = int(self.reserve * g.n_edges)
+        reserve_tracing(self._workspace, n_rays, int(PLANNED_OVER_KEPT * n_edges))
+        if has_tables(g, self.config.model):
+            reserve_tables(self._workspace, n_rays, n_edges)
+        for k in self._edge_state:
+            self._workspace.reserve(f"transfer:{k}", n_edges, np.float32)
 
     def _on_grid(self, table: RayTable, grid: GridSpec) -> tuple[RayTable, dict]:
         """`table` and the solver state moved onto `grid` (the same grid, or a grown one)."""

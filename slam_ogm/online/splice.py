@@ -94,7 +94,7 @@ def _transfer_along_rays(old_ptr, old_dist, old_values, new_ptr, new_dist, match
     """out[e] = old_values of the old edge at the nearest distance from the sensor, ray by ray
     (the new rays in `blocks` on every core: each writes its own edges).
 
-    match[f] is the old ray of new ray f (-1: none, out is left alone). A re-traced ray keeps
+    match[f] is the old ray of new ray f (-1: none, its values are 0). A re-traced ray keeps
     its range, so distances line its edges up with the old ones: free space stays free space
     and the hit stays the hit, only the cells under them change.
     """
@@ -102,6 +102,7 @@ def _transfer_along_rays(old_ptr, old_dist, old_values, new_ptr, new_dist, match
         for f in range(blocks[b], blocks[b + 1]):
             j = match[f]
             if j < 0:
+                out[new_ptr[f]:new_ptr[f + 1]] = 0.0
                 continue
             p = old_ptr[j]
             last = old_ptr[j + 1] - 1
@@ -122,9 +123,11 @@ def match_rays(old_ids: np.ndarray, new_ids: np.ndarray) -> np.ndarray:
     return np.where(found, order[pos], -1).astype(np.int64)
 
 
-def transfer_edge_values(old: RayTable, old_values: np.ndarray, new: RayTable, match: np.ndarray) -> np.ndarray:
-    """(E_new,) float32 edge values for `new`'s rays from their namesakes in `old` (0 where none)."""
-    out = np.zeros(new.graph.n_edges, dtype=np.float32)
+def transfer_edge_values(old: RayTable, old_values: np.ndarray, new: RayTable, match: np.ndarray,
+                         out: np.ndarray | None = None) -> np.ndarray:
+    """(E_new,) float32 edge values for `new`'s rays from their namesakes in `old` (0 where none), into
+    `out` if given."""
+    out = np.empty(new.graph.n_edges, dtype=np.float32) if out is None else out
     _transfer_along_rays(old.graph.ray_ptr, old.graph.ray_dist, np.asarray(old_values, dtype=np.float32),
                          new.graph.ray_ptr, new.graph.ray_dist, match, ray_blocks(new.graph.ray_ptr, rays=match >= 0),
                          out)
@@ -217,6 +220,7 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
                                                 pick_ray(tables0[key][1], tables1[key][1]))}
     moved = EdgeMap.of_runs(np.append(0, run_src), np.append(0, run_dst), np.append(e_p, run_len))
     out._transpose_carried = g0.transpose_carried_through(moved)
+    out._workspace = g0._workspace
     table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers)
     return table, edges, rays
 
