@@ -172,6 +172,42 @@ def test_transpose_is_exact(grid):
     assert np.array_equal(g.observed, np.bincount(g.ray_cells, minlength=grid.n_cells) > 0)
 
 
+def test_transpose_of_edge_ranges_is_a_stable_sort_on_any_number_of_parts():
+    from slam_ogm.raytrace import _transpose_ranges
+
+    rng = np.random.default_rng(5)
+    n_cells = 50
+    ray_cells = rng.integers(0, n_cells, 3000).astype(np.int32)
+    for starts, ends in (([0], [3000]), ([5, 100, 1000, 2999], [90, 100, 2500, 3000]), ([], [])):
+        starts, ends = np.array(starts, np.int64), np.array(ends, np.int64)
+        edges = np.concatenate([np.arange(a, b) for a, b in zip(starts, ends)] + [np.zeros(0, np.int64)])
+        want_edges = edges[np.argsort(ray_cells[edges], kind="stable")]  # by cell, each cell's in edge order
+        want_ptr = np.concatenate([[0], np.cumsum(np.bincount(ray_cells[edges], minlength=n_cells))])
+        for n_parts in (1, 2, 3, 8):
+            cell_ptr = np.full(n_cells + 1, -5, dtype=np.int64)  # whatever a workspace buffer held
+            cell_edges = np.full(edges.shape[0], -5, dtype=np.int32)
+            _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, n_parts)
+            assert np.array_equal(cell_ptr, want_ptr) and np.array_equal(cell_edges, want_edges), n_parts
+
+
+def test_a_trace_in_a_workspace_is_the_trace_without_one_in_memory_used_again():
+    from slam_ogm.workspace import Workspace
+
+    grid = GridSpec(origin=(0.0, 0.0), resolution=0.1, shape=(40, 40))
+    rng = np.random.default_rng(8)
+    ws = Workspace()
+    graphs = []
+    for n in (300, 200):  # the second fits in what the first asked for
+        starts = np.column_stack([rng.uniform(0.5, 3.5, n), rng.uniform(0.5, 3.5, n)])
+        scans = scans_from_rays(starts, rng.uniform(-3, 3, n), rng.uniform(0.0, 3.0, n), max_range=2.5)
+        alone = trace_rays(scans, grid, min_chord=0.5, overshoot=(0.1, 0.0))
+        g = trace_rays(scans, grid, min_chord=0.5, overshoot=(0.1, 0.0), workspace=ws)
+        for name in ("ray_ptr", "ray_cells", "ray_dist", "ray_chord", "ray_past", "hit", "ray_range", "scan_ptr"):
+            assert np.array_equal(getattr(g, name), getattr(alone, name)), name
+        graphs.append(g)
+    assert all(np.shares_memory(getattr(graphs[0], k), getattr(graphs[1], k)) for k in ("ray_cells", "ray_dist", "hit"))
+
+
 def test_invalid_readings_are_dropped_and_counted():
     s = LaserScans(poses=np.zeros((2, 3)), ranges=np.array([[1.0, np.nan, -1.0], [np.inf, 2.0, 0.5]]),
                    angles=np.array([-0.1, 0.0, 0.1]), max_range=5.0)

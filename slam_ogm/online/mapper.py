@@ -568,6 +568,9 @@ class OnlineMapper:
             reserve_tables(self._workspace, n_rays, n_edges)
         for k in self._edge_state:
             self._workspace.reserve(f"transfer:{k}", n_edges, np.float32)
+        if self.config.method != "ism":  # BP's active rays and the shadows find rays through cells by transposes
+            self._workspace.reserve("transpose:cell_edges", g.n_edges, np.int32)
+            self._workspace.reserve("transpose:cell_ptr", g.n_cells + 1, np.int64)
 
     def _on_grid(self, table: RayTable, grid: GridSpec) -> tuple[RayTable, dict]:
         """`table` and the solver state moved onto `grid` (the same grid, or a grown one)."""

@@ -79,16 +79,6 @@ def _move_runs(src: np.ndarray, dst: np.ndarray, run_src: np.ndarray, run_dst: n
         dst[d:d + n] = src[s:s + n]
 
 
-@njit(cache=True)
-def _place_rays(ptr, vals, rays, starts, out):
-    """The edges of ray rays[i] of (ptr, vals) written at out[starts[i]:]."""
-    for i in range(rays.shape[0]):
-        s = ptr[rays[i]]
-        d = starts[i]
-        for k in range(ptr[rays[i] + 1] - s):
-            out[d + k] = vals[s + k]
-
-
 @njit(cache=True, parallel=True)
 def _transfer_along_rays(old_ptr, old_dist, old_values, new_ptr, new_dist, match, blocks, out):
     """out[e] = old_values of the old edge at the nearest distance from the sensor, ray by ray
@@ -185,7 +175,14 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     run_dst = ray_ptr[p + at[first]] if at.size else np.zeros(0, np.int64)
     run_len = (g0.ray_ptr[p + src[last] + 1] - run_src) if at.size else np.zeros(0, np.int64)
     fresh_at = np.flatnonzero(from_fresh)
-    fresh_rays_src, fresh_starts = src_ray[fresh_at], ray_ptr[p + fresh_at]
+    # the fresh rays as runs too: those of consecutive scans lie together in both graphs (a scan is
+    # re-traced whole), so a few slice copies place them, not a copy per ray
+    fresh_src = src_ray[fresh_at]
+    cut = np.flatnonzero((np.diff(fresh_at) != 1) | (np.diff(fresh_src) != 1)) + 1
+    first, last = np.concatenate([[0], cut]), np.concatenate([cut, [fresh_at.shape[0]]]) - 1
+    fresh_run_src = g1.ray_ptr[fresh_src[first]] if fresh_at.size else np.zeros(0, np.int64)
+    fresh_run_dst = ray_ptr[p + fresh_at[first]] if fresh_at.size else np.zeros(0, np.int64)
+    fresh_run_len = (g1.ray_ptr[fresh_src[last] + 1] - fresh_run_src) if fresh_at.size else np.zeros(0, np.int64)
     buffers = {}
 
     def pick(name, a_old, a_new):
@@ -193,12 +190,19 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
         a_old = np.ascontiguousarray(a_old, dtype=a_new.dtype)
         buf = _room(kept.buffers.get(name), a_old, e_p, n_edges)
         _move_runs(buf if np.may_share_memory(buf, a_old) else a_old, buf, run_src, run_dst, run_len)
-        _place_rays(g1.ray_ptr, a_new, fresh_rays_src, fresh_starts, buf)  # after the moves: they may free its room
+        _move_runs(a_new, buf, fresh_run_src, fresh_run_dst, fresh_run_len)  # after the moves: they may free its room
         buffers[name] = buf
         return buf[:n_edges]
 
+    kept_to, kept_from = p + at, p + src
+    fresh_to = p + fresh_at
+
     def pick_ray(a_old, a_new):
-        return np.concatenate([a_old[:p], np.concatenate([a_old[tail], a_new])[order]])
+        out = np.empty(p + order.shape[0], dtype=np.result_type(a_old, a_new))
+        out[:p] = a_old[:p]
+        out[kept_to] = a_old[kept_from]
+        out[fresh_to] = a_new[fresh_src]
+        return out
 
     slot = pick_ray(kept.slot, fresh.slot).astype(np.int32)
     ranks = slot_rank[slot]

@@ -429,3 +429,31 @@ def test_the_ray_energy_tables_a_splice_carries_are_those_the_graph_would_fill(c
         np.testing.assert_array_equal(carried.table, filled.table)
         np.testing.assert_array_equal(carried.table_free, filled.table_free)
     assert any(r.grid_grown for r in m.history[1:]) and len(carried.table) == g.n_edges
+
+
+def test_the_workspace_changes_no_map_and_a_closure_within_its_reserve_asks_for_no_new_memory(cave):
+    """Updates trace into a workspace kept from one to the next: the maps are those of a mapper that keeps
+    none (reserve 0, new memory each time), and with room for the whole graph a loop closure that moves
+    half the scans finds every buffer it needs ready."""
+    keys = [X(i) for i in range(cave.n_scans)]
+    half = cave.n_scans // 2
+    mappers = {r: mapper_for(cave, method="bp-max", reserve=r, max_iters=10) for r in (0.0, 1.0)}
+    for step in range(3):
+        moved = cave.poses.copy()
+        moved[-3:] += (0.1, 0.0, 0.0) if step == 1 else 0.0  # the newest scans, re-estimated
+        if step == 2:
+            moved[half:] += (0.12, -0.08, 0.02)  # the closure
+        held = {k: v for k, v in mappers[1.0]._workspace._buffers.items()}
+        for m in mappers.values():
+            m.update(values_of(moved, keys))
+        a, b = mappers[0.0].map(), mappers[1.0].map()
+        assert np.array_equal(a.labels, b.labels) and a.energy == b.energy
+        assert_same_graph(mappers[0.0].graph, mappers[1.0].graph)
+        if step == 2:
+            assert mappers[1.0].history[-1].scans_retraced >= half
+            now = mappers[1.0]._workspace._buffers  # (the per-cell one grows with the grid, which this closure grew)
+            assert {k: now[k] is v for k, v in held.items() if k != "transpose:cell_ptr"} == \
+                   {k: True for k in held if k != "transpose:cell_ptr"}
+    assert mappers[0.0]._workspace._buffers.keys() >= {"trace:cells", "transfer:messages"}
+    with pytest.raises(UserError, match="reserve"):
+        OnlineMapper(reserve=1.5)
