@@ -52,7 +52,7 @@ from ..raytrace import dist_scale_for, reserve_tracing, trace_rays
 from ..scans import LaserScans
 from ..se2 import se2_compose, wrap_angle
 from ..solvers.base import Result
-from ..workspace import Workspace
+from ..workspace import Workspace, empty, zeros
 from .splice import RayTable, match_rays, shift_cell_values, shift_cells, splice, transfer_edge_values
 
 EDGE_STATE_KEYS = ("reparam", "multipliers", "messages")  # per-edge solver state (Result.state)
@@ -172,14 +172,17 @@ class OnlineMapper:
         it cost 31 % more CPU in the updates (the whole run 3.10x the offline run's against 2.76x) for a mean
         F1 over the updates of 0.9300 against 0.9267; without it, the update at its largest loop closure (54 %
         of the scans moved) comes within 0.0023 F1 of a cold rebuild.
-    reserve: share of the graph an update can re-trace into memory the mapper already holds (default
-        RESERVE). An update traces, and fills its rays' tables and carried state, in a `Workspace` kept from
-        one update to the next, grown (and touched) as the graph grows so that it holds `reserve` of the
-        graph's rays and edges: a loop closure that moves up to that share then asks for no new memory.
-        What it saves is first touches: memory freed for 2 s costs ~4 ms a MB to touch again on the
-        project's machine (its host takes back free guest memory); a 54 % closure of the 20-minute run
-        traced into 0.7 GB of it. What it costs: about 9 bytes an edge more, held (0 keeps only what the
-        updates have asked for).
+    reserve: share of the scans an update can re-trace into memory the mapper already holds (default
+        RESERVE). Such an update traces, and fills its rays' tables and carried state, in a `Workspace` kept
+        from one update to the next, grown (and touched) as the graph grows so that it holds `reserve` of the
+        graph's rays and edges: a loop closure that moves up to that share asks for no new memory. A bigger
+        re-trace (the first update, a full one) works in new memory and gives it back; 0: every update
+        does. What it saves is first touches: on the project's machine, memory left free for 2 s costs
+        ~4 ms a MB to touch again (the host takes back free guest memory), and the update at the 20-minute
+        run's largest loop closure (54 % of the scans) asked for 1.1 GB; replayed with 3 s idle before
+        it, that update cost 0.22-0.23 of a cold rebuild against 0.31-0.38 in new memory, the same map.
+        What it costs: about 14 bytes an edge held beside the graph's 23 and its transpose's 5 (1.4 GB at
+        that closure's 100 M edges; the replay's peak RSS 4.8 GB against 3.7 with reserve 0).
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
@@ -483,16 +486,18 @@ class OnlineMapper:
         """Trace `slots` at `poses` on `grid` and splice them into the graph; returns (table, new rays)."""
         scans = self._scans_at(poses, slots)
         reach = self._usable
+        # a re-trace within the reserve works in the workspace; a bigger one (the first update, a full one)
+        # in new memory, given back after
+        ws = self._workspace if slots.shape[0] <= self.reserve * self.n_scans else None
         fresh_graph = trace_rays(scans, grid, usable_range=reach, dist_scale=self._dist_scale,
                                  min_chord=self.config.min_chord, overshoot=self.config.model.overshoot(),
-                                 workspace=self._workspace)  # spliced in below, then done with
+                                 workspace=ws)  # spliced in below, then done with
         t_idx, beam = np.nonzero(scans.valid)
         if fresh_graph.n_rays != t_idx.shape[0]:  # the grid holds every pose, so no ray can fall outside it
             raise AssertionError("a ray of a scan inside the grid was dropped")
         fresh = RayTable(fresh_graph, slots[t_idx].astype(np.int32), beam.astype(np.int32))
         if self._table is not None and has_tables(self._table.graph, self.config.model):
-            graph_args(fresh_graph, self.config.model, tables=True,  # its rays' tables, for the splice to carry
-                       workspace=self._workspace)
+            graph_args(fresh_graph, self.config.model, tables=True, workspace=ws)  # its rays', for the splice
         # what the splice needs to know about these scans from now on
         self._traced_pose[slots] = poses[slots]
         over_a, over_b = fresh_graph.overshoot  # a hit ray is traced that far past its reading
@@ -521,12 +526,10 @@ class OnlineMapper:
             match = np.full(fresh.graph.n_rays, -1, dtype=np.int64)
             match[found >= 0] = replaced[found[found >= 0]]
             fresh_edges = {k: transfer_edge_values(kept, v, fresh, match,
-                                                   self._workspace.empty(f"transfer:{k}", fresh.graph.n_edges,
-                                                                         np.float32))
+                                                   empty(ws, f"transfer:{k}", fresh.graph.n_edges, np.float32))
                            for k, v in kept_edges.items()}
         else:
-            fresh_edges = {k: self._workspace.zeros(f"transfer:{k}", fresh.graph.n_edges, np.float32)
-                           for k in kept_edges}
+            fresh_edges = {k: zeros(ws, f"transfer:{k}", fresh.graph.n_edges, np.float32) for k in kept_edges}
         for cell_key, edge_key in SUMMED_STATE.items():
             if cell_key in self._cell_state and edge_key in kept_edges:
                 sums = self._cell_state[cell_key]

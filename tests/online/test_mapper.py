@@ -454,6 +454,6 @@ def test_the_workspace_changes_no_map_and_a_closure_within_its_reserve_asks_for_
             now = mappers[1.0]._workspace._buffers  # (the per-cell one grows with the grid, which this closure grew)
             assert {k: now[k] is v for k, v in held.items() if k != "transpose:cell_ptr"} == \
                    {k: True for k in held if k != "transpose:cell_ptr"}
-    assert mappers[0.0]._workspace._buffers.keys() >= {"trace:cells", "transfer:messages"}
+    assert not {k for k in mappers[0.0]._workspace._buffers if k.startswith(("trace", "transfer", "tables"))}
     with pytest.raises(UserError, match="reserve"):
         OnlineMapper(reserve=1.5)
