@@ -115,7 +115,7 @@ class RayGraph:
             self._transpose_carried = None  # superseded, and its arrays may be the workspace buffers used here
             cell_ptr = empty(self._workspace, "transpose:cell_ptr", self.grid.n_cells + 1, np.int64)
             cell_edges = empty(self._workspace, "transpose:cell_edges", self.n_edges, np.int32)
-            transpose_ranges(self.ray_cells, [0], [self.n_edges], cell_ptr, cell_edges)
+            transpose_ranges(self.ray_cells, [0], [self.n_edges], cell_ptr, cell_edges, self._workspace)
             self._transpose = (cell_ptr, cell_edges)
         return self._transpose
 
@@ -140,7 +140,7 @@ class RayGraph:
                     rest_ptr = empty(self._workspace, "transpose_rest:cell_ptr", self.grid.n_cells + 1, np.int64)
                     rest_edges = empty(self._workspace, "transpose_rest:cell_edges", int((ends - starts)[gap].sum()),
                                        np.int32)
-                    transpose_ranges(self.ray_cells, starts[gap], ends[gap], rest_ptr, rest_edges)
+                    transpose_ranges(self.ray_cells, starts[gap], ends[gap], rest_ptr, rest_edges, self._workspace)
                     self._transpose_rest = (rest_ptr, rest_edges)
                 whole = EdgeMap.identity()
                 mark_rays_through(self._transpose_rest[0], self._transpose_rest[1], whole.starts, whole.shifts,
@@ -526,18 +526,20 @@ def _visit_part(ray_cells, starts, offsets, lo, hi, scatter, at, cell_edges):
 
 
 @njit(cache=True, parallel=True)
-def _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, n_parts):
+def _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, at):
     """Counting sort by cell of the edges in [starts[i], ends[i]) (the variable side of the factor graph):
     cell c's edges, by their index in ray_cells, are cell_edges[cell_ptr[c]:cell_ptr[c + 1]], in order.
 
-    On every core: the edges are cut into n_parts runs, each counted, then written, by one thread, run
-    p's edges of a cell after run p-1's. The result is the one-run sort's whatever n_parts."""
+    On every core: the edges are cut into n_parts = at.shape[0] runs, each counted, then written, by one
+    thread (at: (n_parts, N) scratch), run p's edges of a cell after run p-1's. The result is the one-run
+    sort's whatever n_parts."""
     n_cells = cell_ptr.shape[0] - 1
+    n_parts = at.shape[0]
     offsets = np.zeros(starts.shape[0] + 1, dtype=np.int64)
     for i in range(starts.shape[0]):
         offsets[i + 1] = offsets[i] + ends[i] - starts[i]
     total = offsets[-1]
-    at = np.zeros((n_parts, n_cells), dtype=np.int64)
+    at[:] = 0
     for p in prange(n_parts):
         _visit_part(ray_cells, starts, offsets, total * p // n_parts, total * (p + 1) // n_parts, False, at[p],
                     cell_edges)
@@ -554,10 +556,15 @@ def _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, n_parts):
                     cell_edges)
 
 
-def transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges) -> None:
-    """`_transpose_ranges` on every core (cell_ptr: (N+1,) int64, cell_edges: as many as the ranges' edges)."""
+def transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, workspace: Workspace | None = None) -> None:
+    """`_transpose_ranges` on every core (cell_ptr: (N+1,) int64, cell_edges: as many as the ranges' edges),
+    in as many parts as threads while each part has at least as many edges as there are cells (its
+    scratch is a count per cell: a few edges on a big grid take one part)."""
+    n_cells = cell_ptr.shape[0] - 1
+    n_parts = max(1, min(numba.get_num_threads(), cell_edges.shape[0] // max(1, n_cells)))
     _transpose_ranges(ray_cells, np.ascontiguousarray(starts, dtype=np.int64),
-                      np.ascontiguousarray(ends, dtype=np.int64), cell_ptr, cell_edges, numba.get_num_threads())
+                      np.ascontiguousarray(ends, dtype=np.int64), cell_ptr, cell_edges,
+                      empty(workspace, "transpose:at", (n_parts, n_cells), np.int32))
 
 
 def _shrunk(a: np.ndarray, n: int) -> np.ndarray:

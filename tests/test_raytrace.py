@@ -186,7 +186,7 @@ def test_transpose_of_edge_ranges_is_a_stable_sort_on_any_number_of_parts():
         for n_parts in (1, 2, 3, 8):
             cell_ptr = np.full(n_cells + 1, -5, dtype=np.int64)  # whatever a workspace buffer held
             cell_edges = np.full(edges.shape[0], -5, dtype=np.int32)
-            _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, n_parts)
+            _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, np.full((n_parts, n_cells), 9, np.int32))
             assert np.array_equal(cell_ptr, want_ptr) and np.array_equal(cell_edges, want_edges), n_parts
 
 

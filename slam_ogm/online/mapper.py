@@ -74,6 +74,7 @@ UPDATE_ITERS = {"bp-max": 3, "bp-sum": 3}
 # Room kept for a loop closure's trace (OnlineMapper's reserve): the share of the graph, and the cells a trace
 # plans over those it keeps (min_chord drops corner clips: 1.31 on the hospital world at 5 cm)
 RESERVE = 0.6
+RESERVE_WHOLE_EDGES = 20_000_000  # up to this many edges (~0.5 GB of room), room for re-tracing every scan
 PLANNED_OVER_KEPT = 1.35
 LOCAL_METHODS = ("bp-max", "bp-sum")  # the methods whose warm updates can sweep the re-traced rays alone
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
@@ -173,16 +174,17 @@ class OnlineMapper:
         F1 over the updates of 0.9300 against 0.9267; without it, the update at its largest loop closure (54 %
         of the scans moved) comes within 0.0023 F1 of a cold rebuild.
     reserve: share of the scans an update can re-trace into memory the mapper already holds (default
-        RESERVE). Such an update traces, and fills its rays' tables and carried state, in a `Workspace` kept
-        from one update to the next, grown (and touched) as the graph grows so that it holds `reserve` of the
-        graph's rays and edges: a loop closure that moves up to that share asks for no new memory. A bigger
-        re-trace (the first update, a full one) works in new memory and gives it back; 0: every update
-        does. What it saves is first touches: on the project's machine, memory left free for 2 s costs
-        ~4 ms a MB to touch again (the host takes back free guest memory), and the update at the 20-minute
-        run's largest loop closure (54 % of the scans) asked for 1.1 GB; replayed with 3 s idle before
-        it, that update cost 0.22-0.23 of a cold rebuild against 0.31-0.38 in new memory, the same map.
-        What it costs: about 14 bytes an edge held beside the graph's 23 and its transpose's 5 (1.4 GB at
-        that closure's 100 M edges; the replay's peak RSS 4.8 GB against 3.7 with reserve 0).
+        RESERVE; every scan on graphs of at most RESERVE_WHOLE_EDGES edges, where that costs little). Such an
+        update traces, and fills its rays' tables and carried state, in a `Workspace` kept from one update
+        to the next, grown (and touched) as the graph grows so that it holds that share of the graph's rays
+        and edges: a loop closure that moves up to that share asks for no new memory. A re-trace of more
+        scans (e.g. the first update) works in new memory and gives it back; 0: every update does.
+        What it saves is first touches: on the project's machine, memory left free for 2 s costs ~4 ms a
+        MB to touch again (the host takes back free guest memory), and the update at the 20-minute run's
+        largest loop closure (54 % of the scans) asked for 1.1 GB; replayed with 3 s idle before it, that
+        update cost 0.22-0.28 of a cold rebuild against 0.31-0.38 in new memory, the same map. What it
+        costs: about 14 bytes an edge held beside the graph's 23 and its transpose's 5 (1.4 GB at that
+        closure's 100 M edges; the replay's peak RSS 4.8 GB against 3.7 with reserve 0).
     """
 
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
@@ -486,9 +488,9 @@ class OnlineMapper:
         """Trace `slots` at `poses` on `grid` and splice them into the graph; returns (table, new rays)."""
         scans = self._scans_at(poses, slots)
         reach = self._usable
-        # a re-trace within the reserve works in the workspace; a bigger one (the first update, a full one)
+        # a re-trace within the reserve works in the workspace; one of more scans (e.g. the first update)
         # in new memory, given back after
-        ws = self._workspace if slots.shape[0] <= self.reserve * self.n_scans else None
+        ws = self._workspace if slots.shape[0] <= self._reserve_share() * self.n_scans else None
         fresh_graph = trace_rays(scans, grid, usable_range=reach, dist_scale=self._dist_scale,
                                  min_chord=self.config.min_chord, overshoot=self.config.model.overshoot(),
                                  workspace=ws)  # spliced in below, then done with
@@ -559,13 +561,20 @@ class OnlineMapper:
         self._ray_state = rays
         return table, fresh_graph.n_rays
 
+    def _reserve_share(self) -> float:
+        """Share of the scans an update can re-trace in the workspace: `reserve`, or all of them on a graph of
+        at most RESERVE_WHOLE_EDGES edges, where room for every ray costs little."""
+        small = self._table is not None and self._table.graph.n_edges <= RESERVE_WHOLE_EDGES
+        return 1.0 if self.reserve > 0.0 and small else self.reserve
+
     def _reserve(self) -> None:
-        """Room in the workspace for an update that re-traces `reserve` of the graph (see the class doc)."""
-        if self.reserve <= 0.0:
+        """Room in the workspace for an update that re-traces `_reserve_share()` of the graph (see the class doc)."""
+        share = self._reserve_share()
+        if share <= 0.0:
             return
         g = self._table.graph
-        n_rays = int(self.reserve * g.n_rays)
-        n_edges = int(self.reserve * g.n_edges)
+        n_rays = int(share * g.n_rays)
+        n_edges = int(share * g.n_edges)
         reserve_tracing(self._workspace, n_rays, int(PLANNED_OVER_KEPT * n_edges))
         if has_tables(g, self.config.model):
             reserve_tables(self._workspace, n_rays, n_edges)

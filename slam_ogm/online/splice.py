@@ -166,23 +166,13 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     np.cumsum(lengths, out=ray_ptr[p + 1:])
     ray_ptr[p + 1:] += e_p
     n_edges = int(ray_ptr[-1])
-    # the kept rays after p as runs of rays that stay together (moved as one), and where each fresh ray goes
-    at = np.flatnonzero(~from_fresh)
-    src = src_ray[at]
-    cut = np.flatnonzero((np.diff(at) != 1) | (np.diff(src) != 1)) + 1
-    first, last = np.concatenate([[0], cut]), np.concatenate([cut, [at.shape[0]]]) - 1
-    run_src = g0.ray_ptr[p + src[first]] if at.size else np.zeros(0, np.int64)
-    run_dst = ray_ptr[p + at[first]] if at.size else np.zeros(0, np.int64)
-    run_len = (g0.ray_ptr[p + src[last] + 1] - run_src) if at.size else np.zeros(0, np.int64)
-    fresh_at = np.flatnonzero(from_fresh)
-    # the fresh rays as runs too: those of consecutive scans lie together in both graphs (a scan is
-    # re-traced whole), so a few slice copies place them, not a copy per ray
-    fresh_src = src_ray[fresh_at]
-    cut = np.flatnonzero((np.diff(fresh_at) != 1) | (np.diff(fresh_src) != 1)) + 1
-    first, last = np.concatenate([[0], cut]), np.concatenate([cut, [fresh_at.shape[0]]]) - 1
-    fresh_run_src = g1.ray_ptr[fresh_src[first]] if fresh_at.size else np.zeros(0, np.int64)
-    fresh_run_dst = ray_ptr[p + fresh_at[first]] if fresh_at.size else np.zeros(0, np.int64)
-    fresh_run_len = (g1.ray_ptr[fresh_src[last] + 1] - fresh_run_src) if fresh_at.size else np.zeros(0, np.int64)
+    # the kept rays after p as runs of rays that stay together (moved as one), and the fresh ones as runs
+    # too: those of consecutive scans lie together in both graphs (a scan is re-traced whole), so a few
+    # slice copies place them, not a copy per ray
+    at, fresh_at = np.flatnonzero(~from_fresh), np.flatnonzero(from_fresh)
+    src, fresh_src = src_ray[at], src_ray[fresh_at]
+    run_src, run_dst, run_len = _edge_runs(at, src, g0.ray_ptr[p:], ray_ptr[p:])
+    fresh_run_src, fresh_run_dst, fresh_run_len = _edge_runs(fresh_at, fresh_src, g1.ray_ptr, ray_ptr[p:])
     buffers = {}
 
     def pick(name, a_old, a_new):
@@ -227,6 +217,18 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     out._workspace = g0._workspace
     table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers)
     return table, edges, rays
+
+
+def _edge_runs(dst_rays: np.ndarray, src_rays: np.ndarray, src_ptr: np.ndarray,
+               dst_ptr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(start in the source, start in the result, length) of the edge runs that move rays src_rays[i] to
+    dst_rays[i] (both ascending within a run): a run is rays consecutive on both sides."""
+    if dst_rays.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    cut = np.flatnonzero((np.diff(dst_rays) != 1) | (np.diff(src_rays) != 1)) + 1
+    first, last = np.concatenate([[0], cut]), np.concatenate([cut, [dst_rays.shape[0]]]) - 1
+    run_src = src_ptr[src_rays[first]]
+    return run_src, dst_ptr[dst_rays[first]], src_ptr[src_rays[last] + 1] - run_src
 
 
 def _unchanged_prefix(kept_key: np.ndarray, keep_ray: np.ndarray, fresh_key: np.ndarray) -> int:

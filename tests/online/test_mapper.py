@@ -451,9 +451,11 @@ def test_the_workspace_changes_no_map_and_a_closure_within_its_reserve_asks_for_
         assert_same_graph(mappers[0.0].graph, mappers[1.0].graph)
         if step == 2:
             assert mappers[1.0].history[-1].scans_retraced >= half
-            now = mappers[1.0]._workspace._buffers  # (the per-cell one grows with the grid, which this closure grew)
-            assert {k: now[k] is v for k, v in held.items() if k != "transpose:cell_ptr"} == \
-                   {k: True for k in held if k != "transpose:cell_ptr"}
+            now = mappers[1.0]._workspace._buffers
+            per_cell = ("transpose:cell_ptr", "transpose:at")  # they grow with the grid, which this closure grew
+            assert {k: now[k] is v for k, v in held.items() if k not in per_cell} == \
+                   {k: True for k in held if k not in per_cell}
+            assert set(now) == set(held)
     assert not {k for k in mappers[0.0]._workspace._buffers if k.startswith(("trace", "transfer", "tables"))}
     with pytest.raises(UserError, match="reserve"):
         OnlineMapper(reserve=1.5)
