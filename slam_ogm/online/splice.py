@@ -170,9 +170,10 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     # too: those of consecutive scans lie together in both graphs (a scan is re-traced whole), so a few
     # slice copies place them, not a copy per ray
     at, fresh_at = np.flatnonzero(~from_fresh), np.flatnonzero(from_fresh)
-    src, fresh_src = src_ray[at], src_ray[fresh_at]
-    run_src, run_dst, run_len = _edge_runs(at, src, g0.ray_ptr[p:], ray_ptr[p:])
-    fresh_run_src, fresh_run_dst, fresh_run_len = _edge_runs(fresh_at, fresh_src, g1.ray_ptr, ray_ptr[p:])
+    kept_runs = _ray_runs(at, src_ray[at])  # in rays from p on
+    fresh_runs = _ray_runs(fresh_at, src_ray[fresh_at])
+    run_src, run_dst, run_len = _edge_runs(kept_runs, g0.ray_ptr[p:], ray_ptr[p:])
+    fresh_run_src, fresh_run_dst, fresh_run_len = _edge_runs(fresh_runs, g1.ray_ptr, ray_ptr[p:])
     buffers = {}
 
     def pick(name, a_old, a_new):
@@ -184,14 +185,11 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
         buffers[name] = buf
         return buf[:n_edges]
 
-    kept_to, kept_from = p + at, p + src
-    fresh_to = p + fresh_at
-
     def pick_ray(a_old, a_new):
         out = np.empty(p + order.shape[0], dtype=np.result_type(a_old, a_new))
         out[:p] = a_old[:p]
-        out[kept_to] = a_old[kept_from]
-        out[fresh_to] = a_new[fresh_src]
+        _move_runs(a_old[p:], out[p:], kept_runs[1], kept_runs[0], kept_runs[2])
+        _move_runs(a_new, out[p:], fresh_runs[1], fresh_runs[0], fresh_runs[2])
         return out
 
     slot = pick_ray(kept.slot, fresh.slot).astype(np.int32)
@@ -219,16 +217,21 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     return table, edges, rays
 
 
-def _edge_runs(dst_rays: np.ndarray, src_rays: np.ndarray, src_ptr: np.ndarray,
-               dst_ptr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(start in the source, start in the result, length) of the edge runs that move rays src_rays[i] to
-    dst_rays[i] (both ascending within a run): a run is rays consecutive on both sides."""
+def _ray_runs(dst_rays: np.ndarray, src_rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(first ray in the result, first ray in the source, rays) of the runs that move rays src_rays[i] to
+    dst_rays[i]: a run is rays consecutive on both sides."""
     if dst_rays.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
     cut = np.flatnonzero((np.diff(dst_rays) != 1) | (np.diff(src_rays) != 1)) + 1
-    first, last = np.concatenate([[0], cut]), np.concatenate([cut, [dst_rays.shape[0]]]) - 1
-    run_src = src_ptr[src_rays[first]]
-    return run_src, dst_ptr[dst_rays[first]], src_ptr[src_rays[last] + 1] - run_src
+    first, end = np.concatenate([[0], cut]), np.concatenate([cut, [dst_rays.shape[0]]])
+    return dst_rays[first], src_rays[first], end - first
+
+
+def _edge_runs(runs, src_ptr: np.ndarray, dst_ptr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(start in the source, start in the result, length) of the edges of ray runs (`_ray_runs`)."""
+    dst, src, n = runs
+    run_src = src_ptr[src]
+    return run_src, dst_ptr[dst], src_ptr[src + n] - run_src
 
 
 def _unchanged_prefix(kept_key: np.ndarray, keep_ray: np.ndarray, fresh_key: np.ndarray) -> int:
