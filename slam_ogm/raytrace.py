@@ -620,6 +620,13 @@ def reserve_tracing(workspace: Workspace, n_rays: int, n_edges: int) -> None:
         workspace.reserve(name, n_edges, dtype)
 
 
+def reserve_transpose(workspace: Workspace, n_edges: int, n_cells: int) -> None:
+    """Room in `workspace` for the whole transpose of a graph of n_edges edges over n_cells cells, made there
+    by a graph that carries the workspace (RayGraph._workspace)."""
+    workspace.reserve("transpose:cell_edges", n_edges, np.int32)
+    workspace.reserve("transpose:cell_ptr", n_cells + 1, np.int64)
+
+
 def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
                dist_scale: float | None = None, min_chord: float = 0.0, overshoot=(0.0, 0.0),
                workspace: Workspace | None = None) -> RayGraph:

@@ -4,7 +4,7 @@ Why: memory freed and asked for again is paid for again at its first touch. The 
 page, and in a virtual machine whose host takes back guest memory left free (free page reporting),
 the host backs each page anew: on the project's 2-core machine, memory free for 2 s or more costs
 about 4 ms a MB to touch again, against 0.15 for memory just freed, so an online update that traced
-into new arrays (700 MB at a large loop closure) paid seconds for them. A `Workspace` keeps its
+into new arrays (1.1 GB at the 20-minute simulated run's largest loop closure) paid seconds for them. A `Workspace` keeps its
 buffers, so a buffer costs its first touch once, when it is made or made bigger.
 
 A view a workspace hands out is valid until the next request under the same name: the caller owns
@@ -26,23 +26,25 @@ class Workspace:
         """An array of `shape` and `dtype` at the start of the buffer `name`, whatever it held: the buffer
         itself when it is big enough, else a bigger one (the old one is let go)."""
         shape = (int(shape),) if np.ndim(shape) == 0 else tuple(int(n) for n in shape)
-        dtype = np.dtype(dtype)
         size = int(np.prod(shape, dtype=np.int64))
-        buf = self._buffers.get(name)
-        if buf is None or buf.dtype != dtype or buf.shape[0] < size:
-            buf = np.empty(max(16, int(ROOM * size)), dtype=dtype)
-            self._buffers[name] = buf
-        return buf[:size].reshape(shape)
+        return self._holding(name, size, dtype, touch=False)[:size].reshape(shape)
 
     def reserve(self, name: str, size: int, dtype) -> None:
         """Make the buffer `name` hold at least `size` entries now, every page touched: memory a later
         request finds ready (a loop closure's trace, in an online mapper that keeps room for one)."""
+        self._holding(name, size, dtype, touch=True)
+
+    def _holding(self, name: str, size: int, dtype, touch: bool) -> np.ndarray:
+        """The buffer `name`, made anew (with room, its pages touched if `touch`) when it holds fewer than
+        `size` entries of `dtype`."""
         dtype = np.dtype(dtype)
         buf = self._buffers.get(name)
         if buf is None or buf.dtype != dtype or buf.shape[0] < size:
             buf = np.empty(max(16, int(ROOM * size)), dtype=dtype)
-            buf.fill(0)
+            if touch:
+                buf.fill(0)
             self._buffers[name] = buf
+        return buf
 
     def zeros(self, name: str, shape, dtype) -> np.ndarray:
         out = self.empty(name, shape, dtype)

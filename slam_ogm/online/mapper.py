@@ -22,8 +22,9 @@ mapper keeps through it what would otherwise take a pass over every edge: BP's b
 cell sums of its messages (handed to the solver in place), every ray's energy under the labels it
 was summed at, each cell's observing edges, and fill_shadows' tally (factors.ShadowTally). The
 20-minute simulated cave run (15,000 scans, 158 updates, 173 M edges at the end, bp-max): median
-update 0.5-0.65 CPU s, the whole online run 2.5-3.0x the offline run's CPU over three runs of the bench
-(9.9x when every update summed, copied and sorted every edge).
+update 0.58-0.61 CPU s, the whole online run 2.4-2.7x the offline run's CPU over three runs of the bench
+(9.9x when every update summed, copied and sorted every edge), and updates trace in memory the mapper
+keeps (`reserve`).
 
 Tolerance: a scan is re-traced when some point it traced may have moved more than
 `tolerance` metres, bounded by |delta t| + reach |delta theta| (reach = its longest traced ray).
@@ -48,7 +49,7 @@ from ..grid import GridSpec, check_cell_budget
 from ..mapio import save_map
 from ..parallel import add_ray_sums
 from ..pipeline import run_solver
-from ..raytrace import dist_scale_for, reserve_tracing, trace_rays
+from ..raytrace import dist_scale_for, reserve_tracing, reserve_transpose, trace_rays
 from ..scans import LaserScans
 from ..se2 import se2_compose, wrap_angle
 from ..solvers.base import Result
@@ -581,8 +582,7 @@ class OnlineMapper:
         for k in self._edge_state:
             self._workspace.reserve(f"transfer:{k}", n_edges, np.float32)
         if self.config.method != "ism":  # BP's active rays and the shadows find rays through cells by transposes
-            self._workspace.reserve("transpose:cell_edges", g.n_edges, np.int32)
-            self._workspace.reserve("transpose:cell_ptr", g.n_cells + 1, np.int64)
+            reserve_transpose(self._workspace, g.n_edges, g.n_cells)
 
     def _on_grid(self, table: RayTable, grid: GridSpec) -> tuple[RayTable, dict]:
         """`table` and the solver state moved onto `grid` (the same grid, or a grown one)."""
