@@ -298,10 +298,16 @@ def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, over0, ove
     thread: this pass costs a few per cent of the walk, and a serial kernel compiles in half
     the time of a parallel one (the first run after an install pays for it)."""
     T, K = ranges.shape
+    # cos and sin of heading + beam angle by the angle-addition formula: two trigonometric calls a scan
+    # and two a beam, not two a ray (they were most of this pass)
+    cos_beam = np.cos(angles)
+    sin_beam = np.sin(angles)
     for t in range(T):
         f = scan_first[t]
         px = (poses[t, 0] - ox) / res
         py = (poses[t, 1] - oy) / res
+        cos_pose = np.cos(poses[t, 2])
+        sin_pose = np.sin(poses[t, 2])
         for k in range(K):
             if not valid[t, k]:
                 continue
@@ -309,9 +315,8 @@ def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, over0, ove
             is_hit = r < max_range and r <= usable_range
             past = over0 + over1 * r if is_hit else 0.0
             length = (r + past) if is_hit else usable_range
-            a = poses[t, 2] + angles[k]
-            u1 = px + length * np.cos(a) / res
-            v1 = py + length * np.sin(a) / res
+            u1 = px + length * (cos_pose * cos_beam[k] - sin_pose * sin_beam[k]) / res
+            v1 = py + length * (sin_pose * cos_beam[k] + cos_pose * sin_beam[k]) / res
             ok, t_in, t_out = _clip_segment(px, py, u1, v1, nx, ny)
             ray_scan[f] = t
             ray_range[f] = length - past
