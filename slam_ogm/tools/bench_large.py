@@ -165,6 +165,7 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
     from ..solvers import get_method
     from ..solvers.base import Stop
     from ..solvers.ism import ism_logodds
+    from ..workspace import Workspace
 
     all_threads = numba.config.NUMBA_NUM_THREADS
     edges = graph.n_edges
@@ -179,6 +180,16 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
         row["trace"] = {"cpu_seconds": cpu, "wall_seconds": wall, "cells_per_second": edges / (cpu / n),
                         "same_graph": bool(np.array_equal(traced.ray_cells, graph.ray_cells))}
         del traced
+        # the same trace in memory used again (an online mapper's workspace): on this VM memory left free
+        # for a second or two costs ~4 ms a MB to touch again, which the fresh-memory figure above pays
+        # unevenly from run to run
+        workspace = Workspace()
+        trace_rays(scans, graph.grid, usable_range=reach, min_chord=0.5, workspace=workspace)
+        cpu, wall, traced = _timed(lambda: trace_rays(scans, graph.grid, usable_range=reach, min_chord=0.5,
+                                                      workspace=workspace), repeats)
+        row["trace_reused_memory"] = {"cpu_seconds": cpu, "wall_seconds": wall, "cells_per_second": edges / (cpu / n),
+                                      "same_graph": bool(np.array_equal(traced.ray_cells, graph.ray_cells))}
+        del traced, workspace
         ism_logodds(graph)
         cpu, wall, lo = _timed(lambda: ism_logodds(graph), repeats)
         row["ism"] = {"cpu_seconds": cpu, "wall_seconds": wall, "edges_per_second": edges / (cpu / n),
@@ -206,7 +217,7 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
             one[m]["energy"] == many[m]["energy"] and (one[m]["bound"] == many[m]["bound"] or
                                                        (math.isnan(one[m]["bound"]) and math.isnan(many[m]["bound"])))
             for m in KERNEL_ITERS) and one["ism"]["logodds_sum"] == many["ism"]["logodds_sum"] \
-            and many["trace"]["same_graph"]
+            and many["trace"]["same_graph"] and many["trace_reused_memory"]["same_graph"]
     out["target"] = "every solver iteration >= 150 M edges / s with both cores; tracing >= 300 M cells / s"
     return out
 
@@ -273,7 +284,10 @@ def format_large(f: dict) -> list[str]:
     for key, row in k.items():
         if not key.endswith(("_thread", "_threads")):
             continue
-        parts = [f"trace {row['trace']['cells_per_second'] / 1e6:.0f}", f"ism {row['ism']['edges_per_second'] / 1e6:.0f}"]
+        parts = [f"trace {row['trace']['cells_per_second'] / 1e6:.0f}"]
+        if "trace_reused_memory" in row:
+            parts[0] += f" (in memory used again {row['trace_reused_memory']['cells_per_second'] / 1e6:.0f})"
+        parts += [f"ism {row['ism']['edges_per_second'] / 1e6:.0f}"]
         parts += [f"{m} {row[m]['edges_per_second'] / 1e6:.0f}" for m in KERNEL_ITERS]
         lines.append(f"| {key.replace('_', ' ')}: M edges / s per CPU s a thread (load {row['load_after']}) | "
                      f"{', '.join(parts)} | >= 150 (solvers), 300 (trace), both cores |")

@@ -19,11 +19,12 @@ def test_kernels_report_edges_per_second_and_equal_numbers_on_every_thread_count
     out = bench_large.bench_kernels(scans, graph, SensorModel(), repeats=1)
     rows = [v for k, v in out.items() if k.endswith(("_thread", "_threads"))]
     assert rows and all(r["bp-max"]["edges_per_second"] > 0 and r["trace"]["cells_per_second"] > 0 for r in rows)
-    assert all(r["trace"]["same_graph"] for r in rows)
+    assert all(r["trace"]["same_graph"] and r["trace_reused_memory"]["same_graph"] for r in rows)
+    assert all(r["trace_reused_memory"]["cells_per_second"] > 0 for r in rows)
     if len(rows) == 2:
         assert out["same_numbers_on_any_thread_count"] is True
     lines = bench_large.format_large({"kernels": out})
-    assert any("M edges / s" in line for line in lines)
+    assert any("M edges / s" in line and "in memory used again" in line for line in lines)
 
 
 def test_a_section_is_merged_into_the_json_keeping_the_other_keys(tmp_path):
