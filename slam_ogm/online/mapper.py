@@ -47,11 +47,13 @@ from ..errors import UserError
 from ..factors import ShadowTally, edge_signature, graph_args, has_tables, reserve_tables, tables_pay
 from ..grid import GridSpec, check_cell_budget
 from ..mapio import save_map
+from ..models import SensorModel
 from ..parallel import add_ray_sums
 from ..pipeline import run_solver
 from ..raytrace import dist_scale_for, reserve_tracing, reserve_transpose, trace_rays
 from ..scans import LaserScans
 from ..se2 import se2_compose, wrap_angle
+from ..solvers import DEFAULT_METHOD
 from ..solvers.base import Result
 from ..workspace import Workspace, empty, zeros
 from .splice import RayTable, match_rays, shift_cell_values, shift_cells, splice, transfer_edge_values
@@ -134,7 +136,8 @@ class OnlineMapper:
     """A map beside a user's gtsam estimate; see the module docstring.
 
     config: the mapping settings (method, model, resolution, margin, usable range, budget of
-        the first solve: max_iters / max_seconds). Default: SRMP at 5 cm.
+        the first solve: max_iters / max_seconds). Default: what `slam-ogm run --online` maps with, the
+        default method (BP-max) with the beam model, calibrated (see calibrate), at 5 cm.
     update_iters / update_seconds: budget of every later, warm-started solve (default
         `default_update_iters(method)`: 3 sweeps for BP, 10 iterations for the others; and config.max_seconds / 10
         of wall-clock time). Fixed rather than by convergence: at loop
@@ -160,8 +163,9 @@ class OnlineMapper:
         grown CALIBRATE_GROWTH-fold since the last fit (10, 100, 1000 scans...), so that a model fitted
         to a run's first few scans does not stay. `calibration` holds the last fit. A new fit changes
         the energies, not the graph (warm starts carry over), unless it moves how far hit rays are
-        traced past their readings (the chord shape): then every scan is re-traced. Off by default:
-        the model is config's as given.
+        traced past their readings (the chord shape): then every scan is re-traced. "auto" (default): on
+        when no config is given (the default beam model is a starting point, not a fit), else off: a
+        given config's model is used as given.
     local: BP's warm updates sweep the rays re-traced since the last update (new scans, moved ones),
         and from each sweep on the rays through the cells it flipped; the other rays keep their messages
         (`bp.solve`'s init_state["active_rays"]), so that an update's sweeps cost what changed. Measured
@@ -191,8 +195,12 @@ class OnlineMapper:
     def __init__(self, config: MappingConfig | None = None, *, update_iters: int | None | str = "auto",
                  update_seconds: float | None = None, tolerance: float | None = None,
                  sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool | str = "auto",
-                 calibrate: bool = False, local: bool = True, settle: bool = False, reserve: float | None = None):
-        self.config = config if config is not None else MappingConfig(method="srmp")
+                 calibrate: bool | str = "auto", local: bool = True, settle: bool = False,
+                 reserve: float | None = None):
+        if calibrate == "auto":
+            calibrate = config is None
+        self.config = config if config is not None else MappingConfig(method=DEFAULT_METHOD,
+                                                                      model=SensorModel(kind="beam"))
         if calibrate and self.config.model.kind != "beam":
             raise UserError(f"calibrate fits the beam model; config's model is {self.config.model.kind}")
         self.calibrate = bool(calibrate)

@@ -459,3 +459,26 @@ def test_the_workspace_changes_no_map_and_a_closure_within_its_reserve_asks_for_
     assert not {k for k in mappers[0.0]._workspace._buffers if k.startswith(("trace", "transfer", "tables"))}
     with pytest.raises(UserError, match="reserve"):
         OnlineMapper(reserve=1.5)
+
+
+def test_a_mapper_with_no_config_maps_as_run_online_does(cave):
+    """OnlineMapper() is `slam-ogm run --online`'s mapper: the default method with the beam model, fitted to
+    the scans; a given config's model is used as given unless calibrate is asked for."""
+    from slam_ogm.models import SensorModel
+    from slam_ogm.solvers import DEFAULT_METHOD
+
+    default = OnlineMapper()
+    assert (default.config.method, default.config.model.kind, default.calibrate) == (DEFAULT_METHOD, "beam", True)
+    assert not OnlineMapper(MappingConfig(method=DEFAULT_METHOD, model=SensorModel(kind="beam"))).calibrate
+    n = 40
+    keys = [X(i) for i in range(n)]
+    maps = []
+    for mapper in (OnlineMapper(),
+                   OnlineMapper(MappingConfig(method=DEFAULT_METHOD, model=SensorModel(kind="beam")), calibrate=True)):
+        for i in range(n):
+            mapper.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles,
+                            max_range=cave.max_range)
+        mapper.update(values_of(cave.poses[:n], keys))
+        assert mapper.calibration is not None and mapper.history[-1].refit
+        maps.append(mapper.map())
+    assert np.array_equal(maps[0].labels, maps[1].labels) and maps[0].energy == maps[1].energy
