@@ -83,6 +83,17 @@ LOCAL_METHODS = ("bp-max", "bp-sum")  # the methods whose warm updates can sweep
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
 
 
+ONLINE_BUDGET = 30.0  # seconds of the first solve (each later one: a tenth), `slam-ogm run --online`'s default --budget
+
+
+def online_config(method: str = DEFAULT_METHOD, resolution: float = 0.05, budget: float = ONLINE_BUDGET,
+                  seed: int = 0, model: SensorModel | None = None) -> MappingConfig:
+    """The mapping settings of `slam-ogm run --online` (and of an OnlineMapper given none): the default method
+    with the beam model (to be calibrated on the scans), 5 cm cells, a 30 s first solve."""
+    return MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed,
+                         model=model if model is not None else SensorModel(kind="beam"))
+
+
 def default_update_iters(method: str) -> int:
     """Sweeps of a warm-started update by default: UPDATE_ITERS, else DEFAULT_UPDATE_ITERS (10; see OnlineMapper)."""
     return UPDATE_ITERS.get(method, DEFAULT_UPDATE_ITERS)
@@ -136,8 +147,9 @@ class OnlineMapper:
     """A map beside a user's gtsam estimate; see the module docstring.
 
     config: the mapping settings (method, model, resolution, margin, usable range, budget of
-        the first solve: max_iters / max_seconds). Default: what `slam-ogm run --online` maps with, the
-        default method (BP-max) with the beam model, calibrated (see calibrate), at 5 cm.
+        the first solve: max_iters / max_seconds). Default: `online_config()`, what `slam-ogm run --online`
+        maps with: the default method (BP-max) with the beam model, calibrated (see calibrate), 5 cm cells,
+        a 30 s first solve.
     update_iters / update_seconds: budget of every later, warm-started solve (default
         `default_update_iters(method)`: 3 sweeps for BP, 10 iterations for the others; and config.max_seconds / 10
         of wall-clock time). Fixed rather than by convergence: at loop
@@ -197,10 +209,11 @@ class OnlineMapper:
                  sensor_pose=(0.0, 0.0, 0.0), grow: float = 5.0, transfer: bool | str = "auto",
                  calibrate: bool | str = "auto", local: bool = True, settle: bool = False,
                  reserve: float | None = None):
+        if calibrate not in (True, False, "auto"):
+            raise UserError(f"calibrate must be True, False or 'auto', got {calibrate!r}")
         if calibrate == "auto":
             calibrate = config is None
-        self.config = config if config is not None else MappingConfig(method=DEFAULT_METHOD,
-                                                                      model=SensorModel(kind="beam"))
+        self.config = config if config is not None else online_config()
         if calibrate and self.config.model.kind != "beam":
             raise UserError(f"calibrate fits the beam model; config's model is {self.config.model.kind}")
         self.calibrate = bool(calibrate)

@@ -217,7 +217,7 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
             one[m]["energy"] == many[m]["energy"] and (one[m]["bound"] == many[m]["bound"] or
                                                        (math.isnan(one[m]["bound"]) and math.isnan(many[m]["bound"])))
             for m in KERNEL_ITERS) and one["ism"]["logodds_sum"] == many["ism"]["logodds_sum"] \
-            and many["trace"]["same_graph"] and many["trace_reused_memory"]["same_graph"]
+            and all(row[k]["same_graph"] for row in (one, many) for k in ("trace", "trace_reused_memory"))
     out["target"] = "every solver iteration >= 150 M edges / s with both cores; tracing >= 300 M cells / s"
     return out
 

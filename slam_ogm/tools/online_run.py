@@ -37,6 +37,7 @@ from ..config import MappingConfig
 from ..mapio import grey_image, save_map
 from ..models import SensorModel
 from ..online import OnlineMapper
+from ..online.mapper import ONLINE_BUDGET, online_config
 from ..online.splice import grid_offset
 from ..scans import LaserScans
 from ..se2 import se2_between
@@ -201,7 +202,7 @@ class OnlineRunResult:
 
 
 def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, resolution: float = 0.05,
-                       budget: float = 30.0, seed: int = 0, odometry: str = "auto", update_every: int = 10,
+                       budget: float = ONLINE_BUDGET, seed: int = 0, odometry: str = "auto", update_every: int = 10,
                        update_iters: int | None | str = "auto", progress: bool = True, front_end: FrontEnd | None = None,
                        hold_out: int = 0, model: SensorModel | None = None, calibrate: bool = True,
                        on_update: Callable[[dict, OnlineMapper, HeldOut], None] | None = None) -> OnlineRunResult:
@@ -223,8 +224,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_ME
     out = ensure_dir(Path(out))
     print(f"{scans.name}: {scans.n_scans} scans; online: map updated every {update_every} key scans")
     front_end = front_end or incremental_front_end(scans, seed, odometry=odometry)
-    config = MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed,
-                           model=model if model is not None else SensorModel(kind="beam"))
+    config = online_config(method, resolution, budget, seed, model)
     mapper = OnlineMapper(config, update_iters=update_iters, update_seconds=budget / 10.0,
                           calibrate=calibrate and calibrates(config))
     snapshots = Snapshots(out / "online")

@@ -461,24 +461,37 @@ def test_the_workspace_changes_no_map_and_a_closure_within_its_reserve_asks_for_
         OnlineMapper(reserve=1.5)
 
 
-def test_a_mapper_with_no_config_maps_as_run_online_does(cave):
-    """OnlineMapper() is `slam-ogm run --online`'s mapper: the default method with the beam model, fitted to
-    the scans; a given config's model is used as given unless calibrate is asked for."""
+def test_a_mapper_with_no_config_maps_as_run_online_does(cave, monkeypatch, tmp_path):
+    """OnlineMapper() is `slam-ogm run --online`'s mapper: its config (the default method with the beam model,
+    5 cm, 30 s), fitted to the scans; a given config's model is used as given unless calibrate is asked for."""
     from slam_ogm.models import SensorModel
+    from slam_ogm.online.mapper import online_config
     from slam_ogm.solvers import DEFAULT_METHOD
+    from slam_ogm.tools import online_run
 
+    class Built(Exception):
+        pass
+
+    seen = {}
+
+    def capture(config, **kwargs):  # the mapper online_scan_to_map builds, and no further
+        seen.update(config=config, calibrate=kwargs.get("calibrate"))
+        raise Built
+
+    monkeypatch.setattr(online_run, "OnlineMapper", capture)
+    with pytest.raises(Built):
+        online_run.online_scan_to_map(cave, out=tmp_path / "run", progress=False)
     default = OnlineMapper()
+    assert (default.config, default.calibrate) == (seen["config"], seen["calibrate"])
     assert (default.config.method, default.config.model.kind, default.calibrate) == (DEFAULT_METHOD, "beam", True)
     assert not OnlineMapper(MappingConfig(method=DEFAULT_METHOD, model=SensorModel(kind="beam"))).calibrate
+    for wrong in ("false", None, 1.5):
+        with pytest.raises(UserError, match="calibrate must be True, False or 'auto'"):
+            OnlineMapper(calibrate=wrong)
     n = 40
     keys = [X(i) for i in range(n)]
-    maps = []
-    for mapper in (OnlineMapper(),
-                   OnlineMapper(MappingConfig(method=DEFAULT_METHOD, model=SensorModel(kind="beam")), calibrate=True)):
-        for i in range(n):
-            mapper.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles,
-                            max_range=cave.max_range)
-        mapper.update(values_of(cave.poses[:n], keys))
-        assert mapper.calibration is not None and mapper.history[-1].refit
-        maps.append(mapper.map())
-    assert np.array_equal(maps[0].labels, maps[1].labels) and maps[0].energy == maps[1].energy
+    for i in range(n):
+        default.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles,
+                         max_range=cave.max_range)
+    default.update(values_of(cave.poses[:n], keys))
+    assert default.calibration is not None and default.history[-1].refit  # fitted at its first update
