@@ -12,9 +12,10 @@ results/bench.json is left alone).
 
 Why inside the run: an update's cost on this project's machine depends on the memory it finds (first
 touches of memory the host took back cost ~4 ms a MB), and a mapper pickled at a closure and replayed
-elsewhere does not keep it: unpickling gives the graph's arrays apart from the buffers they are views
-of, so the replayed splice reallocates (the 20-minute run's 54 % closure replayed at 0.38-0.40 of a
-cold rebuild against 0.22 in the run).
+elsewhere does not keep it: numpy pickles a view as an array of its own, so after unpickling the graph's
+arrays are no longer the starts of the mapper's buffers, and the replayed update traced and spliced in
+5.4 CPU s what took 2.3 in the run (the 20-minute run's 54 % closure: 0.38-0.40 of a cold rebuild against
+0.22).
 """
 
 import argparse
