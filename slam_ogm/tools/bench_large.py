@@ -175,21 +175,19 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
     for n in sorted({1, all_threads}):
         numba.set_num_threads(n)
         row: dict = {"load_before": load_average()}
-        trace_rays(scans, graph.grid, usable_range=reach, min_chord=0.5)  # compiled, memory touched
-        cpu, wall, traced = _timed(lambda: trace_rays(scans, graph.grid, usable_range=reach, min_chord=0.5), repeats)
-        row["trace"] = {"cpu_seconds": cpu, "wall_seconds": wall, "cells_per_second": edges / (cpu / n),
-                        "same_graph": bool(np.array_equal(traced.ray_cells, graph.ray_cells))}
-        del traced
-        # the same trace in memory used again (an online mapper's workspace): on this VM memory left free
-        # for a second or two costs ~4 ms a MB to touch again, which the fresh-memory figure above pays
+        # in fresh memory, then in memory used again (an online mapper's workspace): on this VM memory left
+        # free for a second or two costs ~4 ms a MB to touch again, which the fresh-memory figure pays
         # unevenly from run to run
-        workspace = Workspace()
-        trace_rays(scans, graph.grid, usable_range=reach, min_chord=0.5, workspace=workspace)
-        cpu, wall, traced = _timed(lambda: trace_rays(scans, graph.grid, usable_range=reach, min_chord=0.5,
-                                                      workspace=workspace), repeats)
-        row["trace_reused_memory"] = {"cpu_seconds": cpu, "wall_seconds": wall, "cells_per_second": edges / (cpu / n),
-                                      "same_graph": bool(np.array_equal(traced.ray_cells, graph.ray_cells))}
-        del traced, workspace
+        for key, workspace in (("trace", None), ("trace_reused_memory", Workspace())):
+            def trace():
+                return trace_rays(scans, graph.grid, usable_range=reach, min_chord=0.5, workspace=workspace)
+
+            trace()  # compiled, memory touched
+            cpu, wall, traced = _timed(trace, repeats)
+            row[key] = {"cpu_seconds": cpu, "wall_seconds": wall, "cells_per_second": edges / (cpu / n),
+                        "same_graph": bool(np.array_equal(traced.ray_cells, graph.ray_cells))}
+            del traced
+        del workspace
         ism_logodds(graph)
         cpu, wall, lo = _timed(lambda: ism_logodds(graph), repeats)
         row["ism"] = {"cpu_seconds": cpu, "wall_seconds": wall, "edges_per_second": edges / (cpu / n),
