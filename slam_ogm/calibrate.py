@@ -274,9 +274,12 @@ class Calibration:
 CALIBRATION_RAYS = 250_000
 
 
-def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, rounds: int = 2, solver: str = "bp-max",
-              solver_iters: int = 10, seed: int = 0, model: SensorModel | None = None, progress=None,
-              max_rays: int = CALIBRATION_RAYS) -> Calibration:
+CALIBRATION_SOLVER = "bp-max"  # the maps of rounds after the first
+
+
+def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, rounds: int = 2,
+              solver: str = CALIBRATION_SOLVER, solver_iters: int = 10, seed: int = 0, model: SensorModel | None = None,
+              progress=None, max_rays: int = CALIBRATION_RAYS) -> Calibration:
     """Fit the beam model to `scans` (at most about `max_rays` beams of them: every k-th scan) on `grid`:
     maps from the even scans of the sample, the mixture from its odd ones, alternated `rounds` times.
     Each round traces its sample as the model of the round wants (SensorModel.overshoot), with the

@@ -630,7 +630,7 @@ def reserve_transpose(workspace: Workspace, n_edges: int, n_cells: int) -> None:
 
 def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
                dist_scale: float | None = None, min_chord: float = 0.0, overshoot=(0.0, 0.0),
-               workspace: Workspace | None = None) -> RayGraph:
+               workspace: Workspace | None = None, parallel: bool | None = None) -> RayGraph:
     """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
 
     Hits farther than `usable_range` (default: max_range) are treated as no-return
@@ -643,6 +643,8 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     overshoot: (a, b), a hit ray is traced a + b * range metres past its reading (RayGraph.overshoot).
     workspace: where the graph's arrays and the tracing's own are made (names "trace:*"), for a caller
     that traces again and again (an online update) and is done with each graph before the next.
+    parallel: walk the rays on every core (the same graph either way); None: on graphs of PARALLEL_EDGES
+    or more, where it pays for its threads.
     """
     reach = scans.max_range if usable_range is None else float(usable_range)
     if not (np.isfinite(reach) and reach > 0):
@@ -672,7 +674,8 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     cells = empty(workspace, "trace:cells", n_edges, np.int32)
     dist = empty(workspace, "trace:dist", n_edges, np.uint16)
     chord = empty(workspace, "trace:chord", n_edges, np.uint8)
-    parallel = n_edges >= PARALLEL_EDGES
+    if parallel is None:
+        parallel = n_edges >= PARALLEL_EDGES
     blocks = ray_blocks(ray_ptr) if parallel else np.array([0, counts.shape[0]], dtype=np.int64)
     kept_per_ray = empty(workspace, "trace:kept", counts.shape[0], np.int64)
     past = zeros(workspace, "trace:past", counts.shape[0], np.uint16)

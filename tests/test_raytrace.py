@@ -306,15 +306,14 @@ def test_tracing_is_the_same_on_one_thread_and_on_all():
                    max_range=5.0)
     grid = GridSpec.from_bounds(0, 0, 10, 10, 0.05)
     serial = trace_rays(s, grid, min_chord=0.5)  # dropped crossings: the blocks' gaps are closed
-    before, threshold = numba.get_num_threads(), raytrace.PARALLEL_EDGES
-    raytrace.PARALLEL_EDGES = 0  # the parallel walk, on all threads and on one
-    try:
-        both = trace_rays(s, grid, min_chord=0.5)
+    assert serial.n_edges < raytrace.PARALLEL_EDGES  # so `serial` took the one-core walk
+    before = numba.get_num_threads()
+    try:  # the parallel walk, on all threads and on one
+        both = trace_rays(s, grid, min_chord=0.5, parallel=True)
         numba.set_num_threads(1)
-        one = trace_rays(s, grid, min_chord=0.5)
+        one = trace_rays(s, grid, min_chord=0.5, parallel=True)
     finally:
         numba.set_num_threads(before)
-        raytrace.PARALLEL_EDGES = threshold
     assert serial.n_edges < trace_rays(s, grid).n_edges  # some crossings were dropped
     for name in ("ray_ptr", "ray_cells", "ray_dist", "ray_chord", "ray_past", "hit", "ray_range", "scan_ptr"):
         np.testing.assert_array_equal(getattr(one, name), getattr(both, name))

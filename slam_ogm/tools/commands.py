@@ -178,25 +178,27 @@ def cmd_map(args) -> int:
     from ..atomic import deferred_signals
     from ..mapio import grid_from_yaml
     from ..pipeline import build_graph, grid_for
-    from .maprun import calibrates, describe_model, run_calibration, solve
+    from .maprun import calibrates, describe_model, run_calibration, solve, solver_jobs
     from ..maprecord import map_record
+    from ..solvers.warmup import compiling_ahead
 
     config = mapping_config(args)
-    truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
-    rec = read_recording_arg(args, args.log)
-    scans = load_scans(args, rec)
-    if args.hold_out:
-        from ..scan_prediction import split_hold_out
+    with compiling_ahead(solver_jobs(config)):  # a first run after an install: the solver's kernels meanwhile
+        truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
+        rec = read_recording_arg(args, args.log)
+        scans = load_scans(args, rec)
+        if args.hold_out:
+            from ..scan_prediction import split_hold_out
 
-        scans, held = split_hold_out(scans, args.hold_out)
-        print(f"holding out every {args.hold_out}th scan: mapping {scans.n_scans}, {held.n_scans} held out "
-              f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
-    grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
-    if calibrates(config) and args.model_params is None:
-        config.model = run_calibration(scans, config, grid).model
-        print("calibrated the beam model on this log: " + describe_model(config.model))
-    graph = build_graph(scans, config, grid)
-    result = solve(graph, config)
+            scans, held = split_hold_out(scans, args.hold_out)
+            print(f"holding out every {args.hold_out}th scan: mapping {scans.n_scans}, {held.n_scans} held out "
+                  f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
+        grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
+        if calibrates(config) and args.model_params is None:
+            config.model = run_calibration(scans, config, grid).model
+            print("calibrated the beam model on this log: " + describe_model(config.model))
+        graph = build_graph(scans, config, grid)
+        result = solve(graph, config)
     metrics = None
     if truth_world is not None:
         from ..metrics import quality_metrics
@@ -289,11 +291,21 @@ def cmd_convert(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from .scan_to_map import scan_to_map
+    from ..online.mapper import online_config
+    from ..solvers.warmup import compiling_ahead
+    from .maprun import solver_jobs
 
     if args.hold_out and not args.online:
         raise UserError("--hold-out applies to 'run --online' (use 'slam-ogm map --hold-out K' for one map)")
     model = model_arg(args)  # bad model options fail here, before the log is read
+    # the mapping settings of either run (online_config: the method, the beam model unless one is given)
+    with compiling_ahead(solver_jobs(online_config(args.method, model=model))):  # while the poses are estimated
+        return _run(args, model)
+
+
+def _run(args, model) -> int:
+    from .scan_to_map import scan_to_map
+
     truth_world = None
     odometry, mount = args.odometry, (0.0, 0.0, 0.0)
     if args.log is None:

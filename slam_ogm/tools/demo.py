@@ -7,12 +7,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..config import MappingConfig
 from ..atomic import atomic_output, ensure_dir, write_json
+from ..calibrate import CALIBRATION_SOLVER
+from ..config import MappingConfig
 from ..metrics import format_metrics_table
+from ..models import SensorModel
 from ..pipeline import build_graph, calibrate_model, grid_for
 from ..plots import map_image, plot_map_rows
 from ..solvers import DEFAULT_METHOD, available_methods
+from ..solvers.warmup import compiling_ahead
 from .maprun import map_once, panel_title
 
 def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.0, resolution: float = 0.05,
@@ -22,10 +25,13 @@ def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.
     out = Path(out)
     ensure_dir(out)
     print(f"simulating {sim_seconds:g} s of wandering in {world.name!r} ({world.size[0]:g} x {world.size[1]:g} m)")
-    scans = simulate(world, seconds=sim_seconds, seed=seed)
     config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed)
-    grid = grid_for(scans, config)
-    config.model = calibrate_model(scans, config, grid).model  # the forward-model methods' default model, fitted to this run
+    # a first run after an install: the calibration's solver compiled meanwhile (not the methods': each
+    # compiles before its budget starts, and a child compiling beside a budget would take its CPU)
+    with compiling_ahead([(CALIBRATION_SOLVER, SensorModel(kind="beam"), None)]):
+        scans = simulate(world, seconds=sim_seconds, seed=seed)
+        grid = grid_for(scans, config)
+        config.model = calibrate_model(scans, config, grid).model  # the forward-model methods' model, fitted here
     graph = build_graph(scans, config, grid)  # as the calibrated model wants the rays traced
     print("beam model calibrated on the run: " + ", ".join(f"{k} {v:.3g}" for k, v in
                                                            config.model.beam_params().items()))

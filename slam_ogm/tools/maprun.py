@@ -87,6 +87,19 @@ def run_calibration(scans, config: MappingConfig, grid, *, rounds: int = 2, prog
         return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, row: bar.update(1))
 
 
+def solver_jobs(config: MappingConfig) -> list[tuple]:
+    """What `solvers.warmup.compiling_ahead` compiles for a run of `config`, in the order the run needs it:
+    the calibration's solver (after the ISM's first map, which this process compiles itself while its
+    log is read), then the method's."""
+    jobs = []
+    if calibrates(config):
+        from ..calibrate import CALIBRATION_SOLVER
+
+        jobs.append((CALIBRATION_SOLVER, config.model, None))
+    jobs.append((config.method, config.model, config.solver_options()))
+    return list({(m, model.kind): (m, model, opts) for m, model, opts in jobs}.values())
+
+
 def calibrates(config: MappingConfig) -> bool:
     """Whether a run of `config` fits its model to the log first: a beam model for a forward-model method."""
     return config.model.kind == "beam" and config.method != "ism"

@@ -1,0 +1,92 @@
+"""Kernels compiled ahead in a child process (solvers.warmup), as a first run after an install has them."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+from slam_ogm.config import MappingConfig
+from slam_ogm.models import SensorModel
+from slam_ogm.solvers import warmup
+from slam_ogm.tools.maprun import solver_jobs
+
+# One run in a fresh process with an empty numba cache: which kernels that process compiled itself.
+_RUN = """
+import json, sys
+from numba.core import event
+
+compiled = []
+
+
+class Compiles(event.Listener):
+    def on_start(self, ev):
+        pass
+
+    def on_end(self, ev):
+        compiled.append(ev.data["dispatcher"].py_func.__qualname__)
+
+
+event.register("numba:compile", Compiles())
+from slam_ogm.models import SensorModel
+from slam_ogm.solvers import warmup
+
+model = SensorModel()
+before = warmup.cache_holds("ism")
+if sys.argv[1] == "ahead":
+    with warmup.compiling_ahead([("ism", model, None)]):
+        warmup.compile_kernels("ism", model)
+else:
+    warmup.compile_kernels("ism", model)
+print(json.dumps({"before": before, "after": warmup.cache_holds("ism"), "compiled": compiled}))
+"""
+
+
+def _fresh_run(how: str, cache) -> dict:
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    out = subprocess.run([sys.executable, "-c", _RUN, how], env=env, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_a_solver_compiled_ahead_is_loaded_not_compiled_again(tmp_path):
+    alone = _fresh_run("alone", tmp_path / "alone")
+    assert not alone["before"] and alone["after"]
+    assert "ism_update" in alone["compiled"]  # an empty cache: this process compiles the ISM itself
+    ahead = _fresh_run("ahead", tmp_path / "ahead")
+    assert not ahead["before"] and ahead["after"]
+    assert "ism_update" not in ahead["compiled"]  # the child compiled it; this process loaded it
+
+
+def test_a_child_that_fails_is_not_waited_for():
+    ahead = warmup.CompileAhead([("no-such-method", SensorModel(), None)])  # the child raises and ends
+    try:
+        start = time.perf_counter()
+        ahead.wait_for("no-such-method", "pcsm", timeout=120)
+        assert time.perf_counter() - start < 60
+        start = time.perf_counter()
+        ahead.wait_for("ism", "pcsm")  # not a job of the child: no wait at all
+        assert time.perf_counter() - start < 0.5
+    finally:
+        ahead.close()
+
+
+def test_a_child_still_compiling_is_stopped_on_close():
+    ahead = warmup.CompileAhead([("bp-max", SensorModel(kind="beam"), None)])
+    ahead.close()
+    assert ahead._proc.poll() is not None
+
+
+def test_no_child_where_the_cache_holds_the_kernels(monkeypatch):
+    monkeypatch.setattr(warmup, "cache_holds", lambda method: True)
+    with warmup.compiling_ahead([("bp-max", SensorModel(kind="beam"), None)]):
+        assert warmup._AHEAD is None
+
+
+def test_a_map_compiles_ahead_what_it_needs_first():
+    beam = SensorModel(kind="beam")
+    jobs = solver_jobs(MappingConfig(method="srmp", model=beam))  # calibrated first, with BP-max
+    assert [(m, model.kind) for m, model, _ in jobs] == [("bp-max", "beam"), ("srmp", "beam")]
+    jobs = solver_jobs(MappingConfig(method="bp-max", model=beam))
+    assert [(m, model.kind) for m, model, _ in jobs] == [("bp-max", "beam")]
+    jobs = solver_jobs(MappingConfig(method="dd"))  # PCSM: no calibration
+    assert [(m, model.kind) for m, model, _ in jobs] == [("dd", "pcsm")]
