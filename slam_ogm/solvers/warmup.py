@@ -50,7 +50,11 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True) ->
         graph_args(tiny, model, tables=True)  # the solve below then reads them, as on a large graph
     if _AHEAD is not None:
         _AHEAD.wait_for(method, model.kind)
-    get_method(method).solve(tiny, model, options, Stop(max_iters=2))
+    solver = get_method(method)
+    # three sweeps reach every kind of sweep (SRMP's outward ones open its third); a warm start from their
+    # state reaches what a warm start runs (SRMP's exact bound, an online update's every solve)
+    cold = solver.solve(tiny, model, options, Stop(max_iters=3))
+    solver.solve(tiny, model, options, Stop(max_iters=1), init_state=cold.state)
     _COMPILED.add(key)
     return time.process_time() - start
 

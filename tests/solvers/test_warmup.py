@@ -90,3 +90,54 @@ def test_a_map_compiles_ahead_what_it_needs_first():
     assert [(m, model.kind) for m, model, _ in jobs] == [("bp-max", "beam")]
     jobs = solver_jobs(MappingConfig(method="dd"))  # PCSM: no calibration
     assert [(m, model.kind) for m, model, _ in jobs] == [("dd", "pcsm")]
+
+
+_SOLVE_AFTER_WARMUP = """
+import json
+import numpy as np
+from numba.core import event
+from slam_ogm.factors import tables_pay
+from slam_ogm.grid import GridSpec
+from slam_ogm.models import SensorModel
+from slam_ogm.raytrace import trace_rays
+from slam_ogm.scans import LaserScans
+from slam_ogm.solvers import solve
+from slam_ogm.solvers.base import Stop
+from slam_ogm.solvers.warmup import compile_kernels
+
+rng = np.random.default_rng(1)
+n = 700
+scans = LaserScans(poses=np.column_stack([rng.uniform(2, 8, n), rng.uniform(2, 8, n), rng.uniform(-3, 3, n)]),
+                   ranges=rng.uniform(0.5, 7.0, (n, 91)), angles=np.linspace(-np.pi / 2, np.pi / 2, 91),
+                   max_range=6.0)
+graph = trace_rays(scans, GridSpec.from_bounds(0, 0, 10, 10, 0.05), min_chord=0.5)
+model = SensorModel(kind="beam")
+compile_kernels("srmp", model)
+compiled = []
+
+
+class Compiles(event.Listener):
+    def on_start(self, ev):
+        pass
+
+    def on_end(self, ev):
+        compiled.append(ev.data["dispatcher"].py_func.__qualname__)
+
+
+event.register("numba:compile", Compiles())
+cold = solve("srmp", graph, model, stop=Stop(max_iters=5, converge_tol=0.0))
+solve("srmp", graph, model, stop=Stop(max_iters=2, converge_tol=0.0), init_state=cold.state)  # an online update
+print(json.dumps({"stores_tables": bool(tables_pay(graph, model)), "compiled": compiled}))
+"""
+
+
+def test_a_solve_after_compile_kernels_compiles_nothing(tmp_path):
+    """A large graph's stored energies (their fill), every sweep of SRMP (its outward sweeps open the third)
+    and a warm start's exact bound are compiled by `compile_kernels`, not inside a solve's budget (a fresh
+    process, an empty cache)."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", _SOLVE_AFTER_WARMUP], env=env, check=True, capture_output=True,
+                         text=True)
+    run = json.loads(out.stdout.strip().splitlines()[-1])
+    assert run["stores_tables"]
+    assert run["compiled"] == []
