@@ -11,8 +11,9 @@ from slam_ogm.models import SensorModel
 from slam_ogm.solvers import warmup
 from slam_ogm.tools.maprun import solver_jobs
 
-# One run in a fresh process with an empty numba cache: which kernels that process compiled itself.
-_RUN = """
+# Scripts run in a fresh process with an empty numba cache, which list the kernels that process compiled
+# itself (`compiled`) from where they call `listen()`.
+_LISTEN = """
 import json, sys
 from numba.core import event
 
@@ -27,7 +28,12 @@ class Compiles(event.Listener):
         compiled.append(ev.data["dispatcher"].py_func.__qualname__)
 
 
-event.register("numba:compile", Compiles())
+def listen():
+    event.register("numba:compile", Compiles())
+"""
+
+_RUN = _LISTEN + """
+listen()
 from slam_ogm.models import SensorModel
 from slam_ogm.solvers import warmup
 
@@ -92,10 +98,8 @@ def test_a_map_compiles_ahead_what_it_needs_first():
     assert [(m, model.kind) for m, model, _ in jobs] == [("dd", "pcsm")]
 
 
-_SOLVE_AFTER_WARMUP = """
-import json
+_SOLVE_AFTER_WARMUP = _LISTEN + """
 import numpy as np
-from numba.core import event
 from slam_ogm.factors import tables_pay
 from slam_ogm.grid import GridSpec
 from slam_ogm.models import SensorModel
@@ -113,18 +117,7 @@ scans = LaserScans(poses=np.column_stack([rng.uniform(2, 8, n), rng.uniform(2, 8
 graph = trace_rays(scans, GridSpec.from_bounds(0, 0, 10, 10, 0.05), min_chord=0.5)
 model = SensorModel(kind="beam")
 compile_kernels("srmp", model)
-compiled = []
-
-
-class Compiles(event.Listener):
-    def on_start(self, ev):
-        pass
-
-    def on_end(self, ev):
-        compiled.append(ev.data["dispatcher"].py_func.__qualname__)
-
-
-event.register("numba:compile", Compiles())
+listen()
 cold = solve("srmp", graph, model, stop=Stop(max_iters=5, converge_tol=0.0))
 solve("srmp", graph, model, stop=Stop(max_iters=2, converge_tol=0.0), init_state=cold.state)  # an online update
 print(json.dumps({"stores_tables": bool(tables_pay(graph, model)), "compiled": compiled}))
