@@ -676,7 +676,11 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     chord = empty(workspace, "trace:chord", n_edges, np.uint8)
     if parallel is None:
         parallel = n_edges >= PARALLEL_EDGES
-    blocks = ray_blocks(ray_ptr) if parallel else np.array([0, counts.shape[0]], dtype=np.int64)
+    # one block a thread, of equal planned cells (prange hands each thread one): the CSR comes out the same
+    # for any blocks, and each block but the first is moved up once its crossings are dropped, so fewer
+    # blocks move less (half the edges on two threads, against all but 1/64 with the solvers' 64)
+    blocks = (ray_blocks(ray_ptr, numba.get_num_threads()) if parallel
+              else np.array([0, counts.shape[0]], dtype=np.int64))
     kept_per_ray = empty(workspace, "trace:kept", counts.shape[0], np.int64)
     past = zeros(workspace, "trace:past", counts.shape[0], np.uint16)
     block_kept = np.empty(blocks.shape[0] - 1, dtype=np.int64)
