@@ -94,8 +94,15 @@ def cache_holds(method: str) -> bool:
 class CompileAhead:
     """A child process compiling into numba's cache the kernels of `jobs` ((method, model, options) each,
     then the map's tail), reporting each job on its stdout as it finishes. It shares the cache folder by
-    inheriting NUMBA_CACHE_DIR; numba writes its cache files whole (a temporary file, then a rename),
-    so a kernel is loaded complete or compiled here as before."""
+    inheriting NUMBA_CACHE_DIR.
+
+    numba writes each cache file whole (a temporary file, then a rename), so a kernel is loaded
+    complete or compiled here as before. The two processes may compile one kernel at once (a callee
+    of the stored energies' fill and of the solver's sweeps, or the tail's tracing when this process
+    is quick): they save the same entry, as two runs side by side do. numba does not guard two
+    processes saving *different* signatures of one kernel at the same moment (the index could end up
+    naming the other's file); the jobs are solved on a graph of the same array types as the run's, so
+    each kernel has one signature in both (a fresh cache after a `map` holds one file a kernel)."""
 
     def __init__(self, jobs: list[tuple]):
         self._planned = {(method, model.kind) for method, model, _ in jobs}
