@@ -26,8 +26,9 @@ RAY_BLOCKS = 64  # enough for two to eight cores to share the work evenly
 
 def ray_blocks(ray_ptr: np.ndarray, n_blocks: int = RAY_BLOCKS, rays: np.ndarray | None = None) -> np.ndarray:
     """(B+1,) int64 ray indices: block b is rays [out[b], out[b+1]), each about E / B edges.
-    Fewer blocks on tiny graphs (at least one ray a block). Depends on the graph (and `rays`) alone,
-    never on the thread count.
+    Fewer blocks on tiny graphs (at least one ray a block). Depends on the graph (and `rays`) and
+    n_blocks alone: the solvers pass RAY_BLOCKS, so that their sums come out the same on any thread
+    count; the tracing passes its thread count (its CSR is the same for any blocks).
 
     rays ((F,) bool or uint8): only the edges of those rays count, for a pass that skips the others. The
     threads share a parallel loop's blocks as equal runs of consecutive blocks, so blocks of equal edges

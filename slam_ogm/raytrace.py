@@ -477,6 +477,11 @@ def _close_gaps(ray_ptr, blocks, block_kept, kept, cells, dist, chord) -> int:
     return w
 
 
+def _walk_blocks() -> int:
+    """Blocks of the parallel walk: one a thread (see trace_rays)."""
+    return numba.get_num_threads()
+
+
 # Graphs of at least this many edges are walked on every core; smaller ones take well under a
 # second on one, and skip compiling the parallel kernel (seconds, once per install).
 PARALLEL_EDGES = 20_000_000
@@ -679,7 +684,7 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
     # one block a thread, of equal planned cells (prange hands each thread one): the CSR comes out the same
     # for any blocks, and each block but the first is moved up once its crossings are dropped, so fewer
     # blocks move less (half the edges on two threads, against all but 1/64 with the solvers' 64)
-    blocks = (ray_blocks(ray_ptr, numba.get_num_threads()) if parallel
+    blocks = (ray_blocks(ray_ptr, _walk_blocks()) if parallel
               else np.array([0, counts.shape[0]], dtype=np.int64))
     kept_per_ray = empty(workspace, "trace:kept", counts.shape[0], np.int64)
     past = zeros(workspace, "trace:past", counts.shape[0], np.uint16)

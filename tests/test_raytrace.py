@@ -295,7 +295,7 @@ def test_stray_long_hits_do_not_stretch_the_grid():
     assert GridSpec.from_scans(s, 0.1, usable_range=80.0).nx < 120  # trimmed even when usable
 
 
-def test_tracing_is_the_same_on_one_thread_and_on_all():
+def test_tracing_is_the_same_on_one_thread_and_on_all(monkeypatch):
     import numba
 
     from slam_ogm import raytrace
@@ -314,9 +314,12 @@ def test_tracing_is_the_same_on_one_thread_and_on_all():
         one = trace_rays(s, grid, min_chord=0.5, parallel=True)
     finally:
         numba.set_num_threads(before)
+    monkeypatch.setattr(raytrace, "_walk_blocks", lambda: 7)  # more blocks than threads: six gaps to close
+    many = trace_rays(s, grid, min_chord=0.5, parallel=True)
     assert serial.n_edges < trace_rays(s, grid).n_edges  # some crossings were dropped
     for name in ("ray_ptr", "ray_cells", "ray_dist", "ray_chord", "ray_past", "hit", "ray_range", "scan_ptr"):
-        np.testing.assert_array_equal(getattr(one, name), getattr(both, name))
+        for parallel in (one, many):
+            np.testing.assert_array_equal(getattr(parallel, name), getattr(both, name))
         np.testing.assert_array_equal(getattr(serial, name), getattr(both, name))
 
 

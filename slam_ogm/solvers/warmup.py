@@ -48,11 +48,13 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True) ->
     start = time.process_time()
     if tables and method != "ism" and model.kind != "pcsm":  # the ISM reads no ray energies; PCSM stores none
         graph_args(tiny, model, tables=True)  # the solve below then reads them, as on a large graph
-    if _AHEAD is not None:
-        _AHEAD.wait_for(method, model.kind)
+    ahead = _AHEAD
+    if ahead is not None:
+        ahead.wait_for(method, model.kind)
     solver = get_method(method)
     # three sweeps reach every kind of sweep (SRMP's outward ones open its third); a warm start from their
-    # state reaches what a warm start runs (SRMP's exact bound, an online update's every solve)
+    # state reaches what a warm start runs (SRMP's exact bound). BP's local updates (an online update's
+    # active rays) still compile their few kernels on the first one.
     cold = solver.solve(tiny, model, options, Stop(max_iters=3))
     solver.solve(tiny, model, options, Stop(max_iters=1), init_state=cold.state)
     _COMPILED.add(key)
@@ -67,8 +69,9 @@ def _tiny_graph():
 
 
 def _compile_map_tail() -> None:
-    """The kernels a first map needs next, besides its solver's, in the order it needs them: the shadows'
-    fill, and the parallel walk of a large graph (a calibration's sample is small: it takes the serial one)."""
+    """The kernels a first map needs besides its solvers', compiled after them: the shadows' fill (after a
+    calibration's solve), and the parallel walk of the whole log (a calibration's sample is small: it takes
+    the serial one)."""
     import numpy as np
 
     from ..factors import fill_shadows
@@ -84,57 +87,107 @@ def _compile_map_tail() -> None:
 
 
 def cache_holds(method: str) -> bool:
-    """Whether numba's cache already holds kernels of `method`'s module (then they load in a second or
-    two, and a child compiling them ahead would only compete for the cores)."""
+    """Whether numba's cache already holds kernels of `method`'s module for this Python (then they load in
+    a second or two, and a child compiling them ahead would only compete for the cores)."""
     module = get_method(method).solver.__module__.rsplit(".", 1)[-1]
     folder = os.environ.get("NUMBA_CACHE_DIR", "")
-    return not folder or any(Path(folder).rglob(f"{module}.*.nbi"))
+    python = f"py{sys.version_info.major}{sys.version_info.minor}"
+    return not folder or any(Path(folder).rglob(f"{module}.*.{python}.nbi"))
+
+
+def _lock_cache_saves() -> None:
+    """Serialise numba's cache saves between processes with a lock file beside each index.
+
+    numba saves a kernel by reading its index, adding the entry with the next free data file name,
+    and writing the index and then the data file, each whole (a temporary file, then a rename), but
+    with no lock between processes: two processes saving *different* signatures of one kernel at once
+    can both take the same name, and the index can end up naming the other's code. A run and its child
+    compiling ahead may do just that (MH's `_beam_theta` has two signatures, SRMP's `first_hit_energy`
+    another than BP's), and so may two runs side by side. Loading stays unlocked: it reads whole files."""
+    try:
+        import fcntl  # noqa: F401
+
+        from numba.core.caching import IndexDataCacheFile
+    except ImportError:  # no flock here, or another numba: its saves as they are
+        return
+    if not getattr(IndexDataCacheFile.save, "locked", False):
+        IndexDataCacheFile.save = _under_lock(IndexDataCacheFile.save)
+
+
+def _under_lock(save):
+    """`save(cache_file, key, data)` under an exclusive flock of the file beside cache_file's index."""
+    import fcntl
+
+    def locked_save(self, key, data):
+        with open(self._index_path + ".lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                return save(self, key, data)
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+
+    locked_save.locked = True
+    return locked_save
+
+
+_lock_cache_saves()
 
 
 class CompileAhead:
     """A child process compiling into numba's cache the kernels of `jobs` ((method, model, options) each,
     then the map's tail), reporting each job on its stdout as it finishes. It shares the cache folder by
-    inheriting NUMBA_CACHE_DIR.
-
-    numba writes each cache file whole (a temporary file, then a rename), so a kernel is loaded
-    complete or compiled here as before. The two processes may compile one kernel at once (a callee
-    of the stored energies' fill and of the solver's sweeps, or the tail's tracing when this process
-    is quick): they save the same entry, as two runs side by side do. numba does not guard two
-    processes saving *different* signatures of one kernel at the same moment (the index could end up
-    naming the other's file); the jobs are solved on a graph of the same array types as the run's, so
-    each kernel has one signature in both (a fresh cache after a `map` holds one file a kernel)."""
+    inheriting NUMBA_CACHE_DIR, and imports the package this process runs (its root first on PYTHONPATH).
+    It runs at the lowest priority: it takes the core this process leaves idle (one-thread compiling and
+    reading), never one a solve's budget is counting on. Both may compile one kernel at once: numba's
+    saves are serialised (`_lock_cache_saves`)."""
 
     def __init__(self, jobs: list[tuple]):
+        payload = pickle.dumps(jobs)  # before the child exists: a job that cannot travel leaves nothing behind
         self._planned = {(method, model.kind) for method, model, _ in jobs}
         self._done: set[tuple[str, str]] = set()
         self._ended = False
         self._cond = threading.Condition()
+        root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH")))))
         self._proc = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
-                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
         try:
-            self._proc.stdin.write(pickle.dumps(jobs))
+            self._proc.stdin.write(payload)
             self._proc.stdin.close()
         except OSError:  # the child died at once: nothing to wait for
             pass
-        threading.Thread(target=self._read, daemon=True).start()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
 
     def _read(self) -> None:
-        for line in self._proc.stdout:
-            method, _, kind = line.decode().strip().partition(" ")
-            with self._cond:
-                self._done.add((method, kind))
-                self._cond.notify_all()
+        try:
+            for line in self._proc.stdout:
+                method, _, kind = line.decode(errors="replace").strip().partition(" ")
+                with self._cond:
+                    self._done.add((method, kind))
+                    self._cond.notify_all()
+        except (OSError, ValueError):  # the pipe closed under it
+            pass
+        finally:
+            self._end()
+
+    def _end(self) -> None:
         with self._cond:
             self._ended = True
             self._cond.notify_all()
 
     def wait_for(self, method: str, kind: str, timeout: float = AHEAD_TIMEOUT) -> None:
-        """Until the child has compiled `method` under a model of `kind` (or ended, or `timeout` s)."""
+        """Until the child has compiled `method` under a model of `kind`, or ended. A child that has not
+        reported within `timeout` s is stopped: the run compiles the rest itself."""
         if (method, kind) not in self._planned:
             return
         start = time.perf_counter()
         with self._cond:
-            self._cond.wait_for(lambda: (method, kind) in self._done or self._ended, timeout)
+            done = self._cond.wait_for(lambda: (method, kind) in self._done or self._ended, timeout)
+        if not done:
+            log.info("the child compiling ahead did not report %s in %.0f s: stopped", method, timeout)
+            self.close()
+            self._end()
         waited = time.perf_counter() - start
         if waited > 0.05:
             log.info("waited %.1f s for %s's kernels, compiled ahead", waited, method)
@@ -144,20 +197,30 @@ class CompileAhead:
         if self._proc.poll() is None:
             self._proc.terminate()
         self._proc.wait()
+        self._reader.join(timeout=5.0)  # the pipe's end reaches it once the child is gone
+        self._proc.stdout.close()
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity on this platform
+        return os.cpu_count() or 1
 
 
 @contextmanager
 def compiling_ahead(jobs: list[tuple]):
-    """Within the block, `compile_kernels` of a job's method and model kind waits for a child compiling the
-    jobs' kernels, started here when numba's cache holds none of the first job's method (a first run
-    after an install, or after an upgrade); otherwise nothing happens."""
+    """Within the block, `compile_kernels` of a job's method and model kind waits for a child compiling
+    the jobs whose solver numba's cache holds no kernels of (a first run after an install or an upgrade,
+    or a method run for the first time), started here; with none of them, or a single core, nothing happens."""
     global _AHEAD
-    if not jobs or _AHEAD is not None or cache_holds(jobs[0][0]):
+    jobs = [job for job in jobs if not cache_holds(job[0])]
+    if not jobs or _AHEAD is not None or _cores() < 2:
         yield
         return
     try:
         ahead = CompileAhead(jobs)
-    except OSError as exc:  # no child process here: this one compiles as it goes
+    except (OSError, pickle.PicklingError, TypeError, AttributeError) as exc:  # this one compiles as it goes
         log.info("cannot compile ahead: %s", exc)
         yield
         return
@@ -170,6 +233,10 @@ def compiling_ahead(jobs: list[tuple]):
 
 
 def _child() -> None:
+    try:
+        os.nice(19)  # the parent's idle core only (see CompileAhead)
+    except (AttributeError, OSError):
+        pass
     jobs = pickle.loads(sys.stdin.buffer.read())
     for method, model, options in jobs:
         compile_kernels(method, model, options, tables=False)

@@ -183,7 +183,8 @@ def cmd_map(args) -> int:
     from ..solvers.warmup import compiling_ahead
 
     config = mapping_config(args)
-    with compiling_ahead(solver_jobs(config)):  # a first run after an install: the solver's kernels meanwhile
+    # on a first run after an install, a child compiles the solver while the log is read and the sample traced
+    with compiling_ahead(solver_jobs(config, calibrating=args.model_params is None)):
         truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
         rec = read_recording_arg(args, args.log)
         scans = load_scans(args, rec)
@@ -299,7 +300,8 @@ def cmd_run(args) -> int:
         raise UserError("--hold-out applies to 'run --online' (use 'slam-ogm map --hold-out K' for one map)")
     model = model_arg(args)  # bad model options fail here, before the log is read
     # the mapping settings of either run (online_config: the method, the beam model unless one is given)
-    with compiling_ahead(solver_jobs(online_config(args.method, model=model))):  # while the poses are estimated
+    jobs = solver_jobs(online_config(args.method, model=model), calibrating=args.model_params is None)
+    with compiling_ahead(jobs):  # on a first run after an install: while the poses are estimated
         return _run(args, model)
 
 

@@ -87,12 +87,13 @@ def run_calibration(scans, config: MappingConfig, grid, *, rounds: int = 2, prog
         return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, row: bar.update(1))
 
 
-def solver_jobs(config: MappingConfig) -> list[tuple]:
+def solver_jobs(config: MappingConfig, *, calibrating: bool = True) -> list[tuple]:
     """What `solvers.warmup.compiling_ahead` compiles for a run of `config`, in the order the run needs it:
-    the calibration's solver (after the ISM's first map, which this process compiles itself while its
-    log is read), then the method's."""
+    the calibration's solver when the run calibrates (after the ISM's first map, which the run compiles
+    itself while its log is read), then the method's. calibrating: False when the model's parameters
+    are given (--model-params)."""
     jobs = []
-    if calibrates(config):
+    if calibrating and calibrates(config):
         from ..calibrate import CALIBRATION_SOLVER
 
         jobs.append((CALIBRATION_SOLVER, config.model, None))

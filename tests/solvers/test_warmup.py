@@ -2,6 +2,7 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -78,8 +79,40 @@ def test_a_child_that_fails_is_not_waited_for():
 
 def test_a_child_still_compiling_is_stopped_on_close():
     ahead = warmup.CompileAhead([("bp-max", SensorModel(kind="beam"), None)])
+    start = time.perf_counter()
     ahead.close()
-    assert ahead._proc.poll() is not None
+    assert ahead._proc.returncode == -signal.SIGTERM  # stopped, not left to finish
+    assert time.perf_counter() - start < 10
+
+
+def test_a_timed_out_child_is_stopped(monkeypatch):
+    ahead = warmup.CompileAhead([("bp-max", SensorModel(kind="beam"), None)])
+    try:
+        ahead.wait_for("bp-max", "beam", timeout=0.01)  # far too short for any compile
+        assert ahead._proc.returncode is not None and ahead._ended
+    finally:
+        ahead.close()
+
+
+def test_the_commands_compile_ahead_what_they_solve(monkeypatch, tmp_path):
+    """`map` enters `compiling_ahead` with its solver's jobs (a fresh install's first map; here recorded)."""
+    from contextlib import contextmanager
+
+    from slam_ogm.tools.cli import main
+
+    seen = []
+
+    @contextmanager
+    def record(jobs):
+        seen.append([(m, model.kind) for m, model, _ in jobs])
+        yield
+
+    monkeypatch.setattr(warmup, "compiling_ahead", record)
+    log = tmp_path / "run.log"
+    assert main(["simulate", "--seconds", "5", "--out", str(log)]) == 0
+    assert main(["map", str(log), "--poses", "log", "--method", "dd", "--seconds", "1", "--out",
+                 str(tmp_path / "m")]) == 0
+    assert seen == [[("bp-max", "beam"), ("dd", "beam")]]
 
 
 def test_no_child_where_the_cache_holds_the_kernels(monkeypatch):
@@ -134,3 +167,24 @@ def test_a_solve_after_compile_kernels_compiles_nothing(tmp_path):
     run = json.loads(out.stdout.strip().splitlines()[-1])
     assert run["stores_tables"]
     assert run["compiled"] == []
+
+
+def test_numba_cache_saves_are_locked_between_processes(tmp_path):
+    """A save of numba's cache runs under an exclusive flock of a file beside its index (warmup._lock_cache_saves)."""
+    import fcntl
+
+    from numba.core.caching import IndexDataCacheFile
+
+    assert getattr(IndexDataCacheFile.save, "locked", False)  # installed on import
+    held = []
+
+    def probe(cache_file, key, data):
+        with open(cache_file._index_path + ".lock", "a") as other:  # a second holder is refused meanwhile
+            try:
+                fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                held.append(False)
+            except BlockingIOError:
+                held.append(True)
+
+    warmup._under_lock(probe)(IndexDataCacheFile(str(tmp_path), "probe", source_stamp=None), "key", b"data")
+    assert held == [True]
