@@ -42,6 +42,8 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True) ->
     key = (method, model.kind, repr(options))
     if key in _COMPILED:
         return 0.0
+    import numpy as np
+
     from ..factors import graph_args
 
     tiny = _tiny_graph()
@@ -53,10 +55,14 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True) ->
         ahead.wait_for(method, model.kind)
     solver = get_method(method)
     # three sweeps reach every kind of sweep (SRMP's outward ones open its third); a warm start from their
-    # state reaches what a warm start runs (SRMP's exact bound). BP's local updates (an online update's
-    # active rays) still compile their few kernels on the first one.
+    # state reaches what a warm start runs (SRMP's exact bound), and one of some rays only, in place, what
+    # an online update's runs (BP's local sweeps; the other methods take the whole graph)
     cold = solver.solve(tiny, model, options, Stop(max_iters=3))
-    solver.solve(tiny, model, options, Stop(max_iters=1), init_state=cold.state)
+    if cold.state:  # a method with a state to start from (not the ISM)
+        warm = solver.solve(tiny, model, options, Stop(max_iters=1), init_state=cold.state)
+        some = np.arange(tiny.n_rays) == 0
+        solver.solve(tiny, model, options, Stop(max_iters=1),
+                     init_state={**warm.state, "active_rays": some, "undamped_rays": some, "in_place": True})
     _COMPILED.add(key)
     return time.process_time() - start
 

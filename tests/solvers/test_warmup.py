@@ -149,18 +149,24 @@ scans = LaserScans(poses=np.column_stack([rng.uniform(2, 8, n), rng.uniform(2, 8
                    max_range=6.0)
 graph = trace_rays(scans, GridSpec.from_bounds(0, 0, 10, 10, 0.05), min_chord=0.5)
 model = SensorModel(kind="beam")
-compile_kernels("srmp", model)
+some = np.zeros(graph.n_rays, dtype=bool)
+some[::3] = True
+for method in ("srmp", "bp-max"):
+    compile_kernels(method, model)
 listen()
-cold = solve("srmp", graph, model, stop=Stop(max_iters=5, converge_tol=0.0))
-solve("srmp", graph, model, stop=Stop(max_iters=2, converge_tol=0.0), init_state=cold.state)  # an online update
+for method in ("srmp", "bp-max"):
+    cold = solve(method, graph, model, stop=Stop(max_iters=5, converge_tol=0.0))
+    warm = solve(method, graph, model, stop=Stop(max_iters=2, converge_tol=0.0), init_state=cold.state)
+    local = {**warm.state, "active_rays": some, "undamped_rays": some, "in_place": True}  # an online update's
+    solve(method, graph, model, stop=Stop(max_iters=2, converge_tol=0.0), init_state=local)
 print(json.dumps({"stores_tables": bool(tables_pay(graph, model)), "compiled": compiled}))
 """
 
 
 def test_a_solve_after_compile_kernels_compiles_nothing(tmp_path):
-    """A large graph's stored energies (their fill), every sweep of SRMP (its outward sweeps open the third)
-    and a warm start's exact bound are compiled by `compile_kernels`, not inside a solve's budget (a fresh
-    process, an empty cache)."""
+    """A large graph's stored energies (their fill), every sweep of SRMP (its outward sweeps open the third),
+    a warm start's exact bound and BP's local sweeps of an online update are compiled by `compile_kernels`,
+    not inside a solve's budget (a fresh process, an empty cache)."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
     out = subprocess.run([sys.executable, "-c", _SOLVE_AFTER_WARMUP], env=env, check=True, capture_output=True,
                          text=True)
