@@ -76,7 +76,8 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, init_st
     """
     method = get_method(config.method)
     options = config.solver_options()
-    compiled = compile_kernels(config.method, config.model, options)  # outside the solver's CPU budget
+    # outside the solver's CPU budget; a warm start may be an online update's, of some rays only
+    compiled = compile_kernels(config.method, config.model, options, local=init_state is not None)
     if compiled > 0.05:
         log.info("%s: %.2f CPU s compiling or loading its kernels", config.method, compiled)
     result = method.solve(graph, config.model, options, config.stop(), callback=callback, init_state=init_state)

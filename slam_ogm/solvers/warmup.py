@@ -27,19 +27,21 @@ from .registry import get_method
 
 log = logging.getLogger(__name__)
 
-_COMPILED: set[tuple[str, str, str]] = set()
+_COMPILED: set[tuple[str, str, str, bool]] = set()
 _AHEAD: "CompileAhead | None" = None  # the child compiling for this process, while `compiling_ahead` runs
 AHEAD_TIMEOUT = 300.0  # seconds a solve waits for the child's kernels before it compiles them itself
 
 
-def compile_kernels(method: str, model, options=None, *, tables: bool = True) -> float:
+def compile_kernels(method: str, model, options=None, *, tables: bool = True, local: bool = False) -> float:
     """Compile (or load from numba's on-disk cache) every kernel `method` runs under `model` and
     `options`, by solving a three-ray graph with the same array types. Once per process and
     setting; returns the CPU seconds it took (waiting for a child compiling them ahead excluded).
 
     tables: also the fill of stored ray energies (a large graph's, factors.tables_pay). A child
-    compiling ahead leaves it out: the run compiles it itself while the child compiles the rest."""
-    key = (method, model.kind, repr(options))
+    compiling ahead leaves it out: the run compiles it itself while the child compiles the rest.
+    local: also what a solve of some rays only runs (an online update's local sweeps: BP's own kernels,
+    several seconds on a first run, which a one-off map never needs)."""
+    key = (method, model.kind, repr(options), local)
     if key in _COMPILED:
         return 0.0
     import numpy as np
@@ -60,9 +62,10 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True) ->
     cold = solver.solve(tiny, model, options, Stop(max_iters=3))
     if cold.state:  # a method with a state to start from (not the ISM)
         warm = solver.solve(tiny, model, options, Stop(max_iters=1), init_state=cold.state)
-        some = np.arange(tiny.n_rays) == 0
-        solver.solve(tiny, model, options, Stop(max_iters=1),
-                     init_state={**warm.state, "active_rays": some, "undamped_rays": some, "in_place": True})
+        if local:
+            some = np.arange(tiny.n_rays) == 0
+            solver.solve(tiny, model, options, Stop(max_iters=1),
+                         init_state={**warm.state, "active_rays": some, "undamped_rays": some, "in_place": True})
     _COMPILED.add(key)
     return time.process_time() - start
 

@@ -152,7 +152,7 @@ model = SensorModel(kind="beam")
 some = np.zeros(graph.n_rays, dtype=bool)
 some[::3] = True
 for method in ("srmp", "bp-max"):
-    compile_kernels(method, model)
+    compile_kernels(method, model, local=True)
 listen()
 for method in ("srmp", "bp-max"):
     cold = solve(method, graph, model, stop=Stop(max_iters=5, converge_tol=0.0))
