@@ -50,7 +50,7 @@ def random_differences(n: int, rng) -> np.ndarray:
 
 
 @njit
-def _run_ray(ga, r, inward, omega, write):
+def _run_ray(ga, r, inward, omega, write, beliefs=True):
     """One update of ray 0 with nothing to absorb (u = 0), pushing omega of each min-marginal:
     (minimum before, minimum after, min-marginals, u, belief)."""
     n = ga[1][1] - ga[1][0]
@@ -64,11 +64,11 @@ def _run_ray(ga, r, inward, omega, write):
     mm = np.empty(n)
     rem = np.zeros(1, dtype=np.int32)
     if not write:
-        v = srmp._ray_outward(ga, 0, r, u, belief, q, rem, push, False, False, False, g, q, h, d, mm)
+        v = srmp._ray_outward(ga, 0, r, u, belief, q, rem, push, False, False, False, True, g, q, h, d, mm)
     elif inward:
-        v = srmp._ray_inward(ga, 0, r, u, belief, q, rem, push, False, False, g, q, d, mm)
+        v = srmp._ray_inward(ga, 0, r, u, belief, q, rem, push, False, False, beliefs, g, q, d, mm)
     else:
-        v = srmp._ray_outward(ga, 0, r, u, belief, q, rem, push, False, False, True, g, q, h, d, mm)
+        v = srmp._ray_outward(ga, 0, r, u, belief, q, rem, push, False, False, True, beliefs, g, q, h, d, mm)
     return v[0], v[1], mm, u, belief
 
 
@@ -119,6 +119,13 @@ def test_sequential_push_matches_brute_force_and_keeps_the_bound(kind, inward):
         assert after_push == pytest.approx(brute_min_marginals(g, a, r.astype(np.float64))[1], rel=1e-12, abs=1e-9)
         # the belief: the updated factor's min-marginals
         np.testing.assert_allclose(belief, brute_min_marginals(g, a, r.astype(np.float64))[0], rtol=1e-9, atol=1e-6)
+        # without the belief pass: the same push, the same minima, belief untouched
+        r_bare = d.copy()
+        bare = _run_ray(ga, r_bare, inward, omega, True, False)
+        assert (bare[0], bare[1]) == (before_push, after_push)
+        np.testing.assert_array_equal(r_bare, r)
+        np.testing.assert_array_equal(bare[3], u)
+        assert not bare[4].any()
         if full:
             assert after == pytest.approx(before, abs=rounding)
 
@@ -332,3 +339,69 @@ def test_threads_give_the_same_run_and_a_valid_bound():
         exact = srmp._exact_bound(srmp._Blocks(graph, workers), ga, int(factors.max_ray_length(graph.ray_ptr)),
                                   one.state["reparam"], np.zeros(graph.n_cells), np.zeros(graph.n_cells))
     assert one.info["bounds"][-1] == pytest.approx(exact, rel=1e-9)
+
+
+
+def test_sweeps_without_a_decoding_skip_the_beliefs_and_change_nothing(monkeypatch):
+    """Only a sweep followed by a decoding computes the beliefs. The run is the same, bit for bit,
+    as one that computes them on every sweep; a time budget that ends on a sweep not due a
+    decoding still decodes it (from beliefs recomputed from r), as an iteration limit there does."""
+    from slam_ogm.datasets.simulated import simulate
+    from slam_ogm.grid import GridSpec
+    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.solvers.base import Tracer
+
+    scans = simulate("cave", seconds=6, seed=2, progress=False)  # tiny graphs decode the same from u alone
+    graph = trace_rays(scans, GridSpec.from_scans(scans, 0.1))
+    model = SensorModel()
+    real_sweep = srmp.sweep
+    asked = []
+
+    def every_sweep(*args):
+        asked.append(args[-1])
+        real_sweep(*args[:-1], True)
+
+    def solve(**stop):
+        return srmp.solve(graph, model, SRMPOptions(), Stop(converge_tol=0.0, **stop))
+
+    lean = solve(max_iters=20)
+    with monkeypatch.context() as m:
+        m.setattr(srmp, "sweep", every_sweep)
+        full = solve(max_iters=20)
+    assert False in asked and asked[-1]  # some sweeps were not due a decoding; the last one was
+    np.testing.assert_array_equal(lean.state["reparam"], full.state["reparam"])
+    np.testing.assert_array_equal(lean.labels, full.labels)
+    assert lean.info["bounds"] == full.info["bounds"] and lean.info["polishes"] == full.info["polishes"]
+
+    real_polish = srmp._Polisher.polish
+    decoded = []
+
+    def seen_polish(self, labels, passes):
+        decoded.append(labels.copy())
+        return real_polish(self, labels, passes)
+
+    swept = []
+
+    def counted_sweep(*args):
+        swept.append(args[-1])
+        real_sweep(*args)
+
+    monkeypatch.setattr(srmp._Polisher, "polish", seen_polish)
+    monkeypatch.setattr(srmp, "sweep", counted_sweep)
+    for ends_at in [i + 1 for i, due in enumerate(asked) if not due][:3]:  # sweep counts not due a decoding
+        decoded.clear()
+        by_count = solve(max_iters=ends_at)
+        by_iters = list(decoded)
+        decoded.clear()
+        swept.clear()
+        with monkeypatch.context() as m:  # a clock that runs out once `ends_at` sweeps are done
+            m.setattr(Tracer, "elapsed", lambda self: 1e9 if len(swept) >= ends_at else 0.0)
+            by_time = solve(max_iters=20, max_seconds=60.0)
+        assert by_time.info["stopped_by"] == "max_seconds" and swept == asked[:ends_at]  # the last: no beliefs
+        assert len(decoded) == len(by_iters) and all(np.array_equal(a, b) for a, b in zip(decoded[:-1], by_iters))
+        # the last decoding reads beliefs summed in another order from a resynchronised u: cells whose
+        # belief is 0 up to rounding may go either way (u alone, with no beliefs, moves 25 of 7227 here)
+        assert np.count_nonzero(decoded[-1] != by_iters[-1]) <= 0.001 * graph.n_cells
+        np.testing.assert_array_equal(by_time.state["reparam"], by_count.state["reparam"])
+        assert by_time.energy == pytest.approx(energy(graph, model, by_time.labels), rel=1e-12)
+        assert by_time.energy == pytest.approx(by_count.energy, rel=1e-3)
