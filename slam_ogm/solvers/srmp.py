@@ -68,9 +68,10 @@ One pass per sweep. The push pass also carries the best first hit in the pushed 
 float32) values, which gives the updated factor's minimum; before a decoding, a third pass over
 those values gives its min-marginals (a sweep without it costs 4-16 % less; once decoding stops
 finding better labels, one sweep in 2, then 4, then 8 is decoded). A ray's r does not change
-again in the sweep, so the sums of these over the rays, with sum_k min(0, u_k), are D(r) and
-b after the sweep: no separate bound pass. u is recomputed as -sum r every 16 sweeps, so that
-float64 drift in the swept u cannot build up.
+again in the sweep, so the sums of these over the rays, with sum_k min(0, u_k), are D(r) after
+every sweep and b after a decoded one: no separate bound pass (a time budget that ends on a sweep
+it was not expected to end has its b recomputed from r, `_exact_bound`). u is recomputed as
+-sum r every 16 sweeps, so that float64 drift in the swept u cannot build up.
 
 Both cores. The rays are split into blocks whose rays lie in one strip of the grid, phase by
 phase (solvers/rayblocks.py); the blocks of a phase touch disjoint cells, so workers sweep
@@ -409,8 +410,8 @@ class _Blocks:
 
 
 def _exact_bound(blocks: _Blocks, ga, max_len, r, u, belief) -> float:
-    """D(r), with u = -sum_f r_fk recomputed in float64 (drift in the swept u is dropped); belief
-    as the sweeps leave it."""
+    """D(r), with u = -sum_f r_fk recomputed in float64 (drift in the swept u is dropped), and belief
+    (b) as a sweep that adds the beliefs leaves it."""
     u[:] = 0.0
     belief[:] = 0.0
     plan = blocks.plan
@@ -668,9 +669,10 @@ def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) 
             rc, uc, bc, rem = r.copy(), u.copy(), belief.copy(), remaining.copy()
             _sweep_traced(ga, max_len, rc, uc, bc, plan.order, reverse, inward, push, shares, rem, steps)
             trail.append(steps)
-        # the beliefs cost a third pass over each ray: only for a sweep that is decoded (a time
-        # budget can end on one that is not; its beliefs are then recomputed from r below)
-        with_beliefs = iteration + 1 >= min(next_polish, tracer.max_iters)
+        # the beliefs cost a third pass over each ray: only for a sweep that is decoded, or that the
+        # time budget will likely end (if it ends on another, its beliefs are recomputed from r below)
+        with_beliefs = iteration + 1 >= min(next_polish, tracer.max_iters) or bool(
+            sweep_wall and tracer.elapsed() + sweep_wall[-1] >= tracer.max_seconds)
         sweep(blocks, ga, max_len, r, u, belief, reverse, inward, push, shares, remaining, with_beliefs)
         bound = blocks.factor_total() + unary_term(u)
         belief += u

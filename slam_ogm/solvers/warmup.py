@@ -19,7 +19,7 @@ import subprocess
 import sys
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 from .base import Stop
@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 _COMPILED: set[tuple[str, str, str, bool]] = set()
 _AHEAD: "CompileAhead | None" = None  # the child compiling for this process, while `compiling_ahead` runs
-AHEAD_TIMEOUT = 300.0  # seconds a solve waits for the child's kernels before it compiles them itself
+AHEAD_STALL = 60.0  # seconds without a report from the child before a solve stops it and compiles the rest itself
 
 
 def compile_kernels(method: str, model, options=None, *, tables: bool = True, local: bool = False) -> float:
@@ -105,7 +105,8 @@ def cache_holds(method: str) -> bool:
 
 
 def _lock_cache_saves() -> None:
-    """Serialise numba's cache saves between processes with a lock file beside each index.
+    """Serialise numba's cache saves between processes with a lock file beside each index of this
+    package's cache (NUMBA_CACHE_DIR, which `slam_ogm` sets); installed on import of `slam_ogm.solvers`.
 
     numba saves a kernel by reading its index, adding the entry with the next free data file name,
     and writing the index and then the data file, each whole (a temporary file, then a rename), but
@@ -128,6 +129,8 @@ def _under_lock(save):
     import fcntl
 
     def locked_save(self, key, data):
+        if not self._index_path.startswith(os.environ.get("NUMBA_CACHE_DIR") or "\0"):  # another library's cache
+            return save(self, key, data)
         with open(self._index_path + ".lock", "a") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             try:
@@ -145,7 +148,7 @@ _lock_cache_saves()
 class CompileAhead:
     """A child process compiling into numba's cache the kernels of `jobs` ((method, model, options) each,
     then the map's tail), reporting each job on its stdout as it finishes. It shares the cache folder by
-    inheriting NUMBA_CACHE_DIR, and imports the package this process runs (its root first on PYTHONPATH).
+    inheriting NUMBA_CACHE_DIR, and imports the package this process runs (`_child_env`).
     It runs at the lowest priority: it takes the core this process leaves idle (one-thread compiling and
     reading), never one a solve's budget is counting on. Both may compile one kernel at once: numba's
     saves are serialised (`_lock_cache_saves`)."""
@@ -156,15 +159,15 @@ class CompileAhead:
         self._done: set[tuple[str, str]] = set()
         self._ended = False
         self._cond = threading.Condition()
-        root = str(Path(__file__).resolve().parents[2])
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH")))))
         self._proc = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
-                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
+                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=_child_env())
         try:
             self._proc.stdin.write(payload)
-            self._proc.stdin.close()
         except OSError:  # the child died at once: nothing to wait for
             pass
+        finally:
+            with suppress(OSError):
+                self._proc.stdin.close()
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -185,16 +188,21 @@ class CompileAhead:
             self._ended = True
             self._cond.notify_all()
 
-    def wait_for(self, method: str, kind: str, timeout: float = AHEAD_TIMEOUT) -> None:
-        """Until the child has compiled `method` under a model of `kind`, or ended. A child that has not
-        reported within `timeout` s is stopped: the run compiles the rest itself."""
+    def wait_for(self, method: str, kind: str, stall: float = AHEAD_STALL) -> None:
+        """Until the child has compiled `method` under a model of `kind`, or ended. A child that reports
+        nothing for `stall` s is stopped and the run compiles the rest itself: at the lowest priority it
+        starves on a machine whose cores other work keeps busy, and a slow job is no reason to wait."""
         if (method, kind) not in self._planned:
             return
         start = time.perf_counter()
         with self._cond:
-            done = self._cond.wait_for(lambda: (method, kind) in self._done or self._ended, timeout)
+            while not ((method, kind) in self._done or self._ended):
+                reports = len(self._done)
+                if not self._cond.wait_for(lambda: len(self._done) > reports or self._ended, stall):
+                    break
+            done = (method, kind) in self._done or self._ended
         if not done:
-            log.info("the child compiling ahead did not report %s in %.0f s: stopped", method, timeout)
+            log.info("the child compiling ahead reported nothing in %.0f s before %s: stopped", stall, method)
             self.close()
             self._end()
         waited = time.perf_counter() - start
@@ -208,6 +216,19 @@ class CompileAhead:
         self._proc.wait()
         self._reader.join(timeout=5.0)  # the pipe's end reaches it once the child is gone
         self._proc.stdout.close()
+
+
+def _child_env() -> dict:
+    """This environment, with the folder this package is imported from on PYTHONPATH where a plain
+    interpreter would not find it (a source tree run in place): an installed package's site-packages
+    is left out, since PYTHONPATH would put it ahead of the standard library."""
+    import site
+
+    root = str(Path(__file__).resolve().parents[2])
+    installed = {str(Path(p).resolve()) for p in [*site.getsitepackages(), site.getusersitepackages()]}
+    if root in installed:
+        return dict(os.environ)
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH")))))
 
 
 def _cores() -> int:

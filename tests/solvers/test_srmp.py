@@ -399,9 +399,27 @@ def test_sweeps_without_a_decoding_skip_the_beliefs_and_change_nothing(monkeypat
             by_time = solve(max_iters=20, max_seconds=60.0)
         assert by_time.info["stopped_by"] == "max_seconds" and swept == asked[:ends_at]  # the last: no beliefs
         assert len(decoded) == len(by_iters) and all(np.array_equal(a, b) for a, b in zip(decoded[:-1], by_iters))
-        # the last decoding reads beliefs summed in another order from a resynchronised u: cells whose
-        # belief is 0 up to rounding may go either way (u alone, with no beliefs, moves 25 of 7227 here)
-        assert np.count_nonzero(decoded[-1] != by_iters[-1]) <= 0.001 * graph.n_cells
+        # the last decoding reads b recomputed from r: the same but for cells whose b is 0 up to rounding
+        u, b = np.zeros(graph.n_cells), np.zeros(graph.n_cells)
+        with srmp.Workers(1) as workers:
+            srmp._exact_bound(srmp._Blocks(graph, workers), graph_args(graph, model),
+                              int(factors.max_ray_length(graph.ray_ptr)), by_time.state["reparam"], u, b)
+        np.testing.assert_array_equal(decoded[-1], (graph.degree() > 0) & (b < 0))
+        moved = decoded[-1] != by_iters[-1]
+        assert np.all(np.abs(b[moved]) <= 1e-9 * np.abs(b).max())
         np.testing.assert_array_equal(by_time.state["reparam"], by_count.state["reparam"])
         assert by_time.energy == pytest.approx(energy(graph, model, by_time.labels), rel=1e-12)
         assert by_time.energy == pytest.approx(by_count.energy, rel=1e-3)
+    # a budget the last sweep is expected to end (elapsed + the last sweep's time): that sweep adds the beliefs
+    ends_at = [i + 1 for i, due in enumerate(asked) if not due][0]
+    decoded.clear()
+    by_count = solve(max_iters=ends_at)
+    by_iters = list(decoded)
+    decoded.clear()
+    swept.clear()
+    with monkeypatch.context() as m:
+        m.setattr(Tracer, "elapsed", lambda self: 1e9 if len(swept) >= ends_at else
+                  (60.0 - 1e-9 if len(swept) == ends_at - 1 else 0.0))
+        by_time = solve(max_iters=20, max_seconds=60.0)
+    assert by_time.info["stopped_by"] == "max_seconds" and swept == [*asked[:ends_at - 1], True]
+    assert len(decoded) == len(by_iters) and all(np.array_equal(a, b) for a, b in zip(decoded, by_iters))

@@ -68,7 +68,7 @@ def test_a_child_that_fails_is_not_waited_for():
     ahead = warmup.CompileAhead([("no-such-method", SensorModel(), None)])  # the child raises and ends
     try:
         start = time.perf_counter()
-        ahead.wait_for("no-such-method", "pcsm", timeout=120)
+        ahead.wait_for("no-such-method", "pcsm", stall=120)
         assert time.perf_counter() - start < 60
         start = time.perf_counter()
         ahead.wait_for("ism", "pcsm")  # not a job of the child: no wait at all
@@ -88,7 +88,7 @@ def test_a_child_still_compiling_is_stopped_on_close():
 def test_a_timed_out_child_is_stopped(monkeypatch):
     ahead = warmup.CompileAhead([("bp-max", SensorModel(kind="beam"), None)])
     try:
-        ahead.wait_for("bp-max", "beam", timeout=0.01)  # far too short for any compile
+        ahead.wait_for("bp-max", "beam", stall=0.01)  # far too short for any compile
         assert ahead._proc.returncode is not None and ahead._ended
     finally:
         ahead.close()
@@ -175,13 +175,22 @@ def test_a_solve_after_compile_kernels_compiles_nothing(tmp_path):
     assert run["compiled"] == []
 
 
-def test_numba_cache_saves_are_locked_between_processes(tmp_path):
-    """A save of numba's cache runs under an exclusive flock of a file beside its index (warmup._lock_cache_saves)."""
+def test_numba_cache_saves_are_locked(tmp_path, monkeypatch):
+    """A save into this package's numba cache runs under an exclusive flock of a file beside its index
+    (warmup._lock_cache_saves; a flock belongs to an open file, so a second open in one process is refused
+    as another process's would be); another library's cache is left alone."""
     import fcntl
 
     from numba.core.caching import IndexDataCacheFile
 
-    assert getattr(IndexDataCacheFile.save, "locked", False)  # installed on import
+    assert getattr(IndexDataCacheFile.save, "locked", False)  # installed on import of slam_ogm.solvers
+    outside = tmp_path / "other-library"
+    outside.mkdir()
+    saved = []
+    warmup._under_lock(lambda *args: saved.append(args))(IndexDataCacheFile(str(outside), "probe", source_stamp=None),
+                                                         "key", b"data")
+    assert len(saved) == 1 and not list(outside.iterdir())  # saved, with no lock file beside it
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
     held = []
 
     def probe(cache_file, key, data):
@@ -194,3 +203,17 @@ def test_numba_cache_saves_are_locked_between_processes(tmp_path):
 
     warmup._under_lock(probe)(IndexDataCacheFile(str(tmp_path), "probe", source_stamp=None), "key", b"data")
     assert held == [True]
+
+
+def test_the_child_finds_this_package_without_shadowing_the_standard_library(monkeypatch):
+    """A source tree run in place goes first on the child's PYTHONPATH; an installed package's
+    site-packages is not put there (PYTHONPATH comes before the standard library)."""
+    import site
+    from pathlib import Path
+
+    root = str(Path(warmup.__file__).resolve().parents[2])
+    monkeypatch.setenv("PYTHONPATH", "elsewhere")
+    monkeypatch.setattr(site, "getsitepackages", lambda: [])
+    assert warmup._child_env()["PYTHONPATH"] == os.pathsep.join([root, "elsewhere"])
+    monkeypatch.setattr(site, "getsitepackages", lambda: [root])
+    assert warmup._child_env()["PYTHONPATH"] == "elsewhere"
