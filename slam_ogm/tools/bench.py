@@ -410,12 +410,14 @@ def _srmp_memory_child(conn, graph, iters: int) -> None:
     conn.close()
 
 
-def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) -> dict:
+def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, run_iters: int = 24, cold: bool = True) -> dict:
     """SRMP's figures on `graph` (issue 10): its first iteration's CPU from the call in a warm
     process (kernels compiled, median of `repeats`) and in a new one with an empty and with a
     filled numba cache; sweep against whole-iteration CPU and wall at 1 and 2 threads
     (medians over `iters` iterations, the first left out; their ratio from the totals, as
-    decoding runs after some sweeps only) and whether the runs agree bit for bit; the peak
+    decoding runs after some sweeps only) and whether the runs agree bit for bit; a run of
+    `run_iters` iterations on every thread, whose mean iteration counts its decodings as a
+    run has them (after every sweep early on, each 2, 4 then 8 sweeps later); the peak
     bytes per edge the solver adds to a process holding the graph, beside the graph's own.
     CPU times count every thread; compare them at a load near 0."""
     import os
@@ -469,6 +471,13 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, cold: bool = True) ->
             "sweep_edges_per_second_wall": graph.n_edges / float(np.median(sweep_wall)),
             "iteration_edges_per_second_wall": graph.n_edges / float(np.median(wall)),
             "energy": r.energy, "bound": r.bound, "load": load_average()}
+    threads = numba.config.NUMBA_NUM_THREADS
+    r = solve("srmp", graph, model, stop=Stop(max_iters=run_iters, converge_tol=0.0))
+    cpu = float(r.trace[-1, 0]) / run_iters
+    out["run"] = {"iterations": run_iters, "decoded": r.info["polishes"], "threads": threads,
+                  "iteration_cpu_seconds": cpu, "iteration_wall_seconds": float(r.trace[-1, 1]) / run_iters,
+                  "sweep_cpu_seconds": float(np.mean(r.info["sweep_seconds"])),
+                  "edges_per_second": graph.n_edges / (cpu / threads), "load": load_average()}
     if len(runs) == 2:
         one, two = runs.values()
         out["same_result_1_and_2_threads"] = bool(np.array_equal(one.labels, two.labels)

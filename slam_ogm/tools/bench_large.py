@@ -11,8 +11,8 @@ The log: 380 s of `simulate` on the Stage hospital section with 361 beams (4750 
   and on all (numba.set_num_threads), as edges (cells) per second of CPU time per thread: CPU
   time survives a shared machine better than wall time. The energies must be equal on any
   thread count. The model is the one the default map calibrated (read from its record).
-- `srmp`: SRMP's sweep against its whole iteration at 1 and all threads, and its bytes per edge,
-  on this log's graph; `srmp_cave`: its first iteration on the Stage cave (120 s simulated,
+- `srmp`: SRMP's sweep against its whole iteration at 1 and all threads, a 24-iteration run's mean
+  iteration (its decodings as a run has them), and its bytes per edge, on this log's graph; `srmp_cave`: its first iteration on the Stage cave (120 s simulated,
   0.05 m) in a warm process and in a cold one (`bench.bench_srmp`).
 - `cold_start`: the default map in a fresh process with an empty numba cache (a fresh install)
   against a warm one.
@@ -305,6 +305,12 @@ def format_large(f: dict) -> list[str]:
                 lines.append(f"| {what}, {threads.replace('_', ' ')}: sweep / iteration CPU s, iteration over sweep "
                              f"(load {t['load']}) | {t['sweep_cpu_seconds']:.2f} / {t['iteration_cpu_seconds']:.2f}, "
                              f"{t['iteration_over_sweep_cpu']:.2f} | iteration near its sweep |")
+        if "run" in sr:
+            run = sr["run"]
+            lines.append(f"| {what}: a run of {run['iterations']} iterations ({run['decoded']} decoded) on "
+                         f"{run['threads']} threads: CPU s an iteration, M edges / s per CPU s a thread (load "
+                         f"{run['load']}) | {run['iteration_cpu_seconds']:.2f}, {run['edges_per_second'] / 1e6:.0f} | "
+                         f">= 150 |")
         if "first_iteration_warm" in sr and key == "srmp_cave":
             w = sr["first_iteration_warm"]
             cold = sr.get("first_iteration_cold", {})

@@ -19,6 +19,8 @@ def test_bench_srmp_reports_every_figure():
     assert one["bound"] <= one["energy"]
     if "2_threads" in out:
         assert out["same_result_1_and_2_threads"] is True
+    run = out["run"]  # a longer run: its mean iteration, decodings included
+    assert run["iterations"] == 24 and 1 <= run["decoded"] <= 24 and run["iteration_cpu_seconds"] > 0
     memory = out["memory"]
     assert "skipped" in memory or (memory["state_bytes_per_edge"] == 4.0 and memory["graph_bytes_per_edge"] > 0)
 
@@ -31,3 +33,4 @@ def test_the_large_bench_table_shows_srmps_figures():
     lines = format_large({"srmp_cave": out})
     assert any("first iteration CPU s warm / cold" in line for line in lines)
     assert any("iteration over sweep" in line for line in lines)
+    assert any("a run of 24 iterations" in line for line in lines)
