@@ -347,14 +347,15 @@ def _sweep_traced(ga, max_len, r, u, belief, order, reverse, inward, push, share
     unused = np.zeros(1, dtype=np.int32)
     for t in range(n_rays):
         f = order[n_rays - 1 - t] if reverse else order[t]
-        change = -_ray_outward(ga, f, r, u, belief, share_of, unused, push, False, False, False, False, g, q, h, d, mm)[0]
+        measure = (ga, f, r, u, belief, share_of, unused, push, False, False, False, False, g, q, h, d, mm)
+        change = -_ray_outward(*measure)[0]
         for e in range(ray_ptr[f], ray_ptr[f + 1]):
             change -= min(u[ray_cells[e]], 0.0)
         if inward:
             _ray_inward(ga, f, r, u, belief, share_of, remaining, push, True, True, True, g, q, d, mm)
         else:
             _ray_outward(ga, f, r, u, belief, share_of, remaining, push, True, True, True, True, g, q, h, d, mm)
-        change += _ray_outward(ga, f, r, u, belief, share_of, unused, push, False, False, False, False, g, q, h, d, mm)[0]
+        change += _ray_outward(*measure)[0]
         for e in range(ray_ptr[f], ray_ptr[f + 1]):
             change += min(u[ray_cells[e]], 0.0)
         trail[t + 1] = trail[t] + change
@@ -600,8 +601,8 @@ def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = 
     """Block-coordinate ascent on the ray dual; `Result.bound` is a certified lower bound.
 
     One iteration is one sweep over every ray (alternately forward and backward), which also
-    yields the bound and, before a decoding, the beliefs; then, when due, the decoded labels and `icm_passes` ICM
-    passes (after every sweep while they improve, then at doubling intervals of up to 8
+    yields the bound and, before a decoding, the beliefs; then, when due, the decoded labels and
+    `icm_passes` ICM passes (after every sweep while they improve, then at doubling intervals of up to 8
     sweeps, and after the last one, so that the primal does not cost more than the sweeps). Stops
     by `stop` (sweeps, wall-clock time, gap (best energy - best bound) <= gap_tol * |energy|,
     convergence). omega: scale of the push fractions omega (1 - 1/degree) (`push_fractions`)

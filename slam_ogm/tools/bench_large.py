@@ -309,8 +309,8 @@ def format_large(f: dict) -> list[str]:
             run = sr["run"]
             lines.append(f"| {what}: a run of {run['iterations']} iterations ({run['decoded']} decoded) on "
                          f"{run['threads']} threads: CPU s an iteration, M edges / s per CPU s a thread (load "
-                         f"{run['load']}) | {run['iteration_cpu_seconds']:.2f}, {run['edges_per_second'] / 1e6:.0f} | "
-                         f">= 150 |")
+                         f"{run['load']}) | {run['iteration_cpu_seconds']:.2f}, "
+                         f"{run['edges_per_second'] / 1e6:.0f} | >= 150 |")
         if "first_iteration_warm" in sr and key == "srmp_cave":
             w = sr["first_iteration_warm"]
             cold = sr.get("first_iteration_cold", {})
