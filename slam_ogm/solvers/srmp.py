@@ -650,6 +650,7 @@ def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) 
     bounds: list[float] = []
     iteration = 0
     next_polish, interval, polishes = 1, 1, 0
+    started = 0.0  # elapsed wall-clock seconds when the current iteration started
     while True:
         # every run, cold or warm, opens with sweeps of full absorption (see the module docstring)
         reverse = iteration % 2 == 1
@@ -671,9 +672,11 @@ def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) 
             _sweep_traced(ga, max_len, rc, uc, bc, plan.order, reverse, inward, push, shares, rem, steps)
             trail.append(steps)
         # the beliefs cost a third pass over each ray: only for a sweep that is decoded, or that the
-        # time budget will likely end (if it ends on another, its beliefs are recomputed from r below)
-        with_beliefs = iteration + 1 >= min(next_polish, tracer.max_iters) or bool(
-            sweep_wall and tracer.elapsed() + sweep_wall[-1] >= tracer.max_seconds)
+        # time budget will likely end, judged by the last iteration's time, decoding included (if it
+        # ends on another, its beliefs are recomputed from r below)
+        started, last_started = tracer.elapsed(), started
+        with_beliefs = iteration + 1 >= min(next_polish, tracer.max_iters) or (
+            iteration > 0 and 2 * started - last_started >= tracer.max_seconds)
         sweep(blocks, ga, max_len, r, u, belief, reverse, inward, push, shares, remaining, with_beliefs)
         bound = blocks.factor_total() + unary_term(u)
         belief += u
