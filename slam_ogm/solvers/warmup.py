@@ -67,6 +67,11 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
             solver.solve(tiny, model, options, Stop(max_iters=1),
                          init_state={**warm.state, "active_rays": some, "undamped_rays": some, "in_place": True})
     _COMPILED.add(key)
+    marker = _compiled_marker(method, model.kind)
+    if marker is not None and not marker.exists():
+        with suppress(OSError):  # a read-only cache: the next run compiles ahead again, no worse
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.touch()
     return time.process_time() - start
 
 
@@ -95,13 +100,19 @@ def _compile_map_tail() -> None:
     trace_rays(scans, GridSpec.from_bounds(0, 0, 2, 2, 0.1), min_chord=0.5, parallel=True)
 
 
-def cache_holds(method: str) -> bool:
-    """Whether numba's cache already holds kernels of `method`'s module for this Python (then they load in
-    a second or two, and a child compiling them ahead would only compete for the cores)."""
-    module = get_method(method).solver.__module__.rsplit(".", 1)[-1]
+def _compiled_marker(method: str, kind: str) -> Path | None:
+    """The file that says numba's cache holds `method`'s kernels under a model of `kind`: written once
+    `compile_kernels` has compiled them all, so a process stopped half-way leaves none (the cache folder
+    is one per version of the sources, see `slam_ogm._numba_cache_dir`)."""
     folder = os.environ.get("NUMBA_CACHE_DIR", "")
-    python = f"py{sys.version_info.major}{sys.version_info.minor}"
-    return not folder or any(Path(folder).rglob(f"{module}.*.{python}.nbi"))
+    return Path(folder, "compiled", f"{method}.{kind}.{sys.implementation.cache_tag}") if folder else None
+
+
+def cache_holds(method: str, kind: str) -> bool:
+    """Whether numba's cache already holds `method`'s kernels under a model of `kind` for this Python (then
+    they load in a second or two, and a child compiling them ahead would only compete for the cores)."""
+    marker = _compiled_marker(method, kind)
+    return marker is None or marker.exists()
 
 
 def _lock_cache_saves() -> None:
@@ -241,10 +252,11 @@ def _cores() -> int:
 @contextmanager
 def compiling_ahead(jobs: list[tuple]):
     """Within the block, `compile_kernels` of a job's method and model kind waits for a child compiling
-    the jobs whose solver numba's cache holds no kernels of (a first run after an install or an upgrade,
-    or a method run for the first time), started here; with none of them, or a single core, nothing happens."""
+    the jobs whose solver numba's cache does not hold all the kernels of (`cache_holds`: a first run after
+    an install or an upgrade, or after one stopped while compiling, or a method run for the first time),
+    started here; with none of them, or a single core, nothing happens."""
     global _AHEAD
-    jobs = [job for job in jobs if not cache_holds(job[0])]
+    jobs = [job for job in jobs if not cache_holds(job[0], job[1].kind)]
     if not jobs or _AHEAD is not None or _cores() < 2:
         yield
         return

@@ -39,13 +39,13 @@ from slam_ogm.models import SensorModel
 from slam_ogm.solvers import warmup
 
 model = SensorModel()
-before = warmup.cache_holds("ism")
+before = warmup.cache_holds("ism", "pcsm")
 if sys.argv[1] == "ahead":
     with warmup.compiling_ahead([("ism", model, None)]):
         warmup.compile_kernels("ism", model)
 else:
     warmup.compile_kernels("ism", model)
-print(json.dumps({"before": before, "after": warmup.cache_holds("ism"), "compiled": compiled}))
+print(json.dumps({"before": before, "after": warmup.cache_holds("ism", "pcsm"), "compiled": compiled}))
 """
 
 
@@ -116,7 +116,7 @@ def test_the_commands_compile_ahead_what_they_solve(monkeypatch, tmp_path):
 
 
 def test_no_child_where_the_cache_holds_the_kernels(monkeypatch):
-    monkeypatch.setattr(warmup, "cache_holds", lambda method: True)
+    monkeypatch.setattr(warmup, "cache_holds", lambda method, kind: True)
     with warmup.compiling_ahead([("bp-max", SensorModel(kind="beam"), None)]):
         assert warmup._AHEAD is None
 
@@ -217,3 +217,30 @@ def test_the_child_finds_this_package_without_shadowing_the_standard_library(mon
     assert warmup._child_env()["PYTHONPATH"] == os.pathsep.join([root, "elsewhere"])
     monkeypatch.setattr(site, "getsitepackages", lambda: [root])
     assert warmup._child_env()["PYTHONPATH"] == "elsewhere"
+
+
+def test_the_cache_holds_a_solver_once_compile_kernels_has_finished(monkeypatch, tmp_path):
+    """A marker written when every kernel of a job is compiled: a process stopped half-way (a first run's
+    Ctrl-C) leaves none, so the next run compiles ahead again."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(warmup, "_COMPILED", set())
+    model = SensorModel()
+    assert not warmup.cache_holds("ism", "pcsm")
+
+    class Stopped(Exception):
+        pass
+
+    def stopped(*args, **kwargs):
+        raise Stopped
+
+    with monkeypatch.context() as m:
+        from types import SimpleNamespace
+
+        m.setattr(warmup, "get_method", lambda method: SimpleNamespace(solve=stopped))
+        try:
+            warmup.compile_kernels("ism", model)
+        except Stopped:
+            pass
+    assert not warmup.cache_holds("ism", "pcsm")
+    warmup.compile_kernels("ism", model)
+    assert warmup.cache_holds("ism", "pcsm") and not warmup.cache_holds("ism", "beam")
