@@ -12,8 +12,9 @@ The log: 380 s of `simulate` on the Stage hospital section with 361 beams (4750 
   time survives a shared machine better than wall time. The energies must be equal on any
   thread count. The model is the one the default map calibrated (read from its record).
 - `srmp`: SRMP's sweep against its whole iteration at 1 and all threads, a 24-iteration run's mean
-  iteration (its decodings as a run has them), and its bytes per edge, on this log's graph; `srmp_cave`: its first iteration on the Stage cave (120 s simulated,
-  0.05 m) in a warm process and in a cold one (`bench.bench_srmp`).
+  iteration (its decodings as a run has them), and its bytes per edge, on this log's graph;
+  `srmp_cave`: the same on the Stage cave (120 s simulated, 0.05 m), and its first iteration in a
+  warm process and in a cold one (`bench.bench_srmp`).
 - `cold_start`: the default map in a fresh process with an empty numba cache (a fresh install)
   against a warm one.
 
