@@ -341,7 +341,6 @@ def test_threads_give_the_same_run_and_a_valid_bound():
     assert one.info["bounds"][-1] == pytest.approx(exact, rel=1e-9)
 
 
-
 def test_sweeps_without_a_decoding_skip_the_beliefs_and_change_nothing(monkeypatch):
     """Only a sweep followed by a decoding computes the beliefs. The run is the same, bit for bit,
     as one that computes them on every sweep; a time budget that ends on a sweep not due a
