@@ -471,13 +471,13 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, run_iters: int = 24, 
             "sweep_edges_per_second_wall": graph.n_edges / float(np.median(sweep_wall)),
             "iteration_edges_per_second_wall": graph.n_edges / float(np.median(wall)),
             "energy": r.energy, "bound": r.bound, "load": load_average()}
-    threads = numba.config.NUMBA_NUM_THREADS
-    r = solve("srmp", graph, model, stop=Stop(max_iters=run_iters, converge_tol=0.0))
-    cpu = float(r.trace[-1, 0]) / run_iters
-    out["run"] = {"iterations": run_iters, "decoded": r.info["polishes"], "threads": threads,
-                  "iteration_cpu_seconds": cpu, "iteration_wall_seconds": float(r.trace[-1, 1]) / run_iters,
-                  "sweep_cpu_seconds": float(np.mean(r.info["sweep_seconds"])),
-                  "edges_per_second": graph.n_edges / (cpu / threads), "load": load_average()}
+    all_threads = numba.config.NUMBA_NUM_THREADS
+    long = solve("srmp", graph, model, stop=Stop(max_iters=run_iters, converge_tol=0.0))
+    cpu = float(long.trace[-1, 0]) / run_iters
+    out["run"] = {"iterations": run_iters, "decoded": long.info["polishes"], "threads": all_threads,
+                  "iteration_cpu_seconds": cpu, "iteration_wall_seconds": float(long.trace[-1, 1]) / run_iters,
+                  "sweep_cpu_seconds": float(np.mean(long.info["sweep_seconds"])),
+                  "edges_per_second": graph.n_edges / (cpu / all_threads), "load": load_average()}
     if len(runs) == 2:
         one, two = runs.values()
         out["same_result_1_and_2_threads"] = bool(np.array_equal(one.labels, two.labels)
