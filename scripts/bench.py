@@ -3,7 +3,7 @@
 
 import sys
 
-from slam_ogm.tools.cli import main
+from slam_ogm.app.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(["bench", *sys.argv[1:]]))

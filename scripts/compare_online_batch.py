@@ -2,13 +2,15 @@
 
     python scripts/compare_online_batch.py [cave] [intel]
 """
-import sys, time
-from slam_ogm.tools.bench import cave_world, _shared_data
-from slam_ogm.datasets.simulated import simulate
-from slam_ogm.datasets.carmen import read_carmen
-from slam_ogm.poses import estimate_poses, ate_rmse
-from slam_ogm.poses.online_frontend import online_key_scans, front_end_for
+import sys
+import time
+
+from slam_ogm.app.bench.core import _shared_data, cave_world
+from slam_ogm.io.carmen.reader import read_carmen
+from slam_ogm.poses import ate_rmse, estimate_poses
 from slam_ogm.poses.estimate import blind_log
+from slam_ogm.poses.online_frontend import front_end_for, online_key_scans
+from slam_ogm.sim.simulator import simulate
 
 which = sys.argv[1:] or ["cave", "intel"]
 for name in which:

@@ -11,10 +11,12 @@ simulated Stage-cave run onto submaps of an earlier visit from a perturbed guess
 import argparse
 import math
 import time
+
 import numpy as np
 import open3d as o3d
-from slam_ogm.poses.icp2d import Registration2D, _MAX_FLATNESS
-from slam_ogm.poses.odometry import se2_to_matrix, matrix_to_se2
+
+from slam_ogm.poses.icp2d import _MAX_FLATNESS, Registration2D
+from slam_ogm.poses.odometry import matrix_to_se2, se2_to_matrix
 
 reg = o3d.pipelines.registration
 
@@ -102,8 +104,6 @@ def icp_2d(source, target, initial_guess, radii=(1.0, 0.5, 0.25, 0.1), inlier_di
     return Registration2D(pose, fitness, rmse, len(source))
 
 
-
-
 def patch():
     """Swap the open3d versions into the odometry and the loop closures."""
     import slam_ogm.poses.loop_closure as lc
@@ -116,10 +116,10 @@ def patch():
 
 def main():
     import slam_ogm.poses.icp2d as ours
-    from slam_ogm.datasets.simulated import WanderConfig, simulate
+    from slam_ogm.app.bench.core import cave_world
+    from slam_ogm.core.se2 import se2_between
     from slam_ogm.poses.icp2d import icp_schedule, scan_points_2d, transform_points
-    from slam_ogm.se2 import se2_between
-    from slam_ogm.tools.bench import cave_world
+    from slam_ogm.sim.simulator import WanderConfig, simulate
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--line-radius", type=float, default=0.25)
@@ -150,8 +150,8 @@ def main():
         print(f"{name}: {dt * 1e3:.2f} ms CPU per ICP (submap ~{len(cases[0][1])} points, scan ~{len(cases[0][0])}), "
               f"median error {np.median(errs) * 100:.1f} cm, within 5 cm {np.mean(errs < 0.05):.2f}")
     if args.estimator:
-        from slam_ogm.datasets.carmen import read_carmen
-        from slam_ogm.datasets.locate import data_root
+        from slam_ogm.io.carmen.reader import read_carmen
+        from slam_ogm.io.locate import data_root
         from slam_ogm.poses.estimate import evaluate_on_log
         patch()
         runs = [("cave", simulate(cave_world(), seconds=120.0, seed=0, progress=False))]

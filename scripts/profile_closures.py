@@ -29,8 +29,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from slam_ogm.online import mapper as online_mapper  # noqa: E402
-from slam_ogm.tools import cli  # noqa: E402
+from slam_ogm.app import cli  # noqa: E402
+from slam_ogm.mapping import online as online_mapper  # noqa: E402
 
 LOGS = ("cave", "intel", "cave_20min")
 

@@ -18,9 +18,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from slam_ogm import mapio  # noqa: E402
-from slam_ogm.errors import UserError  # noqa: E402
-from slam_ogm.tools import cli  # noqa: E402
+from slam_ogm.app import cli  # noqa: E402
+from slam_ogm.core.errors import UserError  # noqa: E402
+from slam_ogm.maps import files as mapio  # noqa: E402
 from tests.map_sets import consistent, leftovers, race_two_writers, signal_sweep  # noqa: E402
 
 

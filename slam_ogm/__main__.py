@@ -1,5 +1,5 @@
 """`python -m slam_ogm ...` is `slam-ogm ...`."""
 
-from .tools.cli import main
+from .app.cli import main
 
 raise SystemExit(main())

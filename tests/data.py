@@ -1,4 +1,4 @@
-"""Reference data for tests: found through slam_ogm.datasets.locate, the package's one data root.
+"""Reference data for tests: found through slam_ogm.io.locate, the package's one data root.
 
 On a user's machine a missing file skips the test with the reason; in CI (CI=true) it fails,
 so a CI without its data cannot pass green.
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from slam_ogm.datasets.locate import describe_search, find_data
+from slam_ogm.io.locate import describe_search, find_data
 
 
 def in_ci() -> bool:

@@ -1,6 +1,6 @@
 """The sensor models' ray energies written out from the paper's equations, apart from the package.
 
-Independent of the code under test: nothing here imports `slam_ogm.factors` or the model
+Independent of the code under test: nothing here imports `slam_ogm.model.factors` or the model
 kernels; only the plain float fields of `SensorModel` (its constants) and the ray graph's
 arrays (cells, return flag, range, cell distances) are read. Each model is a function of a
 ray's WHOLE labelling x (sensor first), as the equations state it - not the first-hit tables
@@ -96,7 +96,6 @@ def beam_energy(hit: bool, z: float, d: float | None, *, w_hit, w_short, w_max, 
     return offset - math.log(p)
 
 
-
 def beam_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray, resolution: float = 1.0,
                     chords: np.ndarray | None = None) -> float:
     occupied = [i for i, v in enumerate(x) if v]
@@ -143,5 +142,5 @@ def oracle_energy(graph, model, labels: np.ndarray) -> float:
 
 def ray_table(graph, model, f: int, bits: np.ndarray) -> np.ndarray:
     """theta_f of every row of `bits` ((K, n) 0/1 labellings of ray f's cells, sensor first):
-    the table `slam_ogm.gtsam_discrete.ray_graph_to_gtsam` takes as `ray_table`."""
+    the table `slam_ogm.solvers.gtsam_discrete.ray_graph_to_gtsam` takes as `ray_table`."""
     return np.array([ray_energy(graph, model, f, row) for row in bits])

@@ -23,14 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from slam_ogm.datasets.carmen import read_carmen
-from slam_ogm.datasets.carmen_writer import write_carmen
-from slam_ogm.datasets.trajectory import read_trajectory
-from slam_ogm.errors import UserError
-from slam_ogm.grid import GridSpec
-from slam_ogm.mapio import grid_from_yaml, load_map, load_map_npz, save_map
-from slam_ogm.raytrace import trace_rays
-from slam_ogm.scans import LaserScans
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.core.scans import LaserScans
+from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.io.carmen.reader import read_carmen
+from slam_ogm.io.carmen.writer import write_carmen
+from slam_ogm.io.trajectory import read_trajectory
+from slam_ogm.maps.files import grid_from_yaml, load_map, load_map_npz, save_map
 
 KINDS = ("log", "trajectory", "map")
 CASE_SECONDS = 10.0  # a case slower than this is a hang

@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from slam_ogm import atomic, mapio
-from slam_ogm.errors import UserError
-from slam_ogm.grid import GridSpec
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.io import atomic
+from slam_ogm.maps import files as mapio
 
 # Two saves that differ in every file: other size, other resolution.
 GRIDS = {"a": GridSpec(origin=(0.0, 0.0), resolution=0.1, shape=(60, 90)),

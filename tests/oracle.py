@@ -43,13 +43,13 @@ def exact_marginals(graph, model) -> np.ndarray:
 
 def tiny_beam_model():
     """The beam model scaled to hand-made graphs (1 m cells, rays of a few cells, 12 m range)."""
-    from slam_ogm.models import SensorModel
+    from slam_ogm.model.sensor import SensorModel
 
     return SensorModel("beam", sigma0=0.6, sigma1=0.05, z_max=12.0, cell_sigma=0.0)
 
 
 def tiny_chord_model():
     """tiny_beam_model with the chord hit shape (models.HIT_SHAPES): the sensor's own width."""
-    from slam_ogm.models import SensorModel
+    from slam_ogm.model.sensor import SensorModel
 
     return SensorModel("beam", sigma0=0.3, sigma1=0.05, z_max=12.0, cell_sigma=0.0, hit_shape="chord", hit_scale=1.0)

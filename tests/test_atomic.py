@@ -9,10 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from slam_ogm import atomic, mapio
-from slam_ogm.errors import UserError
-from slam_ogm.tools import cli
+from slam_ogm.app import cli
+from slam_ogm.core.errors import UserError
+from slam_ogm.io import atomic
+from slam_ogm.maps import files as mapio
 from tests.map_sets import leftovers, python_sigint, race_two_writers, save, set_state, signal_sweep  # noqa: F401
+
 
 @pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
 def test_a_signal_at_any_step_of_a_save_leaves_the_old_set_or_the_new_one(tmp_path, signame, python_sigint):

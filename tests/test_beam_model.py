@@ -7,11 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from slam_ogm.errors import UserError
-from slam_ogm.factors import first_hit_energy, graph_args
-from slam_ogm.models import SensorModel
-from slam_ogm.tinygraph import graph_from_rays
-
+from slam_ogm.core.errors import UserError
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.model.factors import first_hit_energy, graph_args
+from slam_ogm.model.sensor import SensorModel
 from tests.energy_oracle import beam_energy as oracle
 
 # Weights that sum to 1, broad noise and a 1 m grid (tinygraph's): every density stays below 1,

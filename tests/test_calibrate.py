@@ -7,14 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from slam_ogm.calibrate import every_kth_scan, first_hit_distances, read_model_params, sensor_sigma
-from slam_ogm.config import MappingConfig
-from slam_ogm.datasets.simulated import LaserConfig, simulate
-from slam_ogm.errors import UserError
-from slam_ogm.models import BEAM_FIELDS
-from slam_ogm.models import SensorModel, hit_shape_fields
-from slam_ogm.pipeline import build_graph, calibrate_model, grid_for
-from slam_ogm.tinygraph import graph_from_rays
+from slam_ogm.core.errors import UserError
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.mapping.calibrate import every_kth_scan, first_hit_distances, read_model_params, sensor_sigma
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.pipeline import build_graph, calibrate_model, grid_for
+from slam_ogm.model.sensor import BEAM_FIELDS, SensorModel, hit_shape_fields
+from slam_ogm.sim.simulator import LaserConfig, simulate
 
 SIGMA0, SIGMA1 = 0.05, 0.02
 

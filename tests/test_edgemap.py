@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam_ogm.edgemap import DEAD, EdgeMap
+from slam_ogm.graph.edgemap import DEAD, EdgeMap
 
 
 def apply(runs, n):

@@ -5,13 +5,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_ogm.errors import UserError
-from slam_ogm.factors import (edge_signature, energy, fill_shadows, first_hit_energy, graph_args, labels_energy, max_ray_length,
-                              ray_energies, ray_min_marginals, ray_slave_min, ray_slave_min_marginals, ray_sum_messages,
-                              warm_edge_values)
-from slam_ogm.models import SensorModel
-from slam_ogm.tinygraph import graph_from_rays
-
+from slam_ogm.core.errors import UserError
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.model.factors import (
+    edge_signature,
+    energy,
+    fill_shadows,
+    first_hit_energy,
+    graph_args,
+    labels_energy,
+    max_ray_length,
+    ray_energies,
+    ray_min_marginals,
+    ray_slave_min,
+    ray_slave_min_marginals,
+    ray_sum_messages,
+    warm_edge_values,
+)
+from slam_ogm.model.sensor import SensorModel
 from tests.energy_oracle import oracle_energy
 from tests.oracle import all_labellings, tiny_beam_model, tiny_chord_model
 
@@ -186,10 +197,11 @@ def test_stored_tables_hold_the_computed_energies_and_solve_alike(shape, monkeyp
 
     import numba
 
-    from slam_ogm.config import MappingConfig
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.models import hit_shape_fields
-    from slam_ogm.pipeline import build_graph, run_solver
+    from slam_ogm.mapping.config import MappingConfig
+    from slam_ogm.mapping.pipeline import build_graph
+    from slam_ogm.mapping.solve import run_solver
+    from slam_ogm.model.sensor import hit_shape_fields
+    from slam_ogm.sim.simulator import simulate
 
     model = SensorModel("beam", sigma0=0.02, sigma1=0.01, z_max=8.0, **hit_shape_fields(shape))
     scans = simulate("cave", seconds=8.0, seed=5, progress=False)
@@ -212,7 +224,7 @@ def test_stored_tables_hold_the_computed_energies_and_solve_alike(shape, monkeyp
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     graph.__dict__.pop("_energy_tables")
     np.testing.assert_array_equal(graph_args(graph, model, tables=True).table, one)
-    from slam_ogm import factors
+    from slam_ogm.model import factors
 
     config = MappingConfig(method="bp-max", model=model, max_iters=15, max_seconds=math.inf, converge_tol=0.0)
     assert graph.n_edges < factors.TABLE_MIN_EDGES  # so that this run takes the computed path

@@ -6,8 +6,8 @@ import zlib
 import numpy as np
 import pytest
 
-from slam_ogm.errors import UserError
-from slam_ogm.inputs import read_input_maybe_gzip
+from slam_ogm.core.errors import UserError
+from slam_ogm.io.inputs import read_input_maybe_gzip
 
 CHUNK = 1 << 18  # the reader's feed size: member boundaries on and off it
 

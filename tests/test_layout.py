@@ -34,4 +34,4 @@ def test_core_never_imports_the_app_layer():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom) and node.module and "tools" in node.module.split("."):
                 offenders.append(str(rel))
-    assert not offenders, f"core modules import slam_ogm.tools: {offenders}"
+    assert not offenders, f"core modules import slam_ogm.app: {offenders}"

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
-from slam_ogm.errors import UserError
-from slam_ogm.grid import GridSpec
-from slam_ogm.mapbag import MapUpdate, occupancy_values, write_map_bag
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.maps.bag import MapUpdate, occupancy_values, write_map_bag
 
 
 def test_occupancy_values_by_hand():

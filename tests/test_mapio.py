@@ -7,12 +7,20 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from slam_ogm import atomic, mapio
-from slam_ogm.errors import UserError
-from slam_ogm.grid import GridSpec
-from slam_ogm.atomic import atomic_output, atomic_write
-from slam_ogm.mapio import (dump_flat_yaml, grid_from_yaml, load_map, load_map_npz,
-                            parse_flat_yaml, read_pgm, save_map)
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.io import atomic
+from slam_ogm.io.atomic import atomic_output, atomic_write
+from slam_ogm.maps import files as mapio
+from slam_ogm.maps.files import (
+    dump_flat_yaml,
+    grid_from_yaml,
+    load_map,
+    load_map_npz,
+    parse_flat_yaml,
+    read_pgm,
+    save_map,
+)
 from slam_ogm.solvers.base import TRACE_COLUMNS, Result
 
 GRID = GridSpec(origin=(-3.25, 1.5), resolution=0.05, shape=(7, 13))  # non-square, off-origin

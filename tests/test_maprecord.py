@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 from slam_ogm import __version__
-from slam_ogm.config import MappingConfig
-from slam_ogm.datasets.carmen import read_carmen
-from slam_ogm.errors import UserError
-from slam_ogm.factors import energy
-from slam_ogm.mapio import load_map, load_map_npz, read_map_yaml, save_map
-from slam_ogm.maprecord import load_map_record, map_record, mapping_config_from_map
-from slam_ogm.models import SensorModel
-from slam_ogm.pipeline import build_graph
-from slam_ogm.tools.cli import main
+from slam_ogm.app.cli import main
+from slam_ogm.core.errors import UserError
+from slam_ogm.io.carmen.reader import read_carmen
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.pipeline import build_graph
+from slam_ogm.mapping.record import load_map_record, map_record, mapping_config_from_map
+from slam_ogm.maps.files import load_map, load_map_npz, read_map_yaml, save_map
+from slam_ogm.model.factors import energy
+from slam_ogm.model.sensor import SensorModel
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +54,7 @@ def test_a_maps_energy_is_recomputed_from_its_record_and_its_log(sim_log, tmp_pa
 
 
 def test_the_yaml_carries_the_record_in_comments_that_map_server_ignores(tmp_path):
-    from slam_ogm.grid import GridSpec
+    from slam_ogm.core.grid import GridSpec
 
     grid = GridSpec(origin=(1.0, -2.0), resolution=0.1, shape=(3, 4))
     config = MappingConfig(method="srmp", model=SensorModel("gsm", sigma=0.3), options={"omega": 0.5}, seed=3,
@@ -70,7 +70,7 @@ def test_the_yaml_carries_the_record_in_comments_that_map_server_ignores(tmp_pat
 
 
 def test_older_maps_and_damaged_records(tmp_path):
-    from slam_ogm.grid import GridSpec
+    from slam_ogm.core.grid import GridSpec
 
     grid = GridSpec(origin=(0.0, 0.0), resolution=0.1, shape=(2, 2))
     save_map(tmp_path / "old", grid, np.zeros(4, np.uint8), np.ones(4, bool),
@@ -93,7 +93,7 @@ def test_older_maps_and_damaged_records(tmp_path):
 
 
 def test_a_beam_map_recorded_before_hit_scale_keeps_the_full_width_it_was_made_with(tmp_path):
-    from slam_ogm.grid import GridSpec
+    from slam_ogm.core.grid import GridSpec
 
     grid = GridSpec(origin=(0.0, 0.0), resolution=0.1, shape=(2, 2))
     record = map_record(MappingConfig(model=SensorModel("beam")), grid)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from slam_ogm.metrics import format_metrics_table, map_metrics
+from slam_ogm.eval.map_metrics import format_metrics_table, map_metrics
 
 TRUTH = np.array([[1, 1, 0],
                   [0, 0, 0],
@@ -112,7 +112,7 @@ def test_table_from_metrics_rows():
 # boundary F1 with a tolerance: hand-built walls whose answer is counted by eye
 # ----------------------------------------------------------------------------------------------
 
-from slam_ogm.metrics import boundary_f1, dilate, tolerant_f1  # noqa: E402
+from slam_ogm.eval.map_metrics import boundary_f1, dilate, tolerant_f1  # noqa: E402
 
 
 def _wall_maps():

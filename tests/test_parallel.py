@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from slam_ogm.parallel import _cell_sums, _cell_tally, cell_sums, ordered_sum, ray_blocks
+from slam_ogm.graph.parallel import _cell_sums, _cell_tally, cell_sums, ordered_sum, ray_blocks
 from slam_ogm.solvers.ism import ism_update
 
 

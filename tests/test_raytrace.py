@@ -5,10 +5,10 @@ import re
 import numpy as np
 import pytest
 
-from slam_ogm.errors import UserError
-from slam_ogm.grid import GridSpec
-from slam_ogm.raytrace import trace_rays
-from slam_ogm.scans import LaserScans
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.core.scans import LaserScans
+from slam_ogm.graph.raytrace import trace_rays
 
 SAMPLES = 20001
 
@@ -173,7 +173,7 @@ def test_transpose_is_exact(grid):
 
 
 def test_transpose_of_edge_ranges_is_a_stable_sort_on_any_number_of_parts():
-    from slam_ogm.raytrace import _transpose_ranges
+    from slam_ogm.graph.raytrace import _transpose_ranges
 
     rng = np.random.default_rng(5)
     n_cells = 50
@@ -191,7 +191,7 @@ def test_transpose_of_edge_ranges_is_a_stable_sort_on_any_number_of_parts():
 
 
 def test_a_trace_in_a_workspace_is_the_trace_without_one_in_memory_used_again():
-    from slam_ogm.workspace import Workspace
+    from slam_ogm.core.workspace import Workspace
 
     grid = GridSpec(origin=(0.0, 0.0), resolution=0.1, shape=(40, 40))
     rng = np.random.default_rng(8)
@@ -298,7 +298,7 @@ def test_stray_long_hits_do_not_stretch_the_grid():
 def test_tracing_is_the_same_on_one_thread_and_on_all(monkeypatch):
     import numba
 
-    from slam_ogm import raytrace
+    from slam_ogm.graph import raytrace
 
     rng = np.random.default_rng(4)
     s = LaserScans(poses=np.column_stack([rng.uniform(2, 8, 300), rng.uniform(2, 8, 300), rng.uniform(-3, 3, 300)]),

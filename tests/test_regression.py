@@ -37,13 +37,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from slam_ogm.tools import experiment, maprun
-from slam_ogm.config import MappingConfig
-from slam_ogm.datasets.simulated import simulate
-from slam_ogm.datasets.worlds import load_world
-from slam_ogm.errors import UserError
-from slam_ogm.metrics import map_metrics
-from slam_ogm.pipeline import build_graph, run_solver
+from slam_ogm.app import experiment, maprun
+from slam_ogm.core.errors import UserError
+from slam_ogm.eval.map_metrics import map_metrics
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.pipeline import build_graph
+from slam_ogm.mapping.solve import run_solver
+from slam_ogm.sim.simulator import simulate
+from slam_ogm.sim.worlds import load_world
 from slam_ogm.solvers.base import TRACE_COLUMNS, Result
 
 pytestmark = pytest.mark.slow  # a 2 M-edge graph and ~15 CPU s of solvers: `pytest -m "not slow"` skips it
@@ -178,7 +179,7 @@ def test_srmp_bound_is_valid_and_tighter_than_dds(results):
 def cave05(cave):
     """The same run on the demo's 0.05 m grid, traced with the defaults (min_chord 0.5), the ISM and the
     forward-model methods with the default sensor model calibrated on it (what `slam-ogm map` does)."""
-    from slam_ogm.pipeline import calibrate_model, grid_for
+    from slam_ogm.mapping.pipeline import calibrate_model, grid_for
 
     config = MappingConfig(resolution=0.05)
     grid = grid_for(cave.scans, config)

@@ -5,11 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from slam_ogm.errors import UserError
-from slam_ogm.grid import GridSpec
-from slam_ogm.scan_prediction import (held_out_index, held_out_prediction, predicted_ranges, prediction_scores,
-                                      split_hold_out)
-from slam_ogm.scans import LaserScans
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.core.scans import LaserScans
+from slam_ogm.eval.scan_prediction import (
+    held_out_index,
+    held_out_prediction,
+    predicted_ranges,
+    prediction_scores,
+    split_hold_out,
+)
 
 GRID = GridSpec((0.0, 0.0), 0.1, (20, 40))  # 4 x 2 m
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from slam_ogm.workspace import Workspace
+from slam_ogm.core.workspace import Workspace
 
 
 def test_a_request_that_fits_is_the_same_memory_and_a_bigger_one_a_new_buffer():

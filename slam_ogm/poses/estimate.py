@@ -14,21 +14,14 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from ..datasets.simulated import simulate_odometry
-from ..errors import UserError
-from ..scans import LaserScans
-from ..se2 import se2_between, se2_compose
+from ..core.errors import UserError
+from ..core.scans import LaserScans
+from ..core.se2 import se2_between, se2_compose
+from ..sim.simulator import simulate_odometry
+from .config import PoseEstimationConfig
 from .metrics import ate_rmse, rpe
-from .odometry import OdometryConfig, OdometryResult, run_odometry
-from .posegraph import LoopClosure, PoseGraphConfig, optimize_pose_graph, values_to_array
-
-
-@dataclass(frozen=True)
-class PoseEstimationConfig:
-    """Settings of the two stages: laser odometry and pose graph."""
-
-    odometry: OdometryConfig = OdometryConfig()
-    graph: PoseGraphConfig = PoseGraphConfig()
+from .odometry import OdometryResult, run_odometry
+from .posegraph import LoopClosure, optimize_pose_graph, values_to_array
 
 
 @dataclass

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from ..scans import LaserScans
+from ..core.scans import LaserScans
 
 # A dense cell table larger than this would waste memory on empty space: use coarser cells.
 _MAX_GRID_CELLS = 4_000_000
@@ -37,7 +37,6 @@ def scan_points_2d(scans: LaserScans, index: int, max_range: float, min_range: f
     keep = scans.valid[index] & (r < scans.max_range) & (r >= min_range) & (r < max_range)  # hit, in range
     r, a = r[keep], scans.angles[keep]
     return np.column_stack([r * np.cos(a), r * np.sin(a)])
-
 
 
 def transform_points(pose, points: np.ndarray) -> np.ndarray:

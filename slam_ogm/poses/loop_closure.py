@@ -20,16 +20,20 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..se2 import se2_between, se2_compose, wrap_angle
-from .icp2d import (PointGrid, build_grid, icp_2d, icp_schedule, transform_points, translation_information,
-                    translation_observability)
-
-if TYPE_CHECKING:
-    from .posegraph import PoseGraphConfig
+from ..core.se2 import se2_between, se2_compose, wrap_angle
+from .config import PoseGraphConfig
+from .icp2d import (
+    PointGrid,
+    build_grid,
+    icp_2d,
+    icp_schedule,
+    transform_points,
+    translation_information,
+    translation_observability,
+)
 
 # A closure's coarse ICP stages (radii up to 4.5 m) stop at 1 % of their radius: a third of the
 # closure search's time on a long run, and the finest stage still converges to `tolerance`.

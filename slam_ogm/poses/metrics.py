@@ -1,4 +1,4 @@
-"""Trajectory error metrics (ATE after rigid alignment, RPE); the SE(2) algebra is slam_ogm.se2.
+"""Trajectory error metrics (ATE after rigid alignment, RPE); the SE(2) algebra is slam_ogm.core.se2.
 
 Poses are rows (x, y, theta). Everything here is plain numpy so that the metrics
 can score any trajectory, however it was produced.
@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import UserError
-from ..se2 import se2_between, se2_compose, wrap_angle  # noqa: F401  (part of this module's API)
-
+from ..core.errors import UserError
+from ..core.se2 import se2_between, se2_compose, wrap_angle  # noqa: F401  (part of this module's API)
 
 # ----------------------------------------------------------------------------------------------
 # Metrics

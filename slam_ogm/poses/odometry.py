@@ -33,82 +33,15 @@ from kiss_icp.threshold import get_threshold_estimator
 from kiss_icp.voxelization import voxel_down_sample
 from tqdm import tqdm
 
-from ..errors import UserError
-from ..scans import LaserScans
-from ..se2 import integrate_motions, relative_motions
+from ..core.errors import UserError
+from ..core.scans import LaserScans
+from ..core.se2 import integrate_motions, relative_motions
+from .config import OdometryConfig
 from .icp2d import build_grid, icp_2d, inlier_fitness, scan_points_2d, translation_information
-
 
 # ----------------------------------------------------------------------------------------------
 # Configuration and result
 # ----------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class OdometryConfig:
-    """KISS-ICP settings for 2-D indoor scans.
-
-    max_range:          hits farther than this are not registered (default: the scans' max_range,
-                        capped at `usable_range`).
-    usable_range:       cap on the default max_range; far indoor returns are sparse and grazing.
-    min_range:          closer hits are dropped (robot body, dust).
-    voxel_size:         local-map voxel (m); scans are downsampled to 0.5 and 1.5 times it.
-    max_points_per_voxel: local-map points kept per voxel.
-    initial_threshold:  correspondence scale (m) before the adaptive threshold has data.
-    min_motion_th:      motions below this (m) do not update the adaptive threshold.
-    threshold_range:    lever arm (m) that turns a rotation error into a distance in the
-                        adaptive threshold (KISS-ICP uses max_range, tuned for 100 m lidars;
-                        indoors most points are a few metres away). None: use max_range.
-    fixed_threshold:    a fixed correspondence scale (m) instead of the adaptive one.
-    use_wheel_odometry: predict each scan from the log's odometry increment when present.
-    fitness_distance:   a registered point is an inlier if a map point is this close (m).
-    prealign_radii:     coarse-to-fine correspondence distances (m) of the planar ICP that refines
-                        the prediction before KISS-ICP; () skips it.
-    max_iterations, convergence: KISS-ICP's stopping rules.
-    threads:            KISS-ICP threads; 0 lets it decide (scans of a few hundred points gain
-                        nothing from more than one).
-    """
-
-    max_range: float | None = None
-    usable_range: float = 30.0
-    min_range: float = 0.1
-    voxel_size: float = 0.1
-    max_points_per_voxel: int = 20
-    initial_threshold: float = 0.5
-    min_motion_th: float = 0.01
-    threshold_range: float | None = 5.0
-    fixed_threshold: float | None = None
-    use_wheel_odometry: bool = True
-    fitness_distance: float = 0.1
-    prealign_radii: tuple[float, ...] = (0.5, 0.25, 0.1)
-    max_iterations: int = 500
-    convergence: float = 1e-4
-    threads: int = 1
-
-    def __post_init__(self) -> None:
-        for name in ("usable_range", "voxel_size", "initial_threshold", "fitness_distance", "convergence"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise UserError(f"odometry {name} must be a positive number, got {v}")
-        for name in ("max_range", "threshold_range", "fixed_threshold"):
-            v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise UserError(f"odometry {name} must be a positive number or None, got {v}")
-        if not (math.isfinite(self.min_range) and self.min_range >= 0):
-            raise UserError(f"odometry min_range must be >= 0, got {self.min_range}")
-        if not (math.isfinite(self.min_motion_th) and self.min_motion_th >= 0):
-            raise UserError(f"odometry min_motion_th must be >= 0, got {self.min_motion_th}")
-        for name in ("max_points_per_voxel", "max_iterations"):
-            v = getattr(self, name)
-            if int(v) != v or v < 1:
-                raise UserError(f"odometry {name} must be a positive integer, got {v}")
-        if any(not (isinstance(r, (int, float)) and math.isfinite(r) and r > 0) for r in self.prealign_radii):
-            raise UserError(f"odometry prealign_radii must be positive distances, got {self.prealign_radii}")
-        if int(self.threads) != self.threads or self.threads < 0:
-            raise UserError(f"odometry threads must be an integer >= 0, got {self.threads}")
-
-    def range_limit(self, scans: LaserScans) -> float:
-        """The farthest hit registered for these scans."""
-        return float(self.max_range) if self.max_range is not None else min(scans.max_range, self.usable_range)
 
 
 @dataclass

@@ -32,10 +32,10 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 from tqdm import tqdm
 
-from ..errors import UserError
-from ..scans import LaserScans
-from ..se2 import se2_between, se2_compose
-from .estimate import PoseEstimationConfig
+from ..core.errors import UserError
+from ..core.scans import LaserScans
+from ..core.se2 import se2_between, se2_compose
+from .config import PoseEstimationConfig
 from .icp2d import scan_points_2d
 from .loop_closure import LoopClosure
 from .odometry import PlanarOdometry

@@ -31,7 +31,7 @@ from typing import Any, Callable, ClassVar, Optional
 
 import numpy as np
 
-from ..errors import UserError
+from ..core.errors import UserError
 
 Callback = Optional[Callable[[int, float, float], Optional[bool]]]
 

@@ -32,12 +32,22 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from ..errors import UserError
-from ..factors import (edge_signature, first_occupied, graph_args, has_tables, labelled_energy, labels_energy,
-                       max_ray_length, ray_energies, ray_min_marginals, ray_sum_messages, warm_edge_values)
+from ..core.errors import UserError
+from ..graph.parallel import add_ray_sums, cell_sums, ordered_sum, ray_blocks
+from ..model.factors import (
+    edge_signature,
+    first_occupied,
+    graph_args,
+    has_tables,
+    labelled_energy,
+    labels_energy,
+    max_ray_length,
+    ray_energies,
+    ray_min_marginals,
+    ray_sum_messages,
+    warm_edge_values,
+)
 from .base import Callback, Options, Result, Stop, Tracer, option
-from ..parallel import add_ray_sums, cell_sums, ordered_sum, ray_blocks
-
 
 # A factor whose messages still move by more than this share of their size is still settling: an incremental
 # solve's state marks it ("unsettled_rays"), for the next one to update again. After a cold BP-max solve that

@@ -30,7 +30,7 @@ in the same CPU time with either step rule.
 The best primal energy and the best bound are kept; the solver stops when no cell is
 disagreeing (the agreed labelling is then optimal) or the relative gap is below the stop rule's gap_tol.
 
-One iteration is one pass over the rays and one over the edges (slam_ogm.parallel): the first
+One iteration is one pass over the rays and one over the edges (slam_ogm.graph.parallel): the first
 applies the previous step to a ray's multipliers, solves its slave and keeps its labels (and
 min-marginals, float32); the second adds them up per cell, in edge order, for the next step.
 The rays' pass also measures the energy of the previous primal labelling (its cells are read
@@ -46,9 +46,18 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from ..factors import (edge_signature, first_occupied, graph_args, labels_energy, max_ray_length, ray_energies,
-                       ray_slave_min, ray_slave_min_marginals, warm_edge_values)
-from ..parallel import cell_tally, ordered_sum, ray_blocks
+from ..graph.parallel import cell_tally, ordered_sum, ray_blocks
+from ..model.factors import (
+    edge_signature,
+    first_occupied,
+    graph_args,
+    labels_energy,
+    max_ray_length,
+    ray_energies,
+    ray_slave_min,
+    ray_slave_min_marginals,
+    warm_edge_values,
+)
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 STEPS = ("constant", "diminishing", "polyak")
@@ -181,7 +190,8 @@ def _bp_warm_start(graph, model, sweeps: int, tracer: Tracer, labels: np.ndarray
     aimed at a far-off first primal overshoots. (BP-max's messages as DD multipliers, lambda_fi =
     mean_g m_gi - m_fi, were tried: first-hit slaves exploit them, the bound fell to -5e6.)
     """
-    from .bp import BPOptions, solve as bp_solve
+    from .bp import BPOptions
+    from .bp import solve as bp_solve
 
     left = tracer.max_seconds - tracer.elapsed()
     warm = bp_solve(graph, model, BPOptions(semiring="max"),

@@ -15,9 +15,9 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from ..errors import UserError
-from ..factors import energy
-from ..parallel import cell_part
+from ..core.errors import UserError
+from ..graph.parallel import cell_part
+from ..model.factors import energy
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 _P = dict(low=0.0, high=1.0, low_open=True, high_open=True)

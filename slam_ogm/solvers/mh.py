@@ -49,9 +49,9 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..errors import UserError
-from ..factors import energy, first_hit_energy, graph_args, theta_first_hit
-from ..models import P_KIND, PCSM
+from ..core.errors import UserError
+from ..model.factors import energy, first_hit_energy, graph_args, theta_first_hit
+from ..model.sensor import P_KIND, PCSM
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 LABEL_SOURCES = ("marginals", "sample", "best")

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, fields
 from types import MappingProxyType
 from typing import Callable, Mapping
 
-from ..errors import UserError
+from ..core.errors import UserError
 from . import bp, dd, ism, mh, srmp
 from .base import Callback, Options, Result, Stop, require_bound_for_gap
 

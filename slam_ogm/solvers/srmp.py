@@ -93,8 +93,14 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..factors import (edge_signature, first_hit_energy_called, graph_args, max_ray_length, ray_energies,
-                       warm_edge_values)
+from ..model.factors import (
+    edge_signature,
+    first_hit_energy_called,
+    graph_args,
+    max_ray_length,
+    ray_energies,
+    warm_edge_values,
+)
 from .base import Callback, Options, Result, Stop, Tracer, option
 from .rayblocks import Workers, plan_blocks
 

@@ -46,7 +46,7 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
         return 0.0
     import numpy as np
 
-    from ..factors import graph_args
+    from ..model.factors import graph_args
 
     tiny = _tiny_graph()
     start = time.process_time()
@@ -76,7 +76,7 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
 
 
 def _tiny_graph():
-    from ..tinygraph import graph_from_rays
+    from ..graph.tinygraph import graph_from_rays
 
     return graph_from_rays([[0, 1, 2], [3, 1, 4], [4, 5, 6, 7]], 8, hit=[True, False, True],
                            max_range=8.0)  # a sensor reaching past every ray, for models that need one
@@ -88,10 +88,10 @@ def _compile_map_tail() -> None:
     the serial one)."""
     import numpy as np
 
-    from ..factors import fill_shadows
-    from ..grid import GridSpec
-    from ..raytrace import trace_rays
-    from ..scans import LaserScans
+    from ..core.grid import GridSpec
+    from ..core.scans import LaserScans
+    from ..graph.raytrace import trace_rays
+    from ..model.factors import fill_shadows
 
     fill_shadows(_tiny_graph(), np.zeros(8, dtype=np.uint8))  # after the calibration's first solve
     scans = LaserScans(poses=np.array([[1.0, 1.0, 0.0]]), ranges=np.array([[0.5, 3.0]], dtype=np.float32),

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from slam_ogm.datasets.carmen_writer import write_carmen
-from slam_ogm.datasets.simulated import LaserConfig, simulate
-from slam_ogm.scans import LaserScans
+from slam_ogm.core.scans import LaserScans
+from slam_ogm.io.carmen.writer import write_carmen
+from slam_ogm.sim.simulator import LaserConfig, simulate
 
 # name: (cluster values, their weights, simulated sensor reach in m)
 PATTERNS = {

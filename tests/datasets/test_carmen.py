@@ -10,13 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.scans import LaserScans
+from slam_ogm.io.carmen.reader import CarmenLog, find_no_return_value, read_carmen
+from slam_ogm.io.carmen.writer import write_carmen
 from tests.data import require_data
-
-from slam_ogm.datasets.carmen import CarmenLog, find_no_return_value, read_carmen
-from slam_ogm.datasets.carmen_writer import write_carmen
-from slam_ogm.errors import UserError
-from slam_ogm.scans import LaserScans
-
 
 
 def random_scans(seed: int = 0, n_scans: int = 25, n_beams: int = 181, *, truth: bool = True,

@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from slam_ogm.io.carmen.reader import find_no_return_cluster, read_carmen
 from tests.datasets.no_return_logs import PATTERNS, pattern_log, pattern_scans, write_pattern_log
-
-from slam_ogm.datasets.carmen import find_no_return_cluster, read_carmen
 
 
 @pytest.mark.parametrize("name", sorted(PATTERNS))
@@ -67,7 +66,7 @@ def test_a_real_wall_at_the_top_of_the_range_is_not_a_no_return():
 
 
 def test_wall_log_maps_every_reading_as_a_hit(tmp_path):
-    from slam_ogm.scans import LaserScans
+    from slam_ogm.core.scans import LaserScans
 
     ranges = wall_ranges()
     scans = LaserScans(poses=np.zeros((len(ranges), 3)), ranges=ranges, angles=np.linspace(-np.pi / 2, np.pi / 2, 181),
@@ -91,12 +90,12 @@ def test_cluster_detection_needs_separation_not_rarity():
 
 
 def test_every_reading_a_no_return(tmp_path):
-    from slam_ogm.tools.cli import main
+    from slam_ogm.app.cli import main
 
     scans, _ = pattern_scans((81.91,), (1.0,), 8.0, seconds=2.0)
     everything = scans.ranges.copy()
     everything[:] = 81.91
-    from slam_ogm.scans import LaserScans
+    from slam_ogm.core.scans import LaserScans
 
     path = write_pattern_log(tmp_path / "none.log", LaserScans(poses=scans.poses, ranges=everything,
                                                                  angles=scans.angles, max_range=1000.0,
@@ -108,7 +107,7 @@ def test_every_reading_a_no_return(tmp_path):
 
 
 def test_max_range_below_every_reading_is_one_line(tmp_path, capsys):
-    from slam_ogm.tools.cli import main
+    from slam_ogm.app.cli import main
 
     path, _ = pattern_log(tmp_path / "a.log", "sick-mm-32.76")
     assert main(["map", str(path), "--poses", "log", "--max-range", "0.01", "--out", str(tmp_path / "m")]) == 2
@@ -119,8 +118,8 @@ def test_max_range_below_every_reading_is_one_line(tmp_path, capsys):
 @pytest.mark.parametrize("name", sorted(PATTERNS))
 def test_pattern_logs_map_with_no_flags(tmp_path, name, capsys):
     """`map LOG --poses log` sizes the grid to the 16 m cave, not to the no-return values."""
-    from slam_ogm.mapio import grid_from_yaml
-    from slam_ogm.tools.cli import main
+    from slam_ogm.app.cli import main
+    from slam_ogm.maps.files import grid_from_yaml
 
     path, _ = pattern_log(tmp_path / f"{name}.log", name)
     assert main(["map", str(path), "--poses", "log", "--out", str(tmp_path / "m")]) == 0

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from slam_ogm.datasets.rosbag import read_bag
-from slam_ogm.datasets.rosbag_writer import write_bag
-from slam_ogm.datasets.simulated import simulate
-from slam_ogm.errors import UserError
+from slam_ogm.core.errors import UserError
+from slam_ogm.io.ros.reader import read_bag
+from slam_ogm.io.ros.writer import write_bag
+from slam_ogm.sim.simulator import simulate
 
 NS = 1_000_000_000
 
@@ -265,7 +265,7 @@ def test_garbage_bags_are_one_line_errors(sim, tmp_path):
 
 
 def test_cdr_fast_path_reads_what_rosbags_decodes(tmp_path, monkeypatch):
-    import slam_ogm.datasets.cdr as cdr
+    import slam_ogm.io.ros.cdr as cdr
 
     msgs = [tf_static("base_link", "laser_frame_long_name", 0.2, 0.1, 0.3), odom(0, 0.5, 0.25, 0.1, child="bf"),
             odom(NS, 1.0, 0.0, -0.2, child="bf"), pose_stamped(0, 5.0, 5.0, 0.7), pose_stamped(NS, 7.0, 5.0, 0.9),
@@ -289,8 +289,8 @@ def test_cdr_fast_path_reads_what_rosbags_decodes(tmp_path, monkeypatch):
 
 
 def test_written_stamps_always_increase():
-    from slam_ogm.datasets.rosbag_writer import scan_stamps_ns
-    from slam_ogm.scans import LaserScans
+    from slam_ogm.core.scans import LaserScans
+    from slam_ogm.io.ros.writer import scan_stamps_ns
 
     def stamps(t):
         s = LaserScans(poses=np.zeros((len(t), 3)), ranges=np.ones((len(t), 1)), angles=[0.0], max_range=5.0,

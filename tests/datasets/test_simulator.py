@@ -6,17 +6,22 @@ import math
 
 import numpy as np
 import pytest
-
-from tests.data import require_data
 from PIL import Image
 
-from slam_ogm.datasets.simulated import (LaserConfig, OdometryNoise, WanderConfig, cast_scans, simulate,
-                                         simulate_odometry, simulate_scan, wander)
-from slam_ogm.datasets.worlds import World, label_regions, load_world, stage_world_path
-from slam_ogm.errors import UserError
-from slam_ogm.grid import GridSpec
-
-
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.sim.simulator import (
+    LaserConfig,
+    OdometryNoise,
+    WanderConfig,
+    cast_scans,
+    simulate,
+    simulate_odometry,
+    simulate_scan,
+    wander,
+)
+from slam_ogm.sim.worlds import World, label_regions, load_world, stage_world_path
+from tests.data import require_data
 
 # ----------------------------------------------------------------------------------------------
 # helpers
@@ -155,7 +160,7 @@ def test_range_noise_statistics_and_clipping():
     laser = LaserConfig(n_beams=181, max_range=8.0, noise_sigma=sigma)
     pose = np.array([5.0, 4.0, 0.2])
     clean = cast_scans(world, np.tile(pose, (200, 1)), LaserConfig(n_beams=181, max_range=8.0))
-    from slam_ogm.datasets.simulated import finish_ranges
+    from slam_ogm.sim.simulator import finish_ranges
     noisy = finish_ranges(clean, laser, np.random.default_rng(3)).astype(np.float64)
     hit = clean < laser.max_range
     res = (noisy - clean)[hit]
@@ -353,7 +358,7 @@ def test_stage_cave_loads_with_stage_size():
 
 
 def test_multiplicative_noise_scales_every_reading_and_no_returns_as_stage_does():
-    from slam_ogm.datasets.simulated import finish_ranges
+    from slam_ogm.sim.simulator import finish_ranges
     frac = 0.05
     clean = np.tile(np.array([1.0, 4.0, 8.0]), (4000, 1))  # two hits and a no-return at max range 8
     out = finish_ranges(clean, LaserConfig(max_range=8.0, noise_frac=frac), np.random.default_rng(1))
@@ -365,7 +370,7 @@ def test_multiplicative_noise_scales_every_reading_and_no_returns_as_stage_does(
 
 
 def test_additive_and_multiplicative_noise_add_up_to_sigma0_plus_sigma1_r():
-    from slam_ogm.datasets.simulated import finish_ranges
+    from slam_ogm.sim.simulator import finish_ranges
     clean = np.tile(np.array([1.0, 5.0]), (4000, 1))
     out = finish_ranges(clean, LaserConfig(max_range=8.0, noise_sigma=0.03, noise_frac=0.02), np.random.default_rng(2))
     assert (out - clean).std(axis=0) == pytest.approx([0.03 + 0.02, 0.03 + 0.1], rel=0.06)

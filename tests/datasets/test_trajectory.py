@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_ogm.datasets.trajectory import read_trajectory, write_trajectory
-from slam_ogm.errors import UserError
+from slam_ogm.core.errors import UserError
+from slam_ogm.io.trajectory import read_trajectory, write_trajectory
 
 
 def wrap(angle: np.ndarray) -> np.ndarray:
@@ -96,6 +96,6 @@ def test_bad_writes_raise_user_error_and_keep_the_old_file(tmp_path):
             write_trajectory(path, **kwargs)
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]
-    # like every writer of the project (slam_ogm.atomic), a missing folder is made
+    # like every writer of the project (slam_ogm.io.atomic), a missing folder is made
     write_trajectory(tmp_path / "new" / "a.txt", np.ones((3, 3)))
     assert (tmp_path / "new" / "a.txt").exists()

@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import L, X
 
-from slam_ogm.config import MappingConfig
-from slam_ogm.datasets.simulated import simulate
-from slam_ogm.errors import UserError
-from slam_ogm.mapio import load_map_npz
-from slam_ogm.online import OnlineMapper
-from slam_ogm.pipeline import run_solver
-from slam_ogm.raytrace import RayGraph, dist_scale_for, trace_rays
-from slam_ogm.se2 import se2_between, se2_compose
-from slam_ogm.factors import edge_signature, energy, fill_shadows
-from slam_ogm.tinygraph import graph_from_rays
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.se2 import se2_between, se2_compose
+from slam_ogm.graph.raytrace import RayGraph, dist_scale_for, trace_rays
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.online import OnlineMapper
+from slam_ogm.mapping.solve import run_solver
+from slam_ogm.maps.files import load_map_npz
+from slam_ogm.model.factors import edge_signature, energy, fill_shadows
+from slam_ogm.sim.simulator import simulate
 from tests.oracle import exact_minimum
 
 
@@ -63,7 +63,7 @@ def assert_same_graph(a: RayGraph, b: RayGraph) -> None:
 @pytest.mark.parametrize("shape", ["normal", "chord"])
 def test_moving_one_scan_retraces_exactly_its_rays(cave, shape):
     """Also for the beam model's chord shape, whose rays are traced past their readings."""
-    from slam_ogm.models import SensorModel, hit_shape_fields
+    from slam_ogm.model.sensor import SensorModel, hit_shape_fields
 
     keys = [X(i) for i in range(cave.n_scans)]
     m = mapper_for(cave, model=SensorModel("beam", sigma0=0.05, sigma1=0.02, **hit_shape_fields(shape)))
@@ -85,7 +85,7 @@ def test_moving_one_scan_retraces_exactly_its_rays(cave, shape):
 @pytest.mark.parametrize("shape", ["normal", "chord"])
 def test_growing_grid_keeps_rays_and_retraces_clipped_scans(cave, shape):
     """With the chord shape a ray is clipped when its overshoot, not only its reading, leaves the grid."""
-    from slam_ogm.models import SensorModel, hit_shape_fields
+    from slam_ogm.model.sensor import SensorModel, hit_shape_fields
 
     keys = [X(i) for i in range(cave.n_scans)]
     half = cave.n_scans // 2
@@ -225,7 +225,7 @@ def test_scans_between_key_frames_ride_on_their_key(cave):
 
 
 def test_transfer_carries_a_rays_values_by_distance_along_it():
-    from slam_ogm.online.splice import RayTable, match_rays, transfer_edge_values
+    from slam_ogm.graph.splice import RayTable, match_rays, transfer_edge_values
 
     # both graphs' longest edge at 4.4 m: the same fixed-point scale, as the mapper's graphs share one
     old = graph_from_rays([[0, 1, 2, 3], [4, 5]], 8, dists=[[0.5, 1.5, 2.5, 3.5], [0.5, 4.4]])
@@ -259,18 +259,18 @@ def test_a_full_update_is_the_offline_map_of_the_spliced_graph(cave):
 
 @pytest.fixture(scope="module")
 def noisy_cave():
-    from slam_ogm.datasets.simulated import LaserConfig
+    from slam_ogm.sim.simulator import LaserConfig
 
     return simulate("cave", seconds=12, seed=3, laser=LaserConfig(noise_sigma=0.03, noise_frac=0.01), progress=False)
 
 
 @pytest.mark.parametrize("shape", ["normal", "chord"])
 def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_grow(noisy_cave, shape, monkeypatch):
-    import slam_ogm.online.mapper as mapper_module
-    from slam_ogm.calibrate import calibrate
-    from slam_ogm.models import SensorModel, hit_shape_fields
-    from slam_ogm.online.mapper import CALIBRATE_GROWTH
-    from slam_ogm.pipeline import grid_for
+    import slam_ogm.mapping.online as mapper_module
+    from slam_ogm.mapping.calibrate import calibrate
+    from slam_ogm.mapping.online import CALIBRATE_GROWTH
+    from slam_ogm.mapping.pipeline import grid_for
+    from slam_ogm.model.sensor import SensorModel, hit_shape_fields
 
     scans = noisy_cave
     start = SensorModel(kind="beam", **hit_shape_fields(shape))
@@ -317,7 +317,7 @@ def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_gro
 
 
 def test_warm_bp_updates_default_to_fewer_sweeps_and_carried_messages():
-    from slam_ogm.online.mapper import DEFAULT_UPDATE_ITERS
+    from slam_ogm.mapping.online import DEFAULT_UPDATE_ITERS
 
     assert OnlineMapper(MappingConfig(method="bp-max")).update_iters == 3
     # and carry a re-traced ray's messages by distance along it, which SRMP's duals are better without
@@ -329,7 +329,7 @@ def test_warm_bp_updates_default_to_fewer_sweeps_and_carried_messages():
 
 @pytest.mark.parametrize("local, settle", [(True, False), (True, True), (False, False)])
 def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, local, settle):
-    import slam_ogm.online.mapper as mapper_module
+    import slam_ogm.mapping.online as mapper_module
 
     seen, solved = [], []
 
@@ -362,8 +362,8 @@ def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, loc
 def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypatch, transfer):
     # the mapper keeps BP's beliefs through its splices (rays out subtracted, fresh ones added): what it hands
     # the solver must be what summing every edge gives, after moves, new scans and a grown grid
-    import slam_ogm.online.mapper as mapper_module
-    from slam_ogm.parallel import cell_sums
+    import slam_ogm.mapping.online as mapper_module
+    from slam_ogm.graph.parallel import cell_sums
 
     checked, raw = [], []
 
@@ -397,9 +397,9 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
 
 
 def test_the_ray_energy_tables_a_splice_carries_are_those_the_graph_would_fill(cave, monkeypatch):
-    import slam_ogm.factors as factors
-    from slam_ogm.factors import graph_args
-    from slam_ogm.models import SensorModel
+    import slam_ogm.model.factors as factors
+    from slam_ogm.model.factors import graph_args
+    from slam_ogm.model.sensor import SensorModel
 
     monkeypatch.setattr(factors, "TABLE_MIN_EDGES", 0)  # tables on this small map too
     fills = []
@@ -464,10 +464,10 @@ def test_the_workspace_changes_no_map_and_a_closure_within_its_reserve_asks_for_
 def test_a_mapper_with_no_config_maps_as_run_online_does(cave, monkeypatch, tmp_path):
     """OnlineMapper() is `slam-ogm run --online`'s mapper: its config (the default method with the beam model,
     5 cm, 30 s), fitted to the scans; a given config's model is used as given unless calibrate is asked for."""
-    from slam_ogm.models import SensorModel
-    from slam_ogm.online.mapper import online_config
+    from slam_ogm.app import online_run
+    from slam_ogm.mapping.online import online_config
+    from slam_ogm.model.sensor import SensorModel
     from slam_ogm.solvers import DEFAULT_METHOD
-    from slam_ogm.tools import online_run
 
     class Built(Exception):
         pass

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam_ogm.grid import GridSpec
-from slam_ogm.online.splice import RayTable, grid_offset, shift_cell_values, shift_cells, splice
-from slam_ogm.raytrace import RayGraph
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.graph.raytrace import RayGraph
+from slam_ogm.graph.splice import RayTable, grid_offset, shift_cell_values, shift_cells, splice
 
 GRID = GridSpec(origin=(0.0, 0.0), resolution=1.0, shape=(10, 10))
 
@@ -61,7 +61,7 @@ def test_splices_in_a_row_rewrite_only_what_follows_the_first_change_in_their_bu
     must hold what a splice from scratch holds, reuse its buffers while they have room (so the rays before
     the first change were not moved), sign its cells without reading them all, and find the rays
     through a cell from the last graph's transpose and a sort of its own new edges."""
-    from slam_ogm.factors import edge_signature
+    from slam_ogm.model.factors import edge_signature
 
     rng = np.random.default_rng(1)
     n_beams = 3
@@ -112,7 +112,7 @@ def test_cells_and_cell_values_move_by_the_grid_offset():
 
 
 def test_runs_moved_within_one_buffer_land_as_copied_from_the_original():
-    from slam_ogm.online.splice import _move_runs
+    from slam_ogm.graph.splice import _move_runs
 
     rng = np.random.default_rng(2)
     for _ in range(200):

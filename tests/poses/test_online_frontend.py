@@ -7,13 +7,12 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from tests.data import require_data
-
-from slam_ogm.datasets.simulated import simulate
-from slam_ogm.errors import UserError
+from slam_ogm.core.errors import UserError
 from slam_ogm.poses import PoseEstimationConfig, ate_rmse, estimate_poses
 from slam_ogm.poses.estimate import blind_log
 from slam_ogm.poses.online_frontend import OnlineFrontEnd, front_end_for, online_key_scans
+from slam_ogm.sim.simulator import simulate
+from tests.data import require_data
 
 
 def online_and_batch(scans):
@@ -71,7 +70,7 @@ def test_a_closure_moves_earlier_poses_in_the_estimate(cave):
 
 def test_key_frame_log_online_matches_batch():
     path = require_data("radish", "intel-corrected.log.gz")
-    from slam_ogm.datasets.carmen import read_carmen
+    from slam_ogm.io.carmen.reader import read_carmen
     blind, reference, batch, fe, steps = online_and_batch(read_carmen(path, progress=False).scans.subset(slice(0, 300)))
     # Measured (first 300 scans): odometry 3.25 m, batch 0.0433 m, online 0.0435 m.
     assert ate_rmse(fe.finish(), reference) <= 1.2 * ate_rmse(batch.poses, reference)

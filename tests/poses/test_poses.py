@@ -8,17 +8,26 @@ import gtsam
 import numpy as np
 import pytest
 
-from tests.data import require_data
-
-from slam_ogm.datasets.simulated import simulate
-from slam_ogm.errors import UserError
-from slam_ogm.poses import (OdometryConfig, PoseEstimationConfig, PoseGraphConfig, align_se2, array_to_values,
-                            ate_rmse, estimate_poses, evaluate_on_log, poses_from_values, rpe, values_to_array)
-from slam_ogm.poses.metrics import apply_se2
-from slam_ogm.se2 import integrate_motions, relative_motions, se2_between, se2_compose
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.scans import LaserScans
+from slam_ogm.core.se2 import integrate_motions, relative_motions, se2_between, se2_compose
+from slam_ogm.poses import (
+    OdometryConfig,
+    PoseEstimationConfig,
+    PoseGraphConfig,
+    align_se2,
+    array_to_values,
+    ate_rmse,
+    estimate_poses,
+    evaluate_on_log,
+    poses_from_values,
+    rpe,
+    values_to_array,
+)
 from slam_ogm.poses.icp2d import build_grid, icp_2d, translation_information, translation_observability
-from slam_ogm.scans import LaserScans
-
+from slam_ogm.poses.metrics import apply_se2
+from slam_ogm.sim.simulator import simulate
+from tests.data import require_data
 
 
 def room_points(spacing: float = 0.05) -> np.ndarray:
@@ -205,7 +214,7 @@ def test_estimate_ignores_logged_poses_and_survives_empty_scans(cave_run):
 
 def test_key_frame_log_with_noisy_odometry():
     path = require_data("radish", "intel-corrected.log.gz")
-    from slam_ogm.datasets.carmen import read_carmen
+    from slam_ogm.io.carmen.reader import read_carmen
     scans = read_carmen(path, progress=False).scans.subset(slice(0, 200))
     ev = evaluate_on_log(scans, 0)
     # Measured: odometry ATE 2.78 m, laser odometry 0.057 m, pose graph 0.042 m (first 200 scans).

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_ogm.errors import UserError
-from slam_ogm.factors import edge_signature, energy
-from slam_ogm.models import SensorModel
+from slam_ogm.core.errors import UserError
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.model.factors import edge_signature, energy
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, get_method
 from slam_ogm.solvers.bp import BPOptions, solve
-from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model, tiny_chord_model
 
 # Small energies keep every labelling's probability visible, so marginals are a real test.
@@ -153,10 +153,10 @@ def test_each_trace_row_is_the_energy_of_that_sweeps_labels(schedule):
 def test_flooding_is_the_same_on_one_thread_and_on_all(semiring):
     import numba
 
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.grid import GridSpec
-    from slam_ogm.models import SensorModel
-    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.core.grid import GridSpec
+    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.model.sensor import SensorModel
+    from slam_ogm.sim.simulator import simulate
     from slam_ogm.solvers import Stop, solve
 
     scans = simulate("cave", seconds=6, seed=2, progress=False)
@@ -275,9 +275,9 @@ def test_active_rays_of_the_wrong_length_are_one_line():
 @pytest.fixture(scope="module")
 def small_cave():
     """A small simulated cave's ray graph (0.2 m cells) and the rays of its last two scans, as after adding them."""
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.grid import GridSpec
-    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.core.grid import GridSpec
+    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.sim.simulator import simulate
 
     scans = simulate("cave", seconds=6, seed=1, progress=False)
     graph = trace_rays(scans, GridSpec.from_scans(scans, 0.2))
@@ -307,7 +307,7 @@ def test_the_traced_energy_of_an_incremental_solve_is_the_labels_energy_at_every
 def test_an_in_place_solve_keeps_its_given_beliefs_the_cell_sums_of_its_messages(small_cave, semiring):
     # handed over (in_place), the messages are updated where they are and the beliefs by the active rays' edges
     # alone: the same solve as one that copies the messages and sums every cell anew
-    from slam_ogm.parallel import cell_sums
+    from slam_ogm.graph.parallel import cell_sums
 
     graph, active = small_cave
     model = tiny_beam_model()

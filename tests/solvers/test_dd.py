@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_ogm.errors import UserError
-from slam_ogm.factors import energy
-from slam_ogm.models import SensorModel
+from slam_ogm.core.errors import UserError
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.model.factors import energy
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, bp, get_method
 from slam_ogm.solvers.bp import BPOptions
 from slam_ogm.solvers.dd import DDOptions, solve
-from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import exact_minimum, tiny_beam_model, tiny_chord_model
 
 SOFT_PCSM = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
@@ -187,10 +187,10 @@ def test_each_trace_row_is_the_energy_of_that_iterations_primal():
 def test_dd_is_the_same_on_one_thread_and_on_all():
     import numba
 
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.grid import GridSpec
-    from slam_ogm.models import SensorModel
-    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.core.grid import GridSpec
+    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.model.sensor import SensorModel
+    from slam_ogm.sim.simulator import simulate
     from slam_ogm.solvers import Stop, solve
 
     scans = simulate("cave", seconds=6, seed=2, progress=False)

@@ -2,23 +2,22 @@
 
 from __future__ import annotations
 
+import gtsam  # noqa: E402,F401 - a dependency: a missing gtsam fails here, it does not skip
 import numpy as np
 import pytest
 
-from slam_ogm.factors import energy
-from slam_ogm.gtsam_discrete import discrete_map as gtsam_map
-from slam_ogm.gtsam_discrete import discrete_marginals as gtsam_marginals
-from slam_ogm.gtsam_discrete import first_hit_table, ray_bits, ray_graph_to_gtsam
-from slam_ogm.models import SensorModel
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.model.factors import energy
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, bp, dd, srmp
 from slam_ogm.solvers.bp import BPOptions
 from slam_ogm.solvers.dd import DDOptions
+from slam_ogm.solvers.gtsam_discrete import discrete_map as gtsam_map
+from slam_ogm.solvers.gtsam_discrete import discrete_marginals as gtsam_marginals
+from slam_ogm.solvers.gtsam_discrete import first_hit_table, ray_bits, ray_graph_to_gtsam
 from slam_ogm.solvers.srmp import SRMPOptions
-from slam_ogm.tinygraph import graph_from_rays
 from tests.energy_oracle import ray_table
 from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model, tiny_chord_model
-
-import gtsam  # noqa: E402,F401 - a dependency: a missing gtsam fails here, it does not skip
 
 # Small energies (PCSM 1/3/5): exp(-theta) stays far from underflow, so GTSAM's products are exact enough.
 PCSM_135 = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
@@ -89,7 +88,7 @@ def test_the_packages_own_tables_are_the_oracles(make, model):
 
 
 def test_long_rays_are_refused():
-    from slam_ogm.errors import UserError
+    from slam_ogm.core.errors import UserError
 
     with pytest.raises(UserError, match="2\\^20"):
         ray_graph_to_gtsam(graph_from_rays([list(range(20))], 20), PCSM_135)

@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from slam_ogm.config import MappingConfig
-from slam_ogm.datasets.simulated import simulate
-from slam_ogm.datasets.worlds import load_world
-from slam_ogm.factors import energy
-from slam_ogm.metrics import map_metrics
-from slam_ogm.models import SensorModel
-from slam_ogm.pipeline import map_scans
+from slam_ogm.eval.map_metrics import map_metrics
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.pipeline import map_scans
+from slam_ogm.model.factors import energy
+from slam_ogm.model.sensor import SensorModel
+from slam_ogm.sim.simulator import simulate
+from slam_ogm.sim.worlds import load_world
 from slam_ogm.solvers.ism import ISMOptions, ism_logodds, solve
-from slam_ogm.tinygraph import graph_from_rays
 
 
 def test_update_rule_and_clamping():
@@ -56,7 +56,7 @@ def test_a_graph_traced_past_the_readings_gives_the_same_ism():
     """The ISM updates up to each hit ray's reading, whatever lies behind it in the graph: the same log-odds
     as on the graph whose rays end there. PCSM, which takes a ray's last cell for its reading's, refuses
     such a graph."""
-    from slam_ogm.pipeline import build_graph
+    from slam_ogm.mapping.pipeline import build_graph
 
     scans = simulate(load_world("cave"), seconds=6.0, seed=2, progress=False)
     chord = SensorModel("beam", sigma0=0.05, sigma1=0.02, z_max=8.0, hit_shape="chord", hit_scale=1.0)

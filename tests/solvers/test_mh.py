@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_ogm.errors import UserError
-from slam_ogm.factors import energy, first_hit_energy, graph_args
-from slam_ogm.grid import GridSpec
-from slam_ogm.models import SensorModel
-from slam_ogm.raytrace import trace_rays
-from slam_ogm.scans import LaserScans
+from slam_ogm.core.errors import UserError
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.core.scans import LaserScans
+from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.model.factors import energy, first_hit_energy, graph_args
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, get_method
 from slam_ogm.solvers.mh import C_RESCANS, RAY_STATE, Chain, MHOptions, _init_rays, _theta_at, solve
-from slam_ogm.tinygraph import graph_from_rays
 from tests.oracle import exact_marginals, tiny_beam_model, tiny_chord_model
 
 SOFT_PCSM = SensorModel("pcsm", e_hit_last=0.5, e_hit_free=1.5, e_other=2.0, e_miss_free=0.5)

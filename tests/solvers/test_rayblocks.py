@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from slam_ogm.graph.tinygraph import graph_from_rays
 from slam_ogm.solvers import rayblocks
-from slam_ogm.tinygraph import graph_from_rays
 
 
 @pytest.fixture(scope="module")
 def cave_graph():
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.grid import GridSpec
-    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.core.grid import GridSpec
+    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.sim.simulator import simulate
 
     scans = simulate("cave", seconds=6, seed=2, progress=False)
     return trace_rays(scans, GridSpec.from_scans(scans, 0.05))

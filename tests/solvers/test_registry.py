@@ -9,13 +9,13 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from slam_ogm.config import MappingConfig
-from slam_ogm.errors import UserError
-from slam_ogm.models import SensorModel
-from slam_ogm.pipeline import run_solver
+from slam_ogm.core.errors import UserError
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.solve import run_solver
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import METHODS, Stop, bounded_methods, get_method, solve
 from slam_ogm.solvers.base import Options, Tracer, option
-from slam_ogm.tinygraph import graph_from_rays
 
 SOFT_PCSM = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
 

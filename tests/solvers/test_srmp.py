@@ -6,14 +6,13 @@ import numpy as np
 import pytest
 from numba import njit
 
-from slam_ogm import factors
-from slam_ogm.errors import UserError
-from slam_ogm.factors import energy, graph_args, ray_energies
-from slam_ogm.models import SensorModel
+from slam_ogm.core.errors import UserError
+from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.model import factors
+from slam_ogm.model.factors import energy, graph_args, ray_energies
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, get_method, srmp
 from slam_ogm.solvers.srmp import SRMPOptions
-from slam_ogm.tinygraph import graph_from_rays
-
 from tests.oracle import all_labellings, exact_minimum, tiny_beam_model, tiny_chord_model
 
 MODELS = {"pcsm": SensorModel("pcsm"), "gsm": SensorModel("gsm", sigma=0.7, gsm_free_energy=6.0),
@@ -318,9 +317,9 @@ def test_icm_screen_matches_brute_force_flips():
 def test_threads_give_the_same_run_and_a_valid_bound():
     """The blocks of a phase touch disjoint cells: 1 and 2 workers give the same run, bit for bit,
     and the bound carried through the sweep is D(r) recomputed from r alone."""
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.grid import GridSpec
-    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.core.grid import GridSpec
+    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.sim.simulator import simulate
 
     scans = simulate("cave", seconds=6, seed=2, progress=False)
     graph = trace_rays(scans, GridSpec.from_scans(scans, 0.1))
@@ -345,9 +344,9 @@ def test_sweeps_without_a_decoding_skip_the_beliefs_and_change_nothing(monkeypat
     """Only a sweep followed by a decoding computes the beliefs. The run is the same, bit for bit,
     as one that computes them on every sweep; a time budget that ends on a sweep not due a
     decoding still decodes it (from beliefs recomputed from r), as an iteration limit there does."""
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.grid import GridSpec
-    from slam_ogm.raytrace import trace_rays
+    from slam_ogm.core.grid import GridSpec
+    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.sim.simulator import simulate
     from slam_ogm.solvers.base import Tracer
 
     scans = simulate("cave", seconds=6, seed=2, progress=False)  # tiny graphs decode the same from u alone

@@ -7,10 +7,10 @@ import subprocess
 import sys
 import time
 
-from slam_ogm.config import MappingConfig
-from slam_ogm.models import SensorModel
+from slam_ogm.app.maprun import solver_jobs
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import warmup
-from slam_ogm.tools.maprun import solver_jobs
 
 # Scripts run in a fresh process with an empty numba cache, which list the kernels that process compiled
 # itself (`compiled`) from where they call `listen()`.
@@ -35,7 +35,7 @@ def listen():
 
 _RUN = _LISTEN + """
 listen()
-from slam_ogm.models import SensorModel
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import warmup
 
 model = SensorModel()
@@ -98,7 +98,7 @@ def test_the_commands_compile_ahead_what_they_solve(monkeypatch, tmp_path):
     """`map` enters `compiling_ahead` with its solver's jobs (a fresh install's first map; here recorded)."""
     from contextlib import contextmanager
 
-    from slam_ogm.tools.cli import main
+    from slam_ogm.app.cli import main
 
     seen = []
 
@@ -133,11 +133,11 @@ def test_a_map_compiles_ahead_what_it_needs_first():
 
 _SOLVE_AFTER_WARMUP = _LISTEN + """
 import numpy as np
-from slam_ogm.factors import tables_pay
-from slam_ogm.grid import GridSpec
-from slam_ogm.models import SensorModel
-from slam_ogm.raytrace import trace_rays
-from slam_ogm.scans import LaserScans
+from slam_ogm.model.factors import tables_pay
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.model.sensor import SensorModel
+from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.core.scans import LaserScans
 from slam_ogm.solvers import solve
 from slam_ogm.solvers.base import Stop
 from slam_ogm.solvers.warmup import compile_kernels

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_ogm.datasets.carmen import read_carmen
-from slam_ogm.datasets.rosbag import read_bag
-from slam_ogm.tools.cli import main
+from slam_ogm.app.cli import main
+from slam_ogm.io.carmen.reader import read_carmen
+from slam_ogm.io.ros.reader import read_bag
 from tests.data import require_data
 
 RADISH = ["intel", "aces", "csail", "freiburg-101"]
@@ -98,9 +98,9 @@ def test_convert_both_ways_and_option_errors(sim_runs, tmp_path, capsys):
 
 
 def test_run_on_a_robot_bag_with_odometry_only(tmp_path, capsys):
-    from slam_ogm.datasets.rosbag_writer import pose_messages, scan_messages, scan_stamps_ns
-    from slam_ogm.datasets.simulated import simulate
-    from slam_ogm.ros import ODOMETRY, BagOutput
+    from slam_ogm.io.ros.common import ODOMETRY, BagOutput
+    from slam_ogm.io.ros.writer import pose_messages, scan_messages, scan_stamps_ns
+    from slam_ogm.sim.simulator import simulate
 
     scans = simulate("cave", seconds=15, seed=5, progress=False)
     stamps = scan_stamps_ns(scans)[0]

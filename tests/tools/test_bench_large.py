@@ -4,11 +4,11 @@ import json
 
 import numpy as np
 
-from slam_ogm.datasets.simulated import simulate
-from slam_ogm.grid import GridSpec
-from slam_ogm.models import SensorModel
-from slam_ogm.raytrace import trace_rays
-from slam_ogm.tools import bench_large
+from slam_ogm.app.bench import large as bench_large
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.model.sensor import SensorModel
+from slam_ogm.sim.simulator import simulate
 from tests.data import require_data
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from slam_ogm.tools.bench_models import METHODS, bench_model_cost, format_model_cost
+from slam_ogm.app.bench.models import METHODS, bench_model_cost, format_model_cost
 
 
 def test_model_cost_reports_every_solver_under_every_model():

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam_ogm.tinygraph import graph_from_rays
-from slam_ogm.tools.bench_online import f1_where_seen, seen_cells
+from slam_ogm.app.bench.online import f1_where_seen, seen_cells
+from slam_ogm.graph.tinygraph import graph_from_rays
 
 
 def test_seen_cells_stop_at_each_rays_first_occupied_cell():
@@ -23,8 +23,8 @@ def test_seen_cells_stop_at_each_rays_first_occupied_cell():
 def test_bench_online_only_replaces_only_the_online_figures(tmp_path, monkeypatch, capsys):
     import json
 
-    from slam_ogm.tools import bench_online
-    from slam_ogm.tools.cli import main
+    from slam_ogm.app.bench import online as bench_online
+    from slam_ogm.app.cli import main
 
     monkeypatch.setattr(bench_online, "bench_online", lambda **kwargs: {"cave": {"skipped": "test"}})
     path = tmp_path / "bench.json"

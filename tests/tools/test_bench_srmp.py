@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from slam_ogm.tinygraph import graph_from_rays
-from slam_ogm.tools.bench import bench_srmp
+from slam_ogm.app.bench.core import bench_srmp
+from slam_ogm.graph.tinygraph import graph_from_rays
 
 
 def test_bench_srmp_reports_every_figure():
@@ -26,7 +26,7 @@ def test_bench_srmp_reports_every_figure():
 
 
 def test_the_large_bench_table_shows_srmps_figures():
-    from slam_ogm.tools.bench_large import format_large
+    from slam_ogm.app.bench.large import format_large
 
     rays = [[i, i + 1, i + 2] for i in range(0, 40, 2)]
     out = bench_srmp(graph_from_rays(rays, 48, hit=[True] * len(rays)), repeats=1, iters=3, cold=False)

@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from slam_ogm.models import SensorModel
-from slam_ogm.tools.cli import main
+from slam_ogm.app.cli import main
+from slam_ogm.model.sensor import SensorModel
 
 
 def run(argv, capsys):
@@ -135,8 +135,8 @@ def test_hit_shape_is_checked_against_the_model(sim_log, tmp_path, capsys):
 
 
 def test_grid_that_misses_the_scans_is_an_error(sim_log, tmp_path, capsys):
-    from slam_ogm.grid import GridSpec
-    from slam_ogm.mapio import save_map
+    from slam_ogm.core.grid import GridSpec
+    from slam_ogm.maps.files import save_map
 
     far = GridSpec(origin=(500.0, 500.0), resolution=0.1, shape=(10, 10))
     save_map(tmp_path / "far", far, np.zeros(100, np.uint8), np.ones(100, bool))
@@ -164,7 +164,7 @@ def test_run_end_to_end_on_a_short_simulation(tmp_path, capsys):
     assert report["maps"]["dd_estimated"]["f1"] > 0.5
     config = json.loads((out / "config.json").read_text())
     assert config["settings"]["odometry"] == "auto" and config["mapping"]["dd"]["options"]["alpha"] == 50.0
-    from slam_ogm.maprecord import load_map_record
+    from slam_ogm.mapping.record import load_map_record
 
     record = load_map_record(out / "dd_estimated.yaml")
     assert record.config.method == "dd" and record.config.max_seconds == 1.0
@@ -181,7 +181,7 @@ def test_run_with_another_model_maps_with_it_as_given(tmp_path, capsys):
                              "--budget", "0.5", "--out", str(out)], capsys)
     assert code == 0, err
     assert "calibrated" not in stdout
-    from slam_ogm.maprecord import load_map_record
+    from slam_ogm.mapping.record import load_map_record
     from slam_ogm.solvers import DEFAULT_METHOD
 
     record = load_map_record(out / f"{DEFAULT_METHOD}_estimated.yaml")  # the default method, as for 'map'
@@ -241,7 +241,7 @@ def test_simulate_with_the_papers_laser_and_pose_noise(tmp_path, capsys):
                              "multiplicative", "--beams", "361", "--pose-noise", "0.02", "0.5", "--out", str(log)],
                             capsys)
     assert code == 0, err
-    from slam_ogm.datasets.carmen import read_carmen
+    from slam_ogm.io.carmen.reader import read_carmen
 
     scans = read_carmen(log).scans
     assert scans.ranges.shape[1] == 361

@@ -11,9 +11,8 @@ import warnings
 import numpy as np
 import pytest
 
+from slam_ogm.app.cli import main
 from tests.map_sets import python_sigint  # noqa: F401
-
-from slam_ogm.tools.cli import main
 
 BEAMS = 90
 

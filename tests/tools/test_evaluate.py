@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from slam_ogm.config import MappingConfig
-from slam_ogm.datasets.carmen_writer import write_carmen
-from slam_ogm.grid import GridSpec
-from slam_ogm.mapio import save_map
-from slam_ogm.models import SensorModel
-from slam_ogm.pipeline import build_graph
-from slam_ogm.scan_prediction import split_hold_out
-from slam_ogm.scans import LaserScans
-from slam_ogm.maprecord import map_record
+from slam_ogm.core.grid import GridSpec
+from slam_ogm.core.scans import LaserScans
+from slam_ogm.eval.scan_prediction import split_hold_out
+from slam_ogm.io.carmen.writer import write_carmen
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.pipeline import build_graph
+from slam_ogm.mapping.record import map_record
+from slam_ogm.maps.files import save_map
+from slam_ogm.model.sensor import SensorModel
 from tests.tools.test_cli import run
 
 GRID = GridSpec((0.0, 0.0), 0.1, (20, 40))

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from slam_ogm.tools.experiment import datasets, scoring
+from slam_ogm.app.experiment import datasets, scoring
 from tests.data import require_data
 
 
@@ -59,8 +59,8 @@ def test_radish_logs_hold_out_every_tenth_scan():
 
 
 def test_another_model_reaches_every_run_and_the_report_says_so():
-    from slam_ogm.models import SensorModel
-    from slam_ogm.tools.experiment import report, runs
+    from slam_ogm.app.experiment import report, runs
+    from slam_ogm.model.sensor import SensorModel
 
     gsm = SensorModel("gsm", sigma=0.1)
     assert runs.method_config("dd", budget=1.0, seed=0, model=gsm).model == gsm
@@ -71,8 +71,8 @@ def test_another_model_reaches_every_run_and_the_report_says_so():
 
 
 def test_warm_up_runs_under_the_beam_model_on_the_toy_graph():
-    from slam_ogm.models import SensorModel
-    from slam_ogm.tools.experiment import runs
+    from slam_ogm.app.experiment import runs
+    from slam_ogm.model.sensor import SensorModel
 
     assert runs.warm_up(["ism", "bp-max", "dd"], 0, SensorModel("beam")) == {}
 
@@ -91,8 +91,8 @@ def test_noisy_caves_carry_their_errors():
 
 
 def test_the_paper_options_go_with_pcsm_and_the_beam_model_gets_its_own():
-    from slam_ogm.models import SensorModel
-    from slam_ogm.tools.experiment import runs
+    from slam_ogm.app.experiment import runs
+    from slam_ogm.model.sensor import SensorModel
 
     assert runs.method_options("dd") == {"step": "constant", "alpha": runs.DD_ALPHA}
     assert runs.method_options("dd", SensorModel("beam")) == {"step": "polyak", "warm_start": "bp-max"}

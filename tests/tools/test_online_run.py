@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from slam_ogm.datasets.simulated import simulate
-from slam_ogm.datasets.trajectory import read_trajectory
-from slam_ogm.mapio import load_map_npz
-from slam_ogm.tools.cli import main
-from slam_ogm.tools.online_run import online_scan_to_map
+from slam_ogm.app.cli import main
+from slam_ogm.app.online_run import online_scan_to_map
+from slam_ogm.io.trajectory import read_trajectory
+from slam_ogm.maps.files import load_map_npz
+from slam_ogm.sim.simulator import simulate
 
 MAP_FILES = ("npz", "pgm", "png", "yaml")
 

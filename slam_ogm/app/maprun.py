@@ -1,0 +1,106 @@
+"""One map of a tool's run: progress bar -> solver -> map files -> quality figures -> figure panel.
+
+demo, run (scan_to_map) and experiment all map a ray graph with several methods and report
+each map the same way; this is that loop body, written once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.progress import SolverProgress
+from ..eval.map_metrics import quality_metrics
+from ..eval.scan_prediction import held_out_prediction
+from ..graph.raytrace import RayGraph
+from ..mapping.config import MappingConfig
+from ..mapping.record import map_record
+from ..mapping.solve import run_solver
+from ..maps.files import save_map
+from ..solvers.base import Result
+from ..viz.plots import map_image
+
+
+@dataclass
+class MapRun:
+    """A finished map: the solver's result, its table row and its figure panel image."""
+
+    label: str
+    result: Result
+    row: dict
+    image: np.ndarray
+    paths: dict | None = None
+
+
+def solve(graph: RayGraph, config: MappingConfig, label: str | None = None, *, progress: bool | None = None) -> Result:
+    """`run_solver` under a progress bar over the time budget (None: only on a terminal)."""
+    with SolverProgress(label or config.method, config.max_seconds,
+                        disable=None if progress is None else not progress) as bar:
+        return run_solver(graph, config, callback=bar.update)
+
+
+def score(result: Result, graph: RayGraph, *, truth: np.ndarray | None = None, held=None) -> dict:
+    """Energy, bound, gap and CPU seconds of a result; F1 columns against `truth` (ny, nx) and
+    held-out scan prediction on `held` (LaserScans) where given."""
+    row = {"energy": result.energy, "bound": result.bound, "gap": result.gap, "seconds": result.cpu_seconds}
+    if truth is not None:
+        row.update(quality_metrics(result.labels, truth, graph.observed, shape=graph.grid.shape))
+    if held is not None:
+        row.update(held_out_prediction(held, graph.grid, result.labels, graph.observed))
+    return row
+
+
+def map_once(graph: RayGraph, config: MappingConfig, prefix: Path | str | None, *, label: str | None = None,
+             truth: np.ndarray | None = None, held=None, extra: dict | None = None,
+             progress: bool | None = None, hold_out: int | None = None, inputs: dict | None = None) -> MapRun:
+    """Solve, save the map under `prefix` (None: do not save), score it, and draw its panel.
+    `inputs` go to the map's record beside `hold_out` (where the scans came from)."""
+    label = label or config.method
+    result = solve(graph, config, label, progress=progress)
+    paths = None
+    if prefix is not None:
+        paths = save_map(prefix, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
+                         result=result, extra=extra, record=map_record(config, graph.grid, **{"hold_out": hold_out, **(inputs or {})}))
+    row = score(result, graph, truth=truth, held=held)
+    return MapRun(label=label, result=result, row=row, paths=paths,
+                  image=map_image(result.labels, graph.observed, graph.grid.shape))
+
+
+def panel_title(run: MapRun) -> str:
+    f1 = run.row.get("f1")
+    return f"{run.label}  F1 {f1:.3f}" if f1 is not None else run.label
+
+
+def describe_model(model) -> str:
+    return ", ".join(f"{k} {v:.4g}" for k, v in model.beam_params().items())
+
+
+def run_calibration(scans, config: MappingConfig, grid, *, rounds: int = 2, progress: bool = True):
+    """`pipeline.calibrate_model` with a progress bar (after a second)."""
+    from tqdm import tqdm
+
+    from ..mapping.pipeline import calibrate_model
+
+    with tqdm(total=rounds, desc="calibrating", unit="round", leave=False, delay=1.0, disable=not progress) as bar:
+        return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, row: bar.update(1))
+
+
+def solver_jobs(config: MappingConfig, *, calibrating: bool = True) -> list[tuple]:
+    """What `solvers.warmup.compiling_ahead` compiles for a run of `config`, in the order the run needs it:
+    the calibration's solver when the run calibrates (after the ISM's first map, which the run compiles
+    itself while its log is read), then the method's. calibrating: False when the model's parameters
+    are given (--model-params)."""
+    jobs = []
+    if calibrating and calibrates(config):
+        from ..mapping.calibrate import CALIBRATION_SOLVER
+
+        jobs.append((CALIBRATION_SOLVER, config.model, None))
+    jobs.append((config.method, config.model, config.solver_options()))
+    return list({(m, model.kind): (m, model, opts) for m, model, opts in jobs}.values())
+
+
+def calibrates(config: MappingConfig) -> bool:
+    """Whether a run of `config` fits its model to the log first: a beam model for a forward-model method."""
+    return config.model.kind == "beam" and config.method != "ism"

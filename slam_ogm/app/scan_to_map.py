@@ -1,0 +1,124 @@
+"""End to end: scans in, poses estimated (kiss-icp + gtsam), forward-model and ISM maps out.
+
+Where the truth is known (a simulated run's ground-truth poses, or a Radish corrected
+log's scan-matched poses) the estimator never sees it: it gets the wheel odometry
+(simulated: drifting; corrected logs: the reference motions with seeded noise, since
+their odometry fields repeat the corrected poses) and the first pose as its anchor,
+and the truth is used only to score trajectories and maps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..core.scans import LaserScans
+from ..eval.map_metrics import format_metrics_table
+from ..io.atomic import atomic_output, ensure_dir, write_json
+from ..mapping.config import MappingConfig
+from ..mapping.pipeline import build_graph, grid_for
+from ..mapping.record import write_config_json
+from ..model.sensor import SensorModel
+from ..solvers import DEFAULT_METHOD
+from ..viz.plots import map_image, plot_map_rows
+from .maprun import calibrates, describe_model, map_once, run_calibration
+
+
+@dataclass
+class ScanToMapResult:
+    poses: np.ndarray
+    reference: np.ndarray
+    pose_report: dict
+    maps: dict
+    out: Path
+    # name -> (grid, labels, marginals or None, observed): what each map is, for writers other than save_map
+    map_arrays: dict = field(default_factory=dict)
+
+
+def scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, resolution: float = 0.05,
+                budget: float = 30.0, seed: int = 0, odometry: str = "auto", truth_world=None,
+                progress: bool = True, model: SensorModel | None = None, calibrate: bool = True) -> ScanToMapResult:
+    """Estimate the trajectory of `scans`, map with `method` and the ISM, write everything to `out`.
+
+    model: the forward sensor model (default: the beam model); a beam model is first calibrated on the
+    scans at their estimated poses (what a user without the reference has), unless calibrate is False,
+    and both maps, estimated and reference poses, use that one model."""
+    from ..io.trajectory import write_trajectory
+    from ..poses.estimate import evaluate_on_log
+
+    out = Path(out)
+    ensure_dir(out)
+    reference = scans.truth if scans.truth is not None else scans.poses
+    print(f"{scans.name}: {scans.n_scans} scans; estimating poses with kiss-icp + gtsam")
+    ev = evaluate_on_log(scans, seed, odometry=odometry, progress=progress)
+    est = ev.estimate.poses
+    print(ev.describe())
+    write_trajectory(out / "trajectory_estimated.txt", est, scans.timestamps)
+    pose_report = {"ate_rmse_odometry_m": ev.ate_odometry, "ate_rmse_laser_odometry_m": ev.ate_laser_odometry,
+                   "ate_rmse_estimate_m": ev.ate_estimate, "rpe_estimate_m": ev.rpe_estimate[0],
+                   "rpe_estimate_rad": ev.rpe_estimate[1], "loop_closures": ev.n_loop_closures,
+                   "loop_closures_rejected": ev.n_loop_rejected, "seconds": ev.timings.get("total")}
+
+    config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed, method=method,
+                           model=model if model is not None else SensorModel(kind="beam"))
+    reference_scans = scans.with_poses(reference)
+    grid = grid_for(reference_scans, config)  # one grid for every map, so they compare cell by cell
+    if calibrate and calibrates(config):
+        config.model = run_calibration(scans.with_poses(est), config, grid, progress=progress).model
+        print("calibrated the beam model on the scans at their estimated poses: " + describe_model(config.model))
+    write_config_json(out, {"command": "run", "scans": scans.name, "n_scans": scans.n_scans, "method": method,
+                            "resolution_m": resolution, "budget_seconds": budget, "seed": seed,
+                            "odometry": odometry, "truth": getattr(truth_world, "name", None)},
+                      {m: dataclasses.replace(config, method=m) for m in dict.fromkeys(("ism", method))})
+    maps: dict[str, dict] = {}
+    map_arrays: dict[str, tuple] = {}
+    panels = []
+    truth = truth_world.rasterise(grid) if truth_world is not None else None
+    if truth is not None:
+        panels.append(("ground truth", map_image(truth, np.ones(grid.n_cells, bool), grid.shape)))
+    for poses_name, poses in (("estimated", est), ("reference", reference)):
+        graph = build_graph(scans.with_poses(poses), config, grid)
+        for m in dict.fromkeys(("ism", method)):
+            config.method = m
+            name = f"{m}_{poses_name}"
+            run = map_once(graph, config, out / name, label=f"{m} ({poses_name} poses)", truth=truth,
+                           extra={"poses": poses}, progress=None if progress else False)
+            maps[name] = run.row
+            map_arrays[name] = (grid, run.result.labels, run.result.marginals, graph.observed)
+            panels.append((name, run.image))
+    plot_map_rows([("maps", panels)], [grid.extent], out / "maps.png")
+    _plot_trajectories(out / "trajectory.png", grid, maps, panels, reference, est, ev.estimate.odometry.poses)
+    report = {"poses": pose_report, "maps": maps}
+    write_json(out / "report.json", report)
+    table = format_metrics_table(maps)
+    with atomic_output(out / "report.md", "w") as fh:
+        fh.write(f"# {scans.name}: scan to map\n\n")
+        fh.write("\n".join(f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
+                           for k, v in pose_report.items() if v is not None))
+        fh.write("\n\n" + table + "\n\n![maps](maps.png)\n\n![trajectory](trajectory.png)\n")
+    print(table)
+    print(f"wrote {out}/: trajectory_estimated.txt, maps (*.pgm, *.yaml, *.png, *.npz), maps.png, trajectory.png, "
+          "report.md, report.json")
+    return ScanToMapResult(poses=est, reference=reference, pose_report=pose_report, maps=maps, out=out,
+                           map_arrays=map_arrays)
+
+
+def _plot_trajectories(path, grid, maps, panels, reference, estimate, laser_odometry):
+    import matplotlib.pyplot as plt
+
+    from ..viz.plots import save_figure
+
+    img = dict(panels).get(next((k for k in maps if k.endswith("_estimated") and not k.startswith("ism")),
+                                next(iter(maps))))
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.imshow(img, cmap="gray", vmin=0, vmax=1, origin="lower", extent=grid.extent, interpolation="nearest")
+    ax.plot(reference[:, 0], reference[:, 1], "-", color="tab:green", lw=1.0, label="reference")
+    ax.plot(laser_odometry[:, 0], laser_odometry[:, 1], ":", color="tab:orange", lw=1.0, label="laser odometry")
+    ax.plot(estimate[:, 0], estimate[:, 1], "-", color="tab:red", lw=0.8, label="pose graph estimate")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    save_figure(fig, path)

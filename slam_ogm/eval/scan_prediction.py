@@ -1,0 +1,115 @@
+"""Held-out scan prediction: how well a map predicts scans it was not built from.
+
+For logs without ground truth. Every K-th scan (the K-th, 2K-th, ...) is left out of the
+map; each of its returning beams is then marched through the map from the scan's pose to
+the first occupied cell, and the range the map predicts (the distance to the middle of the
+beam's chord in that cell, as the ray graph measures distances) is compared with the one
+measured. Unknown cells count as free: a map that saw nothing there predicts nothing there.
+A beam that meets no occupied cell before leaving the grid (or the sensor's reach) predicts
+"no return": its error is infinite, never within any tolerance.
+
+The march reuses the ray graph's traversal (`raytrace.plan_segments`, `raytrace._walk`), beam by
+beam into one scratch buffer, so no CSR of the whole held-out set is built.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ..core.errors import UserError
+from ..core.grid import GridSpec
+from ..core.scans import LaserScans
+from ..graph.raytrace import _DIST_UNITS, _walk, plan_segments
+
+WITHIN_CELLS = (1, 2)
+
+
+def held_out_index(n_scans: int, every: int) -> np.ndarray:
+    """Indices of the held-out scans: the K-th, 2K-th, ... (0-based K-1, 2K-1, ...)."""
+    check_hold_out(every, n_scans)
+    return np.arange(every - 1, n_scans, every)
+
+
+def check_hold_out(every, n_scans: int | None = None) -> None:
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 2:
+        raise UserError(f"--hold-out must be a whole number >= 2 (every K-th scan is held out), got {every}")
+    if n_scans is not None and every > n_scans:
+        raise UserError(f"--hold-out {every} holds out no scan of a log with {n_scans} scans")
+
+
+def split_hold_out(scans: LaserScans, every: int) -> tuple[LaserScans, LaserScans]:
+    """(training scans, held-out scans) of `scans` with every `every`-th scan held out."""
+    held = held_out_index(scans.n_scans, every)
+    keep = np.ones(scans.n_scans, bool)
+    keep[held] = False
+    return scans.subset(keep), scans.subset(held)
+
+
+@njit(cache=True)
+def _first_occupied_ranges(seg, counts, nx, ny, inv_scale, occupied, cells, dist, chord, out):
+    """out[f] = distance (m) to the middle of ray f's first occupied cell; inf when there is none."""
+    for f in range(seg.shape[0]):
+        out[f] = np.inf
+        n = counts[f]
+        if n == 0:
+            continue
+        _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale, 0.0, 0.0, -1, cells,
+              dist, chord, 0)
+        for j in range(n):
+            if occupied[cells[j]]:
+                out[f] = dist[j] / inv_scale
+                break
+
+
+def predicted_ranges(scans: LaserScans, grid: GridSpec, occupied: np.ndarray, *,
+                     reach: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(measured, predicted) range of every returning beam of `scans` on the map `occupied` (N,) bool.
+
+    Beams are marched up to `reach` metres (default the sensor's max range), clipped to the grid.
+    """
+    occupied = np.ascontiguousarray(occupied, dtype=np.bool_).reshape(-1)
+    if occupied.shape[0] != grid.n_cells:
+        raise ValueError(f"occupied has {occupied.shape[0]} cells, the grid {grid.n_cells}")
+    reach = float(scans.max_range if reach is None else reach)
+    returning = scans.hit
+    measured = scans.ranges[returning].astype(np.float64)
+    # Every returning beam planned as a "no return" of length `reach`: the march goes past the
+    # measured end, to wherever the map puts the first wall.
+    ranges = np.full(scans.ranges.shape, scans.max_range, dtype=np.float32)
+    seg, counts, _, _, _ = plan_segments(scans, grid, reach, ranges=ranges, valid=returning)
+    n = measured.shape[0]
+    longest = int(counts.max()) if n else 0
+    cells = np.empty(max(longest, 1), dtype=np.int32)
+    dist = np.empty(max(longest, 1), dtype=np.uint16)
+    chord = np.empty(max(longest, 1), dtype=np.uint8)  # the walk writes chords; the march needs none
+    predicted = np.empty(n, dtype=np.float64)
+    inv_scale = _DIST_UNITS / max(reach, 1e-6)
+    _first_occupied_ranges(seg, counts, grid.nx, grid.ny, inv_scale, occupied, cells, dist, chord, predicted)
+    return measured, predicted
+
+
+def prediction_scores(measured: np.ndarray, predicted: np.ndarray, resolution: float) -> dict[str, float | int]:
+    """within1 / within2: share of beams whose predicted range is within 1 / 2 cells of the measured one;
+    median_err (m) of |predicted - measured| (inf when most beams meet no wall); n_beams."""
+    err = np.abs(np.asarray(predicted, np.float64) - np.asarray(measured, np.float64))
+    n = int(err.size)
+    out: dict[str, float | int] = {}
+    for k in WITHIN_CELLS:  # 1e-9 m: an error of exactly k cells is within, whatever the round-off
+        out[f"within{k}"] = float(np.count_nonzero(err <= k * resolution + 1e-9)) / n if n else math.nan
+    out["median_err"] = float(np.median(err)) if n else math.nan
+    out["n_beams"] = n
+    out["n_no_wall"] = int(np.count_nonzero(~np.isfinite(predicted)))
+    return out
+
+
+def held_out_prediction(held: LaserScans, grid: GridSpec, labels: np.ndarray, observed: np.ndarray, *,
+                        reach: float | None = None) -> dict[str, float | int]:
+    """`prediction_scores` of the map (labels, observed; unknown = free) on the held-out scans."""
+    occupied = (np.asarray(labels).reshape(-1) == 1) & np.asarray(observed, bool).reshape(-1)
+    measured, predicted = predicted_ranges(held, grid, occupied, reach=reach)
+    if measured.size == 0:
+        raise UserError(f"{held.name or 'the held-out scans'}: no returning beam to predict")
+    return prediction_scores(measured, predicted, grid.resolution)

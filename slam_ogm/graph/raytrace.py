@@ -1,0 +1,702 @@
+"""Ray tracing: every valid beam becomes one factor over the cells it crosses.
+
+The result, `RayGraph`, is the one CSR structure every solver reads:
+
+    ray_ptr    (F+1,) int64    edges of ray f are ray_ptr[f]:ray_ptr[f+1]
+    ray_cells  (E,)   int32    flat cell index of each edge, ordered from the sensor outward;
+                               for a hit ray the last one is the cell the beam ended in
+    ray_dist   (E,)   uint16   distance from the sensor to the middle of the ray's chord in that cell,
+                               in units of `dist_scale` metres (fixed point, at most max-length/65535
+                               of error, about 1 mm for an 80 m beam)
+    ray_chord  (E,)   uint8    length of the ray's chord in that cell, in units of `chord_scale`
+                               (resolution sqrt 2 / 255: the longest chord a cell has): 11 bytes an edge
+    hit        (F,)   bool     False for no-return beams (traced to the usable range) and for
+                               beams whose reading lies outside the grid
+    ray_range  (F,)   float32  measured range (hits) or traced length (no return)
+    ray_past   (F,)   uint16   edges of a hit ray after its reading's cell (0 unless traced past it)
+    overshoot  (2,)            a hit ray is traced past its reading by overshoot[0] + overshoot[1] * range
+                               metres (a sensor model with range noise wants the cells just behind
+                               the reading in the factor: see models.SensorModel.overshoot); (0, 0):
+                               a hit ray ends in the cell of its reading
+    scan_ptr   (T+1,) int64    rays of scan t are scan_ptr[t]:scan_ptr[t+1] (rays keep scan order)
+    cell_ptr   (N+1,) int64    transpose: edges touching cell i are cell_edges[cell_ptr[i]:cell_ptr[i+1]]
+    cell_edges (E,)   int32    edge indices grouped by cell (ascending within a cell)
+
+The transpose is built on first use: the ISM and the factor-side kernels never need it.
+
+Traversal is Amanatides & Woo's exact grid walk ("A fast voxel traversal algorithm",
+Eurographics 1987). The number of cells a segment crosses is known in closed form
+(|dix| + |diy| + 1), so the CSR is sized in O(1) per ray and filled in a second pass.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from ..core.errors import UserError
+from ..core.grid import GridSpec
+from ..core.scans import LaserScans
+from ..core.workspace import Workspace, empty, zeros
+from .edgemap import EdgeMap, mark_rays_through
+from .parallel import ray_blocks
+
+# Keep clipped end points strictly inside the grid so floor() never lands on the far edge.
+_EDGE_EPS = 1e-9
+
+
+_DIST_UNITS = 65534  # one below the uint16 maximum, so rounding never wraps
+_CHORD_UNITS = 255.0
+CHORD_CELL = 180  # a chord of one cell side, in chord units (255 / sqrt 2)
+
+
+def chord_scale_for(resolution: float) -> float:
+    """Metres per unit of `ray_chord` on a grid of `resolution`: the cell's diagonal is 255 units."""
+    return float(resolution) * np.sqrt(2.0) / _CHORD_UNITS
+
+
+@dataclass
+class RayGraph:
+    grid: GridSpec
+    ray_ptr: np.ndarray
+    ray_cells: np.ndarray
+    ray_dist: np.ndarray
+    dist_scale: float
+    hit: np.ndarray
+    ray_range: np.ndarray
+    scan_ptr: np.ndarray
+    max_range: float = float("nan")  # the sensor's no-return range (what a sensor model may need)
+    ray_chord: np.ndarray | None = None  # None: every chord a whole cell (graphs built by hand)
+    ray_past: np.ndarray | None = None   # (F,) uint16 edges after the reading's (hit rays); None: none
+    overshoot: tuple[float, float] | None = None  # None: built by hand, rays end in the cell of their reading
+    _transpose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    _observed: np.ndarray | None = field(default=None, repr=False)
+    _edge_crc: int | None = field(default=None, repr=False)  # the whole graph's edge_signature CRC, once known
+    _ray_hash: np.ndarray | None = field(default=None, repr=False)  # see ray_hashes
+    # (cell_ptr, cell_edges, edge map, its source's edges): the transpose of a graph this one was spliced from,
+    # with where its edges are now (edgemap.EdgeMap), so that `rays_through` need only sort the other edges
+    _transpose_carried: tuple | None = field(default=None, repr=False)
+    _transpose_rest: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    # where the transposes are made (workspace.Workspace; None: new arrays): a graph made again and again
+    # (an online mapper's) builds them in memory it holds
+    _workspace: object | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.ray_chord is None:
+            self.ray_chord = np.full(self.ray_cells.shape[0], CHORD_CELL, dtype=np.uint8)
+        if self.ray_past is None:
+            self.ray_past = np.zeros(self.ray_ptr.shape[0] - 1, dtype=np.uint16)
+        if self.overshoot is not None:
+            self.overshoot = (float(self.overshoot[0]), float(self.overshoot[1]))
+
+    @property
+    def past_readings(self) -> bool:
+        """True when hit rays were traced past their readings (their last cell is not the reading's)."""
+        return self.overshoot is not None and max(self.overshoot) > 0
+
+    @property
+    def chord_scale(self) -> float:
+        return chord_scale_for(self.grid.resolution)
+
+    @property
+    def cell_ptr(self) -> np.ndarray:
+        return self.transpose()[0]
+
+    @property
+    def cell_edges(self) -> np.ndarray:
+        return self.transpose()[1]
+
+    def transpose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(cell_ptr, cell_edges), built once on first use."""
+        if self._transpose is None:
+            self._transpose_carried = None  # superseded, and its arrays may be the workspace buffers used here
+            cell_ptr = empty(self._workspace, "transpose:cell_ptr", self.grid.n_cells + 1, np.int64)
+            cell_edges = empty(self._workspace, "transpose:cell_edges", self.n_edges, np.int32)
+            transpose_ranges(self.ray_cells, [0], [self.n_edges], cell_ptr, cell_edges, self._workspace)
+            self._transpose = (cell_ptr, cell_edges)
+        return self._transpose
+
+    def rays_through(self, cells: np.ndarray, marks: np.ndarray) -> None:
+        """marks[f] = 1 for every ray f through one of `cells` (marks: (F,) uint8, others left alone).
+
+        From a carried transpose (see `transpose_carried_through`) while the edges it does not cover are at
+        most TAIL_SHARE of those it does: only those are sorted (once per graph), so that a graph spliced from
+        one whose transpose was built costs the edges put in since, not all of them. Else from the whole
+        transpose, built once."""
+        cells = np.ascontiguousarray(cells, dtype=np.int64)
+        carried = self._transpose_carried
+        if self._transpose is None and carried is not None:
+            cell_ptr, cell_edges, moved, n_source = carried
+            lo, hi = moved.live_ranges(n_source)
+            covered = int((hi - lo).sum())
+            if self.n_edges - covered <= TAIL_SHARE * covered:
+                mark_rays_through(cell_ptr, cell_edges, moved.starts, moved.shifts, self.ray_ptr, cells, marks)
+                if self._transpose_rest is None:  # the edges between the covered ranges
+                    starts, ends = np.append(0, hi), np.append(lo, self.n_edges)
+                    gap = ends > starts
+                    rest_ptr = empty(self._workspace, "transpose_rest:cell_ptr", self.grid.n_cells + 1, np.int64)
+                    rest_edges = empty(self._workspace, "transpose_rest:cell_edges", int((ends - starts)[gap].sum()),
+                                       np.int32)
+                    transpose_ranges(self.ray_cells, starts[gap], ends[gap], rest_ptr, rest_edges, self._workspace)
+                    self._transpose_rest = (rest_ptr, rest_edges)
+                whole = EdgeMap.identity()
+                mark_rays_through(self._transpose_rest[0], self._transpose_rest[1], whole.starts, whole.shifts,
+                                  self.ray_ptr, cells, marks)
+                return
+        whole = EdgeMap.identity()
+        cell_ptr, cell_edges = self.transpose()
+        mark_rays_through(cell_ptr, cell_edges, whole.starts, whole.shifts, self.ray_ptr, cells, marks)
+
+    def transpose_carried_through(self, moved: EdgeMap) -> tuple | None:
+        """What a graph spliced from this one, whose edges are this one's taken through `moved`, can carry of
+        this graph's transpose (the whole one, or the one it carries itself)."""
+        if self._transpose is not None:
+            return self._transpose[0], self._transpose[1], moved, self.n_edges
+        if self._transpose_carried is not None:
+            cell_ptr, cell_edges, before, n_source = self._transpose_carried
+            return cell_ptr, cell_edges, before.then(moved), n_source
+        return None
+
+    def ray_hashes(self) -> np.ndarray:
+        """(F,) uint64 hash of each ray's cell list (FNV-1a over its cells; computed once): what
+        `factors.edge_signature` is made of, so that a graph spliced from rays whose hashes are known costs
+        only its new rays' edges to sign."""
+        if self._ray_hash is None:
+            self._ray_hash = np.empty(self.n_rays, dtype=np.uint64)
+            _hash_rays(self.ray_ptr, self.ray_cells, self._ray_hash)
+        return self._ray_hash
+
+    def edge_distance(self) -> np.ndarray:
+        """(E,) float32 distance of every edge's cell from the sensor, in metres."""
+        return self.ray_dist.astype(np.float32) * np.float32(self.dist_scale)
+
+    @property
+    def n_rays(self) -> int:
+        return self.ray_ptr.shape[0] - 1
+
+    @property
+    def n_edges(self) -> int:
+        return self.ray_cells.shape[0]
+
+    @property
+    def n_cells(self) -> int:
+        return self.grid.n_cells
+
+    @property
+    def n_scans(self) -> int:
+        return self.scan_ptr.shape[0] - 1
+
+    @property
+    def observed(self) -> np.ndarray:
+        """(N,) bool: cells that at least one ray touched up to its reading (computed once): the cells a
+        ray traced past its reading reaches only there are not counted, as the map's quality is not."""
+        if self._observed is None:
+            if self.past_readings:
+                self._observed = self.observation_counts() > 0
+            elif self._transpose is not None:
+                self._observed = np.diff(self._transpose[0]) > 0
+            else:
+                self._observed = self.degree() > 0
+        return self._observed
+
+    def observation_counts(self, rays: np.ndarray | None = None, sign: int = 1,
+                           out: np.ndarray | None = None) -> np.ndarray:
+        """(N,) int32: how many edges up to their ray's reading touch each cell (`observed` is counts > 0), of
+        the rays marked in `rays` (default all), added with `sign` to `out` (default zeros): kept up to date
+        through a splice by the rays taken out and put in (`OnlineMapper`)."""
+        out = np.zeros(self.grid.n_cells, dtype=np.int32) if out is None else out
+        rays = np.ones(self.n_rays, dtype=np.bool_) if rays is None else rays
+        ends = np.where(self.hit, self.free_ends() + 1, self.ray_ptr[1:]) if self.past_readings else self.ray_ptr[1:]
+        _add_observations(self.ray_ptr, self.ray_cells, ends, rays, sign, out)
+        return out
+
+    def free_ends(self) -> np.ndarray:
+        """(F,) int64: each ray's first edge past its free space: a hit ray's reading edge (its last, unless
+        traced past the readings: then the one of the reading's cell), a no-return ray's end."""
+        ends = self.ray_ptr[1:]
+        return np.where(self.hit, ends - 1 - self.ray_past.astype(np.int64), ends)
+
+    def degree(self) -> np.ndarray:
+        """(N,) int32: how many edges touch each cell (np.bincount would take an int64 copy of the edges)."""
+        out = np.zeros(self.grid.n_cells, dtype=np.int32)
+        _count_edges(self.ray_cells, out)
+        return out
+
+    @property
+    def ray_scan(self) -> np.ndarray:
+        """(F,) scan index of every ray."""
+        return np.repeat(np.arange(self.n_scans, dtype=np.int32), np.diff(self.scan_ptr))
+
+    @property
+    def last_cells(self) -> np.ndarray:
+        """(F,) flat index of the last cell of every ray."""
+        return self.ray_cells[self.ray_ptr[1:] - 1]
+
+    def nbytes(self) -> int:
+        """Bytes of the whole structure, the transpose included (built if need be)."""
+        fixed = sum(getattr(self, k).nbytes for k in ("ray_ptr", "ray_cells", "ray_dist", "ray_chord", "hit",
+                                                      "ray_range", "ray_past", "scan_ptr"))
+        return fixed + sum(a.nbytes for a in self.transpose())
+
+    def bytes_per_edge(self) -> float:
+        return self.nbytes() / max(1, self.n_edges)
+
+
+@njit(cache=True, inline="always")
+def _clip_segment(u0, v0, u1, v1, nx, ny):
+    """Liang–Barsky clip of (u0,v0)-(u1,v1) to [0,nx]x[0,ny] in cell units.
+
+    Returns (ok, t_in, t_out) as fractions of the segment.
+    """
+    t_in = 0.0
+    t_out = 1.0
+    du = u1 - u0
+    dv = v1 - v0
+    for k in range(4):
+        if k == 0:
+            p, q = -du, u0
+        elif k == 1:
+            p, q = du, nx - u0
+        elif k == 2:
+            p, q = -dv, v0
+        else:
+            p, q = dv, ny - v0
+        if p == 0.0:
+            if q < 0.0:
+                return False, 0.0, 0.0
+        else:
+            t = q / p
+            if p < 0.0:
+                if t > t_in:
+                    t_in = t
+            else:
+                if t < t_out:
+                    t_out = t
+    return t_in <= t_out, t_in, t_out
+
+
+@njit(cache=True, inline="always")
+def _cell_of(u, n):
+    i = int(np.floor(u))
+    if i < 0:
+        return 0
+    if i >= n:
+        return n - 1
+    return i
+
+
+@njit(cache=True)
+def _plan_rays(poses, angles, ranges, valid, max_range, usable_range, over0, over1, ox, oy, res, nx, ny,
+               scan_first, seg, counts, hit, ray_range, ray_scan):
+    """First pass: clipped segment (in cell units) and cell count of every valid beam, a hit traced
+    over0 + over1 * range past its reading.
+
+    Scan t writes its rays from scan_first[t] on (the number of valid beams before it). One
+    thread: this pass costs a few per cent of the walk, and a serial kernel compiles in half
+    the time of a parallel one (the first run after an install pays for it)."""
+    T, K = ranges.shape
+    # cos and sin of heading + beam angle by the angle-addition formula: two trigonometric calls a scan
+    # and two a beam, not two a ray (they were most of this pass)
+    cos_beam = np.cos(angles)
+    sin_beam = np.sin(angles)
+    for t in range(T):
+        f = scan_first[t]
+        px = (poses[t, 0] - ox) / res
+        py = (poses[t, 1] - oy) / res
+        cos_pose = np.cos(poses[t, 2])
+        sin_pose = np.sin(poses[t, 2])
+        for k in range(K):
+            if not valid[t, k]:
+                continue
+            r = ranges[t, k]
+            is_hit = r < max_range and r <= usable_range
+            past = over0 + over1 * r if is_hit else 0.0
+            length = (r + past) if is_hit else usable_range
+            u1 = px + length * (cos_pose * cos_beam[k] - sin_pose * sin_beam[k]) / res
+            v1 = py + length * (sin_pose * cos_beam[k] + cos_pose * sin_beam[k]) / res
+            ok, t_in, t_out = _clip_segment(px, py, u1, v1, nx, ny)
+            ray_scan[f] = t
+            ray_range[f] = length - past
+            if not ok:
+                counts[f] = 0
+                hit[f] = False
+            else:
+                if t_out * length < length - past:
+                    is_hit = False  # the reading lies outside the grid: what it hit is not a cell of ours
+                su = px + t_in * (u1 - px)
+                sv = py + t_in * (v1 - py)
+                eu = px + t_out * (u1 - px)
+                ev = py + t_out * (v1 - py)
+                seg[f, 0] = su
+                seg[f, 1] = sv
+                seg[f, 2] = eu
+                seg[f, 3] = ev
+                seg[f, 4] = t_in * length
+                seg[f, 5] = (t_out - t_in) * length
+                # the reading's cell (flat index): kept whatever its chord; -1: none (no return, or outside)
+                seg[f, 6] = -1.0
+                if is_hit:
+                    at = (length - past) / length if length > 0.0 else 0.0  # a zero reading is at the sensor
+                    ru = px + at * (u1 - px)
+                    rv = py + at * (v1 - py)
+                    seg[f, 6] = _cell_of(rv, ny) * nx + _cell_of(ru, nx)
+                ix0 = _cell_of(su, nx)
+                iy0 = _cell_of(sv, ny)
+                ix1 = _cell_of(eu, nx)
+                iy1 = _cell_of(ev, ny)
+                counts[f] = abs(ix1 - ix0) + abs(iy1 - iy0) + 1
+                hit[f] = is_hit
+            f += 1
+
+
+@njit(cache=True, inline="always")
+def _walk(su, sv, eu, ev, d0, seg_len, nx, ny, inv_scale, chord_inv, min_chord, keep, cells, dist, chord, start):
+    """Amanatides–Woo walk from (su,sv) to (eu,ev) over its |dix|+|diy|+1 cells; returns how many it wrote
+    and how many of them come after the cell `keep` (0 if the walk does not meet it).
+
+    A cell whose chord (the length of the ray inside it, in cells) is below `min_chord` is
+    skipped, except the cell the ray ends in and the cell `keep` (the reading's, for a ray traced
+    past it): a ray that only clips a cell's corner says
+    next to nothing about that cell, and counting it as "free" like a ray through its
+    centre is what erases walls that grazing rays cross.
+    The step count is fixed in advance and an axis with no steps left is parked at
+    t = inf, so round-off in the crossing parameters can reorder two nearly
+    simultaneous crossings but never add, drop or overshoot a cell.
+    """
+    ix = _cell_of(su, nx)
+    iy = _cell_of(sv, ny)
+    left_x = abs(_cell_of(eu, nx) - ix)
+    left_y = abs(_cell_of(ev, ny) - iy)
+    du = eu - su
+    dv = ev - sv
+    step_x = 1 if du > 0 else -1
+    step_y = nx if dv > 0 else -nx
+    t_max_x = np.inf
+    t_delta_x = 0.0
+    if left_x > 0:
+        t_delta_x = abs(1.0 / du)
+        t_max_x = ((ix + (1 if du > 0 else 0)) - su) / du
+    t_max_y = np.inf
+    t_delta_y = 0.0
+    if left_y > 0:
+        t_delta_y = abs(1.0 / dv)
+        t_max_y = ((iy + (1 if dv > 0 else 0)) - sv) / dv
+    # distance in fixed-point units at parameter sum s = t_enter + t_exit: a + b * s (+0.5 rounds)
+    a = d0 * inv_scale + 0.5
+    b = 0.5 * seg_len * inv_scale
+    c = seg_len * chord_inv  # chord units per unit of t (+0.5 rounds)
+    # chord below min_chord cells <=> parameter interval below t_min
+    length_cells = np.sqrt(du * du + dv * dv)
+    t_min = min_chord / length_cells if length_cells > 0 else 0.0
+    cell = iy * nx + ix
+    n = left_x + left_y + 1
+    t_enter = 0.0
+    w = start
+    at_keep = -1
+    for j in range(n - 1):
+        if t_max_x < t_max_y:
+            t_exit = t_max_x
+            left_x -= 1
+            t_max_x = t_max_x + t_delta_x if left_x > 0 else np.inf
+            nxt = cell + step_x
+        else:
+            t_exit = t_max_y
+            left_y -= 1
+            t_max_y = t_max_y + t_delta_y if left_y > 0 else np.inf
+            nxt = cell + step_y
+        t_exit = min(max(t_exit, t_enter), 1.0)
+        if cell == keep:
+            at_keep = w
+        if t_exit - t_enter >= t_min or cell == keep:
+            cells[w] = cell
+            dist[w] = np.uint16(a + b * (t_enter + t_exit))
+            chord[w] = np.uint8(min(c * (t_exit - t_enter) + 0.5, _CHORD_UNITS))
+            w += 1
+        cell = nxt
+        t_enter = t_exit
+    if cell == keep:
+        at_keep = w
+    cells[w] = cell
+    dist[w] = np.uint16(a + b * (t_enter + 1.0))
+    chord[w] = np.uint8(min(c * (1.0 - t_enter) + 0.5, _CHORD_UNITS))
+    return w + 1 - start, (w - at_keep if at_keep >= 0 else 0)
+
+
+# A called function, not inlined into the two kernels below: the walk is then compiled once, not once
+# in each (a second and more of the first run after an install); a call per block costs nothing.
+@njit(cache=True, nogil=True)
+def _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept, past):
+    """Rays blocks[b]:blocks[b+1] walk one after another from their block's first slot, each writing
+    right after the cells its predecessor kept (crossings shorter than min_chord are dropped, so a
+    ray never reaches past the end of its own slot, sized for all its cells). kept[f] receives the
+    count of ray f; returns the block's."""
+    first = ray_ptr[blocks[b]]
+    w = first
+    for f in range(blocks[b], blocks[b + 1]):
+        k, past[f] = _walk(seg[f, 0], seg[f, 1], seg[f, 2], seg[f, 3], seg[f, 4], seg[f, 5], nx, ny, inv_scale,
+                           chord_inv, min_chord, np.int64(seg[f, 6]), cells, dist, chord, w)
+        kept[f] = k
+        w += k
+    return w - first
+
+
+@njit(cache=True)
+def _fill_rays(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept, past,
+               block_kept):
+    """Second pass, on one core: the blocks one after another."""
+    for b in range(blocks.shape[0] - 1):
+        block_kept[b] = _fill_block(b, blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord, cells, dist,
+                                    chord, kept, past)
+
+
+@njit(cache=True, parallel=True)
+def _fill_rays_parallel(seg, ray_ptr, blocks, nx, ny, inv_scale, chord_inv, min_chord, cells, dist, chord, kept,
+                        past, block_kept):
+    """`_fill_rays` on every core: the blocks' slots are disjoint, so the CSR is the same on any thread count."""
+    for b in prange(blocks.shape[0] - 1):  # b is unsigned here: cast, or `_fill_block` compiles twice
+        block_kept[b] = _fill_block(np.int64(b), blocks, seg, ray_ptr, nx, ny, inv_scale, chord_inv, min_chord,
+                                    cells, dist, chord, kept, past)
+
+
+def _close_gaps(ray_ptr, blocks, block_kept, kept, cells, dist, chord) -> int:
+    """Move every block's cells up to the end of the previous block's and rewrite ray_ptr to that
+    compacted layout; returns the number of edges kept. Cells only move towards the front, one block
+    after another, so it is safe in place; numpy's slice assignment is a memmove (about 10 GB/s here,
+    three times a numba loop over the three arrays; nothing moves with a single block)."""
+    starts = ray_ptr[blocks[:-1]]
+    w = 0
+    for s, k in zip(starts.tolist(), block_kept.tolist()):
+        if w != s:
+            for a in (cells, dist, chord):
+                a[w:w + k] = a[s:s + k]
+        w += k
+    np.cumsum(kept, out=ray_ptr[1:])
+    return w
+
+
+def _walk_blocks() -> int:
+    """Blocks of the parallel walk: one a thread (see trace_rays)."""
+    return numba.get_num_threads()
+
+
+# Graphs of at least this many edges are walked on every core; smaller ones take well under a
+# second on one, and skip compiling the parallel kernel (seconds, once per install).
+PARALLEL_EDGES = 20_000_000
+
+
+@njit(cache=True)
+def _add_observations(ray_ptr, ray_cells, ends, rays, sign, out):
+    for f in range(ray_ptr.shape[0] - 1):
+        if rays[f]:
+            for e in range(ray_ptr[f], ends[f]):
+                out[ray_cells[e]] += sign
+
+
+@njit(cache=True)
+def _count_edges(ray_cells, out):
+    for e in range(ray_cells.shape[0]):
+        out[ray_cells[e]] += 1
+
+
+TAIL_SHARE = 0.2  # see RayGraph.rays_through: beyond this the whole transpose is built anew
+
+
+@njit(cache=True, parallel=True)
+def _hash_rays(ray_ptr, ray_cells, out):
+    for f in prange(ray_ptr.shape[0] - 1):
+        h = np.uint64(14695981039346656037)
+        for e in range(ray_ptr[f], ray_ptr[f + 1]):
+            h = (h ^ np.uint64(np.uint32(ray_cells[e]))) * np.uint64(1099511628211)
+        out[f] = h
+
+
+@njit(cache=True, inline="always")
+def _visit_part(ray_cells, starts, offsets, lo, hi, scatter, at, cell_edges):
+    """Edges lo..hi-1 of the ranges taken one after another (offsets: where each range starts in that
+    list): at[cell] += 1 for each (count), or each written at cell_edges[at[cell]] and at[cell] += 1."""
+    i = np.searchsorted(offsets, lo, side="right") - 1
+    k = lo
+    while k < hi:
+        e0 = starts[i] + (k - offsets[i])
+        e1 = starts[i] + (min(hi, offsets[i + 1]) - offsets[i])
+        for e in range(e0, e1):
+            c = ray_cells[e]
+            if scatter:
+                cell_edges[at[c]] = e
+            at[c] += 1
+        k = offsets[i + 1]
+        i += 1
+
+
+@njit(cache=True, parallel=True)
+def _transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, at):
+    """Counting sort by cell of the edges in [starts[i], ends[i]) (the variable side of the factor graph):
+    cell c's edges, by their index in ray_cells, are cell_edges[cell_ptr[c]:cell_ptr[c + 1]], in order.
+
+    On every core: the edges are cut into n_parts = at.shape[0] runs, each counted, then written, by one
+    thread (at: (n_parts, N) scratch), run p's edges of a cell after run p-1's. The result is the one-run
+    sort's whatever n_parts."""
+    n_cells = cell_ptr.shape[0] - 1
+    n_parts = at.shape[0]
+    offsets = np.zeros(starts.shape[0] + 1, dtype=np.int64)
+    for i in range(starts.shape[0]):
+        offsets[i + 1] = offsets[i] + ends[i] - starts[i]
+    total = offsets[-1]
+    at[:] = 0
+    for p in prange(n_parts):
+        _visit_part(ray_cells, starts, offsets, total * p // n_parts, total * (p + 1) // n_parts, False, at[p],
+                    cell_edges)
+    cell_ptr[0] = 0
+    for c in range(n_cells):  # cell_ptr, and where each run's edges of the cell go
+        base = cell_ptr[c]
+        for p in range(n_parts):
+            k = at[p, c]
+            at[p, c] = base
+            base += k
+        cell_ptr[c + 1] = base
+    for p in prange(n_parts):
+        _visit_part(ray_cells, starts, offsets, total * p // n_parts, total * (p + 1) // n_parts, True, at[p],
+                    cell_edges)
+
+
+def transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, workspace: Workspace | None = None) -> None:
+    """`_transpose_ranges` on every core (cell_ptr: (N+1,) int64, cell_edges: as many as the ranges' edges),
+    in as many parts as threads while each part has at least as many edges as there are cells (its
+    scratch is a count per cell: a few edges on a big grid take one part)."""
+    n_cells = cell_ptr.shape[0] - 1
+    n_parts = max(1, min(numba.get_num_threads(), cell_edges.shape[0] // max(1, n_cells)))
+    _transpose_ranges(ray_cells, np.ascontiguousarray(starts, dtype=np.int64),
+                      np.ascontiguousarray(ends, dtype=np.int64), cell_ptr, cell_edges,
+                      empty(workspace, "transpose:at", (n_parts, n_cells), np.int32))
+
+
+def _shrunk(a: np.ndarray, n: int) -> np.ndarray:
+    """The first n entries of a, in its own memory shrunk in place where numpy can (else a copy)."""
+    try:
+        a.resize(n, refcheck=False)  # a is ours alone (made by trace_rays); a realloc keeps its data
+        return a
+    except ValueError:
+        return a[:n].copy()
+
+
+def dist_scale_for(reach: float) -> float:
+    """The `dist_scale` that holds any ray up to `reach` metres (what graphs spliced together share)."""
+    return max(float(reach), 1e-6) / _DIST_UNITS
+
+
+def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np.ndarray | None = None,
+                  valid: np.ndarray | None = None, overshoot=(0.0, 0.0),
+                  workspace: Workspace | None = None) -> tuple[np.ndarray, ...]:
+    """First pass of the traversal for the beams `valid` marks (default scans.valid), in scan order:
+    (seg (F, 7), counts (F,), hit (F,), ray_range (F,), ray_scan (F,)); `ranges` replaces the readings;
+    a hit is traced overshoot[0] + overshoot[1] * range metres past its reading. The arrays are
+    `workspace`'s (names "trace:*") when one is given."""
+    valid = scans.valid if valid is None else valid
+    ranges = scans.ranges if ranges is None else ranges
+    f_all = int(np.count_nonzero(valid))
+    seg = empty(workspace, "trace:seg", (f_all, 7), np.float64)
+    counts = empty(workspace, "trace:counts", f_all, np.int64)
+    hit = empty(workspace, "trace:hit", f_all, np.bool_)
+    ray_range = empty(workspace, "trace:ray_range", f_all, np.float32)
+    ray_scan = empty(workspace, "trace:ray_scan", f_all, np.int32)
+    ox, oy = grid.origin
+    scan_first = np.zeros(valid.shape[0], dtype=np.int64)
+    np.cumsum(np.count_nonzero(valid, axis=1)[:-1], out=scan_first[1:])
+    _plan_rays(scans.poses, scans.angles, ranges, valid, float(scans.max_range), float(reach),
+               float(overshoot[0]), float(overshoot[1]), ox, oy, grid.resolution, grid.nx, grid.ny, scan_first, seg,
+               counts, hit, ray_range, ray_scan)
+    return seg, counts, hit, ray_range, ray_scan
+
+
+# trace_rays' arrays in a workspace: per ray (name, entries a ray, dtype), and per planned edge
+_TRACE_RAY_ARRAYS = (("trace:seg", 7, np.float64), ("trace:counts", 1, np.int64), ("trace:hit", 1, np.bool_),
+                     ("trace:ray_range", 1, np.float32), ("trace:ray_scan", 1, np.int32),
+                     ("trace:ray_ptr", 1, np.int64), ("trace:kept", 1, np.int64), ("trace:past", 1, np.uint16))
+_TRACE_EDGE_ARRAYS = (("trace:cells", np.int32), ("trace:dist", np.uint16), ("trace:chord", np.uint8))
+
+
+def reserve_tracing(workspace: Workspace, n_rays: int, n_edges: int) -> None:
+    """Room in `workspace` for a `trace_rays` of n_rays rays over n_edges cells (before min_chord drops any)."""
+    for name, per_ray, dtype in _TRACE_RAY_ARRAYS:
+        workspace.reserve(name, per_ray * n_rays + 1, dtype)
+    for name, dtype in _TRACE_EDGE_ARRAYS:
+        workspace.reserve(name, n_edges, dtype)
+
+
+def reserve_transpose(workspace: Workspace, n_edges: int, n_cells: int) -> None:
+    """Room in `workspace` for the whole transpose of a graph of n_edges edges over n_cells cells, made there
+    by a graph that carries the workspace (RayGraph._workspace)."""
+    workspace.reserve("transpose:cell_edges", n_edges, np.int32)
+    workspace.reserve("transpose:cell_ptr", n_cells + 1, np.int64)
+
+
+def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None = None,
+               dist_scale: float | None = None, min_chord: float = 0.0, overshoot=(0.0, 0.0),
+               workspace: Workspace | None = None, parallel: bool | None = None) -> RayGraph:
+    """Trace every valid beam of `scans` through `grid` into the shared CSR `RayGraph`.
+
+    Hits farther than `usable_range` (default: max_range) are treated as no-return
+    beams, and no-return beams are traced as free space up to `usable_range`.
+    Beams that lie wholly outside the grid are dropped; beams leaving it are clipped.
+    dist_scale: metres per unit of `ray_dist` (default: the longest ray / 65534). Graphs
+    traced apart and spliced together (slam_ogm.mapping.online) share one, at least reach / 65534.
+    min_chord: crossings shorter than this many cells are left out, except each ray's last
+    cell (see `_walk`; MappingConfig's default is 0.5).
+    overshoot: (a, b), a hit ray is traced a + b * range metres past its reading (RayGraph.overshoot).
+    workspace: where the graph's arrays and the tracing's own are made (names "trace:*"), for a caller
+    that traces again and again (an online update) and is done with each graph before the next.
+    parallel: walk the rays on every core (the same graph either way); None: on graphs of PARALLEL_EDGES
+    or more, where it pays for its threads.
+    """
+    reach = scans.max_range if usable_range is None else float(usable_range)
+    if not (np.isfinite(reach) and reach > 0):
+        raise UserError(f"usable range must be a positive number of metres, got {usable_range}")
+    overshoot = (float(overshoot[0]), float(overshoot[1]))
+    if not (min(overshoot) >= 0 and np.isfinite(overshoot).all()):
+        raise ValueError(f"overshoot must be two finite numbers >= 0, got {overshoot}")
+    seg, counts, hit, ray_range, ray_scan = plan_segments(scans, grid, reach, overshoot=overshoot, workspace=workspace)
+    keep = counts > 0
+    if not keep.all():
+        seg, counts, hit, ray_range, ray_scan = seg[keep], counts[keep], hit[keep], ray_range[keep], ray_scan[keep]
+    ray_ptr = empty(workspace, "trace:ray_ptr", counts.shape[0] + 1, np.int64)
+    ray_ptr[0] = 0
+    np.cumsum(counts, out=ray_ptr[1:])
+    n_edges = int(ray_ptr[-1])
+    if n_edges >= 2**31 - 1:
+        raise UserError(f"{n_edges} ray-cell edges exceed the 2^31 limit of the CSR: use a coarser resolution "
+                        "or fewer scans")
+    scan_ptr = np.zeros(scans.n_scans + 1, dtype=np.int64)
+    np.cumsum(np.bincount(ray_scan, minlength=scans.n_scans), out=scan_ptr[1:])
+    longest = float(ray_range.max()) if ray_range.size else 1.0
+    longest += overshoot[0] + overshoot[1] * longest
+    if dist_scale is None:
+        dist_scale = dist_scale_for(longest)
+    elif not longest <= dist_scale * _DIST_UNITS * (1 + 1e-6):
+        raise ValueError(f"dist_scale {dist_scale} cannot hold a ray of {longest} m")
+    cells = empty(workspace, "trace:cells", n_edges, np.int32)
+    dist = empty(workspace, "trace:dist", n_edges, np.uint16)
+    chord = empty(workspace, "trace:chord", n_edges, np.uint8)
+    if parallel is None:
+        parallel = n_edges >= PARALLEL_EDGES
+    # one block a thread, of equal planned cells (prange hands each thread one): the CSR comes out the same
+    # for any blocks, and each block but the first is moved up once its crossings are dropped, so fewer
+    # blocks move less (half the edges on two threads, against all but 1/64 with the solvers' 64)
+    blocks = (ray_blocks(ray_ptr, _walk_blocks()) if parallel
+              else np.array([0, counts.shape[0]], dtype=np.int64))
+    kept_per_ray = empty(workspace, "trace:kept", counts.shape[0], np.int64)
+    past = zeros(workspace, "trace:past", counts.shape[0], np.uint16)
+    block_kept = np.empty(blocks.shape[0] - 1, dtype=np.int64)
+    (_fill_rays_parallel if parallel else _fill_rays)(seg, ray_ptr, blocks, grid.nx, grid.ny, 1.0 / dist_scale,
+                                                      1.0 / chord_scale_for(grid.resolution), float(min_chord),
+                                                      cells, dist, chord, kept_per_ray, past, block_kept)
+    kept = _close_gaps(ray_ptr, blocks, block_kept, kept_per_ray, cells, dist, chord)
+    if kept < n_edges and workspace is not None:
+        cells, dist, chord = cells[:kept], dist[:kept], chord[:kept]
+    elif kept < n_edges:  # give the dropped crossings' tail back: a shrinking realloc, no copy
+        cells, dist, chord = _shrunk(cells, kept), _shrunk(dist, kept), _shrunk(chord, kept)
+    return RayGraph(grid=grid, ray_ptr=ray_ptr, ray_cells=cells, ray_dist=dist, dist_scale=dist_scale, hit=hit,
+                    ray_range=ray_range, scan_ptr=scan_ptr, max_range=float(scans.max_range), ray_chord=chord,
+                    overshoot=overshoot, ray_past=past)

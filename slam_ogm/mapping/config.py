@@ -1,0 +1,95 @@
+"""Typed configuration of the mapping stage (the CLI's options map onto these fields)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+
+from ..core.errors import UserError
+from ..core.grid import DEFAULT_MAX_CELLS
+from ..model.sensor import SensorModel
+from ..solvers.base import Options, Stop
+
+
+@dataclass
+class MappingConfig:
+    resolution: float = 0.05            # metres per cell
+    margin: float = 1.0                 # metres of grid around the data
+    usable_range: float | None = None   # free space is traced this far; None: scans.default_usable_range()
+    max_cells: int = DEFAULT_MAX_CELLS  # refuse bigger grids
+    min_chord: float = 0.5              # skip ray-cell crossings shorter than this many cells (not the end cell)
+    method: str = "ism"
+    model: SensorModel = field(default_factory=SensorModel)
+    max_iters: int | None = None        # None: the solver's own default (Options.default_iters)
+    max_seconds: float = 60.0           # wall-clock seconds of the solve (solvers.base.Stop)
+    seed: int = 0                       # goes to the solvers that take one (mh, bp), and is recorded
+    gap_tol: float = 0.0                # methods with a bound only (dd, srmp)
+    converge_tol: float | None = None   # see solvers.base.Stop; None: the method's own default
+    converge_window: int | None = None
+    fill_shadows: bool = True           # ties of cells no ray can see go to occupied (factors.fill_shadows)
+    options: dict = field(default_factory=dict)  # the method's options that differ from its defaults
+
+    def stop(self) -> Stop:
+        """The solver's stop rule."""
+        return Stop(max_iters=self.max_iters, max_seconds=self.max_seconds, gap_tol=self.gap_tol,
+                    converge_tol=self.converge_tol, converge_window=self.converge_window)
+
+    def solver_options(self) -> Options:
+        """The method's options dataclass: defaults, those the model calls for (`model_defaults`),
+        the seed where it takes one, then `options`. What runs is what a map's record says."""
+        from ..solvers import get_method
+
+        return get_method(self.method).options({**model_defaults(self.method, self.model, self.options),
+                                                **self.options}, seed=self.seed)
+
+    def to_dict(self) -> dict:
+        """Everything, JSON-ready: the model as its fields, the options and the convergence rule resolved."""
+        d = asdict(self)
+        d["model"] = asdict(self.model)
+        options = self.solver_options()
+        d["options"] = options.to_dict()
+        d["converge_tol"], d["converge_window"] = self.stop().converge_for(options)  # what ran
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MappingConfig":
+        """Inverse of `to_dict` (unknown keys are an error, missing ones take the defaults)."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise UserError(f"mapping config: unknown field {unknown[0]!r}")
+        d = dict(d)
+        for key in ("max_seconds",):  # JSON has no inf: jsonable wrote null
+            if key in d and d[key] is None:
+                d[key] = math.inf
+        if isinstance(d.get("model"), dict):
+            d["model"] = SensorModel(**d["model"])
+        d["options"] = dict(d.get("options") or {})
+        return cls(**d)
+
+    def usable_range_for(self, scans) -> float:
+        """The usable range for `scans`: the option, else the sensor's reach in these scans
+        (LaserScans.default_usable_range: 1.25 x the range of 99.9 % of the hits, at most max_range)."""
+        return float(self.usable_range) if self.usable_range is not None else scans.default_usable_range()
+
+
+def model_defaults(method: str, model, options: dict) -> dict:
+    """Solver options that depend on the model's energy scale.
+
+    DD's constant step of 50 suits PCSM's energies (1 / 900 / 1000); the beam model's are
+    log-likelihoods a few units apart, where that step overshoots by two orders of magnitude
+    and a Polyak step (scaled by the measured gap) converges instead. Measured on the built-in
+    cave (0.05 m, 8 CPU s): beam DD F1 0.815 with step 50, 0.876 with 1.0, 0.915 with Polyak.
+    A step size the user chose (alpha) keeps the constant rule. Even the Polyak step needs tens
+    of passes to come near BP-max's map, so DD starts from BP-max's labels (warm_start, 5 sweeps;
+    Stage cave 0.05 m, 4 CPU s: F1 0.958 cold, 0.971 warm, the ISM 0.942). BP-sum starts from 5
+    max-product sweeps (`BPOptions.warm_sweeps`: from uniform messages it cannot see the walls).
+    """
+    if model.kind != "beam":
+        return {}
+    if method == "bp-sum":
+        return {} if "warm_sweeps" in options else {"warm_sweeps": 5}
+    if method != "dd":
+        return {}
+    defaults = {} if {"step", "alpha"} & set(options) else {"step": "polyak"}
+    return defaults if "warm_start" in options else {**defaults, "warm_start": "bp-max"}

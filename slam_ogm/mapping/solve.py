@@ -1,0 +1,43 @@
+"""One method of a `MappingConfig` run on a traced ray graph: the step the pipeline, calibration and
+the online mapper share."""
+
+from __future__ import annotations
+
+import logging
+
+from ..core.errors import UserError
+from ..core.scans import LaserScans
+from ..graph.raytrace import RayGraph
+from ..model.factors import fill_shadows
+from ..solvers import get_method
+from ..solvers.base import Result
+from ..solvers.warmup import compile_kernels
+from .config import MappingConfig
+
+log = logging.getLogger(__name__)
+
+
+def check_crosses(graph: RayGraph, scans: LaserScans) -> None:
+    """A graph with no ray is a grid that misses the scans: say so."""
+    if graph.n_rays == 0:
+        grid = graph.grid
+        raise UserError(f"no beam of {scans.name or 'the scans'} crosses the grid (origin {grid.origin}, "
+                        f"{grid.nx} x {grid.ny} cells of {grid.resolution} m): is it the right grid?")
+
+
+def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, init_state: dict | None = None) -> Result:
+    """Run `config.method` on `graph` with its options and stop rule; an option the method lacks is a UserError.
+
+    The labels of a forward-model method get their ties of unseen cells settled (`fill_shadows`,
+    energy-neutral) unless config.fill_shadows is False.
+    """
+    method = get_method(config.method)
+    options = config.solver_options()
+    # outside the solver's CPU budget; a warm start may be an online update's, of some rays only
+    compiled = compile_kernels(config.method, config.model, options, local=init_state is not None)
+    if compiled > 0.05:
+        log.info("%s: %.2f CPU s compiling or loading its kernels", config.method, compiled)
+    result = method.solve(graph, config.model, options, config.stop(), callback=callback, init_state=init_state)
+    if config.fill_shadows and config.method != "ism":
+        result.labels = fill_shadows(graph, result.labels)  # energy-neutral: Result.energy still holds
+    return result

@@ -1,0 +1,1 @@
+"""Figures (matplotlib, no screen needed)."""
