@@ -10,7 +10,7 @@ def _numba_cache_dir() -> str:
     """Where numba caches this package's compiled kernels: one folder per version of its sources.
 
     numba keys a cached kernel by its own file's time stamp only, so a kernel that inlines a
-    function from another module (every solver inlines factors.py) would keep running the old
+    function from another module (every solver inlines model/factors.py) would keep running the old
     code after that module changed. Keying the folder by a hash of every source file here makes
     a changed package compile afresh, and lets identical sources (a fresh clone of the same
     commit) share one cache. Under NUMBA_CACHE_DIR when that is set, else the user's cache folder.

@@ -56,7 +56,7 @@ def gsm_ray_energy(model, x: np.ndarray, hit: bool, z: float, dist: np.ndarray) 
 def beam_energy(hit: bool, z: float, d: float | None, *, w_hit, w_short, w_max, w_rand, sigma0, sigma1, lambda_short,
            z_max, cell_sigma, hit_scale=1.0, resolution=1.0, hit_shape="normal", chord=0.0) -> float:
     """-log p(z | first occupied cell at d, its chord `chord` metres long) + the offset, from the beam
-    model's equations (models.py's docstring)."""
+    model's equations (model/sensor.py's docstring)."""
     total = w_hit + w_short + w_max + w_rand
     w_hit, w_short, w_max, w_rand = (w / total for w in (w_hit, w_short, w_max, w_rand))
     cell = cell_sigma * resolution

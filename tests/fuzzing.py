@@ -26,7 +26,7 @@ import numpy as np
 from slam_ogm.core.errors import UserError
 from slam_ogm.core.grid import GridSpec
 from slam_ogm.core.scans import LaserScans
-from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.graph.tracing import trace_rays
 from slam_ogm.io.carmen.reader import read_carmen
 from slam_ogm.io.carmen.writer import write_carmen
 from slam_ogm.io.trajectory import read_trajectory

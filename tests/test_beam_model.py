@@ -1,4 +1,4 @@
-"""The beam model's energies against its equations written out apart (not through factors.py)."""
+"""The beam model's energies against its equations written out apart (not through model/factors.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import pytest
 
 from slam_ogm.core.errors import UserError
 from slam_ogm.graph.tinygraph import graph_from_rays
-from slam_ogm.model.factors import first_hit_energy, graph_args
+from slam_ogm.model.factors import first_hit_energy
+from slam_ogm.model.tables import graph_args
 from slam_ogm.model.sensor import SensorModel
 from tests.energy_oracle import beam_energy as oracle
 

@@ -9,9 +9,10 @@ import pytest
 
 from slam_ogm.core.grid import GridSpec
 from slam_ogm.core.scans import LaserScans
-from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.graph.tracing import trace_rays
 from slam_ogm.graph.tinygraph import graph_from_rays
-from slam_ogm.model.factors import energy, graph_args, labels_energy
+from slam_ogm.model.factors import labels_energy
+from slam_ogm.model.tables import energy, graph_args
 from slam_ogm.model.sensor import SensorModel
 from tests.energy_oracle import gsm_ray_energy, oracle_energy, pcsm_ray_energy
 from tests.oracle import all_labellings

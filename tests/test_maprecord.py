@@ -15,7 +15,7 @@ from slam_ogm.mapping.config import MappingConfig
 from slam_ogm.mapping.pipeline import build_graph
 from slam_ogm.mapping.record import load_map_record, map_record, mapping_config_from_map
 from slam_ogm.maps.files import load_map, load_map_npz, read_map_yaml, save_map
-from slam_ogm.model.factors import energy
+from slam_ogm.model.tables import energy
 from slam_ogm.model.sensor import SensorModel
 
 

@@ -8,7 +8,7 @@ import pytest
 from slam_ogm.core.errors import UserError
 from slam_ogm.core.grid import GridSpec
 from slam_ogm.core.scans import LaserScans
-from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.graph.tracing import trace_rays
 
 SAMPLES = 20001
 
@@ -173,7 +173,7 @@ def test_transpose_is_exact(grid):
 
 
 def test_transpose_of_edge_ranges_is_a_stable_sort_on_any_number_of_parts():
-    from slam_ogm.graph.raytrace import _transpose_ranges
+    from slam_ogm.graph.raygraph import _transpose_ranges
 
     rng = np.random.default_rng(5)
     n_cells = 50
@@ -298,7 +298,7 @@ def test_stray_long_hits_do_not_stretch_the_grid():
 def test_tracing_is_the_same_on_one_thread_and_on_all(monkeypatch):
     import numba
 
-    from slam_ogm.graph import raytrace
+    from slam_ogm.graph import tracing
 
     rng = np.random.default_rng(4)
     s = LaserScans(poses=np.column_stack([rng.uniform(2, 8, 300), rng.uniform(2, 8, 300), rng.uniform(-3, 3, 300)]),
@@ -306,7 +306,7 @@ def test_tracing_is_the_same_on_one_thread_and_on_all(monkeypatch):
                    max_range=5.0)
     grid = GridSpec.from_bounds(0, 0, 10, 10, 0.05)
     serial = trace_rays(s, grid, min_chord=0.5)  # dropped crossings: the blocks' gaps are closed
-    assert serial.n_edges < raytrace.PARALLEL_EDGES  # so `serial` took the one-core walk
+    assert serial.n_edges < tracing.PARALLEL_EDGES  # so `serial` took the one-core walk
     before = numba.get_num_threads()
     try:  # the parallel walk, on all threads and on one
         both = trace_rays(s, grid, min_chord=0.5, parallel=True)
@@ -314,7 +314,7 @@ def test_tracing_is_the_same_on_one_thread_and_on_all(monkeypatch):
         one = trace_rays(s, grid, min_chord=0.5, parallel=True)
     finally:
         numba.set_num_threads(before)
-    monkeypatch.setattr(raytrace, "_walk_blocks", lambda: 7)  # more blocks than threads: six gaps to close
+    monkeypatch.setattr(tracing, "_walk_blocks", lambda: 7)  # more blocks than threads: six gaps to close
     many = trace_rays(s, grid, min_chord=0.5, parallel=True)
     assert serial.n_edges < trace_rays(s, grid).n_edges  # some crossings were dropped
     for name in ("ray_ptr", "ray_cells", "ray_dist", "ray_chord", "ray_past", "hit", "ray_range", "scan_ptr"):

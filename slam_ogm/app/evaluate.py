@@ -1,7 +1,7 @@
 """`slam-ogm evaluate`: a map's figures from its files and its log alone.
 
 energy     the map's forward-model energy for the log's (training) scans, under the model the
-           map's record names (`maprecord.load_map_record`; PCSM with the paper's constants when
+           map's record names (`mapping.record.load_map_record`; PCSM with the paper's constants when
            it records none: maps made before the record existed);
 within1, within2, median_err
            held-out scan prediction (`scan_prediction`) on the scans `map --hold-out K` left out;
@@ -23,7 +23,7 @@ from ..core.scans import LaserScans
 from ..eval.scan_prediction import check_hold_out, held_out_prediction, split_hold_out
 from ..mapping.record import load_map_record
 from ..maps.files import load_map
-from ..model.factors import energy
+from ..model.tables import energy
 
 
 def truth_on_grid(world, grid: GridSpec, observed: np.ndarray) -> np.ndarray:

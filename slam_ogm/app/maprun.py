@@ -14,7 +14,7 @@ import numpy as np
 from ..core.progress import SolverProgress
 from ..eval.map_metrics import quality_metrics
 from ..eval.scan_prediction import held_out_prediction
-from ..graph.raytrace import RayGraph
+from ..graph.raygraph import RayGraph
 from ..mapping.config import MappingConfig
 from ..mapping.record import map_record
 from ..mapping.solve import run_solver

@@ -6,7 +6,7 @@ they are confirmed); an `OnlineMapper` beside it is updated every `update_every`
 map `run` would make from these poses). The output folder receives, as each update completes:
 `online.json` ({"updates": [{"scans", "key_scans", "cpu_seconds", "rays_retraced", "energy",
 "bound", "closures", "refit"}, ...]}), `online/update_NNNN.png` (a snapshot of the map) and the map itself
-(`METHOD_estimated.*`, the four files of `mapio.save_map`, as the offline `run` names them); at
+(`METHOD_estimated.*`, the four files of `maps.files.save_map`, as the offline `run` names them); at
 the end `online.gif` (every snapshot on the final grid), `trajectory_estimated.txt`,
 `ism_estimated.*` and `report.json`. Every file is written atomically, so a Ctrl-C
 leaves the last complete snapshot, map and `online.json`.

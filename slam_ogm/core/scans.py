@@ -136,7 +136,7 @@ class LaserScans:
                   overshoot: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
         """(M, 2) world coordinates of the end of every valid beam (or of every hit).
 
-        Hits end at their range (plus overshoot[0] + overshoot[1] * range, as raytrace traces them past
+        Hits end at their range (plus overshoot[0] + overshoot[1] * range, as graph.tracing traces them past
         their reading); no-return beams at `usable_range` (default max_range).
         """
         reach = self.max_range if usable_range is None else usable_range

@@ -8,7 +8,7 @@ measured. Unknown cells count as free: a map that saw nothing there predicts not
 A beam that meets no occupied cell before leaving the grid (or the sensor's reach) predicts
 "no return": its error is infinite, never within any tolerance.
 
-The march reuses the ray graph's traversal (`raytrace.plan_segments`, `raytrace._walk`), beam by
+The march reuses the ray graph's traversal (`tracing.plan_segments`, `tracing._walk`), beam by
 beam into one scratch buffer, so no CSR of the whole held-out set is built.
 """
 
@@ -22,7 +22,8 @@ from numba import njit
 from ..core.errors import UserError
 from ..core.grid import GridSpec
 from ..core.scans import LaserScans
-from ..graph.raytrace import _DIST_UNITS, _walk, plan_segments
+from ..graph.raygraph import DIST_UNITS
+from ..graph.tracing import _walk, plan_segments
 
 WITHIN_CELLS = (1, 2)
 
@@ -86,7 +87,7 @@ def predicted_ranges(scans: LaserScans, grid: GridSpec, occupied: np.ndarray, *,
     dist = np.empty(max(longest, 1), dtype=np.uint16)
     chord = np.empty(max(longest, 1), dtype=np.uint8)  # the walk writes chords; the march needs none
     predicted = np.empty(n, dtype=np.float64)
-    inv_scale = _DIST_UNITS / max(reach, 1e-6)
+    inv_scale = DIST_UNITS / max(reach, 1e-6)
     _first_occupied_ranges(seg, counts, grid.nx, grid.ny, inv_scale, occupied, cells, dist, chord, predicted)
     return measured, predicted
 

@@ -19,7 +19,7 @@ from numba import njit, prange
 from ..core.grid import GridSpec
 from .edgemap import EdgeMap
 from .parallel import ray_blocks
-from .raytrace import RayGraph
+from .raygraph import RayGraph
 
 
 @dataclass

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.grid import GridSpec
-from .raytrace import RayGraph
+from .raygraph import RayGraph
 
 
 def graph_from_rays(rays: list[list[int]], n_cells: int, *, hit: list[bool] | None = None,

@@ -1,4 +1,4 @@
-"""Fit the beam sensor model (models.py, kind "beam") to a log by alternating maximum likelihood.
+"""Fit the beam sensor model (model/sensor.py, kind "beam") to a log by alternating maximum likelihood.
 
 After Thrun, "Learning occupancy grid maps with forward sensor models" (Autonomous Robots
 2003): with a map fixed, every ray's first occupied cell is known, so each reading is a
@@ -37,7 +37,7 @@ from numba import njit
 
 from ..core.errors import UserError
 from ..eval.scan_prediction import predicted_ranges
-from ..graph.raytrace import trace_rays
+from ..graph.tracing import trace_rays
 from ..io.inputs import read_input
 from ..model.sensor import BEAM_FIELDS, SensorModel, hit_shape_fields
 from .config import MappingConfig

@@ -48,10 +48,13 @@ from ..core.scans import LaserScans
 from ..core.se2 import se2_compose, wrap_angle
 from ..core.workspace import Workspace, empty, zeros
 from ..graph.parallel import add_ray_sums
-from ..graph.raytrace import dist_scale_for, reserve_tracing, reserve_transpose, trace_rays
+from ..graph.raygraph import reserve_transpose
+from ..graph.tracing import dist_scale_for, reserve_tracing, trace_rays
 from ..graph.splice import RayTable, match_rays, shift_cell_values, shift_cells, splice, transfer_edge_values
 from ..maps.files import save_map
-from ..model.factors import ShadowTally, edge_signature, graph_args, has_tables, reserve_tables, tables_pay
+from ..model.factors import edge_signature
+from ..model.tables import graph_args, has_tables, reserve_tables, tables_pay
+from ..solvers.shadows import ShadowTally
 from ..model.sensor import SensorModel
 from ..solvers import DEFAULT_METHOD
 from ..solvers.base import Result
@@ -701,7 +704,7 @@ class OnlineMapper:
                          bound=r.bound, result=r)
 
     def save(self, prefix) -> dict:
-        """Write PREFIX.pgm/.yaml/.png/.npz (mapio.save_map, all four or none); returns their paths."""
+        """Write PREFIX.pgm/.yaml/.png/.npz (maps.files.save_map, all four or none); returns their paths."""
         m = self.map()
         keys, poses = self.traced_poses()
         return save_map(prefix, m.grid, m.labels, m.observed, probabilities=m.marginals, result=m.result,
@@ -725,7 +728,7 @@ def _per_scan_max(values: np.ndarray, scan_ptr: np.ndarray) -> np.ndarray:
 
 
 def _empty_graph(grid: GridSpec, dist_scale: float):
-    from ..graph.raytrace import RayGraph
+    from ..graph.raygraph import RayGraph
 
     return RayGraph(grid=grid, ray_ptr=np.zeros(1, np.int64), ray_cells=np.zeros(0, np.int32),
                     ray_dist=np.zeros(0, np.uint16), dist_scale=dist_scale, hit=np.zeros(0, bool),

@@ -9,7 +9,9 @@ from dataclasses import dataclass
 from ..core.errors import UserError
 from ..core.grid import GridSpec, check_cell_budget
 from ..core.scans import LaserScans
-from ..graph.raytrace import RayGraph, trace_rays
+from ..graph.raygraph import RayGraph
+from ..graph.tracing import trace_rays
+from ..solvers.base import Result
 from .calibrate import calibrate
 from .config import MappingConfig
 from .solve import check_crosses, run_solver

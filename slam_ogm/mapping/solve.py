@@ -7,8 +7,8 @@ import logging
 
 from ..core.errors import UserError
 from ..core.scans import LaserScans
-from ..graph.raytrace import RayGraph
-from ..model.factors import fill_shadows
+from ..graph.raygraph import RayGraph
+from ..solvers.shadows import fill_shadows
 from ..solvers import get_method
 from ..solvers.base import Result
 from ..solvers.warmup import compile_kernels

@@ -470,7 +470,7 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
     probabilities: P(occupied) per cell, stored in the NPZ only (default: `result.marginals`).
     result: a `solvers.base.Result`, whose trace and summary go to the NPZ.
     extra: more NPZ entries; arrays are stored as `extra_<key>`, anything else in `extra_json`.
-    record: what made the map (`maprecord.map_record`): NPZ field `record_json` and comment lines
+    record: what made the map (`mapping.record.map_record`): NPZ field `record_json` and comment lines
     of the YAML, so that the map's energy can be recomputed from its files and its log.
     png_scale: nearest-neighbour upscaling of the PNG (default: enough for a 512 px side, at most 16).
     A suffix such as .yaml on `prefix` is dropped. All four files appear together or not at all,

@@ -1,17 +1,12 @@
-"""Per-ray factor kernels shared by every forward-model solver.
+"""Per-ray energies of the forward model, shared by every forward-model solver.
 
 A ray f owns edges ray_ptr[f]:ray_ptr[f+1]; `ray_energies` writes its first-hit table
-g_f(0..n-1) into a scratch buffer and returns A_f (see models.py). Everything else
-in this module, and in the solvers, works from (g, A) and is O(n) per ray:
+g_f(0..n-1) into a scratch buffer and returns A_f (see model/sensor.py). Everything else,
+in messages.py and in the solvers, works from (g, A) and is O(n) per ray:
 
-  energy, labels_energy, first_hit_energy   theta of a labelling
-  ray_min_marginals                         max-product messages / min-marginals (BP, DD, TRW-S)
-  ray_sum_messages                          sum-product messages in the log domain (BP)
-  ray_slave_min                             exact slave minimum and argmin (DD)
-  ray_slave_min_marginals                   both of the last two in one pass (DD's weighted primal)
-
-The per-ray kernels read a ray's unaries from a local buffer d and write a local buffer
-out, so each solver gathers and scatters its own per-edge state around them.
+  labels_energy, first_hit_energy           theta of a labelling (tables.energy: of a whole map)
+  model_energies                            g and A of one ray under PCSM, GSM or the beam model
+  RayArgs                                   the graph and model as the one argument of every kernel
 """
 
 from __future__ import annotations
@@ -21,10 +16,9 @@ import zlib
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from ..core.errors import UserError
-from ..core.workspace import empty
 from .sensor import (
     BEAM,
     GSM,
@@ -69,20 +63,12 @@ def max_ray_length(ray_ptr):
     return best
 
 
-def energy(graph, model, labels: np.ndarray) -> float:
-    """Forward-model energy sum_f theta_f(x_f) of a labelling (N,) of the grid's cells."""
-    labels = np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1)
-    if labels.shape[0] != graph.n_cells:
-        raise ValueError(f"labels have {labels.shape[0]} cells, the graph has {graph.n_cells}")
-    return float(labels_energy(graph_args(graph, model, tables=False), labels))  # reads no table
-
-
 class RayArgs(NamedTuple):
     """The one argument every solver kernel takes for the graph and the model (`ga`): numba reads
     its fields by name, and one tuple type means one compiled specialisation per kernel."""
 
     params: np.ndarray      # SensorModel.params()
-    ray_ptr: np.ndarray     # RayGraph's CSR arrays (see raytrace.py)
+    ray_ptr: np.ndarray     # RayGraph's CSR arrays (see graph/raygraph.py)
     ray_cells: np.ndarray
     hit: np.ndarray
     ray_range: np.ndarray
@@ -91,61 +77,6 @@ class RayArgs(NamedTuple):
     ray_chord: np.ndarray
     table: np.ndarray       # (E,) float32 every edge's g_f(m), stored (`graph_args`), or empty: computed
     table_free: np.ndarray  # (F,) float32 every ray's A_f, beside it
-
-
-# The GSM's and beam model's per-cell energies cost exp and log near each ray's end, every sweep of every
-# solver (beam BP-max 1.49x, SRMP 1.45x, DD 1.57x PCSM's iteration on the built-in cave, one thread); on
-# graphs of at least TABLE_MIN_EDGES edges they are computed once and stored as float32 (4 bytes an
-# edge), within TABLE_MAX_BYTES: up to about 390 M edges, so that a 600 M-edge DD run (24.5 bytes an edge
-# with the graph's 11) stays within 16 GB. PCSM's are constants, and stay computed. Smaller graphs (the
-# oracle tests' among them) keep the exact float64 path.
-TABLE_MIN_EDGES = 2_000_000
-TABLE_MAX_BYTES = 3 * 2**29
-
-
-def graph_args(graph, model, *, tables: bool | None = None, workspace=None) -> RayArgs:
-    """The kernels' argument `ga` for `graph` under `model`; `tables`: store the ray energies (default:
-    GSM and BEAM on graphs of TABLE_MIN_EDGES edges or more, within TABLE_MAX_BYTES, or where the graph
-    has them already: a spliced graph carries its rays' tables, online/splice.py), in `workspace`'s
-    buffers "tables:*" when one is given (for a graph that is done with before the next is)."""
-    check_traced_for(graph, model)
-    params = model.params(graph.max_range, graph.grid.resolution)
-    ga = RayArgs(params, graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
-                 float(graph.dist_scale), graph.ray_chord, _NO_TABLE, _NO_TABLE)
-    key = params.tobytes()
-    cache = graph.__dict__.setdefault("_energy_tables", {})
-    if tables is None:
-        tables = key in cache or tables_pay(graph, model)
-    if not tables:
-        return ga
-    if key not in cache:
-        cache.clear()  # one model's tables at a time: a graph is solved under one model
-        table = empty(workspace, "tables:edges", graph.n_edges, np.float32)
-        free = empty(workspace, "tables:rays", graph.n_rays, np.float32)
-        _fill_tables(ga, max_ray_length(graph.ray_ptr), table, free)
-        cache[key] = (table, free)
-    return ga._replace(table=cache[key][0], table_free=cache[key][1])
-
-
-_NO_TABLE = np.zeros(0, dtype=np.float32)
-
-
-def reserve_tables(workspace, n_rays: int, n_edges: int) -> None:
-    """Room in `workspace` for the tables `graph_args` makes there for a graph of n_rays rays, n_edges edges."""
-    workspace.reserve("tables:edges", n_edges, np.float32)
-    workspace.reserve("tables:rays", n_rays, np.float32)
-
-
-def tables_pay(graph, model) -> bool:
-    """Whether `graph_args` stores the ray energies of `graph` under `model` by default: GSM and BEAM (PCSM's
-    are three constants) on graphs of TABLE_MIN_EDGES edges or more, within TABLE_MAX_BYTES."""
-    return (model.kind != "pcsm" and graph.n_edges >= TABLE_MIN_EDGES
-            and 4 * (graph.n_edges + graph.n_rays) <= TABLE_MAX_BYTES)
-
-
-def has_tables(graph, model) -> bool:
-    """Whether `graph` holds its ray energies under `model` (graph_args would read them, not fill them)."""
-    return model.params(graph.max_range, graph.grid.resolution).tobytes() in graph.__dict__.get("_energy_tables", {})
 
 
 def check_traced_for(graph, model) -> None:
@@ -187,7 +118,7 @@ def _beam_far_before(params, z, d):
 
 @njit(cache=True)  # a call, not inlined: compiled once, not into every kernel (3 s of a cold start); the
 def _beam_theta(params, hit, z, d, chord, at_end):  # solvers read its values from tables on large graphs
-    """BEAM's energy (models.py) of a ray whose first occupied cell has its chord's middle at d and
+    """BEAM's energy (model/sensor.py) of a ray whose first occupied cell has its chord's middle at d and
     `chord` units of chord (or none: at_end).
 
     Far before the end (beyond _BEAM_CUT sigmas) the energy is a constant and costs one compare;
@@ -236,7 +167,7 @@ def _beam_theta(params, hit, z, d, chord, at_end):  # solvers read its values fr
 @njit(cache=True, inline="always")
 def theta_first_hit(params, hit, z, dist, chord, dist_scale, n, m):
     """theta_f from values at hand: the ray's return flag `hit`, range `z` and length `n`, and
-    `dist` (fixed point) and `chord` (raytrace's units) of its m-th edge, read only by GSM and BEAM
+    `dist` (fixed point) and `chord` (raygraph's units) of its m-th edge, read only by GSM and BEAM
     when m < n. The one place that turns a first-occupied position into an energy; `ray_energies`
     fills a whole table of it.
     """
@@ -366,24 +297,6 @@ def model_energies(params, h, z, ray_dist, ray_chord, start, n, dist_scale, g):
     return theta_first_hit_called(params, h, z, ray_dist[start], ray_chord[start], dist_scale, n, n)
 
 
-_TABLE_BLOCK = 4096  # rays a thread fills between two looks at the work queue
-
-
-@njit(cache=True, parallel=True)
-def _fill_tables(ga, max_len, table, free):
-    """Every ray's computed energies into its slice of `table` and its A_f into `free` (rays apart: the
-    same values on any thread count). Through a float64 buffer: `model_energies` then has one
-    specialisation, the solvers'."""
-    n_rays = ga.ray_ptr.shape[0] - 1
-    for b in prange((n_rays + _TABLE_BLOCK - 1) // _TABLE_BLOCK):
-        g = np.empty(max_len)
-        for f in range(b * _TABLE_BLOCK, min(n_rays, (b + 1) * _TABLE_BLOCK)):
-            start = ga.ray_ptr[f]
-            free[f] = computed_energies(ga, f, g)
-            for m in range(ga.ray_ptr[f + 1] - start):
-                table[start + m] = g[m]
-
-
 @njit(cache=True, inline="always")
 def first_occupied(ray_cells, start, n, labels):
     """Position of the first cell of the ray at edges start:start+n that `labels` marks occupied (n: none)."""
@@ -425,157 +338,6 @@ def labels_energy(ga, labels):
 # and the min-marginal difference with d_k included is exactly that message + d_k.
 # Everything is float64 in energies (log domain), so energies like 1/900/1000 never underflow.
 # ----------------------------------------------------------------------------------------------
-
-_FAR = 1e300          # +inf for the scans, kept finite so that no inf - inf can appear
-_SOFT_CUTOFF = 36.0   # log1p(exp(-36)) = 2.3e-16: below float64 resolution of the terms it corrects
-
-
-@njit(cache=True, inline="always")
-def softmin(a, b):
-    """-log(exp(-a) + exp(-b)), stable for any magnitudes."""
-    lo = min(a, b)
-    gap = abs(a - b)
-    if gap < _SOFT_CUTOFF:  # beyond it the correction is below float64 resolution
-        lo -= np.log1p(np.exp(-gap))
-    return lo
-
-
-@njit(cache=True, inline="always")
-def softplus(x):
-    """log(1 + exp(x)), stable for any magnitude."""
-    out = max(x, 0.0)
-    ax = abs(x)
-    if ax < _SOFT_CUTOFF:
-        out += np.log1p(np.exp(-ax))
-    return out
-
-
-@njit(cache=True, inline="always")
-def _ray_messages(g, a, d, n, soft, include_own, out, work, want_argmin, x):
-    """Shared body of the message kernels (soft and want_argmin are constants after inlining).
-
-    Written with c_m = P_m + g[m] + on(d_m), the cost of first hit m on top of every cell at
-    its own best (P_m = sum_{j<m} off(d_j), c_n = P_n + A), so that Q[k] = min_{m<k} c_m - P_k
-    and R[k] = min_{m>=k} c_m - P_k: each scan then carries only a running (soft)min, not an
-    add-then-min chain, which halves its latency. With want_argmin (max-product only) x[0:n]
-    receives the minimising labelling, chosen exactly as `ray_slave_min` chooses it;
-    otherwise x is never touched.
-    """
-    c = work[: n + 1]
-    p = work[n + 1: 2 * n + 2]
-    run = 0.0
-    best = _FAR
-    arg = n
-    for k in range(n):
-        dk = d[k]
-        if soft:
-            off = softplus(-dk)
-            ck = run + g[k] + off + dk  # on(d) = off(d) + d
-        else:
-            off = max(-dk, 0.0)
-            ck = run + g[k] + max(dk, 0.0)  # rounded as in ray_slave_min, so that ties break alike
-        c[k] = ck
-        p[k] = run
-        out[k] = best  # min over first hits before k, parked for the backward scan
-        if want_argmin and ck < best:
-            arg = k
-        best = softmin(best, ck) if soft else min(best, ck)
-        run += off
-    c[n] = run + a
-    p[n] = run
-    if want_argmin and c[n] < best:
-        arg = n
-    s = c[n]
-    for k in range(n - 1, -1, -1):
-        q = out[k] - p[k]
-        gk = g[k]
-        rk = s - p[k + 1]
-        if soft:
-            if q - max(gk, rk) > _SOFT_CUTOFF:  # the usual case: hits before k are out of the running
-                msg = gk - rk
-            else:
-                msg = softmin(q, gk) - softmin(q, rk)
-            s = softmin(s, c[k])
-        else:
-            msg = min(q, gk) - min(q, rk)
-            s = min(s, c[k])
-        out[k] = msg + d[k] if include_own else msg
-        if want_argmin:
-            x[k] = 1 if k == arg or (k > arg and d[k] < 0.0) else 0
-    return s - run
-
-
-@njit(cache=True)
-def ray_min_marginals(g, a, d, n, include_own, out, work):
-    """Max-product (min-sum) messages of one ray factor, O(n).
-
-    out[k] = M_k(1) - M_k(0) with M_k(v) = min over labellings with x_k = v of
-    theta(x) + sum_{j != k} d_j x_j: the factor-to-cell message of max-product BP given
-    the cells' incoming d. With include_own, d_k is counted too (out[k] grows by d_k):
-    the min-marginal difference of the reparametrised factor, as DD and TRW-S want it.
-    work is scratch of at least 2n + 2 entries. Returns min_x theta(x) + sum_j d_j x_j.
-    """
-    return _ray_messages(g, a, d, n, False, include_own, out, work, False, out)
-
-
-@njit(cache=True)
-def ray_sum_messages(g, a, d, n, include_own, out, work):
-    """Sum-product messages of one ray factor in the log domain, O(n) (paper eq. 32-33, first-hit form).
-
-    d_j = log mu_j(0) - log mu_j(1) is cell j's incoming message as an energy difference;
-    out[k] = -log sum_{x: x_k=1} exp(-theta(x) - sum_{j != k} d_j x_j) minus the same for x_k = 0,
-    the factor-to-cell message as an energy difference (include_own adds d_k: the log-odds
-    of the factor's belief about x_k). work is scratch of 2n + 2 entries.
-    Returns the free energy -log sum_x exp(-theta(x) - sum_j d_j x_j).
-    """
-    return _ray_messages(g, a, d, n, True, include_own, out, work, False, out)
-
-
-@njit(cache=True)
-def ray_slave_min_marginals(g, a, d, n, x, out, work):
-    """`ray_slave_min` and `ray_min_marginals` (own d included) of one ray in a single pair of scans.
-
-    x[0:n] receives the argmin labelling (the same one `ray_slave_min` returns), out[0:n] the
-    min-marginal differences of theta + d.x; work is scratch of 2n + 2. Returns the minimum.
-    """
-    return _ray_messages(g, a, d, n, False, True, out, work, True, x)
-
-
-@njit(cache=True)
-def ray_slave_min(g, a, d, n, x):
-    """min over x of theta(x) + sum_k d_k x_k and its argmin, written to x[0:n] (uint8), O(n).
-
-    This is the DD slave of paper eq. 23 solved exactly. Sec. VI-D minimises the
-    "otherwise" pattern of PCSM by an n-best search that excludes the explicit patterns;
-    in the first-hit form every labelling has exactly one first occupied position m, so
-    trying each m (cells before it free, the m-th occupied, the rest at their own best)
-    plus the all-free case is that exclusion done exactly. Ties go to the nearest hit,
-    and a cell after the hit with d = 0 stays free.
-    """
-    lead = 0.0  # cost of keeping cells 0..k-1 free, relative to their own best values
-    base = 0.0  # sum_j min(d_j, 0): every cell at its own best
-    best = _FAR
-    arg = n
-    for k in range(n):
-        dk = d[k]
-        c = lead + g[k] + max(dk, 0.0)
-        if c < best:
-            best = c
-            arg = k
-        if dk < 0.0:
-            lead -= dk
-            base += dk
-    if lead + a < best:
-        best = lead + a
-        arg = n
-    for k in range(n):
-        if k < arg:
-            x[k] = 0
-        elif k == arg:
-            x[k] = 1
-        else:
-            x[k] = 1 if d[k] < 0.0 else 0
-    return base + best
 
 
 # ----------------------------------------------------------------------------------------------
@@ -627,69 +389,4 @@ def warm_edge_values(graph, state: dict, key: str) -> np.ndarray:
 # Ties: cells no ray can see
 # ----------------------------------------------------------------------------------------------
 
-SHADOW_REACH_CELLS = 2.0
 
-
-@njit(cache=True)
-def _shadow_tally(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_past, reach, labels, rays, first,
-                  sign, seen_free, shadowed):
-    """For each ray f listed: the cells before its first occupied one (seen free) and, for a return, the cells
-    after it up to the reading's and within `reach` of it (shadowed), counted with `sign` into seen_free and
-    shadowed. sign 1 finds the first occupied cell under labels (into first[f]); sign -1 uses first[f]."""
-    for i in range(rays.shape[0]):
-        f = rays[i]
-        start = ray_ptr[f]
-        n = ray_ptr[f + 1] - start
-        if sign > 0:
-            first[f] = first_occupied(ray_cells, start, n, labels)
-        m = first[f]
-        for k in range(m):
-            seen_free[ray_cells[start + k]] += sign
-        if hit[f]:
-            near = ray_range[f] - reach
-            for k in range(m + 1, n - ray_past[f]):
-                if ray_dist[start + k] * dist_scale >= near:
-                    shadowed[ray_cells[start + k]] += sign
-
-
-class ShadowTally:
-    """`fill_shadows` kept up to date while rays come and go and labels change (`OnlineMapper`): per cell, how
-    many rays see it free and how many returns shadow it; per ray (`first`, (F,) int32, the caller's to keep
-    in step with the graph), the first occupied cell it was counted at. A ray is taken out with the labels it
-    was counted under, and counted again when cells on it changed label."""
-
-    def __init__(self, n_cells: int, *, reach_cells: float = SHADOW_REACH_CELLS):
-        self.seen_free = np.zeros(n_cells, dtype=np.int32)
-        self.shadowed = np.zeros(n_cells, dtype=np.int32)
-        self.reach_cells = float(reach_cells)
-
-    def count(self, graph, rays: np.ndarray, labels: np.ndarray, first: np.ndarray, sign: int) -> None:
-        """Add (sign 1, under `labels`) or take out (sign -1) what the rays listed in `rays` see."""
-        _shadow_tally(graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
-                      float(graph.dist_scale), graph.ray_past, self.reach_cells * graph.grid.resolution,
-                      np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1),
-                      np.ascontiguousarray(rays, dtype=np.int64), first, int(sign), self.seen_free, self.shadowed)
-
-    def filled(self, labels: np.ndarray) -> np.ndarray:
-        """`fill_shadows` of the labels every counted ray was counted under."""
-        out = np.array(labels, dtype=np.uint8).reshape(-1)
-        out[(self.shadowed > 0) & (self.seen_free == 0)] = 1
-        return out
-
-
-def fill_shadows(graph, labels: np.ndarray, *, reach_cells: float = SHADOW_REACH_CELLS) -> np.ndarray:
-    """`labels` with every shadowed cell occupied; the energy is exactly the same.
-
-    A cell is shadowed when each ray that reaches it crosses an occupied cell first, and
-    at least one of them is a return that ends within `reach_cells` cells beyond it: no
-    ray can tell whether it is free, so a first-hit energy leaves it at a tie (and each
-    solver breaks the tie its own way: BP-max mostly occupied, DD and SRMP free). The
-    return says the short stretch between the first occupied cell and the measured range
-    is the obstacle's, so the tie goes to occupied: thick walls, as a bitmap floor plan has
-    them. Farther from a return the tie stays as the solver left it (a beam that crossed
-    an occupied cell long before its end, e.g. through a thin wall, says nothing about the
-    room behind).
-    """
-    tally = ShadowTally(graph.n_cells, reach_cells=reach_cells)
-    tally.count(graph, np.arange(graph.n_rays), labels, np.empty(graph.n_rays, dtype=np.int32), 1)
-    return tally.filled(labels)

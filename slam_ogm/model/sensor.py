@@ -59,7 +59,7 @@ import numpy as np
 
 from ..core import limits
 from ..core.errors import UserError
-from ..graph.raytrace import chord_scale_for
+from ..graph.raygraph import chord_scale_for
 
 PCSM = 0
 GSM = 1
@@ -150,7 +150,7 @@ class SensorModel:
         return {k: float(getattr(self, k)) for k in BEAM_FIELDS + ("z_max",)}
 
     def overshoot(self) -> tuple[float, float]:
-        """(a, b): a hit ray is traced a + b * range metres past its reading (raytrace.trace_rays).
+        """(a, b): a hit ray is traced a + b * range metres past its reading (tracing.trace_rays).
         The beam model's chord shape wants the cells within HIT_REACH sigma(z) behind the reading; the
         others want rays that end in the cell of their reading."""
         if self.kind != "beam" or self.hit_shape != "chord":

@@ -34,19 +34,9 @@ from numba import njit, prange
 
 from ..core.errors import UserError
 from ..graph.parallel import add_ray_sums, cell_sums, ordered_sum, ray_blocks
-from ..model.factors import (
-    edge_signature,
-    first_occupied,
-    graph_args,
-    has_tables,
-    labelled_energy,
-    labels_energy,
-    max_ray_length,
-    ray_energies,
-    ray_min_marginals,
-    ray_sum_messages,
-    warm_edge_values,
-)
+from ..model.factors import edge_signature, first_occupied, labelled_energy, labels_energy, max_ray_length, ray_energies, warm_edge_values
+from ..model.tables import graph_args, has_tables
+from ..model.messages import ray_min_marginals, ray_sum_messages
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 # A factor whose messages still move by more than this share of their size is still settling: an incremental

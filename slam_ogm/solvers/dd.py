@@ -47,17 +47,9 @@ import numpy as np
 from numba import njit, prange
 
 from ..graph.parallel import cell_tally, ordered_sum, ray_blocks
-from ..model.factors import (
-    edge_signature,
-    first_occupied,
-    graph_args,
-    labels_energy,
-    max_ray_length,
-    ray_energies,
-    ray_slave_min,
-    ray_slave_min_marginals,
-    warm_edge_values,
-)
+from ..model.factors import edge_signature, first_occupied, labels_energy, max_ray_length, ray_energies, warm_edge_values
+from ..model.tables import graph_args
+from ..model.messages import ray_slave_min, ray_slave_min_marginals
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 STEPS = ("constant", "diminishing", "polyak")

@@ -24,7 +24,8 @@ from typing import Callable
 import numpy as np
 
 from ..core.errors import UserError
-from ..model.factors import first_hit_energy, graph_args
+from ..model.factors import first_hit_energy
+from ..model.tables import graph_args
 
 RayTable = Callable[[object, object, int, np.ndarray], np.ndarray]
 

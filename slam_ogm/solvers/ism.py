@@ -17,7 +17,7 @@ from numba import njit, prange
 
 from ..core.errors import UserError
 from ..graph.parallel import cell_part
-from ..model.factors import energy
+from ..model.tables import energy
 from .base import Callback, Options, Result, Stop, Tracer, option
 
 _P = dict(low=0.0, high=1.0, low_open=True, high_open=True)

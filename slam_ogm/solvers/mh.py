@@ -8,7 +8,7 @@ does not depend on the state, so the proposal stays symmetric and the acceptance
 ratio is still exp(-dE).
 
 Cost of a proposal. Every factor depends on its ray only through m, the position of the
-first occupied cell (models.py), so each ray keeps two sufficient statistics: how many
+first occupied cell (model/sensor.py), so each ray keeps two sufficient statistics: how many
 of its cells are occupied and where the first one is. Flipping cell i touches only the
 rays through i and, on each, costs O(1):
   - turning i on at position p moves the first hit to min(first, p);
@@ -50,7 +50,8 @@ import numpy as np
 from numba import njit
 
 from ..core.errors import UserError
-from ..model.factors import energy, first_hit_energy, graph_args, theta_first_hit
+from ..model.factors import first_hit_energy, theta_first_hit
+from ..model.tables import energy, graph_args
 from ..model.sensor import P_KIND, PCSM
 from .base import Callback, Options, Result, Stop, Tracer, option
 

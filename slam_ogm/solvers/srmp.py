@@ -93,14 +93,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..model.factors import (
-    edge_signature,
-    first_hit_energy_called,
-    graph_args,
-    max_ray_length,
-    ray_energies,
-    warm_edge_values,
-)
+from ..model.factors import edge_signature, first_hit_energy_called, max_ray_length, ray_energies, warm_edge_values
+from ..model.tables import graph_args
 from .base import Callback, Options, Result, Stop, Tracer, option
 from .rayblocks import Workers, plan_blocks
 

@@ -46,7 +46,7 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
         return 0.0
     import numpy as np
 
-    from ..model.factors import graph_args
+    from ..model.tables import graph_args
 
     tiny = _tiny_graph()
     start = time.process_time()
@@ -90,8 +90,8 @@ def _compile_map_tail() -> None:
 
     from ..core.grid import GridSpec
     from ..core.scans import LaserScans
-    from ..graph.raytrace import trace_rays
-    from ..model.factors import fill_shadows
+    from ..graph.tracing import trace_rays
+    from .shadows import fill_shadows
 
     fill_shadows(_tiny_graph(), np.zeros(8, dtype=np.uint8))  # after the calibration's first solve
     scans = LaserScans(poses=np.array([[1.0, 1.0, 0.0]]), ranges=np.array([[0.5, 3.0]], dtype=np.float32),

@@ -11,13 +11,16 @@ from gtsam.symbol_shorthand import L, X
 
 from slam_ogm.core.errors import UserError
 from slam_ogm.core.se2 import se2_between, se2_compose
-from slam_ogm.graph.raytrace import RayGraph, dist_scale_for, trace_rays
+from slam_ogm.graph.raygraph import RayGraph
+from slam_ogm.graph.tracing import dist_scale_for, trace_rays
 from slam_ogm.graph.tinygraph import graph_from_rays
 from slam_ogm.mapping.config import MappingConfig
 from slam_ogm.mapping.online import OnlineMapper
 from slam_ogm.mapping.solve import run_solver
 from slam_ogm.maps.files import load_map_npz
-from slam_ogm.model.factors import edge_signature, energy, fill_shadows
+from slam_ogm.model.factors import edge_signature
+from slam_ogm.model.tables import energy
+from slam_ogm.solvers.shadows import fill_shadows
 from slam_ogm.sim.simulator import simulate
 from tests.oracle import exact_minimum
 
@@ -398,7 +401,7 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
 
 def test_the_ray_energy_tables_a_splice_carries_are_those_the_graph_would_fill(cave, monkeypatch):
     import slam_ogm.model.factors as factors
-    from slam_ogm.model.factors import graph_args
+    from slam_ogm.model.tables import graph_args
     from slam_ogm.model.sensor import SensorModel
 
     monkeypatch.setattr(factors, "TABLE_MIN_EDGES", 0)  # tables on this small map too

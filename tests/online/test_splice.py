@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from slam_ogm.core.grid import GridSpec
-from slam_ogm.graph.raytrace import RayGraph
+from slam_ogm.graph.raygraph import RayGraph
 from slam_ogm.graph.splice import RayTable, grid_offset, shift_cell_values, shift_cells, splice
 
 GRID = GridSpec(origin=(0.0, 0.0), resolution=1.0, shape=(10, 10))

@@ -7,7 +7,8 @@ import pytest
 
 from slam_ogm.core.errors import UserError
 from slam_ogm.graph.tinygraph import graph_from_rays
-from slam_ogm.model.factors import edge_signature, energy
+from slam_ogm.model.factors import edge_signature
+from slam_ogm.model.tables import energy
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, get_method
 from slam_ogm.solvers.bp import BPOptions, solve
@@ -154,7 +155,7 @@ def test_flooding_is_the_same_on_one_thread_and_on_all(semiring):
     import numba
 
     from slam_ogm.core.grid import GridSpec
-    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.graph.tracing import trace_rays
     from slam_ogm.model.sensor import SensorModel
     from slam_ogm.sim.simulator import simulate
     from slam_ogm.solvers import Stop, solve
@@ -276,7 +277,7 @@ def test_active_rays_of_the_wrong_length_are_one_line():
 def small_cave():
     """A small simulated cave's ray graph (0.2 m cells) and the rays of its last two scans, as after adding them."""
     from slam_ogm.core.grid import GridSpec
-    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.graph.tracing import trace_rays
     from slam_ogm.sim.simulator import simulate
 
     scans = simulate("cave", seconds=6, seed=1, progress=False)

@@ -7,7 +7,7 @@ import pytest
 
 from slam_ogm.core.errors import UserError
 from slam_ogm.graph.tinygraph import graph_from_rays
-from slam_ogm.model.factors import energy
+from slam_ogm.model.tables import energy
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, bp, get_method
 from slam_ogm.solvers.bp import BPOptions
@@ -188,7 +188,7 @@ def test_dd_is_the_same_on_one_thread_and_on_all():
     import numba
 
     from slam_ogm.core.grid import GridSpec
-    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.graph.tracing import trace_rays
     from slam_ogm.model.sensor import SensorModel
     from slam_ogm.sim.simulator import simulate
     from slam_ogm.solvers import Stop, solve

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from slam_ogm.graph.tinygraph import graph_from_rays
-from slam_ogm.model.factors import energy
+from slam_ogm.model.tables import energy
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, bp, dd, srmp
 from slam_ogm.solvers.bp import BPOptions

@@ -7,7 +7,7 @@ from slam_ogm.eval.map_metrics import map_metrics
 from slam_ogm.graph.tinygraph import graph_from_rays
 from slam_ogm.mapping.config import MappingConfig
 from slam_ogm.mapping.pipeline import map_scans
-from slam_ogm.model.factors import energy
+from slam_ogm.model.tables import energy
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.sim.simulator import simulate
 from slam_ogm.sim.worlds import load_world

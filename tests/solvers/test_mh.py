@@ -8,9 +8,10 @@ import pytest
 from slam_ogm.core.errors import UserError
 from slam_ogm.core.grid import GridSpec
 from slam_ogm.core.scans import LaserScans
-from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.graph.tracing import trace_rays
 from slam_ogm.graph.tinygraph import graph_from_rays
-from slam_ogm.model.factors import energy, first_hit_energy, graph_args
+from slam_ogm.model.factors import first_hit_energy
+from slam_ogm.model.tables import energy, graph_args
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, get_method
 from slam_ogm.solvers.mh import C_RESCANS, RAY_STATE, Chain, MHOptions, _init_rays, _theta_at, solve

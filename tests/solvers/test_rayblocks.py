@@ -12,7 +12,7 @@ from slam_ogm.solvers import rayblocks
 @pytest.fixture(scope="module")
 def cave_graph():
     from slam_ogm.core.grid import GridSpec
-    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.graph.tracing import trace_rays
     from slam_ogm.sim.simulator import simulate
 
     scans = simulate("cave", seconds=6, seed=2, progress=False)

@@ -9,7 +9,8 @@ from numba import njit
 from slam_ogm.core.errors import UserError
 from slam_ogm.graph.tinygraph import graph_from_rays
 from slam_ogm.model import factors
-from slam_ogm.model.factors import energy, graph_args, ray_energies
+from slam_ogm.model.factors import ray_energies
+from slam_ogm.model.tables import energy, graph_args
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, get_method, srmp
 from slam_ogm.solvers.srmp import SRMPOptions
@@ -318,7 +319,7 @@ def test_threads_give_the_same_run_and_a_valid_bound():
     """The blocks of a phase touch disjoint cells: 1 and 2 workers give the same run, bit for bit,
     and the bound carried through the sweep is D(r) recomputed from r alone."""
     from slam_ogm.core.grid import GridSpec
-    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.graph.tracing import trace_rays
     from slam_ogm.sim.simulator import simulate
 
     scans = simulate("cave", seconds=6, seed=2, progress=False)
@@ -345,7 +346,7 @@ def test_sweeps_without_a_decoding_skip_the_beliefs_and_change_nothing(monkeypat
     as one that computes them on every sweep; a time budget that ends on a sweep not due a
     decoding still decodes it (from beliefs recomputed from r), as an iteration limit there does."""
     from slam_ogm.core.grid import GridSpec
-    from slam_ogm.graph.raytrace import trace_rays
+    from slam_ogm.graph.tracing import trace_rays
     from slam_ogm.sim.simulator import simulate
     from slam_ogm.solvers.base import Tracer
 

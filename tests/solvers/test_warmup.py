@@ -136,7 +136,7 @@ import numpy as np
 from slam_ogm.model.factors import tables_pay
 from slam_ogm.core.grid import GridSpec
 from slam_ogm.model.sensor import SensorModel
-from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.graph.raygraph import trace_rays
 from slam_ogm.core.scans import LaserScans
 from slam_ogm.solvers import solve
 from slam_ogm.solvers.base import Stop

@@ -6,7 +6,7 @@ import numpy as np
 
 from slam_ogm.app.bench import large as bench_large
 from slam_ogm.core.grid import GridSpec
-from slam_ogm.graph.raytrace import trace_rays
+from slam_ogm.graph.tracing import trace_rays
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.sim.simulator import simulate
 from tests.data import require_data

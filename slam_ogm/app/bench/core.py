@@ -16,7 +16,7 @@ import numpy as np
 
 from ...core.errors import UserError
 from ...core.grid import GridSpec
-from ...graph.raytrace import trace_rays
+from ...graph.tracing import trace_rays
 from ...mapping.config import MappingConfig
 from ...solvers.ism import ism_logodds
 

@@ -160,7 +160,7 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
     import numba
 
     from ...core.workspace import Workspace
-    from ...graph.raytrace import trace_rays
+    from ...graph.tracing import trace_rays
     from ...mapping.config import MappingConfig
     from ...solvers import get_method
     from ...solvers.base import Stop
@@ -231,7 +231,7 @@ def _commit() -> str:
 def _cave_graph():
     """The Stage cave's graph as `slam-ogm bench` builds it: 120 s simulated, 0.05 m cells."""
     from ...core.grid import GridSpec
-    from ...graph.raytrace import trace_rays
+    from ...graph.tracing import trace_rays
     from ...sim.simulator import simulate
     from .core import cave_world
 

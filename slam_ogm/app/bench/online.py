@@ -71,7 +71,7 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
                      truth_world=None, seed: int = 0) -> dict:
     """The online figures of one log (see the module docstring). Without `truth_world`, maps are
     scored by held-out scan prediction (every HOLD_OUT-th scan out of the online maps)."""
-    from ...graph.raytrace import trace_rays
+    from ...graph.tracing import trace_rays
     from ...mapping.solve import run_solver
     from ..online_run import online_scan_to_map
     from ..scan_to_map import scan_to_map

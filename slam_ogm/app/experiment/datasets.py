@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ...core.scans import LaserScans
-from ...graph.raytrace import RayGraph
+from ...graph.raygraph import RayGraph
 from ...mapping.config import MappingConfig
 from ...mapping.pipeline import build_graph
 

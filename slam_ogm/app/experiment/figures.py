@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...graph.raytrace import RayGraph
+from ...graph.raygraph import RayGraph
 from ...viz.plots import (
     UNKNOWN_GREY,
     MapPanel,

@@ -1,4 +1,4 @@
-"""CARMEN FLASER logs written from LaserScans (simulated runs, converted data); carmen.py reads them."""
+"""CARMEN FLASER logs written from LaserScans (simulated runs, converted data); reader.py reads them."""
 
 from __future__ import annotations
 
