@@ -6,7 +6,7 @@ the reader and the stage after it (grid sizing and ray tracing for logs). The ou
 "ok", "user_error" (one line), or a failure: "user_error_multiline", "warning:<Category>"
 (e.g. a numpy RuntimeWarning), "exception:<Type>", "hang". Case i of seed s is always the
 same case, so `run_cases(s, [i])` replays a failure. Used by tests/test_fuzz.py (short, CI)
-and scripts/fuzz.py (>= 10,000 cases).
+and scripts/dev/fuzz.py (>= 10,000 cases).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Map sets under stress, for tests/test_atomic.py and scripts/stress_map_sets.py.
+"""Map sets under stress, for tests/test_atomic.py and scripts/dev/stress_map_sets.py.
 
 `set_state` tells which save a map's four files come from by their contents alone (image
 sizes, YAML resolution, NPZ shape), independently of the generation ids under test.

@@ -1,9 +1,9 @@
-"""A short seeded fuzz of every reader (scripts/fuzz.py runs the long one): UserError or success, nothing else."""
+"""A short seeded fuzz of every reader (scripts/dev/fuzz.py runs the long one): UserError or success, nothing else."""
 
 from tests.fuzzing import KINDS, run_cases
 
 SEED = 20261215
-N_CASES = 450  # about 15 s; scripts/fuzz.py runs 10,000+
+N_CASES = 450  # about 15 s; scripts/dev/fuzz.py runs 10,000+
 
 
 def test_mangled_logs_trajectories_and_maps_give_results_or_one_line_user_errors(tmp_path):

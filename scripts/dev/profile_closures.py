@@ -1,0 +1,84 @@
+#!/usr/bin/env python3
+"""Where the online mapper's loop-closure updates spend their time, profiled inside a real online run.
+
+    PYTHONPATH=. python scripts/dev/profile_closures.py cave_20min [--share 0.4] [--after 4000] [--top 30]
+
+Runs the online benchmark of one log (`slam-ogm bench --online-only --online-logs LOG`: the offline
+run, then the online run with cold rebuilds at up to three closures) and wraps every update that
+re-traces at least --share of the scans, once more than --after scans are in, in cProfile: it prints
+the update's CPU seconds and its functions by their own time (wall seconds; the parallel kernels use
+up to every core). The bench's own figures go to --json (default: a temporary file, so that
+no recorded bench.json is overwritten).
+
+Why inside the run: an update's cost on this project's machine depends on the memory it finds (first
+touches of memory the host took back cost ~4 ms a MB), and a mapper pickled at a closure and replayed
+elsewhere does not keep it: numpy pickles a view as an array of its own, so after unpickling the graph's
+arrays are no longer the starts of the mapper's buffers, and the replayed update traced and spliced in
+5.4 CPU s what took 2.3 in the run (the 20-minute run's 54 % closure: 0.38-0.40 of a cold rebuild against
+0.22).
+"""
+
+import argparse
+import cProfile
+import io
+import pstats
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from slam_ogm.app import cli  # noqa: E402
+from slam_ogm.mapping import online as online_mapper  # noqa: E402
+
+LOGS = ("cave", "intel", "cave_20min")
+
+
+def profile_updates(share: float, after: int, top: int) -> None:
+    """Wrap OnlineMapper.update: the warm updates that move at least `share` of the scans are profiled."""
+    update = online_mapper.OnlineMapper.update
+
+    def profiled(self, values, *, full=False):
+        if self._result is None or full or self.n_scans <= after:
+            return update(self, values, full=full)
+        moved = self.moved(self.sensor_poses(values))
+        if moved.mean() < share or moved.all():
+            return update(self, values, full=full)
+        profile = cProfile.Profile()
+        cpu = time.process_time()
+        profile.enable()
+        try:
+            return update(self, values, full=full)
+        finally:
+            profile.disable()
+            text = io.StringIO()
+            pstats.Stats(profile, stream=text).sort_stats("tottime").print_stats(top)
+            print(f"=== update at {self.n_scans} scans, {moved.mean():.0%} of them moved: "
+                  f"{time.process_time() - cpu:.2f} CPU s\n{text.getvalue()}", flush=True)
+
+    online_mapper.OnlineMapper.update = profiled
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("log", choices=LOGS, help="the online benchmark's log")
+    parser.add_argument("--share", type=float, default=0.4,
+                        help="profile updates that re-trace at least this share of the scans (default 0.4)")
+    parser.add_argument("--after", type=int, default=0, help="only once more than this many scans are in (default 0)")
+    parser.add_argument("--top", type=int, default=30, help="functions listed per update (default 30)")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="where the bench writes its figures (default: a temporary file)")
+    args = parser.parse_args(argv)
+    if not 0.0 < args.share <= 1.0:
+        parser.error(f"--share must be a share of the scans in (0, 1], got {args.share}")
+    if args.top < 1 or args.after < 0:
+        parser.error("--top must be at least 1 and --after at least 0")
+    profile_updates(args.share, args.after, args.top)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = args.json if args.json is not None else Path(tmp) / "bench.json"
+        return cli.main(["bench", "--online-only", "--online-logs", args.log, "--json", str(out)])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
