@@ -34,10 +34,27 @@ import tempfile
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from ...core.errors import UserError
-from .core import load_average
+from ...core.grid import GridSpec
+from ...core.workspace import Workspace
+from ...graph.tracing import trace_rays
+from ...io.atomic import write_json
+from ...io.carmen.writer import write_carmen
+from ...io.recorded import read_recording
+from ...mapping.config import MappingConfig
+from ...mapping.pipeline import build_graph
+from ...mapping.record import load_map_record
+from ...sim.simulator import LaserConfig, simulate
+from ...sim.worlds import load_world, stage_world_path
+from ...solvers import get_method
+from ...solvers.base import Stop
+from ...solvers.ism import ism_logodds
+from ..evaluate import evaluate_map
+from .common import cave_world, load_average
+from .srmp import bench_srmp
 
 LOG_NAME = "hospital-380s-361.log.gz"
 SIM = {"world": "hospital_section", "seconds": 380.0, "beams": 361, "seed": 0}
@@ -54,9 +71,6 @@ def cache_folder() -> Path:
 
 def large_log(folder: Path | None = None) -> tuple[Path, float | None]:
     """(path of the large log, seconds it took to simulate it now, or None if it was there)."""
-    from ...io.carmen.writer import write_carmen
-    from ...sim.simulator import LaserConfig, simulate
-    from ...sim.worlds import load_world, stage_world_path
 
     folder = cache_folder() if folder is None else Path(folder)
     path = folder / LOG_NAME
@@ -117,8 +131,6 @@ def bench_default_map(log: Path, repeats: int) -> tuple[dict, Path]:
 
 def bench_quality(log: Path, folder: Path) -> dict:
     """Held-out beams within one cell: the default map against BP-max after 60 s (convergence off)."""
-    from ...io.recorded import read_recording
-    from ..evaluate import evaluate_map
 
     scans = read_recording(log).scans
     out = {"hold_out": HOLD_OUT, "load_before": load_average()}
@@ -157,14 +169,7 @@ def _timed(fn, repeats: int) -> tuple[float, float, object]:
 
 def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
     """Per-iteration edges / s of each solver, the ISM and the tracing, on 1 thread and on all."""
-    import numba
 
-    from ...core.workspace import Workspace
-    from ...graph.tracing import trace_rays
-    from ...mapping.config import MappingConfig
-    from ...solvers import get_method
-    from ...solvers.base import Stop
-    from ...solvers.ism import ism_logodds
 
     all_threads = numba.config.NUMBA_NUM_THREADS
     edges = graph.n_edges
@@ -230,10 +235,6 @@ def _commit() -> str:
 
 def _cave_graph():
     """The Stage cave's graph as `slam-ogm bench` builds it: 120 s simulated, 0.05 m cells."""
-    from ...core.grid import GridSpec
-    from ...graph.tracing import trace_rays
-    from ...sim.simulator import simulate
-    from .core import cave_world
 
     scans = simulate(cave_world(), seconds=120.0, seed=0)
     return trace_rays(scans, GridSpec.from_scans(scans, RESOLUTION))
@@ -242,10 +243,6 @@ def _cave_graph():
 def bench_large(*, repeats: int = 5, folder: Path | None = None, cold_start: bool = True,
                 quality: bool = True) -> dict:
     """Every section above, in this order, into one dict (what `bench --large` writes under 'large_log')."""
-    from ...io.recorded import read_recording
-    from ...mapping.pipeline import build_graph
-    from ...mapping.record import load_map_record
-    from .core import bench_srmp
 
     out: dict = {"commit": _commit(), "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                  "load_start": load_average(), "repeats": repeats}
@@ -263,7 +260,7 @@ def bench_large(*, repeats: int = 5, folder: Path | None = None, cold_start: boo
         out["quality"] = bench_quality(log, first.parent)
     if cold_start:
         from ...solvers import DEFAULT_METHOD
-        from .core import bench_cold_start
+        from .cold_start import bench_cold_start
 
         out["cold_start"] = {**bench_cold_start(log, DEFAULT_METHOD, repeats=max(1, min(repeats, 3))), "target": "<= 2"}
     out["load_end"] = load_average()
@@ -328,7 +325,6 @@ def format_large(f: dict) -> list[str]:
 
 def merge_into(path: Path, section: dict, key: str = "large_log") -> None:
     """Write `section` under `key` of the JSON file at `path`, keeping its other keys."""
-    from ...io.atomic import write_json
 
     figures = {}
     if Path(path).exists():

@@ -12,14 +12,20 @@ from __future__ import annotations
 import math
 import statistics
 
-from .core import load_average
+import numba
+
+from ...mapping.config import MappingConfig
+from ...mapping.pipeline import build_graph
+from ...mapping.solve import run_solver
+from ...model.sensor import SensorModel, hit_shape_fields
+from ...sim.simulator import simulate
+from .common import cave_world, load_average
 from .large import _per_iteration
 
 METHODS = {"bp-max": 6, "bp-sum": 6, "dd": 6, "srmp": 6, "mh": 6}
 
 
 def _models():
-    from ...model.sensor import SensorModel, hit_shape_fields
 
     beam = dict(sigma0=0.01, sigma1=0.01, z_max=8.0)  # the calibrated noise of a Stage-like laser, roughly
     return {"pcsm": SensorModel(), "beam-normal": SensorModel("beam", **beam, **hit_shape_fields("normal")),
@@ -27,13 +33,7 @@ def _models():
 
 
 def bench_model_cost(repeats: int = 3, seconds: float = 120.0) -> dict:
-    import numba
 
-    from ...mapping.config import MappingConfig
-    from ...mapping.pipeline import build_graph
-    from ...mapping.solve import run_solver
-    from ...sim.simulator import simulate
-    from .core import cave_world
 
     world = cave_world()
     scans = simulate(world, seconds=seconds, seed=0)

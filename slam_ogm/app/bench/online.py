@@ -27,8 +27,14 @@ import numpy as np
 from numba import njit
 
 from ...eval.map_metrics import map_metrics
+from ...graph.tracing import trace_rays
 from ...mapping.config import MappingConfig
-from .core import load_average
+from ...mapping.solve import run_solver
+from ...sim.simulator import simulate
+from ...solvers import DEFAULT_METHOD
+from ..online_run import online_scan_to_map
+from ..scan_to_map import scan_to_map
+from .common import cave_world, load_average, shared_data
 
 CLOSURE_SHARE = 0.30     # an update re-tracing at least this share of the scans counts as a loop closure
 MAX_COLD_REBUILDS = 3    # cold rebuilds measured per log (each costs a full budget)
@@ -71,10 +77,6 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
                      truth_world=None, seed: int = 0) -> dict:
     """The online figures of one log (see the module docstring). Without `truth_world`, maps are
     scored by held-out scan prediction (every HOLD_OUT-th scan out of the online maps)."""
-    from ...graph.tracing import trace_rays
-    from ...mapping.solve import run_solver
-    from ..online_run import online_scan_to_map
-    from ..scan_to_map import scan_to_map
 
     config = MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed)
     events: list[dict] = []
@@ -202,11 +204,8 @@ def bench_online(*, quick: bool = False, method: str | None = None, budget: floa
     """The online figures of `logs`: the cave (120 s simulated), intel-corrected with seeded synthetic
     odometry noise, and a 20-minute simulated cave run (many loop closures); --quick: a 30 s cave alone.
     method: default the default method, what `run --online` maps with."""
-    from ...solvers import DEFAULT_METHOD
 
     method = DEFAULT_METHOD if method is None else method
-    from ...sim.simulator import simulate
-    from .core import _shared_data, cave_world
 
     world = cave_world()
     out = {}
@@ -214,7 +213,7 @@ def bench_online(*, quick: bool = False, method: str | None = None, budget: floa
         scans = simulate(world, seconds=30.0 if quick else 120.0, seed=0, progress=False)
         out["cave"] = bench_online_log(scans, method=method, budget=5.0 if quick else budget, resolution=0.05,
                                        truth_world=world)
-    intel = _shared_data() / "radish" / "intel-corrected.log.gz"
+    intel = shared_data() / "radish" / "intel-corrected.log.gz"
     if "intel" in logs:
         if quick:
             out["intel"] = {"skipped": "--quick"}
