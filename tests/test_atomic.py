@@ -11,7 +11,7 @@ import pytest
 
 from slam_ogm.app import cli
 from slam_ogm.core.errors import UserError
-from slam_ogm.io import atomic
+from slam_ogm.io import locks
 from slam_ogm.maps import files as mapio
 from tests.map_sets import leftovers, python_sigint, race_two_writers, save, set_state, signal_sweep  # noqa: F401
 
@@ -117,7 +117,7 @@ def test_every_file_of_a_save_carries_its_generation(tmp_path):
 
 def test_readers_wait_for_a_writer_holding_the_lock(tmp_path):
     save(tmp_path / "m", "a")
-    with atomic.locked(mapio.lock_path(tmp_path / "m")):
+    with locks.locked(mapio.lock_path(tmp_path / "m")):
         code = ("import fcntl, os, sys; fd = os.open(sys.argv[1], os.O_RDONLY); "
                 "fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)")
         proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / ".m.lock")], capture_output=True)

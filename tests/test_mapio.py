@@ -9,7 +9,7 @@ from PIL import Image
 
 from slam_ogm.core.errors import UserError
 from slam_ogm.core.grid import GridSpec
-from slam_ogm.io import atomic
+from slam_ogm.io import locks
 from slam_ogm.io.atomic import atomic_output, atomic_write
 from slam_ogm.maps import files as mapio
 from slam_ogm.maps.files import (
@@ -321,7 +321,7 @@ def test_atomic_output_replaces_on_success_and_keeps_old_on_failure(tmp_path):
     assert atomic_write(target, lambda f: f.write(b"new")) == target
     assert target.read_bytes() == b"new"
     assert listing(target.parent) == ["file.txt"]
-    assert (target.stat().st_mode & 0o777) == 0o666 & ~atomic._UMASK
+    assert (target.stat().st_mode & 0o777) == 0o666 & ~locks.UMASK
 
 
 @pytest.mark.parametrize("failing", ["write_pgm", "_write_text", "_write_png", "_write_npz"])

@@ -1,4 +1,4 @@
-"""Progress bars for long work (tqdm), quiet when output is not a terminal-friendly stream."""
+"""Progress bars for long work (tqdm): a solver's time budget, a reader's lines or scans."""
 
 from __future__ import annotations
 
@@ -42,3 +42,11 @@ class SolverProgress:
     def __exit__(self, *exc):
         self._bar.close()
         return False
+
+
+def reading_bar(total: int, name: str, unit: str, *, enabled: bool = True, min_total: int = 1 << 14):
+    """A bar over a read of `total` lines or scans of the file `name`, or None when it is too short to need
+    one (it shows only after a second, so a fast read prints nothing)."""
+    if not enabled or total < min_total:
+        return None
+    return tqdm(total=total, desc=name, unit=unit, delay=1.0, leave=False)

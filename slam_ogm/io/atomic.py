@@ -1,4 +1,4 @@
-"""Atomic output shared by every writer (inputs.py reads user files).
+"""Atomic output shared by every writer (inputs.py reads user files; locks.py, signals.py and jsonfile.py beside it).
 
 Every file the project writes appears complete or not at all:
 
@@ -12,41 +12,21 @@ writer of a set can remove what a killed one left behind.
 
 from __future__ import annotations
 
-import dataclasses
-import errno
-import fcntl
-import json
 import logging
-import math
 import os
 import re
 import secrets
 import shutil
-import signal
 import tempfile
-import threading
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator
 
-import numpy as np
-
 from ..core.errors import UserError
+from .locks import UMASK, locked
+from .signals import deferred_signals
 
 log = logging.getLogger(__name__)
-
-# Signals that end a process unless handled: held while a set of files is being published.
-_HELD_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
-
-
-def _read_umask() -> int:
-    # os.umask can only be read by setting it; done once, at import, before any threads write files.
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-_UMASK = _read_umask()
 
 
 def _unlink_quiet(path: Path) -> None:
@@ -83,7 +63,7 @@ def _open_temp(path: Path, mode: str) -> tuple[Path, IO]:
         raise UserError(f"cannot write {path}: {e.strerror or e}") from None
     try:
         # mkstemp makes 0600 files; the result should look like any other file the user creates.
-        os.fchmod(fd, path.stat().st_mode & 0o7777 if path.exists() else 0o666 & ~_UMASK)
+        os.fchmod(fd, path.stat().st_mode & 0o7777 if path.exists() else 0o666 & ~UMASK)
         f = os.fdopen(fd, mode, **({"encoding": "utf-8", "newline": "\n"} if mode == "w" else {}))
     except BaseException:
         os.close(fd)
@@ -282,77 +262,6 @@ def remove_stale_siblings(path: str | os.PathLike) -> list[Path]:
     return removed
 
 
-@contextmanager
-def locked(lock: str | os.PathLike | None, *, shared: bool = False) -> Iterator[None]:
-    """Hold an flock on the file `lock` (exclusive, or shared for readers) for the block.
-
-    A writer creates the lock file; a reader never does (no lock file means no writer has
-    used the set yet, so there is nothing to wait for). Filesystems without flock: no lock.
-    """
-    if lock is None:
-        yield
-        return
-    lock = Path(lock)
-    try:
-        fd = os.open(lock, os.O_RDONLY if shared else os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
-    except FileNotFoundError:
-        if not shared:
-            raise UserError(f"cannot write {lock}: no such folder") from None
-        yield
-        return
-    except OSError as e:
-        if shared:
-            yield
-            return
-        raise UserError(f"cannot write {lock}: {e.strerror or e}") from None
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
-        except OSError as e:
-            if e.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
-                raise
-            log.warning("%s: the filesystem has no file locks; concurrent writers are not serialised", lock)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
-
-
-@contextmanager
-def deferred_signals(*, deliver: bool = True) -> Iterator[list[int]]:
-    """Hold SIGINT, SIGTERM and SIGHUP for the block; then deliver them (or, with deliver=False, drop them).
-
-    Yields the list of signals received so far. Only the main thread can set handlers;
-    elsewhere (where Python delivers no signals anyway) the block just runs.
-    """
-    pending: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield pending
-        return
-    previous = {}
-    for signum in _HELD_SIGNALS:
-        handler = signal.getsignal(signum)
-        if handler is None:  # installed outside Python: leave it alone
-            continue
-        previous[signum] = signal.signal(signum, lambda s, _frame: pending.append(s))
-    try:
-        yield pending
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-        if deliver:
-            for signum in dict.fromkeys(pending):
-                _deliver(signum, previous.get(signum))
-
-
-def _deliver(signum: int, handler) -> None:
-    if handler is None or handler == signal.SIG_IGN:
-        return
-    if handler == signal.SIG_DFL:
-        signal.raise_signal(signum)  # the default action, now that the handler is back
-    else:
-        handler(signum, None)
-
-
 def ensure_dir(path: str | os.PathLike) -> Path:
     """Make the output folder `path` (and its parents), or say in one line why it cannot be."""
     path = Path(path)
@@ -361,32 +270,6 @@ def ensure_dir(path: str | os.PathLike) -> Path:
     except OSError as exc:
         raise UserError(f"{path}: cannot create the output folder ({exc.strerror or exc})") from None
     return path
-
-
-def jsonable(value: Any) -> Any:
-    """JSON-safe copy: numpy scalars to Python, arrays to lists, NaN/inf to None, anything else to str."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if value is None or isinstance(value, (bool, int, str)):
-        return value
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return jsonable(dataclasses.asdict(value))
-    return str(value)
-
-
-def write_json(path: str | os.PathLike, value: Any) -> Path:
-    """Strict JSON (NaN and inf become null), written atomically."""
-    with atomic_output(path, "w") as fh:
-        json.dump(jsonable(value), fh, indent=2, allow_nan=False)
-    return Path(path)
 
 
 def staging_folder(path: str | os.PathLike) -> Path:
@@ -414,9 +297,9 @@ def publish_staged(built: Path, path: str | os.PathLike) -> None:
             old = path.with_name(f".{path.name}.{secrets.token_hex(6)}.old")
             os.replace(path, old)
         if built.is_dir():
-            os.chmod(built, 0o777 & ~_UMASK)  # mkdtemp makes 0700 folders
+            os.chmod(built, 0o777 & ~UMASK)  # mkdtemp makes 0700 folders
         else:
-            os.chmod(built, 0o666 & ~_UMASK)
+            os.chmod(built, 0o666 & ~UMASK)
         os.replace(built, path)
     except OSError as e:
         if old is not None and not path.exists():

@@ -68,3 +68,12 @@ def _gunzip(raw: bytes) -> tuple[bytes, str | None]:
         if raw[start:start + 2] != b"\x1f\x8b":
             break  # trailing padding (or anything else) after the last member, which gzip ignores too
     return b"".join(out), None
+
+
+def is_number(text: str) -> bool:
+    """Whether a field of a text file reads as a float (to name the field that does not)."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

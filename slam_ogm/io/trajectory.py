@@ -15,7 +15,7 @@ import numpy as np
 from ..core import limits
 from ..core.errors import UserError
 from .atomic import atomic_output
-from .inputs import read_input
+from .inputs import is_number, read_input
 
 TRAJECTORY_FORMATS = ("tum", "xytheta")
 _COLUMNS = {3: "x y theta", 4: "t x y theta", 8: "TUM t x y z qx qy qz qw"}
@@ -63,7 +63,7 @@ def read_trajectory(path: str | os.PathLike, n_scans: int | None = None) -> tupl
         try:
             values = [float(f) for f in fields]
         except ValueError:
-            bad = next(f for f in fields if not _is_number(f))
+            bad = next(f for f in fields if not is_number(f))
             raise UserError(f"{path}:{lineno}: '{bad}' is not a number") from None
         if not all(map(math.isfinite, values)):
             raise UserError(f"{path}:{lineno}: NaN or inf in a pose")
@@ -91,12 +91,6 @@ def read_trajectory(path: str | os.PathLike, n_scans: int | None = None) -> tupl
     return np.ascontiguousarray(poses), None if stamps is None else np.ascontiguousarray(stamps)
 
 
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def write_trajectory(path: str | os.PathLike, poses: np.ndarray, timestamps: np.ndarray | None = None,

@@ -12,7 +12,8 @@ import pytest
 
 from slam_ogm.core.errors import UserError
 from slam_ogm.core.scans import LaserScans
-from slam_ogm.io.carmen.reader import CarmenLog, find_no_return_value, read_carmen
+from slam_ogm.io.carmen.reader import CarmenLog, read_carmen
+from slam_ogm.io.carmen.no_return import find_no_return_value
 from slam_ogm.io.carmen.writer import write_carmen
 from tests.data import require_data
 

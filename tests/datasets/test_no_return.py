@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_ogm.io.carmen.reader import find_no_return_cluster, read_carmen
+from slam_ogm.io.carmen.reader import read_carmen
+from slam_ogm.io.carmen.no_return import find_no_return_cluster
 from tests.datasets.no_return_logs import PATTERNS, pattern_log, pattern_scans, write_pattern_log
 
 

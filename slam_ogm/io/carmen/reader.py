@@ -32,8 +32,11 @@ import numpy as np
 
 from ...core import limits
 from ...core.errors import UserError
+from ...core.progress import reading_bar
 from ...core.scans import LaserScans
-from ..inputs import read_input_maybe_gzip
+from ..inputs import is_number, read_input_maybe_gzip
+from .no_return import find_no_return_cluster
+from .summary import CarmenSummary
 
 log = logging.getLogger(__name__)
 
@@ -58,73 +61,6 @@ _OFFSET_PARAMS = {"front": ("robot_frontlaser_offset", "robot_frontlaser_side_of
 _START_ANGLE_PARAM = "slam_ogm_{laser}_laser_start_angle"
 _RESOLUTION_PARAM = "slam_ogm_{laser}_laser_angular_resolution"
 _WRITER_HOST = "slam_ogm"
-
-
-@dataclass
-class CarmenSummary:
-    """What read_carmen found in a log, and what it had to skip."""
-
-    path: str
-    laser_message: str = ""
-    n_lines: int = 0
-    messages: dict[str, int] = field(default_factory=dict)
-    unknown: dict[str, int] = field(default_factory=dict)
-    n_unknown: int = 0
-    n_comments: int = 0
-    n_malformed: int = 0
-    malformed: list[str] = field(default_factory=list)
-    malformed_lines: list[int] = field(default_factory=list)
-    truncated: bool = False
-    n_skipped_beam_count: int = 0
-    n_skipped_geometry: int = 0
-    n_skipped_no_pose: int = 0
-    n_params: int = 0
-    angle_spacing: str = ""
-    laser_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    max_range: float = 0.0
-    max_range_source: str = ""
-    no_return_value: float | None = None
-    no_return_cluster: "NoReturnCluster | None" = None
-    n_no_return: int = 0
-    n_readings: int = 0
-    n_scans: int = 0
-    n_beams: int = 0
-    laser_offset_source: str = ""
-    odometry_equals_poses: bool = False
-    notes: list[str] = field(default_factory=list)
-
-    def headline(self) -> str:
-        """One line: what was read, the max range chosen and how many readings it makes no-returns."""
-        share = 100.0 * self.n_no_return / max(1, self.n_readings)
-        skipped = self.n_skipped_beam_count + self.n_skipped_geometry
-        extra = f"; skipped {skipped} scans of another beam layout" if skipped else ""
-        extra += f"; skipped {self.n_malformed} malformed lines" if self.n_malformed else ""
-        return (f"{Path(self.path).name}: {self.n_scans} scans x {self.n_beams} beams from {self.laser_message}; "
-                f"max range {self.max_range:g} m ({self.max_range_source}): {self.n_no_return} no-return "
-                f"readings ({share:.2g} %); laser offset {self.laser_offset[0]:g} m ({self.laser_offset_source})"
-                f"{extra}")
-
-    def describe(self) -> str:
-        """A few human-readable lines for logs and the CLI."""
-        used = self.messages.get(self.laser_message, 0)
-        lines = [f"{self.path}: {self.n_lines} lines, scans from {self.laser_message} ({used} messages)",
-                 "  messages: " + ", ".join(f"{k} {v}" for k, v in sorted(self.messages.items()))]
-        if self.n_unknown:
-            lines.append(f"  skipped {self.n_unknown} unknown messages: "
-                         + ", ".join(f"{k} {v}" for k, v in sorted(self.unknown.items())))
-        if self.n_malformed:
-            lines.append(f"  skipped {self.n_malformed} malformed lines, first: " + "; ".join(self.malformed))
-        for count, what in ((self.n_skipped_beam_count, "with a beam count other than the first scan's"),
-                            (self.n_skipped_geometry, "with beam angles other than the first scan's"),
-                            (self.n_skipped_no_pose, "before any ODOM/TRUEPOS pose")):
-            if count:
-                lines.append(f"  skipped {count} scans {what}")
-        no_ret = "none found" if self.no_return_cluster is None else self.no_return_cluster.describe()
-        lines.append(f"  max range {self.max_range:g} m ({self.max_range_source}), no-return value in data: "
-                     f"{no_ret}, {self.n_no_return} no-return readings; angle spacing {self.angle_spacing}; "
-                     f"laser offset {self.laser_offset}")
-        lines.extend(f"  note: {n}" for n in self.notes)
-        return "\n".join(lines)
 
 
 @dataclass
@@ -288,7 +224,7 @@ def _first_pass(lines: list[str], path: Path, problems: _Problems, summary: Carm
     """Sort lines by message: PARAM/ODOM/TRUEPOS are parsed here, laser lines kept for later."""
     messages: Counter[str] = Counter()
     unknown: Counter[str] = Counter()
-    bar = _progress_bar(len(lines), path.name, progress)
+    bar = reading_bar(len(lines), path.name, "line", enabled=progress, min_total=1 << 16)
     step = 1 << 15
     for i, line in enumerate(lines):
         if bar is not None and i % step == 0 and i:
@@ -331,13 +267,6 @@ def _first_pass(lines: list[str], path: Path, problems: _Problems, summary: Carm
     summary.n_params = len(params)
 
 
-def _progress_bar(total: int, name: str, progress: bool):
-    if not progress or total < (1 << 16):
-        return None
-    from tqdm import tqdm
-    return tqdm(total=total, desc=name, unit="line", delay=1.0, leave=False)
-
-
 def _param_value(name: str, text: str, where: str) -> float | str:
     """A PARAM's number (or text). A number the reader uses (max range, laser mounting, beam
     geometry) that is surely wrong is an error even when not strict: skipping it would
@@ -376,7 +305,7 @@ def _numbers(fields: list[str], start: int, stop: int, tag: str) -> np.ndarray:
     try:
         return np.array(fields[start:stop], dtype=np.float64)
     except ValueError:
-        bad = next((f for f in fields[start:stop] if not _is_float(f)), "?")
+        bad = next((f for f in fields[start:stop] if not is_number(f)), "?")
         raise _BadLine(f"{tag}: '{bad[:24]}' is not a number") from None
 
 
@@ -385,14 +314,6 @@ def _finite_numbers(fields: list[str], start: int, stop: int, tag: str) -> np.nd
     if not all(map(math.isfinite, values.tolist())):
         raise _BadLine(f"{tag}: NaN or inf where a finite number is needed")
     return values
-
-
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def _count(fields: list[str], index: int, tag: str, what: str) -> int:
@@ -543,90 +464,6 @@ def _beam_angles(parsed: _Parsed, n: int, params: dict, laser: str, spacing: str
     summary.angle_spacing = spacing
     divisions = n if spacing == "n" or n == 1 else n - 1
     return -0.5 * np.pi + (np.pi / divisions) * np.arange(n)
-
-
-# A no-return cluster: readings within this spread at the top of the range (loggers write "nothing
-# seen" as a few values, e.g. 32.759-32.767, 51.01-51.16, 81.87-81.91, not always one number).
-NO_RETURN_SPREAD = 0.16
-_CLUSTER_REACH = 0.30      # a chain of cluster values (gaps <= _CLUSTER_GAP) may reach this far down
-_CLUSTER_GAP = 0.06
-_BELOW_WINDOW = 1.0        # metres below the cluster where its background density is measured
-_MIN_SEPARATION = 5.0      # cluster density / background density, both per metre
-_MIN_WIDTH = 0.05          # a one-value cluster counts as this wide (readings are printed to ~1 cm)
-
-
-@dataclass(frozen=True)
-class NoReturnCluster:
-    """Readings a logger wrote for "no return": [low, high] metres, `value` the most frequent."""
-
-    low: float
-    high: float
-    value: float
-    count: int
-
-    def describe(self) -> str:
-        span = f"{self.low:g}" if self.low == self.high else f"{self.low:g}-{self.high:g}"
-        return f"no-return cluster {span} m in the data"
-
-
-def find_no_return_cluster(ranges: np.ndarray) -> NoReturnCluster | None:
-    """The tight cluster of readings at the top of the range that a logger writes for "no return".
-
-    A candidate is the group of values within NO_RETURN_SPREAD m below one of the top readings,
-    keeping only values repeated more often than the readings just below it (so stray hits near
-    the cluster stay hits), with at most 5 % as many readings above it. It is the no-return value
-    when it is separated from the readings below it: its density (readings per metre over its
-    spread, at least _MIN_WIDTH) is at least _MIN_SEPARATION times that of the metre below. A
-    real wall at the top of a log's ranges sits on a continuum of nearer readings and fails that
-    test; a logger's no-return value, however rare, sits alone. None if no such cluster.
-    """
-    r = np.asarray(ranges, dtype=np.float32).reshape(-1)
-    r = r[np.isfinite(r) & (r > 0)]
-    if r.size == 0:
-        return None
-    values, counts = np.unique(r, return_counts=True)
-    values64 = values.astype(np.float64)
-    cum = np.concatenate([[0], np.cumsum(counts)])  # cum[i] = readings below values[i]
-    total = int(cum[-1])
-
-    def n_between(lo: float, hi_index: int) -> int:  # readings in [lo, values[hi_index]]
-        return int(cum[hi_index + 1] - cum[np.searchsorted(values64, lo, "left")])
-
-    for j in range(len(values) - 1, max(-1, len(values) - 31), -1):
-        top = values64[j]
-        above = total - int(cum[j + 1])
-        i0 = int(np.searchsorted(values64, top - NO_RETURN_SPREAD, "left"))
-        below_values = counts[np.searchsorted(values64, values64[i0] - _BELOW_WINDOW, "left"):i0]
-        background = float(np.median(below_values)) if below_values.size else 1.0
-        level = max(2.0, 3.0 * background)
-        if counts[j] < level:
-            continue  # a stray reading on top: a lower candidate has it "above"
-        members = np.flatnonzero(counts[i0:j + 1] >= level) + i0
-        lo_i = int(members[0])
-        # Follow a chain of cluster values a little further down (a wider logger cluster).
-        k = lo_i - 1
-        while k >= 0 and top - values64[k] <= _CLUSTER_REACH and values64[lo_i] - values64[k] <= _CLUSTER_GAP:
-            if counts[k] >= level:
-                lo_i = k
-            k -= 1
-        low = values64[lo_i]
-        count = int(cum[j + 1] - cum[lo_i])
-        if count < 5 or above > 0.05 * count:
-            continue
-        below = n_between(low - _BELOW_WINDOW, lo_i - 1) if lo_i > 0 else 0
-        density = count / max(top - low, _MIN_WIDTH)
-        if density < _MIN_SEPARATION * below / _BELOW_WINDOW:
-            continue
-        mode = lo_i + int(np.argmax(counts[lo_i:j + 1]))
-        return NoReturnCluster(low=float(values[lo_i]), high=float(values[j]), value=float(values[mode]),
-                               count=count)
-    return None
-
-
-def find_no_return_value(ranges: np.ndarray) -> float | None:
-    """The most frequent value of the no-return cluster (find_no_return_cluster), or None."""
-    cluster = find_no_return_cluster(ranges)
-    return None if cluster is None else cluster.value
 
 
 def _choose_max_range(option: float | None, parsed: _Parsed, params: dict, laser: str,

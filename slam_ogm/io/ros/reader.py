@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ...core.errors import UserError
+from ...core.progress import reading_bar
 from ...core.scans import LaserScans
 from ...core.se2 import se2_compose, wrap_angle
 from ..trajectory import yaw_from_quaternion
@@ -294,7 +295,7 @@ def _read(reader, path: Path, summary: BagSummary, problems: _Problems, *, scan_
     transforms: dict[str, tuple[str, tuple, tuple]] = {}
     n_scan = sum(c.msgcount for c in scan_conns)
     summary.n_scan_messages = n_scan
-    bar = _progress_bar(n_scan, path.name, progress)
+    bar = reading_bar(n_scan, path.name, "scan", enabled=progress)
     deserialize = reader.deserialize
     conns = [c for group in (scan_conns, pose_conns, truth_conns, odom_conns, tf_conns) for c in group]
     for conn, bag_ns, raw in reader.messages(connections=conns):
@@ -595,13 +596,6 @@ def _matrix(t, q) -> np.ndarray:
                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
     m[:3, 3] = t
     return m
-
-
-def _progress_bar(total: int, name: str, progress: bool):
-    if not progress or total < (1 << 14):
-        return None
-    from tqdm import tqdm
-    return tqdm(total=total, desc=name, unit="scan", delay=1.0, leave=False)
 
 
 def _bag_name(path: Path) -> str:
