@@ -65,12 +65,6 @@ class GridSpec:
         iy = np.floor((xy[..., 1] - self.origin[1]) / self.resolution).astype(np.int64)
         return iy, ix
 
-    def cell_to_world(self, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
-        """(M, 2) world coordinates of the centres of cells (iy, ix)."""
-        x = self.origin[0] + (np.asarray(ix) + 0.5) * self.resolution
-        y = self.origin[1] + (np.asarray(iy) + 0.5) * self.resolution
-        return np.stack([x, y], axis=-1)
-
     def contains(self, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
         return (iy >= 0) & (iy < self.ny) & (ix >= 0) & (ix < self.nx)
 

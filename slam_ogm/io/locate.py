@@ -7,6 +7,9 @@ recordings, Radish logs) is looked for, in this order, in
 2. ``data/`` at the top of the checkout, when it holds any of the known sub-folders;
 3. ``../shared/data`` beside the checkout (the workplace's copy).
 
+2 and 3 only when the package runs from a source checkout (a pyproject.toml beside the package
+folder): an installed package has no checkout, and a folder near site-packages is no data root.
+
 Each candidate is expected to mirror ``../shared/data``: ``stage/``, ``paper/``, ``radish/``.
 """
 
@@ -19,7 +22,13 @@ from ..core.errors import UserError
 
 ENV_VAR = "SLAM_OGM_DATA"
 SUBFOLDERS = ("stage", "paper", "radish")
-_CHECKOUT = Path(__file__).resolve().parents[2]
+
+
+def source_checkout() -> Path | None:
+    """The checkout the package runs from (the folder holding pyproject.toml and slam_ogm/), or None."""
+    package = Path(__file__).resolve().parents[1]
+    top = package.parent
+    return top if (top / "pyproject.toml").is_file() else None
 
 
 def candidate_roots() -> list[Path]:
@@ -27,7 +36,9 @@ def candidate_roots() -> list[Path]:
     roots = []
     if os.environ.get(ENV_VAR):
         roots.append(Path(os.environ[ENV_VAR]).expanduser())
-    roots += [_CHECKOUT / "data", _CHECKOUT.parent / "shared" / "data"]
+    checkout = source_checkout()
+    if checkout is not None:
+        roots += [checkout / "data", checkout.parent / "shared" / "data"]
     return roots
 
 
@@ -44,7 +55,8 @@ def data_root() -> Path | None:
 
 def data_root_or_default() -> Path:
     """The data root, or where the last candidate (../shared/data) would be: for paths in messages."""
-    return data_root() or candidate_roots()[-1]
+    roots = candidate_roots()
+    return data_root() or (roots[-1] if roots else Path(f"${ENV_VAR}"))
 
 
 def find_data(*parts: str) -> Path | None:
@@ -58,4 +70,7 @@ def find_data(*parts: str) -> Path | None:
 
 def describe_search() -> str:
     """Where data was looked for, for messages that say what to fix."""
-    return (f"looked in ${ENV_VAR}, then " + ", then ".join(str(r) for r in candidate_roots()[-2:]))
+    checkout = source_checkout()
+    if checkout is None:
+        return f"looked in ${ENV_VAR} only (an installed package has no checkout to look beside)"
+    return f"looked in ${ENV_VAR}, then {checkout / 'data'}, then {checkout.parent / 'shared' / 'data'}"

@@ -8,7 +8,9 @@ from pathlib import Path
 
 from ..core.errors import UserError
 from ..core.scans import LaserScans
+from .carmen.reader import read_carmen
 from .ros.common import is_bag
+from .ros.reader import read_bag
 
 
 @dataclass
@@ -38,8 +40,6 @@ def read_recording(path: str | os.PathLike, *, strict: bool = False, max_range: 
     """Read a CARMEN log (laser_offset applies) or a ROS bag (the topic options apply)."""
     path = Path(path)
     if is_bag(path):
-        from .ros.reader import read_bag
-
         if laser_offset is not None:
             raise UserError(f"{path}: --laser-offset is for CARMEN logs; a bag's laser mount comes from /tf_static")
         bag = read_bag(path, scan_topic=scan_topic, odom_topic=odom_topic, pose_topic=pose_topic, strict=strict,
@@ -49,7 +49,6 @@ def read_recording(path: str | os.PathLike, *, strict: bool = False, max_range: 
     for option, value in (("--scan-topic", scan_topic), ("--odom-topic", odom_topic), ("--pose-topic", pose_topic)):
         if value is not None:
             raise UserError(f"{path}: {option} is for ROS bags (.bag, .db3, .mcap), not CARMEN logs")
-    from .carmen.reader import read_carmen
 
     log = read_carmen(path, strict=strict, max_range=max_range, laser_offset=laser_offset, progress=progress)
     return Recording(log.scans, log.summary.laser_offset, log.summary, False)

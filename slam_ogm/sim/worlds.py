@@ -23,6 +23,7 @@ from numba import njit
 
 from ..core import limits
 from ..core.errors import UserError
+from ..io.locate import find_data
 
 BUILTIN_WORLDS = ("cave", "office")
 STAGE_WORLDS = ("cave", "hospital_section")
@@ -172,10 +173,6 @@ class World:
         r, c = np.nonzero(mask)
         return np.stack([(c + 0.5) * mx, (h - 1 - r + 0.5) * my], axis=1)
 
-    def free_points(self) -> np.ndarray:
-        """(N, 2) centres of all free pixels."""
-        return self.pixel_centres(~self.occupied)
-
     def clearance_mask(self, radius: float) -> np.ndarray:
         """(H, W) image-ordered bool: pixel centres where a disc of `radius` touches no obstacle."""
         mx, my = self.pixel_size
@@ -213,11 +210,6 @@ class World:
         if self.outside_occupied:
             occ |= out_y[:, None] | out_x[None, :]
         return occ
-
-    def save_png(self, path: str | Path) -> None:
-        """Write the bitmap as a black (obstacle) / white (free) PNG."""
-        from PIL import Image
-        Image.fromarray(np.where(self.occupied, 0, 255).astype(np.uint8), mode="L").save(path)
 
 
 @njit(cache=True)
@@ -258,8 +250,6 @@ def _check_size(size, where: str) -> tuple[float, float]:
 
 def stage_world_path(name: str) -> Path | None:
     """stage/<name>.png under the data root, if present (cave, hospital_section)."""
-    from ..io.locate import find_data
-
     if name not in STAGE_WORLDS:
         return None
     path = find_data("stage", f"{name}.png")
