@@ -2,10 +2,10 @@
 
 Why: memory freed and asked for again is paid for again at its first touch. The kernel zeroes every
 page, and in a virtual machine whose host takes back guest memory left free (free page reporting),
-the host backs each page anew: on the project's 2-core machine, memory free for 2 s or more costs
-about 4 ms a MB to touch again, against 0.15 for memory just freed, so an online update that traced
-into new arrays (1.1 GB at the 20-minute simulated run's largest loop closure) paid seconds for them. A `Workspace` keeps its
-buffers, so a buffer costs its first touch once, when it is made or made bigger.
+the host backs each page anew: memory left free for a few seconds can cost tens of times more to
+touch again than memory just freed, so an online update that traces into new arrays of a gigabyte
+pays seconds for them (`slam-ogm bench --large` measures both). A `Workspace` keeps its buffers, so
+a buffer costs its first touch once, when it is made or made bigger.
 
 A view a workspace hands out is valid until the next request under the same name: the caller owns
 the names it uses and must not keep two views of one name alive.

@@ -15,11 +15,10 @@ What keeps it honest and cheap:
   one cell of each other. Neighbours share the pose's error and the map's error at that wall, which
   a residual holds besides the sensor's noise, and the model's rays are independent given the map:
   only the unshared part belongs in its sigma. The EM's own spread (everything) tells hits from other
-  readings and is recorded as spread0, spread1. Before, sigma was fitted to the residuals on the map's
-  own rays and crept up with the rounds (0.039 -> 0.105 over 6 rounds on the cave); now rounds 1-4
-  give sigma0 0.047-0.050, sigma1 0.021-0.021 on the test's cave (true 0.05, 0.02).
-- A sample: every k-th scan, at most CALIBRATION_RAYS rays (3.3 CPU s instead of 34 s on the
-  1.7 M-ray simulated hospital log).
+  readings and is recorded as spread0, spread1. Residuals on the map's own rays would not do: the
+  map was built to agree with them, and a sigma fitted there creeps up from round to round
+  (tests/test_calibrate.py checks the fit against the simulator's noise, round after round).
+- A sample: every k-th scan, at most CALIBRATION_RAYS rays: calibration costs a share of the map.
 The model's cell term (cell_sigma cells, in quadrature) is held fixed and the sensor's sigma0,
 sigma1 are fitted beside it; a sensor below the cell's resolution fits 0, 0 and the cell term
 is then the hit's whole width.
@@ -245,7 +244,7 @@ def sensor_sigma(z, d, scan, spread0: float, spread1: float, cell: float, resolu
     """The sensor's (sigma0, sigma1) from readings z and the map's first-hit distances d (NaN/inf: none)
     of returning beams in beam order, `scan` their scan index. A pair of neighbours counts when their
     first hits are in one cell's reach of each other (one wall: the map's own error there is shared and
-    cancels; measured on the test's cave, without this rule sigma1 came out 0.028 for 0.02) and their
+    cancels; without this rule the fitted sigma1 comes out too wide) and their
     difference is within 4 spreads (an outlier is not noise). Responsibilities, or a cut on each
     residual, would shave the hit's tails off (the map's first hit is not centred on the readings)
     and bias sigma low."""

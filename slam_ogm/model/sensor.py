@@ -79,22 +79,15 @@ N_PARAMS = 27
 # the sensor's noise, on rays traced HIT_REACH sigma(z) past their reading.
 HIT_SHAPES = ("normal", "chord")
 # "normal": where in its cell a surface lies is unknown, and a beam may cross the free part of a wall cell
-# and stop in the next: the hit term gets cell_sigma cells in quadrature. The two measures of map quality
-# want different widths. Held-out prediction within one cell (bp-max, 4 CPU s, hit_scale 0.5) on intel:
-# 0.708 / 0.684 / 0.648 with 0.29 / 0.5 / 0.75 cells (ISM 0.669); occupied F1 on the built-in cave
-# (the regression test's run, bp-max 40 iterations): 0.922 / 0.935 / 0.943 / 0.946 with 0.29 / 0.5 /
-# 0.75 / 1 (ISM 0.929), and on the Stage cave 0.965 / 0.968 / - / 0.972. One cell keeps every floor
-# plan (and the demo) above the ISM. No-return rays use it in both shapes.
+# and stop in the next: the hit term gets cell_sigma cells in quadrature. Held-out prediction wants it
+# narrower, floor-plan F1 wider; one cell is the width that keeps every floor plan (and the demo) above the
+# ISM (the measurements: scripts/studies/model_constants/README.md). No-return rays use it in both shapes.
 CELL_SIGMA = 1.0
 # "normal": the hit term is narrower than the sensor's own noise, sigma(r) = hit_scale (sigma0 + sigma1 r).
 # A ray is traced only up to its reading, so a reading that noise made short demands a wall at its own end,
 # while a long one pays little, by the hit term's width, for a wall before it: the MAP map's walls
-# thicken towards the sensor by about that width, and a map predicts new scans short. Measured with
-# the calibrated sigma and cell_sigma 0.29 (bp-max, 4 CPU s; held-out within one cell / floor-plan F1 at
-# tolerance 0) at hit_scale 1 / 0.5 / 0.25 / 0: intel 0.693 / 0.708 / 0.714 / 0.712, aces 0.478 / 0.531 / 0.546 / 0.548,
-# csail 0.622 / 0.630 / 0.638 / 0.638, freiburg-101 0.571 / 0.595 / 0.602 / 0.608; the paper's cave
-# recording (5 % range noise) 0.786 / 0.788 / 0.758 / 0.746, its hospital 0.616 / 0.623 / 0.612 / 0.608.
-# 0.5 is the one that keeps both kinds of data above the ISM (0.669, 0.525, 0.613, 0.572; 0.740, 0.587).
+# thicken towards the sensor by about that width, and a map predicts new scans short. Half the sensor's
+# sigma keeps both real logs and floor plans above the ISM (scripts/studies/model_constants/README.md).
 # "chord" removes that cause (the cells behind the reading are in the factor) and uses hit_scale 1.
 HIT_SCALE = 0.5
 # "chord": a hit ray is traced this many sigma(z) past its reading (the hit term's weight beyond is below 1 %).
