@@ -29,7 +29,7 @@ def test_a_signal_at_any_step_of_a_save_leaves_the_old_set_or_the_new_one(tmp_pa
 
 
 def test_interrupt_raised_inside_a_rename_rolls_back(tmp_path, monkeypatch):
-    """The reproducer of issue 13: KeyboardInterrupt out of the second os.replace."""
+    """KeyboardInterrupt out of the second os.replace."""
     prefix = tmp_path / "m"
     save(prefix, "a")
     calls = []

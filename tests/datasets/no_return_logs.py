@@ -1,4 +1,4 @@
-"""CARMEN logs that reproduce the no-return patterns of real loggers (issue 10), built from a
+"""CARMEN logs that reproduce the no-return patterns of real loggers, built from a
 simulated cave run: hits printed to the centimetre, every no-return beam written as one of a
 small cluster of values, and no max-range PARAM unless asked."""
 

@@ -426,7 +426,7 @@ def test_concatenated_gzip_logs_are_read_whole(tmp_path):
 
 
 def test_doubled_intel_log_reads_twice_the_scans(tmp_path):
-    """Issue 13's reproducer on the real log: 1,820 scans, not 1,044 with a false truncation note."""
+    """A log once misread as truncated: 1,820 scans, not 1,044 with a false truncation note."""
     path = require_data("radish", "intel-corrected.log.gz")
     one = read_carmen(path, strict=True).scans.n_scans
     doubled = tmp_path / "two.log.gz"

@@ -1,4 +1,4 @@
-"""No-return detection on the patterns real loggers write (issue 10 item 1), and its bad inputs."""
+"""No-return detection on the patterns real loggers write, and its bad inputs."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Hostile command lines and files (issue 13, items 4-6): exit 2, one line, no warning, nothing written."""
+"""Hostile command lines and files: exit 2, one line, no warning, nothing written."""
 
 import gzip
 import os

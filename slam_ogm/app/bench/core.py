@@ -7,6 +7,7 @@ Solvers run in forked child processes so each one's peak memory is its own.
 from __future__ import annotations
 
 from ...core.grid import GridSpec
+from ...mapping.config import DEFAULT_RESOLUTION
 from ...sim.simulator import simulate
 from .common import cave_world
 from .poses import bench_pose_graph_scale, bench_poses
@@ -16,7 +17,7 @@ from .srmp import bench_warm_start
 from .tracing import bench_octomap, bench_tracing
 
 # ----------------------------------------------------------------------------------------------
-# SRMP (issue 10): first iteration warm and cold, sweep against iteration at 1 and 2 threads,
+# SRMP: first iteration warm and cold, sweep against iteration at 1 and 2 threads,
 # memory per edge
 # ----------------------------------------------------------------------------------------------
 
@@ -28,13 +29,13 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
     seconds = 30.0 if quick else 120.0
     repeats = min(repeats, 3) if quick else repeats
     scans = simulate(world, seconds=seconds, seed=0)
-    grid = GridSpec.from_scans(scans, 0.05)
+    grid = GridSpec.from_scans(scans, DEFAULT_RESOLUTION)
     print(f"cave world ({world.name}), {seconds:g} s simulated: {scans.n_scans} scans, {scans.n_rays} rays, "
-          f"grid {grid.nx} x {grid.ny} at 0.05 m; medians of {repeats} runs")
+          f"grid {grid.nx} x {grid.ny} at {DEFAULT_RESOLUTION:g} m; medians of {repeats} runs")
     figures = {"world": world.name, "sim_seconds": seconds, "repeats": repeats}
     figures["tracing"], graph = bench_tracing(scans, grid, repeats)
     figures["threads"] = bench_threads(scans, graph, repeats)
-    figures["octomap"] = bench_octomap(scans, 0.05, 1 if quick else min(3, repeats))
+    figures["octomap"] = bench_octomap(scans, DEFAULT_RESOLUTION, 1 if quick else min(3, repeats))
     if "rays_per_second" in figures["octomap"]:
         figures["octomap"]["our_rays_per_second_over_octomap"] = (
             figures["tracing"]["rays_per_second_trace_plus_ism"] / figures["octomap"]["rays_per_second"])

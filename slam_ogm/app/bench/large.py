@@ -41,10 +41,10 @@ from ...core.errors import UserError
 from ...core.grid import GridSpec
 from ...core.workspace import Workspace
 from ...graph.tracing import trace_rays
-from ...io.atomic import write_json
+from ...io.jsonfile import write_json
 from ...io.carmen.writer import write_carmen
 from ...io.recorded import read_recording
-from ...mapping.config import MappingConfig
+from ...mapping.config import DEFAULT_RESOLUTION, MappingConfig
 from ...mapping.pipeline import build_graph
 from ...mapping.record import load_map_record
 from ...sim.simulator import LaserConfig, simulate
@@ -58,7 +58,7 @@ from .srmp import bench_srmp
 
 LOG_NAME = "hospital-380s-361.log.gz"
 SIM = {"world": "hospital_section", "seconds": 380.0, "beams": 361, "seed": 0}
-RESOLUTION = 0.05
+RESOLUTION = DEFAULT_RESOLUTION
 HOLD_OUT = 10
 QUALITY_SECONDS = 60.0
 KERNEL_ITERS = {"bp-max": 4, "bp-sum": 4, "dd": 4}
@@ -179,7 +179,7 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
     for n in sorted({1, all_threads}):
         numba.set_num_threads(n)
         row: dict = {"load_before": load_average()}
-        # in fresh memory, then in memory used again (an online mapper's workspace): on this VM memory left
+        # in fresh memory, then in memory used again (an online mapper's workspace): in a VM memory left
         # free for a second or two costs ~4 ms a MB to touch again, which the fresh-memory figure pays
         # unevenly from run to run
         for key, workspace in (("trace", None), ("trace_reused_memory", Workspace())):

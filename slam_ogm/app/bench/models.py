@@ -1,4 +1,4 @@
-"""`slam-ogm bench --model-cost`: what a sensor model costs each solver per iteration (issue 12: <= 1.2x PCSM).
+"""`slam-ogm bench --model-cost`: what a sensor model costs each solver per iteration (the target: <= 1.2x PCSM).
 
 On the Stage cave (120 s simulated, 0.05 m; the built-in cave without the shared data), one thread, every
 solver runs a few iterations under PCSM, the beam model (normal hit) and the beam model (chord hit, its
@@ -14,7 +14,7 @@ import statistics
 
 import numba
 
-from ...mapping.config import MappingConfig
+from ...mapping.config import DEFAULT_RESOLUTION, MappingConfig
 from ...mapping.pipeline import build_graph
 from ...mapping.solve import run_solver
 from ...model.sensor import SensorModel, hit_shape_fields
@@ -42,7 +42,7 @@ def bench_model_cost(repeats: int = 3, seconds: float = 120.0) -> dict:
     try:
         grid = None
         for name, model in _models().items():
-            config = MappingConfig(resolution=0.05, model=model)
+            config = MappingConfig(resolution=DEFAULT_RESOLUTION, model=model)
             graph = build_graph(scans, config, grid)
             grid = graph.grid
             row = {"edges": graph.n_edges}

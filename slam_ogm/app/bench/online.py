@@ -28,7 +28,8 @@ from numba import njit
 
 from ...eval.map_metrics import map_metrics
 from ...graph.tracing import trace_rays
-from ...mapping.config import MappingConfig
+from ...mapping.config import DEFAULT_RESOLUTION
+from ...mapping.online import online_config
 from ...mapping.solve import run_solver
 from ...sim.simulator import simulate
 from ...solvers import DEFAULT_METHOD
@@ -78,7 +79,8 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
     """The online figures of one log (see the module docstring). Without `truth_world`, maps are
     scored by held-out scan prediction (every HOLD_OUT-th scan out of the online maps)."""
 
-    config = MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed)
+    # `slam-ogm run`'s settings (offline and online alike), with this log's method, cells, budget and seed
+    config = online_config(method=method, resolution=resolution, max_seconds=budget, seed=seed)
     events: list[dict] = []
     spent = [0.0]  # CPU seconds of the measurements made inside the online run, taken out of its figure
 
@@ -143,13 +145,11 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
 
     with tempfile.TemporaryDirectory(prefix="bench-online-") as tmp:
         t0 = time.process_time()
-        scan_to_map(scans, out=Path(tmp) / "offline", method=method, resolution=resolution, budget=budget, seed=seed,
-                    truth_world=truth_world, progress=False)
+        scan_to_map(scans, out=Path(tmp) / "offline", config=config, truth_world=truth_world, progress=False)
         offline_cpu = time.process_time() - t0
         t0 = time.process_time()
-        run = online_scan_to_map(scans, out=Path(tmp) / "online", method=method, resolution=resolution,
-                                 budget=budget, seed=seed, update_every=update_every, progress=False,
-                                 hold_out=hold_out, on_update=on_update)
+        run = online_scan_to_map(scans, out=Path(tmp) / "online", config=config, update_every=update_every,
+                                 progress=False, hold_out=hold_out, on_update=on_update)
         online_cpu = time.process_time() - t0 - spent[0]
     cpu = [u["cpu_seconds"] for u in run.updates if not u["final"]]
     final = run.mapper.map()
@@ -193,7 +193,7 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
     return out
 
 
-LONG_RUN_SECONDS = 1200.0  # the "20-minute simulated run with loop closures" of issue 11
+LONG_RUN_SECONDS = 1200.0  # a 20-minute simulated run with loop closures
 
 
 ONLINE_LOGS = ("cave", "intel", "cave_20min")
@@ -211,7 +211,7 @@ def bench_online(*, quick: bool = False, method: str | None = None, budget: floa
     out = {}
     if "cave" in logs:
         scans = simulate(world, seconds=30.0 if quick else 120.0, seed=0, progress=False)
-        out["cave"] = bench_online_log(scans, method=method, budget=5.0 if quick else budget, resolution=0.05,
+        out["cave"] = bench_online_log(scans, method=method, budget=5.0 if quick else budget, resolution=DEFAULT_RESOLUTION,
                                        truth_world=world)
     intel = shared_data() / "radish" / "intel-corrected.log.gz"
     if "intel" in logs:
@@ -230,7 +230,7 @@ def bench_online(*, quick: bool = False, method: str | None = None, budget: floa
             out["cave_20min"] = {"skipped": "--quick"}
         else:
             long_run = simulate(world, seconds=LONG_RUN_SECONDS, seed=1, progress=False)
-            out["cave_20min"] = bench_online_log(long_run, method=method, budget=budget, resolution=0.05,
+            out["cave_20min"] = bench_online_log(long_run, method=method, budget=budget, resolution=DEFAULT_RESOLUTION,
                                                  truth_world=world)
     for r in out.values():
         if "skipped" not in r:

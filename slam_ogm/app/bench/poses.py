@@ -9,9 +9,10 @@ import numpy as np
 
 from ...core.se2 import relative_motions
 from ...eval.map_metrics import map_metrics
-from ...mapping.config import MappingConfig
+from ...mapping.config import DEFAULT_RESOLUTION, MappingConfig
 from ...mapping.pipeline import build_graph
 from ...mapping.solve import run_solver
+from ...model.sensor import SensorModel
 from ...poses.config import PoseGraphConfig
 from ...poses.estimate import evaluate_on_log
 from ...poses.metrics import ate_rmse
@@ -30,7 +31,8 @@ def bench_poses(cave_scans, quick: bool) -> dict:
 
     out = {}
     ev = evaluate_on_log(cave_scans, 0)
-    config = MappingConfig(resolution=0.05, method="bp-max", max_iters=20)
+    config = MappingConfig(resolution=DEFAULT_RESOLUTION, method="bp-max", model=SensorModel(kind="pcsm"),
+                           max_iters=20)  # the paper's model: the figure compares poses, not models
     grid = build_graph(cave_scans, config).grid
     world = cave_world()
     truth = world.rasterise(grid)
@@ -56,7 +58,7 @@ def bench_poses(cave_scans, quick: bool) -> dict:
 
 
 def bench_pose_graph_scale(quick: bool, repeats: int) -> dict:
-    """The per-key-scan loop of the pose graph on 5,000 key scans (issue 10 item 6).
+    """The per-key-scan loop of the pose graph on 5,000 key scans.
 
     A brisk 2 m/s wander of the cave world, cut after its 5,000th key scan (key scans come
     every 0.3 m or 0.3 rad: about 21 minutes, 16,000 scans; --quick: 500 key scans). To time the pose graph alone, its laser-odometry input is the truth

@@ -22,7 +22,8 @@ SOLVER_ITERS = {"bp-sum": 5, "bp-max": 5, "dd": 10, "mh": 2, "mh-heat": 2, "srmp
 
 def _solver_child(conn, graph, method: str, iters: int, budget: float) -> None:
 
-    config = MappingConfig(method=method, max_iters=1, max_seconds=budget, converge_tol=0.0)  # fixed work
+    config = MappingConfig(method=method, model=SensorModel(kind="pcsm"), max_iters=1, max_seconds=budget,
+                           converge_tol=0.0)  # fixed work, under the paper's model
     run_solver(graph, config)  # compile outside the figures
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     config.max_iters = iters

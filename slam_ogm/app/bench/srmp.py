@@ -19,6 +19,7 @@ import numpy as np
 from ...core.errors import UserError
 from ...core.grid import GridSpec
 from ...graph.tracing import trace_rays
+from ...mapping.config import DEFAULT_RESOLUTION
 from ...model.sensor import SensorModel
 from ...solvers import Stop, solve
 from ...solvers import srmp
@@ -26,7 +27,7 @@ from ...solvers.warmup import compile_kernels
 from .common import first_time, load_average
 
 
-def warm_start_fraction(scans, *, model=None, resolution: float = 0.05, prefix_fraction: float = 0.9,
+def warm_start_fraction(scans, *, model=None, resolution: float = DEFAULT_RESOLUTION, prefix_fraction: float = 0.9,
                         max_iters: int = 20, icm_passes: int = 2) -> dict:
     """How much of a cold start's time a warm start needs after new scans arrive.
 
@@ -114,7 +115,7 @@ def _srmp_memory_child(conn, graph, iters: int) -> None:
 
 
 def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, run_iters: int = 24, cold: bool = True) -> dict:
-    """SRMP's figures on `graph` (issue 10): its first iteration's CPU from the call in a warm
+    """SRMP's figures on `graph`: its first iteration's CPU from the call in a warm
     process (kernels compiled, median of `repeats`) and in a new one with an empty and with a
     filled numba cache; sweep against whole-iteration CPU and wall at 1 and 2 threads
     (medians over `iters` iterations, the first left out; their ratio from the totals, as

@@ -1,5 +1,5 @@
 """`slam-ogm experiment`: the paper's Figures 2, 3 and 4 and a results table, with numbers (Sec. VII),
-plus what issue 12 asks of map quality: tolerant F1, held-out scan prediction, energy against F1.
+plus the map-quality measures: tolerant F1, held-out scan prediction, energy against F1.
 
 Datasets (`datasets`): the Stage worlds "cave" and "hospital section" driven by the wander
 simulator for two minutes (about 270,000 measurements, as the paper); the paper authors' own

@@ -20,11 +20,12 @@ from ...core.scans import LaserScans
 from ...graph.raygraph import RayGraph
 from ...mapping.config import MappingConfig
 from ...mapping.pipeline import build_graph
+from ...model.sensor import SensorModel
 
 log = logging.getLogger(__name__)
 
 SIMULATED = {"cave": "cave", "hospital": "hospital_section"}     # dataset -> Stage bitmap
-# The Stage cave again with the errors of real data (issue 12): dataset -> (bitmap, what differs, simulate() kw)
+# The Stage cave again with the errors of real data: dataset -> (bitmap, what differs, simulate() kw)
 NOISY = {"cave-noise5": ("cave", "multiplicative range noise 5 % (Stage's lasernoise)",
                          {"laser_noise_frac": 0.05}),
          "cave-posenoise": ("cave", "pose noise 0.02 m, 0.5 deg (scans from the true poses)",
@@ -76,7 +77,9 @@ def shared_data_dir() -> Path:
 
 
 def _dataset(name, scans: LaserScans, cell_size: float, source: str, **kw) -> Dataset:
-    graph = build_graph(scans, MappingConfig(resolution=cell_size))
+    # traced as the paper's PCSM wants its rays (ending at their readings); a model fitted later that wants
+    # them otherwise traces its own (main.py)
+    graph = build_graph(scans, MappingConfig(resolution=cell_size, model=SensorModel(kind="pcsm")))
     world = kw.pop("world", None)
     truth = world.rasterise(graph.grid) if world is not None else None
     return Dataset(name=name, graph=graph, scans=scans, source=source, n_scans=scans.n_scans,

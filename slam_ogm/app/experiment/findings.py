@@ -1,4 +1,4 @@
-"""Findings: sentences computed from the tables, each a claim of the paper (or of issue 12) checked."""
+"""Findings: sentences computed from the tables, each a claim of the paper (or a quality target) checked."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def dataset_findings(name: str, rows: dict[str, dict]) -> list[str]:
         parts = [f"{m} {ok[m]['within1']:.3f} ({ok[m]['within1'] - w_ism:+.3f})"
                  for m in ("dd", "bp-sum", "bp-max", "srmp", "mh", "mh-heat") if m in ok and "within1" in ok[m]]
         out.append(f"{name}: held-out beams predicted within one cell: ISM {w_ism:.3f}; " + ", ".join(parts)
-                   + " (issue 12's target: every forward-model solver >= ISM + 0.03).")
+                   + " (the target: every forward-model solver >= ISM + 0.03).")
     agree = energy_quality(ok)
     if agree["n"] >= 3:
         worst = agree["disagreements"][:3]

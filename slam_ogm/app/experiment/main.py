@@ -16,7 +16,9 @@ import numpy as np
 from tqdm import tqdm
 
 from ...core.errors import UserError
-from ...io.atomic import atomic_output, ensure_dir, write_json
+from ...io.atomic import atomic_output, ensure_dir
+from ...io.jsonfile import write_json
+from ...mapping.config import DEFAULT_RESOLUTION
 from ...mapping.record import write_config_json
 from ...viz.plots import MapPanel
 from .datasets import (
@@ -47,7 +49,7 @@ from .runs import (
 )
 from .scoring import disagreements, energy_quality, oscillation_pct, rank_correlation, score_runs
 
-RESOLUTION = 0.05
+RESOLUTION = DEFAULT_RESOLUTION
 QUICK_RESOLUTION = 0.1
 QUICK_BUDGET = 2.0
 # Energy against F1 along the iterations is studied on the first of these that runs.

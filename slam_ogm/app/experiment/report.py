@@ -180,7 +180,7 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
         lines += ["### Energy and quality", "",
                   "Spearman's rank correlation rho between energy and exact F1 (-1: lower energy always the "
                   "better map, +1: always the worse), and the pairs where the lower energy has an F1 lower by more "
-                  "than 0.01 (issue 12's target: none).", "",
+                  "than 0.01 (the target: none).", "",
                   "| where | points | rho(energy, F1) | rho(energy, F1 1 cell) | disagreeing pairs |",
                   "|:---|---:|---:|---:|---:|"]
         for where, a in list(agreement.get("across", {}).items()) + list(agreement.get("along", {}).items()):
@@ -193,11 +193,11 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
 
 
 def _target_lines(outcomes: list) -> list[str]:
-    """issue 12's quality targets, one row per dataset and solver: its figure against the ISM's."""
+    """The map-quality targets, one row per dataset and solver: its figure against the ISM's."""
     rows = [(o.name, c) for o in outcomes for c in target_checks(o.rows)]
     if not rows:
         return []
-    lines = ["### Targets (issue 12)", "",
+    lines = ["### Targets", "",
              f"Floor plans: DD, BP-max and SRMP each at least the ISM + {TARGET_F1_MARGIN:g} in F1 at tolerance 0 "
              "and not below it at tolerance 1. Radish logs: every forward-model solver's held-out within-one-cell "
              f"share at least the ISM's + {TARGET_WITHIN_MARGIN:g}.", "",

@@ -127,13 +127,13 @@ def energy_quality(rows: dict[str, dict], key: str = "f1") -> dict:
             "disagreements": disagreements(pts)}
 
 
-TARGET_METHODS = ("dd", "bp-max", "srmp")  # issue 12: these beat the ISM on every floor plan
+TARGET_METHODS = ("dd", "bp-max", "srmp")  # the solvers held to beating the ISM on every floor plan
 TARGET_F1_MARGIN = 0.02                   # ... by this much at tolerance 0, and are not below it at tolerance 1
 TARGET_WITHIN_MARGIN = 0.03               # on Radish logs, every forward-model solver's within-one-cell share
 
 
 def target_checks(rows: dict[str, dict]) -> list[tuple[str, str, float, float, bool]]:
-    """issue 12's targets on one dataset: (method, measure, value, ISM's, met) per solver that ran.
+    """The quality targets on one dataset: (method, measure, value, ISM's, met) per solver that ran.
     Floor plans: F1 at tolerance 0 >= ISM + 0.02 and at tolerance 1 >= ISM (DD, BP-max, SRMP);
     Radish logs: held-out within-one-cell share >= ISM + 0.03 (every method but the ISM and MH)."""
     ism = rows.get("ism", {})
