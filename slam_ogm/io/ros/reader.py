@@ -429,47 +429,9 @@ def _assemble(path: Path, summary: BagSummary, problems: _Problems, scan: _ScanC
         stamps = np.array(scan.bag_stamps, dtype=np.int64)
         summary.notes.append("scan header stamps are all zero: used the bag's receive times")
     fan = np.array(scan.fan, dtype=np.float64)
-    n_beams = np.fromiter(map(len, scan.ranges), dtype=np.int64, count=len(scan.ranges))
-
-    # Beam fan: the first scan's; others that differ are skipped.
-    a0, inc0 = fan[0, 0], fan[0, 1]
-    k0 = int(n_beams[0])
-    if k0 == 0:
-        raise UserError(f"{path}: the first LaserScan on {summary.scan_topic} has no ranges")
-    same_fan = ((n_beams == k0) & (np.abs(fan[:, 0] - a0) <= _FAN_TOLERANCE)
-                & (np.abs(fan[:, 1] - inc0) * max(k0, 1) <= _FAN_TOLERANCE))
-    summary.n_skipped_geometry = problems.skip(int(np.count_nonzero(~same_fan)),
-                                               f"LaserScans on {summary.scan_topic} change their beam count, "
-                                               f"angle_min or angle_increment from the first scan's")
-    # Stamps must increase: a scan at or before the latest one kept so far is skipped.
-    idx = np.flatnonzero(same_fan)
-    st = stamps[idx]
-    later = _later_than_all_before(st)
-    summary.n_skipped_backwards = problems.skip(int(np.count_nonzero(~later)),
-                                                f"LaserScans on {summary.scan_topic} have stamps that go backwards")
-    idx = idx[later]
+    idx, k0 = _scans_of_one_fan_in_time(path, summary, problems, scan, fan, stamps)
     times = ns_to_seconds(stamps[idx])
-
-    # Poses at the scan stamps.
-    odom = _poses_at(poses["odom"], summary.odom_topic, times, summary, problems)
-    pose = _poses_at(poses["pose"], summary.pose_topic, times, summary, problems)
-    truth = _poses_at(poses["truth"], summary.truth_topic, times, summary, problems)
-    source = pose if pose is not None else odom
-    if source is not None:
-        summary.pose_source = f"{'pose topic' if pose is not None else 'odometry'} {summary.pose_topic or summary.odom_topic}"
-        inside = source[1]
-        for other in (odom, truth):
-            if other is not None and other is not source:
-                inside = inside & other[1]
-        summary.n_skipped_no_pose = problems.skip(int(np.count_nonzero(~inside)),
-                                                  "LaserScans lie outside the time span of the poses")
-        if not inside.any():
-            raise UserError(f"{path}: no scan on {summary.scan_topic} lies within the time span of "
-                            f"{summary.pose_source}")
-    else:
-        inside = np.ones(len(idx), dtype=bool)
-        summary.notes.append("no odometry or pose topic: every scan is at the origin (use --poses estimate "
-                             "or a trajectory file)")
+    odom, truth, source, inside = _poses_at_scans(path, summary, problems, poses, times)
     keep = idx[inside]
     times = times[inside]
 
@@ -484,18 +446,10 @@ def _assemble(path: Path, summary: BagSummary, problems: _Problems, scan: _ScanC
 
     kept = scan.ranges if len(keep) == len(scan.ranges) else [scan.ranges[i] for i in keep]
     ranges = np.array(kept, dtype=np.float32).reshape(len(keep), k0)
-    summary.range_min, summary.range_max = float(fan[keep[0], 2]), float(fan[keep[0], 3])
-    if np.ptp(fan[keep, 3]) > 0 or np.ptp(fan[keep, 2]) > 0:
-        summary.notes.append(f"range_min/range_max vary between scans: used the first scan's "
-                             f"({summary.range_min:g}, {summary.range_max:g} m)")
-    chosen_max = float(np.float32(max_range if max_range is not None else summary.range_max))
-    chosen_min = float(min_range if min_range is not None else max(0.0, summary.range_min))
-    if not (math.isfinite(chosen_max) and chosen_max > 0):
-        raise UserError(f"{path}: range_max of the scans is {summary.range_max}: pass --max-range")
-    if chosen_min >= chosen_max:
-        raise UserError(f"{path}: range_min {chosen_min:g} is not below the max range {chosen_max:g}")
+    chosen_min, chosen_max = _range_limits(path, summary, fan[keep], max_range, min_range)
     ranges = _apply_no_return_rule(ranges, chosen_max, chosen_min, summary)
 
+    a0, inc0 = fan[0, 0], fan[0, 1]
     angles = a0 + inc0 * np.arange(k0)
     if mirrored:
         angles = -angles  # the laser is mounted upside down: its beams sweep clockwise seen from above
@@ -514,6 +468,66 @@ def _assemble(path: Path, summary: BagSummary, problems: _Problems, scan: _ScanC
     if summary.n_skipped:
         log.warning("%s: skipped %d of %d scans (see the summary)", path, summary.n_skipped, summary.n_scan_messages)
     return BagLog(scans=scans, summary=summary)
+
+
+def _scans_of_one_fan_in_time(path: Path, summary: BagSummary, problems: _Problems, scan: _ScanColumns,
+                              fan: np.ndarray, stamps: np.ndarray) -> tuple[np.ndarray, int]:
+    """Indices of the scans kept: those with the first scan's beam fan (others are skipped), whose stamps
+    increase (a scan at or before the latest one kept so far is skipped); and the fan's beam count."""
+    n_beams = np.fromiter(map(len, scan.ranges), dtype=np.int64, count=len(scan.ranges))
+    a0, inc0 = fan[0, 0], fan[0, 1]
+    k0 = int(n_beams[0])
+    if k0 == 0:
+        raise UserError(f"{path}: the first LaserScan on {summary.scan_topic} has no ranges")
+    same_fan = ((n_beams == k0) & (np.abs(fan[:, 0] - a0) <= _FAN_TOLERANCE)
+                & (np.abs(fan[:, 1] - inc0) * max(k0, 1) <= _FAN_TOLERANCE))
+    summary.n_skipped_geometry = problems.skip(int(np.count_nonzero(~same_fan)),
+                                               f"LaserScans on {summary.scan_topic} change their beam count, "
+                                               f"angle_min or angle_increment from the first scan's")
+    idx = np.flatnonzero(same_fan)
+    later = _later_than_all_before(stamps[idx])
+    summary.n_skipped_backwards = problems.skip(int(np.count_nonzero(~later)),
+                                                f"LaserScans on {summary.scan_topic} have stamps that go backwards")
+    return idx[later], k0
+
+
+def _poses_at_scans(path: Path, summary: BagSummary, problems: _Problems, poses: dict, times: np.ndarray):
+    """(odom, truth, source, inside): each topic's poses at the scan times (None: no such topic), the one
+    the scans are placed by (the pose topic, else odometry), and which scans lie within every topic's span."""
+    odom = _poses_at(poses["odom"], summary.odom_topic, times, summary, problems)
+    pose = _poses_at(poses["pose"], summary.pose_topic, times, summary, problems)
+    truth = _poses_at(poses["truth"], summary.truth_topic, times, summary, problems)
+    source = pose if pose is not None else odom
+    if source is None:
+        summary.notes.append("no odometry or pose topic: every scan is at the origin (use --poses estimate "
+                             "or a trajectory file)")
+        return odom, truth, None, np.ones(len(times), dtype=bool)
+    summary.pose_source = f"{'pose topic' if pose is not None else 'odometry'} {summary.pose_topic or summary.odom_topic}"
+    inside = source[1]
+    for other in (odom, truth):
+        if other is not None and other is not source:
+            inside = inside & other[1]
+    summary.n_skipped_no_pose = problems.skip(int(np.count_nonzero(~inside)),
+                                              "LaserScans lie outside the time span of the poses")
+    if not inside.any():
+        raise UserError(f"{path}: no scan on {summary.scan_topic} lies within the time span of "
+                        f"{summary.pose_source}")
+    return odom, truth, source, inside
+
+
+def _range_limits(path: Path, summary: BagSummary, kept_fan: np.ndarray, max_range, min_range) -> tuple[float, float]:
+    """(min, max) range of the kept scans: the options, else the first kept scan's range_min/range_max."""
+    summary.range_min, summary.range_max = float(kept_fan[0, 2]), float(kept_fan[0, 3])
+    if np.ptp(kept_fan[:, 3]) > 0 or np.ptp(kept_fan[:, 2]) > 0:
+        summary.notes.append(f"range_min/range_max vary between scans: used the first scan's "
+                             f"({summary.range_min:g}, {summary.range_max:g} m)")
+    chosen_max = float(np.float32(max_range if max_range is not None else summary.range_max))
+    chosen_min = float(min_range if min_range is not None else max(0.0, summary.range_min))
+    if not (math.isfinite(chosen_max) and chosen_max > 0):
+        raise UserError(f"{path}: range_max of the scans is {summary.range_max}: pass --max-range")
+    if chosen_min >= chosen_max:
+        raise UserError(f"{path}: range_min {chosen_min:g} is not below the max range {chosen_max:g}")
+    return chosen_min, chosen_max
 
 
 def _apply_no_return_rule(ranges: np.ndarray, max_range: float, min_range: float, summary: BagSummary) -> np.ndarray:
