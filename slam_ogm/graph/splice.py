@@ -146,55 +146,11 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     """
     g0, g1 = kept.graph, fresh.graph
     kept_hash = g0.ray_hashes()  # before the moves below rewrite g0's cells (a grown grid left them unhashed)
-    kept_key = slot_rank[kept.slot].astype(np.int64) * n_beams + kept.beam
-    fresh_key = slot_rank[fresh.slot].astype(np.int64) * n_beams + fresh.beam
-    p = _unchanged_prefix(kept_key, keep_ray, fresh_key)
-    e_p = int(g0.ray_ptr[p])
-    # the rest, merged: kept rays from p on that stay, and every fresh ray
-    tail = p + np.flatnonzero(keep_ray[p:])
-    n_tail = tail.shape[0]
-    order = np.argsort(np.concatenate([kept_key[tail], fresh_key]), kind="stable")
-    from_fresh = order >= n_tail
-    src_ray = order.copy()  # each merged ray's index among kept's rays from p on, or among fresh's
-    src_ray[~from_fresh] = tail[order[~from_fresh]] - p
-    src_ray[from_fresh] -= n_tail
-    lengths = np.empty(order.shape[0], dtype=np.int64)
-    lengths[~from_fresh] = np.diff(g0.ray_ptr)[p + src_ray[~from_fresh]]
-    lengths[from_fresh] = np.diff(g1.ray_ptr)[src_ray[from_fresh]]
-    ray_ptr = np.empty(p + order.shape[0] + 1, dtype=np.int64)
-    ray_ptr[:p + 1] = g0.ray_ptr[:p + 1]
-    np.cumsum(lengths, out=ray_ptr[p + 1:])
-    ray_ptr[p + 1:] += e_p
-    n_edges = int(ray_ptr[-1])
-    # the kept rays after p as runs of rays that stay together (moved as one), and the fresh ones as runs
-    # too: those of consecutive scans lie together in both graphs (a scan is re-traced whole), so a few
-    # slice copies place them, not a copy per ray
-    at, fresh_at = np.flatnonzero(~from_fresh), np.flatnonzero(from_fresh)
-    kept_runs = _ray_runs(at, src_ray[at])  # in rays from p on
-    fresh_runs = _ray_runs(fresh_at, src_ray[fresh_at])
-    run_src, run_dst, run_len = _edge_runs(kept_runs, g0.ray_ptr[p:], ray_ptr[p:])
-    fresh_run_src, fresh_run_dst, fresh_run_len = _edge_runs(fresh_runs, g1.ray_ptr, ray_ptr[p:])
-    buffers = {}
-
-    def pick(name, a_old, a_new):
-        a_new = np.ascontiguousarray(a_new)
-        a_old = np.ascontiguousarray(a_old, dtype=a_new.dtype)
-        buf = _room(kept.buffers.get(name), a_old, e_p, n_edges)
-        _move_runs(buf if np.may_share_memory(buf, a_old) else a_old, buf, run_src, run_dst, run_len)
-        _move_runs(a_new, buf, fresh_run_src, fresh_run_dst, fresh_run_len)  # after the moves: they may free its room
-        buffers[name] = buf
-        return buf[:n_edges]
-
-    def pick_ray(a_old, a_new):
-        out = np.empty(p + order.shape[0], dtype=np.result_type(a_old, a_new))
-        out[:p] = a_old[:p]
-        _move_runs(a_old[p:], out[p:], kept_runs[1], kept_runs[0], kept_runs[2])
-        _move_runs(a_new, out[p:], fresh_runs[1], fresh_runs[0], fresh_runs[2])
-        return out
-
+    plan = _SplicePlan.of(kept, keep_ray, fresh, slot_rank, n_beams)
+    pick, pick_ray = plan.pick, plan.pick_ray
     slot = pick_ray(kept.slot, fresh.slot).astype(np.int32)
     ranks = slot_rank[slot]
-    out = RayGraph(grid=g1.grid, ray_ptr=ray_ptr, ray_cells=pick("ray_cells", g0.ray_cells, g1.ray_cells),
+    out = RayGraph(grid=g1.grid, ray_ptr=plan.ray_ptr, ray_cells=pick("ray_cells", g0.ray_cells, g1.ray_cells),
                    ray_dist=pick("ray_dist", g0.ray_dist, g1.ray_dist),
                    ray_chord=pick("ray_chord", g0.ray_chord, g1.ray_chord),
                    dist_scale=g1.dist_scale, overshoot=g1.overshoot,
@@ -204,17 +160,92 @@ def splice(kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.
     edges = {k: pick(f"state:{k}", kept_edges[k], fresh_edges[k]) for k in fresh_edges}
     rays = {k: pick_ray(kept_rays[k], v) for k, v in (fresh_rays or {}).items()}
     out._ray_hash = pick_ray(kept_hash, g1.ray_hashes())  # the kept rays' carried, the fresh ones' computed
-    # the ray energies (factors.graph_args' tables) where both graphs hold them under one model: a ray's do not
-    # depend on where it lies
+    # the ray energies (model.tables.graph_args' tables) where both graphs hold them under one model: a ray's do
+    # not depend on where it lies
     tables0, tables1 = g0.__dict__.get("_energy_tables", {}), g1.__dict__.get("_energy_tables", {})
     for key in tables0.keys() & tables1.keys():
         out.__dict__["_energy_tables"] = {key: (pick("table", tables0[key][0], tables1[key][0]),
                                                 pick_ray(tables0[key][1], tables1[key][1]))}
-    moved = EdgeMap.of_runs(np.append(0, run_src), np.append(0, run_dst), np.append(e_p, run_len))
+    moved = EdgeMap.of_runs(np.append(0, plan.run_src), np.append(0, plan.run_dst), np.append(plan.e_p, plan.run_len))
     out._transpose_carried = g0.transpose_carried_through(moved)
     out._workspace = g0._workspace
-    table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=buffers)
+    table = RayTable(out, slot, pick_ray(kept.beam, fresh.beam).astype(np.int32), buffers=plan.buffers)
     return table, edges, rays
+
+
+@dataclass
+class _SplicePlan:
+    """Where every ray and edge of a splice comes from: the first p rays of `kept` stay (e_p edges), the rest
+    are the merged order of kept rays from p on and fresh rays, moved as runs (src, dst, length)."""
+
+    kept: RayTable
+    p: int
+    e_p: int
+    n_merged: int
+    ray_ptr: np.ndarray
+    kept_runs: tuple    # rays of kept from p on: (dst, src, length), from _ray_runs
+    fresh_runs: tuple   # rays of fresh
+    run_src: np.ndarray   # kept's edge runs after e_p
+    run_dst: np.ndarray
+    run_len: np.ndarray
+    fresh_run_src: np.ndarray
+    fresh_run_dst: np.ndarray
+    fresh_run_len: np.ndarray
+    buffers: dict = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, kept: RayTable, keep_ray: np.ndarray, fresh: RayTable, slot_rank: np.ndarray,
+           n_beams: int) -> "_SplicePlan":
+        g0, g1 = kept.graph, fresh.graph
+        kept_key = slot_rank[kept.slot].astype(np.int64) * n_beams + kept.beam
+        fresh_key = slot_rank[fresh.slot].astype(np.int64) * n_beams + fresh.beam
+        p = _unchanged_prefix(kept_key, keep_ray, fresh_key)
+        e_p = int(g0.ray_ptr[p])
+        # the rest, merged: kept rays from p on that stay, and every fresh ray
+        tail = p + np.flatnonzero(keep_ray[p:])
+        n_tail = tail.shape[0]
+        order = np.argsort(np.concatenate([kept_key[tail], fresh_key]), kind="stable")
+        from_fresh = order >= n_tail
+        src_ray = order.copy()  # each merged ray's index among kept's rays from p on, or among fresh's
+        src_ray[~from_fresh] = tail[order[~from_fresh]] - p
+        src_ray[from_fresh] -= n_tail
+        lengths = np.empty(order.shape[0], dtype=np.int64)
+        lengths[~from_fresh] = np.diff(g0.ray_ptr)[p + src_ray[~from_fresh]]
+        lengths[from_fresh] = np.diff(g1.ray_ptr)[src_ray[from_fresh]]
+        ray_ptr = np.empty(p + order.shape[0] + 1, dtype=np.int64)
+        ray_ptr[:p + 1] = g0.ray_ptr[:p + 1]
+        np.cumsum(lengths, out=ray_ptr[p + 1:])
+        ray_ptr[p + 1:] += e_p
+        # the kept rays after p as runs of rays that stay together (moved as one), and the fresh ones as runs
+        # too: those of consecutive scans lie together in both graphs (a scan is re-traced whole), so a few
+        # slice copies place them, not a copy per ray
+        at, fresh_at = np.flatnonzero(~from_fresh), np.flatnonzero(from_fresh)
+        kept_runs = _ray_runs(at, src_ray[at])  # in rays from p on
+        fresh_runs = _ray_runs(fresh_at, src_ray[fresh_at])
+        return cls(kept, p, e_p, order.shape[0], ray_ptr, kept_runs, fresh_runs,
+                   *_edge_runs(kept_runs, g0.ray_ptr[p:], ray_ptr[p:]),
+                   *_edge_runs(fresh_runs, g1.ray_ptr, ray_ptr[p:]))
+
+    def pick(self, name: str, a_old: np.ndarray, a_new: np.ndarray) -> np.ndarray:
+        """The spliced per-edge array `name` from kept's (a_old, moved in place in its buffer) and fresh's."""
+        n_edges = int(self.ray_ptr[-1])
+        a_new = np.ascontiguousarray(a_new)
+        a_old = np.ascontiguousarray(a_old, dtype=a_new.dtype)
+        buf = _room(self.kept.buffers.get(name), a_old, self.e_p, n_edges)
+        _move_runs(buf if np.may_share_memory(buf, a_old) else a_old, buf, self.run_src, self.run_dst, self.run_len)
+        # after the moves: they may free its room
+        _move_runs(a_new, buf, self.fresh_run_src, self.fresh_run_dst, self.fresh_run_len)
+        self.buffers[name] = buf
+        return buf[:n_edges]
+
+    def pick_ray(self, a_old: np.ndarray, a_new: np.ndarray) -> np.ndarray:
+        """The spliced per-ray array from kept's and fresh's."""
+        p = self.p
+        out = np.empty(p + self.n_merged, dtype=np.result_type(a_old, a_new))
+        out[:p] = a_old[:p]
+        _move_runs(a_old[p:], out[p:], self.kept_runs[1], self.kept_runs[0], self.kept_runs[2])
+        _move_runs(a_new, out[p:], self.fresh_runs[1], self.fresh_runs[0], self.fresh_runs[2])
+        return out
 
 
 def _ray_runs(dst_rays: np.ndarray, src_rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
