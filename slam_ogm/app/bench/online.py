@@ -78,39 +78,106 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
                      truth_world=None, seed: int = 0) -> dict:
     """The online figures of one log (see the module docstring). Without `truth_world`, maps are
     scored by held-out scan prediction (every HOLD_OUT-th scan out of the online maps)."""
-
     # `slam-ogm run`'s settings (offline and online alike), with this log's method, cells, budget and seed
     config = online_config(method=method, resolution=resolution, max_seconds=budget, seed=seed)
-    events: list[dict] = []
-    spent = [0.0]  # CPU seconds of the measurements made inside the online run, taken out of its figure
-
     hold_out = 0 if truth_world is not None else HOLD_OUT
+    n_mapped = scans.n_scans - (scans.n_scans // hold_out if hold_out else 0)  # row["scans"] counts these
+    probe = _ClosureProbe(config, truth_world, n_mapped)
+    with tempfile.TemporaryDirectory(prefix="bench-online-") as tmp:
+        t0 = time.process_time()
+        scan_to_map(scans, out=Path(tmp) / "offline", config=config, truth_world=truth_world, progress=False)
+        offline_cpu = time.process_time() - t0
+        t0 = time.process_time()
+        run = online_scan_to_map(scans, out=Path(tmp) / "online", config=config, update_every=update_every,
+                                 progress=False, hold_out=hold_out, on_update=probe)
+        online_cpu = time.process_time() - t0 - probe.spent
+    cpu = [u["cpu_seconds"] for u in run.updates if not u["final"]]
+    final = run.mapper.map()
+    graph, offline, final_iterations = _offline_from_final_poses(scans, run, config)
+    out = {"scans": scans.n_scans, "method": method, "budget_seconds": budget, "resolution": resolution,
+           "update_every_key_scans": update_every, "updates": len(run.updates),
+           "update_cpu_median": float(np.median(cpu)) if cpu else None,
+           "update_cpu_p95": float(np.percentile(cpu, 95)) if cpu else None,
+           "final_update_cpu": run.updates[-1]["cpu_seconds"],
+           "online_cpu_seconds": online_cpu, "offline_run_cpu_seconds": offline_cpu,
+           "online_over_offline": online_cpu / offline_cpu,
+           "f1_online_vs_offline_final": occupied_f1(final.labels, offline.labels, graph.observed),
+           "f1_online_vs_offline_final_seen": f1_where_seen(graph, final.labels, offline.labels),
+           "energy_online_final": final.energy, "energy_offline_final": offline.energy,
+           "offline_final_iterations": final_iterations,
+           "solver_online_final": {k: final.result.info.get(k) for k in ("sweeps", "stopped_by")},
+           "solver_offline_final": {k: offline.info.get(k) for k in ("sweeps", "stopped_by")},
+           "held_out_every": hold_out or None,
+           "refit_updates": [{k: u[k] for k in ("scans", "scans_retraced", "cpu_seconds")}
+                             for u in run.updates if u.get("refit") and not u["final"]],
+           "loop_closure_updates": probe.events}
+    out.update(_worst_closures(probe.events, truth_world is not None))
+    return out
 
-    def on_update(row: dict, mapper, held) -> None:
+
+def _offline_from_final_poses(scans, run, config):
+    """The offline map from the online run's final poses, on the same grid and distance scale (the beam model
+    reads distances), same method and model, for as many iterations as the online run's last solve made: a
+    wall-clock budget stops two equal solves at different iterations on a shared machine."""
+    final = run.mapper.map()
+    mapped = ~run.held_out.is_held
+    graph = trace_rays(scans.with_poses(run.poses).subset(mapped), final.grid, usable_range=run.mapper.usable_range,
+                       dist_scale=run.mapper.graph.dist_scale, min_chord=config.min_chord,
+                       overshoot=run.mapper.config.model.overshoot())
+    final_iterations = int(final.result.trace[-1, 2])
+    offline = run_solver(graph, dataclasses.replace(run.mapper.config, max_iters=final_iterations,
+                                                    max_seconds=math.inf))
+    return graph, offline, final_iterations
+
+
+def _worst_closures(events: list[dict], with_truth: bool) -> dict:
+    if not events:
+        return {}
+    out = {"worst_update_over_cold": max(e["update_over_cold"] for e in events)}
+    # None: even the full-budget cold rebuild never got down to the update's energy
+    to_energy = [e["update_over_cold_to_same_energy"] for e in events if e["update_over_cold_to_same_energy"]]
+    out["worst_update_over_cold_to_same_energy"] = max(to_energy) if to_energy else None
+    out["updates_below_the_cold_rebuilds_energy"] = len(events) - len(to_energy)
+    if with_truth:
+        out["worst_f1_difference"] = max(e["f1_difference"] for e in events)
+    else:
+        out["worst_held_out_within1_difference"] = max(e["held_out_within1_difference"] for e in events)
+    return out
+
+
+class _ClosureProbe:
+    """The online run's update hook: at up to MAX_COLD_REBUILDS loop closures spread over the run (the first
+    not before a quarter of the log, then a quarter apart, not the first three of a small map at its start),
+    a cold rebuild of the same scans to compare the update with. Its own CPU time is kept apart (`spent`)."""
+
+    def __init__(self, config, truth_world, n_mapped: int) -> None:
+        self.config, self.truth_world = config, truth_world
+        self.events: list[dict] = []
+        self.spent = 0.0
+        self.spacing = n_mapped / (MAX_COLD_REBUILDS + 1)
+        self.next_at = self.spacing
+
+    def __call__(self, row: dict, mapper, held) -> None:
         t_hook = time.process_time()
         try:
-            measure(row, mapper, held)
+            if self._wanted(row):
+                self.next_at = row["scans"] + self.spacing
+                self.events.append(self._measure(row, mapper, held))
         finally:
-            spent[0] += time.process_time() - t_hook
+            self.spent += time.process_time() - t_hook
 
-    # the measured closures are spread over the run (the first not before a quarter of the log, then a
-    # quarter apart), not the first three of a small map at its start
-    n_mapped = scans.n_scans - (scans.n_scans // hold_out if hold_out else 0)  # row["scans"] counts these
-    spacing = n_mapped / (MAX_COLD_REBUILDS + 1)
-    next_at = [spacing]
-
-    def measure(row: dict, mapper, held) -> None:
-        if row["final"] or len(events) >= MAX_COLD_REBUILDS or row["scans"] < next_at[0]:
-            return
+    def _wanted(self, row: dict) -> bool:
+        if row["final"] or len(self.events) >= MAX_COLD_REBUILDS or row["scans"] < self.next_at:
+            return False
         if row["scans_retraced"] < CLOSURE_SHARE * row["scans"] or row["scans_retraced"] == row["scans"]:
-            return
-        if row["refit"]:  # a new model re-solves every ray: not a loop closure's cost (its own figure: refits)
-            return
-        next_at[0] = row["scans"] + spacing
+            return False
+        return not row["refit"]  # a new model re-solves every ray: not a loop closure's cost (its own figure)
+
+    def _measure(self, row: dict, mapper, held) -> dict:
         m = mapper.map()
         t0 = time.process_time()
         graph = trace_rays(mapper.traced_scans(), m.grid, usable_range=mapper.usable_range,
-                           dist_scale=mapper.graph.dist_scale, min_chord=config.min_chord,
+                           dist_scale=mapper.graph.dist_scale, min_chord=self.config.min_chord,
                            overshoot=mapper.config.model.overshoot())
         trace_cpu = time.process_time() - t0
         cold = run_solver(graph, mapper.config)  # the mapper's config: the model it maps with now
@@ -128,69 +195,20 @@ def bench_online_log(scans, *, method: str, budget: float, resolution: float, up
                  "energy_update": row["energy"], "energy_cold": cold.energy,
                  "f1_update_vs_cold": occupied_f1(m.labels, cold.labels, m.observed),
                  "f1_update_vs_cold_seen": f1_where_seen(graph, m.labels, cold.labels)}
-        if truth_world is not None:
-            truth = truth_world.rasterise(m.grid)
-            event["f1_update_truth"] = occupied_f1(m.labels, truth, m.observed)
-            event["f1_cold_truth"] = occupied_f1(cold.labels, truth, m.observed)
-            event["f1_difference"] = abs(event["f1_update_truth"] - event["f1_cold_truth"])
-        else:
-            event["held_out_update"] = row["held_out"]
-            event["held_out_cold"] = held.score(m.grid, cold.labels, m.observed)
-            # the share of held-out beams predicted within one cell: the F1-like score of a map without truth
-            event["held_out_within1_difference"] = abs(event["held_out_update"]["within1"]
-                                                       - event["held_out_cold"]["within1"])
+        event.update(self._quality(row, m, cold, held))
         event["update_solver"] = {k: m.result.info.get(k) for k in ("sweeps", "stopped_by")}
         event["cold_solver"] = {k: cold.info.get(k) for k in ("sweeps", "stopped_by")}
-        events.append(event)
+        return event
 
-    with tempfile.TemporaryDirectory(prefix="bench-online-") as tmp:
-        t0 = time.process_time()
-        scan_to_map(scans, out=Path(tmp) / "offline", config=config, truth_world=truth_world, progress=False)
-        offline_cpu = time.process_time() - t0
-        t0 = time.process_time()
-        run = online_scan_to_map(scans, out=Path(tmp) / "online", config=config, update_every=update_every,
-                                 progress=False, hold_out=hold_out, on_update=on_update)
-        online_cpu = time.process_time() - t0 - spent[0]
-    cpu = [u["cpu_seconds"] for u in run.updates if not u["final"]]
-    final = run.mapper.map()
-    # the offline map from the same final poses, on the same grid and distance scale (the beam model reads
-    # distances), same method and model, for as many iterations as the online run's last solve made: a
-    # wall-clock budget stops two equal solves at different iterations on a shared machine
-    mapped = ~run.held_out.is_held
-    graph = trace_rays(scans.with_poses(run.poses).subset(mapped), final.grid, usable_range=run.mapper.usable_range,
-                       dist_scale=run.mapper.graph.dist_scale, min_chord=config.min_chord,
-                       overshoot=run.mapper.config.model.overshoot())
-    final_iterations = int(final.result.trace[-1, 2])
-    offline = run_solver(graph, dataclasses.replace(run.mapper.config, max_iters=final_iterations,
-                                                    max_seconds=math.inf))
-    out = {"scans": scans.n_scans, "method": method, "budget_seconds": budget, "resolution": resolution,
-           "update_every_key_scans": update_every, "updates": len(run.updates),
-           "update_cpu_median": float(np.median(cpu)) if cpu else None,
-           "update_cpu_p95": float(np.percentile(cpu, 95)) if cpu else None,
-           "final_update_cpu": run.updates[-1]["cpu_seconds"],
-           "online_cpu_seconds": online_cpu, "offline_run_cpu_seconds": offline_cpu,
-           "online_over_offline": online_cpu / offline_cpu,
-           "f1_online_vs_offline_final": occupied_f1(final.labels, offline.labels, graph.observed),
-           "f1_online_vs_offline_final_seen": f1_where_seen(graph, final.labels, offline.labels),
-           "energy_online_final": final.energy, "energy_offline_final": offline.energy,
-           "offline_final_iterations": final_iterations,
-           "solver_online_final": {k: final.result.info.get(k) for k in ("sweeps", "stopped_by")},
-           "solver_offline_final": {k: offline.info.get(k) for k in ("sweeps", "stopped_by")},
-           "held_out_every": hold_out or None,
-           "refit_updates": [{k: u[k] for k in ("scans", "scans_retraced", "cpu_seconds")}
-                             for u in run.updates if u.get("refit") and not u["final"]],
-           "loop_closure_updates": events}
-    if events:
-        out["worst_update_over_cold"] = max(e["update_over_cold"] for e in events)
-        # None: even the full-budget cold rebuild never got down to the update's energy
-        to_energy = [e["update_over_cold_to_same_energy"] for e in events if e["update_over_cold_to_same_energy"]]
-        out["worst_update_over_cold_to_same_energy"] = max(to_energy) if to_energy else None
-        out["updates_below_the_cold_rebuilds_energy"] = len(events) - len(to_energy)
-        if truth_world is not None:
-            out["worst_f1_difference"] = max(e["f1_difference"] for e in events)
-        else:
-            out["worst_held_out_within1_difference"] = max(e["held_out_within1_difference"] for e in events)
-    return out
+    def _quality(self, row: dict, m, cold, held) -> dict:
+        if self.truth_world is not None:
+            truth = self.truth_world.rasterise(m.grid)
+            update, rebuilt = occupied_f1(m.labels, truth, m.observed), occupied_f1(cold.labels, truth, m.observed)
+            return {"f1_update_truth": update, "f1_cold_truth": rebuilt, "f1_difference": abs(update - rebuilt)}
+        rebuilt = held.score(m.grid, cold.labels, m.observed)
+        # the share of held-out beams predicted within one cell: the F1-like score of a map without truth
+        return {"held_out_update": row["held_out"], "held_out_cold": rebuilt,
+                "held_out_within1_difference": abs(row["held_out"]["within1"] - rebuilt["within1"])}
 
 
 LONG_RUN_SECONDS = 1200.0  # a 20-minute simulated run with loop closures

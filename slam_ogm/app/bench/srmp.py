@@ -124,20 +124,36 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, run_iters: int = 24, 
     run has them (after every sweep early on, each 2, 4 then 8 sweeps later); the peak
     bytes per edge the solver adds to a process holding the graph, beside the graph's own.
     CPU times count every thread; compare them at a load near 0."""
-
-
-
     model = SensorModel()
     out: dict = {"edges": graph.n_edges, "rays": graph.n_rays, "cells": graph.n_cells, "load_before": load_average()}
     compile_kernels("srmp", model)
     solve("srmp", graph, model, stop=Stop(max_iters=1, converge_tol=0.0))  # first touch of the kernels' data
+    out.update(_first_iterations(graph, model, repeats, cold))
+    runs = {}
+    for threads in sorted({1, max(2, numba.config.NUMBA_NUM_THREADS)} if numba.config.NUMBA_NUM_THREADS > 1 else {1}):
+        runs[threads], out[f"{threads}_thread" + ("s" if threads > 1 else "")] = _on_threads(graph, model, threads,
+                                                                                             iters)
+    out["run"] = _long_run(graph, model, run_iters)
+    if len(runs) == 2:
+        one, two = runs.values()
+        out["same_result_1_and_2_threads"] = bool(np.array_equal(one.labels, two.labels)
+                                                  and np.array_equal(one.state["reparam"], two.state["reparam"])
+                                                  and one.info["bounds"] == two.info["bounds"])
+    out["memory"] = _memory(graph)
+    out["load_after"] = load_average()
+    return out
+
+
+def _first_iterations(graph, model, repeats: int, cold: bool) -> dict:
+    """The first iteration's CPU and wall from the call: in this warm process (median of `repeats`), and in
+    a new process with an empty numba cache, then with that cache filled."""
     firsts = []
     for _ in range(repeats):
         cpu, wall = time.process_time(), time.perf_counter()
         solve("srmp", graph, model, stop=Stop(max_iters=1, converge_tol=0.0))
         firsts.append((time.process_time() - cpu, time.perf_counter() - wall))
-    out["first_iteration_warm"] = {"cpu_seconds": statistics.median(c for c, _ in firsts),
-                                   "wall_seconds": statistics.median(w for _, w in firsts), "load": load_average()}
+    out = {"first_iteration_warm": {"cpu_seconds": statistics.median(c for c, _ in firsts),
+                                    "wall_seconds": statistics.median(w for _, w in firsts), "load": load_average()}}
     if cold:
         with tempfile.TemporaryDirectory() as tmp:
             graph_file = os.path.join(tmp, "graph.pickle")
@@ -149,50 +165,54 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, run_iters: int = 24, 
         out["first_iteration_cold"] = {"cpu_seconds": cpu, "wall_seconds": wall,
                                        "cpu_seconds_cache_filled": cached_cpu, "wall_seconds_cache_filled": cached_wall,
                                        "load": load_average()}
-    runs = {}
-    for threads in sorted({1, max(2, numba.config.NUMBA_NUM_THREADS)} if numba.config.NUMBA_NUM_THREADS > 1 else {1}):
-        numba.set_num_threads(threads)
-        try:
-            r = solve("srmp", graph, model, stop=Stop(max_iters=iters, converge_tol=0.0))
-        finally:
-            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-        runs[threads] = r
-        cpu = np.diff(r.trace[:, 0])
-        wall = np.diff(r.trace[:, 1])
-        sweep_cpu = np.array(r.info["sweep_seconds"][1:])
-        sweep_wall = np.array(r.info["sweep_wall_seconds"][1:])
-        out[f"{threads}_thread" + ("s" if threads > 1 else "")] = {
-            "sweep_cpu_seconds": float(np.median(sweep_cpu)), "iteration_cpu_seconds": float(np.median(cpu)),
-            "sweep_wall_seconds": float(np.median(sweep_wall)), "iteration_wall_seconds": float(np.median(wall)),
-            "iteration_over_sweep_cpu": float(cpu.sum() / sweep_cpu.sum()),
-            "sweep_edges_per_second_wall": graph.n_edges / float(np.median(sweep_wall)),
-            "iteration_edges_per_second_wall": graph.n_edges / float(np.median(wall)),
-            "energy": r.energy, "bound": r.bound, "load": load_average()}
+    return out
+
+
+def _on_threads(graph, model, threads: int, iters: int):
+    """(result, figures) of `iters` iterations on `threads` threads: medians of the sweep and the whole
+    iteration (the first left out), their ratio from the totals (decoding runs after some sweeps only)."""
+    numba.set_num_threads(threads)
+    try:
+        r = solve("srmp", graph, model, stop=Stop(max_iters=iters, converge_tol=0.0))
+    finally:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    cpu = np.diff(r.trace[:, 0])
+    wall = np.diff(r.trace[:, 1])
+    sweep_cpu = np.array(r.info["sweep_seconds"][1:])
+    sweep_wall = np.array(r.info["sweep_wall_seconds"][1:])
+    return r, {"sweep_cpu_seconds": float(np.median(sweep_cpu)), "iteration_cpu_seconds": float(np.median(cpu)),
+               "sweep_wall_seconds": float(np.median(sweep_wall)), "iteration_wall_seconds": float(np.median(wall)),
+               "iteration_over_sweep_cpu": float(cpu.sum() / sweep_cpu.sum()),
+               "sweep_edges_per_second_wall": graph.n_edges / float(np.median(sweep_wall)),
+               "iteration_edges_per_second_wall": graph.n_edges / float(np.median(wall)),
+               "energy": r.energy, "bound": r.bound, "load": load_average()}
+
+
+def _long_run(graph, model, run_iters: int) -> dict:
+    """A run of `run_iters` iterations on every thread: its mean iteration counts its decodings as a run has
+    them (after every sweep early on, each 2, 4 then 8 sweeps later)."""
     all_threads = numba.config.NUMBA_NUM_THREADS
     long = solve("srmp", graph, model, stop=Stop(max_iters=run_iters, converge_tol=0.0))
     cpu = float(long.trace[-1, 0]) / run_iters
-    out["run"] = {"iterations": run_iters, "decoded": long.info["polishes"], "threads": all_threads,
-                  "iteration_cpu_seconds": cpu, "iteration_wall_seconds": float(long.trace[-1, 1]) / run_iters,
-                  "sweep_cpu_seconds": float(np.mean(long.info["sweep_seconds"])),
-                  "edges_per_second": graph.n_edges / (cpu / all_threads), "load": load_average()}
-    if len(runs) == 2:
-        one, two = runs.values()
-        out["same_result_1_and_2_threads"] = bool(np.array_equal(one.labels, two.labels)
-                                                  and np.array_equal(one.state["reparam"], two.state["reparam"])
-                                                  and one.info["bounds"] == two.info["bounds"])
+    return {"iterations": run_iters, "decoded": long.info["polishes"], "threads": all_threads,
+            "iteration_cpu_seconds": cpu, "iteration_wall_seconds": float(long.trace[-1, 1]) / run_iters,
+            "sweep_cpu_seconds": float(np.mean(long.info["sweep_seconds"])),
+            "edges_per_second": graph.n_edges / (cpu / all_threads), "load": load_average()}
+
+
+def _memory(graph) -> dict:
+    """The peak bytes per edge the solver adds to a process holding the graph (a forked child), beside the
+    graph's own."""
     ctx = mp.get_context("fork")
     parent, child = ctx.Pipe()
     proc = ctx.Process(target=_srmp_memory_child, args=(child, graph, 2))
     proc.start()
     got = parent.recv()
     proc.join()
-    if isinstance(got, tuple):
-        base, peak = got
-        out["memory"] = {"graph_bytes_per_edge": graph.bytes_per_edge(),
-                         "solver_peak_bytes_per_edge": (peak - base) / max(1, graph.n_edges),
-                         "solver_peak_bytes": peak - base, "process_peak_bytes": peak,
-                         "state_bytes_per_edge": 4.0}  # r, float32: the only edge-sized array SRMP keeps
-    else:
-        out["memory"] = {"skipped": got}
-    out["load_after"] = load_average()
-    return out
+    if not isinstance(got, tuple):
+        return {"skipped": got}
+    base, peak = got
+    return {"graph_bytes_per_edge": graph.bytes_per_edge(),
+            "solver_peak_bytes_per_edge": (peak - base) / max(1, graph.n_edges),
+            "solver_peak_bytes": peak - base, "process_peak_bytes": peak,
+            "state_bytes_per_edge": 4.0}  # r, float32: the only edge-sized array SRMP keeps
