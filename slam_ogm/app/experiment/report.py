@@ -66,8 +66,8 @@ def _leading_spread(outcomes: list) -> str:
 
 
 def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> str:
+    """The experiment's REPORT.md: machine, settings, datasets, figures, results, targets and findings."""
     s, mach = summary["settings"], summary["machine"]
-    fig = summary["figures"]
     lines = [
         "# Reproduction of Dhiman et al. (ICRA 2014), Figs. 2-4 and a results table",
         "",
@@ -81,6 +81,20 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
            " (the machine is shared: CPU times, not wall times, are compared)" if mach["load_average_at_start"]
            else ""),
         "",
+    ]
+    lines += _settings_lines(s)
+    lines += _dataset_lines(summary, outcomes)
+    lines += _figure_lines(s, summary["figures"], outcomes)
+    lines += _result_lines(outcomes, step_rows)
+    lines += _quality_lines(summary)
+    lines += _target_lines(outcomes)
+    lines += ["## Findings", "", "Computed from the numbers above (one run per method, one seed).", ""]
+    lines += [f"- {f}" for f in summary["findings"]] + [""]
+    return "\n".join(lines)
+
+
+def _settings_lines(s: dict) -> list[str]:
+    return [
         "## Settings",
         "",
         f"- budget: {s['budget_seconds']:g} s of wall-clock time per method and dataset (the paper ran 400 s of CPU); "
@@ -109,6 +123,11 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
         "final energy that of its returned map (marginals > 0.5); BP-sum: its final labels, BP-max and DD: "
         "the best labels seen",
         "",
+    ]
+
+
+def _dataset_lines(summary: dict, outcomes: list) -> list[str]:
+    lines = [
         "## Datasets",
         "",
         "| dataset | source | scans | measurements | rays | ray-cell edges | grid (cells) | observed cells |",
@@ -122,6 +141,11 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
     all_notes = summary["notes"] + [f"{o.name}: {n}" for o in outcomes for n in o.notes]
     if all_notes:
         lines += ["Notes:", ""] + [f"- {n}" for n in all_notes] + [""]
+    return lines
+
+
+def _figure_lines(s: dict, fig: dict, outcomes: list) -> list[str]:
+    lines: list[str] = []
     lines += ["## Figures", ""]
     if "fig2" in fig:
         lines += [f"![Fig. 2]({fig['fig2']})", "",
@@ -158,6 +182,11 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
                   "energy above the dataset's best (log) against its exact occupied F1; right: each solver along "
                   "its iterations. If the energy measured map quality, points would fall to the left and rise.",
                   ""]
+    return lines
+
+
+def _result_lines(outcomes: list, step_rows: dict[str, dict]) -> list[str]:
+    lines: list[str] = []
     lines += ["## Results", "",
               "Per dataset and method. *above best*: final energy above the lowest energy any method reached on "
               "that dataset; *t to 1 % / 0.1 %*: CPU seconds until a traced iterate came within that fraction of "
@@ -175,6 +204,11 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
     if step_rows:
         lines += [f"### DD step sizes ({STEP_STUDY_DATASET}, Fig. 2)", "",
                   format_metrics_table(step_rows, TABLE[:9] + (("oscillation_pct", "late spread (%)", ".3g"),))]
+    return lines
+
+
+def _quality_lines(summary: dict) -> list[str]:
+    lines: list[str] = []
     agreement = summary.get("energy_quality") or {}
     if agreement.get("across") or agreement.get("along"):
         lines += ["### Energy and quality", "",
@@ -186,10 +220,7 @@ def report_text(summary: dict, outcomes: list, step_rows: dict[str, dict]) -> st
         for where, a in list(agreement.get("across", {}).items()) + list(agreement.get("along", {}).items()):
             lines.append(f"| {where} | {a['n']} | {a['rho']:+.3f} | {a['rho_tol1']:+.3f} | {a['n_disagreements']} |")
         lines.append("")
-    lines += _target_lines(outcomes)
-    lines += ["## Findings", "", "Computed from the numbers above (one run per method, one seed).", ""]
-    lines += [f"- {f}" for f in summary["findings"]] + [""]
-    return "\n".join(lines)
+    return lines
 
 
 def _target_lines(outcomes: list) -> list[str]:
