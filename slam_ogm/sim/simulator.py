@@ -126,6 +126,17 @@ class OdometryNoise:
 # Ray casting
 # ----------------------------------------------------------------------------------------------
 
+@njit(cache=True, inline="always")
+def _axis_step(i, size, origin, d):
+    """Along one axis: (cell step, ray parameter at the next cell edge, parameter per cell) of a ray
+    from `origin` in direction component `d`, now in cell i of `size` metres."""
+    if d > 0:
+        return 1, ((i + 1) * size - origin) / d, size / d
+    if d < 0:
+        return -1, (i * size - origin) / d, -size / d
+    return 0, math.inf, math.inf
+
+
 @njit(cache=True)
 def _cast_ray(occ_up, mx, my, outside_occupied, ox, oy, angle, max_range):
     """Distance to the first occupied pixel along a ray, or max_range if none is nearer."""
@@ -156,18 +167,8 @@ def _cast_ray(occ_up, mx, my, outside_occupied, ox, oy, angle, max_range):
     ix = min(max(int(math.floor(px / mx)), 0), w - 1)
     iy = min(max(int(math.floor(py / my)), 0), h - 1)
     # Ray parameters (metres from the origin) at the next pixel edge crossing along x and y.
-    if dx > 0:
-        step_x, t_max_x, t_dx = 1, ((ix + 1) * mx - ox) / dx, mx / dx
-    elif dx < 0:
-        step_x, t_max_x, t_dx = -1, (ix * mx - ox) / dx, -mx / dx
-    else:
-        step_x, t_max_x, t_dx = 0, math.inf, math.inf
-    if dy > 0:
-        step_y, t_max_y, t_dy = 1, ((iy + 1) * my - oy) / dy, my / dy
-    elif dy < 0:
-        step_y, t_max_y, t_dy = -1, (iy * my - oy) / dy, -my / dy
-    else:
-        step_y, t_max_y, t_dy = 0, math.inf, math.inf
+    step_x, t_max_x, t_dx = _axis_step(ix, mx, ox, dx)
+    step_y, t_max_y, t_dy = _axis_step(iy, my, oy, dy)
     while True:
         if occ_up[iy, ix]:
             return t
