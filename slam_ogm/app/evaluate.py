@@ -20,7 +20,11 @@ import numpy as np
 from ..core.errors import UserError
 from ..core.grid import GridSpec
 from ..core.scans import LaserScans
+from ..eval.map_metrics import tolerant_f1
 from ..eval.scan_prediction import check_hold_out, held_out_prediction, split_hold_out
+from ..io.trajectory import read_trajectory
+from ..mapping.config import MappingConfig
+from ..mapping.pipeline import build_graph
 from ..mapping.record import load_map_record
 from ..maps.files import load_map
 from ..model.tables import energy
@@ -47,8 +51,6 @@ def truth_on_grid(world, grid: GridSpec, observed: np.ndarray) -> np.ndarray:
 def evaluate_map(map_yaml: Path | str, scans: LaserScans, *, hold_out: int | None = None, truth_world=None,
                  poses: str = "log") -> dict:
     """The figures of `evaluate` as a dict (key -> number)."""
-    from ..mapping.config import MappingConfig
-    from ..mapping.pipeline import build_graph
 
     map_yaml = Path(map_yaml)
     grid, labels, observed = load_map(map_yaml)
@@ -57,8 +59,6 @@ def evaluate_map(map_yaml: Path | str, scans: LaserScans, *, hold_out: int | Non
     for note in record.notes:
         print(f"note: {map_yaml.with_suffix('.npz')} {note}", file=sys.stderr)
     if poses != "log":
-        from ..io.trajectory import read_trajectory
-
         scans = scans.with_poses(read_trajectory(poses, n_scans=scans.n_scans)[0])
     recorded_k = record.inputs.get("hold_out")
     k = hold_out if hold_out is not None else recorded_k
@@ -77,8 +77,6 @@ def evaluate_map(map_yaml: Path | str, scans: LaserScans, *, hold_out: int | Non
         figures.update(held_out_prediction(held, grid, labels, observed))
         figures["hold_out"] = int(k)
     if truth_world is not None:
-        from ..eval.map_metrics import tolerant_f1
-
         truth = truth_on_grid(truth_world, grid, observed)
         figures.update(tolerant_f1(labels, truth, observed))
     figures["model"] = model.kind

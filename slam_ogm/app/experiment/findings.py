@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 from .runs import STEP_STUDY_DATASET
-from .scoring import F1_SLACK, energy_quality
+from .scoring import F1_SLACK, disagreements, energy_quality, rank_correlation
 
 
 def _ok_rows(rows: dict[str, dict]) -> dict[str, dict]:
@@ -86,7 +86,6 @@ def dataset_findings(name: str, rows: dict[str, dict]) -> list[str]:
 
 def iteration_findings(dataset: str, points: dict[str, list[dict]]) -> list[str]:
     """Energy against F1 along each solver's iterations (fresh runs stopped after k iterations)."""
-    from .scoring import disagreements, rank_correlation
 
     out = []
     for method, rows in points.items():

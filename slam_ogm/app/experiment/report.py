@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from ...eval.map_metrics import format_metrics_table
 from .datasets import HOLD_OUT, PAPER_RESOLUTION, QUICK_SIM_SECONDS, SIM_SECONDS
 from .figures import CROP_MARGIN_M, FIG4_METHODS
@@ -32,7 +34,6 @@ TABLE = (
 
 
 def settings(*, budget: float, quick: bool, resolution: float, seed: int, methods: list[str], model=None) -> dict:
-    import dataclasses
 
     m = model or PAPER_MODEL
     return {

@@ -7,6 +7,7 @@ so that one broken solver spares the rest.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -16,8 +17,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ...graph.tinygraph import graph_from_rays
 from ...io.atomic import atomic_output
-from ...mapping.config import MappingConfig
+from ...mapping.config import MappingConfig, model_defaults
 from ...model.sensor import SensorModel
 from ...solvers.base import TRACE_COLUMNS, Result
 from .. import maprun
@@ -73,7 +75,6 @@ def method_config(method: str, *, budget: float, seed: int, options: dict | None
 
 def method_options(method: str, model: SensorModel | None = None) -> dict:
     """The options `method` runs with here beyond its defaults: the paper's, or those the model calls for."""
-    from ...mapping.config import model_defaults
 
     config = method_config(method, budget=1.0, seed=0, model=model)
     return {**model_defaults(method, config.model, config.options), **config.options}
@@ -101,11 +102,8 @@ def run_method(graph, config: MappingConfig, label: str | None = None, *, prefix
 def warm_up(methods: list[str], seed: int, model: SensorModel | None = None) -> dict[str, str]:
     """Run every method once on a toy graph, so numba compiling (or loading its cache) is not charged
     to the first dataset's CPU time. Returns {method: error} for those that failed."""
-    from ...graph.tinygraph import graph_from_rays
 
     if model is not None and model.kind == "beam" and not model.z_max:
-        import dataclasses
-
         model = dataclasses.replace(model, z_max=10.0)  # the toy graph has no sensor range of its own
     toy = graph_from_rays([[0, 1, 2, 3], [4, 1, 5], [6, 2, 7, 3], [0, 5, 7]], 9, hit=[True, True, True, False])
     failed = {}
