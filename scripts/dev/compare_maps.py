@@ -23,8 +23,9 @@ Determinism. Solvers stop by iteration counts (`--iters`, per method below), nev
 the budget itself and the rules derived from it (MH's burn-in ends at burn_in x max_seconds or
 max_iters; DD's warm start gets what is left of the budget; SRMP computes beliefs early when it
 predicts the budget ends). Convergence rules compare energies only, so they stay on (the defaults
-are part of what is checked). Seeds are explicit; NUMBA_NUM_THREADS (--threads) and
-PYTHONHASHSEED are pinned so that the digests do not depend on the machine's core count.
+are part of what is checked). Seeds are explicit, and PYTHONHASHSEED is pinned. NUMBA_NUM_THREADS
+is pinned too (--threads): the maps are the same on 1 and 2 threads (checked at 0a7b24b), but SRMP
+records its thread count in its summary, which would otherwise follow the machine's core count.
 One wall-clock rule is out of reach of the CLI: the calibration's ISM pass and 10 BP-max sweeps
 run under `MappingConfig`'s default budget of 60 s. They take 1-3 s on the logs here, so only a
 machine 20x slower would see different calibrated models (and then every calibrated map differs).
@@ -34,17 +35,20 @@ Left out of the digests, because they vary from run to run by design (listed per
 - npz `generation`: a random id shared by a map's four files (the .pgm's and .yaml's copies of
   it are skipped too: the .pgm digest covers its raster only, the .yaml's drops that line);
 - the trace's cpu_seconds and wall_seconds columns (its iteration, energy and bound are kept);
-- keys of the JSON fields (result_json, record_json, extra_json) named for time: *seconds*,
+- keys of the solver's summary (npz result_json, and extra_json if any) named for time: *seconds*,
   *wall*, *per_second* (SRMP's sweep_seconds, sweep_wall_seconds, edges_per_second_median);
+  record_json says what made the map (config, grid, inputs, version) and is kept whole.
+  JSON fields are digested key by key, so that a difference names the key that moved;
 - the .png: the same image as the .pgm, scaled up, with the generation id in its metadata.
 
 Exit status: 0; with --against, 1 when any map (or the simulated log) differs, or was not in the
-earlier file, or was made with other arguments; 2 when a command fails.
+earlier file, or was made with other arguments; 2 when a command fails or a map stopped by time.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
@@ -68,10 +72,13 @@ FORMAT = 1
 SIMULATE = ("--world-size", "16", "16", "--seconds", "60", "--seed", "1")
 # What every map gets: the log's own poses, an explicit seed, and a budget no run reaches.
 MAP_COMMON = ("--poses", "log", "--seed", "0", "--seconds", "10000000")
-# Iterations per method: enough for each to move well away from its start (MH: burn-in of 5
-# sweeps, then 5 of sampling; DD: 5 BP-max warm-start sweeps, then 10 passes), while all 16
-# maps take about 3 minutes on 2 cores. None: the method's own limit (the ISM is one pass).
-ITERS = {"ism": None, "mh": 10, "bp-sum": 10, "bp-max": 10, "dd": 10, "srmp": 10, "default": 10}
+# Iterations per method: enough for each to move well away from its start, small enough that all 16
+# maps take 3-4 minutes on 2 idle cores, 3.5 CPU minutes (MH, on one core, costs most: 0.8 s a sweep on
+# intel).
+# MH: 5 sweeps of burn-in, then 5 of sampling. DD: 5 BP-max warm-start sweeps, then passes until its
+# convergence rule stops it (at pass 10: the warm start's row has no bound, so the bound's rise is not
+# counted; the old tree's behaviour, kept). None: the method's own limit (the ISM is one pass).
+ITERS = {"ism": None, "mh": 10, "bp-sum": 10, "bp-max": 10, "dd": 20, "srmp": 15, "default": 10}
 METHODS = ("ism", "mh", "bp-sum", "bp-max", "dd", "srmp")
 
 # Keys of the npz's JSON fields and trace columns that hold times: they differ on every run.
@@ -126,6 +133,11 @@ def tree_env(tree: Path, threads: int) -> dict:
     return env
 
 
+def fail(message: str) -> None:
+    print(f"compare_maps: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
 def run_cli(args: list[str], *, env: dict, cwd: Path, name: str) -> None:
     """`python -m slam_ogm ARGS` in `cwd`; its output goes to cwd/NAME.out. A failure ends the script."""
     cmd = [sys.executable, "-m", "slam_ogm", *args]
@@ -133,7 +145,7 @@ def run_cli(args: list[str], *, env: dict, cwd: Path, name: str) -> None:
     (cwd / f"{name}.out").write_text(f"$ {' '.join(cmd)}\n{proc.stdout}{proc.stderr}")
     if proc.returncode != 0:
         tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-15:])
-        sys.exit(f"compare_maps: failed (exit {proc.returncode}): {' '.join(args)}\n{tail}")
+        fail(f"failed (exit {proc.returncode}): {' '.join(args)}\n{tail}")
 
 
 def probe_tree(tree: Path, env: dict) -> dict:
@@ -143,10 +155,10 @@ def probe_tree(tree: Path, env: dict) -> dict:
     out = subprocess.run([sys.executable, "-c", code], check=False, env=env, capture_output=True, text=True,
                          cwd=tempfile.gettempdir())  # not the caller's folder, which may hold a slam_ogm
     if out.returncode != 0:
-        sys.exit(f"compare_maps: cannot import slam_ogm from {tree}:\n{out.stderr.strip()}")
+        fail(f"cannot import slam_ogm from {tree}:\n{out.stderr.strip()}")
     info = json.loads(out.stdout)
     if not Path(info["slam_ogm"]).resolve().is_relative_to(tree.resolve()):
-        sys.exit(f"compare_maps: PYTHONPATH={tree} loads slam_ogm from {info['slam_ogm']}, not from the tree")
+        fail(f"PYTHONPATH={tree} loads slam_ogm from {info['slam_ogm']}, not from the tree")
     return info
 
 
@@ -175,19 +187,18 @@ def array_digest(a: np.ndarray) -> str:
     return sha256(f"{a.dtype.str}|{a.shape}|".encode() + a.tobytes())
 
 
-def drop_timing(obj, path: str, excluded: list[str]):
-    """`obj` (parsed JSON) without the keys named for time, at any depth; their paths go to `excluded`."""
-    if isinstance(obj, dict):
-        kept = {}
-        for key, value in obj.items():
-            if TIMING_KEY.search(str(key)):
-                excluded.append(f"{path}.{key}")
-            else:
-                kept[key] = drop_timing(value, f"{path}.{key}", excluded)
-        return kept
-    if isinstance(obj, list):
-        return [drop_timing(v, path, excluded) for v in obj]
-    return obj
+def json_digests(obj, path: str, excluded: list[str], *, timings: bool) -> dict:
+    """{PATH.KEY: sha256} of every leaf of a parsed JSON field (lists are leaves), so that a difference
+    names its key. timings: the field holds measurements, whose keys named for time are left out."""
+    if not isinstance(obj, dict):
+        return {path: sha256(json.dumps(obj, sort_keys=True).encode())}
+    digests = {}
+    for key, value in obj.items():
+        if timings and TIMING_KEY.search(str(key)):
+            excluded.append(f"{path}.{key}")
+        else:
+            digests.update(json_digests(value, f"{path}.{key}", excluded, timings=timings))
+    return digests or {path: sha256(b"{}")}
 
 
 def trace_digest(z, excluded: list[str]) -> str:
@@ -210,9 +221,9 @@ def npz_digests(path: Path, excluded: list[str]) -> tuple[dict, float | None]:
                 excluded.append("npz.generation")
             elif key == "trace":
                 digests["npz.trace"] = trace_digest(z, excluded)
-            elif key.endswith("_json"):
-                doc = drop_timing(json.loads(str(z[key])), f"npz.{key}", excluded)
-                digests[f"npz.{key}"] = sha256(json.dumps(doc, sort_keys=True).encode())
+            elif key.endswith("_json"):  # the record is what made the map (config, grid, inputs): no timings
+                digests.update(json_digests(json.loads(str(z[key])), f"npz.{key}", excluded,
+                                            timings=key != "record_json"))
             else:
                 digests[f"npz.{key}"] = array_digest(z[key])
         energy = float(z["energy"]) if "energy" in z.files else None
@@ -277,7 +288,7 @@ def run_all(tree: Path, work: Path, *, quick: bool, threads: int) -> dict:
         print(f"[{k:2d}] {job.name:14s} energy {entry['energy']}  stopped by {entry['stopped_by']}  "
               f"({time.perf_counter() - t0:.1f} s)", flush=True)
         if entry["stopped_by"] == "max_seconds":  # would make the digest depend on the machine's speed
-            sys.exit(f"compare_maps: {job.name} stopped by its time budget; raise --seconds in MAP_COMMON")
+            fail(f"{job.name} stopped by its time budget; raise --seconds in MAP_COMMON")
     meta["wall_seconds"] = round(time.perf_counter() - started, 1)  # for the reader; never compared
     return {"format": FORMAT, "meta": meta, "inputs": inputs, "maps": maps}
 
@@ -357,8 +368,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     before = json.loads(args.against.read_text()) if args.against else None  # a bad file fails before the run
     tree = args.tree.resolve()
-    with tempfile.TemporaryDirectory(prefix="compare_maps_") as tmp:
-        work = Path(args.work).resolve() if args.work else Path(tmp)
+    scratch = contextlib.nullcontext(args.work) if args.work else tempfile.TemporaryDirectory(prefix="compare_maps_")
+    with scratch as folder:
+        work = Path(folder).resolve()
         work.mkdir(parents=True, exist_ok=True)
         doc = run_all(tree, work, quick=args.quick, threads=args.threads)
     print(f"{len(doc['maps'])} maps in {doc['meta']['wall_seconds']:.0f} s")
