@@ -5,8 +5,8 @@ open3d: point-to-point ICP stages, then point-to-plane on z = 0 points whose in-
 come from open3d's covariances (KD-tree neighbours). Both register 35 later scans of a
 simulated Stage-cave run onto submaps of an earlier visit from a perturbed guess.
 
-    python scripts/icp_open3d_comparison.py [--line-radius 0.25]    # 0: point-to-point only
-    python scripts/icp_open3d_comparison.py --estimator              # also swap it into evaluate_on_log
+    python scripts/studies/icp_open3d/icp_open3d_comparison.py [--line-radius 0.25]    # 0: point-to-point only
+    python scripts/studies/icp_open3d/icp_open3d_comparison.py --estimator              # also swap it into evaluate_on_log
 """
 import argparse
 import math
@@ -116,16 +116,18 @@ def patch():
 
 def main():
     import slam_ogm.poses.icp2d as ours
-    from slam_ogm.app.bench.core import cave_world
     from slam_ogm.core.se2 import se2_between
     from slam_ogm.poses.icp2d import icp_schedule, scan_points_2d, transform_points
     from slam_ogm.sim.simulator import WanderConfig, simulate
+    from slam_ogm.sim.worlds import load_world, stage_world_path
 
+    stage = stage_world_path("cave")  # the Stage bitmap from the data root, else the built-in cave
+    cave = load_world(stage if stage is not None else "cave")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--line-radius", type=float, default=0.25)
     ap.add_argument("--estimator", action="store_true")
     args = ap.parse_args()
-    scans = simulate(cave_world(), seconds=1200.0, seed=0, wander=WanderConfig(cruise_speed=1.2), progress=False)
+    scans = simulate(cave, seconds=1200.0, seed=0, wander=WanderConfig(cruise_speed=1.2), progress=False)
     ref = scans.truth
     rng = np.random.default_rng(0)
     cases = []
@@ -154,7 +156,7 @@ def main():
         from slam_ogm.io.locate import data_root
         from slam_ogm.poses.estimate import evaluate_on_log
         patch()
-        runs = [("cave", simulate(cave_world(), seconds=120.0, seed=0, progress=False))]
+        runs = [("cave", simulate(cave, seconds=120.0, seed=0, progress=False))]
         root = data_root()
         if root is not None and (root / "radish" / "intel-corrected.log.gz").exists():
             runs.append(("intel", read_carmen(root / "radish" / "intel-corrected.log.gz", progress=False).scans))

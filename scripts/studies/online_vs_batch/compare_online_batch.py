@@ -1,23 +1,32 @@
 """ATE of the online front end (iSAM2 only) against the batch estimator on the same blind log.
 
-    python scripts/compare_online_batch.py [cave] [intel]
+    python scripts/studies/online_vs_batch/compare_online_batch.py [cave] [intel]
+
+cave: 120 s of the wander driver in the Stage cave (the built-in cave without the Stage bitmap);
+intel: the Radish log, from the data root.
 """
 import sys
 import time
 
-from slam_ogm.app.bench.core import _shared_data, cave_world
 from slam_ogm.io.carmen.reader import read_carmen
+from slam_ogm.io.locate import describe_search, find_data
 from slam_ogm.poses import ate_rmse, estimate_poses
 from slam_ogm.poses.estimate import blind_log
 from slam_ogm.poses.online_frontend import front_end_for, online_key_scans
 from slam_ogm.sim.simulator import simulate
+from slam_ogm.sim.worlds import load_world, stage_world_path
 
 which = sys.argv[1:] or ["cave", "intel"]
 for name in which:
     if name == "cave":
-        scans = simulate(cave_world(), seconds=120.0, seed=0, progress=False)
+        stage = stage_world_path("cave")
+        scans = simulate(load_world(stage if stage is not None else "cave"), seconds=120.0, seed=0, progress=False)
     else:
-        scans = read_carmen(_shared_data() / "radish" / "intel-corrected.log.gz", progress=False).scans
+        intel = find_data("radish", "intel-corrected.log.gz")
+        if intel is None:
+            print(f"intel: not found ({describe_search()}), skipped")
+            continue
+        scans = read_carmen(intel, progress=False).scans
     b, ref = blind_log(scans, 0)
     t = time.perf_counter(); est = estimate_poses(b, progress=False); tb = time.perf_counter() - t
     fe = front_end_for(b)
