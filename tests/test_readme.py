@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import gzip
+import itertools
 import os
 import re
 import shlex
@@ -32,7 +33,7 @@ from .data import in_ci
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 SHELL = ("sh", "bash", "console")
-FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.S | re.M)
+FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.DOTALL | re.MULTILINE)
 INLINE = re.compile(r"`([^`\n]+)`")
 COMMAND = re.compile(r"(?:slam-ogm|python3? -m slam_ogm)[ \t]+([a-z]+)((?:[ \t]+[^\s;|&#)`]+)*)")
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
@@ -150,12 +151,12 @@ def environment() -> dict:
 
 def run_shell(code: str, folder: Path) -> subprocess.CompletedProcess:
     return subprocess.run(["bash", "-euo", "pipefail", "-c", code], cwd=folder, env=environment(), text=True,
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, check=False)
 
 
 def run_python(code: str, folder: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], cwd=folder, env=environment(), text=True,
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, check=False)
 
 
 def expected_outputs(lang: str, code: str) -> list[str]:
@@ -167,7 +168,7 @@ def expected_outputs(lang: str, code: str) -> list[str]:
         words = shlex.split(line, comments=True)
         if len(words) < 2 or words[0] != "slam-ogm":
             continue
-        opts = dict(zip(words, words[1:]))
+        opts = dict(itertools.pairwise(words))
         if words[1] == "map":
             out += [f"{opts['--out']}.{s}" for s in ("pgm", "yaml", "png", "npz")]
         elif words[1] == "run":
