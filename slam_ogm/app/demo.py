@@ -8,43 +8,42 @@ import numpy as np
 from tqdm import tqdm
 
 from ..eval.map_metrics import format_metrics_table
-from ..io.atomic import atomic_output, ensure_dir, write_json
+from ..io.atomic import atomic_output, ensure_dir
+from ..io.jsonfile import write_json
 from ..mapping.calibrate import CALIBRATION_SOLVER
 from ..mapping.config import MappingConfig
 from ..mapping.pipeline import build_graph, calibrate_model, grid_for
-from ..model.sensor import SensorModel
+from ..sim.simulator import simulate
 from ..solvers import DEFAULT_METHOD, available_methods
 from ..solvers.warmup import compiling_ahead
 from ..viz.plots import map_image, plot_map_rows
-from .maprun import map_once, panel_title
+from .maprun import for_method, map_once, panel_title
 
 
-def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.0, resolution: float = 0.05,
-             seed: int = 0) -> dict:
-    from ..sim.simulator import simulate
-
+def run_demo(*, out: Path, world, config: MappingConfig, sim_seconds: float = 120.0) -> dict:
+    """Simulate `sim_seconds` in `world` (seed config.seed) and map the run with every method under `config`
+    (its resolution, time budget per method, seed), the beam model first fitted to the run."""
     out = Path(out)
     ensure_dir(out)
     print(f"simulating {sim_seconds:g} s of wandering in {world.name!r} ({world.size[0]:g} x {world.size[1]:g} m)")
-    config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed)
     # a first run after an install: the calibration's solver compiled meanwhile (not the methods': each
     # compiles before its budget starts, and a child compiling beside a budget would take its CPU)
-    with compiling_ahead([(CALIBRATION_SOLVER, SensorModel(kind="beam"), None)]):
-        scans = simulate(world, seconds=sim_seconds, seed=seed)
+    with compiling_ahead([(CALIBRATION_SOLVER, config.model, None)]):
+        scans = simulate(world, seconds=sim_seconds, seed=config.seed)
         grid = grid_for(scans, config)
-        config.model = calibrate_model(scans, config, grid).model  # the forward-model methods' model, fitted here
+        # the forward-model methods' model, fitted here
+        config = config.with_fitted_model(calibrate_model(scans, config, grid).model)
     graph = build_graph(scans, config, grid)  # as the calibrated model wants the rays traced
     print("beam model calibrated on the run: " + ", ".join(f"{k} {v:.3g}" for k, v in
                                                            config.model.beam_params().items()))
     truth = world.rasterise(graph.grid)
     observed = graph.observed
     print(f"{scans.n_scans} scans, {graph.n_rays} rays, {graph.n_edges} ray-cell edges, "
-          f"grid {graph.grid.nx} x {graph.grid.ny} at {resolution} m")
+          f"grid {graph.grid.nx} x {graph.grid.ny} at {config.resolution} m")
     rows: dict[str, dict] = {}
     panels = [("ground truth + trajectory", map_image(truth, np.ones_like(observed), graph.grid.shape))]
     for method in tqdm(available_methods(), desc="methods", unit="method", leave=False):
-        config.method = method
-        run = map_once(graph, config, out / method, truth=truth)
+        run = map_once(graph, for_method(config, method), out / method, truth=truth)
         rows[method] = run.row
         panels.append((panel_title(run), run.image))
     half = (len(panels) + 1) // 2  # two rows read better than one long strip
@@ -52,7 +51,8 @@ def run_demo(*, out: Path, world, sim_seconds: float = 120.0, budget: float = 8.
                         out / "maps.png", trajectories=[scans.poses, None])
     table = format_metrics_table({f"{k} (default)" if k == DEFAULT_METHOD else k: v for k, v in rows.items()})
     with atomic_output(out / "metrics.md", "w") as fh:
-        fh.write(f"# Demo: {world.name}, {sim_seconds:g} s simulated, {resolution} m, {budget:g} s (wall clock) per method\n\n")
+        fh.write(f"# Demo: {world.name}, {sim_seconds:g} s simulated, {config.resolution} m, "
+                 f"{config.max_seconds:g} s (wall clock) per method\n\n")
         fh.write("Forward-model methods use the beam model calibrated on this run; ism is the log-odds baseline; "
                  "(default) is what `slam-ogm map` runs without --method.\n\n")
         fh.write(table + "\n")

@@ -6,16 +6,19 @@ each map the same way; this is that loop body, written once.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from ..core.progress import SolverProgress
 from ..eval.map_metrics import quality_metrics
 from ..eval.scan_prediction import held_out_prediction
 from ..graph.raygraph import RayGraph
+from ..mapping.calibrate import CALIBRATION_SOLVER
 from ..mapping.config import MappingConfig
+from ..mapping.pipeline import calibrate_model
 from ..mapping.record import map_record
 from ..mapping.solve import run_solver
 from ..maps.files import save_map
@@ -79,28 +82,24 @@ def describe_model(model) -> str:
 
 def run_calibration(scans, config: MappingConfig, grid, *, rounds: int = 2, progress: bool = True):
     """`pipeline.calibrate_model` with a progress bar (after a second)."""
-    from tqdm import tqdm
-
-    from ..mapping.pipeline import calibrate_model
-
     with tqdm(total=rounds, desc="calibrating", unit="round", leave=False, delay=1.0, disable=not progress) as bar:
         return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, row: bar.update(1))
 
 
-def solver_jobs(config: MappingConfig, *, calibrating: bool = True) -> list[tuple]:
+def solver_jobs(config: MappingConfig) -> list[tuple]:
     """What `solvers.warmup.compiling_ahead` compiles for a run of `config`, in the order the run needs it:
     the calibration's solver when the run calibrates (after the ISM's first map, which the run compiles
-    itself while its log is read), then the method's. calibrating: False when the model's parameters
-    are given (--model-params)."""
+    itself while its log is read), then the method's."""
     jobs = []
-    if calibrating and calibrates(config):
-        from ..mapping.calibrate import CALIBRATION_SOLVER
-
+    if config.calibrates():
         jobs.append((CALIBRATION_SOLVER, config.model, None))
     jobs.append((config.method, config.model, config.solver_options()))
     return list({(m, model.kind): (m, model, opts) for m, model, opts in jobs}.values())
 
 
-def calibrates(config: MappingConfig) -> bool:
-    """Whether a run of `config` fits its model to the log first: a beam model for a forward-model method."""
-    return config.model.kind == "beam" and config.method != "ism"
+def for_method(config: MappingConfig, method: str) -> MappingConfig:
+    """`config` for another method's map of the same run (run's ISM beside its method): the options and the
+    gap tolerance given for the run's method are that method's, so the other one starts without them."""
+    if method == config.method:
+        return config
+    return replace(config, method=method, options={}, gap_tol=0.0)

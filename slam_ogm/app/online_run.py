@@ -21,27 +21,32 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Iterator
+from typing import Callable, Iterator
 
 import gtsam
 import numpy as np
 from tqdm import tqdm
 
-if TYPE_CHECKING:
-    from ..poses.online_frontend import KeyScan
-
 from ..core.scans import LaserScans
 from ..core.se2 import se2_between
+from ..eval.scan_prediction import held_out_index, held_out_prediction
 from ..graph.splice import grid_offset
-from ..io.atomic import atomic_output, ensure_dir, write_json
+from ..io.atomic import atomic_output, ensure_dir
+from ..io.jsonfile import write_json
+from ..io.trajectory import write_trajectory
 from ..mapping.config import MappingConfig
-from ..mapping.online import ONLINE_BUDGET, OnlineMapper, online_config
+from ..mapping.online import OnlineMapper, online_config
+from ..mapping.pipeline import build_graph
+from ..mapping.solve import run_solver
 from ..maps.files import grey_image, save_map
 from ..model.sensor import SensorModel
-from ..solvers import DEFAULT_METHOD
-from .maprun import calibrates, describe_model
+from ..poses.estimate import blind_log
+from ..poses.icp2d import scan_points_2d
+from ..poses.metrics import ate_rmse
+from ..poses.online_frontend import KeyScan, front_end_for
+from .maprun import describe_model, for_method
 
 GIF_MAX_SIDE = 512
 
@@ -56,7 +61,7 @@ class FrontEndStep:
     is_key: bool              # it is a key scan (a new pose-graph variable)
     key_scans: int            # key scans so far
     closures: int             # loop closures accepted so far
-    key_scan: "KeyScan"       # the key scan it hangs on (iSAM2's estimate is read from it on demand)
+    key_scan: KeyScan         # the key scan it hangs on (iSAM2's estimate is read from it on demand)
 
     @property
     def estimate(self) -> gtsam.Values:
@@ -75,11 +80,6 @@ class FrontEnd:
 def incremental_front_end(scans: LaserScans, seed: int = 0, *, odometry: str = "auto") -> FrontEnd:
     """slam_ogm.poses.online_frontend over the log, seen as `evaluate_on_log` sees it (`blind_log`:
     noisy odometry where the log has none of its own, the reference kept for scoring only)."""
-    from ..poses.estimate import blind_log
-    from ..poses.icp2d import scan_points_2d
-    from ..poses.metrics import ate_rmse
-    from ..poses.online_frontend import front_end_for
-
     blind, reference = blind_log(scans, seed, odometry=odometry)
     fe = front_end_for(blind)
     wheel = blind.odometry
@@ -161,8 +161,6 @@ class HeldOut:
     score a map where there is no ground truth (slam_ogm.eval.scan_prediction)."""
 
     def __init__(self, scans: LaserScans, every: int):
-        from ..eval.scan_prediction import held_out_index
-
         self.log = scans
         self.is_held = np.zeros(scans.n_scans, dtype=bool)
         if every:
@@ -184,8 +182,6 @@ class HeldOut:
 
     def score(self, grid, labels, observed) -> dict | None:
         """Held-out scan prediction of a map (within1 / within2 / median_err / n_beams), None without scans."""
-        from ..eval.scan_prediction import held_out_prediction
-
         held = self.scans()
         return None if held is None else held_out_prediction(held, grid, labels, observed)
 
@@ -200,33 +196,31 @@ class OnlineRunResult:
     held_out: HeldOut
 
 
-def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, resolution: float = 0.05,
-                       budget: float = ONLINE_BUDGET, seed: int = 0, odometry: str = "auto", update_every: int = 10,
-                       update_iters: int | None | str = "auto", progress: bool = True, front_end: FrontEnd | None = None,
-                       hold_out: int = 0, model: SensorModel | None = None, calibrate: bool = True,
+def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | None = None, odometry: str = "auto",
+                       update_every: int = 10, update_iters: int | None | str = "auto", progress: bool = True,
+                       front_end: FrontEnd | None = None, hold_out: int = 0,
                        on_update: Callable[[dict, OnlineMapper, HeldOut], None] | None = None) -> OnlineRunResult:
     """Run the front end over `scans`, update an OnlineMapper every `update_every` key scans, write `out`.
 
-    model: the forward sensor model (default: the beam model); a beam model is calibrated on the scans
-    of the first update, and again as they grow tenfold (`OnlineMapper(calibrate=True)`: what an online
-    run has by then), unless calibrate is False.
+    config: the mapping settings (default `online_config()`, `slam-ogm run --online`'s); config.max_seconds
+    is the budget of the first and the last solve, a tenth of it each update's. A beam model that config
+    calibrates (`MappingConfig.calibrates`) is fitted to the scans of the first update, and again as they
+    grow tenfold (`OnlineMapper(calibrate=True)`: what an online run has by then). config.seed is also
+    the front end's (its synthetic odometry noise).
 
     hold_out K > 0: every K-th scan goes through the front end but not into the map, and every
     update's row scores the map on them ("held_out": held-out scan prediction).
     on_update(row, mapper, held_out) is called after each update's files are written (row: its
     online.json entry).
     """
-    from ..io.trajectory import write_trajectory
-    from ..mapping.pipeline import build_graph
-    from ..mapping.solve import run_solver
-
     cpu0 = time.process_time()
     out = ensure_dir(Path(out))
     print(f"{scans.name}: {scans.n_scans} scans; online: map updated every {update_every} key scans")
-    front_end = front_end or incremental_front_end(scans, seed, odometry=odometry)
-    config = online_config(method, resolution, budget, seed, model)
-    mapper = OnlineMapper(config, update_iters=update_iters, update_seconds=budget / 10.0,
-                          calibrate=calibrate and calibrates(config))
+    config = config if config is not None else online_config()
+    method = config.method
+    front_end = front_end or incremental_front_end(scans, config.seed, odometry=odometry)
+    mapper = OnlineMapper(config, update_iters=update_iters, update_seconds=config.max_seconds / 10.0,
+                          calibrate=config.calibrates())
     snapshots = Snapshots(out / "online")
     held = HeldOut(scans, hold_out)
     updates: list[dict] = []
@@ -278,19 +272,34 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_ME
     poses = front_end.final_poses()
     write_trajectory(out / "trajectory_estimated.txt", poses, scans.timestamps)
     snapshots.write_gif(out / "online.gif")
+    _save_ism_map(out / "ism_estimated", scans, poses, mapper, held, config)
+    cpu = time.process_time() - cpu0
+    _report(out, updates, update_every, cpu, mapper.map(), front_end.report(poses), method)
+    return OnlineRunResult(poses=poses, updates=updates, mapper=mapper, out=out, cpu_seconds=cpu, held_out=held)
+
+
+def _save_ism_map(prefix: Path, scans: LaserScans, poses: np.ndarray, mapper: OnlineMapper, held: HeldOut,
+                  config: MappingConfig) -> None:
+    """The ISM's map beside the online one, from the final poses, on the mapper's grid and usable range. Its
+    energy is under the paper's PCSM, as online runs have always reported it, and its rays end at their
+    readings whatever the run's model."""
     m = mapper.map()
-    ism_config = MappingConfig(method="ism", resolution=resolution, seed=seed, usable_range=mapper.usable_range)
+    ism_config = replace(for_method(config, "ism"), model=SensorModel(kind="pcsm"), usable_range=mapper.usable_range)
     mapped = ~held.is_held
     ism = run_solver(build_graph(scans.with_poses(poses).subset(mapped), ism_config, m.grid), ism_config)
-    save_map(out / "ism_estimated", m.grid, ism.labels, m.observed, probabilities=ism.marginals, result=ism,
+    save_map(prefix, m.grid, ism.labels, m.observed, probabilities=ism.marginals, result=ism,
              extra={"poses": poses[mapped]})
-    cpu = time.process_time() - cpu0
+
+
+def _report(out: Path, updates: list[dict], update_every: int, cpu: float, m, poses_report: dict,
+            method: str) -> None:
+    """OUT/report.json (the updates' CPU, the final map's energy, the trajectory's figures) and its summary."""
     cpu_updates = [u["cpu_seconds"] for u in updates]
     report = {"online": {"updates": len(updates), "update_every": update_every, "cpu_seconds": cpu,
                          "update_cpu_median": float(np.median(cpu_updates)),
                          "update_cpu_p95": float(np.percentile(cpu_updates, 95)),
                          "energy": m.energy, "bound": m.bound},
-              "poses": front_end.report(poses)}
+              "poses": poses_report}
     write_json(out / "report.json", report)
     pr = report["poses"]
     print(f"online trajectory: ATE RMSE {pr['ate_rmse_online_m']:.3f} m, {pr['key_scans']} key scans, "
@@ -300,4 +309,3 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_ME
           f"{m.energy:.6g}" + ("" if math.isnan(m.bound) else f", bound {m.bound:.6g}"))
     print(f"wrote {out}/: online.json, online/*.png, online.gif, trajectory_estimated.txt, "
           f"{method}_estimated.*, ism_estimated.*, report.json")
-    return OnlineRunResult(poses=poses, updates=updates, mapper=mapper, out=out, cpu_seconds=cpu, held_out=held)

@@ -9,7 +9,6 @@ and the truth is used only to score trajectories and maps.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,14 +16,15 @@ import numpy as np
 
 from ..core.scans import LaserScans
 from ..eval.map_metrics import format_metrics_table
-from ..io.atomic import atomic_output, ensure_dir, write_json
+from ..io.atomic import atomic_output, ensure_dir
+from ..io.jsonfile import write_json
+from ..io.trajectory import write_trajectory
 from ..mapping.config import MappingConfig
 from ..mapping.pipeline import build_graph, grid_for
 from ..mapping.record import write_config_json
-from ..model.sensor import SensorModel
-from ..solvers import DEFAULT_METHOD
-from ..viz.plots import map_image, plot_map_rows
-from .maprun import calibrates, describe_model, map_once, run_calibration
+from ..poses.estimate import evaluate_on_log
+from ..viz.plots import map_image, plot_map_rows, save_figure
+from .maprun import describe_model, for_method, map_once, run_calibration
 
 
 @dataclass
@@ -38,22 +38,18 @@ class ScanToMapResult:
     map_arrays: dict = field(default_factory=dict)
 
 
-def scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, resolution: float = 0.05,
-                budget: float = 30.0, seed: int = 0, odometry: str = "auto", truth_world=None,
-                progress: bool = True, model: SensorModel | None = None, calibrate: bool = True) -> ScanToMapResult:
-    """Estimate the trajectory of `scans`, map with `method` and the ISM, write everything to `out`.
+def scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig, odometry: str = "auto", truth_world=None,
+                progress: bool = True) -> ScanToMapResult:
+    """Estimate the trajectory of `scans`, map with `config` (its method) and the ISM, write everything to `out`.
 
-    model: the forward sensor model (default: the beam model); a beam model is first calibrated on the
-    scans at their estimated poses (what a user without the reference has), unless calibrate is False,
-    and both maps, estimated and reference poses, use that one model."""
-    from ..io.trajectory import write_trajectory
-    from ..poses.estimate import evaluate_on_log
-
+    A beam model that `config` calibrates (`MappingConfig.calibrates`) is first fitted to the scans at
+    their estimated poses (what a user without the reference has); both maps, estimated and reference
+    poses, use that one model. config.seed is also the pose estimate's (its synthetic odometry noise)."""
     out = Path(out)
     ensure_dir(out)
     reference = scans.truth if scans.truth is not None else scans.poses
     print(f"{scans.name}: {scans.n_scans} scans; estimating poses with kiss-icp + gtsam")
-    ev = evaluate_on_log(scans, seed, odometry=odometry, progress=progress)
+    ev = evaluate_on_log(scans, config.seed, odometry=odometry, progress=progress)
     est = ev.estimate.poses
     print(ev.describe())
     write_trajectory(out / "trajectory_estimated.txt", est, scans.timestamps)
@@ -62,17 +58,17 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, r
                    "rpe_estimate_rad": ev.rpe_estimate[1], "loop_closures": ev.n_loop_closures,
                    "loop_closures_rejected": ev.n_loop_rejected, "seconds": ev.timings.get("total")}
 
-    config = MappingConfig(resolution=resolution, max_seconds=budget, seed=seed, method=method,
-                           model=model if model is not None else SensorModel(kind="beam"))
     reference_scans = scans.with_poses(reference)
     grid = grid_for(reference_scans, config)  # one grid for every map, so they compare cell by cell
-    if calibrate and calibrates(config):
-        config.model = run_calibration(scans.with_poses(est), config, grid, progress=progress).model
+    if config.calibrates():
+        fitted = run_calibration(scans.with_poses(est), config, grid, progress=progress).model
+        config = config.with_fitted_model(fitted)
         print("calibrated the beam model on the scans at their estimated poses: " + describe_model(config.model))
-    write_config_json(out, {"command": "run", "scans": scans.name, "n_scans": scans.n_scans, "method": method,
-                            "resolution_m": resolution, "budget_seconds": budget, "seed": seed,
-                            "odometry": odometry, "truth": getattr(truth_world, "name", None)},
-                      {m: dataclasses.replace(config, method=m) for m in dict.fromkeys(("ism", method))})
+    methods = tuple(dict.fromkeys(("ism", config.method)))
+    write_config_json(out, {"command": "run", "scans": scans.name, "n_scans": scans.n_scans, "method": config.method,
+                            "resolution_m": config.resolution, "budget_seconds": config.max_seconds,
+                            "seed": config.seed, "odometry": odometry, "truth": getattr(truth_world, "name", None)},
+                      {m: for_method(config, m) for m in methods})
     maps: dict[str, dict] = {}
     map_arrays: dict[str, tuple] = {}
     panels = []
@@ -81,10 +77,9 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, r
         panels.append(("ground truth", map_image(truth, np.ones(grid.n_cells, bool), grid.shape)))
     for poses_name, poses in (("estimated", est), ("reference", reference)):
         graph = build_graph(scans.with_poses(poses), config, grid)
-        for m in dict.fromkeys(("ism", method)):
-            config.method = m
+        for m in methods:
             name = f"{m}_{poses_name}"
-            run = map_once(graph, config, out / name, label=f"{m} ({poses_name} poses)", truth=truth,
+            run = map_once(graph, for_method(config, m), out / name, label=f"{m} ({poses_name} poses)", truth=truth,
                            extra={"poses": poses}, progress=None if progress else False)
             maps[name] = run.row
             map_arrays[name] = (grid, run.result.labels, run.result.marginals, graph.observed)
@@ -108,8 +103,6 @@ def scan_to_map(scans: LaserScans, *, out: Path, method: str = DEFAULT_METHOD, r
 
 def _plot_trajectories(path, grid, maps, panels, reference, estimate, laser_odometry):
     import matplotlib.pyplot as plt
-
-    from ..viz.plots import save_figure
 
     img = dict(panels).get(next((k for k in maps if k.endswith("_estimated") and not k.startswith("ism")),
                                 next(iter(maps))))

@@ -55,8 +55,6 @@ from ..maps.files import save_map
 from ..model.factors import edge_signature
 from ..model.tables import graph_args, has_tables, reserve_tables, tables_pay
 from ..solvers.shadows import ShadowTally
-from ..model.sensor import SensorModel
-from ..solvers import DEFAULT_METHOD
 from ..solvers.base import Result
 from .config import MappingConfig
 from .solve import run_solver
@@ -89,12 +87,11 @@ CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scan
 ONLINE_BUDGET = 30.0  # seconds of the first solve (each later one: a tenth), `slam-ogm run --online`'s default --budget
 
 
-def online_config(method: str = DEFAULT_METHOD, resolution: float = 0.05, budget: float = ONLINE_BUDGET,
-                  seed: int = 0, model: SensorModel | None = None) -> MappingConfig:
-    """The mapping settings of `slam-ogm run --online` (and of an OnlineMapper given none): the default method
-    with the beam model (to be calibrated on the scans), 5 cm cells, a 30 s first solve."""
-    return MappingConfig(method=method, resolution=resolution, max_seconds=budget, seed=seed,
-                         model=model if model is not None else SensorModel(kind="beam"))
+def online_config(**fields) -> MappingConfig:
+    """The mapping settings of `slam-ogm run` (offline and --online) and of an OnlineMapper given none:
+    `MappingConfig()`'s, what `slam-ogm map` makes (the default method with the beam model, to be calibrated
+    on the scans), with an ONLINE_BUDGET first solve; `fields` override them."""
+    return MappingConfig(**{"max_seconds": ONLINE_BUDGET, **fields})
 
 
 def default_update_iters(method: str) -> int:
@@ -150,8 +147,8 @@ class OnlineMapper:
 
     config: the mapping settings (method, model, resolution, margin, usable range, budget of
         the first solve: max_iters / max_seconds). Default: `online_config()`, what `slam-ogm run --online`
-        maps with: the default method (BP-max) with the beam model, calibrated (see calibrate), 5 cm cells,
-        a 30 s first solve.
+        maps with: `slam-ogm map`'s defaults (the default method with the beam model, calibrated: see
+        calibrate) and an ONLINE_BUDGET first solve.
     update_iters / update_seconds: budget of every later, warm-started solve (default
         `default_update_iters(method)`: 3 sweeps for BP, 10 iterations for the others; and config.max_seconds / 10
         of wall-clock time). Fixed rather than by convergence: at loop

@@ -19,10 +19,14 @@ from slam_ogm.mapping.online import OnlineMapper
 from slam_ogm.mapping.solve import run_solver
 from slam_ogm.maps.files import load_map_npz
 from slam_ogm.model.factors import edge_signature
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.model.tables import energy
 from slam_ogm.solvers.shadows import fill_shadows
 from slam_ogm.sim.simulator import simulate
 from tests.oracle import exact_minimum
+
+
+PCSM = SensorModel(kind="pcsm")  # the paper's model, which these tests were written for (MappingConfig's is the beam)
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +42,7 @@ def values_of(poses, keys) -> gtsam.Values:
 
 
 def mapper_for(scans, order=None, *, method="ism", resolution=0.2, model=None, **kwargs) -> OnlineMapper:
-    config = MappingConfig(method=method, resolution=resolution, max_iters=kwargs.pop("max_iters", 20))
+    config = MappingConfig(method=method, resolution=resolution, model=PCSM, max_iters=kwargs.pop("max_iters", 20))
     if model is not None:
         config.model = model
     m = OnlineMapper(config, **kwargs)
@@ -116,7 +120,7 @@ def test_keys_in_any_order(cave):
     assert np.array_equal(a.map().labels, b.map().labels)
     assert np.array_equal(b.ray_identity[0][b.graph.scan_ptr[:-1]], np.asarray(sorted(keys), dtype=np.uint64))
     # plain integer keys work the same
-    c = OnlineMapper(MappingConfig(resolution=0.2))
+    c = OnlineMapper(MappingConfig(method="ism", model=PCSM, resolution=0.2))
     for i in order:
         c.add_scan(int(i), np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles, max_range=cave.max_range)
     c.update(values_of(cave.poses, range(cave.n_scans)))
@@ -162,8 +166,8 @@ def test_warm_start_after_a_move_is_a_valid_bound_on_a_tiny_map(method, transfer
     angles = np.array([-0.4, 0.0, 0.4])
     poses = np.array([[0.5, 0.5, 0.0], [0.7, 1.2, 0.3], [1.1, 0.6, -0.2]])
     ranges = np.array([[2.6, 3.1, 2.2], [2.4, 9.0, 2.9], [3.3, 2.5, 9.0]])
-    m = OnlineMapper(MappingConfig(method=method, resolution=1.0, margin=0.0, max_iters=30), update_iters=30,
-                     transfer=transfer)
+    m = OnlineMapper(MappingConfig(method=method, model=PCSM, resolution=1.0, margin=0.0, max_iters=30),
+                     update_iters=30, transfer=transfer)
     keys = [X(i) for i in range(3)]
     for k, r in zip(keys, ranges):
         m.add_scan(k, r, angles, max_range=5.0)
@@ -174,7 +178,7 @@ def test_warm_start_after_a_move_is_a_valid_bound_on_a_tiny_map(method, transfer
     assert report.warm and report.scans_retraced == 1
     tiny = _compressed(m.graph)
     assert tiny.n_cells <= 18
-    exact, _ = exact_minimum(tiny, MappingConfig().model)
+    exact, _ = exact_minimum(tiny, m.config.model)
     out = m.map()
     assert out.bound <= exact + 1e-6 <= out.energy + 1e-6
 
@@ -189,7 +193,7 @@ def test_warm_start_from_the_patched_graph_reaches_the_cold_energy(cave, method)
     moved[cave.n_scans // 3:] += (0.15, -0.1, 0.02)  # a "loop closure" moving two thirds of the scans
     report = m.update(values_of(moved, keys))
     assert report.warm and report.scans_retraced >= cave.n_scans // 2
-    cold = run_solver(m.graph, MappingConfig(method=method, resolution=0.2, max_iters=iters))
+    cold = run_solver(m.graph, MappingConfig(method=method, model=PCSM, resolution=0.2, max_iters=iters))
     warm = m.map()
     assert warm.energy <= cold.energy * (1 + 2e-3)
     if method != "bp-sum":
@@ -213,7 +217,7 @@ def test_save_writes_the_four_files(cave, tmp_path):
 def test_scans_between_key_frames_ride_on_their_key(cave):
     owner = np.arange(cave.n_scans) // 4 * 4  # every 4th scan is a key frame
     relative = se2_between(cave.poses[owner], cave.poses)
-    m = OnlineMapper(MappingConfig(resolution=0.2))
+    m = OnlineMapper(MappingConfig(method="ism", model=PCSM, resolution=0.2))
     for i in range(cave.n_scans):
         m.add_scan(X(int(owner[i])), np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles,
                    max_range=cave.max_range, relative=None if owner[i] == i else relative[i])
@@ -256,7 +260,8 @@ def test_a_full_update_is_the_offline_map_of_the_spliced_graph(cave):
     report = m.update(values_of(moved, keys), full=True)
     assert not report.warm and report.scans_retraced == len(moved[1::3])
     assert_same_graph(m.graph, scratch(cave, moved, m))
-    offline = run_solver(scratch(cave, moved, m), MappingConfig(method="srmp", resolution=0.2, max_iters=15))
+    offline = run_solver(scratch(cave, moved, m), MappingConfig(method="srmp", model=PCSM, resolution=0.2,
+                                                                max_iters=15))
     assert np.array_equal(m.map().labels, offline.labels) and m.map().energy == offline.energy
 
 
@@ -324,7 +329,8 @@ def test_warm_bp_updates_default_to_fewer_sweeps_and_carried_messages():
 
     assert OnlineMapper(MappingConfig(method="bp-max")).update_iters == 3
     # and carry a re-traced ray's messages by distance along it, which SRMP's duals are better without
-    assert OnlineMapper(MappingConfig(method="bp-max")).transfer and not OnlineMapper(MappingConfig()).transfer
+    assert OnlineMapper(MappingConfig(method="bp-max")).transfer
+    assert not OnlineMapper(MappingConfig(method="srmp")).transfer
     assert not OnlineMapper(MappingConfig(method="bp-max"), transfer=False).transfer
     assert OnlineMapper(MappingConfig(method="srmp")).update_iters == DEFAULT_UPDATE_ITERS == 10
     assert OnlineMapper(MappingConfig(method="bp-max"), update_iters=None).update_iters is None  # time only
@@ -385,7 +391,8 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
 
     monkeypatch.setattr(mapper_module, "run_solver", spy)
     keys = [X(i) for i in range(cave.n_scans)]
-    m = OnlineMapper(MappingConfig(method="bp-max", resolution=0.2, max_iters=5), transfer=transfer, grow=0.5)
+    m = OnlineMapper(MappingConfig(method="bp-max", model=PCSM, resolution=0.2, max_iters=5), transfer=transfer,
+                     grow=0.5)
     half = cave.n_scans // 2
     for i in range(cave.n_scans):
         m.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles, max_range=cave.max_range)

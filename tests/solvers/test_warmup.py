@@ -127,7 +127,7 @@ def test_a_map_compiles_ahead_what_it_needs_first():
     assert [(m, model.kind) for m, model, _ in jobs] == [("bp-max", "beam"), ("srmp", "beam")]
     jobs = solver_jobs(MappingConfig(method="bp-max", model=beam))
     assert [(m, model.kind) for m, model, _ in jobs] == [("bp-max", "beam")]
-    jobs = solver_jobs(MappingConfig(method="dd"))  # PCSM: no calibration
+    jobs = solver_jobs(MappingConfig(method="dd", model=SensorModel(kind="pcsm")))  # PCSM: no calibration
     assert [(m, model.kind) for m, model, _ in jobs] == [("dd", "pcsm")]
 
 

@@ -258,3 +258,92 @@ def test_method_choices_and_flags_come_from_the_registry(capsys):
         for f in method.free_fields():
             flag = "--" + (f.metadata["flag"] or f.name.replace("_", "-"))
             assert f.name == "seed" or flag in out, flag
+
+
+def test_the_command_lines_default_is_mapping_configs(capsys):
+    """`slam-ogm map LOG` maps with MappingConfig(): the default method, the beam model calibrated on the log."""
+    from slam_ogm.app.cli import build_parser
+    from slam_ogm.app.configure import mapping_config
+    from slam_ogm.app.options import RUN_DEFAULTS
+    from slam_ogm.mapping.config import MappingConfig
+    from slam_ogm.mapping.online import online_config
+    from slam_ogm.solvers import DEFAULT_METHOD
+
+    parser = build_parser()
+    default = MappingConfig()
+    assert mapping_config(parser.parse_args(["map", "x.log", "--out", "m"])) == default
+    assert (default.method, default.model, default.calibrates()) == (DEFAULT_METHOD, SensorModel(kind="beam"), True)
+    assert mapping_config(parser.parse_args(["run"]), RUN_DEFAULTS) == online_config()
+    config = mapping_config(parser.parse_args(["run", "--budget", "5", "--margin", "2", "--min-chord", "0.2",
+                                               "--max-cells", "1000", "--usable-range", "6", "--damping", "0.3"]),
+                            RUN_DEFAULTS)
+    assert (config.max_seconds, config.margin, config.min_chord, config.max_cells, config.usable_range,
+            config.options) == (5.0, 2.0, 0.2, 1000, 6.0, {"damping": 0.3})
+
+
+def test_run_takes_every_mapping_option_of_map(capsys):
+    import argparse
+
+    from slam_ogm.app.options import add_mapping_args
+
+    mapping = argparse.ArgumentParser(add_help=False)
+    add_mapping_args(mapping)
+    wanted = {flag for action in mapping._actions for flag in action.option_strings}
+    assert {"--config", "--method", "--model", "--model-params", "--hit-shape", "--sigma", "--resolution", "--min-chord",
+            "--usable-range", "--max-cells", "--margin", "--seed", "--iters", "--seconds", "--gap", "--converge",
+            "--window", "--damping", "--omega", "--step"} <= wanted
+    for command in ("map", "run"):
+        _, out, _ = run([command, "--help"], capsys)
+        assert all(flag in out for flag in wanted), (command, sorted(f for f in wanted if f not in out))
+
+
+def test_a_maps_record_given_as_config_makes_it_again_bit_for_bit(sim_log, tmp_path, capsys):
+    """The default map (the beam model calibrated on the log first), then one from its record alone: the
+    recorded model is used as it ran, not fitted again, and the labels and the energy are the first map's
+    to the bit. Options given beside --config override it."""
+    from slam_ogm.mapping.record import load_map_record
+
+    first, again, changed = tmp_path / "first", tmp_path / "again", tmp_path / "changed"
+    code, out, err = run(["map", str(sim_log), "--resolution", "0.1", "--iters", "3", "--margin", "2",
+                          "--out", str(first)], capsys)
+    assert code == 0 and "calibrated the beam model on this log" in out, err
+    code, out, err = run(["map", str(sim_log), "--config", f"{first}.yaml", "--out", str(again)], capsys)
+    assert code == 0 and "calibrated" not in out, err
+    a, b = np.load(f"{first}.npz"), np.load(f"{again}.npz")
+    assert np.array_equal(a["labels"], b["labels"]) and a["labels"].any()
+    assert float(a["energy"]) == float(b["energy"])
+    recorded = load_map_record(first).config
+    assert load_map_record(again).config == recorded and recorded.model.kind == "beam" and not recorded.calibrate
+    code, _, err = run(["map", str(sim_log), "--config", f"{first}.npz", "--iters", "1", "--damping", "0.3",
+                        "--out", str(changed)], capsys)
+    assert code == 0, err
+    config = load_map_record(changed).config
+    assert (config.max_iters, config.options["damping"], config.margin, config.model) == (1, 0.3, 2.0, recorded.model)
+
+
+def test_a_json_config_and_the_mistakes_in_one(sim_log, tmp_path, capsys):
+    import json
+
+    from slam_ogm.mapping.record import load_map_record
+
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"method": "ism", "resolution": 0.2, "model": "pcsm", "margin": 0}))
+    code, _, err = run(["map", str(sim_log), "--config", str(path), "--resolution", "0.25", "--out",
+                        str(tmp_path / "m")], capsys)
+    assert code == 0, err
+    config = load_map_record(tmp_path / "m.yaml").config
+    assert (config.method, config.resolution, config.model, config.margin) == ("ism", 0.25, SensorModel("pcsm"), 0.0)
+    for doc, message in (({"resolution": 0}, "config.json: resolution must be positive, got 0"),
+                         ({"colour": "red"}, "mapping config: unknown field 'colour'"),
+                         ({"method": "fastest"}, "unknown method 'fastest'"),
+                         ({"model": {"kind": "beam", "w_hit": -1}}, "beam model w_hit must be a number >= 0"),
+                         ({"options": {"damping": 2}}, "damping"),
+                         ([1, 2], "a mapping config is a JSON object")):
+        path.write_text(json.dumps(doc))
+        code, _, err = run(["map", str(sim_log), "--config", str(path), "--out", str(tmp_path / "x")], capsys)
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (doc, err)
+    (tmp_path / "plain.yaml").write_text("method: ism\n")
+    code, _, err = run(["map", str(sim_log), "--config", str(tmp_path / "plain.yaml"), "--out", str(tmp_path / "x")],
+                       capsys)
+    assert code == 2 and "no map record" in err
+    assert not list(tmp_path.glob("x.*"))

@@ -11,6 +11,7 @@ from PIL import Image
 from slam_ogm.app.cli import main
 from slam_ogm.app.online_run import online_scan_to_map
 from slam_ogm.io.trajectory import read_trajectory
+from slam_ogm.mapping.online import online_config
 from slam_ogm.maps.files import load_map_npz
 from slam_ogm.sim.simulator import simulate
 
@@ -69,8 +70,8 @@ def test_interrupted_online_run_leaves_the_last_complete_update(cave, tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        online_scan_to_map(cave, out=out, method="bp-sum", resolution=0.1, budget=1.0, update_every=3,
-                           progress=False, on_update=stop_after_two)
+        online_scan_to_map(cave, out=out, config=online_config(method="bp-sum", resolution=0.1, max_seconds=1.0),
+                           update_every=3, progress=False, on_update=stop_after_two)
     assert [u["scans"] for u in json.loads((out / "online.json").read_text())["updates"]] == [u["scans"] for u in seen]
     assert sorted(p.name for p in (out / "online").iterdir()) == ["update_0001.png", "update_0002.png"]
     assert load_map_npz(out / "bp-sum_estimated.npz")["extra"]["poses"].shape == (seen[-1]["scans"], 3)
@@ -87,8 +88,9 @@ def test_held_out_scans_stay_out_of_the_map_and_score_it(cave, tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        online_scan_to_map(cave, out=tmp_path / "held", method="bp-sum", resolution=0.1, budget=1.0, update_every=3,
-                           hold_out=3, progress=False, on_update=stop_after_two)
+        online_scan_to_map(cave, out=tmp_path / "held", config=online_config(method="bp-sum", resolution=0.1,
+                                                                              max_seconds=1.0),
+                           update_every=3, hold_out=3, progress=False, on_update=stop_after_two)
     row, n_mapped, held = seen[-1]
     n_seen = n_mapped + held.n_scans  # every scan the front end has seen is in the map or held out
     assert row["scans"] == n_mapped and held.n_scans == n_seen // 3  # scans 2, 5, 8, ... of the log

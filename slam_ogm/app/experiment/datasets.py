@@ -30,7 +30,7 @@ NOISY = {"cave-noise5": ("cave", "multiplicative range noise 5 % (Stage's lasern
                          {"laser_noise_frac": 0.05}),
          "cave-posenoise": ("cave", "pose noise 0.02 m, 0.5 deg (scans from the true poses)",
                             {"pose_noise": (0.02, 0.5)})}
-BUILTIN_FALLBACK = {"cave": "cave", "hospital": "office"}        # when the Stage bitmap is absent
+BUILTIN_FALLBACK = {"cave": "cave", "hospital_section": "office"}  # Stage bitmap -> built-in world, when it is absent
 # dataset -> (folder under paper/, log, Stage bitmap, world size in m of the paper's .world files)
 PAPER = {"paper-cave": ("cave", "cave-paper.log.gz", "cave", (16.0, 16.0)),
          "paper-hospital": ("hospital_section", "hospital_section-paper.log.gz", "hospital_section", (45.25, 18.45))}
@@ -102,10 +102,14 @@ def simulated_dataset(name: str, *, seconds: float, resolution: float, seed: int
         world = load_world(stage)
         source = f"Stage bitmap {stage.name} ({world.size[0]:g} x {world.size[1]:g} m)"
     else:
+        # Other data than the dataset names: said in the source, the report's notes and a warning (the tests
+        # fail in CI without the bitmaps: tests/tools/test_experiment.py)
         world = load_world(BUILTIN_FALLBACK[bitmap])
-        source = f"built-in world {world.name!r} ({world.size[0]:g} x {world.size[1]:g} m)"
+        source = (f"built-in world {world.name!r} ({world.size[0]:g} x {world.size[1]:g} m) standing in for the "
+                  f"Stage bitmap {bitmap}.png")
         notes.append(f"Stage bitmap {bitmap}.png not found under {shared_data_dir() / 'stage'}: "
                      f"used the built-in {world.name!r} world instead")
+        log.warning("%s: %s", name, notes[-1])
     scans = simulate(world, seconds=seconds, seed=seed, progress=False, **kw)
     source += f", wander driver {seconds:g} s, seed {seed}" + (f", {errors}" if errors else "")
     return _dataset(name, scans, resolution, source, world=world, notes=notes)

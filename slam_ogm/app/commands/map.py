@@ -1,0 +1,53 @@
+"""`slam-ogm map`: a log's scans traced into the ray graph and solved; the map's four files (and a bag)."""
+
+from __future__ import annotations
+
+from ...eval.map_metrics import quality_metrics
+from ...eval.scan_prediction import split_hold_out
+from ...io.signals import deferred_signals
+from ...mapping.pipeline import build_graph, grid_for
+from ...mapping.record import map_record
+from ...maps.files import grid_from_yaml
+from ...solvers.warmup import compiling_ahead
+from ..configure import mapping_config
+from ..maprun import describe_model, run_calibration, solve, solver_jobs
+from .common import load_scans, load_world_arg, publish_map, read_recording_arg, summarise, write_map_bag_arg
+
+
+def execute(args) -> int:
+    config = mapping_config(args)
+    # on a first run after an install, a child compiles the solver while the log is read and the sample traced
+    with compiling_ahead(solver_jobs(config)):
+        truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
+        rec = read_recording_arg(args, args.log)
+        scans = load_scans(args, rec)
+        if args.hold_out:
+            scans, held = split_hold_out(scans, args.hold_out)
+            print(f"holding out every {args.hold_out}th scan: mapping {scans.n_scans}, {held.n_scans} held out "
+                  f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
+        grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
+        if config.calibrates():
+            config = config.with_fitted_model(run_calibration(scans, config, grid).model)
+            print("calibrated the beam model on this log: " + describe_model(config.model))
+        graph = build_graph(scans, config, grid)
+        result = solve(graph, config)
+    metrics = None
+    if truth_world is not None:
+        metrics = quality_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed,
+                                  shape=graph.grid.shape)
+    paths = publish_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
+                        result=result, extra={"poses": scans.poses},
+                        record=map_record(config, graph.grid, log=args.log, poses=args.poses, grid_from=args.grid,
+                                          max_range=args.max_range, laser_offset=args.laser_offset,
+                                          hold_out=args.hold_out, scan_topic=args.scan_topic,
+                                          odom_topic=args.odom_topic, pose_topic=args.pose_topic))
+    if args.out_bag is not None:
+        write_map_bag_arg(args.out_bag, (graph.grid, result.labels, result.marginals, graph.observed), scans,
+                          rec.mount)
+    with deferred_signals(deliver=False):  # the map is complete: an interrupt now has nothing left to stop
+        print(summarise(result, graph))
+        if metrics is not None:
+            print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f} "
+                  f"(within 1 cell {metrics['f1_tol1']:.4f}, 2 cells {metrics['f1_tol2']:.4f})")
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0

@@ -1,0 +1,59 @@
+"""`slam-ogm run`: poses estimated from the scans (kiss-icp + gtsam), then mapped, offline or online."""
+
+from __future__ import annotations
+
+from ...core.errors import UserError
+from ...maps.bag import snapshot
+from ...sim.simulator import simulate
+from ...solvers.warmup import compiling_ahead
+from ..configure import mapping_config
+from ..maprun import solver_jobs
+from ..online_run import online_scan_to_map
+from ..options import RUN_DEFAULTS
+from ..scan_to_map import scan_to_map
+from .common import load_world_arg, read_recording_arg, write_map_bag_arg
+
+
+def execute(args) -> int:
+    if args.hold_out and not args.online:
+        raise UserError("--hold-out applies to 'run --online' (use 'slam-ogm map --hold-out K' for one map)")
+    config = mapping_config(args, RUN_DEFAULTS)  # bad mapping options fail here, before the log is read
+    with compiling_ahead(solver_jobs(config)):  # on a first run after an install: while the poses are estimated
+        scans, truth_world, odometry, mount = _scans(args, config.seed)
+        if args.online:
+            _run_online(args, config, scans, odometry, mount)
+            return 0
+        result = scan_to_map(scans, out=args.out, config=config, odometry=odometry, truth_world=truth_world)
+        if args.out_bag is not None:
+            write_map_bag_arg(args.out_bag, result.map_arrays[f"{config.method}_estimated"], scans, mount,
+                              trajectory=result.poses)
+    return 0
+
+
+def _scans(args, seed: int):
+    """(scans, the world they were simulated in or None, the odometry rule, the laser's mount) of the run."""
+    if args.log is None:
+        world = load_world_arg(args.world, args.world_size)
+        return simulate(world, seconds=args.sim_seconds, seed=seed), world, args.odometry, (0.0, 0.0, 0.0)
+    rec = read_recording_arg(args, args.log)
+    if rec.is_bag and not rec.summary.pose_source:
+        raise UserError(f"{args.log}: the bag has no odometry or pose topic to start the estimate from or "
+                        "score it against (--pose-topic, --odom-topic)")
+    odometry = args.odometry
+    if rec.poses_are_odometry and args.odometry == "auto":
+        odometry = "log"  # a robot's bag: its wheel odometry is the prior, and the only reference
+    return rec.scans, None, odometry, rec.mount
+
+
+def _run_online(args, config, scans, odometry, mount) -> None:
+    updates = []  # one OccupancyGrid per map update, one byte per cell each
+
+    def keep(row, mapper, _held_out):
+        m = mapper.map()
+        updates.append(snapshot(m.grid, m.labels, m.marginals, m.observed, n_scans=row["scans"]))
+
+    online = online_scan_to_map(scans, out=args.out, config=config, odometry=odometry,
+                                update_every=args.update_every, hold_out=args.hold_out or 0,
+                                on_update=keep if args.out_bag else None)
+    if args.out_bag is not None:
+        write_map_bag_arg(args.out_bag, updates, scans, mount, trajectory=online.poses)
