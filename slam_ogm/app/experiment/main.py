@@ -18,7 +18,8 @@ from tqdm import tqdm
 from ...core.errors import UserError
 from ...io.atomic import atomic_output, ensure_dir
 from ...io.jsonfile import write_json
-from ...mapping.config import DEFAULT_RESOLUTION
+from ...mapping.config import DEFAULT_RESOLUTION, MappingConfig
+from ...mapping.pipeline import build_graph, calibrate_model
 from ...mapping.record import write_config_json
 from ...viz.plots import MapPanel
 from .datasets import (
@@ -179,9 +180,6 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                 continue
             ds_model = model
             if model is not None and model.kind == "beam":  # the beam model is fitted to each dataset's log
-                from ...mapping.config import MappingConfig
-                from ...mapping.pipeline import build_graph, calibrate_model
-
                 bar.set_postfix_str(f"{name}: calibrating the beam model")
                 ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed, model=model)
                 ds_model = calibrate_model(ds.scans, ds_config, ds.graph.grid).model
