@@ -27,7 +27,7 @@ import numpy as np
 from .. import __version__
 from ..core.errors import UserError
 from ..core.grid import GridSpec
-from ..io.atomic import jsonable, write_json
+from ..io.jsonfile import jsonable, write_json
 from ..maps.files import RECORD_KEY, load_map_npz
 from ..model.sensor import SensorModel
 from .config import MappingConfig

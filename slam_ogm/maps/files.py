@@ -33,7 +33,9 @@ import numpy as np
 from ..core import limits
 from ..core.errors import UserError
 from ..core.grid import GridSpec
-from ..io.atomic import AtomicFileSet, jsonable, locked
+from ..io.atomic import AtomicFileSet
+from ..io.jsonfile import jsonable
+from ..io.locks import locked
 from ..io.flatyaml import NUMBER_RE, YamlEntry, dump_flat_yaml, parse_flat_yaml  # noqa: F401 (re-exported)
 from ..io.inputs import read_input
 from ..solvers.base import TRACE_COLUMNS
