@@ -10,6 +10,7 @@ from ...core.grid import GridSpec
 from ...mapping.config import DEFAULT_RESOLUTION
 from ...sim.simulator import simulate
 from .common import cave_world
+from .online import bench_online, format_online
 from .poses import bench_pose_graph_scale, bench_poses
 from .reading import bench_bag_reading
 from .solvers import bench_solvers, bench_threads
@@ -48,8 +49,6 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
     if bags:
         figures["bag_reading"] = bench_bag_reading(20_000 if quick else 100_000, repeats)
     if online:
-        from .online import bench_online
-
         figures["online"] = bench_online(quick=quick, method=online_method, budget=budget)
     print(format_bench(figures))
     return figures
@@ -109,8 +108,6 @@ def format_bench(f: dict) -> str:
         lines.append(f"| pose graph, {g['key_scans']} key scans ({g['loop_closures']} closures): CPU s (wall) | "
                      f"{g['cpu_seconds']:.1f} ({g['wall_seconds']:.1f}) | <= 60 for 5,000 |")
     if "online" in f:
-        from .online import format_online
-
         lines += format_online(f["online"])
     return "\n".join(lines)
 

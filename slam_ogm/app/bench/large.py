@@ -41,18 +41,19 @@ from ...core.errors import UserError
 from ...core.grid import GridSpec
 from ...core.workspace import Workspace
 from ...graph.tracing import trace_rays
-from ...io.jsonfile import write_json
 from ...io.carmen.writer import write_carmen
+from ...io.jsonfile import write_json
 from ...io.recorded import read_recording
 from ...mapping.config import DEFAULT_RESOLUTION, MappingConfig
 from ...mapping.pipeline import build_graph
 from ...mapping.record import load_map_record
 from ...sim.simulator import LaserConfig, simulate
 from ...sim.worlds import load_world, stage_world_path
-from ...solvers import get_method
+from ...solvers import DEFAULT_METHOD, get_method
 from ...solvers.base import Stop
 from ...solvers.ism import ism_logodds
 from ..evaluate import evaluate_map
+from .cold_start import bench_cold_start
 from .common import cave_world, load_average
 from .srmp import bench_srmp
 
@@ -259,9 +260,6 @@ def bench_large(*, repeats: int = 5, folder: Path | None = None, cold_start: boo
     if quality:
         out["quality"] = bench_quality(log, first.parent)
     if cold_start:
-        from ...solvers import DEFAULT_METHOD
-        from .cold_start import bench_cold_start
-
         out["cold_start"] = {**bench_cold_start(log, DEFAULT_METHOD, repeats=max(1, min(repeats, 3))), "target": "<= 2"}
     out["load_end"] = load_average()
     return out

@@ -28,6 +28,7 @@ from numba import njit
 
 from ...eval.map_metrics import map_metrics
 from ...graph.tracing import trace_rays
+from ...io.carmen.reader import read_carmen
 from ...mapping.config import DEFAULT_RESOLUTION
 from ...mapping.online import online_config
 from ...mapping.solve import run_solver
@@ -236,8 +237,6 @@ def bench_online(*, quick: bool = False, method: str | None = None, budget: floa
         if quick:
             out["intel"] = {"skipped": "--quick"}
         elif intel.exists():
-            from ...io.carmen.reader import read_carmen
-
             out["intel"] = bench_online_log(read_carmen(intel, progress=False).scans, method=method, budget=budget,
                                             resolution=0.1)
             out["intel"]["odometry"] = "synthetic, seeded (poses.estimate.blind_log, seed 0)"

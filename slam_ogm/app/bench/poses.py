@@ -9,6 +9,7 @@ import numpy as np
 
 from ...core.se2 import relative_motions
 from ...eval.map_metrics import map_metrics
+from ...io.carmen.reader import read_carmen
 from ...mapping.config import DEFAULT_RESOLUTION, MappingConfig
 from ...mapping.pipeline import build_graph
 from ...mapping.solve import run_solver
@@ -47,8 +48,6 @@ def bench_poses(cave_scans, quick: bool) -> dict:
     if quick:
         out["intel"] = {"skipped": "--quick"}
     elif intel.exists():
-        from ...io.carmen.reader import read_carmen
-
         ev = evaluate_on_log(read_carmen(intel, progress=False).scans, 0)
         out["intel"] = {"ate_rmse_odometry_m": ev.ate_odometry, "ate_rmse_estimate_m": ev.ate_estimate,
                         "loop_closures": ev.n_loop_closures, "seconds": ev.timings["total"]}

@@ -21,8 +21,7 @@ from ...core.grid import GridSpec
 from ...graph.tracing import trace_rays
 from ...mapping.config import DEFAULT_RESOLUTION
 from ...model.sensor import SensorModel
-from ...solvers import Stop, solve
-from ...solvers import srmp
+from ...solvers import Stop, solve, srmp
 from ...solvers.warmup import compile_kernels
 from .common import first_time, load_average
 

@@ -17,10 +17,15 @@ from pathlib import Path
 import numpy as np
 
 from ...core.scans import LaserScans
+from ...eval.scan_prediction import split_hold_out
 from ...graph.raygraph import RayGraph
+from ...io.carmen.reader import read_carmen
+from ...io.locate import data_root_or_default
 from ...mapping.config import MappingConfig
 from ...mapping.pipeline import build_graph
 from ...model.sensor import SensorModel
+from ...sim.simulator import LaserConfig, simulate
+from ...sim.worlds import load_world, stage_world_path
 
 log = logging.getLogger(__name__)
 
@@ -71,8 +76,6 @@ class Dataset:
 
 def shared_data_dir() -> Path:
     """The reference-data root (see slam_ogm.io.locate); ../shared/data when there is none."""
-    from ...io.locate import data_root_or_default
-
     return data_root_or_default()
 
 
@@ -89,9 +92,6 @@ def _dataset(name, scans: LaserScans, cell_size: float, source: str, **kw) -> Da
 def simulated_dataset(name: str, *, seconds: float, resolution: float, seed: int) -> Dataset:
     """The Stage bitmap (or the built-in stand-in) wandered for `seconds`, traced at `resolution`;
     a NOISY dataset's errors added."""
-    from ...sim.simulator import LaserConfig, simulate
-    from ...sim.worlds import load_world, stage_world_path
-
     notes = []
     bitmap, errors, kw = NOISY.get(name, (SIMULATED.get(name), None, {}))
     kw = dict(kw)
@@ -117,9 +117,6 @@ def simulated_dataset(name: str, *, seconds: float, resolution: float, seed: int
 
 def paper_dataset(name: str) -> Dataset | None:
     """The paper authors' recording of a Stage world at the paper's cell size; None when it is absent."""
-    from ...io.carmen.reader import read_carmen
-    from ...sim.worlds import load_world, stage_world_path
-
     folder, log_name, bitmap, size = PAPER[name]
     path = shared_data_dir() / "paper" / folder / log_name
     stage = stage_world_path(bitmap)
@@ -141,9 +138,6 @@ def paper_dataset(name: str) -> Dataset | None:
 def radish_dataset(name: str, *, resolution: float) -> Dataset | None:
     """A Radish corrected log with its logged (laser) poses held fixed, every HOLD_OUT-th scan held out;
     None when the log is absent."""
-    from ...eval.scan_prediction import split_hold_out
-    from ...io.carmen.reader import read_carmen
-
     path = shared_data_dir() / "radish" / f"{RADISH_LOGS[name]}.log.gz"
     if not path.is_file():
         return None

@@ -21,6 +21,7 @@ from ...io.jsonfile import write_json
 from ...mapping.config import DEFAULT_RESOLUTION, MappingConfig
 from ...mapping.pipeline import build_graph, calibrate_model
 from ...mapping.record import write_config_json
+from ...solvers import METHODS, available_methods
 from ...viz.plots import MapPanel
 from .datasets import (
     DATASETS,
@@ -70,8 +71,6 @@ def _choose(requested: list[str] | None, default: tuple[str, ...] | list[str], k
 
 
 def _choose_methods(requested: list[str] | None, notes: list[str]) -> list[str]:
-    from ...solvers import METHODS, available_methods
-
     available = available_methods()
     if requested is None:
         missing = [m for m in METHODS if m not in available]
