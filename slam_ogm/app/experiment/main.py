@@ -138,7 +138,40 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
     started = datetime.datetime.now().astimezone()
     t_start = time.perf_counter()
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    _write_configs(out, names, chosen_methods, budget=budget, quick=quick, resolution=resolution, seed=seed,
+                   model=model)
+    warm_failures = warm_up(chosen_methods, seed, model)
+    for method, error in warm_failures.items():
+        notes.append(f"{method} failed on a toy graph during warm-up: {error}")
+    runs = _Runs(names, chosen_methods, model, notes)
+    with tqdm(total=runs.total, desc="experiment", unit="run") as bar:
+        for name in names:
+            runs.dataset(name, quick=quick, resolution=resolution, budget=budget, seed=seed, out=out, bar=bar)
 
+    figures = write_figures(out, runs.outcomes, runs.step_traces, runs.iteration_points, runs.iteration_dataset)
+    summary = {
+        "started": started.isoformat(timespec="seconds"),
+        "finished": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "wall_minutes": (time.perf_counter() - t_start) / 60.0,
+        "command": command,
+        "settings": settings(budget=budget, quick=quick, resolution=resolution, seed=seed, methods=chosen_methods,
+                             model=model),
+        "machine": _machine(load), "notes": notes,
+        **runs.summary(),
+        "figures": {k: str(v.relative_to(out)) for k, v in figures.items()},
+        "findings": runs.findings(),
+    }
+    write_json(out / "results.json", summary)
+    with atomic_output(out / "REPORT.md", "w") as fh:
+        fh.write(report_text(summary, runs.outcomes, runs.step_rows))
+    print(f"wrote {out / 'REPORT.md'}, {out / 'results.json'}, "
+          + ", ".join(str(p) for p in figures.values()) + f" and traces under {out / 'traces'}")
+    return summary
+
+
+def _write_configs(out: Path, names: list[str], chosen_methods: list[str], *, budget: float, quick: bool,
+                   resolution: float, seed: int, model) -> None:
+    """OUT/config.json: the experiment's settings and every run's MappingConfig."""
     configs = {m: method_config(m, budget=budget, seed=seed, model=model) for m in chosen_methods}
     configs.update({f"dd step {a:g}": method_config("dd", budget=budget, seed=seed,
                                                    options={"alpha": a, "warm_start": "none"}, model=model)
@@ -150,91 +183,99 @@ def run_experiment(out: Path | str = "results", budget: float = 60.0, quick: boo
                             "dd_step_study": {"dataset": STEP_STUDY_DATASET, "alphas": list(DD_STEPS)},
                             "iteration_study": {"candidates": list(ITERATION_DATASETS),
                                                 "iterations": list(ITERATION_POINTS)}}, configs)
-    warm_failures = warm_up(chosen_methods, seed, model)
-    for method, error in warm_failures.items():
-        notes.append(f"{method} failed on a toy graph during warm-up: {error}")
 
-    do_steps = STEP_STUDY_DATASET in names and "dd" in chosen_methods
-    if not do_steps:
-        notes.append(f"Fig. 2 skipped: it needs the {STEP_STUDY_DATASET} dataset and the dd method")
-    iteration_dataset = next((d for d in ITERATION_DATASETS if d in names), None)
-    iteration_methods = [m for m in ITERATION_METHODS if m in chosen_methods]
-    reuse_main_dd = DD_ALPHA in DD_STEPS and main_dd_is_step_run(DD_ALPHA, model)
-    n_step_runs = len(DD_STEPS) - reuse_main_dd if do_steps else 0
-    n_iteration_runs = len(iteration_methods) if iteration_dataset else 0
-    outcomes: list[DatasetOutcome] = []
-    step_rows: dict[str, dict] = {}
-    step_traces: dict[str, np.ndarray] = {}
-    iteration_points: dict[str, list[dict]] = {}
-    total = len(names) * len(chosen_methods) + n_step_runs + n_iteration_runs
-    with tqdm(total=total, desc="experiment", unit="run") as bar:
-        for name in names:
-            bar.set_postfix_str(f"{name}: loading")
-            ds = load_dataset(name, quick=quick, resolution=resolution, seed=seed, notes=notes)
-            if ds is None:
-                bar.update(len(chosen_methods) + (n_iteration_runs if name == iteration_dataset else 0))
-                if name == iteration_dataset:  # fall back on the next candidate that is chosen
-                    iteration_dataset = next((d for d in ITERATION_DATASETS[ITERATION_DATASETS.index(name) + 1:]
-                                              if d in names), None)
-                continue
-            ds_model = model
-            if model is not None and model.kind == "beam":  # the beam model is fitted to each dataset's log
-                bar.set_postfix_str(f"{name}: calibrating the beam model")
-                ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed, model=model)
-                ds_model = calibrate_model(ds.scans, ds_config, ds.graph.grid).model
-                ds_config.model = ds_model
-                if ds_model.overshoot() != ds.graph.overshoot:  # traced as the fitted model wants it
-                    ds.graph = build_graph(ds.scans, ds_config, ds.graph.grid)
-                ds.notes.append(f"beam model ({ds_model.hit_shape} hit shape) calibrated on this dataset: " + ", ".join(
-                    f"{k} {v:.4g}" for k, v in ds_model.beam_params().items()))
-            description = _describe(ds, ds.resolution or resolution)
-            tqdm.write(f"{name}: {description['rays']} rays, {description['edges']} edges, grid "
-                       f"{description['grid']} at {description['resolution']:.4g} m ({ds.source})")
-            runs, traces = run_dataset(ds, chosen_methods, budget=budget, seed=seed, out=out, bar=bar, model=ds_model)
-            if do_steps and name == STEP_STUDY_DATASET:
-                main_dd = next((r for r in runs if r.method == "dd"), None)
-                step = step_study(ds, main_dd, budget=budget, seed=seed, out=out, bar=bar, model=ds_model)
-                step_traces = {r.label: r.result.trace for r in step if r.ok}
-                step_rows = score_runs(ds, step)
-                for r in step:
-                    if r.ok:
-                        step_rows[r.label]["oscillation_pct"] = oscillation_pct(r.result.trace)
-            if name == iteration_dataset and ds.truth is not None:
-                iteration_points = iteration_study(ds, iteration_methods, budget=budget, seed=seed, bar=bar, model=ds_model)
-            outcomes.append(DatasetOutcome(name=name, description=description, rows=score_runs(ds, runs),
-                                           traces=traces, panels=fig4_panels(ds, runs), notes=ds.notes,
-                                           paper_rows=paper_rows(ds, runs)))
-            del ds, runs  # a 0.05 m Radish graph is hundreds of MB: free it before the next
 
-    figures = write_figures(out, outcomes, step_traces, iteration_points, iteration_dataset)
-    machine = {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-               "platform": platform.platform(), "python": sys.version.split()[0],
-               "load_average_at_start": list(load) if load else None}
-    findings = [f for o in outcomes for f in dataset_findings(o.name, o.rows)] + step_findings(step_rows)
-    if iteration_points:
-        findings += iteration_findings(iteration_dataset, iteration_points)
-    summary = {
-        "started": started.isoformat(timespec="seconds"),
-        "finished": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "wall_minutes": (time.perf_counter() - t_start) / 60.0,
-        "command": command,
-        "settings": settings(budget=budget, quick=quick, resolution=resolution, seed=seed, methods=chosen_methods,
-                             model=model),
-        "machine": machine, "notes": notes,
-        "datasets": {o.name: {**o.description, "notes": o.notes, "results": o.rows} for o in outcomes},
-        "dd_step_sizes": {"dataset": STEP_STUDY_DATASET, "results": step_rows} if step_rows else None,
-        "energy_vs_f1_iterations": {"dataset": iteration_dataset, "points": iteration_points}
-        if iteration_points else None,
-        "energy_quality": _agreement(outcomes, iteration_dataset, iteration_points),
-        "figures": {k: str(v.relative_to(out)) for k, v in figures.items()},
-        "findings": findings,
-    }
-    write_json(out / "results.json", summary)
-    with atomic_output(out / "REPORT.md", "w") as fh:
-        fh.write(report_text(summary, outcomes, step_rows))
-    print(f"wrote {out / 'REPORT.md'}, {out / 'results.json'}, "
-          + ", ".join(str(p) for p in figures.values()) + f" and traces under {out / 'traces'}")
-    return summary
+def _machine(load) -> dict:
+    return {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+            "platform": platform.platform(), "python": sys.version.split()[0],
+            "load_average_at_start": list(load) if load else None}
+
+
+class _Runs:
+    """What the experiment has run so far, dataset by dataset: each dataset's outcome, and the DD step-size
+    study (Fig. 2) and the energy-against-F1 iteration study on the datasets they run on."""
+
+    def __init__(self, names: list[str], methods: list[str], model, notes: list[str]) -> None:
+        self.names, self.methods, self.model = names, methods, model
+        self.do_steps = STEP_STUDY_DATASET in names and "dd" in methods
+        if not self.do_steps:
+            notes.append(f"Fig. 2 skipped: it needs the {STEP_STUDY_DATASET} dataset and the dd method")
+        self.notes = notes
+        self.iteration_dataset = next((d for d in ITERATION_DATASETS if d in names), None)
+        self.iteration_methods = [m for m in ITERATION_METHODS if m in methods]
+        reuse_main_dd = DD_ALPHA in DD_STEPS and main_dd_is_step_run(DD_ALPHA, model)
+        n_step_runs = len(DD_STEPS) - reuse_main_dd if self.do_steps else 0
+        self.n_iteration_runs = len(self.iteration_methods) if self.iteration_dataset else 0
+        self.total = len(names) * len(methods) + n_step_runs + self.n_iteration_runs
+        self.outcomes: list[DatasetOutcome] = []
+        self.step_rows: dict[str, dict] = {}
+        self.step_traces: dict[str, np.ndarray] = {}
+        self.iteration_points: dict[str, list[dict]] = {}
+
+    def dataset(self, name: str, *, quick: bool, resolution: float, budget: float, seed: int, out: Path,
+                bar) -> None:
+        bar.set_postfix_str(f"{name}: loading")
+        ds = load_dataset(name, quick=quick, resolution=resolution, seed=seed, notes=self.notes)
+        if ds is None:
+            bar.update(len(self.methods) + (self.n_iteration_runs if name == self.iteration_dataset else 0))
+            if name == self.iteration_dataset:  # fall back on the next candidate that is chosen
+                self.iteration_dataset = next((d for d in ITERATION_DATASETS[ITERATION_DATASETS.index(name) + 1:]
+                                               if d in self.names), None)
+            return
+        ds_model = self.model
+        if self.model is not None and self.model.kind == "beam":  # the beam model is fitted to each dataset's log
+            bar.set_postfix_str(f"{name}: calibrating the beam model")
+            ds_model = _calibrated(ds, self.model, seed)
+        description = _describe(ds, ds.resolution or resolution)
+        tqdm.write(f"{name}: {description['rays']} rays, {description['edges']} edges, grid "
+                   f"{description['grid']} at {description['resolution']:.4g} m ({ds.source})")
+        runs, traces = run_dataset(ds, self.methods, budget=budget, seed=seed, out=out, bar=bar, model=ds_model)
+        if self.do_steps and name == STEP_STUDY_DATASET:
+            self._step_study(ds, runs, budget=budget, seed=seed, out=out, bar=bar, model=ds_model)
+        if name == self.iteration_dataset and ds.truth is not None:
+            self.iteration_points = iteration_study(ds, self.iteration_methods, budget=budget, seed=seed, bar=bar,
+                                                    model=ds_model)
+        self.outcomes.append(DatasetOutcome(name=name, description=description, rows=score_runs(ds, runs),
+                                            traces=traces, panels=fig4_panels(ds, runs), notes=ds.notes,
+                                            paper_rows=paper_rows(ds, runs)))
+        del ds, runs  # a 0.05 m Radish graph is hundreds of MB: free it before the next
+
+    def _step_study(self, ds, runs, **kw) -> None:
+        main_dd = next((r for r in runs if r.method == "dd"), None)
+        step = step_study(ds, main_dd, **kw)
+        self.step_traces = {r.label: r.result.trace for r in step if r.ok}
+        self.step_rows = score_runs(ds, step)
+        for r in step:
+            if r.ok:
+                self.step_rows[r.label]["oscillation_pct"] = oscillation_pct(r.result.trace)
+
+    def summary(self) -> dict:
+        return {
+            "datasets": {o.name: {**o.description, "notes": o.notes, "results": o.rows} for o in self.outcomes},
+            "dd_step_sizes": {"dataset": STEP_STUDY_DATASET, "results": self.step_rows} if self.step_rows else None,
+            "energy_vs_f1_iterations": {"dataset": self.iteration_dataset, "points": self.iteration_points}
+            if self.iteration_points else None,
+            "energy_quality": _agreement(self.outcomes, self.iteration_dataset, self.iteration_points),
+        }
+
+    def findings(self) -> list[str]:
+        findings = [f for o in self.outcomes for f in dataset_findings(o.name, o.rows)] + step_findings(self.step_rows)
+        if self.iteration_points:
+            findings += iteration_findings(self.iteration_dataset, self.iteration_points)
+        return findings
+
+
+def _calibrated(ds, model, seed: int):
+    """The beam model fitted to the dataset's log; its graph re-traced when the fitted model wants it traced
+    otherwise (SensorModel.overshoot)."""
+    ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed, model=model)
+    ds_model = calibrate_model(ds.scans, ds_config, ds.graph.grid).model
+    ds_config.model = ds_model
+    if ds_model.overshoot() != ds.graph.overshoot:
+        ds.graph = build_graph(ds.scans, ds_config, ds.graph.grid)
+    ds.notes.append(f"beam model ({ds_model.hit_shape} hit shape) calibrated on this dataset: " + ", ".join(
+        f"{k} {v:.4g}" for k, v in ds_model.beam_params().items()))
+    return ds_model
 
 
 def _agreement(outcomes: list[DatasetOutcome], iteration_dataset: str | None,
