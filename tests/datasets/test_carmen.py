@@ -12,8 +12,8 @@ import pytest
 
 from slam_ogm.core.errors import UserError
 from slam_ogm.core.scans import LaserScans
-from slam_ogm.io.carmen.reader import CarmenLog, read_carmen
 from slam_ogm.io.carmen.no_return import find_no_return_value
+from slam_ogm.io.carmen.reader import CarmenLog, read_carmen
 from slam_ogm.io.carmen.writer import write_carmen
 from tests.data import require_data
 
@@ -433,3 +433,115 @@ def test_doubled_intel_log_reads_twice_the_scans(tmp_path):
     doubled.write_bytes(path.read_bytes() * 2)
     got = read_carmen(doubled, strict=True)
     assert got.scans.n_scans == 2 * one == 1820 and not got.summary.truncated
+
+
+# --- each rule of the reader on a log written out by hand --------------------------------------------
+
+
+def test_the_whole_mounting_moves_the_robot_pose_to_the_laser(tmp_path):
+    # laser 0.5 m ahead, 0.2 m to the left, turned 0.1 rad, on a robot at (1, 2) facing +y (pi / 2):
+    # ahead is +y, left is -x, so the laser is at (1 - 0.2, 2 + 0.5) = (0.8, 2.5), heading pi / 2 + 0.1
+    lines = ["PARAM robot_frontlaser_offset 0.5 nohost 0", "PARAM robot_frontlaser_side_offset 0.2 nohost 0",
+             "PARAM robot_frontlaser_angular_offset 0.1 nohost 0",
+             flaser(np.full(180, 2.0), (1.0, 2.0, np.pi / 2), (3.0, 4.0, 0.0))]
+    got = read_carmen(write_lines(tmp_path / "a.log", lines), max_range=8.0)
+    np.testing.assert_allclose(got.scans.poses, [[0.8, 2.5, np.pi / 2 + 0.1]], atol=1e-12)
+    # odometry at (3, 4) facing +x: ahead is +x, left is +y
+    np.testing.assert_allclose(got.scans.odometry, [[3.5, 4.2, 0.1]], atol=1e-12)
+    assert got.summary.laser_offset == (0.5, 0.2, 0.1)
+
+
+def test_a_corrected_log_keeps_its_poses_whatever_its_mounting_params(tmp_path):
+    # odometry fields equal to the poses (Radish's corrected logs): the poses are laser poses already
+    lines = ["PARAM robot_frontlaser_offset 0.5 nohost 0"]
+    lines += [flaser(np.full(180, 2.0), (t * 0.5, 1.0, 0.2), stamp=t + 1.0) for t in range(3)]
+    got = read_carmen(write_lines(tmp_path / "a.log", lines), max_range=8.0)
+    np.testing.assert_allclose(got.scans.poses, [[0.0, 1.0, 0.2], [0.5, 1.0, 0.2], [1.0, 1.0, 0.2]], atol=1e-12)
+    assert got.summary.laser_offset == (0.0, 0.0, 0.0)
+    assert any("ignored PARAM robot_frontlaser_offset" in n for n in got.summary.notes)
+    # asked for, the offset is applied all the same: 0.5 m along the heading 0.2
+    forced = read_carmen(tmp_path / "a.log", max_range=8.0, laser_offset=0.5)
+    np.testing.assert_allclose(forced.scans.poses[0], [0.5 * np.cos(0.2), 1.0 + 0.5 * np.sin(0.2), 0.2], atol=1e-12)
+
+
+def test_a_reading_printed_as_the_max_range_is_a_no_return(tmp_path):
+    # 8.2 has no float32 of its own: float32(8.2) = 8.19999981 < 8.2, so a compare in float64 would call it a hit
+    ranges = [1.0, 8.2, 3.0, 8.2]
+    lines = ["PARAM robot_front_laser_max 8.2 nohost 0"] + [flaser(ranges, stamp=t + 1.0) for t in range(3)]
+    got = read_carmen(write_lines(tmp_path / "a.log", lines))
+    assert got.scans.hit[0].tolist() == [True, False, True, False] and got.summary.n_no_return == 6
+
+
+def test_without_a_max_range_every_reading_is_a_hit(tmp_path):
+    # no option, no message field, no PARAM, no cluster: the threshold goes just above the longest reading
+    lines = [flaser([1.0, 7.25, 3.0], stamp=t + 1.0) for t in range(3)]
+    got = read_carmen(write_lines(tmp_path / "a.log", lines))
+    assert got.scans.hit.all() and got.scans.max_range > 7.25 and got.scans.max_range == pytest.approx(7.25)
+    assert "just above the longest reading" in got.summary.max_range_source
+
+
+def test_flaser_angles_from_the_writers_params(tmp_path):
+    # write_carmen's PARAMs carry any fan through FLASER: start -1.0 rad, 0.02 rad a beam
+    lines = ["PARAM slam_ogm_front_laser_start_angle -1.0 nohost 0",
+             "PARAM slam_ogm_front_laser_angular_resolution 0.02 nohost 0", flaser(np.full(5, 2.0))]
+    got = read_carmen(write_lines(tmp_path / "a.log", lines), max_range=8.0)
+    np.testing.assert_allclose(got.scans.angles, [-1.0, -0.98, -0.96, -0.94, -0.92], atol=1e-12)
+    assert got.summary.angle_spacing == "from slam_ogm PARAMs"
+
+
+def test_one_odd_scan_first_does_not_discard_the_rest(tmp_path):
+    # the most common beam layout wins, wherever it starts
+    lines = [flaser(np.full(181, 2.0), stamp=0.5)] + [flaser(np.full(180, 3.0), stamp=t + 1.0) for t in range(3)]
+    got = read_carmen(write_lines(tmp_path / "a.log", lines), max_range=8.0)
+    assert got.scans.n_scans == 3 and got.scans.n_beams == 180 and got.summary.n_skipped_beam_count == 1
+    assert got.scans.timestamps.tolist() == [1.0, 2.0, 3.0]
+
+
+def test_the_earliest_malformed_lines_are_kept_across_both_passes(tmp_path):
+    # ODOM lines are read in the first pass, laser lines in the second: a bad ODOM late in the log is
+    # reported before bad FLASERs early in it, and the ten kept are the ten first in the file
+    lines = good_log(2)                                            # lines 1-6
+    lines += [f"FLASER 3 1 2 oops{i}" for i in range(45)]          # lines 7-51
+    lines += ["ODOM 1 2"] * 5                                      # lines 52-56
+    got = read_carmen(write_lines(tmp_path / "a.log", lines))
+    assert got.summary.n_malformed == 50
+    assert got.summary.malformed_lines == list(range(7, 17))
+    assert got.summary.malformed[0].startswith("7: FLASER")
+
+
+def test_a_reading_printed_as_the_max_range_is_a_no_return_in_the_ray_graph_too(tmp_path):
+    # the ray graph the solvers read agrees (its tracer is a numba kernel, which compares in float64)
+    from slam_ogm.mapping.config import MappingConfig
+    from slam_ogm.mapping.pipeline import build_graph
+    from slam_ogm.model.sensor import SensorModel
+
+    lines = ["PARAM robot_front_laser_max 8.2 nohost 0"] + [flaser([1.0, 8.2, 3.0, 8.2], stamp=t + 1.0) for t in range(3)]
+    scans = read_carmen(write_lines(tmp_path / "a.log", lines)).scans
+    graph = build_graph(scans, MappingConfig(resolution=0.5, usable_range=scans.max_range, model=SensorModel("pcsm")))
+    assert graph.n_rays == 12 and graph.hit.tolist() == [True, False, True, False] * 3
+
+
+def test_the_reason_a_line_is_skipped(tmp_path):
+    lines = good_log(2)
+    lines[3] = flaser(np.full(180, 1.0), (np.inf, 0.0, 0.0))           # line 4: a pose not finite
+    lines.append(flaser(np.full(180, 1.0), (2e7, 0.0, 0.0), stamp=9.0))  # line 7: a pose beyond the world's bounds
+    # line 9: NaN in a ROBOTLASER's laser configuration (its field of view), after a good one
+    robot = "ROBOTLASER1 0 -0.5 {fov} 0.25 30.0 0.01 0 2 1 2 0 1.5 2.5 0.3 1.0 2.0 0.3 0.1 0.0 0.5 0.5 0.0 12.5 h 12.5"
+    lines += [robot.format(fov="1.0"), robot.format(fov="nan")]
+    got = read_carmen(write_lines(tmp_path / "a.log", lines), max_range=8.0)
+    assert got.summary.laser_message == "ROBOTLASER1" and got.summary.malformed_lines == [9]
+    assert "NaN or inf where a finite number is needed" in got.summary.malformed[0]
+    flaser_only = [ln for ln in lines if not ln.startswith("ROBOTLASER")]
+    got = read_carmen(write_lines(tmp_path / "b.log", flaser_only), max_range=8.0)
+    assert got.summary.malformed_lines == [4, 7] and got.scans.n_scans == 1
+    assert "NaN or inf where a finite number is needed" in got.summary.malformed[0]
+    assert "pose x" in got.summary.malformed[1]
+
+
+def test_a_param_the_reader_uses_that_is_surely_wrong_is_an_error_even_when_not_strict(tmp_path):
+    for param in ("robot_front_laser_max -8", "robot_frontlaser_offset nan", "robot_front_laser_max 1e30"):
+        path = write_lines(tmp_path / "a.log", [f"PARAM {param} nohost 0"] + good_log(2))
+        with pytest.raises(UserError, match=f"{re.escape(str(path))}:1: PARAM {param.split()[0]} "):
+            read_carmen(path)
+    # a PARAM the reader does not use may say anything
+    read_carmen(write_lines(tmp_path / "b.log", ["PARAM robot_max_velocity -8 nohost 0"] + good_log(2)))

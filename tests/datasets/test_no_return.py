@@ -5,10 +5,48 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_ogm.io.carmen.reader import read_carmen
 from slam_ogm.io.carmen.no_return import find_no_return_cluster
+from slam_ogm.io.carmen.reader import read_carmen
 from tests.datasets.no_return_logs import PATTERNS, pattern_log, pattern_scans, write_pattern_log
 
+
+def wall_below_no_return(seed: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """An 8 m sensor (no-return written as 8.191 or 8.192) that faced a wall 7.80-7.95 m away for a while:
+    the wall's readings are dense, 0.24-0.39 m below the no-return values. Also the no-return mask."""
+    rng = np.random.default_rng(seed)
+    ranges = np.minimum(np.round(rng.gamma(2.0, 1.2, (300, 100)), 2), 7.5)
+    ranges[100:130, 40:60] = np.round(rng.uniform(7.80, 7.95, (30, 20)), 2)
+    no_return = rng.random(ranges.shape) < 0.07
+    ranges[no_return] = rng.choice([8.191, 8.192], int(no_return.sum()))
+    return ranges, no_return
+
+
+def test_a_wall_just_below_the_no_return_value_stays_hits(tmp_path):
+    from slam_ogm.core.scans import LaserScans
+
+    ranges, no_return = wall_below_no_return()
+    got = find_no_return_cluster(ranges)
+    # the cluster is the two values 0.001 m apart, not the wall 0.24 m below it
+    assert got.low == pytest.approx(8.191, abs=1e-4) and got.high == pytest.approx(8.192, abs=1e-4)
+    assert got.count == no_return.sum()
+    scans = LaserScans(poses=np.zeros((len(ranges), 3)), ranges=ranges, angles=np.linspace(-np.pi / 2, np.pi / 2, 100),
+                       max_range=100.0)
+    log = read_carmen(write_pattern_log(tmp_path / "wall.log", scans))
+    np.testing.assert_array_equal(log.scans.hit, ~no_return)
+
+
+
+def test_a_cluster_is_five_times_denser_than_the_metre_below_it():
+    # hits at every centimetre from 0.30 to 4.99 m, 20 readings each: 2000 in the metre below 5 m. On top, the
+    # values 5.00 / 5.01 / 5.02 m n times each, 0.02 m wide (counted as 0.05 m): 3 n / 0.05 = 60 n per metre,
+    # 0.03 n times the metre below. A wall the robot faced sits on such a continuum; a logger's value stands apart.
+    hits = np.repeat(np.round(np.arange(0.30, 4.995, 0.01), 2), 20)
+    for n, separated in ((100, False), (150, False), (200, True), (600, True)):  # 3x, 4.5x, 6x, 18x
+        top = np.repeat([5.00, 5.01, 5.02], n)
+        got = find_no_return_cluster(np.r_[hits, top])
+        assert (got is not None) == separated, n
+        if separated:
+            assert got.low == pytest.approx(5.0, abs=1e-4) and got.count == 3 * n
 
 @pytest.mark.parametrize("name", sorted(PATTERNS))
 def test_each_logger_pattern_is_read_as_no_return(tmp_path, name):
@@ -127,3 +165,4 @@ def test_pattern_logs_map_with_no_flags(tmp_path, name, capsys):
     grid = grid_from_yaml(tmp_path / "m.yaml")
     assert grid.nx * grid.resolution < 16 + 2.5 and grid.ny * grid.resolution < 16 + 2.5
     assert "no-return cluster" in capsys.readouterr().out
+

@@ -77,6 +77,25 @@ def test_warm_up_runs_under_the_beam_model_on_the_toy_graph():
     assert runs.warm_up(["ism", "bp-max", "dd"], 0, SensorModel("beam")) == {}
 
 
+@pytest.mark.parametrize("name, bitmap", sorted(datasets.SIMULATED.items()))
+def test_the_simulated_datasets_wander_the_stage_bitmaps(name, bitmap):
+    """Without the bitmaps the experiment maps stand-ins (the built-in worlds): another dataset under the same
+    name. In CI that fails here (require_data) instead of passing on other data."""
+    require_data("stage", f"{bitmap}.png")
+    ds = datasets.simulated_dataset(name, seconds=2.0, resolution=0.2, seed=0)
+    assert ds.source.startswith(f"Stage bitmap {bitmap}.png") and not ds.notes
+
+
+def test_a_missing_stage_bitmap_is_said_everywhere(tmp_path, monkeypatch, caplog):
+    (tmp_path / "stage").mkdir()  # a data root without the bitmaps
+    monkeypatch.setenv("SLAM_OGM_DATA", str(tmp_path))
+    with caplog.at_level("WARNING", logger=datasets.__name__):
+        ds = datasets.simulated_dataset("hospital", seconds=2.0, resolution=0.2, seed=0)
+    assert ds.source.startswith("built-in world 'office'") and "standing in for the Stage bitmap" in ds.source
+    assert len(ds.notes) == 1 and f"hospital_section.png not found under {tmp_path / 'stage'}" in ds.notes[0]
+    assert any("hospital_section.png not found" in r.getMessage() for r in caplog.records)
+
+
 def test_noisy_caves_carry_their_errors():
     clean = datasets.simulated_dataset("cave", seconds=4.0, resolution=0.2, seed=0)
     posed = datasets.simulated_dataset("cave-posenoise", seconds=4.0, resolution=0.2, seed=0)
