@@ -143,14 +143,14 @@ def test_warm_edge_values_accept_a_prefix_graph_and_refuse_another():
     small = graph_from_rays([[0, 1, 2], [3, 2]], 5)
     big = graph_from_rays([[0, 1, 2], [3, 2], [4, 1, 0]], 5)
     other = graph_from_rays([[0, 1, 2], [3, 4], [4, 1, 0]], 5)
-    state = {"messages": np.arange(5, dtype=np.float32), **edge_signature(small)}
-    np.testing.assert_array_equal(warm_edge_values(big, state, "messages"), [0, 1, 2, 3, 4, 0, 0, 0])
+    values, signature = np.arange(5, dtype=np.float32), edge_signature(small)
+    np.testing.assert_array_equal(warm_edge_values(big, values, signature), [0, 1, 2, 3, 4, 0, 0, 0])
     with pytest.raises(UserError, match="other cells"):
-        warm_edge_values(other, state, "messages")
+        warm_edge_values(other, values, signature)
     with pytest.raises(UserError, match="not a prefix"):
-        warm_edge_values(graph_from_rays([[0, 1]], 5), state, "messages")
-    with pytest.raises(UserError, match="another solver"):
-        warm_edge_values(big, state, "multipliers")
+        warm_edge_values(graph_from_rays([[0, 1]], 5), values, signature)
+    with pytest.raises(UserError, match="without the signature"):
+        warm_edge_values(big, values, None)
 
 
 def test_fill_shadows_occupies_only_cells_no_ray_sees_and_keeps_the_energy():
@@ -213,12 +213,12 @@ def test_stored_tables_hold_the_computed_energies_and_solve_alike(shape, monkeyp
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     graph.__dict__.pop("_energy_tables")
     np.testing.assert_array_equal(graph_args(graph, model, tables=True).table, one)
-    from slam_ogm.model import factors
+    from slam_ogm.model import tables
 
     config = MappingConfig(method="bp-max", model=model, max_iters=15, max_seconds=math.inf, converge_tol=0.0)
-    assert graph.n_edges < factors.TABLE_MIN_EDGES  # so that this run takes the computed path
+    assert graph.n_edges < tables.TABLE_MIN_EDGES  # so that this run takes the computed path
     without = run_solver(graph, config).energy
-    monkeypatch.setattr(factors, "TABLE_MIN_EDGES", 0)  # and this one the tables
+    monkeypatch.setattr(tables, "TABLE_MIN_EDGES", 0)  # and this one the tables
     assert graph_args(graph, model).table.size == graph.n_edges
     with_tables = run_solver(graph, config).energy
     assert with_tables == pytest.approx(without, rel=1e-4)

@@ -55,21 +55,14 @@ from ..maps.files import save_map
 from ..model.factors import edge_signature
 from ..model.tables import graph_args, has_tables, reserve_tables, tables_pay
 from ..solvers.shadows import ShadowTally
-from ..solvers.base import Result
+from ..solvers import get_method
+from ..solvers.base import Result, SolverState
 from .config import MappingConfig
 from .solve import run_solver
 
-EDGE_STATE_KEYS = ("reparam", "multipliers", "messages")  # per-edge solver state (Result.state)
-# per-ray solver state, and what a re-traced ray's starts at: its energy unknown, its messages unsettled
-RAY_STATE_KEYS = {"ray_energy": np.nan, "unsettled_rays": True}
-SIGNATURE_KEYS = ("n_rays", "n_edges", "edge_crc")
-# per-cell state that is the sum of a per-edge state over each cell's edges (BP's beliefs, of its messages):
-# kept so through every splice, the rays taken out subtracted and the fresh ones added, so that a warm solve
-# need not sum every edge again
-SUMMED_STATE = {"beliefs": "messages"}
 DEFAULT_UPDATE_ITERS = 10
 # BP's warm-started messages settle in a few sweeps: re-traced rays keep theirs by distance (transfer) and
-# take their first update undamped (bp.solve's init_state["undamped_rays"]). Measured with `run --online`,
+# take their first update undamped (bp.BPState.undamped_rays). Measured with `run --online`,
 # bp-max, the beam model, an update every 10 key scans, 3 / 2 sweeps an update: intel (every 10th scan
 # held out), held-out beams within one cell averaged over the updates 0.7293 / 0.7264, for 20.3 / 19.0 CPU s
 # of the whole run; the simulated cave (300 s), F1 against the floor plan averaged over the updates
@@ -80,7 +73,6 @@ UPDATE_ITERS = {"bp-max": 3, "bp-sum": 3}
 RESERVE = 0.6
 RESERVE_WHOLE_EDGES = 20_000_000  # up to this many edges (~0.5 GB of room), room for re-tracing every scan
 PLANNED_OVER_KEPT = 1.35
-LOCAL_METHODS = ("bp-max", "bp-sum")  # the methods whose warm updates can sweep the re-traced rays alone
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
 
 
@@ -162,7 +154,7 @@ class OnlineMapper:
         its extent), so that a robot exploring new ground re-grows it rarely.
     transfer: carry a re-traced ray's solver state by distance along the ray instead of restarting it
         at 0. "auto" (default): for BP, whose warm updates also take a re-traced ray's first update whole
-        (undamped: `bp.solve`'s init_state["undamped_rays"]), and not for the others: on the cave world
+        (undamped: `bp.BPState.undamped_rays`), and not for the others: on the cave world
         (SRMP, 40 % of the scans moved by a few cm) restarting gave lower energies and maps closer to a
         cold solve's (occupied F1 0.97 against 0.96). For BP, at the loop closures of the 20-minute cave
         run that re-trace 44 % and 54 % of the scans, 3 sweeps end 0.26 % and 0.01 % above the cold
@@ -179,7 +171,7 @@ class OnlineMapper:
         given config's model is used as given.
     local: BP's warm updates sweep the rays re-traced since the last update (new scans, moved ones),
         and from each sweep on the rays through the cells it flipped; the other rays keep their messages
-        (`bp.solve`'s init_state["active_rays"]), so that an update's sweeps cost what changed. Measured
+        (`bp.BPState.active_rays`), so that an update's sweeps cost what changed. Measured
         (intel, `run --online`, bp-max): 20 % less CPU in the updates, held-out beams within one cell
         averaged over the updates 0.7266 against 0.7282 with every ray swept; the simulated cave: 11 %
         less, the same F1. The other methods sweep every ray.
@@ -235,7 +227,7 @@ class OnlineMapper:
         self.update_seconds = self.config.max_seconds / 10.0 if update_seconds is None else float(update_seconds)
         self.sensor_pose = np.asarray(sensor_pose, dtype=np.float64).reshape(3)
         self.grow = float(grow)
-        self.transfer = self.config.method in LOCAL_METHODS if transfer == "auto" else bool(transfer)
+        self.transfer = self._method.local_updates if transfer == "auto" else bool(transfer)
         # the scans, in registration order (their slot)
         self._keys: list[int] = []            # gtsam key of every slot
         self._variables: dict[int, int] = {}  # key -> index of the variable (first registration order)
@@ -250,6 +242,8 @@ class OnlineMapper:
         self._max_range = math.nan
         self._min_range = 0.0
         self._table: RayTable | None = None
+        # the solver's state (Result.state) between updates: its class, and its arrays per edge, cell and ray
+        self._state_class: type[SolverState] | None = None
         self._edge_state: dict[str, np.ndarray] = {}
         self._cell_state: dict[str, np.ndarray] = {}
         self._ray_state: dict[str, np.ndarray] = {}
@@ -400,27 +394,29 @@ class OnlineMapper:
         else:  # a full re-solve of an unchanged graph
             table, n_new = self._table, 0
         trace_cpu = time.process_time() - cpu0
-        warm = self._result is not None and self.config.method != "ism" and not full
+        method = self._method
+        warm = self._result is not None and method.warm_startable and not full
         config = self.config
         if self._result is not None and not full:
             config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=self.update_seconds)
         init_state = self._init_state(table.graph) if warm else None
         retraced_rays = np.isin(table.slot, retraced_scans)
-        if init_state is not None and self.config.method in LOCAL_METHODS:
-            init_state["undamped_rays"] = retraced_rays  # their messages are a guess: BP takes their first update whole
-        if init_state is not None and self.local and not refit and self.config.method in LOCAL_METHODS:
+        if init_state is not None and method.local_updates:
+            init_state.undamped_rays = retraced_rays  # their messages are a guess: BP takes their first update whole
+        if init_state is not None and self.local and not refit and method.local_updates:
             # (after a new fit every ray's energies changed: every ray is swept)
-            init_state["active_rays"] = retraced_rays  # the others keep their messages
+            init_state.active_rays = retraced_rays  # the others keep their messages
             if self.settle:  # but for those still settling at their last update: they go on until they settle
-                init_state["active_rays"] = retraced_rays | self._ray_state.get("unsettled_rays", False)
-        shadows = config.fill_shadows and config.method != "ism"
+                unsettled = init_state.unsettled_rays
+                init_state.active_rays = retraced_rays | (False if unsettled is None else unsettled)
+        shadows = config.fill_shadows and method.forward_model
         t_solve = time.process_time()
         result = run_solver(table.graph, dataclasses.replace(config, fill_shadows=False) if shadows else config,
-                            **({"init_state": init_state} if init_state else {}))
+                            **({"init_state": init_state} if init_state is not None else {}))
         solve_cpu = time.process_time() - t_solve
         if shadows:
             result.labels = self._fill_shadows(table.graph, result.labels, retraced_rays)
-        self._keep_state(result, table.graph)
+        self._keep_state(result)
         self._reserve()
         self._result = result
         report = self._report(len(retraced_scans), n_new, grown, time.process_time() - cpu0, trace_cpu, solve_cpu,
@@ -553,7 +549,8 @@ class OnlineMapper:
                            for k, v in kept_edges.items()}
         else:
             fresh_edges = {k: zeros(ws, f"transfer:{k}", fresh.graph.n_edges, np.float32) for k in kept_edges}
-        for cell_key, edge_key in SUMMED_STATE.items():
+        summed = {} if self._state_class is None else self._state_class.cell_sums()
+        for cell_key, edge_key in summed.items():
             if cell_key in self._cell_state and edge_key in kept_edges:
                 sums = self._cell_state[cell_key]
                 add_ray_sums(kept.graph.ray_ptr, kept.graph.ray_cells, kept_edges[edge_key], ~keep_ray, -1.0, sums)
@@ -565,8 +562,8 @@ class OnlineMapper:
         kept.graph.observation_counts(~keep_ray, -1, self._observations)
         fresh.graph.observation_counts(None, 1, self._observations)
         kept_rays = dict(self._ray_state)
-        fresh_rays = {k: np.full(fresh.graph.n_rays, RAY_STATE_KEYS[k], dtype=self._ray_state[k].dtype)
-                      for k in self._ray_state}
+        fresh_rays = {k: np.full(fresh.graph.n_rays, self._state_class.fresh_value(k), dtype=v.dtype)
+                      for k, v in self._ray_state.items()}
         if self._shadows is not None:  # the rays taken out, out of the tally (with the labels they were counted at)
             self._shadows.count(kept.graph, np.flatnonzero(~keep_ray), self._counted_labels, self._shadow_first, -1)
             kept_rays["shadow_first"] = self._shadow_first
@@ -601,7 +598,7 @@ class OnlineMapper:
             reserve_tables(self._workspace, n_rays, n_edges)
         for k in self._edge_state:
             self._workspace.reserve(f"transfer:{k}", n_edges, np.float32)
-        if self.config.method != "ism":  # BP's active rays and the shadows find rays through cells by transposes
+        if self._method.forward_model:  # BP's active rays and the shadows find rays through cells by transposes
             reserve_transpose(self._workspace, g.n_edges, g.n_cells)
 
     def _on_grid(self, table: RayTable, grid: GridSpec) -> tuple[RayTable, dict]:
@@ -643,25 +640,29 @@ class OnlineMapper:
     # Solver state
     # ------------------------------------------------------------------------------------------
 
-    def _keep_state(self, result: Result, graph) -> None:
-        """Split `result.state` into per-edge arrays (carried by ray) and per-cell arrays (by cell)."""
-        self._edge_state, self._cell_state, self._ray_state = {}, {}, {}
-        for k, v in result.state.items():
-            if k in SIGNATURE_KEYS:
-                continue
-            arr = np.asarray(v)
-            if arr.shape == (graph.n_edges,) and (k in EDGE_STATE_KEYS or graph.n_edges != graph.n_cells):
-                self._edge_state[k] = arr.astype(np.float32, copy=False)
-            elif k in RAY_STATE_KEYS and arr.shape == (graph.n_rays,):
-                self._ray_state[k] = arr
-            elif arr.shape == (graph.n_cells,):
-                self._cell_state[k] = arr
+    @property
+    def _method(self):
+        """The registry's `Method` of config.method: what it is (forward model, warm start, local updates)."""
+        return get_method(self.config.method)
 
-    def _init_state(self, graph) -> dict | None:
-        if not self._edge_state and not self._cell_state:
+    def _keep_state(self, result: Result) -> None:
+        """Split `result.state` into per-edge arrays (carried by ray), per-ray and per-cell arrays (by cell), as
+        its class declares them (`solvers.base.carried`)."""
+        state = result.state
+        self._state_class = None if state is None else type(state)
+        if state is None:
+            self._edge_state, self._cell_state, self._ray_state = {}, {}, {}
+            return
+        self._edge_state = {k: np.asarray(v).astype(np.float32, copy=False) for k, v in state.arrays("edge").items()}
+        self._ray_state = {k: np.asarray(v) for k, v in state.arrays("ray").items()}
+        self._cell_state = {k: np.asarray(v) for k, v in state.arrays("cell").items()}
+
+    def _init_state(self, graph) -> SolverState | None:
+        if self._state_class is None or not (self._edge_state or self._cell_state):
             return None
         # handed over: the solver works in the splice's buffers, whose next splice moves only what changed
-        return {**self._edge_state, **self._cell_state, **self._ray_state, **edge_signature(graph), "in_place": True}
+        return self._state_class(**self._edge_state, **self._cell_state, **self._ray_state,
+                                 signature=edge_signature(graph), in_place=True)
 
     # ------------------------------------------------------------------------------------------
     # Results

@@ -10,7 +10,7 @@ from ..core.scans import LaserScans
 from ..graph.raygraph import RayGraph
 from ..solvers.shadows import fill_shadows
 from ..solvers import get_method
-from ..solvers.base import Result
+from ..solvers.base import Result, SolverState
 from ..solvers.warmup import compile_kernels
 from .config import MappingConfig
 
@@ -25,7 +25,8 @@ def check_crosses(graph: RayGraph, scans: LaserScans) -> None:
                         f"{grid.nx} x {grid.ny} cells of {grid.resolution} m): is it the right grid?")
 
 
-def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, init_state: dict | None = None) -> Result:
+def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None,
+               init_state: SolverState | None = None) -> Result:
     """Run `config.method` on `graph` with its options and stop rule; an option the method lacks is a UserError.
 
     The labels of a forward-model method get their ties of unseen cells settled (`fill_shadows`,
@@ -38,6 +39,6 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None, init_st
     if compiled > 0.05:
         log.info("%s: %.2f CPU s compiling or loading its kernels", config.method, compiled)
     result = method.solve(graph, config.model, options, config.stop(), callback=callback, init_state=init_state)
-    if config.fill_shadows and config.method != "ism":
+    if config.fill_shadows and method.forward_model:
         result.labels = fill_shadows(graph, result.labels)  # energy-neutral: Result.energy still holds
     return result

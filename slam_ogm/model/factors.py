@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import zlib
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -344,8 +345,18 @@ def labels_energy(ga, labels):
 # Per-edge solver state that survives a change of graph (warm starts)
 # ----------------------------------------------------------------------------------------------
 
-def edge_signature(graph, n_rays: int | None = None) -> dict:
-    """What identifies the first `n_rays` rays of `graph`: counts and a CRC of their cell lists' hashes
+@dataclass(frozen=True)
+class EdgeSignature:
+    """What identifies a graph's first rays, for a warm start on a graph that extends them: how many rays
+    and edges they are, and a CRC of their cell lists' hashes."""
+
+    n_rays: int
+    n_edges: int
+    edge_crc: int
+
+
+def edge_signature(graph, n_rays: int | None = None) -> EdgeSignature:
+    """The signature of the first `n_rays` rays of `graph` (all by default), from the cell lists' hashes
     (RayGraph.ray_hashes: a splice signs its graph at the cost of its new rays)."""
     f = graph.n_rays if n_rays is None else n_rays
     e = int(graph.ray_ptr[f])
@@ -355,30 +366,31 @@ def edge_signature(graph, n_rays: int | None = None) -> dict:
         crc = zlib.crc32(memoryview(graph.ray_hashes()[:f]))
         if whole:
             graph._edge_crc = crc  # its cells stay (but an OnlineMapper's graph only until its next update)
-    return {"n_rays": f, "n_edges": e, "edge_crc": crc}
+    return EdgeSignature(n_rays=f, n_edges=e, edge_crc=crc)
 
 
-def warm_edge_values(graph, state: dict, key: str) -> np.ndarray:
-    """(E,) float32 copy of state[key] for `graph`, zero on the edges the earlier graph did not have.
+def warm_edge_values(graph, values, signature: EdgeSignature | None, *, name: str = "edge values",
+                     in_place: bool = False) -> np.ndarray:
+    """(E,) float32 copy of `values`, one per edge of an earlier graph signed `signature`, for `graph`: zero
+    on the edges the earlier graph did not have.
 
-    The earlier run's graph must be this graph or a prefix of it: the same first rays
-    (same cells, same order), new rays only appended (e.g. more scans). That is checked
-    through the signature `edge_signature` stored in the state. With state["in_place"] the
-    caller hands its array over: when it is already this graph's float32 edge array it is
-    returned itself, to be overwritten (no edge-sized copy; `OnlineMapper`'s updates).
+    The earlier graph must be this graph or a prefix of it: the same first rays (same cells, same order),
+    new rays only appended (e.g. more scans). With in_place the caller hands its array over: when it is
+    already this graph's float32 edge array it is returned itself, to be overwritten (no edge-sized copy;
+    `OnlineMapper`'s updates). `name` names the values in errors.
     """
-    if key not in state:
-        raise UserError(f"init_state has no {key!r}: it comes from another solver")
-    values = np.asarray(state[key], dtype=np.float32).reshape(-1)
-    f0 = int(state.get("n_rays", -1))
+    values = np.asarray(values, dtype=np.float32).reshape(-1)
+    if signature is None:
+        raise UserError(f"init_state's {name} come without the signature of their graph (edge_signature)")
+    f0 = signature.n_rays
     e0 = values.shape[0]
-    if not (0 <= f0 <= graph.n_rays) or int(graph.ray_ptr[f0]) != e0 or int(state.get("n_edges", -1)) != e0:
-        raise UserError(f"init_state {key!r} holds {e0} edges of {f0} rays: not a prefix of this graph "
+    if not (0 <= f0 <= graph.n_rays) or int(graph.ray_ptr[f0]) != e0 or signature.n_edges != e0:
+        raise UserError(f"init_state's {name} hold {e0} edges of {f0} rays: not a prefix of this graph "
                         f"({graph.n_edges} edges, {graph.n_rays} rays)")
-    if edge_signature(graph, f0)["edge_crc"] != state.get("edge_crc"):
-        raise UserError(f"init_state {key!r} comes from a graph whose first {f0} rays cross other cells than "
+    if edge_signature(graph, f0).edge_crc != signature.edge_crc:
+        raise UserError(f"init_state's {name} come from a graph whose first {f0} rays cross other cells than "
                         f"this graph's")
-    if state.get("in_place") and e0 == graph.n_edges and values.flags.c_contiguous:
+    if in_place and e0 == graph.n_edges and values.flags.c_contiguous:
         return values
     out = np.zeros(graph.n_edges, dtype=np.float32)
     out[:e0] = values

@@ -1,7 +1,7 @@
 """What every solver shares: one call signature, typed options, one stop rule, one result and trace.
 
     solve(graph: RayGraph, model: SensorModel, options: XOptions | None = None, stop: Stop | None = None,
-          *, callback: Callback = None, init_state: dict | None = None) -> Result
+          *, callback: Callback = None, init_state: SolverState | None = None) -> Result
 
 - `options`: the solver's own frozen dataclass (a subclass of `Options`), built with defaults when
   None. Every field is declared with `option(...)`: a default, a valid range or set of choices and
@@ -16,7 +16,10 @@
   `converge_tol` * |best energy| over the last `converge_window` iterations. Solvers may also
   stop on their own certificate (BP's messages settle; DD's slaves agree).
 - `callback(iteration, energy, bound)` is called at every trace row; returning False stops the solver.
-- `init_state`: `Result.state` of an earlier run of the same solver (warm start), where supported.
+- `init_state`: `Result.state` of an earlier run of the same solver (warm start), where supported: a
+  `SolverState`, each solver family's own subclass (BP's messages, DD's multipliers, SRMP's
+  reparametrisation, MH's sample), whose fields say how an `OnlineMapper` carries them through a
+  change of graph (`carried`).
 
 `Tracer` implements the stop rule; a solver records one row per iteration (or per trace row)
 and goes on while `record` returns True. `Result.info["stopped_by"]` says which rule ended it.
@@ -32,6 +35,7 @@ from typing import Any, Callable, ClassVar, Optional
 import numpy as np
 
 from ..core.errors import UserError
+from ..model.factors import EdgeSignature
 
 Callback = Optional[Callable[[int, float, float], Optional[bool]]]
 
@@ -141,6 +145,64 @@ class Options:
 
 
 # ----------------------------------------------------------------------------------------------
+# warm-start state
+# ----------------------------------------------------------------------------------------------
+
+CARRIED_KINDS = ("edge", "ray", "cell")
+
+
+def carried(per: str, *, fresh: Any = None, sum_of: str | None = None) -> dict:
+    """The metadata of a `SolverState` field that outlives a change of graph (`OnlineMapper`'s splices): an
+    array with one value per "edge" (carried by ray and position along it), per "ray" (by ray; `fresh`: what a
+    re-traced ray's value starts at) or per "cell" (by cell; `sum_of`: the per-edge field whose sum over each
+    cell's edges it is, which the carrier keeps so)."""
+    if per not in CARRIED_KINDS:
+        raise ValueError(f"per must be one of {CARRIED_KINDS}, got {per!r}")
+    return {"per": per, "fresh": fresh, "sum_of": sum_of}
+
+
+@dataclass(kw_only=True, slots=True)
+class SolverState:
+    """What a solver leaves in `Result.state` for a warm start (`init_state`); each family has its own subclass.
+
+    signature: `factors.edge_signature` of the graph its per-edge arrays belong to (a warm start checks that
+    its graph extends that one). in_place: the caller hands the arrays over, to be updated where they are
+    (no copy; `OnlineMapper`'s updates). The other fields are the solver's, declared with `carried` when
+    they outlive a change of graph (`field(metadata=carried(...))`); a field without is an input of one
+    solve only.
+    """
+
+    signature: EdgeSignature | None = None
+    in_place: bool = False
+
+    @classmethod
+    def carried_fields(cls, per: str) -> tuple[str, ...]:
+        """The names of the fields carried `per` "edge", "ray" or "cell"."""
+        return tuple(f.name for f in fields(cls) if f.metadata.get("per") == per)
+
+    @classmethod
+    def fresh_value(cls, name: str) -> Any:
+        """What a re-traced ray's value of per-ray field `name` starts at."""
+        return next(f.metadata["fresh"] for f in fields(cls) if f.name == name)
+
+    @classmethod
+    def cell_sums(cls) -> dict[str, str]:
+        """{per-cell field: the per-edge field it is the cell sums of}."""
+        return {f.name: f.metadata["sum_of"] for f in fields(cls) if f.metadata.get("sum_of")}
+
+    def arrays(self, per: str) -> dict[str, np.ndarray]:
+        """The fields carried `per` "edge", "ray" or "cell" that hold an array, by name."""
+        return {name: getattr(self, name) for name in self.carried_fields(per) if getattr(self, name) is not None}
+
+
+def expect_state(init_state: SolverState | None, kind: type[SolverState], solver: str) -> None:
+    """A warm start from another solver's state is a UserError (a state of `kind` or None passes)."""
+    if init_state is not None and not isinstance(init_state, kind):
+        raise UserError(f"{solver} takes a {kind.__name__} as init_state, got a {type(init_state).__name__}: "
+                        "it comes from another solver")
+
+
+# ----------------------------------------------------------------------------------------------
 # the stop rule
 # ----------------------------------------------------------------------------------------------
 
@@ -204,7 +266,7 @@ class Result:
     marginals: np.ndarray | None = None     # (N,) float32 P(occupied) where the solver computes it
     trace: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))  # rows of TRACE_COLUMNS
     info: dict = field(default_factory=dict)
-    state: dict = field(default_factory=dict)  # what a warm start needs (multipliers, messages)
+    state: SolverState | None = None        # what a warm start needs (multipliers, messages); None: no warm start
 
     @property
     def cpu_seconds(self) -> float:

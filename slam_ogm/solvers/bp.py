@@ -27,17 +27,25 @@ the random schedule's, are evaluated by `factors.labels_energy`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit, prange
 
 from ..core.errors import UserError
 from ..graph.parallel import add_ray_sums, cell_sums, ordered_sum, ray_blocks
-from ..model.factors import edge_signature, first_occupied, labelled_energy, labels_energy, max_ray_length, ray_energies, warm_edge_values
-from ..model.tables import graph_args, has_tables
+from ..model.factors import (
+    edge_signature,
+    first_occupied,
+    labelled_energy,
+    labels_energy,
+    max_ray_length,
+    ray_energies,
+    warm_edge_values,
+)
 from ..model.messages import ray_min_marginals, ray_sum_messages
-from .base import Callback, Options, Result, Stop, Tracer, option
+from ..model.tables import graph_args, has_tables
+from .base import Callback, Options, Result, SolverState, Stop, Tracer, carried, expect_state, option
 
 # A factor whose messages still move by more than this share of their size is still settling: an incremental
 # solve's state marks it ("unsettled_rays"), for the next one to update again. After a cold BP-max solve that
@@ -239,45 +247,64 @@ class BPOptions(Options):
 SPARSE_ACTIVE = 0.5  # below this share of active factors, energies are computed rather than stored
 
 
-def _ray_flags(graph, init_state: dict | None, key: str) -> np.ndarray | None:
-    """(F,) uint8 copy of init_state[key] (a per-ray bool; the sweeps change the copy), None without one."""
-    if not init_state or init_state.get(key) is None:
+@dataclass(kw_only=True, slots=True)
+class BPState(SolverState):
+    """BP's warm start (`Result.state`, `init_state`): its messages, and what spares a warm solve a pass over
+    every edge. The first six are a solve's output (and the next one's input); active_rays and undamped_rays
+    are inputs only (flooding only; an online update's, `OnlineMapper`).
+
+    messages        (E,) float32 factor-to-cell messages m(1) - m(0) of the graph `signature` names, or
+                    of a prefix of this one (the same first rays, more appended): new edges start at 0
+    beliefs         (N,) float64 their cell sums: read with in_place only, where the caller vouches that
+                    they are (`OnlineMapper` keeps them so through its splices), which saves that pass
+    labels          (N,) uint8 the solve's labels
+    ray_energy      (F,) every ray's energy under energy_labels (this model), and
+    energy_labels   (N,) uint8 those labels: with active rays, they spare the first sweep a walk of every ray
+    unsettled_rays  (F,) bool the factors whose messages still moved at their last update by more than
+                    SETTLING_TOL of their size: what a next incremental solve should update again
+    active_rays     (F,) bool the factors a solve updates: after each sweep also those through every cell
+                    whose label it flipped; the others keep their messages as given
+    undamped_rays   (F,) bool factors whose messages are a guess among settled ones (rays just re-traced):
+                    their first update is taken whole, not damped
+    """
+
+    messages: np.ndarray = field(metadata=carried("edge"))
+    beliefs: np.ndarray | None = field(default=None, metadata=carried("cell", sum_of="messages"))
+    labels: np.ndarray | None = field(default=None, metadata=carried("cell"))
+    # a re-traced ray's energy is unknown, and its messages unsettled
+    ray_energy: np.ndarray | None = field(default=None, metadata=carried("ray", fresh=np.nan))
+    energy_labels: np.ndarray | None = field(default=None, metadata=carried("cell"))
+    unsettled_rays: np.ndarray | None = field(default=None, metadata=carried("ray", fresh=True))
+    active_rays: np.ndarray | None = None
+    undamped_rays: np.ndarray | None = None
+
+
+def _ray_flags(graph, flags, name: str) -> np.ndarray | None:
+    """(F,) uint8 copy of a per-ray bool of init_state (the sweeps change the copy), None without one."""
+    if flags is None:
         return None
-    flags = np.array(init_state[key], dtype=np.bool_).reshape(-1)
+    flags = np.array(flags, dtype=np.bool_).reshape(-1)
     if flags.shape[0] != graph.n_rays:
-        raise UserError(f"init_state '{key}' marks {flags.shape[0]} rays; the graph has {graph.n_rays}")
+        raise UserError(f"init_state's {name} marks {flags.shape[0]} rays; the graph has {graph.n_rays}")
     return flags.view(np.uint8)
 
 
-def _active_rays(graph, init_state: dict | None) -> np.ndarray | None:
-    """(F,) uint8: the factors a flooding sweep updates, init_state's "active_rays" (None: all)."""
-    return _ray_flags(graph, init_state, "active_rays")
-
-
 def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = None, *,
-          callback: Callback = None, init_state: dict | None = None) -> Result:
+          callback: Callback = None, init_state: BPState | None = None) -> Result:
     """Run BP until no message moves by more than tol * max(1, |message|) in a sweep, or `stop` holds.
 
     BP has no bound: a `stop` with a gap tolerance is an error.
-    init_state: `Result.state` of an earlier BP run on this graph or on a prefix of it
-    (the same first rays, more appended); its messages are reused, new edges start at 0. With
-    init_state["active_rays"] ((F,) bool; flooding only), only those factors are updated, and after
-    each sweep the factors through every cell whose label the sweep flipped; the others keep their
-    messages as given: an incremental solve after some rays were added or moved (`OnlineMapper`'s
-    warm updates), whose work follows what changed. Every factor's energy still counts.
-    With init_state["in_place"] its arrays are handed over: the messages are updated where they
-    are, and its "beliefs" ((N,) float64), when given, are taken for their cell sums (no pass over
-    every edge); few active factors then update the beliefs by their own edges alone. With active
-    rays, an earlier solve's "ray_energy" and "energy_labels" (in its state: every ray's energy under
-    those labels, this model) spare the first sweep a walk of every ray. Its state's "unsettled_rays"
-    marks the factors whose messages still moved at their last update (carried from
-    init_state for those this solve left alone) by more than SETTLING_TOL of their size: what a next
-    incremental solve should update again. init_state["undamped_rays"] ((F,) bool; flooding only) marks
-    factors whose messages are a guess among settled ones (rays just re-traced: at 0, or carried from
-    where they lay by distance along the ray): their first update is taken whole, not damped, since
-    damping blends an update with what the old message knew. See `OnlineMapper` for what it buys after a
-    loop closure. A cold solve keeps its first sweep damped: there no message knows anything, and
-    undamped it ended 0.03 % higher (simulated cave, 300 s).
+    init_state: `Result.state` of an earlier BP run on this graph or on a prefix of it (see `BPState`);
+    its messages are reused, new edges start at 0. With active_rays (flooding only), only those factors are
+    updated, and after each sweep the factors through every cell whose label the sweep flipped: an
+    incremental solve after some rays were added or moved (`OnlineMapper`'s warm updates), whose work
+    follows what changed. Every factor's energy still counts. With in_place the messages are updated where
+    they are, and the given beliefs taken for their cell sums; few active factors then update the beliefs
+    by their own edges alone. The state's unsettled_rays carries init_state's flags for the factors this
+    solve left alone. Undamped rays: damping blends an update with what the old message knew, and a
+    guessed message knows little; see `OnlineMapper` for what it buys after a loop closure. A cold solve
+    keeps its first sweep damped: there no message knows anything, and undamped it ended 0.03 % higher
+    (simulated cave, 300 s).
     Labels: sum-product returns the labels of its final marginals; max-product, an any-time
     MAP method, the lowest-energy labels of any traced sweep.
 
@@ -290,113 +317,161 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     its sweeps, sum-product starts from messages that already see the walls (F1 0.95).
     """
     options = BPOptions() if options is None else options
-    semiring, schedule, damping, tol = options.semiring, options.schedule, options.damping, options.tol
-    energy_every = options.energy_every
-    tracer = Tracer(stop, options, callback=callback)
-    soft = semiring == "sum"
-    given = _active_rays(graph, init_state)
-    active = given if given is not None else np.ones(graph.n_rays, dtype=np.uint8)
-    # a few active factors read their energies computed: the stored tables would cost a pass over every edge
-    # (the 20-minute cave online, 49 M edges: most of an update's solve) for the few rays that sweep
-    sparse = given is not None and given.size > 0 and given.mean(dtype=np.float64) < SPARSE_ACTIVE
-    args = graph_args(graph, model, tables=False if sparse and not has_tables(graph, model) else None)
-    max_len = int(max_ray_length(graph.ray_ptr))
-    rng = np.random.default_rng(options.seed)
-    order = np.arange(graph.n_rays, dtype=np.int32)
-    msg = (warm_edge_values(graph, init_state, "messages") if init_state
-           else np.zeros(graph.n_edges, dtype=np.float32))
+    expect_state(init_state, BPState, "BP")
+    run = _Run(graph, model, options, Tracer(stop, options, callback=callback), init_state)
+    run.sweep_until_done()
+    return run.result()
+
+
+class _Run:
+    """One BP solve: its messages, beliefs and labels, swept until the messages settle or the stop rule holds."""
+
+    def __init__(self, graph, model, options: BPOptions, tracer: Tracer, init_state: BPState | None):
+        self.graph, self.options, self.tracer = graph, options, tracer
+        self.soft = options.semiring == "sum"
+        given = None if init_state is None else _ray_flags(graph, init_state.active_rays, "active_rays")
+        # a few active factors read their energies computed: the stored tables would cost a pass over every edge
+        # (the 20-minute cave online, 49 M edges: most of an update's solve) for the few rays that sweep
+        sparse = given is not None and given.size > 0 and given.mean(dtype=np.float64) < SPARSE_ACTIVE
+        self.args = graph_args(graph, model, tables=False if sparse and not has_tables(graph, model) else None)
+        self.max_len = int(max_ray_length(graph.ray_ptr))
+        self.rng = np.random.default_rng(options.seed)
+        self.order = np.arange(graph.n_rays, dtype=np.int32)
+        self.msg, self.beliefs = _start_messages(graph, init_state)
+        self.spare = np.empty_like(self.beliefs)
+        self.flood = None
+        if options.schedule == "flood":
+            active = given if given is not None else np.ones(graph.n_rays, dtype=np.uint8)
+            undamped = None if init_state is None else _ray_flags(graph, init_state.undamped_rays, "undamped_rays")
+            self.flood = _Flood(graph, self.args, self.max_len, self.soft, options.damping, options.tol, active,
+                                incremental=sparse, undamped=undamped)
+        self.spreads = self.flood is not None and given is not None
+        # with the energies of an earlier solve, the first sweep need not walk every ray: the rays through a cell
+        # whose label changed since those energies were summed take part, the others' energies stand
+        self.known = self._start_spreading(init_state, given) if self.spreads else None
+        self.warm = options.warm_sweeps if self.soft and init_state is None else 0  # sweeps of max-product first
+        self.labels = np.zeros(graph.n_cells, dtype=np.uint8)
+        self.labels_in = self.labels.copy()  # a flooding sweep's labels [beliefs < 0] as it reads them
+        self.best_labels = self.labels.copy()
+        self.best_energy = math.inf  # max-product keeps the lowest-energy labels it traced
+        self.energy = math.nan  # of the last traced labels
+        self.changes: list[float] = []
+        self.unsettled_counts: list[int] = []
+        self.go_on = True
+        self.converged = False
+        self.iteration = 0
+
+    def _start_spreading(self, init_state: BPState, given: np.ndarray):
+        """init_state's energies and unsettled flags into the flood, and the rays whose energies they do not
+        give into its active ones; returns the energies and their labels (None when it has none)."""
+        graph, flood = self.graph, self.flood
+        known = _given_ray_energies(graph, init_state, given)
+        if init_state.unsettled_rays is not None:  # a factor not updated here keeps its flag
+            flags = np.asarray(init_state.unsettled_rays, dtype=np.bool_).reshape(-1)
+            if flags.shape == (graph.n_rays,):
+                flood.ray_unsettled[:] = flags
+        if known is not None:
+            flood.ray_energy[:] = known[0]
+            graph.rays_through(np.flatnonzero((self.beliefs < 0.0) != known[1].view(np.bool_)), flood.active)
+        return known
+
+    def _trace(self, iteration: int, e: float, source: np.ndarray) -> None:
+        """A trace row for the labels [source < 0], of energy e, kept when the lowest yet."""
+        if e < self.best_energy:
+            self.best_energy = e
+            np.less(source, 0.0, out=self.best_labels.view(np.bool_))
+        self.go_on = self.tracer.record(iteration, e) and self.go_on
+
+    def sweep_until_done(self) -> None:
+        options, tracer = self.options, self.tracer
+        while True:
+            self.iteration += 1
+            iteration = self.iteration
+            sweep_soft = self.soft and iteration > self.warm
+            change, unsettled = self._sweep(iteration, sweep_soft)
+            self.changes.append(change)
+            self.unsettled_counts.append(unsettled)
+            converged = unsettled == 0 and sweep_soft == self.soft
+            if unsettled == 0 and not converged:
+                self.warm = iteration  # max-product settled: on to sum-product
+            if converged:
+                tracer.stopped_by = tracer.stopped_by or "messages settled"
+            last = converged or not self.go_on or tracer.out_of_budget(iteration)
+            if last or (options.schedule == "random" and iteration % options.energy_every == 0):
+                np.less(self.beliefs, 0.0, out=self.labels.view(np.bool_))
+                self.energy = (self.flood.energy(self.labels) if self.spreads
+                               else labels_energy(self.args, self.labels))
+                self._trace(iteration, self.energy, self.beliefs)
+            if last:
+                self.converged = converged
+                return
+
+    def _sweep(self, iteration: int, sweep_soft: bool) -> tuple[float, int]:
+        """One sweep over the (active) factors; returns (largest change, unsettled messages)."""
+        o = self.options
+        if o.schedule == "random":
+            self.rng.shuffle(self.order)
+            return _bp_sequential(self.args, self.max_len, self.order, sweep_soft, o.damping, o.tol, self.msg,
+                                  self.beliefs)
+        flood, labels_in = self.flood, self.labels_in
+        np.less(self.beliefs, 0.0, out=labels_in.view(np.bool_))
+        flood.soft = sweep_soft
+        # with spreading, every ray through a cell whose label changed is active: only the first sweep
+        # needs every ray's energy
+        every_energy = not self.spreads or (iteration == 1 and self.known is None)
+        change, unsettled, e_before = flood.sweep(self.msg, self.beliefs, labels_in, self.spare,
+                                                  every_energy=every_energy)
+        self.beliefs, self.spare = self.spare, self.beliefs
+        if self.spreads:  # the factors through a cell this sweep flipped take part from the next sweep on
+            flipped = np.flatnonzero((self.beliefs < 0.0) != labels_in.view(np.bool_))
+            self.graph.rays_through(flipped, flood.active)
+        if iteration > 1 and (iteration - 1) % o.energy_every == 0:
+            self._trace(iteration - 1, e_before, self.spare)  # spare now holds the beliefs the sweep read
+        return change, unsettled
+
+    def result(self) -> Result:
+        o, flood = self.options, self.flood
+        if self.soft:
+            marginals = (1.0 / (1.0 + np.exp(np.clip(self.beliefs, -80.0, 80.0)))).astype(np.float32)
+            final_labels = (marginals > 0.5).astype(np.uint8)  # b = -1e-9 rounds to 0.5: the marginal decides
+            final_energy = (float(self.energy) if np.array_equal(final_labels, self.labels)
+                            else labels_energy(self.args, final_labels))
+        else:
+            final_labels, final_energy = self.best_labels, float(self.best_energy)
+            marginals = None
+        state = BPState(messages=self.msg, beliefs=self.beliefs, labels=final_labels.copy(),
+                        signature=edge_signature(self.graph))
+        if flood is not None:  # the ray energies and the labels they are of
+            state.ray_energy = flood.ray_energy
+            state.energy_labels = self.labels if self.spreads else self.labels_in
+            state.unsettled_rays = flood.ray_unsettled.view(np.bool_)
+        return Result(method=f"bp-{o.semiring}", labels=final_labels, energy=final_energy, marginals=marginals,
+                      trace=self.tracer.array(),
+                      info={"semiring": o.semiring, "schedule": o.schedule, "damping": o.damping,
+                            "iterations": self.iteration, "converged": self.converged,
+                            "stopped_by": self.tracer.stopped_by or "max_iters",
+                            "max_change": np.array(self.changes), "unsettled": np.array(self.unsettled_counts)},
+                      state=state)
+
+
+def _start_messages(graph, init_state: BPState | None) -> tuple[np.ndarray, np.ndarray]:
+    """The first sweep's messages (init_state's, zero on new edges; all zero cold) and their cell sums."""
+    if init_state is None:
+        msg = np.zeros(graph.n_edges, dtype=np.float32)
+    else:
+        msg = warm_edge_values(graph, init_state.messages, init_state.signature, name="messages",
+                               in_place=init_state.in_place)
     beliefs = _given_beliefs(graph, init_state)
     if beliefs is None:
         beliefs = np.zeros(graph.n_cells, dtype=np.float64)
         cell_sums(graph.ray_cells, msg, beliefs)
-    spare = np.empty_like(beliefs)
-    flood = (_Flood(graph, args, max_len, soft, damping, tol, active, incremental=sparse,
-                    undamped=_ray_flags(graph, init_state, "undamped_rays")) if schedule == "flood"
-             else None)
-    spreads = flood is not None and given is not None
-    # with the energies of an earlier solve, the first sweep need not walk every ray: the rays through a cell
-    # whose label changed since those energies were summed take part, the others' energies stand
-    known = _given_ray_energies(graph, init_state, given) if spreads else None
-    if spreads and init_state.get("unsettled_rays") is not None:  # a factor not updated here keeps its flag
-        flags = np.asarray(init_state["unsettled_rays"], dtype=np.bool_).reshape(-1)
-        if flags.shape == (graph.n_rays,):
-            flood.ray_unsettled[:] = flags
-    if known is not None:
-        flood.ray_energy[:] = known[0]
-        graph.rays_through(np.flatnonzero((beliefs < 0.0) != known[1].view(np.bool_)), flood.active)
-    warm = options.warm_sweeps if soft and not init_state else 0  # sweeps of max-product first
-    labels = np.zeros(graph.n_cells, dtype=np.uint8)
-    labels_in = labels.copy()  # a flooding sweep's labels [beliefs < 0] as it reads them
-    best_labels = labels.copy()
-    best_energy = math.inf  # max-product keeps the lowest-energy labels it traced
-    changes: list[float] = []
-    unsettled_counts: list[int] = []
-    go_on = True
-
-    def trace(iteration: int, e: float, source: np.ndarray) -> None:
-        nonlocal best_energy, go_on
-        if e < best_energy:
-            best_energy = e
-            np.less(source, 0.0, out=best_labels.view(np.bool_))
-        go_on = tracer.record(iteration, e) and go_on
-
-    iteration = 0
-    while True:
-        iteration += 1
-        sweep_soft = soft and iteration > warm
-        if schedule == "random":
-            rng.shuffle(order)
-            change, unsettled = _bp_sequential(args, max_len, order, sweep_soft, damping, tol, msg, beliefs)
-        else:
-            np.less(beliefs, 0.0, out=labels_in.view(np.bool_))
-            flood.soft = sweep_soft
-            # with spreading, every ray through a cell whose label changed is active: only the first sweep
-            # needs every ray's energy
-            change, unsettled, e_before = flood.sweep(msg, beliefs, labels_in, spare,
-                                                      every_energy=not spreads or (iteration == 1 and known is None))
-            beliefs, spare = spare, beliefs
-            if spreads:  # the factors through a cell this sweep flipped take part from the next sweep on
-                flipped = np.flatnonzero((beliefs < 0.0) != labels_in.view(np.bool_))
-                graph.rays_through(flipped, flood.active)
-            if iteration > 1 and (iteration - 1) % energy_every == 0:
-                trace(iteration - 1, e_before, spare)  # spare now holds the beliefs the sweep read
-        changes.append(change)
-        unsettled_counts.append(unsettled)
-        converged = unsettled == 0 and sweep_soft == soft
-        if unsettled == 0 and not converged:
-            warm = iteration  # max-product settled: on to sum-product
-        if converged:
-            tracer.stopped_by = tracer.stopped_by or "messages settled"
-        last = converged or not go_on or tracer.out_of_budget(iteration)
-        if last or (schedule == "random" and iteration % energy_every == 0):
-            np.less(beliefs, 0.0, out=labels.view(np.bool_))
-            e = flood.energy(labels) if spreads else labels_energy(args, labels)
-            trace(iteration, e, beliefs)
-        if last:
-            break
-    if soft:
-        marginals = (1.0 / (1.0 + np.exp(np.clip(beliefs, -80.0, 80.0)))).astype(np.float32)
-        final_labels = (marginals > 0.5).astype(np.uint8)  # b = -1e-9 rounds to 0.5: the marginal decides
-        final_energy = float(e) if np.array_equal(final_labels, labels) else labels_energy(args, final_labels)
-    else:
-        final_labels, final_energy = best_labels, float(best_energy)
-        marginals = None
-    return Result(method=f"bp-{semiring}", labels=final_labels, energy=final_energy, marginals=marginals,
-                  trace=tracer.array(),
-                  info={"semiring": semiring, "schedule": schedule, "damping": damping, "iterations": iteration,
-                        "converged": converged, "stopped_by": tracer.stopped_by or "max_iters",
-                        "max_change": np.array(changes),
-                        "unsettled": np.array(unsettled_counts)},
-                  state={"messages": msg, "beliefs": beliefs, "labels": final_labels.copy(), **edge_signature(graph),
-                         **({} if flood is None else  # the ray energies and the labels they are of
-                            {"ray_energy": flood.ray_energy, "energy_labels": labels if spreads else labels_in,
-                             "unsettled_rays": flood.ray_unsettled.view(np.bool_)})})
+    return msg, beliefs
 
 
-def _given_ray_energies(graph, init_state: dict, active: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """init_state's (F,) "ray_energy" and the (N,) "energy_labels" they are the energies of (an earlier solve's,
-    under this model), when both fit the graph and every inactive ray's is known (new rays are active)."""
-    energy, labels = init_state.get("ray_energy"), init_state.get("energy_labels")
+def _given_ray_energies(graph, init_state: BPState, active: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """init_state's ray_energy and the energy_labels they are the energies of (an earlier solve's, under this
+    model), when both fit the graph and every inactive ray's is known (new rays are active)."""
+    energy, labels = init_state.ray_energy, init_state.energy_labels
     if energy is None or labels is None:
         return None
     energy = np.asarray(energy, dtype=np.float64).reshape(-1)
@@ -408,14 +483,14 @@ def _given_ray_energies(graph, init_state: dict, active: np.ndarray) -> tuple[np
     return energy, labels
 
 
-def _given_beliefs(graph, init_state: dict | None) -> np.ndarray | None:
-    """init_state's "beliefs" when it hands its arrays over ("in_place"): the caller vouches that they are the
+def _given_beliefs(graph, init_state: BPState | None) -> np.ndarray | None:
+    """init_state's beliefs when it hands its arrays over (in_place): the caller vouches that they are the
     cell sums of its messages (`OnlineMapper` keeps them so through its splices), which saves a pass over
     every edge."""
-    if not init_state or not init_state.get("in_place") or init_state.get("beliefs") is None:
+    if init_state is None or not init_state.in_place or init_state.beliefs is None:
         return None
-    beliefs = np.asarray(init_state["beliefs"])
+    beliefs = np.asarray(init_state.beliefs)
     if beliefs.shape != (graph.n_cells,) or beliefs.dtype != np.float64:
-        raise UserError(f"init_state 'beliefs' must be ({graph.n_cells},) float64, got {beliefs.shape} "
+        raise UserError(f"init_state's beliefs must be ({graph.n_cells},) float64, got {beliefs.shape} "
                         f"{beliefs.dtype}")
     return beliefs

@@ -41,16 +41,23 @@ evaluated separately. The numbers are the same on any thread count.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit, prange
 
 from ..graph.parallel import cell_tally, ordered_sum, ray_blocks
-from ..model.factors import edge_signature, first_occupied, labels_energy, max_ray_length, ray_energies, warm_edge_values
-from ..model.tables import graph_args
+from ..model.factors import (
+    edge_signature,
+    first_occupied,
+    labels_energy,
+    max_ray_length,
+    ray_energies,
+    warm_edge_values,
+)
 from ..model.messages import ray_slave_min, ray_slave_min_marginals
-from .base import Callback, Options, Result, Stop, Tracer, option
+from ..model.tables import graph_args
+from .base import Callback, Options, Result, SolverState, Stop, Tracer, carried, expect_state, option
 
 STEPS = ("constant", "diminishing", "polyak")
 WARM_STARTS = ("none", "bp-max")
@@ -193,95 +200,143 @@ def _bp_warm_start(graph, model, sweeps: int, tracer: Tracer, labels: np.ndarray
     return float(warm.energy)
 
 
+@dataclass(kw_only=True, slots=True)
+class DDState(SolverState):
+    """DD's warm start (`Result.state`, `init_state`).
+
+    multipliers  (E,) float32 the cost of x = 1 on each edge of the graph `signature` names, or of a prefix
+                 of this one (the same first rays, new rays appended): new edges start at 0, which keeps
+                 every cell's sum at 0
+    labels       (N,) uint8 the best primal labelling: a warm start's first candidate, when it fits the grid
+    """
+
+    multipliers: np.ndarray = field(metadata=carried("edge"))
+    labels: np.ndarray | None = field(default=None, metadata=carried("cell"))
+
+
 def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = None, *,
-          callback: Callback = None, init_state: dict | None = None) -> Result:
+          callback: Callback = None, init_state: DDState | None = None) -> Result:
     """Subgradient DD; `Result.bound` is the best lower bound, `Result.labels` the best primal labelling.
 
     init_state: `Result.state` of an earlier DD run on this graph or on a prefix of it (the
-    same first rays, new rays appended, e.g. after more scans): its multipliers are reused
-    for the first edges and new edges start at 0, which keeps every cell's sum at 0; its
-    labels, if they fit this grid, are the first primal candidate. DD is deterministic.
+    same first rays, new rays appended, e.g. after more scans; see `DDState`): its multipliers are
+    reused for the first edges and new edges start at 0; its labels, if they fit this grid, are the
+    first primal candidate. DD is deterministic.
     """
     options = DDOptions() if options is None else options
-    step, alpha, polyak_scale, primal = options.step, options.alpha, options.polyak_scale, options.primal
-    tracer = Tracer(stop, options, callback=callback)
-    args = graph_args(graph, model)
-    max_len = int(max_ray_length(graph.ray_ptr))
-    n_cells = graph.n_cells
-    blocks = ray_blocks(graph.ray_ptr)
-    degree = graph.degree()
-    inv_deg = np.zeros(n_cells, dtype=np.float64)
-    np.divide(1.0, degree, out=inv_deg, where=degree > 0)
-    lam = (warm_edge_values(graph, init_state, "multipliers") if init_state
-           else np.zeros(graph.n_edges, dtype=np.float32))
-    x = np.zeros(graph.n_edges, dtype=np.uint8)
-    use_mm = primal == "minmarginal"
-    mm = np.zeros(graph.n_edges if use_mm else 1, dtype=np.float32)  # once, not per iteration
-    ray_dual = np.zeros(graph.n_rays)
-    ray_energy = np.zeros(graph.n_rays)
-    tally = np.zeros((n_cells, 3))
-    cell_tally(graph.ray_cells, x, lam, mm, False, tally)
-    shift = np.zeros(n_cells)
-    _next_shift(tally, inv_deg, 0.0, shift)  # a warm start's float32 residue is removed by the first pass
-    labels = np.zeros(n_cells, dtype=np.uint8)
-    best_labels = np.zeros(n_cells, dtype=np.uint8)
-    best_energy = math.inf
-    if init_state and np.shape(init_state.get("labels")) == (n_cells,):
-        best_labels[:] = init_state["labels"]
-        best_energy = labels_energy(args, best_labels)
-    elif options.warm_start == "bp-max":
-        best_energy = _bp_warm_start(graph, model, options.warm_iters, tracer, best_labels)
-    best_bound = -math.inf
-    scale = polyak_scale
-    bound_rose_at = 0
-    history = {"dual": [], "disagreeing": [], "step": []}
-    go_on = True
+    expect_state(init_state, DDState, "DD")
+    run = _Run(graph, model, options, Tracer(stop, options, callback=callback), init_state)
+    run.iterate()
+    return run.result()
 
-    def trace(iteration: int, e: float, bound: float) -> None:
-        """Record a primal (still in `labels`) once its energy is known."""
-        nonlocal best_energy, go_on
-        if e < best_energy:
-            best_energy = e
-            best_labels[:] = labels
-        go_on = tracer.record(iteration, e, bound) and go_on
 
-    alpha_t = 0.0  # the first pass only solves the slaves at the initial multipliers
-    pending = None  # (iteration, bound) of the primal whose energy the next pass returns
-    iteration = 0
-    while True:
-        iteration += 1
-        dual, e_before = _dd_iteration(args, graph.ray_cells, blocks, max_len, alpha_t, shift, labels, lam, x, mm,
-                                       use_mm, ray_dual, ray_energy, tally)
-        if pending is not None:
-            trace(pending[0], e_before, pending[1])
-        disagreeing, sq_norm, excess = _dd_primal(tally, degree, use_mm, labels)
-        bound = dual - excess
-        if bound > best_bound:
-            best_bound = bound
-            bound_rose_at = iteration
-        elif iteration - bound_rose_at >= POLYAK_PATIENCE:
-            scale *= 0.5
-            bound_rose_at = iteration
-        history["dual"].append(dual)
-        history["disagreeing"].append(disagreeing)
-        history["step"].append(alpha_t)
-        agreed = disagreeing == 0
-        proven = math.isfinite(best_energy) and best_energy - best_bound <= 1e-9 * max(1.0, abs(best_energy))
-        if agreed or proven:
-            tracer.stopped_by = tracer.stopped_by or ("slaves agree" if agreed else "gap closed")
-        if agreed or proven or not go_on or tracer.out_of_budget(iteration):
-            trace(iteration, labels_energy(args, labels), bound)
-            break
-        if iteration == 1:  # measured at once, so that the first step (Polyak's) knows an energy
-            trace(iteration, labels_energy(args, labels), bound)
+class _Run:
+    """One DD solve: multipliers, slaves' labels and per-cell tallies, and the best primal and bound so far."""
+
+    def __init__(self, graph, model, options: DDOptions, tracer: Tracer, init_state: DDState | None):
+        self.graph, self.options, self.tracer = graph, options, tracer
+        self.use_mm = options.primal == "minmarginal"
+        self.args = graph_args(graph, model)
+        self.max_len = int(max_ray_length(graph.ray_ptr))
+        n_cells = graph.n_cells
+        self.blocks = ray_blocks(graph.ray_ptr)
+        self.degree = graph.degree()
+        self.inv_deg = np.zeros(n_cells, dtype=np.float64)
+        np.divide(1.0, self.degree, out=self.inv_deg, where=self.degree > 0)
+        if init_state is None:
+            self.lam = np.zeros(graph.n_edges, dtype=np.float32)
         else:
-            pending = (iteration, bound)
-        alpha_t = _step_size(step, iteration, alpha, scale, best_energy, bound, sq_norm)
-        _next_shift(tally, inv_deg, alpha_t, shift)
-    return Result(method="dd", labels=best_labels, energy=float(best_energy), bound=tracer.bound,
-                  trace=tracer.array(),
-                  info={"step": step, "alpha": alpha, "primal": primal, "iterations": iteration, "agreed": agreed,
-                        "stopped_by": tracer.stopped_by or "max_iters",
-                        "dual": np.array(history["dual"]), "disagreeing": np.array(history["disagreeing"]),
-                        "step_sizes": np.array(history["step"])},
-                  state={"multipliers": lam, "labels": best_labels.copy(), **edge_signature(graph)})
+            self.lam = warm_edge_values(graph, init_state.multipliers, init_state.signature, name="multipliers",
+                                        in_place=init_state.in_place)
+        self.x = np.zeros(graph.n_edges, dtype=np.uint8)
+        self.mm = np.zeros(graph.n_edges if self.use_mm else 1, dtype=np.float32)  # once, not per iteration
+        self.ray_dual = np.zeros(graph.n_rays)
+        self.ray_energy = np.zeros(graph.n_rays)
+        self.tally = np.zeros((n_cells, 3))
+        cell_tally(graph.ray_cells, self.x, self.lam, self.mm, False, self.tally)
+        self.shift = np.zeros(n_cells)
+        _next_shift(self.tally, self.inv_deg, 0.0, self.shift)  # a warm start's float32 residue goes in the first pass
+        self.labels = np.zeros(n_cells, dtype=np.uint8)
+        self.best_labels = np.zeros(n_cells, dtype=np.uint8)
+        self.best_energy = self._first_primal(model, init_state)
+        self.best_bound = -math.inf
+        self.scale = options.polyak_scale
+        self.bound_rose_at = 0
+        self.history = {"dual": [], "disagreeing": [], "step": []}
+        self.go_on = True
+        self.agreed = False
+        self.iteration = 0
+
+    def _first_primal(self, model, init_state: DDState | None) -> float:
+        """The first primal candidate into best_labels (a warm start's labels, or BP-max's with that warm_start);
+        returns its energy (inf without one)."""
+        if init_state is not None and np.shape(init_state.labels) == (self.graph.n_cells,):
+            self.best_labels[:] = init_state.labels
+            return labels_energy(self.args, self.best_labels)
+        if self.options.warm_start != "none":  # BP-max's labels, the one warm start there is
+            return _bp_warm_start(self.graph, model, self.options.warm_iters, self.tracer, self.best_labels)
+        return math.inf
+
+    def _trace(self, iteration: int, e: float, bound: float) -> None:
+        """Record a primal (still in `labels`) once its energy is known."""
+        if e < self.best_energy:
+            self.best_energy = e
+            self.best_labels[:] = self.labels
+        self.go_on = self.tracer.record(iteration, e, bound) and self.go_on
+
+    def _follow_bound(self, iteration: int, bound: float) -> None:
+        """Keep the best bound; halve the Polyak scale when it has not risen for POLYAK_PATIENCE iterations."""
+        if bound > self.best_bound:
+            self.best_bound = bound
+            self.bound_rose_at = iteration
+        elif iteration - self.bound_rose_at >= POLYAK_PATIENCE:
+            self.scale *= 0.5
+            self.bound_rose_at = iteration
+
+    def _last(self, iteration: int, disagreeing: int) -> bool:
+        """Whether this iteration ends the solve: the slaves agree, the gap closed or the stop rule holds."""
+        best_energy = self.best_energy
+        self.agreed = agreed = disagreeing == 0
+        proven = math.isfinite(best_energy) and best_energy - self.best_bound <= 1e-9 * max(1.0, abs(best_energy))
+        if agreed or proven:
+            self.tracer.stopped_by = self.tracer.stopped_by or ("slaves agree" if agreed else "gap closed")
+        return agreed or proven or not self.go_on or self.tracer.out_of_budget(iteration)
+
+    def iterate(self) -> None:
+        o, graph = self.options, self.graph
+        alpha_t = 0.0  # the first pass only solves the slaves at the initial multipliers
+        pending = None  # (iteration, bound) of the primal whose energy the next pass returns
+        while True:
+            self.iteration += 1
+            iteration = self.iteration
+            dual, e_before = _dd_iteration(self.args, graph.ray_cells, self.blocks, self.max_len, alpha_t, self.shift,
+                                           self.labels, self.lam, self.x, self.mm, self.use_mm, self.ray_dual,
+                                           self.ray_energy, self.tally)
+            if pending is not None:
+                self._trace(pending[0], e_before, pending[1])
+            disagreeing, sq_norm, excess = _dd_primal(self.tally, self.degree, self.use_mm, self.labels)
+            bound = dual - excess
+            self._follow_bound(iteration, bound)
+            self.history["dual"].append(dual)
+            self.history["disagreeing"].append(disagreeing)
+            self.history["step"].append(alpha_t)
+            if self._last(iteration, disagreeing):
+                self._trace(iteration, labels_energy(self.args, self.labels), bound)
+                return
+            if iteration == 1:  # measured at once, so that the first step (Polyak's) knows an energy
+                self._trace(iteration, labels_energy(self.args, self.labels), bound)
+            else:
+                pending = (iteration, bound)
+            alpha_t = _step_size(o.step, iteration, o.alpha, self.scale, self.best_energy, bound, sq_norm)
+            _next_shift(self.tally, self.inv_deg, alpha_t, self.shift)
+
+    def result(self) -> Result:
+        o, history = self.options, self.history
+        return Result(method="dd", labels=self.best_labels, energy=float(self.best_energy), bound=self.tracer.bound,
+                      trace=self.tracer.array(),
+                      info={"step": o.step, "alpha": o.alpha, "primal": o.primal, "iterations": self.iteration,
+                            "agreed": self.agreed, "stopped_by": self.tracer.stopped_by or "max_iters",
+                            "dual": np.array(history["dual"]), "disagreeing": np.array(history["disagreeing"]),
+                            "step_sizes": np.array(history["step"])},
+                      state=DDState(multipliers=self.lam, labels=self.best_labels.copy(),
+                                    signature=edge_signature(self.graph)))

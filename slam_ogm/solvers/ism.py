@@ -18,7 +18,7 @@ from numba import njit, prange
 from ..core.errors import UserError
 from ..graph.parallel import cell_part
 from ..model.tables import energy
-from .base import Callback, Options, Result, Stop, Tracer, option
+from .base import Callback, Options, Result, SolverState, Stop, Tracer, option
 
 _P = dict(low=0.0, high=1.0, low_open=True, high_open=True)
 
@@ -78,12 +78,12 @@ def ism_logodds(graph, options: ISMOptions = ISMOptions()) -> np.ndarray:
 
 
 def solve(graph, model, options: ISMOptions | None = None, stop: Stop | None = None, *, callback: Callback = None,
-          init_state: dict | None = None) -> Result:
+          init_state: SolverState | None = None) -> Result:
     """Occupancy from the ISM in one pass; the energy reported is the forward-model energy of its
     thresholded map. `stop` only bounds the one pass (it has no iterations to stop between);
     `init_state` is not supported (the ISM is a single pass)."""
     options = ISMOptions() if options is None else options
-    if init_state:
+    if init_state is not None:
         raise UserError("ism takes no initial state: it is a single pass over the rays")
     tracer = Tracer(stop, options, callback=callback)
     logodds = ism_logodds(graph, options)

@@ -44,7 +44,7 @@ returned labels; the trace records the energy of the chain's current sample.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -53,7 +53,7 @@ from ..core.errors import UserError
 from ..model.factors import first_hit_energy, theta_first_hit
 from ..model.tables import energy, graph_args
 from ..model.sensor import P_KIND, PCSM
-from .base import Callback, Options, Result, Stop, Tracer, option
+from .base import Callback, Options, Result, SolverState, Stop, Tracer, carried, expect_state, option
 
 LABEL_SOURCES = ("marginals", "sample", "best")
 
@@ -352,11 +352,19 @@ class MHOptions(Options):
     seed: int = option(0, "seed of the chain (same seed, same options: the same chain)", low=0, high=2**32 - 1)
 
 
-def _initial_map(graph, options: MHOptions, init_state: dict | None, rng: np.random.Generator) -> np.ndarray:
-    if init_state:
-        if "sample" not in init_state:
-            raise UserError("MH init_state must be the state of an MH run (with its 'sample')")
-        x0 = np.asarray(init_state["sample"])
+@dataclass(kw_only=True, slots=True)
+class MHState(SolverState):
+    """MH's warm start (`Result.state`, `init_state`): the chain's final sample, which starts the next chain,
+    and the lowest-energy sample it saw (both (N,) uint8)."""
+
+    sample: np.ndarray = field(metadata=carried("cell"))
+    best_sample: np.ndarray | None = field(default=None, metadata=carried("cell"))
+
+
+def _initial_map(graph, options: MHOptions, init_state: MHState | None, rng: np.random.Generator) -> np.ndarray:
+    expect_state(init_state, MHState, "MH")
+    if init_state is not None:
+        x0 = np.asarray(init_state.sample)
         if x0.size != graph.n_cells:
             raise UserError(f"MH initial map has {x0.size} cells, the grid has {graph.n_cells}")
         return (x0.reshape(-1) != 0).astype(np.uint8)
@@ -366,7 +374,7 @@ def _initial_map(graph, options: MHOptions, init_state: dict | None, rng: np.ran
 
 
 def solve(graph, model, options: MHOptions | None = None, stop: Stop | None = None, *, callback: Callback = None,
-          init_state: dict | None = None) -> Result:
+          init_state: MHState | None = None) -> Result:
     """Run one MH chain until `stop` holds: max_iters sweeps, max_seconds CPU seconds, or convergence,
     which is only tested once the marginals collect samples (after burn-in).
 
@@ -436,4 +444,4 @@ def solve(graph, model, options: MHOptions | None = None, stop: Stop | None = No
     }
     return Result(method="mh-heat" if heat_map else "mh", labels=labels, energy=energy(graph, model, labels),
                   marginals=marginals, trace=tracer.array(), info=info,
-                  state={"sample": chain.x.copy(), "best_sample": best})
+                  state=MHState(sample=chain.x.copy(), best_sample=best))

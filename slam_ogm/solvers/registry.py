@@ -1,7 +1,10 @@
-"""The methods: name -> solver, its options dataclass and the options the variant fixes.
+"""The methods: name -> solver, its options dataclass, the options the variant fixes and what it is.
 
 The CLI builds `--method` and the per-method flags from `METHODS`; the pipeline resolves a
-`MappingConfig` into a solver call through `Method.options` and `Method.solve`.
+`MappingConfig` into a solver call through `Method.options` and `Method.solve`. Whatever the rest of
+the package needs to know about a method (does it minimise the forward model's energy, does it
+compute a bound, can it start warm, can it update some rays alone) it asks its `Method`, never
+its name.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from typing import Callable, Mapping
 
 from ..core.errors import UserError
 from . import bp, dd, ism, mh, srmp
-from .base import Callback, Options, Result, Stop, require_bound_for_gap
+from .base import Callback, Options, Result, SolverState, Stop, require_bound_for_gap
 
 
 @dataclass(frozen=True)
@@ -22,10 +25,18 @@ class Method:
     options_class: type[Options]
     summary: str
     fixed: Mapping[str, object] = field(default_factory=lambda: MappingProxyType({}))  # set by the variant
+    # its labels minimise the forward model's energy: ties of unseen cells are the shadows' to settle
+    # (`fill_shadows`), a beam model is worth calibrating for it, and its solve reads the rays' energies
+    forward_model: bool = True
+    # it takes `init_state`, the `Result.state` of an earlier run on this graph or a prefix of it
+    warm_startable: bool = True
+    # a warm start may update some rays alone, in the caller's arrays (`bp.BPState`'s active_rays and
+    # undamped_rays): what an online update sweeps after a few scans moved
+    local_updates: bool = False
 
     @property
     def bounded(self) -> bool:
-        """The solver computes a lower bound (so a gap tolerance applies)."""
+        """The solver computes a lower bound (so a gap tolerance applies): its options class says so."""
         return self.options_class.bounded
 
     def free_fields(self):
@@ -54,21 +65,22 @@ class Method:
         return self.options_class.from_dict(values, owner=self.name)
 
     def solve(self, graph, model, options: Mapping | Options | None = None, stop: Stop | None = None, *,
-              callback: Callback = None, init_state: dict | None = None) -> Result:
+              callback: Callback = None, init_state: SolverState | None = None) -> Result:
         # checked here too, before the solver builds its state, so the error comes at once
         require_bound_for_gap(f"method {self.name}", self.options_class, stop)
         return self.solver(graph, model, self.options(options), stop, callback=callback, init_state=init_state)
 
 
 _ALL = (
-    Method("ism", ism.solve, ism.ISMOptions, "log-odds inverse sensor model (the baseline)"),
+    Method("ism", ism.solve, ism.ISMOptions, "log-odds inverse sensor model (the baseline)",
+           forward_model=False, warm_startable=False),
     Method("mh", mh.solve, mh.MHOptions, "Metropolis-Hastings (paper Sec. IV)", MappingProxyType({"heat_map": False})),
     Method("mh-heat", mh.solve, mh.MHOptions, "Metropolis-Hastings with the heat map (Sec. IV-A)",
            MappingProxyType({"heat_map": True})),
     Method("bp-sum", bp.solve, bp.BPOptions, "sum-product belief propagation (Sec. V-A)",
-           MappingProxyType({"semiring": "sum"})),
+           MappingProxyType({"semiring": "sum"}), local_updates=True),
     Method("bp-max", bp.solve, bp.BPOptions, "max-product belief propagation (Sec. V-A)",
-           MappingProxyType({"semiring": "max"})),
+           MappingProxyType({"semiring": "max"}), local_updates=True),
     Method("dd", dd.solve, dd.DDOptions, "subgradient dual decomposition (Sec. V-B)"),
     Method("srmp", srmp.solve, srmp.SRMPOptions, "monotone block-coordinate ascent on the same dual"),
 )
@@ -97,6 +109,6 @@ def get_method(name: str) -> Method:
 
 
 def solve(method: str, graph, model, options: Mapping | Options | None = None, stop: Stop | None = None, *,
-          callback: Callback = None, init_state: dict | None = None) -> Result:
+          callback: Callback = None, init_state: SolverState | None = None) -> Result:
     """Run `method` (a name of `METHODS`) with the shared signature."""
     return get_method(method).solve(graph, model, options, stop, callback=callback, init_state=init_state)

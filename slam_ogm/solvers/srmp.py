@@ -88,14 +88,15 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from ..model.factors import edge_signature, first_hit_energy_called, max_ray_length, ray_energies, warm_edge_values
 from ..model.tables import graph_args
-from .base import Callback, Options, Result, Stop, Tracer, option
+from .base import Callback, Options, Result, SolverState, Stop, Tracer, carried, expect_state, option
 from .rayblocks import Workers, plan_blocks
 
 _FAR = 1e300  # +inf for the scans, finite so that no inf - inf can appear
@@ -119,12 +120,63 @@ def push_fractions(degree: np.ndarray, omega: float) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
+# A ray update's arguments, grouped (numba reads named tuples' fields by name; one tuple type,
+# one compiled specialisation)
+# ----------------------------------------------------------------------------------------------
+
+class Dual(NamedTuple):
+    """The arrays of the dual a ray update reads and writes."""
+
+    r: np.ndarray       # (E,) float32 the reparametrisation r_fk
+    u: np.ndarray       # (N,) float64 the unaries u_k (u + sum_f r_fk = 0)
+    belief: np.ndarray  # (N,) float64 the beliefs b, to which an update adds its factor's min-marginals
+
+
+class Shares(NamedTuple):
+    """How much of each cell's unary a ray absorbs, and how much of its min-marginal it pushes back."""
+
+    share_of: np.ndarray   # share of u_k absorbed by a factor of cell k with c factors left: share_of[c]
+    remaining: np.ndarray  # (N,) int32 factors of each cell not visited yet in the sweep (consumed)
+    push: np.ndarray       # (N,) fraction of the min-marginal pushed into each cell (`push_fractions`)
+
+
+class RayMode(NamedTuple):
+    """What a ray update does."""
+
+    absorb: bool   # add each cell's share of u to d
+    shared: bool   # that share is share_of[remaining[k]], and remaining is decremented (else all of u_k)
+    write: bool    # push, store the new r and settle u (else measure only: nothing moves)
+    beliefs: bool  # add the updated factor's min-marginals to belief
+
+
+class Scratch(NamedTuple):
+    """One thread's buffers for ray updates, max_len each."""
+
+    g: np.ndarray   # the ray's first-hit energies
+    q: np.ndarray   # the outward pass's Q(k); the inward pass's best first hit before k
+    h: np.ndarray   # the outward pass's g(k) + S(k)
+    d: np.ndarray   # the ray's differences, absorbed then pushed
+    mm: np.ndarray  # the residual's min-marginal difference at each cell as it was pushed
+
+
+MEASURE = RayMode(absorb=False, shared=False, write=False, beliefs=False)  # a factor's minimum, nothing moved
+SWEEP_BELIEFS = RayMode(absorb=True, shared=True, write=True, beliefs=True)  # a sweep's update, beliefs added
+
+
+@njit(cache=True, inline="always")
+def _scratch(max_len):
+    """Buffers for the ray updates of one thread."""
+    return Scratch(np.empty(max_len), np.empty(max_len), np.empty(max_len), np.empty(max_len), np.empty(max_len))
+
+
+# ----------------------------------------------------------------------------------------------
 # One ray: absorb, push, write back (fused: two passes over the ray's edges)
 # ----------------------------------------------------------------------------------------------
 
 @njit(cache=True, inline="always")
 def _absorb(ray_cells, e, r, u, share_of, remaining, absorb, shared):
-    """d for edge e: r_e plus (absorb) its share of the cell's unary."""
+    """d for edge e: r_e plus (absorb) its share of the cell's unary (the arrays of `Dual` and `Shares`, the
+    flags of `RayMode`, passed apart: an array read from a tuple per edge costs a reference count)."""
     dk = np.float64(r[e])
     if absorb:
         cell = ray_cells[e]
@@ -153,16 +205,19 @@ def _final_marginal(g, lead, d, qr):
     return min(g, lead) + d - min(lead, qr)
 
 
-@njit(cache=True, nogil=True)
-def _ray_outward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, write, beliefs, g, q, h, d, mm):
+# The ray updates are inlined where they are called: a call that passes the named tuples to a kernel
+# compiled apart costs the sweeps 2.5-3x their time (cave, 0.05 m); inlined, they cost what separate
+# arrays did, or less.
+@njit(cache=True, inline="always")
+def _ray_outward(ga, f, dual, shares, mode, scratch):
     """Update ray f pushing sensor -> end; returns the factor's minimum before and after the push.
 
-    absorb: add each cell's share of u to d (shared: share_of[remaining[k]], and remaining
-    is decremented; else all of it). write: push push[k] (a per-cell fraction) of the
-    residual's min-marginal into each cell, store the new r, settle the cells' u and (beliefs) add
-    the min-marginals of the updated factor to belief (else nothing moves, "after" is "before").
-    mm[k]: the residual's min-marginal difference when cell k was pushed (write False: the
-    factor's min-marginals). g, q, h, d: scratch of length n.
+    mode (`RayMode`): absorb adds each cell's share of u to d (shared: shares.share_of[remaining[k]], and
+    remaining is decremented; else all of it). write pushes shares.push[k] (a per-cell fraction) of the
+    residual's min-marginal into each cell, stores the new r, settles the cells' u and (beliefs) adds
+    the min-marginals of the updated factor to dual.belief (else nothing moves, "after" is "before").
+    scratch.mm[k]: the residual's min-marginal difference when cell k was pushed (write False: the
+    factor's min-marginals).
 
     In the notation of the module docstring, with y = P(k) + max(0, -d_k) (the best first hit
     before k, cell k left out) and h_k = g(k) + S(k): M_k(1) = min(h_k, y) + d_k and
@@ -172,7 +227,11 @@ def _ray_outward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared,
     so its minimum (the bound) needs no third pass; a backward pass over the stored values gives
     its min-marginals (the beliefs), when asked for.
     """
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
+    r, u, belief = dual  # unpacked once: an array read from a tuple in the loops would cost a reference count
+    share_of, remaining, push = shares
+    absorb, shared, write, beliefs = mode
+    g, q, h, d, mm = scratch
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
     a = ray_energies(ga, f, g)
@@ -222,18 +281,22 @@ def _ray_outward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared,
     return best, min(a, ahead)
 
 
-@njit(cache=True, nogil=True)
-def _ray_inward(ga, f, r, u, belief, share_of, remaining, push, absorb, shared, beliefs, g, lead, d, mm):
-    """The mirror of `_ray_outward` (always writing): cells are pushed end -> sensor.
+@njit(cache=True, inline="always")
+def _ray_inward(ga, f, dual, shares, mode, scratch):
+    """The mirror of `_ray_outward` (always writing, whatever mode.write): cells are pushed end -> sensor.
 
-    The pre-pass keeps lead[k] = min_{m<k} [g(m) + d_m + sum_{m<j<k} min(0, d_j)], the best
+    The pre-pass keeps lead[k] = min_{m<k} [g(m) + d_m + sum_{m<j<k} min(0, d_j)] (in scratch.q), the best
     first hit before k with cell k and the cells beyond it left out; pushes only touch those
     beyond, so everything is carried relative to S(k): with qr = Q(k) - S(k),
     M_k(1) - S(k) = min(g(k), lead_k) + d_k and M_k(0) - S(k) = min(lead_k, qr).
     Returns the factor's minimum before and after the push (the latter from the stored values)
-    and (beliefs) adds the updated factor's min-marginals to belief.
+    and (mode.beliefs) adds the updated factor's min-marginals to dual.belief.
     """
-    params, ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_chord = ga[:8]
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
+    r, u, belief = dual
+    share_of, remaining, push = shares
+    absorb, shared, beliefs = mode.absorb, mode.shared, mode.beliefs
+    g, lead, d, mm = scratch.g, scratch.q, scratch.d, scratch.mm
     start = ray_ptr[f]
     n = ray_ptr[f + 1] - start
     a = ray_energies(ga, f, g)
@@ -281,104 +344,91 @@ def _block_at(block_ptr, blocks, j, reverse):
 
 
 @njit(cache=True, nogil=True)
-def _sweep_inward(ga, max_len, r, u, belief, part, order, block_ptr, blocks, reverse, push, share_of, remaining,
-                  beliefs):
+def _sweep_inward(ga, max_len, dual, shares, beliefs, part, order, block_ptr, blocks, reverse):
     """Factor updates pushing end -> sensor over every ray of `blocks`, in order or in reverse;
-    part[b] = the sum of block b's factor minima after its updates (the bound's factor side).
+    part[b] = the sum of block b's factor minima after its updates (the bound's factor side);
+    beliefs: each update adds its factor's min-marginals to dual.belief.
 
     Each factor absorbs share_of[remaining[k]] of u_k, e.g. 1 / (cell k's factors not visited
     yet); remaining holds every cell's degree at the sweep's start and is consumed. A kernel per
     direction: a cold first run compiles only the one it runs.
     """
-    g = np.empty(max_len)
-    q = np.empty(max_len)
-    d = np.empty(max_len)
-    mm = np.empty(max_len)
+    # the flags a sweep always sets are constants here, so that the compiled update drops their branches
+    mode = RayMode(absorb=True, shared=True, write=True, beliefs=beliefs)
+    scratch = _scratch(max_len)
     for j in range(blocks.shape[0]):
         b, lo, n = _block_at(block_ptr, blocks, j, reverse)
         total = 0.0
         for t in range(n):
             f = order[lo + n - 1 - t] if reverse else order[lo + t]
-            total += _ray_inward(ga, f, r, u, belief, share_of, remaining, push, True, True, beliefs, g, q, d, mm)[1]
+            total += _ray_inward(ga, f, dual, shares, mode, scratch)[1]
         part[b] = total
 
 
 @njit(cache=True, nogil=True)
-def _sweep_outward(ga, max_len, r, u, belief, part, order, block_ptr, blocks, reverse, push, share_of, remaining,
-                   beliefs):
+def _sweep_outward(ga, max_len, dual, shares, beliefs, part, order, block_ptr, blocks, reverse):
     """`_sweep_inward` pushing sensor -> end."""
-    g = np.empty(max_len)
-    q = np.empty(max_len)
-    h = np.empty(max_len)
-    d = np.empty(max_len)
-    mm = np.empty(max_len)
+    mode = RayMode(absorb=True, shared=True, write=True, beliefs=beliefs)
+    scratch = _scratch(max_len)
     for j in range(blocks.shape[0]):
         b, lo, n = _block_at(block_ptr, blocks, j, reverse)
         total = 0.0
         for t in range(n):
             f = order[lo + n - 1 - t] if reverse else order[lo + t]
-            total += _ray_outward(ga, f, r, u, belief, share_of, remaining, push, True, True, True, beliefs, g, q, h, d,
-                                   mm)[1]
+            total += _ray_outward(ga, f, dual, shares, mode, scratch)[1]
         part[b] = total
 
 
-def sweep(blocks, ga, max_len, r, u, belief, reverse: bool, inward: bool, push, share_of, remaining,
-          beliefs: bool = True) -> None:
+def sweep(blocks, ga, max_len, dual: Dual, shares: Shares, reverse: bool, inward: bool, beliefs: bool = True) -> None:
     """One sweep over every ray on the blocks' workers (see `_sweep_inward`); beliefs: add the
-    updated factors' min-marginals to belief (else belief is left as it is)."""
+    updated factors' min-marginals to dual.belief (else it is left as it is)."""
     plan = blocks.plan
     kernel = _sweep_inward if inward else _sweep_outward
-    blocks.run(lambda bl: kernel(ga, max_len, r, u, belief, blocks.part, plan.order, plan.block_ptr, bl, reverse,
-                                 push, share_of, remaining, beliefs), reverse)
+    blocks.run(lambda bl: kernel(ga, max_len, dual, shares, beliefs, blocks.part, plan.order, plan.block_ptr, bl,
+                                 reverse), reverse)
 
 
 @njit(cache=True)
-def _sweep_traced(ga, max_len, r, u, belief, order, reverse, inward, push, share_of, remaining, trail):
+def _sweep_traced(ga, max_len, dual, shares, order, reverse, inward, trail):
     """The sweep in `order` on one thread, recording D after every factor update (debug, tiny
     graphs): trail (F + 1,), carried exactly from the change of the factor's minimum and of the
     touched min(0, u_k) (trail[0] = D before)."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
+    u = dual.u
     n_rays = ray_ptr.shape[0] - 1
-    g = np.empty(max_len)
-    q = np.empty(max_len)
-    h = np.empty(max_len)
-    d = np.empty(max_len)
-    mm = np.empty(max_len)
-    unused = np.zeros(1, dtype=np.int32)
+    scratch = _scratch(max_len)
+    idle = Shares(shares.share_of, np.zeros(1, dtype=np.int32), shares.push)  # read by no measuring update
     for t in range(n_rays):
         f = order[n_rays - 1 - t] if reverse else order[t]
-        measure = (ga, f, r, u, belief, share_of, unused, push, False, False, False, False, g, q, h, d, mm)
-        change = -_ray_outward(*measure)[0]
+        change = -_ray_outward(ga, f, dual, idle, MEASURE, scratch)[0]
         for e in range(ray_ptr[f], ray_ptr[f + 1]):
             change -= min(u[ray_cells[e]], 0.0)
         if inward:
-            _ray_inward(ga, f, r, u, belief, share_of, remaining, push, True, True, True, g, q, d, mm)
+            _ray_inward(ga, f, dual, shares, SWEEP_BELIEFS, scratch)
         else:
-            _ray_outward(ga, f, r, u, belief, share_of, remaining, push, True, True, True, True, g, q, h, d, mm)
-        change += _ray_outward(*measure)[0]
+            _ray_outward(ga, f, dual, shares, SWEEP_BELIEFS, scratch)
+        change += _ray_outward(ga, f, dual, idle, MEASURE, scratch)[0]
         for e in range(ray_ptr[f], ray_ptr[f + 1]):
             change += min(u[ray_cells[e]], 0.0)
         trail[t + 1] = trail[t] + change
 
 
 @njit(cache=True, nogil=True)
-def _bound_blocks(ga, max_len, r, u, belief, part, order, block_ptr, blocks):
-    """The factor side of D(r) per block (part[b]) and, scattered into u and belief (zeroed by
+def _bound_blocks(ga, max_len, dual, part, order, block_ptr, blocks):
+    """The factor side of D(r) per block (part[b]) and, scattered into dual.u and dual.belief (zeroed by
     the caller), -sum_f r_fk and the sum of the factors' min-marginal differences at each cell."""
     ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
-    g = np.empty(max_len)
-    q = np.empty(max_len)
-    h = np.empty(max_len)
-    d = np.empty(max_len)
-    mm = np.empty(max_len)
-    unused = np.zeros(1, dtype=np.int32)
+    r, u, belief = dual
+    scratch = _scratch(max_len)
+    mm = scratch.mm
+    idle = Shares(scratch.q, np.zeros(1, dtype=np.int32), scratch.q)  # read by no measuring update
     for j in range(blocks.shape[0]):
         b = blocks[j]
         total = 0.0
         for t in range(block_ptr[b], block_ptr[b + 1]):
             f = order[t]
             start = ray_ptr[f]
-            total += _ray_outward(ga, f, r, u, belief, q, unused, q, False, False, False, False, g, q, h, d, mm)[0]
+            total += _ray_outward(ga, f, dual, idle, MEASURE, scratch)[0]
             for k in range(ray_ptr[f + 1] - start):
                 cell = ray_cells[start + k]
                 u[cell] -= np.float64(r[start + k])
@@ -410,13 +460,14 @@ class _Blocks:
         return float(self.part.sum())
 
 
-def _exact_bound(blocks: _Blocks, ga, max_len, r, u, belief) -> float:
+def _exact_bound(blocks: _Blocks, ga, max_len, dual: Dual) -> float:
     """D(r), with u = -sum_f r_fk recomputed in float64 (drift in the swept u is dropped), and belief
     (b) as a sweep that adds the beliefs leaves it."""
+    u, belief = dual.u, dual.belief
     u[:] = 0.0
     belief[:] = 0.0
     plan = blocks.plan
-    blocks.run(lambda bl: _bound_blocks(ga, max_len, r, u, belief, blocks.part, plan.order, plan.block_ptr, bl))
+    blocks.run(lambda bl: _bound_blocks(ga, max_len, dual, blocks.part, plan.order, plan.block_ptr, bl))
     belief += u
     return blocks.factor_total() + unary_term(u)
 
@@ -590,13 +641,29 @@ class SRMPOptions(Options):
     icm_passes: int = option(2, "rounds of iterated conditional modes on each sweep's decoded labels", low=0, high=1000)
 
 
-def warm_reparam(graph, state: dict) -> np.ndarray:
+@dataclass(kw_only=True, slots=True)
+class SRMPState(SolverState):
+    """SRMP's warm start (`Result.state`, `init_state`).
+
+    reparam  (E,) float32 r, one per edge of the graph `signature` names or of a prefix of this one (the
+             same grid, new scans appended): reused on those edges, new edges start at 0
+    unary    (N,) float64 u at the end of the run (a warm start recomputes it as -sum r, so that the
+             identity, hence the bound, holds exactly)
+    labels   (N,) uint8 the best labels: a warm start polishes them into its first primal candidate
+    """
+
+    reparam: np.ndarray = field(metadata=carried("edge"))
+    unary: np.ndarray | None = field(default=None, metadata=carried("cell"))
+    labels: np.ndarray | None = field(default=None, metadata=carried("cell"))
+
+
+def warm_reparam(graph, state: SRMPState) -> np.ndarray:
     """(E,) float32 r for `graph` from an earlier run's state (its graph a prefix of this one)."""
-    return warm_edge_values(graph, state, "reparam")
+    return warm_edge_values(graph, state.reparam, state.signature, name="reparam", in_place=state.in_place)
 
 
 def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = None, *,
-          callback: Callback = None, init_state: dict | None = None, trail: list | None = None,
+          callback: Callback = None, init_state: SRMPState | None = None, trail: list | None = None,
           threads: int | None = None) -> Result:
     """Block-coordinate ascent on the ray dual; `Result.bound` is a certified lower bound.
 
@@ -608,104 +675,134 @@ def solve(graph, model, options: SRMPOptions | None = None, stop: Stop | None = 
     convergence). omega: scale of the push fractions omega (1 - 1/degree) (`push_fractions`)
     from sweep 10 on (the first 10 push with scale 1): smaller climbs slower and stalls later.
     On the cave world 0.8 suits PCSM; GSM does better with about 0.5.
+    init_state: see `SRMPState`.
     threads: workers (default numba's thread count); the result is the same for every count.
     trail: debug (tiny graphs): if a list, each sweep appends an (F + 1,) array of D before
     and after every single factor update. The solver is deterministic.
     """
     options = SRMPOptions() if options is None else options
-    omega, icm_passes = options.omega, options.icm_passes
+    expect_state(init_state, SRMPState, "SRMP")
     tracer = Tracer(stop, options, callback=callback)
     with Workers(threads) as workers:
-        return _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers)
+        run = _Run(graph, model, options, tracer, init_state, workers)
+        while True:
+            run.sweep(trail)
+            run.decode_when_due()
+            if not tracer.record(run.iteration, run.best_energy, run.best_bound):
+                return run.result()
 
 
-def _solve(graph, model, omega, icm_passes, tracer, init_state, trail, workers) -> Result:
-    ga = graph_args(graph, model)
-    max_len = max(1, int(max_ray_length(graph.ray_ptr)))
-    n_cells, n_rays = graph.n_cells, graph.n_rays
-    blocks = _Blocks(graph, workers)
-    plan = blocks.plan
-    r = warm_reparam(graph, init_state) if init_state else np.zeros(graph.n_edges, dtype=np.float32)
-    u = np.zeros(n_cells, dtype=np.float64)
-    belief = np.zeros(n_cells, dtype=np.float64)
-    # A warm start's bound (which also sets u = -sum r); a cold start's r and u are 0.
-    bound0 = _exact_bound(blocks, ga, max_len, r, u, belief) if init_state else -math.inf
-    degree = graph.degree()  # edges through each cell: rays, since a ray crosses a cell once
-    observed = degree > 0
-    share_of = 1.0 / np.maximum(np.arange(int(degree.max(initial=0)) + 1, dtype=np.float64), 1.0)
-    whole = np.ones_like(share_of)  # full absorption: every factor takes all of u_k
-    remaining = np.empty(n_cells, dtype=np.int32)
-    early, late = push_fractions(degree, 1.0), push_fractions(degree, omega)
-    polisher = _Polisher(graph, ga, blocks, degree)
-    labels = np.zeros(n_cells, dtype=np.uint8)
-    best_labels = np.zeros(n_cells, dtype=np.uint8)
-    best_energy = math.inf
-    if init_state and np.shape(init_state.get("labels")) == (n_cells,):
-        best_labels[:] = init_state["labels"]
-        best_energy = polisher.polish(best_labels, icm_passes)
-    best_bound = bound0
-    warm = bool(init_state)
-    sweep_seconds: list[float] = []
-    sweep_wall: list[float] = []
-    bounds: list[float] = []
-    iteration = 0
-    next_polish, interval, polishes = 1, 1, 0
-    started = 0.0  # elapsed wall-clock seconds when the current iteration started
-    while True:
-        # every run, cold or warm, opens with sweeps of full absorption (see the module docstring)
+class _Run:
+    """One SRMP solve: the dual, the push fractions and shares, the primal polisher and the best labels."""
+
+    def __init__(self, graph, model, options: SRMPOptions, tracer: Tracer, init_state: SRMPState | None,
+                 workers: Workers):
+        self.graph, self.options, self.tracer, self.workers = graph, options, tracer, workers
+        self.ga = ga = graph_args(graph, model)
+        self.max_len = max(1, int(max_ray_length(graph.ray_ptr)))
+        n_cells = graph.n_cells
+        self.blocks = _Blocks(graph, workers)
+        r = warm_reparam(graph, init_state) if init_state is not None else np.zeros(graph.n_edges, dtype=np.float32)
+        self.dual = Dual(r, np.zeros(n_cells, dtype=np.float64), np.zeros(n_cells, dtype=np.float64))
+        # A warm start's bound (which also sets u = -sum r); a cold start's r and u are 0.
+        self.warm = init_state is not None
+        self.bound0 = self._exact_bound() if self.warm else -math.inf
+        self.degree = degree = graph.degree()  # edges through each cell: rays, since a ray crosses a cell once
+        self.observed = degree > 0
+        self.share_of = 1.0 / np.maximum(np.arange(int(degree.max(initial=0)) + 1, dtype=np.float64), 1.0)
+        self.whole = np.ones_like(self.share_of)  # full absorption: every factor takes all of u_k
+        self.remaining = np.empty(n_cells, dtype=np.int32)
+        self.early, self.late = push_fractions(degree, 1.0), push_fractions(degree, options.omega)
+        self.polisher = _Polisher(graph, ga, self.blocks, degree)
+        self.labels = np.zeros(n_cells, dtype=np.uint8)
+        self.best_labels = np.zeros(n_cells, dtype=np.uint8)
+        self.best_energy = math.inf
+        if init_state is not None and np.shape(init_state.labels) == (n_cells,):
+            self.best_labels[:] = init_state.labels
+            self.best_energy = self.polisher.polish(self.best_labels, options.icm_passes)
+        self.best_bound = self.bound0
+        self.sweep_seconds: list[float] = []
+        self.sweep_wall: list[float] = []
+        self.bounds: list[float] = []
+        self.iteration = 0
+        self.next_polish, self.interval, self.polishes = 1, 1, 0
+        self.started = 0.0  # elapsed wall-clock seconds when the current iteration started
+        self.with_beliefs = False  # whether the last sweep added the beliefs
+
+    def _exact_bound(self) -> float:
+        return _exact_bound(self.blocks, self.ga, self.max_len, self.dual)
+
+    def sweep(self, trail: list | None) -> None:
+        """The next sweep (every run, cold or warm, opens with sweeps of full absorption, see the module
+        docstring), with the bound it gives; `trail`: see `solve`."""
+        iteration, tracer, dual = self.iteration, self.tracer, self.dual
         reverse = iteration % 2 == 1
         shared = iteration >= _FULL_SWEEPS
         inward = reverse or not shared
         if iteration and iteration % _RESYNC_SWEEPS == 0:
-            _exact_bound(blocks, ga, max_len, r, u, belief)  # u = -sum r again: float64 drift dropped
-        remaining[:] = degree
-        belief[:] = 0.0
-        push = early if iteration < _EARLY_SWEEPS else late
-        shares = share_of if shared else whole
+            self._exact_bound()  # u = -sum r again: float64 drift dropped
+        self.remaining[:] = self.degree
+        dual.belief[:] = 0.0
+        push = self.early if iteration < _EARLY_SWEEPS else self.late
+        shares = Shares(self.share_of if shared else self.whole, self.remaining, push)
         t0, w0 = time.process_time(), time.perf_counter()
         if trail is not None:
-            steps = np.zeros(n_rays + 1)
-            steps[0] = _exact_bound(blocks, ga, max_len, r, u, belief)
-            belief[:] = 0.0
-            # a copy of the sweep run one ray at a time, measuring D after each; the real sweep follows
-            rc, uc, bc, rem = r.copy(), u.copy(), belief.copy(), remaining.copy()
-            _sweep_traced(ga, max_len, rc, uc, bc, plan.order, reverse, inward, push, shares, rem, steps)
-            trail.append(steps)
+            trail.append(self._traced_updates(shares, reverse, inward))
         # the beliefs cost a third pass over each ray: only for a sweep that is decoded, or that the
         # time budget will likely end, judged by the last iteration's time, decoding included (if it
-        # ends on another, its beliefs are recomputed from r below)
-        started, last_started = tracer.elapsed(), started
-        with_beliefs = iteration + 1 >= min(next_polish, tracer.max_iters) or (
+        # ends on another, its beliefs are recomputed from r before the decoding)
+        started, last_started = tracer.elapsed(), self.started
+        self.started = started
+        self.with_beliefs = iteration + 1 >= min(self.next_polish, tracer.max_iters) or (
             iteration > 0 and 2 * started - last_started >= tracer.max_seconds)
-        sweep(blocks, ga, max_len, r, u, belief, reverse, inward, push, shares, remaining, with_beliefs)
-        bound = blocks.factor_total() + unary_term(u)
-        belief += u
-        sweep_seconds.append(time.process_time() - t0)  # CPU of every worker
-        sweep_wall.append(time.perf_counter() - w0)
-        iteration += 1
-        bounds.append(bound)
-        best_bound = max(best_bound, bound)
-        # decode and polish when due: after every sweep while that finds better labels, then at
-        # doubling intervals (up to _MAX_POLISH_INTERVAL sweeps), and after the last sweep
-        if iteration >= next_polish or tracer.out_of_budget(iteration):
-            if not with_beliefs:
-                _exact_bound(blocks, ga, max_len, r, u, belief)
-            np.logical_and(observed, belief < 0.0, out=labels.view(np.bool_))
-            e = polisher.polish(labels, icm_passes)
-            polishes += 1
-            interval = 1 if e < best_energy else min(2 * interval, _MAX_POLISH_INTERVAL)
-            next_polish = iteration + interval
-            if e < best_energy:
-                best_energy = e
-                best_labels[:] = labels
-        if not tracer.record(iteration, best_energy, best_bound):
-            break
-    state = {"reparam": r, "unary": u, "labels": best_labels.copy(), **edge_signature(graph)}
-    edges_per_s = [graph.n_edges / s for s in sweep_seconds if s > 0]
-    info = {"sweeps": iteration, "stopped_by": tracer.stopped_by, "omega": omega, "icm_passes": icm_passes,
-            "warm_start": warm, "threads": workers.threads, "strip_width": plan.width,
-            "initial_bound": bound0 if warm else None, "bounds": bounds, "sweep_seconds": sweep_seconds,
-            "sweep_wall_seconds": sweep_wall, "polishes": polishes,
-            "edges_per_second_median": float(np.median(edges_per_s)) if edges_per_s else math.nan}
-    return Result(method="srmp", labels=best_labels, energy=float(best_energy), bound=best_bound,
-                  trace=tracer.array(), info=info, state=state)
+        sweep(self.blocks, self.ga, self.max_len, dual, shares, reverse, inward, self.with_beliefs)
+        bound = self.blocks.factor_total() + unary_term(dual.u)
+        belief = dual.belief
+        belief += dual.u
+        self.sweep_seconds.append(time.process_time() - t0)  # CPU of every worker
+        self.sweep_wall.append(time.perf_counter() - w0)
+        self.iteration += 1
+        self.bounds.append(bound)
+        self.best_bound = max(self.best_bound, bound)
+
+    def _traced_updates(self, shares: Shares, reverse: bool, inward: bool) -> np.ndarray:
+        """D before and after every single factor update of the coming sweep, run on copies (debug)."""
+        steps = np.zeros(self.graph.n_rays + 1)
+        steps[0] = self._exact_bound()
+        self.dual.belief[:] = 0.0
+        # a copy of the sweep run one ray at a time, measuring D after each; the real sweep follows
+        copies = Dual(*(a.copy() for a in self.dual))
+        _sweep_traced(self.ga, self.max_len, copies, shares._replace(remaining=shares.remaining.copy()),
+                      self.blocks.plan.order, reverse, inward, steps)
+        return steps
+
+    def decode_when_due(self) -> None:
+        """Decode and polish when due: after every sweep while that finds better labels, then at doubling
+        intervals (up to _MAX_POLISH_INTERVAL sweeps), and after the last sweep."""
+        iteration = self.iteration
+        if not (iteration >= self.next_polish or self.tracer.out_of_budget(iteration)):
+            return
+        if not self.with_beliefs:
+            self._exact_bound()
+        np.logical_and(self.observed, self.dual.belief < 0.0, out=self.labels.view(np.bool_))
+        e = self.polisher.polish(self.labels, self.options.icm_passes)
+        self.polishes += 1
+        self.interval = 1 if e < self.best_energy else min(2 * self.interval, _MAX_POLISH_INTERVAL)
+        self.next_polish = iteration + self.interval
+        if e < self.best_energy:
+            self.best_energy = e
+            self.best_labels[:] = self.labels
+
+    def result(self) -> Result:
+        graph, o = self.graph, self.options
+        state = SRMPState(reparam=self.dual.r, unary=self.dual.u, labels=self.best_labels.copy(),
+                          signature=edge_signature(graph))
+        edges_per_s = [graph.n_edges / s for s in self.sweep_seconds if s > 0]
+        info = {"sweeps": self.iteration, "stopped_by": self.tracer.stopped_by, "omega": o.omega,
+                "icm_passes": o.icm_passes, "warm_start": self.warm, "threads": self.workers.threads,
+                "strip_width": self.blocks.plan.width, "initial_bound": self.bound0 if self.warm else None,
+                "bounds": self.bounds, "sweep_seconds": self.sweep_seconds, "sweep_wall_seconds": self.sweep_wall,
+                "polishes": self.polishes,
+                "edges_per_second_median": float(np.median(edges_per_s)) if edges_per_s else math.nan}
+        return Result(method="srmp", labels=self.best_labels, energy=float(self.best_energy), bound=self.best_bound,
+                      trace=self.tracer.array(), info=info, state=state)

@@ -12,6 +12,7 @@ them from the cache instead of compiling them a second time.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import pickle
@@ -50,22 +51,23 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
 
     tiny = _tiny_graph()
     start = time.process_time()
-    if tables and method != "ism" and model.kind != "pcsm":  # the ISM reads no ray energies; PCSM stores none
+    solver = get_method(method)
+    if tables and solver.forward_model and model.kind != "pcsm":  # the ISM reads no ray energies; PCSM stores none
         graph_args(tiny, model, tables=True)  # the solve below then reads them, as on a large graph
     ahead = _AHEAD
     if ahead is not None:
         ahead.wait_for(method, model.kind)
-    solver = get_method(method)
     # three sweeps reach every kind of sweep (SRMP's outward ones open its third); a warm start from their
     # state reaches what a warm start runs (SRMP's exact bound), and one of some rays only, in place, what
     # an online update's runs (BP's local sweeps; the other methods take the whole graph)
     cold = solver.solve(tiny, model, options, Stop(max_iters=3))
-    if cold.state:  # a method with a state to start from (not the ISM)
+    if solver.warm_startable:
         warm = solver.solve(tiny, model, options, Stop(max_iters=1), init_state=cold.state)
-        if local:
+        if local and solver.local_updates:
             some = np.arange(tiny.n_rays) == 0
             solver.solve(tiny, model, options, Stop(max_iters=1),
-                         init_state={**warm.state, "active_rays": some, "undamped_rays": some, "in_place": True})
+                         init_state=dataclasses.replace(warm.state, active_rays=some, undamped_rays=some,
+                                                        in_place=True))
     _COMPILED.add(key)
     marker = _compiled_marker(method, model.kind)
     if marker is not None and not marker.exists():

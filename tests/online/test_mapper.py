@@ -310,7 +310,7 @@ def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_gro
 
     monkeypatch.setattr(mapper_module, "run_solver", spy)
     report = mapper.update(values_of(moved, keys))
-    assert "active_rays" not in states[0]  # new energies on every ray: a local update would keep stale messages
+    assert states[0].active_rays is None  # new energies on every ray: a local update would keep stale messages
     assert mapper.config.model == fit_of(scans.with_poses(moved), first) != first
     if shape == "chord":  # the new fit moved how far hit rays go past their readings
         assert mapper.config.model.overshoot() != first.overshoot()
@@ -356,15 +356,15 @@ def test_a_local_bp_update_sweeps_the_retraced_scans_rays(cave, monkeypatch, loc
     m.update(values_of(moved, keys))
     assert seen[0] is None  # the first solve is cold
     if not local:
-        assert "active_rays" not in seen[1]
+        assert seen[1].active_rays is None
         return
     rays_of_scan = np.repeat(np.arange(m.graph.n_scans), np.diff(m.graph.scan_ptr))
     # and with settle, the rays whose messages had not settled yet (scan 7's rays lie where they lay)
-    unsettled = solved[0].state["unsettled_rays"]
+    unsettled = solved[0].state.unsettled_rays
     assert 0 < unsettled.sum() < unsettled.size
-    np.testing.assert_array_equal(seen[1]["active_rays"], (rays_of_scan == 7) | (unsettled & settle))
+    np.testing.assert_array_equal(seen[1].active_rays, (rays_of_scan == 7) | (unsettled & settle))
     # scan 7's rays were traced anew, their messages a guess: their first update is taken whole
-    np.testing.assert_array_equal(seen[1]["undamped_rays"], rays_of_scan == 7)
+    np.testing.assert_array_equal(seen[1].undamped_rays, rays_of_scan == 7)
 
 
 @pytest.mark.parametrize("transfer", [False, True])
@@ -380,10 +380,10 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
         state = kwargs.get("init_state")
         if state is not None:
             sums = np.zeros(graph.n_cells)
-            cell_sums(graph.ray_cells, state["messages"], sums)
-            np.testing.assert_allclose(state["beliefs"], sums, rtol=1e-9, atol=1e-6)
-            assert state["in_place"] and np.abs(sums).max() > 0
-            assert "undamped_rays" in state
+            cell_sums(graph.ray_cells, state.messages, sums)
+            np.testing.assert_allclose(state.beliefs, sums, rtol=1e-9, atol=1e-6)
+            assert state.in_place and np.abs(sums).max() > 0
+            assert state.undamped_rays is not None
             checked.append(graph.n_rays)
         result = run_solver(graph, config, **kwargs)
         raw.append(result.labels.copy())  # the mapper fills their shadows itself, from a tally it keeps
@@ -407,15 +407,15 @@ def test_the_state_handed_to_a_warm_bp_solve_is_that_of_its_graph(cave, monkeypa
 
 
 def test_the_ray_energy_tables_a_splice_carries_are_those_the_graph_would_fill(cave, monkeypatch):
-    import slam_ogm.model.factors as factors
-    from slam_ogm.model.tables import graph_args
+    from slam_ogm.model import tables
     from slam_ogm.model.sensor import SensorModel
+    from slam_ogm.model.tables import graph_args
 
-    monkeypatch.setattr(factors, "TABLE_MIN_EDGES", 0)  # tables on this small map too
+    monkeypatch.setattr(tables, "TABLE_MIN_EDGES", 0)  # tables on this small map too
     fills = []
-    fill = factors._fill_tables
-    monkeypatch.setattr(factors, "_fill_tables", lambda ga, n, table, free: (fills.append(table.shape[0]),
-                                                                              fill(ga, n, table, free)))
+    fill = tables._fill_tables
+    monkeypatch.setattr(tables, "_fill_tables", lambda ga, n, table, free: (fills.append(table.shape[0]),
+                                                                            fill(ga, n, table, free)))
     keys = [X(i) for i in range(cave.n_scans)]
     m = OnlineMapper(MappingConfig(method="bp-max", resolution=0.2, max_iters=5, model=SensorModel("beam", z_max=8.0)),
                      grow=0.5)

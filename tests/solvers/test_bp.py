@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -11,7 +13,7 @@ from slam_ogm.model.factors import edge_signature
 from slam_ogm.model.tables import energy
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, get_method
-from slam_ogm.solvers.bp import BPOptions, solve
+from slam_ogm.solvers.bp import BPOptions, BPState, solve
 from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model, tiny_chord_model
 
 # Small energies keep every labelling's probability visible, so marginals are a real test.
@@ -55,7 +57,7 @@ def test_max_product_gives_exact_min_marginals_and_the_minimum_on_trees(make, mo
     xs, es = all_energies(graph, model)
     seen = np.unique(graph.ray_cells)
     want = [es[xs[:, i] == 1].min() - es[xs[:, i] == 0].min() for i in seen]
-    beliefs = np.bincount(graph.ray_cells, weights=res.state["messages"], minlength=graph.n_cells)
+    beliefs = np.bincount(graph.ray_cells, weights=res.state.messages, minlength=graph.n_cells)
     np.testing.assert_allclose(beliefs[seen], want, atol=1e-4 * max(1.0, np.abs(want).max()))
     assert res.energy == pytest.approx(es.min(), abs=1e-9)  # these trees have a unique minimum
     assert res.marginals is None
@@ -89,9 +91,9 @@ def test_same_seed_gives_identical_results_and_seeds_change_the_random_order():
     graph = loopy_graph()
     runs = [solve(graph, SOFT_GSM, BPOptions(schedule="random", seed=s, tol=0.0),
                   Stop(max_iters=7, converge_tol=0.0)) for s in (4, 4, 5)]
-    np.testing.assert_array_equal(runs[0].state["messages"], runs[1].state["messages"])
+    np.testing.assert_array_equal(runs[0].state.messages, runs[1].state.messages)
     np.testing.assert_array_equal(runs[0].trace[:, 3], runs[1].trace[:, 3])
-    assert not np.array_equal(runs[0].state["messages"], runs[2].state["messages"])
+    assert not np.array_equal(runs[0].state.messages, runs[2].state.messages)
 
 
 def test_warm_start_continues_where_the_run_stopped():
@@ -99,7 +101,7 @@ def test_warm_start_continues_where_the_run_stopped():
     whole = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=12, converge_tol=0.0))
     first = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=5, converge_tol=0.0))
     rest = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=7, converge_tol=0.0), init_state=first.state)
-    np.testing.assert_allclose(rest.state["messages"], whole.state["messages"], atol=1e-5)
+    np.testing.assert_allclose(rest.state.messages, whole.state.messages, atol=1e-5)
     np.testing.assert_allclose(rest.marginals, whole.marginals, atol=1e-6)
 
 
@@ -108,7 +110,7 @@ def test_warm_start_from_a_prefix_graph_and_a_foreign_one():
     small = solve(graph_from_rays(rays, 10), SOFT_PCSM, BPOptions(), Stop(max_iters=20, converge_tol=0.0))
     bigger = graph_from_rays(rays + [[0, 4, 7]], 10)
     res = solve(bigger, SOFT_PCSM, BPOptions(), Stop(max_iters=20, converge_tol=0.0), init_state=small.state)
-    np.testing.assert_array_equal(res.state["messages"].shape, (bigger.n_edges,))
+    np.testing.assert_array_equal(res.state.messages.shape, (bigger.n_edges,))
     with pytest.raises(UserError):
         solve(graph_from_rays([[0, 1, 2, 3], [4, 1, 6, 5]], 10), SOFT_PCSM, init_state=small.state)
 
@@ -146,7 +148,7 @@ def test_each_trace_row_is_the_energy_of_that_sweeps_labels(schedule):
     for t in range(1, 6):
         short = solve(graph, SOFT_GSM, BPOptions(schedule=schedule, tol=0.0), Stop(max_iters=t, converge_tol=0.0))
         assert long.trace[t - 1, 3] == pytest.approx(short.trace[-1, 3], rel=1e-12)
-        b = np.bincount(graph.ray_cells, weights=short.state["messages"], minlength=graph.n_cells)
+        b = np.bincount(graph.ray_cells, weights=short.state.messages, minlength=graph.n_cells)
         assert short.trace[-1, 3] == pytest.approx(energy(graph, SOFT_GSM, (b < 0).astype(np.uint8)), rel=1e-9)
 
 
@@ -169,7 +171,7 @@ def test_flooding_is_the_same_on_one_thread_and_on_all(semiring):
         one = solve(f"bp-{semiring}", graph, SensorModel(), stop=Stop(max_iters=5))
     finally:
         numba.set_num_threads(before)
-    np.testing.assert_array_equal(one.state["messages"], both.state["messages"])
+    np.testing.assert_array_equal(one.state.messages, both.state.messages)
     np.testing.assert_array_equal(one.labels, both.labels)
     assert one.energy == both.energy
 
@@ -181,10 +183,10 @@ def test_warm_sweeps_are_max_product_sweeps_then_sum_product_from_their_messages
     first = solve(graph, SOFT_PCSM, BPOptions(semiring="max", **opts), Stop(max_iters=3, converge_tol=0.0))
     rest = solve(graph, SOFT_PCSM, BPOptions(semiring="sum", **opts), Stop(max_iters=7, converge_tol=0.0),
                  init_state=first.state)
-    np.testing.assert_allclose(warm.state["messages"], rest.state["messages"], atol=1e-5)
+    np.testing.assert_allclose(warm.state.messages, rest.state.messages, atol=1e-5)
     np.testing.assert_allclose(warm.marginals, rest.marginals, atol=1e-6)
     cold = solve(graph, SOFT_PCSM, BPOptions(semiring="sum", **opts), Stop(max_iters=10, converge_tol=0.0))
-    assert not np.allclose(warm.state["messages"], cold.state["messages"], atol=1e-5)
+    assert not np.allclose(warm.state.messages, cold.state.messages, atol=1e-5)
 
 
 def test_warm_sweeps_reach_the_exact_marginals_on_a_tree():
@@ -207,18 +209,18 @@ def test_active_rays_update_those_factors_alone_and_then_those_through_flipped_c
     one = Stop(max_iters=1, converge_tol=0.0)
     plain = solve(graph, SOFT_PCSM, BPOptions(semiring=semiring), one, init_state=first.state)
     all_active = solve(graph, SOFT_PCSM, BPOptions(semiring=semiring), one,
-                       init_state={**first.state, "active_rays": every})
-    np.testing.assert_array_equal(all_active.state["messages"], plain.state["messages"])
+                       init_state=replace(first.state, active_rays=every))
+    np.testing.assert_array_equal(all_active.state.messages, plain.state.messages)
     active = np.zeros(graph.n_rays, dtype=bool)
     active[[0, 3]] = True
     res = solve(graph, SOFT_PCSM, BPOptions(semiring=semiring, tol=0.0), one,
-                init_state={**first.state, "active_rays": active})
+                init_state=replace(first.state, active_rays=active))
     kept = ~active[_ray_of_edges(graph)]
-    np.testing.assert_array_equal(res.state["messages"][kept], first.state["messages"][kept])  # untouched
-    assert not np.array_equal(res.state["messages"][~kept], first.state["messages"][~kept])
+    np.testing.assert_array_equal(res.state.messages[kept], first.state.messages[kept])  # untouched
+    assert not np.array_equal(res.state.messages[~kept], first.state.messages[~kept])
     if semiring == "max":  # the flood's own sum over active and kept factors, traced at its second sweep
         two = solve(graph, SOFT_PCSM, BPOptions(semiring=semiring, tol=0.0), Stop(max_iters=2, converge_tol=0.0),
-                    init_state={**first.state, "active_rays": active})
+                    init_state=replace(first.state, active_rays=active))
         assert two.trace[two.trace[:, 2] == 1, 3][0] == pytest.approx(energy(graph, SOFT_PCSM, res.labels))
 
 
@@ -226,51 +228,50 @@ def test_active_rays_spread_through_the_cells_a_sweep_flips():
     # ray 0 alone is active; its reading at cell 3 flips that cell, which ray 1 crosses: ray 1 takes part
     # from the second sweep on; ray 2 shares no cell with either and keeps its messages
     graph = graph_from_rays([[0, 1, 2, 3], [4, 3, 5], [6, 7, 8]], 9)
-    state = {"messages": np.zeros(graph.n_edges, dtype=np.float32), "n_rays": graph.n_rays,
-             "n_edges": graph.n_edges, **edge_signature(graph)}
+    state = BPState(messages=np.zeros(graph.n_edges, dtype=np.float32), signature=edge_signature(graph))
     active = np.array([True, False, False])
     one = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=1, converge_tol=0.0),
-                init_state={**state, "active_rays": active})
+                init_state=replace(state, active_rays=active))
     two = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=2, converge_tol=0.0),
-                init_state={**state, "active_rays": active})
+                init_state=replace(state, active_rays=active))
     assert active.tolist() == [True, False, False]  # the caller's array is left as it was
     ray = _ray_of_edges(graph)
-    assert one.labels[3] == 1 and not one.state["messages"][ray == 1].any()  # flipped by the first sweep
-    assert two.state["messages"][ray == 1].any() and not two.state["messages"][ray == 2].any()
+    assert one.labels[3] == 1 and not one.state.messages[ray == 1].any()  # flipped by the first sweep
+    assert two.state.messages[ray == 1].any() and not two.state.messages[ray == 2].any()
 
 
 def test_undamped_rays_take_their_first_update_whole_and_are_damped_after(small_cave):
     graph, last_two = small_cave
     model = SensorModel("pcsm")
     before = solve(graph, model, BPOptions(semiring="max"), Stop(max_iters=4, converge_tol=0.0))
-    msg = before.state["messages"].copy()
+    msg = before.state.messages.copy()
     ray = _ray_of_edges(graph)
     fresh = last_two[ray]
     msg[fresh] = 0.0  # the last two scans' rays just traced: their messages know nothing
-    state = {"messages": msg, **edge_signature(graph)}
+    state = BPState(messages=msg, signature=edge_signature(graph))
     run = lambda damping, iters, **extra: solve(graph, model, BPOptions(semiring="max", damping=damping),
                                                 Stop(max_iters=iters, converge_tol=0.0),
-                                                init_state={**state, "messages": msg.copy(), **extra})
+                                                init_state=replace(state, messages=msg.copy(), **extra))
     damped, whole = run(0.5, 1), run(0.0, 1)
     undamped_given = last_two.sum()
     mixed = run(0.5, 1, undamped_rays=last_two)
-    assert not np.array_equal(damped.state["messages"][fresh], whole.state["messages"][fresh])
-    np.testing.assert_array_equal(mixed.state["messages"][fresh], whole.state["messages"][fresh])
-    np.testing.assert_array_equal(mixed.state["messages"][~fresh], damped.state["messages"][~fresh])
+    assert not np.array_equal(damped.state.messages[fresh], whole.state.messages[fresh])
+    np.testing.assert_array_equal(mixed.state.messages[fresh], whole.state.messages[fresh])
+    np.testing.assert_array_equal(mixed.state.messages[~fresh], damped.state.messages[~fresh])
     # from the second sweep on they are damped like the others: the second sweep starts from the first's state
     two = run(0.5, 2, undamped_rays=last_two)
     again = solve(graph, model, BPOptions(semiring="max", damping=0.5), Stop(max_iters=1, converge_tol=0.0),
-                  init_state={**mixed.state, "messages": mixed.state["messages"].copy()})
-    np.testing.assert_array_equal(two.state["messages"], again.state["messages"])
+                  init_state=replace(mixed.state, messages=mixed.state.messages.copy()))
+    np.testing.assert_array_equal(two.state.messages, again.state.messages)
     assert last_two.sum() == undamped_given  # the caller's flags are left as they were
 
 
 def test_active_rays_of_the_wrong_length_are_one_line():
     graph = loopy_graph()
     with pytest.raises(UserError, match="marks 2 rays; the graph has"):
-        solve(graph, SOFT_PCSM, init_state={"messages": np.zeros(graph.n_edges, dtype=np.float32),
-                                            "n_rays": graph.n_rays, "n_edges": graph.n_edges,
-                                            **edge_signature(graph), "active_rays": np.ones(2, dtype=bool)})
+        solve(graph, SOFT_PCSM, init_state=BPState(messages=np.zeros(graph.n_edges, dtype=np.float32),
+                                                   signature=edge_signature(graph),
+                                                   active_rays=np.ones(2, dtype=bool)))
 
 
 @pytest.fixture(scope="module")
@@ -293,12 +294,12 @@ def test_the_traced_energy_of_an_incremental_solve_is_the_labels_energy_at_every
     graph, active = small_cave
     model = tiny_beam_model()
     cold = solve(graph, model, BPOptions(), Stop(max_iters=3, converge_tol=0.0))
-    state = {**cold.state, "active_rays": active}
+    state = replace(cold.state, active_rays=active)
     for sweeps in range(1, 6):
         ends = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=sweeps, converge_tol=0.0), init_state=state)
         longer = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=sweeps + 1, converge_tol=0.0),
                        init_state=state)
-        last_labels = (ends.state["beliefs"] < 0).astype(np.uint8)  # the labels of its last sweep
+        last_labels = (ends.state.beliefs < 0).astype(np.uint8)  # the labels of its last sweep
         assert ends.trace[-1, 2] == sweeps
         assert ends.trace[-1, 3] == pytest.approx(energy(graph, model, last_labels), rel=1e-12)
         assert longer.trace[longer.trace[:, 2] == sweeps, 3][0] == pytest.approx(ends.trace[-1, 3], rel=1e-12)
@@ -315,15 +316,15 @@ def test_an_in_place_solve_keeps_its_given_beliefs_the_cell_sums_of_its_messages
     options = BPOptions(semiring=semiring, tol=0.0)
     cold = solve(graph, model, options, Stop(max_iters=3, converge_tol=0.0))
     five = Stop(max_iters=5, converge_tol=0.0)
-    copied = solve(graph, model, options, five, init_state={**cold.state, "active_rays": active})
-    given = {**cold.state, "messages": cold.state["messages"].copy(), "beliefs": cold.state["beliefs"].copy(),
-             "active_rays": active, "in_place": True}
+    copied = solve(graph, model, options, five, init_state=replace(cold.state, active_rays=active))
+    given = replace(cold.state, messages=cold.state.messages.copy(), beliefs=cold.state.beliefs.copy(),
+                    active_rays=active, in_place=True)
     in_place = solve(graph, model, options, five, init_state=given)
-    assert np.shares_memory(in_place.state["messages"], given["messages"])  # updated where they are
-    np.testing.assert_allclose(in_place.state["messages"], copied.state["messages"], rtol=1e-5, atol=1e-5)
+    assert np.shares_memory(in_place.state.messages, given.messages)  # updated where they are
+    np.testing.assert_allclose(in_place.state.messages, copied.state.messages, rtol=1e-5, atol=1e-5)
     sums = np.zeros(graph.n_cells)
-    cell_sums(graph.ray_cells, in_place.state["messages"], sums)
-    np.testing.assert_allclose(in_place.state["beliefs"], sums, rtol=1e-9, atol=1e-9)
+    cell_sums(graph.ray_cells, in_place.state.messages, sums)
+    np.testing.assert_allclose(in_place.state.beliefs, sums, rtol=1e-9, atol=1e-9)
     assert in_place.energy == pytest.approx(copied.energy, rel=1e-9)
 
 
@@ -331,8 +332,8 @@ def test_an_incremental_solve_marks_the_rays_still_settling_and_keeps_the_others
     graph, active = small_cave
     model = tiny_beam_model()
     cold = solve(graph, model, BPOptions(), Stop(max_iters=60, converge_tol=0.0))
-    state = {**cold.state, "active_rays": active, "unsettled_rays": np.ones(graph.n_rays, dtype=bool)}
+    state = replace(cold.state, active_rays=active, unsettled_rays=np.ones(graph.n_rays, dtype=bool))
     res = solve(graph, model, BPOptions(tol=0.0), Stop(max_iters=20, converge_tol=0.0), init_state=state)
-    flags = res.state["unsettled_rays"]
+    flags = res.state.unsettled_rays
     assert flags[active].mean() < 0.2  # updated 20 times from settled messages: settled
     assert flags[~active].mean() > 0.8  # most were never updated: their flags are the ones given

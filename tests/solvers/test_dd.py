@@ -69,9 +69,9 @@ def test_trees_reach_the_exact_minimum(make, model):
 def test_multipliers_sum_to_zero_over_each_cells_factors():
     graph = random_graph(1)
     res = solve(graph, SensorModel("pcsm"), DDOptions(alpha=50.0), Stop(max_iters=40, converge_tol=0.0))
-    sums = np.bincount(graph.ray_cells, weights=res.state["multipliers"].astype(np.float64),
+    sums = np.bincount(graph.ray_cells, weights=res.state.multipliers.astype(np.float64),
                        minlength=graph.n_cells)
-    assert np.abs(res.state["multipliers"]).max() > 1.0  # they did move
+    assert np.abs(res.state.multipliers).max() > 1.0  # they did move
     np.testing.assert_allclose(sums, 0.0, atol=1e-3)
 
 
@@ -138,7 +138,7 @@ def test_same_inputs_give_identical_results():
     a, b = (solve(graph, SOFT_GSM, DDOptions(alpha=0.5), Stop(max_iters=30, converge_tol=0.0)) for _ in range(2))
     with pytest.raises(UserError, match="seed"):  # deterministic: it takes no seed
         get_method("dd").options({"seed": 1})
-    np.testing.assert_array_equal(a.state["multipliers"], b.state["multipliers"])
+    np.testing.assert_array_equal(a.state.multipliers, b.state.multipliers)
     np.testing.assert_array_equal(a.trace[:, 3:], b.trace[:, 3:])
 
 
@@ -156,7 +156,7 @@ def test_warm_start_from_a_prefix_graph_and_a_foreign_one():
     bigger = graph_from_rays(rays + [[0, 4, 7]], 10)
     res = solve(bigger, SOFT_PCSM, DDOptions(alpha=1.0), Stop(max_iters=20, converge_tol=0.0), init_state=small.state)
     best, _ = exact_minimum(bigger, SOFT_PCSM)
-    assert res.bound <= best + 1e-6 and res.state["multipliers"].shape == (bigger.n_edges,)
+    assert res.bound <= best + 1e-6 and res.state.multipliers.shape == (bigger.n_edges,)
     with pytest.raises(UserError):
         solve(graph_from_rays([[0, 1, 2, 3], [4, 1, 6, 5]], 10), SOFT_PCSM, init_state=small.state)
 
@@ -203,7 +203,7 @@ def test_dd_is_the_same_on_one_thread_and_on_all():
     finally:
         numba.set_num_threads(before)
     np.testing.assert_array_equal(one.labels, both.labels)
-    np.testing.assert_array_equal(one.state["multipliers"], both.state["multipliers"])
+    np.testing.assert_array_equal(one.state.multipliers, both.state.multipliers)
     assert one.bound == both.bound and one.energy == both.energy
 
 

@@ -14,7 +14,7 @@ from slam_ogm.model.factors import first_hit_energy
 from slam_ogm.model.tables import energy, graph_args
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, get_method
-from slam_ogm.solvers.mh import C_RESCANS, RAY_STATE, Chain, MHOptions, _init_rays, _theta_at, solve
+from slam_ogm.solvers.mh import C_RESCANS, RAY_STATE, Chain, MHOptions, MHState, _init_rays, _theta_at, solve
 from tests.oracle import exact_marginals, tiny_beam_model, tiny_chord_model
 
 SOFT_PCSM = SensorModel("pcsm", e_hit_last=0.5, e_hit_free=1.5, e_other=2.0, e_miss_free=0.5)
@@ -158,8 +158,8 @@ def test_solver_result_is_consistent():
     assert result.info["labels_from"] == "marginals"
     assert result.info["burn_in_sweeps"] == 20
     np.testing.assert_array_equal(result.trace[:, 2], np.arange(41))
-    assert result.trace[-1, 3] == pytest.approx(energy(graph, model, result.state["sample"]))
-    assert result.info["best_sample_energy"] == pytest.approx(energy(graph, model, result.state["best_sample"]))
+    assert result.trace[-1, 3] == pytest.approx(energy(graph, model, result.state.sample))
+    assert result.info["best_sample_energy"] == pytest.approx(energy(graph, model, result.state.best_sample))
     assert result.info["best_sample_energy"] <= result.trace[:, 3].min() + 1e-9
     assert np.all(result.labels[~graph.observed] == 0)
     # The hard default model drives the random start far downhill.
@@ -170,11 +170,11 @@ def test_labels_from_and_warm_start():
     graph = traced_graph()
     model = SOFT_PCSM
     first = solve(graph, model, MHOptions(seed=1, labels_from="sample"), Stop(max_iters=10, converge_tol=0.0))
-    np.testing.assert_array_equal(first.labels, first.state["sample"])
+    np.testing.assert_array_equal(first.labels, first.state.sample)
     best = solve(graph, model, MHOptions(seed=1, labels_from="best"), Stop(max_iters=10, converge_tol=0.0))
     assert best.energy == pytest.approx(best.info["best_sample_energy"])
     warm = solve(graph, model, MHOptions(seed=2, burn_in=0.0),
-                 Stop(max_iters=1, converge_tol=0.0), init_state={"sample": first.state["sample"]})
+                 Stop(max_iters=1, converge_tol=0.0), init_state=MHState(sample=first.state.sample))
     assert warm.trace[0, 3] == pytest.approx(first.trace[-1, 3])
 
 
@@ -185,7 +185,7 @@ def test_callback_stops_and_no_samples_falls_back_to_the_sample():
                    Stop(max_iters=100, converge_tol=0.0), callback=lambda it, e, b: seen.append(it) or it < 3)
     assert seen == [0, 1, 2, 3]
     assert result.marginals is None and result.info["labels_from"] == "sample"
-    np.testing.assert_array_equal(result.labels, result.state["sample"])
+    np.testing.assert_array_equal(result.labels, result.state.sample)
 
 
 @pytest.mark.parametrize("options", [dict(heat_ratio=0.0), dict(burn_in=1.0), dict(trace_every=0),
@@ -203,11 +203,11 @@ def test_bad_stop_rules_raise_user_errors(stop):
         Stop(**stop)
 
 
-def test_mh_has_no_bound_and_a_foreign_init_state_is_refused():
+def test_mh_has_no_bound_and_a_sample_of_another_grid_is_refused():
     with pytest.raises(UserError, match="gap"):
         solve(tiny_graph(), SOFT_PCSM, stop=Stop(gap_tol=0.1))
-    with pytest.raises(UserError):
-        solve(tiny_graph(), SOFT_PCSM, init_state={"sample": np.zeros(3)})
+    with pytest.raises(UserError, match="initial map has 3 cells"):
+        solve(tiny_graph(), SOFT_PCSM, init_state=MHState(sample=np.zeros(3)))
 
 
 def test_time_limit_stops_the_chain_and_times_the_burn_in():

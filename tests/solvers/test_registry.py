@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 from dataclasses import fields
@@ -16,6 +17,7 @@ from slam_ogm.mapping.solve import run_solver
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import METHODS, Stop, bounded_methods, get_method, solve
 from slam_ogm.solvers.base import Options, Tracer, option
+from slam_ogm.solvers.shadows import fill_shadows
 
 SOFT_PCSM = SensorModel("pcsm", e_hit_last=1.0, e_hit_free=3.0, e_other=5.0, e_miss_free=1.0)
 
@@ -126,3 +128,44 @@ def test_a_method_brings_its_own_convergence_rule_unless_the_stop_sets_one():
     assert sum(bp_rule.record(i + 1, e) for i, e in enumerate(creeping)) == 7  # stops 5 sweeps after the drop
     shared = Tracer(Stop(max_iters=100), DDOptions())
     assert all(shared.record(i + 1, e, 0.0) for i, e in enumerate(creeping[:12]))
+
+
+def shadowed_graph():
+    """Cell 2 is ray 0's return and lies on ray 1, so the ISM marks it occupied; cell 5 lies behind it on ray 1
+    and no other ray sees it: a shadow, which the ISM labels free (ray 1 crossed it) and fill_shadows occupies."""
+    return graph_from_rays([[0, 1, 2], [3, 2, 5, 4], [6, 7]], 8, hit=[True, True, False])
+
+
+def test_every_methods_properties_are_what_it_does():
+    graph = shadowed_graph()
+    states = {name: solve(name, graph, SOFT_PCSM, stop=Stop(max_iters=3)).state for name in METHODS}
+    for name, method in METHODS.items():
+        res = solve(name, graph, SOFT_PCSM, stop=Stop(max_iters=3))
+        assert math.isfinite(res.bound) == method.bounded == method.options_class.bounded, name
+        if method.bounded:
+            assert res.bound <= res.energy + 1e-9, name
+        # a forward-model method's map has its shadows filled; the ISM's is its own
+        config = MappingConfig(method=name, model=SOFT_PCSM, max_iters=3)
+        raw = run_solver(graph, dataclasses.replace(config, fill_shadows=False)).labels
+        filled = run_solver(graph, config).labels
+        np.testing.assert_array_equal(filled, fill_shadows(graph, raw) if method.forward_model else raw)
+        if not method.forward_model:
+            assert not np.array_equal(fill_shadows(graph, raw), raw)  # the test can tell
+        assert (res.state is not None) == method.warm_startable, name
+        if not method.warm_startable:
+            continue
+        warm = solve(name, graph, SOFT_PCSM, stop=Stop(max_iters=1), init_state=res.state)
+        assert warm.labels.shape == (graph.n_cells,)
+        # a local update names the rays it sweeps; no other method's state has room for them
+        state_fields = {f.name for f in dataclasses.fields(res.state)}
+        assert method.local_updates == ({"active_rays", "undamped_rays"} <= state_fields), name
+        if method.local_updates:
+            some = np.arange(graph.n_rays) == 2  # a ray through no cell of the others'
+            local = dataclasses.replace(res.state, active_rays=some, undamped_rays=some)
+            swept = solve(name, graph, SOFT_PCSM, stop=Stop(max_iters=1), init_state=local)
+            kept = np.repeat(~some, np.diff(graph.ray_ptr))
+            np.testing.assert_array_equal(swept.state.messages[kept], res.state.messages[kept])
+        for state in states.values():
+            if state is not None and type(state) is not type(res.state):
+                with pytest.raises(UserError, match="another solver"):
+                    solve(name, graph, SOFT_PCSM, stop=Stop(max_iters=1), init_state=state)

@@ -10,6 +10,7 @@ from slam_ogm.core.errors import UserError
 from slam_ogm.graph.tinygraph import graph_from_rays
 from slam_ogm.model import factors
 from slam_ogm.model.factors import ray_energies
+from slam_ogm.model.messages import ray_min_marginals
 from slam_ogm.model.tables import energy, graph_args
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.solvers import Stop, get_method, srmp
@@ -63,12 +64,14 @@ def _run_ray(ga, r, inward, omega, write, beliefs=True):
     d = np.empty(n)
     mm = np.empty(n)
     rem = np.zeros(1, dtype=np.int32)
-    if not write:
-        v = srmp._ray_outward(ga, 0, r, u, belief, q, rem, push, False, False, False, True, g, q, h, d, mm)
-    elif inward:
-        v = srmp._ray_inward(ga, 0, r, u, belief, q, rem, push, False, False, beliefs, g, q, d, mm)
+    dual = srmp.Dual(r, u, belief)
+    shares = srmp.Shares(q, rem, push)  # nothing absorbed: share_of is never read
+    scratch = srmp.Scratch(g, q, h, d, mm)
+    mode = srmp.RayMode(False, False, write, beliefs)
+    if inward and write:
+        v = srmp._ray_inward(ga, 0, dual, shares, mode, scratch)
     else:
-        v = srmp._ray_outward(ga, 0, r, u, belief, q, rem, push, False, False, True, beliefs, g, q, h, d, mm)
+        v = srmp._ray_outward(ga, 0, dual, shares, mode, scratch)
     return v[0], v[1], mm, u, belief
 
 
@@ -85,7 +88,7 @@ def test_min_marginals_and_minimum_match_brute_force(kind):
         np.testing.assert_allclose(mm, want, rtol=1e-12, atol=1e-9)
         out = np.empty(n)  # the shared kernel agrees
         work = np.empty(2 * n + 2)
-        factors.ray_min_marginals(g, a, d.astype(np.float64), n, True, out, work)
+        ray_min_marginals(g, a, d.astype(np.float64), n, True, out, work)
         np.testing.assert_allclose(mm, out, rtol=1e-12, atol=1e-9)
 
 
@@ -157,7 +160,7 @@ def test_bound_never_drops_and_brackets_the_exact_minimum(kind):
         res = srmp.solve(graph, model, SRMPOptions(), Stop(max_iters=12, converge_tol=0.0), trail=trail)
         steps = np.concatenate(trail)
         # exact arithmetic never lowers D; storing r as float32 may, by an ulp of |r| per edge
-        scale = graph.n_edges * 2.0 ** -23 * max(1.0, abs(exact), float(np.abs(res.state["reparam"]).max()))
+        scale = graph.n_edges * 2.0 ** -23 * max(1.0, abs(exact), float(np.abs(res.state.reparam).max()))
         # every single factor update, and from sweep to sweep (each trail starts at the exact bound)
         for sweep in trail:
             assert np.all(np.diff(sweep) >= -scale), np.diff(sweep).min()
@@ -221,8 +224,8 @@ def test_reparametrisation_identity_holds_through_the_sweeps():
             remaining[:] = degree
             push = srmp.push_fractions(degree, 0.7 if sweep > 4 else 1.0)
             shares = share_of if sweep >= 2 else np.ones_like(share_of)  # the first two absorb u whole
-            srmp.sweep(blocks, ga, max_len, r, u, belief, sweep % 2 == 1, sweep % 2 == 1 or sweep < 2, push, shares,
-                       remaining)
+            srmp.sweep(blocks, ga, max_len, srmp.Dual(r, u, belief), srmp.Shares(shares, remaining, push),
+                       sweep % 2 == 1, sweep % 2 == 1 or sweep < 2)
             assert identity_residual(graph, r, u) <= 1e-9 * max(1.0, float(np.abs(r).max()))
             assert np.all(remaining == 0)
     # ... and so the energy decomposes exactly over the reparametrised terms, for every labelling
@@ -250,10 +253,10 @@ def test_warm_start_from_a_prefix_graph_is_a_valid_bound():
     exact, _ = exact_minimum(whole, model)
     assert warm.info["initial_bound"] <= exact + 1e-9
     assert warm.bound <= exact + 1e-9 <= warm.energy + 1e-9
-    assert identity_residual(whole, warm.state["reparam"], warm.state["unary"]) <= 1e-6
+    assert identity_residual(whole, warm.state.reparam, warm.state.unary) <= 1e-6
     # the prefix's multipliers are where they were, the new rays start at zero
     cold_start = srmp.warm_reparam(whole, before.state)
-    np.testing.assert_array_equal(cold_start[: prefix.n_edges], before.state["reparam"])
+    np.testing.assert_array_equal(cold_start[: prefix.n_edges], before.state.reparam)
     assert not cold_start[prefix.n_edges:].any()
     with pytest.raises(UserError):  # a state from a graph that is not a prefix
         srmp.solve(prefix, model, SRMPOptions(), Stop(max_iters=1, converge_tol=0.0), init_state=warm.state)
@@ -271,7 +274,7 @@ def test_deterministic_and_registered():
     with pytest.raises(UserError, match="seed"):  # deterministic: it takes no seed
         get_method("srmp").options({"seed": 1})
     np.testing.assert_array_equal(a.labels, b.labels)
-    np.testing.assert_array_equal(a.state["reparam"], b.state["reparam"])
+    np.testing.assert_array_equal(a.state.reparam, b.state.reparam)
     np.testing.assert_array_equal(a.trace[:, 2:], b.trace[:, 2:])
 
 
@@ -329,7 +332,7 @@ def test_threads_give_the_same_run_and_a_valid_bound():
     assert max(np.diff(srmp.plan_blocks(graph).phase_ptr)) >= 2  # the 2-worker runs do run blocks at once
     one = runs[0]
     for other in runs[1:]:
-        np.testing.assert_array_equal(one.state["reparam"], other.state["reparam"])
+        np.testing.assert_array_equal(one.state.reparam, other.state.reparam)
         np.testing.assert_array_equal(one.labels, other.labels)
         np.testing.assert_array_equal(one.trace[:, 2:], other.trace[:, 2:])
     assert np.all(np.diff(one.info["bounds"]) >= 0)
@@ -337,7 +340,7 @@ def test_threads_give_the_same_run_and_a_valid_bound():
     ga = graph_args(graph, model)
     with srmp.Workers(2) as workers:
         exact = srmp._exact_bound(srmp._Blocks(graph, workers), ga, int(factors.max_ray_length(graph.ray_ptr)),
-                                  one.state["reparam"], np.zeros(graph.n_cells), np.zeros(graph.n_cells))
+                                  srmp.Dual(one.state.reparam, np.zeros(graph.n_cells), np.zeros(graph.n_cells)))
     assert one.info["bounds"][-1] == pytest.approx(exact, rel=1e-9)
 
 
@@ -368,7 +371,7 @@ def test_sweeps_without_a_decoding_skip_the_beliefs_and_change_nothing(monkeypat
         m.setattr(srmp, "sweep", every_sweep)
         full = solve(max_iters=20)
     assert False in asked and asked[-1]  # some sweeps were not due a decoding; the last one was
-    np.testing.assert_array_equal(lean.state["reparam"], full.state["reparam"])
+    np.testing.assert_array_equal(lean.state.reparam, full.state.reparam)
     np.testing.assert_array_equal(lean.labels, full.labels)
     assert lean.info["bounds"] == full.info["bounds"] and lean.info["polishes"] == full.info["polishes"]
 
@@ -402,11 +405,11 @@ def test_sweeps_without_a_decoding_skip_the_beliefs_and_change_nothing(monkeypat
         u, b = np.zeros(graph.n_cells), np.zeros(graph.n_cells)
         with srmp.Workers(1) as workers:
             srmp._exact_bound(srmp._Blocks(graph, workers), graph_args(graph, model),
-                              int(factors.max_ray_length(graph.ray_ptr)), by_time.state["reparam"], u, b)
+                              int(factors.max_ray_length(graph.ray_ptr)), srmp.Dual(by_time.state.reparam, u, b))
         np.testing.assert_array_equal(decoded[-1], (graph.degree() > 0) & (b < 0))
         moved = decoded[-1] != by_iters[-1]
         assert np.all(np.abs(b[moved]) <= 1e-9 * np.abs(b).max())
-        np.testing.assert_array_equal(by_time.state["reparam"], by_count.state["reparam"])
+        np.testing.assert_array_equal(by_time.state.reparam, by_count.state.reparam)
         assert by_time.energy == pytest.approx(energy(graph, model, by_time.labels), rel=1e-12)
         assert by_time.energy == pytest.approx(by_count.energy, rel=1e-3)
     # a budget the last sweep is expected to end (elapsed + the last sweep's time): that sweep adds the beliefs

@@ -133,12 +133,13 @@ def test_a_map_compiles_ahead_what_it_needs_first():
 
 _SOLVE_AFTER_WARMUP = _LISTEN + """
 import numpy as np
-from slam_ogm.model.factors import tables_pay
+from dataclasses import replace
+from slam_ogm.model.tables import tables_pay
 from slam_ogm.core.grid import GridSpec
 from slam_ogm.model.sensor import SensorModel
-from slam_ogm.graph.raygraph import trace_rays
+from slam_ogm.graph.tracing import trace_rays
 from slam_ogm.core.scans import LaserScans
-from slam_ogm.solvers import solve
+from slam_ogm.solvers import get_method, solve
 from slam_ogm.solvers.base import Stop
 from slam_ogm.solvers.warmup import compile_kernels
 
@@ -157,7 +158,9 @@ listen()
 for method in ("srmp", "bp-max"):
     cold = solve(method, graph, model, stop=Stop(max_iters=5, converge_tol=0.0))
     warm = solve(method, graph, model, stop=Stop(max_iters=2, converge_tol=0.0), init_state=cold.state)
-    local = {**warm.state, "active_rays": some, "undamped_rays": some, "in_place": True}  # an online update's
+    # an online update's: in place, and for a method of local updates, of some rays only
+    local = replace(warm.state, in_place=True, **({"active_rays": some, "undamped_rays": some}
+                                                  if get_method(method).local_updates else {}))
     solve(method, graph, model, stop=Stop(max_iters=2, converge_tol=0.0), init_state=local)
 print(json.dumps({"stores_tables": bool(tables_pay(graph, model)), "compiled": compiled}))
 """
@@ -236,7 +239,7 @@ def test_the_cache_holds_a_solver_once_compile_kernels_has_finished(monkeypatch,
     with monkeypatch.context() as m:
         from types import SimpleNamespace
 
-        m.setattr(warmup, "get_method", lambda method: SimpleNamespace(solve=stopped))
+        m.setattr(warmup, "get_method", lambda method: SimpleNamespace(solve=stopped, forward_model=False))
         try:
             warmup.compile_kernels("ism", model)
         except Stopped:

@@ -136,7 +136,7 @@ def bench_srmp(graph, *, repeats: int = 5, iters: int = 6, run_iters: int = 24, 
     if len(runs) == 2:
         one, two = runs.values()
         out["same_result_1_and_2_threads"] = bool(np.array_equal(one.labels, two.labels)
-                                                  and np.array_equal(one.state["reparam"], two.state["reparam"])
+                                                  and np.array_equal(one.state.reparam, two.state.reparam)
                                                   and one.info["bounds"] == two.info["bounds"])
     out["memory"] = _memory(graph)
     out["load_after"] = load_average()
