@@ -47,7 +47,7 @@ class MappingConfig:
     def calibrates(self) -> bool:
         """Whether a run of this config fits its model to the scans first: asked to, with the beam model,
         for a method that minimises the forward model's energy (the ISM reads no model)."""
-        return self.calibrate and self.model.kind == "beam" and self.method != "ism"
+        return self.calibrate and self.model.kind == "beam" and get_method(self.method).forward_model
 
     def with_fitted_model(self, model: SensorModel) -> MappingConfig:
         """This config mapping with `model`, fitted to the scans: nothing left to calibrate."""
@@ -105,22 +105,6 @@ class MappingConfig:
 
 
 def model_defaults(method: str, model, options: dict) -> dict:
-    """Solver options that depend on the model's energy scale.
-
-    DD's constant step of 50 suits PCSM's energies (1 / 900 / 1000); the beam model's are
-    log-likelihoods a few units apart, where that step overshoots by two orders of magnitude
-    and a Polyak step (scaled by the measured gap) converges instead. Measured on the built-in
-    cave (0.05 m, 8 CPU s): beam DD F1 0.815 with step 50, 0.876 with 1.0, 0.915 with Polyak.
-    A step size the user chose (alpha) keeps the constant rule. Even the Polyak step needs tens
-    of passes to come near BP-max's map, so DD starts from BP-max's labels (warm_start, 5 sweeps;
-    Stage cave 0.05 m, 4 CPU s: F1 0.958 cold, 0.971 warm, the ISM 0.942). BP-sum starts from 5
-    max-product sweeps (`BPOptions.warm_sweeps`: from uniform messages it cannot see the walls).
-    """
-    if model.kind != "beam":
-        return {}
-    if method == "bp-sum":
-        return {} if "warm_sweeps" in options else {"warm_sweeps": 5}
-    if method != "dd":
-        return {}
-    defaults = {} if {"step", "alpha"} & set(options) else {"step": "polyak"}
-    return defaults if "warm_start" in options else {**defaults, "warm_start": "bp-max"}
+    """Solver options that depend on the model's energy scale: the method's `beam_defaults` under the beam
+    model (a step size or warm start the user chose stays), none under PCSM and GSM."""
+    return get_method(method).beam_defaults(options) if model.kind == "beam" else {}

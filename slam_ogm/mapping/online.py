@@ -48,16 +48,17 @@ from ..core.scans import LaserScans
 from ..core.se2 import se2_compose, wrap_angle
 from ..core.workspace import Workspace, empty, zeros
 from ..graph.parallel import add_ray_sums
-from ..graph.raygraph import reserve_transpose
-from ..graph.tracing import dist_scale_for, reserve_tracing, trace_rays
+from ..graph.raygraph import RayGraph, reserve_transpose
 from ..graph.splice import RayTable, match_rays, shift_cell_values, shift_cells, splice, transfer_edge_values
+from ..graph.tracing import dist_scale_for, reserve_tracing, trace_rays
 from ..maps.files import save_map
 from ..model.factors import edge_signature
 from ..model.tables import graph_args, has_tables, reserve_tables, tables_pay
-from ..solvers.shadows import ShadowTally
 from ..solvers import get_method
 from ..solvers.base import Result, SolverState
+from ..solvers.shadows import ShadowTally
 from .config import MappingConfig
+from .pipeline import calibrate_model, grid_for
 from .solve import run_solver
 
 DEFAULT_UPDATE_ITERS = 10
@@ -456,8 +457,6 @@ class OnlineMapper:
     def _fit_model(self, poses: np.ndarray) -> bool:
         """Calibrate the model on every scan at `poses`; True when hit rays must now be traced to another
         length past their readings (then every scan is re-traced, on the distance scale that follows)."""
-        from .pipeline import calibrate_model, grid_for
-
         scans = self._scans_at(poses, np.arange(self.n_scans))
         config = dataclasses.replace(self.config, usable_range=self._usable)
         before = self.config.model.overshoot() if self._calibrated_scans else None
@@ -726,8 +725,6 @@ def _per_scan_max(values: np.ndarray, scan_ptr: np.ndarray) -> np.ndarray:
 
 
 def _empty_graph(grid: GridSpec, dist_scale: float):
-    from ..graph.raygraph import RayGraph
-
     return RayGraph(grid=grid, ray_ptr=np.zeros(1, np.int64), ray_cells=np.zeros(0, np.int32),
                     ray_dist=np.zeros(0, np.uint16), dist_scale=dist_scale, hit=np.zeros(0, bool),
                     ray_range=np.zeros(0, np.float32), scan_ptr=np.zeros(1, np.int64))

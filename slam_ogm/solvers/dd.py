@@ -58,6 +58,8 @@ from ..model.factors import (
 from ..model.messages import ray_slave_min, ray_slave_min_marginals
 from ..model.tables import graph_args
 from .base import Callback, Options, Result, SolverState, Stop, Tracer, carried, expect_state, option
+from .bp import BPOptions
+from .bp import solve as bp_solve
 
 STEPS = ("constant", "diminishing", "polyak")
 WARM_STARTS = ("none", "bp-max")
@@ -189,9 +191,6 @@ def _bp_warm_start(graph, model, sweeps: int, tracer: Tracer, labels: np.ndarray
     aimed at a far-off first primal overshoots. (BP-max's messages as DD multipliers, lambda_fi =
     mean_g m_gi - m_fi, were tried: first-hit slaves exploit them, the bound fell to -5e6.)
     """
-    from .bp import BPOptions
-    from .bp import solve as bp_solve
-
     left = tracer.max_seconds - tracer.elapsed()
     warm = bp_solve(graph, model, BPOptions(semiring="max"),
                     Stop(max_iters=sweeps, max_seconds=left if left > 0 else 1e-9, converge_tol=0.0))

@@ -33,6 +33,13 @@ class Method:
     # a warm start may update some rays alone, in the caller's arrays (`bp.BPState`'s active_rays and
     # undamped_rays): what an online update sweeps after a few scans moved
     local_updates: bool = False
+    # one pass over the rays: no iterations to count or limit
+    one_pass: bool = False
+    # its labels are a Markov chain's samples, not a minimiser's (judged apart from the MAP solvers)
+    sampler: bool = False
+    # the options it defaults to under the beam model, given the options the user set: the beam model's
+    # energies are log-likelihoods a few units apart, not PCSM's 1 / 900 / 1000
+    beam_defaults: Callable[[Mapping], dict] = field(default=lambda options: {})
 
     @property
     def bounded(self) -> bool:
@@ -71,25 +78,39 @@ class Method:
         return self.solver(graph, model, self.options(options), stop, callback=callback, init_state=init_state)
 
 
+def _bp_sum_beam_defaults(options: Mapping) -> dict:
+    # from uniform messages sum-product cannot see the walls: it starts from a few max-product sweeps
+    return {} if "warm_sweeps" in options else {"warm_sweeps": 5}
+
+
+def _dd_beam_defaults(options: Mapping) -> dict:
+    # DD's constant step of 50 suits PCSM's energies and overshoots the beam model's by orders of magnitude:
+    # a Polyak step (scaled by the measured gap) converges instead, unless the user chose a step; and even
+    # that needs tens of passes to come near BP-max's map, so DD starts from BP-max's labels
+    defaults = {} if {"step", "alpha"} & set(options) else {"step": "polyak"}
+    return defaults if "warm_start" in options else {**defaults, "warm_start": "bp-max"}
+
+
 _ALL = (
     Method("ism", ism.solve, ism.ISMOptions, "log-odds inverse sensor model (the baseline)",
-           forward_model=False, warm_startable=False),
-    Method("mh", mh.solve, mh.MHOptions, "Metropolis-Hastings (paper Sec. IV)", MappingProxyType({"heat_map": False})),
+           forward_model=False, warm_startable=False, one_pass=True),
+    Method("mh", mh.solve, mh.MHOptions, "Metropolis-Hastings (paper Sec. IV)", MappingProxyType({"heat_map": False}),
+           sampler=True),
     Method("mh-heat", mh.solve, mh.MHOptions, "Metropolis-Hastings with the heat map (Sec. IV-A)",
-           MappingProxyType({"heat_map": True})),
+           MappingProxyType({"heat_map": True}), sampler=True),
     Method("bp-sum", bp.solve, bp.BPOptions, "sum-product belief propagation (Sec. V-A)",
-           MappingProxyType({"semiring": "sum"}), local_updates=True),
+           MappingProxyType({"semiring": "sum"}), local_updates=True, beam_defaults=_bp_sum_beam_defaults),
     Method("bp-max", bp.solve, bp.BPOptions, "max-product belief propagation (Sec. V-A)",
            MappingProxyType({"semiring": "max"}), local_updates=True),
-    Method("dd", dd.solve, dd.DDOptions, "subgradient dual decomposition (Sec. V-B)"),
+    Method("dd", dd.solve, dd.DDOptions, "subgradient dual decomposition (Sec. V-B)", beam_defaults=_dd_beam_defaults),
     Method("srmp", srmp.solve, srmp.SRMPOptions, "monotone block-coordinate ascent on the same dual"),
 )
 METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in _ALL})
 
 
 # What `slam-ogm map` runs without --method: with the beam model, BP-max's maps are as good as
-# SRMP's (built-in cave F1 0.950 / 0.952, Stage cave 0.964 / 0.962 at 0.05 m) at a fraction of
-# SRMP's time per iteration, DD's lag behind (0.940 / 0.961), and BP-max stops on its own.
+# SRMP's at a fraction of SRMP's time per iteration, DD's lag behind, and BP-max stops on its own
+# (the measurements: scripts/studies/model_constants/README.md).
 DEFAULT_METHOD = "bp-max"
 
 

@@ -23,8 +23,16 @@ import time
 from contextlib import contextmanager, suppress
 from pathlib import Path
 
+import numpy as np
+
+from ..core.grid import GridSpec
+from ..core.scans import LaserScans
+from ..graph.tinygraph import graph_from_rays
+from ..graph.tracing import trace_rays
+from ..model.tables import graph_args
 from .base import Stop
 from .registry import get_method
+from .shadows import fill_shadows
 
 log = logging.getLogger(__name__)
 
@@ -45,9 +53,6 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
     key = (method, model.kind, repr(options), local)
     if key in _COMPILED:
         return 0.0
-    import numpy as np
-
-    from ..model.tables import graph_args
 
     tiny = _tiny_graph()
     start = time.process_time()
@@ -78,8 +83,6 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
 
 
 def _tiny_graph():
-    from ..graph.tinygraph import graph_from_rays
-
     return graph_from_rays([[0, 1, 2], [3, 1, 4], [4, 5, 6, 7]], 8, hit=[True, False, True],
                            max_range=8.0)  # a sensor reaching past every ray, for models that need one
 
@@ -88,13 +91,6 @@ def _compile_map_tail() -> None:
     """The kernels a first map needs besides its solvers', compiled after them: the shadows' fill (after a
     calibration's solve), and the parallel walk of the whole log (a calibration's sample is small: it takes
     the serial one)."""
-    import numpy as np
-
-    from ..core.grid import GridSpec
-    from ..core.scans import LaserScans
-    from ..graph.tracing import trace_rays
-    from .shadows import fill_shadows
-
     fill_shadows(_tiny_graph(), np.zeros(8, dtype=np.uint8))  # after the calibration's first solve
     scans = LaserScans(poses=np.array([[1.0, 1.0, 0.0]]), ranges=np.array([[0.5, 3.0]], dtype=np.float32),
                        angles=np.array([0.0, 1.0]), max_range=2.0)

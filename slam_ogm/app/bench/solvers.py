@@ -14,7 +14,7 @@ from ...graph.tracing import trace_rays
 from ...mapping.config import MappingConfig
 from ...mapping.solve import run_solver
 from ...model.sensor import SensorModel
-from ...solvers import Stop, available_methods, solve
+from ...solvers import Stop, available_methods, get_method, solve
 from .common import load_average, median_time
 
 SOLVER_ITERS = {"bp-sum": 5, "bp-max": 5, "dd": 10, "mh": 2, "mh-heat": 2, "srmp": 5}
@@ -51,7 +51,7 @@ def bench_solvers(graph, budget: float) -> dict:
     ctx = mp.get_context("fork")
     out = {}
     for method in available_methods():
-        if method == "ism":
+        if get_method(method).one_pass:  # the ISM's pass is timed beside the tracing (bench_tracing)
             continue
         parent, child = ctx.Pipe(duplex=False)
         proc = ctx.Process(target=_solver_child, args=(child, graph, method, SOLVER_ITERS.get(method, 5), budget))

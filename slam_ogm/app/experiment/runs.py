@@ -21,6 +21,7 @@ from ...graph.tinygraph import graph_from_rays
 from ...io.atomic import atomic_output
 from ...mapping.config import MappingConfig, model_defaults
 from ...model.sensor import SensorModel
+from ...solvers import get_method
 from ...solvers.base import TRACE_COLUMNS, Result
 from .. import maprun
 from .datasets import HOLD_OUT
@@ -70,7 +71,7 @@ def method_config(method: str, *, budget: float, seed: int, options: dict | None
     opts = dict(METHOD_OPTIONS.get(method, {})) if paper else {}
     opts.update(options or {})
     return MappingConfig(method=method, model=model or PAPER_MODEL, max_seconds=budget, seed=seed,
-                         max_iters=None if method == "ism" else UNLIMITED_ITERS, converge_tol=0.0, options=opts)
+                         max_iters=None if get_method(method).one_pass else UNLIMITED_ITERS, converge_tol=0.0, options=opts)
 
 
 def method_options(method: str, model: SensorModel | None = None) -> dict:
@@ -109,7 +110,7 @@ def warm_up(methods: list[str], seed: int, model: SensorModel | None = None) -> 
     failed = {}
     for method in methods:
         config = method_config(method, budget=math.inf, seed=seed, model=model)
-        config.max_iters = None if method == "ism" else 2
+        config.max_iters = None if get_method(method).one_pass else 2
         run = run_method(toy, config)
         if not run.ok:
             failed[method] = run.error

@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from ...eval.map_metrics import quality_metrics
+from ...solvers import METHODS
 from .runs import MethodRun
 
 WITHIN = (0.01, 0.001)  # "seconds to reach within 1 % / 0.1 % of the best energy"
@@ -148,7 +149,13 @@ def target_checks(rows: dict[str, dict]) -> list[tuple[str, str, float, float, b
                 out.append((m, "f1_tol1", r["f1_tol1"], ism["f1_tol1"], r["f1_tol1"] >= ism["f1_tol1"]))
     elif "within1" in ism:
         for m, r in rows.items():
-            if m != "ism" and not m.startswith("mh") and r.get("status") == "ok" and "within1" in r:
+            if _map_solver(m) and r.get("status") == "ok" and "within1" in r:
                 out.append((m, "within1", r["within1"], ism["within1"],
                             r["within1"] >= ism["within1"] + TARGET_WITHIN_MARGIN))
     return out
+
+
+def _map_solver(name: str) -> bool:
+    """A method that minimises the forward model's energy (not the ISM, not a sampler)."""
+    method = METHODS.get(name)
+    return method is not None and method.forward_model and not method.sampler
