@@ -107,7 +107,9 @@ def test_the_commands_compile_ahead_what_they_solve(monkeypatch, tmp_path):
         seen.append([(m, model.kind) for m, model, _ in jobs])
         yield
 
-    monkeypatch.setattr(warmup, "compiling_ahead", record)
+    import slam_ogm.app.commands.map as map_command
+
+    monkeypatch.setattr(map_command, "compiling_ahead", record)  # where the command looks it up
     log = tmp_path / "run.log"
     assert main(["simulate", "--seconds", "5", "--out", str(log)]) == 0
     assert main(["map", str(log), "--poses", "log", "--method", "dd", "--seconds", "1", "--out",
