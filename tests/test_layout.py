@@ -14,8 +14,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 import slam_ogm
 
 LAYERS = ("core", "io", "sim", "poses", "graph", "model", "solvers", "eval", "maps", "mapping", "viz", "app")
@@ -148,12 +146,11 @@ def test_the_checks_see_a_planted_cycle_and_an_upward_import(tmp_path):
     assert upward_imports(imports) == ["slam_ogm.core.c:1 imports slam_ogm.app.cli (app is above core)"]
 
 
-@pytest.mark.parametrize("chunk", range(4))
-def test_every_module_imports_alone(chunk):
-    code = "import importlib, sys\nfor m in sys.argv[1:]:\n    importlib.import_module(m)\n"
-    failed = []
-    for name in MODULES[chunk::4]:  # one fresh interpreter per module: an import cycle shows only when a module comes first
-        proc = subprocess.run([sys.executable, "-c", code, name], capture_output=True, text=True)
-        if proc.returncode:
-            failed.append(f"{name}: {proc.stderr.strip().splitlines()[-1]}")
-    assert not failed, "\n".join(failed)
+def test_every_module_imports():
+    """Every module imports, in a fresh interpreter (a cycle is the AST check's to find: an import-time
+    check sees one only when a module of it happens to come first)."""
+    code = ("import importlib, sys, traceback\nfailed = []\nfor m in sys.argv[1:]:\n    try:\n"
+            "        importlib.import_module(m)\n    except Exception as e:\n        failed.append(f'{m}: {e!r}')\n"
+            "print('\\n'.join(failed))\nsys.exit(1 if failed else 0)\n")
+    proc = subprocess.run([sys.executable, "-c", code, *MODULES], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
