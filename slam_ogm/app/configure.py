@@ -129,8 +129,9 @@ def read_config_file(path: Path, base: MappingConfig = MAP_DEFAULTS) -> MappingC
             raise UserError(f"{path}: the map was made before maps recorded their whole config; "
                             "give the options instead")
         return replace(record.config, calibrate=False, options=_without_seed(record.config.options))
+    raw = read_input(path, "mapping config")  # a missing or unreadable file says so itself
     try:
-        doc = json.loads(read_input(path, "mapping config").decode("utf-8"))
+        doc = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as e:
         raise UserError(f"{path}: not a JSON mapping config or a map's .yaml: {e}") from None
     if not isinstance(doc, dict):
