@@ -41,7 +41,7 @@ class MappingConfig:
     gap_tol: float = 0.0                # methods with a bound only (dd, srmp)
     converge_tol: float | None = None   # see solvers.base.Stop; None: the method's own default
     converge_window: int | None = None
-    fill_shadows: bool = True           # ties of cells no ray can see go to occupied (factors.fill_shadows)
+    fill_shadows: bool = True           # ties of cells no ray can see go to occupied (solvers.shadows.fill_shadows)
     options: dict = field(default_factory=dict)  # the method's options that differ from its defaults
 
     def calibrates(self) -> bool:
