@@ -620,7 +620,7 @@ class OnlineMapper:
         return RayTable(g, table.slot, table.beam, buffers=table.buffers), dict(self._edge_state)
 
     def _fill_shadows(self, graph, labels: np.ndarray, fresh: np.ndarray) -> np.ndarray:
-        """`factors.fill_shadows(graph, labels)`, from the tally of the last update: the rays taken out were
+        """`solvers.shadows.fill_shadows(graph, labels)`, from the tally of the last update: the rays taken out were
         taken out by the splice, the fresh ones and those through a cell whose label changed counted anew."""
         if self._shadows is None:
             self._shadows = ShadowTally(graph.n_cells)

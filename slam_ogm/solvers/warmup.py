@@ -46,7 +46,7 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
     `options`, by solving a three-ray graph with the same array types. Once per process and
     setting; returns the CPU seconds it took (waiting for a child compiling them ahead excluded).
 
-    tables: also the fill of stored ray energies (a large graph's, factors.tables_pay). A child
+    tables: also the fill of stored ray energies (a large graph's, model.tables.tables_pay). A child
     compiling ahead leaves it out: the run compiles it itself while the child compiles the rest.
     local: also what a solve of some rays only runs (an online update's local sweeps: BP's own kernels,
     several seconds on a first run, which a one-off map never needs)."""

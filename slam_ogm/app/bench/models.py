@@ -4,7 +4,7 @@ On the Stage cave (120 s simulated, 0.05 m; the built-in cave without the shared
 solver runs a few iterations under PCSM, the beam model (normal hit) and the beam model (chord hit, its
 rays traced past their readings), each on the graph its model wants; the figure is the median CPU seconds
 between trace rows after the first (set-up excluded), median over the repeats, and its ratio to PCSM's.
-The beam models' energies come from the stored tables on a graph this size (factors.graph_args).
+The beam models' energies come from the stored tables on a graph this size (model.tables.graph_args).
 """
 
 from __future__ import annotations
