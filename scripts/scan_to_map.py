@@ -26,7 +26,7 @@ from pathlib import Path
 from slam_ogm.eval.map_metrics import map_metrics
 from slam_ogm.io.recorded import read_recording
 from slam_ogm.io.trajectory import write_trajectory
-from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.config import DEFAULT_RESOLUTION, MappingConfig
 from slam_ogm.mapping.pipeline import calibrate_model, grid_for, map_scans
 from slam_ogm.maps.files import save_map
 from slam_ogm.model.sensor import SensorModel
@@ -39,7 +39,8 @@ parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--log", type=Path, help="a CARMEN log or ROS bag (default: a simulated run of the cave)")
 parser.add_argument("--seconds", type=float, default=90.0, help="length of the simulated run (default 90)")
 parser.add_argument("--budget", type=float, default=10.0, help="wall-clock seconds of the BP-max solve (default 10)")
-parser.add_argument("--resolution", type=float, default=0.05, help="cell size in metres (default 0.05)")
+parser.add_argument("--resolution", type=float, default=DEFAULT_RESOLUTION,
+                    help=f"cell size in metres (default {DEFAULT_RESOLUTION:g})")
 parser.add_argument("--out", type=Path, default=Path("scan_to_map"), help="output folder (default scan_to_map)")
 args = parser.parse_args()
 

@@ -315,7 +315,8 @@ def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, round
         return graphs[key]
 
     map_graph = traced(mapped, SensorModel())
-    labels = run_solver(map_graph, MappingConfig(method="ism", seed=seed)).labels
+    # only the ISM labels are read: under PCSM its result needs no pass of beam-model energies
+    labels = run_solver(map_graph, MappingConfig(method="ism", model=SensorModel(), seed=seed)).labels
     out = Calibration(model)
     for k in range(rounds):
         fit_graph = traced(held, model)
