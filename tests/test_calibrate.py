@@ -16,7 +16,6 @@ from slam_ogm.mapping.calibrate import (
     fit_mixture,
     log_likelihood,
     read_model_params,
-    sensor_sigma,
 )
 from slam_ogm.mapping.config import MappingConfig
 from slam_ogm.mapping.pipeline import calibrate_model, grid_for
@@ -109,7 +108,7 @@ def test_the_fitted_weights_sum_to_one_when_a_component_is_floored():
 def calibration():
     laser = LaserConfig(noise_sigma=SIGMA0, noise_frac=SIGMA1)
     scans = simulate("cave", seconds=12.0, seed=3, laser=laser, progress=False)
-    config = MappingConfig(resolution=0.02)
+    config = MappingConfig(resolution=0.02, choose_model=False)
     return calibrate_model(scans, config, grid_for(scans, config))
 
 
@@ -126,10 +125,10 @@ def test_calibration_recovers_the_simulated_range_noise(calibration):
 
 def test_the_fit_does_not_creep_with_the_rounds():
     """Hard EM on the map's own rays let sigma grow round after round (0.039 -> 0.105 over 6 rounds);
-    the held-out, neighbour-differenced fit stays where it is."""
+    the sensor's sigma from the scans' own geometry stays where it is."""
     laser = LaserConfig(noise_sigma=SIGMA0, noise_frac=SIGMA1)
     scans = simulate("cave", seconds=12.0, seed=3, laser=laser, progress=False)
-    config = MappingConfig(resolution=0.02)
+    config = MappingConfig(resolution=0.02, choose_model=False)
     rounds = calibrate_model(scans, config, grid_for(scans, config), rounds=4).rounds
     for r in rounds[1:]:
         assert r["sigma0"] == pytest.approx(SIGMA0, rel=0.2) and r["sigma1"] == pytest.approx(SIGMA1, rel=0.2)
@@ -141,7 +140,7 @@ def test_a_large_log_is_calibrated_on_a_sample():
     rays = int(scans.valid[picked].sum())
     assert scans.n_rays // 8 <= rays <= 1.1 * scans.n_rays // 4 and picked[0] == 0
     assert np.all(np.diff(picked) == picked[1] - picked[0])  # evenly spread
-    config = MappingConfig(resolution=0.05)
+    config = MappingConfig(resolution=0.05, choose_model=False)
     calibrate_model(scans, config, grid_for(scans, config), max_rays=scans.n_rays // 4)  # runs on the sample
 
 
@@ -150,24 +149,12 @@ def test_the_chord_shape_is_calibrated_on_rays_traced_past_their_readings():
     and its rounds' maps are solved on graphs traced as the model of the round wants (else graph_args refuses)."""
     laser = LaserConfig(noise_sigma=SIGMA0, noise_frac=SIGMA1)
     scans = simulate("cave", seconds=12.0, seed=3, laser=laser, progress=False)
-    config = MappingConfig(resolution=0.02, model=SensorModel("beam", **hit_shape_fields("chord")))
+    config = MappingConfig(resolution=0.02, model=SensorModel("beam", **hit_shape_fields("chord")), choose_model=False)
     m = calibrate_model(scans, config, grid_for(scans, config)).model
     assert m.hit_shape == "chord" and m.hit_scale == 1.0
     assert m.sigma0 == pytest.approx(SIGMA0, rel=0.25) and m.sigma1 == pytest.approx(SIGMA1, rel=0.25)
     a, b = m.overshoot()
     assert a == pytest.approx(3 * m.sigma0) and b == pytest.approx(3 * m.sigma1)
-
-
-def test_neighbour_differences_leave_out_what_a_scan_shares():
-    """Residuals = independent noise (sigma 0.03) + a per-scan offset (sigma 0.2, the pose's error): the
-    sensor's sigma is the first alone."""
-    rng = np.random.default_rng(0)
-    n_scans, n_beams = 400, 100
-    z = rng.uniform(1.0, 5.0, (n_scans, n_beams))
-    d = z - rng.normal(0, 0.03, z.shape) - rng.normal(0, 0.2, (n_scans, 1))
-    scan = np.repeat(np.arange(n_scans), n_beams)
-    s0, s1 = sensor_sigma(z.ravel(), d.ravel(), scan, 0.2, 0.0, 0.0, 100.0)
-    assert s0 + 3 * s1 == pytest.approx(0.03, rel=0.1)
 
 
 def test_each_round_raises_the_likelihood(calibration):

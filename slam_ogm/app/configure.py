@@ -45,7 +45,7 @@ def mapping_config(args, base: MappingConfig = MAP_DEFAULTS) -> MappingConfig:
     config = replace(config, **given)
     if any(getattr(args, dest, None) is not None for dest in MODEL_OPTIONS):
         config = replace(config, model=model_from_args(args, config.model.kind),
-                         calibrate=getattr(args, "model_params", None) is None)
+                         calibrate=getattr(args, "model_params", None) is None, choose_model=False)
     config = replace(config, options={**config.options, **method_options(args, config.method)})
     if (getattr(args, "gap", None) is not None or config.gap_tol) and not get_method(config.method).bounded:
         raise UserError(f"--gap does not apply to method {config.method}: it has no lower bound "
@@ -163,7 +163,7 @@ def _checked(fields: dict, path: Path) -> dict:
     if isinstance(fields.get("model"), str):
         fields["model"] = {"kind": fields["model"]}
     for name, kind in (("model", dict), ("options", dict), ("method", str), ("calibrate", bool),
-                       ("fill_shadows", bool)):
+                       ("choose_model", bool), ("fill_shadows", bool), ("calibration", dict)):
         if name in fields and not isinstance(fields[name], kind):
             raise UserError(f"{path}: {name} must be a JSON {'object' if kind is dict else kind.__name__}, "
                             f"got {fields[name]!r}")

@@ -17,7 +17,7 @@ from ..sim.simulator import simulate
 from ..solvers import DEFAULT_METHOD, available_methods
 from ..solvers.warmup import compiling_ahead
 from ..viz.plots import map_image, plot_map_rows
-from .maprun import for_method, map_once, panel_title
+from .maprun import describe_calibration, for_method, map_once, panel_title
 
 
 def run_demo(*, out: Path, world, config: MappingConfig, sim_seconds: float = 120.0) -> dict:
@@ -32,10 +32,10 @@ def run_demo(*, out: Path, world, config: MappingConfig, sim_seconds: float = 12
         scans = simulate(world, seconds=sim_seconds, seed=config.seed)
         grid = grid_for(scans, config)
         # the forward-model methods' model, fitted here
-        config = config.with_fitted_model(calibrate_model(scans, config, grid).model)
+        calibration = calibrate_model(scans, config, grid)
+        config = config.with_fitted_model(calibration.model, calibration.summary())
     graph = build_graph(scans, config, grid)  # as the calibrated model wants the rays traced
-    print("beam model calibrated on the run: " + ", ".join(f"{k} {v:.3g}" for k, v in
-                                                           config.model.beam_params().items()))
+    print(describe_calibration(calibration, "the run"))
     truth = world.rasterise(graph.grid)
     observed = graph.observed
     print(f"{scans.n_scans} scans, {graph.n_rays} rays, {graph.n_edges} ray-cell edges, "

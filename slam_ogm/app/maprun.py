@@ -20,6 +20,7 @@ from ..mapping.calibrate import CALIBRATION_SOLVER
 from ..mapping.config import MappingConfig
 from ..mapping.pipeline import calibrate_model
 from ..mapping.record import map_record
+from ..mapping.selection import calibration_steps, describe_choice
 from ..mapping.solve import run_solver
 from ..maps.files import save_map
 from ..solvers.base import Result
@@ -77,13 +78,22 @@ def panel_title(run: MapRun) -> str:
 
 
 def describe_model(model) -> str:
-    return ", ".join(f"{k} {v:.4g}" for k, v in model.beam_params().items())
+    if model.kind != "beam":
+        return f"{model.kind} (the paper's energies)"
+    return f"{model.hit_shape} hit shape, " + ", ".join(f"{k} {v:.4g}" for k, v in model.beam_params().items())
+
+
+def describe_calibration(calibration, where: str = "this log") -> str:
+    """What a run prints of its calibration: the candidates' scores (when it chose), then the model."""
+    lines = [describe_choice(calibration.choice)] if calibration.choice else []
+    return "\n".join(lines + [f"calibrated on {where}: " + describe_model(calibration.model)])
 
 
 def run_calibration(scans, config: MappingConfig, grid, *, rounds: int = 2, progress: bool = True):
     """`pipeline.calibrate_model` with a progress bar (after a second)."""
-    with tqdm(total=rounds, desc="calibrating", unit="round", leave=False, delay=1.0, disable=not progress) as bar:
-        return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, row: bar.update(1))
+    with tqdm(total=calibration_steps(config, rounds), desc="calibrating", unit="step", leave=False, delay=1.0,
+              disable=not progress) as bar:
+        return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, what: bar.update(1))
 
 
 def solver_jobs(config: MappingConfig) -> list[tuple]:

@@ -24,7 +24,7 @@ from ..mapping.pipeline import build_graph, grid_for
 from ..mapping.record import write_config_json
 from ..poses.estimate import evaluate_on_log
 from ..viz.plots import map_image, plot_map_rows, save_figure
-from .maprun import describe_model, for_method, map_once, run_calibration
+from .maprun import describe_calibration, for_method, map_once, run_calibration
 
 
 @dataclass
@@ -61,9 +61,9 @@ def scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig, odometry
     reference_scans = scans.with_poses(reference)
     grid = grid_for(reference_scans, config)  # one grid for every map, so they compare cell by cell
     if config.calibrates():
-        fitted = run_calibration(scans.with_poses(est), config, grid, progress=progress).model
-        config = config.with_fitted_model(fitted)
-        print("calibrated the beam model on the scans at their estimated poses: " + describe_model(config.model))
+        calibration = run_calibration(scans.with_poses(est), config, grid, progress=progress)
+        config = config.with_fitted_model(calibration.model, calibration.summary())
+        print(describe_calibration(calibration, "the scans at their estimated poses"))
     methods = tuple(dict.fromkeys(("ism", config.method)))
     write_config_json(out, {"command": "run", "scans": scans.name, "n_scans": scans.n_scans, "method": config.method,
                             "resolution_m": config.resolution, "budget_seconds": config.max_seconds,

@@ -10,18 +10,15 @@ model, and the two steps alternate (two rounds; the first map is the ISM's, the 
 What keeps it honest and cheap:
 - Held out: maps come from the even scans of the sample, the fit from the odd ones. A reading that
   helped build a wall sits on it whatever the sensor's noise.
-- The sensor's sigma(r) = sigma0 + sigma1 r comes from the DIFFERENCES of neighbouring beams'
-  residuals, each beam marched past its reading to the map's first wall (scan_prediction), pairs in
-  one cell of each other. Neighbours share the pose's error and the map's error at that wall, which
-  a residual holds besides the sensor's noise, and the model's rays are independent given the map:
-  only the unshared part belongs in its sigma. The EM's own spread (everything) tells hits from other
-  readings and is recorded as spread0, spread1. Residuals on the map's own rays would not do: the
-  map was built to agree with them, and a sigma fitted there creeps up from round to round
-  (tests/test_calibrate.py checks the fit against the simulator's noise, round after round).
+- The sensor's sigma(r) = sigma0 + sigma1 r comes from each scan's own geometry (`noise.range_noise`:
+  every beam against the line through its two neighbours' end points), not from residuals to a map: a
+  map's cells cannot say where in them a surface lies, and at noise below a cell that quantisation is
+  the whole residual (the fit it replaced found sigma0 0 on every log tried). It holds no pose error
+  (one scan's beams share their pose) and no map, so it cannot creep from round to round. The EM's own
+  spread about the map's walls (pose error and quantisation included) tells hits from other readings
+  and is recorded as spread0, spread1.
 - A sample: every k-th scan, at most CALIBRATION_RAYS rays: calibration costs a share of the map.
-The model's cell term (cell_sigma cells, in quadrature) is held fixed and the sensor's sigma0,
-sigma1 are fitted beside it; a sensor below the cell's resolution fits 0, 0 and the cell term
-is then the hit's whole width.
+The model's cell term (cell_sigma cells, in quadrature) is held fixed beside the sensor's sigma0, sigma1.
 """
 
 from __future__ import annotations
@@ -35,11 +32,11 @@ import numpy as np
 from numba import njit
 
 from ..core.errors import UserError
-from ..eval.scan_prediction import predicted_ranges
 from ..graph.tracing import trace_rays
 from ..io.inputs import read_input
 from ..model.sensor import BEAM_FIELDS, SensorModel, hit_shape_fields
 from .config import MappingConfig
+from .noise import nelder_mead, range_noise
 from .solve import check_crosses, run_solver
 
 _SQRT2PI = math.sqrt(2.0 * math.pi)
@@ -125,13 +122,6 @@ def _normalised(w: dict) -> dict:
     return w
 
 
-def neighbour_pairs(scan_of_ray: np.ndarray, usable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(i, j): rays i and j = the next usable ray of the same scan (neighbouring beams), both usable."""
-    idx = np.nonzero(usable)[0]
-    same = scan_of_ray[idx[1:]] == scan_of_ray[idx[:-1]]
-    return idx[:-1][same], idx[1:][same]
-
-
 def _fit_spread(e, z, r, s0, s1, cell) -> tuple[float, float]:
     """Weighted ML of the residuals' spread sigma(z) = s0 + s1 z (cell term in quadrature): what the
     E-step needs to tell hits from other readings (Nelder-Mead on log s0, log s1)."""
@@ -143,75 +133,19 @@ def _fit_spread(e, z, r, s0, s1, cell) -> tuple[float, float]:
         s = np.maximum(np.sqrt((a + b * z) ** 2 + cell * cell), _SIGMA_FLOOR)
         return float(np.sum(r * (np.log(s) + 0.5 * (e / s) ** 2)))
 
-    x = _nelder_mead(nll, np.log([max(s0, 1e-3), max(s1, 1e-4)]), step=0.7)
+    x = nelder_mead(nll, np.log([max(s0, 1e-3), max(s1, 1e-4)]), step=0.7)
     a, b = math.exp(x[0]), math.exp(x[1])
     return a if a > 1e-5 else 0.0, b if b > 1e-6 else 0.0
 
 
-def _fit_sigma(e, z, pairs, s0, s1, cell) -> tuple[float, float]:
-    """ML of the sensor's sigma(z) = s0 + s1 z from the DIFFERENCES of neighbouring beams' residuals e
-    (Nelder-Mead on log s0, log s1), starting from (s0, s1).
-
-    A residual is the beam's own noise plus what its whole scan shares: the pose's error, which moves
-    every beam of a scan together. The model's rays are independent given the map, so only the first
-    part belongs in sigma; a sigma that also holds the pose error lets every scan's misplaced wall
-    stand beside the others, and the map's walls thicken towards the sensor (measured: held-out
-    prediction within one cell on aces 0.467 with sigma fitted to the residuals, 0.548 with 0).
-    Neighbouring beams (0.25-1 deg apart) share the pose error almost exactly, so
-    e_i - e_j ~ N(0, v_i + v_j), v = sigma(z)^2 + cell^2, holds only the independent part.
-    """
-    i, j = pairs
-    if i.size == 0:
-        return s0, s1
-    de, zi, zj = e[i] - e[j], z[i], z[j]
-
-    def nll(p):
-        a, b = math.exp(p[0]), math.exp(p[1])
-        v = (a + b * zi) ** 2 + (a + b * zj) ** 2 + 2.0 * cell * cell
-        v = np.maximum(v, _SIGMA_FLOOR ** 2)
-        return float(np.sum(0.5 * np.log(v) + 0.5 * de * de / v))
-
-    x = _nelder_mead(nll, np.log([max(s0, 1e-3), max(s1, 1e-4)]), step=0.7)
-    a, b = math.exp(x[0]), math.exp(x[1])
-    return a if a > 1e-5 else 0.0, b if b > 1e-6 else 0.0
-
-
-def _nelder_mead(f, x0, *, step: float, iters: int = 120, tol: float = 1e-7) -> np.ndarray:
-    n = len(x0)
-    pts = [np.asarray(x0, dtype=float)] + [np.asarray(x0, dtype=float) + step * np.eye(n)[i] for i in range(n)]
-    vals = [f(p) for p in pts]
-    for _ in range(iters):
-        order = np.argsort(vals)
-        pts = [pts[i] for i in order]
-        vals = [vals[i] for i in order]
-        if abs(vals[-1] - vals[0]) <= tol * (abs(vals[0]) + 1e-12):
-            break
-        centre = np.mean(pts[:-1], axis=0)
-        refl = centre + (centre - pts[-1])
-        fr = f(refl)
-        if fr < vals[0]:
-            exp_ = centre + 2.0 * (centre - pts[-1])
-            fe = f(exp_)
-            pts[-1], vals[-1] = (exp_, fe) if fe < fr else (refl, fr)
-        elif fr < vals[-2]:
-            pts[-1], vals[-1] = refl, fr
-        else:
-            con = centre + 0.5 * (pts[-1] - centre)
-            fc = f(con)
-            if fc < vals[-1]:
-                pts[-1], vals[-1] = con, fc
-            else:
-                pts = [pts[0]] + [pts[0] + 0.5 * (p - pts[0]) for p in pts[1:]]
-                vals = [vals[0]] + [f(p) for p in pts[1:]]
-    return pts[int(np.argmin(vals))]
-
-
-def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, *, residuals=None,
+def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, *, sensor=None,
                 iters: int = 15) -> SensorModel:
     """EM for the beam mixture with the first-hit distances d fixed (one map); the model's
-    cell term (cell_sigma cells of `resolution`) is kept, sigma0 and sigma1 fitted on top from
-    neighbouring beams' residual differences (`_fit_sigma`) of `residuals` = (z, d, scan index): readings and the map's first-hit distances, per
-    returning beam in beam order (default: these rays' own, as one scan)."""
+    cell term (cell_sigma cells of `resolution`) is kept. `sensor` = (sigma0, sigma1) is the sensor's own
+    noise (`noise.range_noise`), which the model keeps; the EM's spread about the map's walls (pose error
+    and the cells' quantisation included) tells hits from other readings and is recorded as spread0,
+    spread1. Without `sensor` the spread is the model's sigma too.
+    """
     w = _normalised(model.beam_params())
     cell = model.cell_sigma * resolution
     n = z.shape[0]
@@ -234,27 +168,9 @@ def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, 
             w["lambda_short"] = float(np.clip(rs.sum() / max(float((rs * z).sum()), 1e-9), 1e-3, 1e3))
         w["sigma0"], w["sigma1"] = _fit_spread(e[a], z[a], r[0, a], w["sigma0"], w["sigma1"], cell)
     spread = {"spread0": float(w["sigma0"]), "spread1": float(w["sigma1"])}
-    if residuals is None:
-        residuals = (z[a], d[a], np.zeros(int(a.sum()), np.int64))
-    w["sigma0"], w["sigma1"] = sensor_sigma(*residuals, w["sigma0"], w["sigma1"], cell, resolution)
+    if sensor is not None:
+        w["sigma0"], w["sigma1"] = (float(v) for v in sensor)
     return replace(model, kind="beam", z_max=float(z_max), **spread, **{k: float(w[k]) for k in BEAM_FIELDS})
-
-
-def sensor_sigma(z, d, scan, spread0: float, spread1: float, cell: float, resolution: float) -> tuple[float, float]:
-    """The sensor's (sigma0, sigma1) from readings z and the map's first-hit distances d (NaN/inf: none)
-    of returning beams in beam order, `scan` their scan index. A pair of neighbours counts when their
-    first hits are in one cell's reach of each other (one wall: the map's own error there is shared and
-    cancels; without this rule the fitted sigma1 comes out too wide) and their
-    difference is within 4 spreads (an outlier is not noise). Responsibilities, or a cut on each
-    residual, would shave the hit's tails off (the map's first hit is not centred on the readings)
-    and bias sigma low."""
-    e = np.asarray(z, np.float64) - np.asarray(d, np.float64)
-    ok = np.isfinite(e)
-    i, j = neighbour_pairs(np.asarray(scan), ok)
-    e = np.where(ok, e, 0.0)
-    spread_z = np.sqrt((spread0 + spread1 * z) ** 2 + cell * cell)
-    keep = (np.abs(e[i] - e[j]) <= 4.0 * np.hypot(spread_z[i], spread_z[j])) & (np.abs(d[i] - d[j]) <= resolution)
-    return _fit_sigma(e, z, (i[keep], j[keep]), spread0, spread1, cell)
 
 
 def every_kth_scan(scans, max_rays: int) -> np.ndarray:
@@ -267,9 +183,19 @@ def every_kth_scan(scans, max_rays: int) -> np.ndarray:
 class Calibration:
     model: SensorModel
     rounds: list[dict] = field(default_factory=list)  # per round: the fitted parameters and log-likelihood
+    noise: dict = field(default_factory=dict)  # noise.range_noise's fit of the sensor (RangeNoise.to_json)
+    choice: dict = field(default_factory=dict)  # selection.choose_model's: the candidates' scores, the winner
+
+    def summary(self) -> dict:
+        """What the fit found, for the map's record (MappingConfig.calibration)."""
+        out = {"noise": self.noise, "rounds": self.rounds}
+        if self.choice:
+            out["choice"] = self.choice
+        return out
 
     def to_json(self, **extra) -> dict:
-        return {"model": "beam", **self.model.beam_params(), **extra, "rounds": self.rounds}
+        params = self.model.beam_params() if self.model.kind == "beam" else {}
+        return {"model": self.model.kind, **params, **extra, **self.summary()}
 
 
 # The fit is a few parameters: a few hundred thousand readings pin them down, and a map of that many
@@ -289,10 +215,7 @@ def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, round
     Each round traces its sample as the model of the round wants (SensorModel.overshoot), with the
     usable range and min_chord of the map to come.
 
-    The sensor's sigma comes from readings marched past their measured range to the map's first wall
-    (`scan_prediction.predicted_ranges`): a ray of the graph ends near its reading, so one that falls
-    short of the map's wall sees none, and its residual, the early side of the noise, would be left out
-    (sigma0 0.026 instead of 0.05 on the test's cave).
+    The sensor's sigma comes from the whole sample's scans (`noise.range_noise`), once.
     """
     if rounds < 1:
         raise UserError(f"calibration needs at least one round, got {rounds}")
@@ -303,6 +226,7 @@ def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, round
     # a reading that helped build a wall sits on it whatever the sensor's noise: fit on other scans
     map_idx, fit_idx = (picked[0::2], picked[1::2]) if picked.size >= 2 else (picked, picked)
     mapped, held = scans.subset(map_idx), scans.subset(fit_idx)
+    noise = range_noise(scans.subset(picked))  # the sensor's own: no map, no round, nothing to drift
 
     graphs: dict = {}  # the normal shape's rounds all want the same graphs: trace each once
 
@@ -317,16 +241,13 @@ def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, round
     map_graph = traced(mapped, SensorModel())
     # only the ISM labels are read: under PCSM its result needs no pass of beam-model energies
     labels = run_solver(map_graph, MappingConfig(method="ism", model=SensorModel(), seed=seed)).labels
-    out = Calibration(model)
+    out = Calibration(model, noise=noise.to_json())
     for k in range(rounds):
         fit_graph = traced(held, model)
         z = fit_graph.ray_range.astype(np.float64)
         hit = np.asarray(fit_graph.hit, dtype=bool)
         d = first_hit_distances(fit_graph, labels)
-        occupied = (labels.reshape(-1) == 1) & map_graph.observed
-        measured, predicted = predicted_ranges(held, grid, occupied)
-        residuals = (measured, predicted, np.nonzero(held.hit)[0])
-        model = fit_mixture(model, z, d, hit, z_max, res, residuals=residuals)
+        model = fit_mixture(model, z, d, hit, z_max, res, sensor=(noise.sigma0, noise.sigma1))
         out.rounds.append({**model.beam_params(), "log_likelihood": log_likelihood(model, z, d, hit, z_max, res)})
         if progress is not None:
             progress(k + 1, out.rounds[-1])

@@ -35,6 +35,10 @@ class MappingConfig:
     # fit the beam model to the scans before mapping (see `calibrates`); a run that fitted it records
     # the fitted model with calibrate False (`with_fitted_model`), so its record maps with that model again
     calibrate: bool = True
+    # with calibrate: the forward model is chosen per log among the candidates of mapping/selection.py by
+    # how well each one's map predicts held-out scans; False keeps `model`'s kind and hit shape (--model,
+    # --hit-shape force a choice)
+    choose_model: bool = True
     max_iters: int | None = None        # None: the solver's own default (Options.default_iters)
     max_seconds: float = 60.0           # wall-clock seconds of the solve (solvers.base.Stop)
     seed: int = 0                       # goes to the solvers that take one (mh, bp), and is recorded
@@ -43,15 +47,19 @@ class MappingConfig:
     converge_window: int | None = None
     fill_shadows: bool = True           # ties of cells no ray can see go to occupied (solvers.shadows.fill_shadows)
     options: dict = field(default_factory=dict)  # the method's options that differ from its defaults
+    # what the run's calibration found (each candidate's held-out scores, the one chosen): a record of
+    # the fit, never read to make a map
+    calibration: dict = field(default_factory=dict)
 
     def calibrates(self) -> bool:
         """Whether a run of this config fits its model to the scans first: asked to, with the beam model,
         for a method that minimises the forward model's energy (the ISM reads no model)."""
         return self.calibrate and self.model.kind == "beam" and get_method(self.method).forward_model
 
-    def with_fitted_model(self, model: SensorModel) -> MappingConfig:
-        """This config mapping with `model`, fitted to the scans: nothing left to calibrate."""
-        return replace(self, model=model, calibrate=False)
+    def with_fitted_model(self, model: SensorModel, calibration: dict | None = None) -> MappingConfig:
+        """This config mapping with `model`, fitted to the scans (`calibration`: what the fit found, for
+        the record): nothing left to calibrate."""
+        return replace(self, model=model, calibrate=False, calibration=dict(calibration or {}))
 
     def stop(self) -> Stop:
         """The solver's stop rule."""
@@ -94,8 +102,9 @@ class MappingConfig:
                 d["model"] = SensorModel(**d["model"])
             except TypeError as e:  # an unknown or missing model field
                 raise UserError(f"mapping config: bad model: {e}") from None
-        if "options" in d:
-            d["options"] = dict(d["options"] or {})
+        for key in ("options", "calibration"):
+            if key in d:
+                d[key] = dict(d[key] or {})
         return replace(self, **d)
 
     def usable_range_for(self, scans) -> float:

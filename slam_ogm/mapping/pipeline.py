@@ -14,6 +14,7 @@ from ..graph.tracing import trace_rays
 from ..solvers.base import Result
 from .calibrate import calibrate
 from .config import MappingConfig
+from .selection import choose_model
 from .solve import check_crosses, run_solver
 
 log = logging.getLogger(__name__)
@@ -51,10 +52,14 @@ def build_graph(scans: LaserScans, config: MappingConfig, grid: GridSpec | None 
 
 
 def calibrate_model(scans: LaserScans, config: MappingConfig, grid: GridSpec, **kwargs):
-    """`calibrate.calibrate` of `scans` on `grid` with the usable range and min_chord of `config`'s map."""
+    """The model `config`'s map of `scans` on `grid` wants, fitted: chosen among the candidates by held-out
+    prediction (`selection.choose_model`) when config.choose_model, else `calibrate.calibrate` of
+    config.model; with the usable range and min_chord of `config`'s map. `kwargs`: rounds, progress, max_rays."""
+    reach = config.usable_range_for(scans)
+    if config.choose_model:
+        return choose_model(scans, grid, config, usable_range=reach, **kwargs)
     kwargs.setdefault("model", config.model if config.model.kind == "beam" else None)
-    return calibrate(scans, grid, usable_range=config.usable_range_for(scans), min_chord=config.min_chord,
-                     seed=config.seed, **kwargs)
+    return calibrate(scans, grid, usable_range=reach, min_chord=config.min_chord, seed=config.seed, **kwargs)
 
 
 @dataclass

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from ...io.jsonfile import write_json
 from ...mapping.pipeline import grid_for
 from ..configure import mapping_config
@@ -10,7 +12,9 @@ from .common import load_scans
 
 
 def execute(args) -> int:
-    config = mapping_config(args)  # the grid's options, the seed and the hit shape: those of the map to come
+    # the grid's options, the seed and the hit shape: those of the map to come; it fits the beam model
+    # (what --model-params reads), so it does not choose among models as 'map' does
+    config = replace(mapping_config(args), choose_model=False)
     scans = load_scans(args)
     cal = run_calibration(scans, config, grid_for(scans, config), rounds=args.rounds)
     write_json(args.out, cal.to_json(log=str(args.log), resolution=config.resolution, min_chord=config.min_chord,

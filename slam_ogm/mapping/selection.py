@@ -1,0 +1,116 @@
+"""The forward model chosen per log: each candidate fitted on the calibration sample, the one whose map
+predicts held-out scans best kept.
+
+How well a map predicts scans it was not built from is the measure that exists on every log, and what
+localising against the map needs; which model predicts best depends on the log (on real logs the chord
+hit shape, on floor plans recorded with 5 % range noise not always). So the choice is made on the log:
+
+1. The calibration sample (every k-th scan, `calibrate.CALIBRATION_RAYS` rays) is split: every
+   HOLD_OUT-th of its scans is held out, the others fit and map.
+2. Each candidate (CANDIDATES: the beam model's two hit shapes, calibrated on the fitting scans, and
+   the paper's PCSM) maps the fitting scans with the run's own method.
+3. Each map predicts the held-out scans (`scan_prediction.held_out_prediction`): the candidate with the
+   largest share of beams within one cell wins. Shares closer than one standard error of a share
+   (1 / sqrt(beams) / 2, the largest p(1 - p) / n) are a tie, broken by the held-out readings'
+   log-likelihood under one yardstick: the beam mixture fitted to the first candidate's map.
+
+The map of the whole log is then made with the winner's model, fitted on the sample: nothing is fitted
+twice. `--model` / `--hit-shape` (MappingConfig.choose_model False) skip the choice.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..eval.scan_prediction import predicted_ranges, prediction_scores
+from ..graph.tracing import trace_rays
+from ..model.sensor import SensorModel, hit_shape_fields
+from .calibrate import CALIBRATION_RAYS, Calibration, calibrate, every_kth_scan, log_likelihood
+from .config import MappingConfig
+from .solve import check_crosses, run_solver
+
+# name -> the candidate's starting model ("normal", "chord": beam model hit shapes, calibrated; "pcsm": the
+# paper's, as it is). The first is the yardstick of a tie.
+CANDIDATES = ("normal", "chord", "pcsm")
+HOLD_OUT = 5  # every 5th scan of the calibration sample judges the candidates
+
+
+def candidate_model(name: str) -> SensorModel:
+    """The starting model of a candidate of CANDIDATES."""
+    if name == "pcsm":
+        return SensorModel("pcsm")
+    return SensorModel("beam", **hit_shape_fields(name))
+
+
+def calibration_steps(config: MappingConfig, rounds: int) -> int:
+    """How many times `choose_model` (or calibrate alone) calls its progress callback."""
+    if not config.choose_model:
+        return rounds
+    beams = sum(candidate_model(n).kind == "beam" for n in CANDIDATES)
+    return beams * rounds + len(CANDIDATES)
+
+
+def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rounds: int = 2, progress=None,
+                 max_rays: int = CALIBRATION_RAYS) -> Calibration:
+    """The Calibration of the candidate whose map of part of the sample predicts the rest best (module doc);
+    its `choice` holds every candidate's scores and the winner, for the map's record."""
+    picked = every_kth_scan(scans, max_rays)
+    sample = scans.subset(picked)
+    judge = np.zeros(sample.n_scans, bool)
+    judge[HOLD_OUT - 1::HOLD_OUT] = True
+    if not judge.any() or judge.all():  # too few scans to hold any out: judge on the fitting scans
+        judge[:] = True
+        fitting, held = sample, sample
+    else:
+        fitting, held = sample.subset(~judge), sample.subset(judge)
+    step = [0]
+
+    def tick(what):
+        step[0] += 1
+        if progress is not None:
+            progress(step[0], what)
+
+    rows, fits = [], []
+    for name in CANDIDATES:
+        start = candidate_model(name)
+        if start.kind == "beam":
+            fit = calibrate(fitting, grid, usable_range=usable_range, min_chord=config.min_chord, rounds=rounds,
+                            seed=config.seed, model=start, max_rays=fitting.n_rays + 1,
+                            progress=lambda k, row, name=name: tick(f"{name}: round {k}"))
+        else:
+            fit = Calibration(start)
+        graph = trace_rays(fitting, grid, usable_range=usable_range, min_chord=config.min_chord,
+                           overshoot=fit.model.overshoot())
+        check_crosses(graph, scans)
+        result = run_solver(graph, config.with_fitted_model(fit.model))
+        occupied = (result.labels.reshape(-1) == 1) & graph.observed
+        measured, predicted = predicted_ranges(held, grid, occupied)
+        rows.append({"name": name, **prediction_scores(measured, predicted, grid.resolution)})
+        fits.append((fit, measured, predicted))
+        tick(f"{name}: map")
+    yardstick = fits[0][0].model
+    z_max = float(yardstick.z_max) if yardstick.kind == "beam" else float(scans.max_range)
+    for row, (_, measured, predicted) in zip(rows, fits):
+        d = np.where(np.isfinite(predicted), predicted, np.nan)
+        row["log_likelihood"] = (log_likelihood(yardstick, measured, d, np.ones(measured.size, bool), z_max,
+                                                grid.resolution) / max(measured.size, 1))
+    n_beams = max(int(rows[0]["n_beams"]), 1)
+    tie = 0.5 / math.sqrt(n_beams)
+    best = max(r["within1"] for r in rows)
+    tied = [i for i, r in enumerate(rows) if r["within1"] >= best - tie]
+    winner = max(tied, key=lambda i: rows[i]["log_likelihood"])
+    out = fits[winner][0]
+    out.choice = {"candidates": rows, "winner": rows[winner]["name"], "tie_within": tie,
+                  "held_out_scans": int(held.n_scans), "fitting_scans": int(fitting.n_scans),
+                  "method": config.method}
+    return out
+
+
+def describe_choice(choice: dict) -> str:
+    """One line: every candidate's held-out score, the winner marked."""
+    parts = [f"{r['name']} {r['within1']:.3f}" + (" (chosen)" if r["name"] == choice["winner"] else "")
+             for r in choice["candidates"]]
+    return (f"model chosen by held-out prediction (beams within one cell, {choice['held_out_scans']} scans of the "
+            f"sample held out): " + ", ".join(parts))
