@@ -89,11 +89,12 @@ def describe_calibration(calibration, where: str = "this log") -> str:
     return "\n".join(lines + [f"calibrated on {where}: " + describe_model(calibration.model)])
 
 
-def run_calibration(scans, config: MappingConfig, grid, *, rounds: int = 2, progress: bool = True):
-    """`pipeline.calibrate_model` with a progress bar (after a second)."""
+def run_calibration(scans, config: MappingConfig, grid, *, rounds: int | None = None, progress: bool = True):
+    """`pipeline.calibrate_model` with a progress bar (after a second); `rounds` None: the fit's own default."""
+    kwargs = {} if rounds is None else {"rounds": rounds}
     with tqdm(total=calibration_steps(config, rounds), desc="calibrating", unit="step", leave=False, delay=1.0,
               disable=not progress) as bar:
-        return calibrate_model(scans, config, grid, rounds=rounds, progress=lambda k, what: bar.update(1))
+        return calibrate_model(scans, config, grid, progress=lambda k, what: bar.update(1), **kwargs)
 
 
 def solver_jobs(config: MappingConfig) -> list[tuple]:

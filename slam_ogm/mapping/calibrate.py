@@ -36,7 +36,7 @@ from ..graph.tracing import trace_rays
 from ..io.inputs import read_input
 from ..model.sensor import BEAM_FIELDS, SensorModel, hit_shape_fields
 from .config import MappingConfig
-from .noise import nelder_mead, range_noise
+from .noise import RangeNoise, nelder_mead, range_noise
 from .solve import check_crosses, run_solver
 
 _SQRT2PI = math.sqrt(2.0 * math.pi)
@@ -151,10 +151,14 @@ def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, 
     n = z.shape[0]
     a = hit & np.isfinite(d)
     e = np.where(a, z - np.nan_to_num(d), 0.0)
-    # the E-step's sigma is the residuals' whole spread (pose error included), so that a hit is told
-    # from a random reading; the model keeps only the part neighbouring beams do not share (_fit_sigma)
+    # the E-step's sigma is the residuals' whole spread (pose error and cell quantisation included), so
+    # that a hit is told from a random reading; the model keeps the sensor's own (`sensor`)
     w["sigma0"], w["sigma1"] = max(w["sigma0"], model.spread0), max(w["sigma1"], model.spread1)
+    spread_rays = np.flatnonzero(a)
+    if spread_rays.size > SPREAD_RAYS:  # evenly over the rays: every part of the log, every range
+        spread_rays = spread_rays[np.linspace(0, spread_rays.size - 1, SPREAD_RAYS).astype(np.int64)]
     for _ in range(iters):
+        before = np.array([w[k] for k in BEAM_FIELDS])
         c = _components(w, z, d, hit, z_max, cell)
         tot = np.maximum(c.sum(axis=0), 1e-300)
         r = c / tot
@@ -166,7 +170,11 @@ def fit_mixture(model: SensorModel, z, d, hit, z_max: float, resolution: float, 
         rs = r[1]
         if rs.sum() > 0:
             w["lambda_short"] = float(np.clip(rs.sum() / max(float((rs * z).sum()), 1e-9), 1e-3, 1e3))
-        w["sigma0"], w["sigma1"] = _fit_spread(e[a], z[a], r[0, a], w["sigma0"], w["sigma1"], cell)
+        w["sigma0"], w["sigma1"] = _fit_spread(e[spread_rays], z[spread_rays], r[0, spread_rays], w["sigma0"],
+                                               w["sigma1"], cell)
+        after = np.array([w[k] for k in BEAM_FIELDS])
+        if np.all(np.abs(after - before) <= EM_TOL * np.maximum(np.abs(before), 1e-3)):
+            break
     spread = {"spread0": float(w["sigma0"]), "spread1": float(w["sigma1"])}
     if sensor is not None:
         w["sigma0"], w["sigma1"] = (float(v) for v in sensor)
@@ -205,17 +213,21 @@ CALIBRATION_RAYS = 250_000
 
 
 CALIBRATION_SOLVER = "bp-max"  # the maps of rounds after the first
+CALIBRATION_ROUNDS = 2
+# the residuals' spread is two parameters: the E-step's weighted fit of it reads this many rays at most
+SPREAD_RAYS = 20_000
+EM_TOL = 1e-3  # the mixture's EM stops when no parameter moves by more than this share
 
 
-def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, rounds: int = 2,
+def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, rounds: int = CALIBRATION_ROUNDS,
               solver: str = CALIBRATION_SOLVER, solver_iters: int = 10, seed: int = 0, model: SensorModel | None = None,
-              progress=None, max_rays: int = CALIBRATION_RAYS) -> Calibration:
+              progress=None, max_rays: int = CALIBRATION_RAYS, noise: RangeNoise | None = None) -> Calibration:
     """Fit the beam model to `scans` (at most about `max_rays` beams of them: every k-th scan) on `grid`:
     maps from the even scans of the sample, the mixture from its odd ones, alternated `rounds` times.
     Each round traces its sample as the model of the round wants (SensorModel.overshoot), with the
     usable range and min_chord of the map to come.
 
-    The sensor's sigma comes from the whole sample's scans (`noise.range_noise`), once.
+    The sensor's sigma comes from the whole sample's scans (`noise.range_noise`), once, unless `noise` gives it.
     """
     if rounds < 1:
         raise UserError(f"calibration needs at least one round, got {rounds}")
@@ -226,7 +238,8 @@ def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, round
     # a reading that helped build a wall sits on it whatever the sensor's noise: fit on other scans
     map_idx, fit_idx = (picked[0::2], picked[1::2]) if picked.size >= 2 else (picked, picked)
     mapped, held = scans.subset(map_idx), scans.subset(fit_idx)
-    noise = range_noise(scans.subset(picked))  # the sensor's own: no map, no round, nothing to drift
+    if noise is None:  # the sensor's own: no map, no round, nothing to drift
+        noise = range_noise(scans.subset(picked))
 
     graphs: dict = {}  # the normal shape's rounds all want the same graphs: trace each once
 
@@ -257,6 +270,14 @@ def calibrate(scans, grid, *, usable_range: float, min_chord: float = 0.5, round
             labels = run_solver(map_graph, config).labels
     out.model = model
     return out
+
+
+def refit_mixture(model: SensorModel, graph, labels: np.ndarray, noise: RangeNoise) -> SensorModel:
+    """`model`'s mixture fitted again against the map `labels` of `graph`'s rays (the sensor's sigma kept)."""
+    z = graph.ray_range.astype(np.float64)
+    hit = np.asarray(graph.hit, dtype=bool)
+    return fit_mixture(model, z, first_hit_distances(graph, labels), hit, float(model.z_max), float(graph.grid.resolution),
+                       sensor=(noise.sigma0, noise.sigma1))
 
 
 def read_model_params(path: str | Path) -> SensorModel:

@@ -8,7 +8,7 @@ hit shape, on floor plans recorded with 5 % range noise not always). So the choi
 1. The calibration sample (every k-th scan, `calibrate.CALIBRATION_RAYS` rays) is split: every
    HOLD_OUT-th of its scans is held out, the others fit and map.
 2. Each candidate (CANDIDATES: the beam model's two hit shapes, calibrated on the fitting scans, and
-   the paper's PCSM) maps the fitting scans with the run's own method.
+   the paper's PCSM) maps the fitting scans (BP-max, SELECTION_ITERS sweeps, as calibration maps).
 3. Each map predicts the held-out scans (`scan_prediction.held_out_prediction`): the candidate with the
    largest share of beams within one cell wins. Shares closer than one standard error of a share
    (1 / sqrt(beams) / 2, the largest p(1 - p) / n) are a tie, broken by the held-out readings'
@@ -27,14 +27,32 @@ import numpy as np
 from ..eval.scan_prediction import predicted_ranges, prediction_scores
 from ..graph.tracing import trace_rays
 from ..model.sensor import SensorModel, hit_shape_fields
-from .calibrate import CALIBRATION_RAYS, Calibration, calibrate, every_kth_scan, log_likelihood
+from .calibrate import (
+    CALIBRATION_RAYS,
+    CALIBRATION_ROUNDS,
+    CALIBRATION_SOLVER,
+    Calibration,
+    calibrate,
+    every_kth_scan,
+    log_likelihood,
+    refit_mixture,
+)
 from .config import MappingConfig
+from .noise import range_noise
 from .solve import check_crosses, run_solver
 
 # name -> the candidate's starting model ("normal", "chord": beam model hit shapes, calibrated; "pcsm": the
 # paper's, as it is). The first is the yardstick of a tie.
 CANDIDATES = ("normal", "chord", "pcsm")
 HOLD_OUT = 5  # every 5th scan of the calibration sample judges the candidates
+# map-and-fit rounds of each beam candidate: one (the mixture fitted against the ISM's map; the sensor's
+# sigma needs no map): the candidate's own map then judges it, and the winner's mixture is fitted again
+# against that map, which is what a second round would do
+SELECTION_ROUNDS = 1
+# the candidates' maps: the calibration's solver and sweeps, whatever the run's method (the choice is of a
+# model; the labels of BP-max stop changing within about ten sweeps, and the run's own method may take far
+# longer to converge)
+SELECTION_ITERS = 10
 
 
 def candidate_model(name: str) -> SensorModel:
@@ -44,20 +62,21 @@ def candidate_model(name: str) -> SensorModel:
     return SensorModel("beam", **hit_shape_fields(name))
 
 
-def calibration_steps(config: MappingConfig, rounds: int) -> int:
-    """How many times `choose_model` (or calibrate alone) calls its progress callback."""
+def calibration_steps(config: MappingConfig, rounds: int | None = None) -> int:
+    """How many times `choose_model` (or calibrate alone) calls its progress callback (`rounds` None: the default)."""
     if not config.choose_model:
-        return rounds
+        return CALIBRATION_ROUNDS if rounds is None else rounds
     beams = sum(candidate_model(n).kind == "beam" for n in CANDIDATES)
-    return beams * rounds + len(CANDIDATES)
+    return beams * (SELECTION_ROUNDS if rounds is None else rounds) + len(CANDIDATES)
 
 
-def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rounds: int = 2, progress=None,
+def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rounds: int = SELECTION_ROUNDS, progress=None,
                  max_rays: int = CALIBRATION_RAYS) -> Calibration:
     """The Calibration of the candidate whose map of part of the sample predicts the rest best (module doc);
     its `choice` holds every candidate's scores and the winner, for the map's record."""
     picked = every_kth_scan(scans, max_rays)
     sample = scans.subset(picked)
+    noise = range_noise(sample)  # the sensor's, whatever the candidate
     judge = np.zeros(sample.n_scans, bool)
     judge[HOLD_OUT - 1::HOLD_OUT] = True
     if not judge.any() or judge.all():  # too few scans to hold any out: judge on the fitting scans
@@ -77,22 +96,23 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
         start = candidate_model(name)
         if start.kind == "beam":
             fit = calibrate(fitting, grid, usable_range=usable_range, min_chord=config.min_chord, rounds=rounds,
-                            seed=config.seed, model=start, max_rays=fitting.n_rays + 1,
+                            seed=config.seed, model=start, max_rays=fitting.n_rays + 1, noise=noise,
                             progress=lambda k, row, name=name: tick(f"{name}: round {k}"))
         else:
             fit = Calibration(start)
         graph = trace_rays(fitting, grid, usable_range=usable_range, min_chord=config.min_chord,
                            overshoot=fit.model.overshoot())
         check_crosses(graph, scans)
-        result = run_solver(graph, config.with_fitted_model(fit.model))
+        result = run_solver(graph, MappingConfig(method=CALIBRATION_SOLVER, model=fit.model, calibrate=False,
+                                                 max_iters=SELECTION_ITERS, seed=config.seed))
         occupied = (result.labels.reshape(-1) == 1) & graph.observed
         measured, predicted = predicted_ranges(held, grid, occupied)
         rows.append({"name": name, **prediction_scores(measured, predicted, grid.resolution)})
-        fits.append((fit, measured, predicted))
+        fits.append((fit, measured, predicted, result.labels))
         tick(f"{name}: map")
     yardstick = fits[0][0].model
     z_max = float(yardstick.z_max) if yardstick.kind == "beam" else float(scans.max_range)
-    for row, (_, measured, predicted) in zip(rows, fits):
+    for row, (_, measured, predicted, _) in zip(rows, fits):
         d = np.where(np.isfinite(predicted), predicted, np.nan)
         row["log_likelihood"] = (log_likelihood(yardstick, measured, d, np.ones(measured.size, bool), z_max,
                                                 grid.resolution) / max(measured.size, 1))
@@ -101,10 +121,15 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
     best = max(r["within1"] for r in rows)
     tied = [i for i, r in enumerate(rows) if r["within1"] >= best - tie]
     winner = max(tied, key=lambda i: rows[i]["log_likelihood"])
-    out = fits[winner][0]
+    out, _, _, labels = fits[winner]
+    if out.model.kind == "beam":  # the winner's mixture fitted again: the held-out scans' rays against its map
+        judged = trace_rays(held, grid, usable_range=usable_range, min_chord=config.min_chord,
+                            overshoot=out.model.overshoot())
+        out.model = refit_mixture(out.model, judged, labels, noise)
+        out.rounds.append({**out.model.beam_params(), "against": "the candidate's map, on the held-out scans"})
     out.choice = {"candidates": rows, "winner": rows[winner]["name"], "tie_within": tie,
                   "held_out_scans": int(held.n_scans), "fitting_scans": int(fitting.n_scans),
-                  "method": config.method}
+                  "method": CALIBRATION_SOLVER, "iterations": SELECTION_ITERS}
     return out
 
 

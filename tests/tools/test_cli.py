@@ -169,8 +169,9 @@ def test_run_end_to_end_on_a_short_simulation(tmp_path, capsys):
     record = load_map_record(out / "dd_estimated.yaml")
     assert record.config.method == "dd" and record.config.max_seconds == 1.0
     # the beam model, fitted to the scans at their estimated poses, as 'map' fits it to its log
-    assert "calibrated the beam model on the scans at their estimated poses" in stdout
-    assert record.config.model.kind == "beam" and record.config.model != SensorModel(kind="beam")
+    assert "calibrated on the scans at their estimated poses" in stdout
+    choice = record.config.calibration["choice"]  # the model chosen among the candidates, and its scores kept
+    assert record.config.model != SensorModel(kind="beam") and choice["winner"] in [c["name"] for c in choice["candidates"]]
     assert load_map_record(out / "dd_reference.yaml").config.model == record.config.model
 
 
@@ -214,10 +215,10 @@ def test_calibrate_writes_parameters_that_map_reads(tmp_path, capsys, sim_log):
                              "--out", str(tmp_path / "m")], capsys)
     assert code == 0, err
     assert any(line.startswith("bp-max: energy") for line in stdout.splitlines())  # the default method, no calibration on the fly with a file
-    assert "calibrated the beam model" not in stdout
+    assert "calibrated" not in stdout
     code, stdout, err = run(["map", str(sim_log), "--resolution", "0.1", "--iters", "3", "--out", str(tmp_path / "n")],
                             capsys)
-    assert code == 0 and "calibrated the beam model on this log" in stdout
+    assert code == 0 and "calibrated on this log" in stdout
 
 
 def test_bad_model_params_are_one_line_errors(tmp_path, capsys, sim_log):
@@ -306,14 +307,14 @@ def test_a_maps_record_given_as_config_makes_it_again_bit_for_bit(sim_log, tmp_p
     first, again, changed = tmp_path / "first", tmp_path / "again", tmp_path / "changed"
     code, out, err = run(["map", str(sim_log), "--resolution", "0.1", "--iters", "3", "--margin", "2",
                           "--out", str(first)], capsys)
-    assert code == 0 and "calibrated the beam model on this log" in out, err
+    assert code == 0 and "calibrated on this log" in out, err
     code, out, err = run(["map", str(sim_log), "--config", f"{first}.yaml", "--out", str(again)], capsys)
     assert code == 0 and "calibrated" not in out, err
     a, b = np.load(f"{first}.npz"), np.load(f"{again}.npz")
     assert np.array_equal(a["labels"], b["labels"]) and a["labels"].any()
     assert float(a["energy"]) == float(b["energy"])
     recorded = load_map_record(first).config
-    assert load_map_record(again).config == recorded and recorded.model.kind == "beam" and not recorded.calibrate
+    assert load_map_record(again).config == recorded and recorded.calibration["choice"] and not recorded.calibrate
     code, _, err = run(["map", str(sim_log), "--config", f"{first}.npz", "--iters", "1", "--damping", "0.3",
                         "--out", str(changed)], capsys)
     assert code == 0, err
