@@ -20,11 +20,15 @@ BEAM (Thrun's beam mixture, `beam_energy`): -log p(z | first occupied cell at zb
 hit (normal, sigma(r) = sigma0 + sigma1 r with a cell term in quadrature), short, max-range and
 random component, plus a constant (log of an upper bound on p) that keeps energies >= 0.
 
+`pcsm_scans_energy` (end of file) goes further: it traces a log's beams itself (exact segment / grid-line
+intersection) and reads nothing of the package at all, for eq. 26 over whole scans.
+
 Adding a model: write `def my_model(model, x, hit, z, dist) -> float` and add it to RAY_ENERGY.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -144,3 +148,106 @@ def ray_table(graph, model, f: int, bits: np.ndarray) -> np.ndarray:
     """theta_f of every row of `bits` ((K, n) 0/1 labellings of ray f's cells, sensor first):
     the table `slam_ogm.solvers.gtsam_discrete.ray_graph_to_gtsam` takes as `ray_table`."""
     return np.array([ray_energy(graph, model, f, row) for row in bits])
+
+
+# ----------------------------------------------------------------------------------------------
+# Eq. 26 over a whole log, apart from the package's tracing too
+#
+# `oracle_energy` above takes each ray's cells from the package's own tracer (graph.ray_cells): it
+# checks the factors, not which cells a ray covers. `pcsm_scans_energy` traces the beams itself, by
+# the exact intersection of each beam's segment with the grid lines (plain Python floats, no DDA,
+# nothing imported from slam_ogm), and applies eq. 26 to the labels of those cells. Its rules:
+#   - a valid reading r is a hit when r < max_range and r <= usable_range; a hit is traced r metres,
+#     any other beam usable_range metres ("no return", free space to the usable range);
+#   - the segment is clipped to the grid [0, nx] x [0, ny] (cell units); a beam wholly outside it has
+#     no factor; the ray's cells are those the clipped segment crosses for a positive length, in order
+#     from the sensor, the cell that holds the segment's end point last (cells are half-open,
+#     [ix, ix + 1); however short its chord: the end cell always belongs to the ray);
+#   - a hit whose reading lies beyond the grid's edge: the reflecting cell is not a cell of the map,
+#     the cells the map has are all cells the beam passed through. Its eq. 26 energy is the least over
+#     the unmapped cells beyond the edge: all mapped cells free -> R1 completed outside the map
+#     (e_hit_last), any occupied -> "otherwise" (e_other). It is NOT R2: charging e_hit_free for a
+#     labelling that is exactly what the beam saw (free to the edge) treats the grid's edge as the wall.
+# ----------------------------------------------------------------------------------------------
+
+def crossed_cells(u0: float, v0: float, u1: float, v1: float, nx: int, ny: int):
+    """Flat cells (iy * nx + ix) the segment (u0, v0)-(u1, v1) (cell units) crosses inside [0, nx] x [0, ny],
+    sensor first, with their chords (cells); and t_out, the fraction of the segment inside (1: its end
+    point is in the grid). (None, None, 0.0) for a segment that misses the grid."""
+    du, dv = u1 - u0, v1 - v0
+    t_in, t_out = 0.0, 1.0
+    for p, q in ((-du, u0), (du, nx - u0), (-dv, v0), (dv, ny - v0)):
+        if p == 0.0:
+            if q < 0.0:
+                return None, None, 0.0
+        elif p < 0.0:
+            t_in = max(t_in, q / p)
+        else:
+            t_out = min(t_out, q / p)
+    if t_in > t_out:
+        return None, None, 0.0
+    ts = {t_in, t_out}
+    for d, s in ((du, u0), (dv, v0)):  # every grid line the segment meets, as a fraction of it
+        if d != 0.0:
+            lo, hi = sorted((s + t_in * d, s + t_out * d))
+            ts.update(t for t in ((k - s) / d for k in range(math.ceil(lo), math.floor(hi) + 1)) if t_in < t < t_out)
+    ts = sorted(ts)
+    length = math.hypot(du, dv)
+
+    def cell_at(t):
+        ix = min(max(math.floor(u0 + t * du), 0), nx - 1)
+        iy = min(max(math.floor(v0 + t * dv), 0), ny - 1)
+        return iy * nx + ix
+
+    cells, chords = [], []
+    for ta, tb in itertools.pairwise(ts):
+        if tb > ta:
+            c = cell_at(0.5 * (ta + tb))
+            if cells and cells[-1] == c:
+                chords[-1] += (tb - ta) * length
+            else:
+                cells.append(c)
+                chords.append((tb - ta) * length)
+    end = cell_at(t_out)  # the end point's own cell, even when it lies on a cell's near side
+    if not cells or cells[-1] != end:
+        cells.append(end)
+        chords.append(0.0)
+    return cells, chords, t_out
+
+
+def pcsm_scans_rays(poses, angles, ranges, valid, max_range: float, usable_range: float, origin, resolution: float,
+                    shape) -> list[tuple[int, int, list[int], bool, bool]]:
+    """(scan, beam, cells, hit, reading_in_grid) of every beam with a factor, in scan order."""
+    ny, nx = shape
+    ox, oy = origin
+    rays = []
+    for t in range(len(poses)):
+        px, py, heading = (float(v) for v in poses[t])
+        u0, v0 = (px - ox) / resolution, (py - oy) / resolution
+        for k in range(len(angles)):
+            if not valid[t][k]:
+                continue
+            r = float(ranges[t][k])
+            hit = r < max_range and r <= usable_range
+            length = r if hit else float(usable_range)
+            a = heading + float(angles[k])
+            cells, _, t_out = crossed_cells(u0, v0, u0 + length * math.cos(a) / resolution,
+                                            v0 + length * math.sin(a) / resolution, nx, ny)
+            if cells:
+                rays.append((t, k, cells, hit, t_out >= 1.0))
+    return rays
+
+
+def pcsm_scans_energy(model, poses, angles, ranges, valid, max_range: float, usable_range: float, origin,
+                      resolution: float, shape, labels) -> tuple[float, list[float]]:
+    """Eq. 26's sum over the beams of a log on a grid, and each ray's term (see the rules above)."""
+    labels = np.asarray(labels).reshape(-1)
+    per_ray = []
+    for _, _, cells, hit, inside in pcsm_scans_rays(poses, angles, ranges, valid, max_range, usable_range, origin,
+                                                    resolution, shape):
+        x = labels[cells]
+        if hit and not inside:  # the reflecting cell lies beyond the map: R1 completed outside, or otherwise
+            per_ray.append(model.e_hit_last if not x.any() else model.e_other)
+        else:
+            per_ray.append(pcsm_ray_energy(model, x, hit, 0.0, np.zeros(len(cells))))
+    return float(sum(per_ray)), per_ray

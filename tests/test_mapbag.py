@@ -54,3 +54,34 @@ def test_bad_updates_leave_nothing(tmp_path):
     with pytest.raises(UserError, match="no map"):
         write_map_bag(tmp_path / "none.mcap", [])
     assert list(tmp_path.iterdir()) == []
+
+
+def _read_grid(path):
+    with AnyReader([path]) as reader:
+        for conn, _, raw in reader.messages():
+            if conn.topic == "/map":
+                return reader.deserialize(raw, conn.msgtype)
+    raise AssertionError("no /map")
+
+
+@pytest.mark.parametrize("values", ["trinary", "probability", None])
+def test_map_values_in_the_bag(tmp_path, values, capsys):
+    from slam_ogm.app.commands.common import write_map_bag_arg
+
+    grid = GridSpec(origin=(0.0, 0.0), resolution=0.1, shape=(4, 5))
+    rng = np.random.default_rng(0)
+    labels = (rng.random(grid.n_cells) < 0.4).astype(np.uint8)
+    observed = rng.random(grid.n_cells) < 0.8
+    p = rng.random(grid.n_cells).astype(np.float32)
+    path = tmp_path / f"{values}.mcap"
+    write_map_bag_arg(path, (grid, labels, p, observed), None, (0.0, 0.0, 0.0), values=values)
+    data = np.asarray(_read_grid(path).data, np.int64)
+    assert np.all(data[~observed] == -1)
+    if values == "trinary":  # the labels, whatever the marginals
+        assert data[observed].tolist() == (100 * labels[observed]).tolist()
+    else:  # P(occupied) in percent: read back within 1/100
+        assert np.max(np.abs(data[observed] / 100 - p[observed])) <= 0.005 + 1e-6
+    # no marginals: the labels as 100 / 0 either way
+    write_map_bag_arg(tmp_path / "l.mcap", (grid, labels, None, observed), None, (0.0, 0.0, 0.0), values=values)
+    data = np.asarray(_read_grid(tmp_path / "l.mcap").data, np.int64)
+    assert data.tolist() == np.where(observed, 100 * labels.astype(int), -1).tolist()

@@ -394,3 +394,73 @@ def test_read_only_directory_is_user_error(tmp_path):
             save_map(ro / "m", GRID, *random_map(GRID))
     finally:
         ro.chmod(0o755)
+
+
+# ---------------------------------------------------------------- --values probability (map_server scale mode)
+
+def _nav2_scale_values(yaml_path):
+    """The OccupancyGrid nav2's map_server makes of a scale-mode map (map_io.cpp's rule), rows growing with y."""
+    meta = mapio.read_map_yaml(yaml_path)
+    with Image.open(meta.image) as im:
+        rgba = np.asarray(im.convert("RGBA")).astype(np.float64)
+    occ = 1.0 - rgba[..., :3].mean(axis=2) / 255.0
+    ratio = (occ - meta.free_thresh) / (meta.occupied_thresh - meta.free_thresh)
+    value = np.where(occ > meta.occupied_thresh, 100, np.where(occ < meta.free_thresh, 0, np.rint(100 * ratio)))
+    return np.where(rgba[..., 3] != 255, -1, value)[::-1]
+
+
+def test_probability_values_round_trip_within_a_percent(tmp_path):
+    labels, observed = random_map(GRID)
+    probs = np.random.default_rng(2).random(GRID.n_cells).astype(np.float32)
+    probs[:4] = [0.0, 1.0, 0.5, 0.004]
+    paths = save_map(tmp_path / "map", GRID, labels, observed, probabilities=probs, values="probability")
+    entries = {k: e.raw for k, e in parse_flat_yaml(paths["yaml"].read_text()).items()}
+    assert entries["image"] == "map.png" and entries["mode"] == "scale"
+    assert (entries["occupied_thresh"], entries["free_thresh"]) == ("0.999", "0.001")
+    with Image.open(paths["png"]) as im:
+        assert im.mode == "RGBA" and im.size == (GRID.nx, GRID.ny)  # one pixel a cell: map_server reads it
+    grid, p, got_observed, mode = mapio.load_map_probabilities(paths["yaml"])
+    assert grid == GRID and mode == "scale" and grid_from_yaml(paths["yaml"]) == GRID
+    np.testing.assert_array_equal(got_observed.ravel(), observed)
+    assert np.max(np.abs(p.ravel() - probs)[observed]) < 0.01
+    assert np.all(p.ravel()[~observed] == 0.5)
+    _, got_labels, got_observed = load_map(paths["yaml"])  # labels: P > 0.5
+    np.testing.assert_array_equal(got_labels.ravel(), (probs > 0.5) & observed)
+    # what map_server itself reads: P in percent, -1 where unknown
+    nav2 = _nav2_scale_values(paths["yaml"]).ravel()
+    assert np.all(nav2[~observed] == -1)
+    assert np.max(np.abs(nav2[observed] - 100 * probs[observed])) <= 1.0
+    # the PGM stays the trinary map; the NPZ keeps the probabilities at full precision
+    image, _ = read_pgm(paths["pgm"])
+    assert set(np.unique(image)) <= {0, 205, 254}
+    data = load_map_npz(paths["npz"])
+    np.testing.assert_array_equal(data["probabilities"].ravel(), probs)
+    assert data["values"] == "probability"
+
+
+def test_probability_values_of_a_map_without_probabilities_are_its_labels(tmp_path):
+    labels, observed = random_map(GRID)
+    paths = save_map(tmp_path / "map", GRID, labels, observed, values="probability")
+    assert "the labels as P = 1 and 0" in paths["yaml"].read_text()
+    _, p, got_observed, _ = mapio.load_map_probabilities(paths["yaml"])
+    np.testing.assert_array_equal(p.ravel(), np.where(observed, labels == 1, 0.5))
+    assert "probabilities" not in load_map_npz(paths["npz"])  # never labels passed off as probabilities
+    with pytest.raises(UserError, match="values must be one of"):
+        save_map(tmp_path / "bad", GRID, labels, observed, values="scale")
+    assert not list(tmp_path.glob("bad*"))
+
+
+def test_a_hand_made_scale_map_reads_as_map_server_reads_it(tmp_path):
+    # grey PGM (no alpha: no unknown cells in scale mode), thresholds 0.65 / 0.196
+    values = [0, 100, 128, 205, 254, 255]
+    path = write_map(tmp_path, p5(values, 6), BASIC_YAML + "mode: scale\n")
+    grid, p, observed, mode = mapio.load_map_probabilities(path)
+    occ = (255 - np.array(values)) / 255
+    expected = np.clip((occ - 0.196) / (0.65 - 0.196), 0, 1)
+    np.testing.assert_allclose(p.ravel(), expected)
+    assert observed.all() and mode == "scale"
+    _, labels, _ = load_map(path)
+    assert labels.ravel().tolist() == (expected > 0.5).astype(int).tolist()
+    # trinary mode: 1 / 0 / 0.5
+    _, p, observed, mode = mapio.load_map_probabilities(write_map(tmp_path, p5(values, 6), BASIC_YAML, name="t"))
+    assert p.ravel().tolist() == [1.0, 0.5, 0.5, 0.5, 0.0, 0.0] and mode == "trinary"  # 100: p 0.61, unknown

@@ -26,7 +26,8 @@ MODEL_FIELDS = dict(kind="beam", e_hit_last=2.0, e_hit_free=800.0, e_other=990.0
                     hit_shape="chord")
 CONFIG_FIELDS = dict(resolution=0.2, margin=0.5, usable_range=7.5, max_cells=1_234_567, min_chord=0.25, method="srmp",
                      calibrate=False, max_iters=17, max_seconds=12.5, seed=3, gap_tol=1e-3, converge_tol=1e-4,
-                     converge_window=5, fill_shadows=False)
+                     converge_window=5, fill_shadows=False, choose_model=False,
+                     calibration={"choice": {"winner": "chord", "candidates": [{"name": "chord", "within1": 0.7}]}})
 INPUTS = dict(log="/data/a.log", poses="log", laser_offset=0.25, hold_out=10)
 
 
@@ -163,10 +164,14 @@ def test_a_maps_energy_is_recomputed_from_its_record_and_its_log(sim_log, tmp_pa
     for k, v in options.items():
         assert config.options[k] == v
     assert config.resolution == 0.2 and config.margin == 0.5 and record.inputs["log"] == str(sim_log)
-    grid, labels, _ = load_map(f"{prefix}.yaml")
+    grid, shown, _ = load_map(f"{prefix}.yaml")
     assert record.grid == grid
     scans = read_carmen(record.inputs["log"]).scans
     graph = build_graph(scans, config, record.grid)
-    assert energy(graph, got_model, labels.reshape(-1)) == pytest.approx(load_map_npz(f"{prefix}.npz")["energy"])
+    # the .npz's labels: a chord model's rays traced past their readings reach cells the map files show unknown
+    data = load_map_npz(f"{prefix}.npz")
+    labels = np.asarray(data["labels"]).reshape(-1)
+    assert np.array_equal(shown.reshape(-1)[graph.observed], labels[graph.observed])
+    assert energy(graph, got_model, labels) == pytest.approx(data["energy"])
     # the solver options recorded are the whole resolved dataclass: they rebuild it
     assert config.solver_options() == MappingConfig.from_dict(config.to_dict()).solver_options()

@@ -9,6 +9,7 @@ from slam_ogm.core.errors import UserError
 from slam_ogm.core.grid import GridSpec
 from slam_ogm.core.scans import LaserScans
 from slam_ogm.eval.scan_prediction import (
+    held_out_block_index,
     held_out_index,
     held_out_prediction,
     predicted_ranges,
@@ -65,3 +66,24 @@ def test_every_kth_scan_is_held_out():
             held_out_index(10, bad)
     with pytest.raises(UserError, match="no scan"):
         held_out_index(5, 6)
+
+
+def test_blocks_of_b_the_last_b_of_every_10b_scans():
+    held = held_out_block_index(1200, 40)
+    assert held.tolist() == list(range(360, 400)) + list(range(760, 800)) + list(range(1160, 1200))
+    # a trailing part holds out only what reaches past 9B: 1000 scans -> the third block does not start
+    assert held_out_block_index(1000, 40).tolist() == list(range(360, 400)) + list(range(760, 800))
+    assert held_out_block_index(1161, 40)[-1] == 1160
+    assert held_out_block_index(100, 1).tolist() == held_out_index(100, 10).tolist()  # B = 1: every 10th
+    assert held_out_block_index(4000, 40).size == 400  # 10 % of whole periods
+    s = _scans([[1.0]] * 25, [0.0])
+    s.poses[:, 0] = np.arange(25)
+    train, held = split_hold_out(s, blocks=2)
+    assert held.poses[:, 0].tolist() == [18, 19] and train.n_scans == 23
+    with pytest.raises(UserError, match="holds out no scan"):
+        held_out_block_index(360, 40)  # the first block would start at scan 360
+    for bad in (0, -1, 2.5):
+        with pytest.raises(UserError, match="hold-out-blocks"):
+            held_out_block_index(1000, bad)
+    with pytest.raises(ValueError):
+        split_hold_out(s, 3, blocks=2)

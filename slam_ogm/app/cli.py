@@ -38,10 +38,12 @@ from .options import (
     add_budget_arg,
     add_grid_args,
     add_hit_shape_arg,
+    add_hold_out_args,
     add_mapping_args,
     add_out_bag_arg,
     add_resolution_arg,
     add_seed_arg,
+    add_values_arg,
     add_world_args,
 )
 
@@ -107,8 +109,9 @@ def _add_map(sub):
     p.add_argument("--world-size", nargs=2, type=WORLD_SIZE, metavar=("W", "H"), help="size of --truth bitmap")
     add_bag_args(p)
     add_out_bag_arg(p)
-    p.add_argument("--hold-out", type=HOLD_OUT, metavar="K",
-                   help="leave every K-th scan (the K-th, 2K-th, ...) out of the map, for 'slam-ogm evaluate'")
+    add_values_arg(p)
+    add_hold_out_args(p, hold_out_help="leave every K-th scan (the K-th, 2K-th, ...) out of the map, for "
+                      "'slam-ogm evaluate'; not with --hold-out-blocks")
 
 
 def _add_calibrate(sub):
@@ -130,14 +133,16 @@ def _add_calibrate(sub):
 def _add_evaluate(sub):
     p = sub.add_parser("evaluate", help="score a map: energy, held-out scan prediction, F1 against a floor plan",
                        description="Recompute a map's energy for LOG under the model recorded with the map; with "
-                       "--hold-out K, march every returning beam of the held-out scans (every K-th) through the map "
+                       "--hold-out K or --hold-out-blocks B (default: what the map recorded), march every returning "
+                       "beam of the held-out scans (every K-th, or the last B of every 10 B) through the map "
                        "(unknown = free) and report the share predicted within 1 and 2 cells and the median error "
-                       "(m); with --truth, the occupied F1 with 0, 1 and 2 cells of tolerance. Prints key=value "
+                       "(m); with --auc, also the ROC AUC of the map's occupancy probabilities on those scans; with "
+                       "--truth, the occupied F1 with 0, 1 and 2 cells of tolerance. Prints key=value "
                        "figures on one line.")
     p.add_argument("map", type=Path, help="the map's .yaml (its .npz beside it records the model and hold-out)")
     p.add_argument("--log", required=True, type=Path, help="the CARMEN log or ROS bag the map was built from")
-    p.add_argument("--hold-out", type=HOLD_OUT, metavar="K",
-                   help="score the scans 'map --hold-out K' left out (default: what the map recorded)")
+    add_hold_out_args(p, hold_out_help="score the scans 'map --hold-out K' left out (default: what the map "
+                      "recorded)", evaluating=True)
     p.add_argument("--truth", help="ground-truth floor plan (bitmap or built-in name) in the log's frame")
     p.add_argument("--world-size", nargs=2, type=WORLD_SIZE, metavar=("W", "H"), help="size of --truth bitmap")
     p.add_argument("--poses", default="log", help="'log' or a trajectory file, as the map was made with")

@@ -13,6 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..core.progress import SolverProgress
+from ..eval.auc import held_out_auc, label_probabilities
 from ..eval.map_metrics import quality_metrics
 from ..eval.scan_prediction import held_out_prediction
 from ..graph.raygraph import RayGraph
@@ -53,6 +54,11 @@ def score(result: Result, graph: RayGraph, *, truth: np.ndarray | None = None, h
         row.update(quality_metrics(result.labels, truth, graph.observed, shape=graph.grid.shape))
     if held is not None:
         row.update(held_out_prediction(held, graph.grid, result.labels, graph.observed))
+        # the map's probabilities where the method computes them, else its labels (a coarse AUC)
+        has_p = result.marginals is not None
+        p = result.marginals if has_p else label_probabilities(result.labels, graph.observed)
+        row["auc"] = held_out_auc(held, graph.grid, p, graph.observed)["auc"]
+        row["probability_source"] = "solver" if has_p else "labels"
     return row
 
 

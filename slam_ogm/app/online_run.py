@@ -46,7 +46,7 @@ from ..poses.estimate import blind_log
 from ..poses.icp2d import scan_points_2d
 from ..poses.metrics import ate_rmse
 from ..poses.online_frontend import KeyScan, front_end_for
-from .maprun import describe_model, for_method
+from .maprun import describe_calibration, for_method
 
 GIF_MAX_SIDE = 512
 
@@ -233,8 +233,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | 
         calibrated = mapper.calibration
         report = mapper.update(values, full=full)
         if mapper.calibration is not calibrated:
-            tqdm.write(f"calibrated the beam model on the {report.scans} scans so far: "
-                       + describe_model(mapper.config.model))
+            tqdm.write(describe_calibration(mapper.calibration, f"the {report.scans} scans so far"))
         m = mapper.map()
         row = {"scans": report.scans, "key_scans": step.key_scans, "cpu_seconds": report.cpu_seconds,
                "rays_retraced": report.rays_retraced, "scans_retraced": report.scans_retraced,

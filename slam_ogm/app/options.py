@@ -72,6 +72,10 @@ FRACTION = bounded(limits.NOISE_FRACTION)
 BEAMS = bounded(limits.BEAMS, int)
 ROUNDS = bounded(limits.ROUNDS, int)
 HOLD_OUT = number_type(int, lambda v: None if v >= 2 else f"must be >= 2 (every K-th scan is held out), got {v}")
+HOLD_OUT_BLOCKS = number_type(int, lambda v: None if 1 <= v <= 10**9 else
+                              f"must be a whole number of scans from 1 to 1e9 (the last B of every 10 B are held out), "
+                              f"got {v}")
+VALUE_CHOICES = ("trinary", "probability")
 
 _OPTION_ERROR = re.compile(r"^argument ([^:]+): (.*)$", re.DOTALL)
 
@@ -85,6 +89,8 @@ def one_line_option_error(prog: str, message: str) -> str:
         choice = re.match(r"invalid choice: (.*) \(choose from (.*)\)$", why, re.DOTALL)
         if choice:
             why = f"must be one of {choice.group(2).replace(chr(39), '')}, got {choice.group(1)}"
+        elif why.startswith("not allowed with argument "):  # a mutually exclusive group's
+            why = f"and {why.removeprefix('not allowed with argument ').split('/')[0]} are one or the other: give one"
         elif why.startswith("expected "):
             why = why.replace("expected one argument", "needs a value")
         else:  # argparse's own type conversion ("invalid float value: 'abc'")
@@ -105,6 +111,43 @@ class Parser(argparse.ArgumentParser):
         if bounds is not None and kwargs.get("help") not in (None, argparse.SUPPRESS) and math.isfinite(bounds.hi):
             kwargs["help"] += f" [{bounds.describe()}]"
         return super().add_argument(*args, **kwargs)
+
+
+def add_hold_out_args(p, *, hold_out_help: str, evaluating: bool = False):
+    """--hold-out K and --hold-out-blocks B, one or the other ('map' and 'evaluate'); 'evaluate' adds --auc."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--hold-out", type=HOLD_OUT, metavar="K", help=hold_out_help)
+    group.add_argument("--hold-out-blocks", type=HOLD_OUT_BLOCKS, metavar="B",
+                       help="score the scans 'map --hold-out-blocks B' left out (default: what the map recorded)"
+                       if evaluating else
+                       "leave blocks of B consecutive scans out of the map, the last B of every 10 B (scans "
+                       "9B..10B-1, 19B..20B-1, ... 0-based; 10 %% of the log), for 'slam-ogm evaluate' (--auc: the "
+                       "Hilbert-maps protocol holds out blocks of 40); not with --hold-out")
+    if evaluating:
+        add_auc_arg(p)
+
+
+def add_auc_arg(p):
+    p.add_argument("--auc", action="store_true",
+                   help="also score the map's occupancy probabilities on the held-out scans by ROC AUC (Hilbert maps, "
+                   "Ramos & Ott 2015): each returning beam's end point is occupied, points every cell size along "
+                   "it from the sensor to 0.1 m short of its end free, no-return beams are left out; a point in a "
+                   "cell the map never observed (or off the grid) scores 0.5. The probabilities are the map's "
+                   ".npz 'probabilities' (ISM: from log-odds, bp-sum: marginals, bp-max: max-marginals, mh: sample "
+                   "frequencies), else "
+                   "those of a scale-mode image, else its labels (occupied 1, free 0: a coarse AUC); "
+                   "'probability_source' says which (npz, image, labels)")
+
+
+def add_values_arg(p):
+    p.add_argument("--values", choices=VALUE_CHOICES, default="trinary",
+                   help="what the map_server files and the --out-bag OccupancyGrid hold: trinary (occupied, free, "
+                   "unknown: PREFIX.pgm in map_server's trinary mode, the grid 0/100/-1) or probability (P(occupied): "
+                   "the YAML names PREFIX.png in map_server's scale mode, grey (255 - v)/255 = P, unknown cells "
+                   "transparent, thresholds 0.001/0.999 so that map_server reads 0-100 %%; the grid 0-100, -1 "
+                   "unknown; PREFIX.pgm stays trinary). ism, bp-sum, bp-max and mh give probabilities (bp-max: its "
+                   "max-marginals); dd and srmp compute none and give their labels as 1 and 0, with a note "
+                   "(default trinary)")
 
 
 def add_world_args(p):
@@ -129,7 +172,8 @@ def add_bag_args(p, *, poses=True):
 def add_out_bag_arg(p):
     p.add_argument("--out-bag", type=Path, metavar="FILE", help="also write the map (nav_msgs/OccupancyGrid), the "
                    "trajectory (nav_msgs/Path) and the scans as a ROS 2 bag (FILE.mcap; .db3, .bag or a folder "
-                   "also work) for Foxglove or RViz")
+                   "also work) for Foxglove or RViz" + (" (its cells as --values says)" if p.prog.endswith(" map")
+                                                        else ""))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,7 +1,14 @@
 """Held-out scan prediction: how well a map predicts scans it was not built from.
 
-For logs without ground truth. Every K-th scan (the K-th, 2K-th, ...) is left out of the
-map; each of its returning beams is then marched through the map from the scan's pose to
+For logs without ground truth. Scans are left out of the map in one of two ways:
+
+  every K-th     (`map --hold-out K`): scans K-1, 2K-1, ... (0-based), 1/K of the log;
+  blocks of B    (`map --hold-out-blocks B`): of every 10 B consecutive scans (0..10B-1, 10B..20B-1, ...)
+                 the last B, i.e. scan i is held out when i mod 10B >= 9B: 10 % of the log in contiguous
+                 blocks, as in the Hilbert-maps protocol (Ramos & Ott, RSS 2015; B = 40: scans 360-399,
+                 760-799, ...). A trailing part of fewer than 9B + 1 scans holds none out.
+
+Each held-out returning beam is then marched through the map from the scan's pose to
 the first occupied cell, and the range the map predicts (the distance to the middle of the
 beam's chord in that cell, as the ray graph measures distances) is compared with the one
 measured. Unknown cells count as free: a map that saw nothing there predicts nothing there.
@@ -28,10 +35,30 @@ from ..graph.tracing import _walk, plan_segments
 WITHIN_CELLS = (1, 2)
 
 
+BLOCKS_PER_PERIOD = 10  # --hold-out-blocks B holds out one block of B scans in every 10 B
+
+
 def held_out_index(n_scans: int, every: int) -> np.ndarray:
     """Indices of the held-out scans: the K-th, 2K-th, ... (0-based K-1, 2K-1, ...)."""
     check_hold_out(every, n_scans)
     return np.arange(every - 1, n_scans, every)
+
+
+def held_out_block_index(n_scans: int, block: int) -> np.ndarray:
+    """Indices of the scans `--hold-out-blocks B` holds out: i with i mod 10B >= 9B (the last B of every 10B)."""
+    check_hold_out_blocks(block, n_scans)
+    period = BLOCKS_PER_PERIOD * block
+    i = np.arange(n_scans)
+    return i[i % period >= period - block]
+
+
+def check_hold_out_blocks(block, n_scans: int | None = None) -> None:
+    if isinstance(block, bool) or not isinstance(block, (int, np.integer)) or block < 1:
+        raise UserError(f"--hold-out-blocks must be a whole number >= 1 (scans a block), got {block}")
+    need = (BLOCKS_PER_PERIOD - 1) * block + 1
+    if n_scans is not None and n_scans < need:
+        raise UserError(f"--hold-out-blocks {block} holds out no scan of a log with {n_scans} scans "
+                        f"(the first block starts at scan {need - 1}, 0-based)")
 
 
 def check_hold_out(every, n_scans: int | None = None) -> None:
@@ -41,9 +68,13 @@ def check_hold_out(every, n_scans: int | None = None) -> None:
         raise UserError(f"--hold-out {every} holds out no scan of a log with {n_scans} scans")
 
 
-def split_hold_out(scans: LaserScans, every: int) -> tuple[LaserScans, LaserScans]:
-    """(training scans, held-out scans) of `scans` with every `every`-th scan held out."""
-    held = held_out_index(scans.n_scans, every)
+def split_hold_out(scans: LaserScans, every: int | None = None, *, blocks: int | None = None
+                   ) -> tuple[LaserScans, LaserScans]:
+    """(training scans, held-out scans) of `scans` with every `every`-th scan held out, or (blocks=B)
+    the last B of every 10 B."""
+    if (every is None) == (blocks is None):
+        raise ValueError("split_hold_out takes one of every and blocks")
+    held = held_out_index(scans.n_scans, every) if blocks is None else held_out_block_index(scans.n_scans, blocks)
     keep = np.ones(scans.n_scans, bool)
     keep[held] = False
     return scans.subset(keep), scans.subset(held)

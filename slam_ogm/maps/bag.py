@@ -3,8 +3,11 @@
 Topics:
 
     /map          nav_msgs/OccupancyGrid, one per map update (a single map: one message). Cells are
-                  0-100 = P(occupied) in percent where the method computes marginals, else 0 (free)
+                  0-100 = P(occupied) in percent where the update carries probabilities, else 0 (free)
                   or 100 (occupied), as map_server publishes a trinary map; -1 where no ray went.
+                  `map --values trinary` (its default) hands over no probabilities, so its bag holds the
+                  labels; `--values probability` the marginals; `run` passes the marginals where the
+                  method has them.
     /trajectory   nav_msgs/Path in `map`: the poses up to each update.
     /scan, /tf, /tf_static   the scans placed by the mapping poses (map -> base_link -> laser), when given.
 

@@ -14,6 +14,16 @@ map_server conventions (http://wiki.ros.org/map_server):
   * `origin` is the world pose (x, y, yaw) of the lower-left pixel; the image path is
     relative to the YAML file.
 Our writer uses 0 (occupied), 254 (free) and 205 (unknown), the values map_saver writes.
+
+`save_map(..., values="probability")` writes the map in map_server's scale mode instead, as nav2's
+map_saver does: in scale mode map_server reads a cell as unknown (-1) only from the image's alpha
+channel (not opaque), else p = (255 - v) / 255 as 100 above occupied_thresh, 0 below free_thresh and
+linearly in between (nav2: rint(100 (p - free) / (occ - free)); ROS 1: 1 + 98 of that ratio). PGM has no
+alpha channel, so the YAML then names PREFIX.png: one RGBA pixel a cell, grey v = rint(255 (1 - P)),
+unknown cells transparent, thresholds 0.001 / 0.999 so that map_server reads 0-100 % of P. PREFIX.pgm
+stays the trinary map (labels) for whatever expects one. `load_map` reads both modes back as map_server
+does (scale mode: P = clip((p - free) / (occ - free), 0, 1), occupied where P > 0.5, unknown where the
+alpha is not 255); `load_map_probabilities` gives P itself.
 """
 
 from __future__ import annotations
@@ -33,11 +43,12 @@ import numpy as np
 from ..core import limits
 from ..core.errors import UserError
 from ..core.grid import GridSpec
+from ..eval.auc import label_probabilities
 from ..io.atomic import AtomicFileSet
-from ..io.jsonfile import jsonable
-from ..io.locks import locked
 from ..io.flatyaml import NUMBER_RE, YamlEntry, dump_flat_yaml, parse_flat_yaml  # noqa: F401 (re-exported)
 from ..io.inputs import read_input
+from ..io.jsonfile import jsonable
+from ..io.locks import locked
 from ..solvers.base import TRACE_COLUMNS
 
 OCCUPIED_GREY = 0
@@ -45,6 +56,11 @@ FREE_GREY = 254
 UNKNOWN_GREY = 205
 OCCUPIED_THRESH = 0.65
 FREE_THRESH = 0.196
+# scale mode (--values probability): map_server reads P in percent between these, 0 and 100 beyond
+SCALE_OCCUPIED_THRESH = 0.999
+SCALE_FREE_THRESH = 0.001
+VALUES = ("trinary", "probability")
+VALUES_KEY = "slam_ogm values"  # the YAML comment line saying what the image holds
 MAP_SUFFIXES = (".pgm", ".yaml", ".png", ".npz")
 NPZ_FORMAT_VERSION = 1
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -160,19 +176,33 @@ def read_pgm(path: str | os.PathLike) -> tuple[np.ndarray, int]:
     return raster.astype(np.uint8).reshape(height, width), maxval
 
 
-def _read_image(path: Path) -> tuple[np.ndarray, int]:
-    """Grey image (row 0 at the top) and its maxval; PGM natively, PNG through Pillow as map_server allows."""
+def _read_image(path: Path, mode: str = "trinary") -> tuple[np.ndarray, int, np.ndarray | None]:
+    """(grey image (row 0 at the top), its maxval, alpha (uint8, or None without an alpha channel)).
+
+    PGM natively, PNG through Pillow as map_server allows. map_server averages the colour channels, and in
+    trinary mode the alpha channel with them; in scale mode the alpha is apart (the unknown cells).
+    """
     if _read_head(path, 8) != _PNG_MAGIC:
-        return read_pgm(path)
+        image, maxval = read_pgm(path)
+        return image, maxval, None
     from PIL import Image
     try:
         with Image.open(path) as im:
-            arr = np.asarray(im.convert("RGB") if im.mode not in ("L", "RGB") else im)
+            has_alpha = im.mode in ("LA", "RGBA", "PA", "La", "RGBa") or "transparency" in im.info
+            if has_alpha:
+                arr = np.asarray(im.convert("RGBA"))
+            else:
+                arr = np.asarray(im.convert("RGB") if im.mode not in ("L", "RGB") else im)
     except Exception as e:  # Pillow raises OSError, ValueError, DecompressionBombError, SyntaxError...
         raise UserError(f"{path}: cannot read PNG: {e}") from None
+    alpha = None
+    if has_alpha:
+        alpha = arr[..., 3].copy()
+        if mode == "scale":
+            arr = arr[..., :3]
     if arr.ndim == 3:
         arr = arr.astype(np.float64).mean(axis=2).round().astype(np.uint8)  # map_server averages the channels
-    return arr, 255
+    return arr, 255, (alpha if mode == "scale" else None)
 
 
 def _image_size(path: Path) -> tuple[int, int]:
@@ -269,6 +299,48 @@ def classify_grey(image: np.ndarray, maxval: int, *, negate: bool = False, occup
     return p > occupied_thresh, p < free_thresh
 
 
+def scale_probabilities(image: np.ndarray, maxval: int, *, negate: bool = False,
+                        occupied_thresh: float = SCALE_OCCUPIED_THRESH,
+                        free_thresh: float = SCALE_FREE_THRESH) -> np.ndarray:
+    """P(occupied) of grey values as map_server's scale mode reads them, before it rounds to percent:
+    1 above occupied_thresh, 0 below free_thresh, linear in between (float64)."""
+    v = image.astype(np.float64)
+    p = v / maxval if negate else (maxval - v) / maxval
+    span = occupied_thresh - free_thresh
+    inner = (p - free_thresh) / span if span > 0 else np.full(p.shape, 0.5)
+    return np.where(p > occupied_thresh, 1.0, np.where(p < free_thresh, 0.0, np.clip(inner, 0.0, 1.0)))
+
+
+def _read_map(yaml_path) -> tuple[GridSpec, np.ndarray, np.ndarray, np.ndarray, str]:
+    """(grid, occupied, observed, P(occupied), mode) of a map_server map, rows flipped to grow with y.
+
+    Trinary mode: P is 1 occupied, 0 free, 0.5 unknown. Scale mode: P as map_server reads it, unknown where
+    the alpha channel is not opaque (nowhere in an image without one), occupied where P > 0.5.
+    """
+    with locked(lock_path(yaml_path), shared=True):  # never halfway through a writer's commit
+        meta = read_map_yaml(yaml_path)
+        check_map_set(yaml_path, meta)
+        image, maxval, alpha = _read_image(meta.image, meta.mode)
+    image = image[::-1]
+    grid = GridSpec(origin=meta.origin[:2], resolution=meta.resolution, shape=image.shape)
+    if meta.mode == "scale":
+        p = scale_probabilities(image, maxval, negate=meta.negate, occupied_thresh=meta.occupied_thresh,
+                                free_thresh=meta.free_thresh)
+        observed = np.ones(image.shape, bool) if alpha is None else alpha[::-1] == 255
+        occupied = observed & (p > 0.5)
+        return grid, occupied, observed, np.where(observed, p, 0.5), meta.mode
+    occupied, free = classify_grey(image, maxval, negate=meta.negate, occupied_thresh=meta.occupied_thresh,
+                                   free_thresh=meta.free_thresh)
+    return grid, occupied, occupied | free, np.where(occupied, 1.0, np.where(free, 0.0, 0.5)), meta.mode
+
+
+def load_map_probabilities(yaml_path: str | os.PathLike) -> tuple[GridSpec, np.ndarray, np.ndarray, str]:
+    """(grid, P(occupied) (ny, nx) float64, observed (ny, nx) bool, mode) of a map_server map: the image's
+    probabilities in scale mode, 1 / 0 / 0.5 for occupied / free / unknown in trinary mode."""
+    grid, _, observed, p, mode = _read_map(yaml_path)
+    return grid, p, observed, mode
+
+
 def grid_from_yaml(yaml_path: str | os.PathLike) -> GridSpec:
     """The grid of an existing map (origin, resolution, size from the image header)."""
     with locked(lock_path(yaml_path), shared=True):
@@ -283,15 +355,10 @@ def load_map(yaml_path: str | os.PathLike) -> tuple[GridSpec, np.ndarray, np.nda
 
     Rows are flipped back so that row iy grows with y, as in `GridSpec`. A map written by
     `save_map` whose files come from different saves is refused (see `check_map_set`).
+    A scale-mode map (`values="probability"`) is occupied where its P(occupied) > 0.5.
     """
-    with locked(lock_path(yaml_path), shared=True):  # never halfway through a writer's commit
-        meta = read_map_yaml(yaml_path)
-        check_map_set(yaml_path, meta)
-        image, maxval = _read_image(meta.image)
-    occupied, free = classify_grey(image[::-1], maxval, negate=meta.negate, occupied_thresh=meta.occupied_thresh,
-                                   free_thresh=meta.free_thresh)
-    grid = GridSpec(origin=meta.origin[:2], resolution=meta.resolution, shape=image.shape)
-    return grid, occupied.astype(np.uint8), occupied | free
+    grid, occupied, observed, _, _ = _read_map(yaml_path)
+    return grid, occupied.astype(np.uint8), observed
 
 
 # --------------------------------------------------------------------------- generation ids
@@ -387,6 +454,21 @@ def grey_image(grid: GridSpec, labels: np.ndarray, observed: np.ndarray) -> np.n
     return img[::-1].copy()
 
 
+def probability_image(grid: GridSpec, probabilities: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """(ny, nx, 4) uint8 RGBA image of map_server's scale mode, row 0 at the top: grey rint(255 (1 - P)),
+    opaque where observed; unknown cells transparent (grey 205 beneath, for viewers that drop the alpha)."""
+    p = _as_grid(np.asarray(probabilities, np.float64), grid, "probabilities")
+    observed = _as_grid(observed, grid, "observed").astype(bool)
+    if not np.all(np.isfinite(p[observed])):
+        raise ValueError("probabilities must be finite where observed")
+    grey = np.rint(255.0 * (1.0 - np.clip(np.nan_to_num(p, nan=0.5), 0.0, 1.0))).astype(np.uint8)
+    grey = np.where(observed, grey, np.uint8(UNKNOWN_GREY))
+    img = np.empty(grid.shape + (4,), np.uint8)
+    img[..., 0] = img[..., 1] = img[..., 2] = grey
+    img[..., 3] = np.where(observed, 255, 0)
+    return img[::-1].copy()
+
+
 def _as_grid(arr: np.ndarray, grid: GridSpec, name: str) -> np.ndarray:
     arr = np.asarray(arr)
     if arr.shape not in ((grid.n_cells,), grid.shape):
@@ -465,7 +547,7 @@ def _npz_arrays(grid: GridSpec, labels: np.ndarray, observed: np.ndarray, probab
 
 def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, observed: np.ndarray, *,
              probabilities: np.ndarray | None = None, result=None, extra: dict | None = None,
-             record: dict | None = None, png_scale: int | None = None) -> dict[str, Path]:
+             record: dict | None = None, png_scale: int | None = None, values: str = "trinary") -> dict[str, Path]:
     """Write PREFIX.pgm, PREFIX.yaml (map_server), PREFIX.png (for viewing) and PREFIX.npz (everything).
 
     labels (N,) or (ny, nx), 1 = occupied; observed: cells any ray touched (the rest are unknown).
@@ -475,6 +557,10 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
     record: what made the map (`mapping.record.map_record`): NPZ field `record_json` and comment lines
     of the YAML, so that the map's energy can be recomputed from its files and its log.
     png_scale: nearest-neighbour upscaling of the PNG (default: enough for a 512 px side, at most 16).
+    values: "trinary" (the YAML names the PGM, trinary mode) or "probability": the YAML names PREFIX.png in
+    scale mode, which holds P(occupied) (`probabilities`, else `result.marginals`, else the labels as 1 and 0),
+    one RGBA pixel a cell (no upscaling: map_server reads it), unknown cells transparent; the PGM stays trinary.
+    The NPZ stores only probabilities the method computed, never labels turned into them.
     A suffix such as .yaml on `prefix` is dropped. All four files appear together or not at all,
     with one generation id; concurrent savers of one prefix take turns (lock file `.PREFIX.lock`).
     Returns {"pgm", "yaml", "png", "npz"} -> path.
@@ -483,22 +569,42 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
     labels = _as_grid(labels, grid, "labels")
     observed = _as_grid(observed, grid, "observed")
     image = grey_image(grid, labels, observed)
+    if values not in VALUES:
+        raise UserError(f"values must be one of {', '.join(VALUES)}, got {values!r}")
     paths = {kind: prefix.with_name(prefix.name + "." + kind) for kind in ("pgm", "yaml", "png", "npz")}
     generation = secrets.token_hex(8)  # one id in all four files, so a reader can tell a mixed set
-    yaml_text = f"# {GENERATION_KEY}: {generation}\n" + (yaml_comment(record) if record else "") + dump_flat_yaml({
-        "image": paths["pgm"].name,
-        "resolution": grid.resolution,
-        "origin": [grid.origin[0], grid.origin[1], 0.0],
-        "negate": 0,
-        "occupied_thresh": OCCUPIED_THRESH,
-        "free_thresh": FREE_THRESH,
-        "mode": "trinary",
-    })
     arrays = _npz_arrays(grid, labels, observed, probabilities, result, extra)
+    scale_image = None
+    if values == "probability":
+        stored = arrays.get("probabilities")
+        source = "the method's probabilities" if stored is not None else \
+            "the labels as P = 1 and 0 (the method computes no probabilities)"
+        scale_image = probability_image(grid, stored if stored is not None else label_probabilities(labels, observed),
+                                        observed)
+        header = f"# {VALUES_KEY}: probability, from {source}; unknown cells are transparent\n"
+        fields = {"image": paths["png"].name, "mode": "scale", "occupied_thresh": SCALE_OCCUPIED_THRESH,
+                  "free_thresh": SCALE_FREE_THRESH}
+    else:
+        header = ""
+        fields = {"image": paths["pgm"].name, "mode": "trinary", "occupied_thresh": OCCUPIED_THRESH,
+                  "free_thresh": FREE_THRESH}
+    yaml_text = f"# {GENERATION_KEY}: {generation}\n" + header + (yaml_comment(record) if record else "") + \
+        dump_flat_yaml({
+            "image": fields["image"],
+            "resolution": grid.resolution,
+            "origin": [grid.origin[0], grid.origin[1], 0.0],
+            "negate": 0,
+            "occupied_thresh": fields["occupied_thresh"],
+            "free_thresh": fields["free_thresh"],
+            "mode": fields["mode"],
+        })
     arrays["generation"] = np.array(generation)
+    arrays["values"] = np.array(values)
     if record is not None:
         arrays["record_json"] = np.array(json.dumps(jsonable(record), sort_keys=True))
     scale = _png_scale(grid) if png_scale is None else int(png_scale)
+    if scale_image is not None:
+        scale = 1  # map_server's image: one pixel a cell
     if scale < 1 or grid.n_cells * scale * scale > _PNG_MAX_PIXELS:
         raise UserError(f"PNG scale must be a positive integer giving at most {_PNG_MAX_PIXELS} pixels, "
                         f"got {png_scale} for a {grid.nx} x {grid.ny} grid")
@@ -509,7 +615,7 @@ def save_map(prefix: str | os.PathLike, grid: GridSpec, labels: np.ndarray, obse
         with files.open(paths["yaml"], "w") as f:
             _write_text(f, yaml_text)
         with files.open(paths["png"]) as f:
-            _write_png(f, image, scale, generation)
+            _write_png(f, image if scale_image is None else scale_image, scale, generation)
         with files.open(paths["npz"]) as f:
             _write_npz(f, arrays)
     return paths
@@ -538,7 +644,7 @@ def load_map_npz(path: str | os.PathLike) -> dict[str, Any]:
     for key, value in data.items():
         if key.startswith("extra_") and key != "extra_json":
             out["extra"][key[len("extra_"):]] = value
-        elif key in ("method",):
+        elif key in ("method", "values"):
             out[key] = str(value)
         elif key in ("energy", "bound", "gap"):
             out[key] = float(value)

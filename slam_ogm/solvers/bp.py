@@ -438,7 +438,10 @@ class _Run:
                             else labels_energy(self.args, final_labels))
         else:
             final_labels, final_energy = self.best_labels, float(self.best_energy)
-            marginals = None
+            # max-marginal probabilities: the final beliefs (min-energy of occupied less free, per cell) read
+            # as log-odds, the max-product counterpart of BP-sum's marginals (what --values probability and
+            # evaluate --auc read; ranked like the beliefs)
+            marginals = (1.0 / (1.0 + np.exp(np.clip(self.beliefs, -80.0, 80.0)))).astype(np.float32)
         state = BPState(messages=self.msg, beliefs=self.beliefs, labels=final_labels.copy(),
                         signature=edge_signature(self.graph))
         if flood is not None:  # the ray energies and the labels they are of
@@ -448,6 +451,7 @@ class _Run:
         return Result(method=f"bp-{o.semiring}", labels=final_labels, energy=final_energy, marginals=marginals,
                       trace=self.tracer.array(),
                       info={"semiring": o.semiring, "schedule": o.schedule, "damping": o.damping,
+                            "probabilities": "marginals" if self.soft else "max-marginals of the final beliefs",
                             "iterations": self.iteration, "converged": self.converged,
                             "stopped_by": self.tracer.stopped_by or "max_iters",
                             "max_change": np.array(self.changes), "unsettled": np.array(self.unsettled_counts)},

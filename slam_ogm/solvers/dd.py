@@ -281,6 +281,11 @@ class _Run:
         if e < self.best_energy:
             self.best_energy = e
             self.best_labels[:] = self.labels
+        # The convergence window counts DD's own passes (rows 1, 2, ...): a warm start's row 0 has no bound,
+        # which the rule reads as "the bound has not moved", and its energy is usually the best for a while
+        # (BP-max's beats DD's first primals), so a window reaching back to it would stop DD as "converged"
+        # after window passes while the bound still climbs. Only a full window of DD passes can converge.
+        self.tracer.converging = iteration - self.tracer.converge_window >= 1
         self.go_on = self.tracer.record(iteration, e, bound) and self.go_on
 
     def _follow_bound(self, iteration: int, bound: float) -> None:

@@ -48,3 +48,27 @@ def pattern_log(path: Path, name: str, *, param: float | None = None) -> tuple[P
     values, weights, reach = PATTERNS[name]
     scans, no_return = pattern_scans(values, weights, reach)
     return write_pattern_log(path, scans, param=param), no_return
+
+
+def noisy_continuum_ranges(max_range: float = 8.0, sigma: float = 0.02, *, beyond: float = 1.25, n_scans: int = 750,
+                           n_beams: int = 181, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Readings like `slam-ogm simulate --noise SIGMA`'s: surfaces at distances uniform up to `beyond` x the
+    max range (a continuum of hits right up to it), each hit plus N(0, sigma) and printed to 0.1 mm, below
+    the max range; beams that hit nothing (farther than max_range) read exactly max_range, and so do the few
+    hits that noise pushes to it (the simulator clips them just below it, printed as max_range). Also the
+    (T, K) no-return mask: the readings at max_range."""
+    rng = np.random.default_rng(seed)
+    true = rng.uniform(0.3, beyond * max_range, (n_scans, n_beams))
+    ranges = np.clip(np.round(true + rng.normal(0.0, sigma, true.shape), 4), 0.0, None)
+    no_return = (true >= max_range) | (ranges >= max_range)
+    ranges[no_return] = max_range
+    return ranges, no_return
+
+
+def noisy_continuum_log(path: Path, max_range: float = 8.0, sigma: float = 0.02, *,
+                        seed: int = 0) -> tuple[Path, np.ndarray]:
+    """noisy_continuum_ranges written as a CARMEN log with PARAM robot_front_laser_max = max_range."""
+    ranges, no_return = noisy_continuum_ranges(max_range, sigma, seed=seed)
+    scans = LaserScans(poses=np.zeros((len(ranges), 3)), ranges=ranges,
+                       angles=np.linspace(-np.pi / 2, np.pi / 2, ranges.shape[1]), max_range=1000.0)
+    return write_pattern_log(path, scans, param=max_range), no_return

@@ -7,7 +7,8 @@ import pytest
 
 from slam_ogm.io.carmen.no_return import find_no_return_cluster
 from slam_ogm.io.carmen.reader import read_carmen
-from tests.datasets.no_return_logs import PATTERNS, pattern_log, pattern_scans, write_pattern_log
+from tests.datasets.no_return_logs import (PATTERNS, noisy_continuum_log, noisy_continuum_ranges, pattern_log,
+                                          pattern_scans, write_pattern_log)
 
 
 def wall_below_no_return(seed: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -166,3 +167,39 @@ def test_pattern_logs_map_with_no_flags(tmp_path, name, capsys):
     assert grid.nx * grid.resolution < 16 + 2.5 and grid.ny * grid.resolution < 16 + 2.5
     assert "no-return cluster" in capsys.readouterr().out
 
+
+
+@pytest.mark.parametrize("beyond", [1.05, 1.25])
+@pytest.mark.parametrize("sigma", [0.01, 0.02, 0.05])
+def test_noisy_hits_just_below_the_max_range_are_not_the_cluster(sigma, beyond):
+    # Hits with additive noise run on right up to the max range, printed to 0.1 mm (counts of 1-3 per value);
+    # the no-returns (5 % or 20 % of the readings) read exactly 8.0. A chain followed down from 8.0 meets only
+    # that continuum: it stops there.
+    for seed in range(3):
+        ranges, no_return = noisy_continuum_ranges(8.0, sigma, beyond=beyond, seed=seed)
+        got = find_no_return_cluster(ranges)
+        assert got is not None and got.low == got.high == 8.0 and got.count == no_return.sum(), (seed, got)
+
+
+def test_noisy_simulator_like_log_keeps_its_hits_below_the_max_range(tmp_path):
+    path, no_return = noisy_continuum_log(tmp_path / "noisy.log", 8.0, 0.02)
+    got = read_carmen(path)
+    assert got.scans.max_range == 8.0 and got.summary.max_range_source == "PARAM robot_front_laser_max"
+    near = (got.scans.ranges >= 8.0 - 0.3) & (got.scans.ranges < 8.0)
+    assert near.sum() > 1000 and got.scans.hit[near].all()   # the hits between 7.7 and 8 m stay hits
+    np.testing.assert_array_equal(got.scans.hit, ~no_return)
+    assert got.summary.n_no_return == no_return.sum()
+
+
+def test_simulated_noisy_log_keeps_its_param_max_range(tmp_path):
+    """`slam-ogm simulate --noise 0.02`: hits up to 8 m with additive noise, no-returns at exactly 8.0."""
+    from slam_ogm.io.carmen.writer import write_carmen
+    from slam_ogm.sim.simulator import LaserConfig, simulate
+
+    sim = simulate("cave", seconds=20.0, seed=1, laser=LaserConfig(max_range=8.0, noise_sigma=0.02), progress=False)
+    write_carmen(tmp_path / "sim.log", sim)
+    got = read_carmen(tmp_path / "sim.log")
+    assert got.scans.max_range == 8.0 and got.summary.max_range_source == "PARAM robot_front_laser_max"
+    near = (got.scans.ranges >= 8.0 - 0.3) & (got.scans.ranges < 8.0)
+    assert near.sum() > 100 and got.scans.hit[near].all()
+    assert got.summary.no_return_cluster.low == 8.0

@@ -60,7 +60,9 @@ def test_max_product_gives_exact_min_marginals_and_the_minimum_on_trees(make, mo
     beliefs = np.bincount(graph.ray_cells, weights=res.state.messages, minlength=graph.n_cells)
     np.testing.assert_allclose(beliefs[seen], want, atol=1e-4 * max(1.0, np.abs(want).max()))
     assert res.energy == pytest.approx(es.min(), abs=1e-9)  # these trees have a unique minimum
-    assert res.marginals is None
+    # its probabilities are the max-marginals read as log-odds: min energy occupied less free, by enumeration
+    want_p = 1.0 / (1.0 + np.exp(np.clip(np.asarray(want), -80, 80)))
+    np.testing.assert_allclose(res.marginals[seen], want_p, atol=1e-4)
 
 
 def test_flood_without_damping_converges_on_a_chain_in_two_sweeps():
@@ -124,7 +126,7 @@ def test_registered_variants_choose_the_semiring():
     graph = TREES["one-ray"]()
     assert get_method("bp-sum").solve(graph, SOFT_PCSM).method == "bp-sum"
     res = get_method("bp-max").solve(graph, SOFT_PCSM)
-    assert res.method == "bp-max" and res.marginals is None
+    assert res.method == "bp-max" and res.info["probabilities"].startswith("max-marginals")
 
 
 @pytest.mark.parametrize("options", [{"semiring": "mean"}, {"schedule": "sweep"}, {"damping": 1.0},

@@ -218,3 +218,41 @@ def test_bp_max_warm_start_is_the_first_primal_and_dd_only_improves_on_it(seed):
     assert res.energy <= bp_max.energy + 1e-9
     assert res.energy == pytest.approx(energy(graph, model, res.labels))
     assert res.bound <= exact_minimum(graph, model)[0] + 1e-6
+
+
+@pytest.fixture(scope="module")
+def cave_graph():
+    from slam_ogm.core.grid import GridSpec
+    from slam_ogm.graph.tracing import trace_rays
+    from slam_ogm.sim.simulator import simulate
+
+    scans = simulate("cave", seconds=6, seed=2, progress=False)
+    return trace_rays(scans, GridSpec.from_scans(scans, 0.1)), SensorModel("beam", z_max=float(scans.max_range))
+
+
+@pytest.mark.parametrize("window", [None, 25])
+def test_the_convergence_window_counts_only_dds_own_passes(cave_graph, window):
+    # `map --method dd` with the beam model: Polyak steps from BP-max's labels, traced as row 0 without a bound.
+    # DD's primal does not beat BP-max's in 30 passes while its bound climbs all along: no convergence. (The window
+    # reaching back to row 0 saw an unmoved best energy and "no bound yet", and stopped after window + 1 passes.)
+    graph, model = cave_graph
+    options = DDOptions(step="polyak", warm_start="bp-max")
+    res = solve(graph, model, options, Stop(max_iters=30, converge_window=window))
+    assert res.info["iterations"] == 30 and res.info["stopped_by"] == "max_iters"
+    assert res.trace[0, 2] == 0 and np.isnan(res.trace[0, 4])  # the warm start's row is still traced
+    dd_bounds = res.trace[1:, 4]
+    assert dd_bounds[-1] - dd_bounds[-11] > 1e-5 * res.energy   # the bound still climbs: not converged
+    # the same passes as with convergence off: the same map and trace
+    off = solve(graph, model, options, Stop(max_iters=30, converge_tol=0.0))
+    np.testing.assert_array_equal(res.labels, off.labels)
+    np.testing.assert_array_equal(res.trace[:, 2:], off.trace[:, 2:])
+
+
+@pytest.mark.parametrize("warm_start", ["none", "bp-max"])
+def test_convergence_looks_back_a_full_window_of_dd_passes(cave_graph, warm_start):
+    # A tolerance every row meets: the rule holds at the first DD row a full window after DD's first (row 6 of
+    # window 5, measured during pass 7, which ends the solve), with or without a warm start's row 0 before it.
+    graph, model = cave_graph
+    res = solve(graph, model, DDOptions(step="polyak", warm_start=warm_start),
+                Stop(max_iters=30, converge_tol=10.0, converge_window=5))
+    assert res.info["stopped_by"] == "converged" and res.info["iterations"] == 7

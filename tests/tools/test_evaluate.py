@@ -113,3 +113,70 @@ def test_map_hold_out_leaves_scans_out_and_records_it(files, tmp_path, capsys):
     assert figures(out)["hold_out"] == K
     code, _, err = run(["map", str(files / "log.log"), "--hold-out", "1", "--out", str(tmp_path / "n")], capsys)
     assert code == 2 and "--hold-out" in err
+
+
+def test_hold_out_blocks_auc_and_probability_values_end_to_end(files, tmp_path, capsys):
+    from rosbags.highlevel import AnyReader
+
+    from slam_ogm.maps.files import load_map_npz, load_map_probabilities
+
+    log = str(files / "log.log")
+    code, out, err = run(["map", log, "--method", "ism", "--resolution", "0.1", "--hold-out-blocks", "1",
+                          "--values", "probability", "--out", str(tmp_path / "m"), "--out-bag",
+                          str(tmp_path / "m.mcap")], capsys)
+    assert code == 0, err
+    assert "the last 1 of every 10 scans: mapping 9, 1 held out" in out
+    # the map_server files and the bag carry the ISM's probabilities, within 1/100
+    data = load_map_npz(tmp_path / "m.npz")
+    p = data["probabilities"].reshape(-1)
+    seen = data["observed"].reshape(-1)
+    _, image_p, image_seen, mode = load_map_probabilities(tmp_path / "m.yaml")
+    assert mode == "scale" and np.array_equal(image_seen.reshape(-1), seen)
+    assert np.max(np.abs(image_p.reshape(-1) - p)[seen]) < 0.01
+    with AnyReader([tmp_path / "m.mcap"]) as reader:
+        conn = next(c for c in reader.connections if c.topic == "/map")
+        grid_msg = reader.deserialize(next(reader.messages([conn]))[2], conn.msgtype)
+    values = np.asarray(grid_msg.data, np.int64)
+    assert np.all(values[~seen] == -1) and np.max(np.abs(values[seen] / 100 - p[seen])) <= 0.0051
+    # evaluate re-splits the log as the record says and scores the probabilities by AUC
+    code, out, err = run(["evaluate", str(tmp_path / "m.yaml"), "--log", log, "--auc", "--json"], capsys)
+    assert code == 0, err
+    f = json.loads(out)
+    assert f["hold_out_blocks"] == 1 and "hold_out" not in f and f["n_beams"] == 3  # scan 9's three beams
+    assert f["probability_source"] == "npz" and f["n_auc_occupied"] == 3 and 0.9 <= f["auc"] <= 1.0
+    assert f["within1"] == 1.0
+    # without the .npz, the scale-mode image's probabilities
+    (tmp_path / "m.npz").unlink()
+    code, out, err = run(["evaluate", str(tmp_path / "m.yaml"), "--log", log, "--auc", "--json"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["probability_source"] == "image" and json.loads(out)["auc"] == pytest.approx(f["auc"])
+
+
+def test_auc_of_a_map_without_probabilities_uses_its_labels(files, capsys):
+    code, out, err = run(["evaluate", str(files / "wall.yaml"), "--log", str(files / "log.log"), "--auc"], capsys)
+    assert code == 0, err
+    f = dict(kv.split("=") for kv in out.split())
+    assert f["probability_source"] == "labels" and float(f["auc"]) == 1.0 and f["hold_out"] == str(K)
+    code, out, err = run(["evaluate", str(files / "wall.yaml"), "--log", str(files / "log.log"), "--auc",
+                          "--hold-out-blocks", "1"], capsys)
+    assert code == 0 and "made with --hold-out 5, scoring --hold-out-blocks 1" in err
+    assert "hold_out_blocks=1" in out and "n_beams=3" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["map", "{log}", "--hold-out", "5", "--hold-out-blocks", "1", "--out", "{out}"],
+     "--hold-out-blocks and --hold-out are one or the other"),
+    (["evaluate", "{wall}", "--log", "{log}", "--hold-out-blocks", "1", "--hold-out", "5"],
+     "--hold-out and --hold-out-blocks are one or the other"),
+    (["map", "{log}", "--hold-out-blocks", "2", "--out", "{out}"], "--hold-out-blocks 2 holds out no scan"),
+    (["map", "{log}", "--hold-out-blocks", "0", "--out", "{out}"], "--hold-out-blocks must be a whole number"),
+    (["map", "{log}", "--values", "scale", "--out", "{out}"], "--values must be one of trinary, probability"),
+    (["evaluate", "{bare}", "--log", "{log}", "--auc"], "--auc scores held-out scans"),
+])
+def test_hold_out_and_auc_mistakes_are_one_line(files, tmp_path, argv, message, capsys):
+    names = {"log": files / "log.log", "wall": files / "wall.yaml", "bare": files / "bare.yaml", "out": tmp_path / "x"}
+    argv = [a.format(**{k: str(v) for k, v in names.items()}) if "{" in a else a for a in argv]
+    code, out, err = run(argv, capsys)
+    assert code == 2 and message in err, err
+    assert len([line for line in err.splitlines() if "error" in line]) == 1 and "Traceback" not in err
+    assert not list(tmp_path.glob("x*"))

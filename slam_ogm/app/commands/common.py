@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import replace
 
 from ...core.errors import UserError
 from ...io.atomic import published
@@ -92,9 +93,17 @@ def publish_map(prefix, *args, **kwargs) -> dict:
     return paths
 
 
-def write_map_bag_arg(path, maps, scans, mount, trajectory=None) -> None:
+def write_map_bag_arg(path, maps, scans, mount, trajectory=None, *, values: str | None = None) -> None:
     """Maps (MapUpdates, or one (grid, labels, marginals, observed) stamped at the last scan), their trajectory
-    (default the scan poses) and the scans as a ROS bag."""
+    (default the scan poses) and the scans as a ROS bag.
+
+    values (`map --values`): "trinary" writes the labels (0 / 100, -1 unknown) even where there are marginals;
+    "probability" the marginals in percent (the labels as 100 / 0 where there are none); None: the marginals
+    where the update has them, else the labels (what `run` writes)."""
+    if values not in (None, "trinary", "probability"):
+        raise UserError(f"--values must be trinary or probability, got {values!r}")
     updates = maps if isinstance(maps, list) else [MapUpdate(None, *maps)]
+    if values == "trinary":
+        updates = [replace(u, probabilities=None) if u.occupancy is None else u for u in updates]
     counts = write_map_bag(path, updates, trajectory=trajectory, scans=scans, mount=mount)
     print(f"wrote {path}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))

@@ -1,4 +1,4 @@
-"""`slam-ogm evaluate`: a map's figures (energy, held-out scan prediction, F1) from its files and its log."""
+"""`slam-ogm evaluate`: a map's figures (energy, held-out scan prediction and AUC, F1) from its files and its log."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ def execute(args) -> int:
     elif args.world_size:
         raise UserError("--world-size is the size of the --truth bitmap: give --truth too")
     log = read_recording(args.log, max_range=args.max_range, laser_offset=args.laser_offset)
-    figures = evaluate_map(args.map, log.scans, hold_out=args.hold_out, truth_world=truth_world,
-                           poses=args.poses)
+    figures = evaluate_map(args.map, log.scans, hold_out=args.hold_out, hold_out_blocks=args.hold_out_blocks,
+                           truth_world=truth_world, poses=args.poses, auc=args.auc)
     if args.json is not None:
         text = json.dumps(figures, sort_keys=False, allow_nan=True)
         if args.json == "-":

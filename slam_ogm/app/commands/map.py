@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import sys
+
 from ...eval.map_metrics import quality_metrics
-from ...eval.scan_prediction import split_hold_out
+from ...eval.scan_prediction import BLOCKS_PER_PERIOD, split_hold_out
 from ...io.signals import deferred_signals
 from ...mapping.pipeline import build_graph, grid_for
 from ...mapping.record import map_record
 from ...maps.files import grid_from_yaml
 from ...solvers.warmup import compiling_ahead
 from ..configure import mapping_config
-from ..maprun import describe_model, run_calibration, solve, solver_jobs
+from ..maprun import describe_calibration, run_calibration, solve, solver_jobs
 from .common import load_scans, load_world_arg, publish_map, read_recording_arg, summarise, write_map_bag_arg
 
 
@@ -21,29 +23,36 @@ def execute(args) -> int:
         truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
         rec = read_recording_arg(args, args.log)
         scans = load_scans(args, rec)
-        if args.hold_out:
-            scans, held = split_hold_out(scans, args.hold_out)
-            print(f"holding out every {args.hold_out}th scan: mapping {scans.n_scans}, {held.n_scans} held out "
+        if args.hold_out or args.hold_out_blocks:
+            scans, held = split_hold_out(scans, args.hold_out, blocks=args.hold_out_blocks)
+            what = (f"every {args.hold_out}th scan" if args.hold_out else
+                    f"the last {args.hold_out_blocks} of every {BLOCKS_PER_PERIOD * args.hold_out_blocks} scans")
+            print(f"holding out {what}: mapping {scans.n_scans}, {held.n_scans} held out "
                   f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
         grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
         if config.calibrates():
-            config = config.with_fitted_model(run_calibration(scans, config, grid).model)
-            print("calibrated the beam model on this log: " + describe_model(config.model))
+            calibration = run_calibration(scans, config, grid)
+            config = config.with_fitted_model(calibration.model, calibration.summary())
+            print(describe_calibration(calibration))
         graph = build_graph(scans, config, grid)
         result = solve(graph, config)
     metrics = None
     if truth_world is not None:
         metrics = quality_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed,
                                   shape=graph.grid.shape)
+    if args.values == "probability" and result.marginals is None:
+        print(f"note: {result.method} computes no occupancy probabilities: --values probability writes its labels "
+              "as P = 1 (occupied) and 0 (free); methods that compute them: ism, bp-sum, mh", file=sys.stderr)
     paths = publish_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
-                        result=result, extra={"poses": scans.poses},
+                        result=result, extra={"poses": scans.poses}, values=args.values,
                         record=map_record(config, graph.grid, log=args.log, poses=args.poses, grid_from=args.grid,
                                           max_range=args.max_range, laser_offset=args.laser_offset,
-                                          hold_out=args.hold_out, scan_topic=args.scan_topic,
-                                          odom_topic=args.odom_topic, pose_topic=args.pose_topic))
+                                          hold_out=args.hold_out, hold_out_blocks=args.hold_out_blocks,
+                                          scan_topic=args.scan_topic, odom_topic=args.odom_topic,
+                                          pose_topic=args.pose_topic))
     if args.out_bag is not None:
         write_map_bag_arg(args.out_bag, (graph.grid, result.labels, result.marginals, graph.observed), scans,
-                          rec.mount)
+                          rec.mount, values=args.values)
     with deferred_signals(deliver=False):  # the map is complete: an interrupt now has nothing left to stop
         print(summarise(result, graph))
         if metrics is not None:

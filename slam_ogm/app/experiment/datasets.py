@@ -33,6 +33,8 @@ SIMULATED = {"cave": "cave", "hospital": "hospital_section"}     # dataset -> St
 # The Stage cave again with the errors of real data: dataset -> (bitmap, what differs, simulate() kw)
 NOISY = {"cave-noise5": ("cave", "multiplicative range noise 5 % (Stage's lasernoise)",
                          {"laser_noise_frac": 0.05}),
+         "cave-noise2cm": ("cave", "additive range noise 0.02 m (a lidar's, below the cell)",
+                           {"laser_noise_sigma": 0.02}),
          "cave-posenoise": ("cave", "pose noise 0.02 m, 0.5 deg (scans from the true poses)",
                             {"pose_noise": (0.02, 0.5)})}
 BUILTIN_FALLBACK = {"cave": "cave", "hospital_section": "office"}  # Stage bitmap -> built-in world, when it is absent
@@ -47,8 +49,8 @@ PAPER_IMAGES = (("ground truth", "paper-gt-final.png"), ("ism", "paper-TwoAssump
 RADISH_LOGS = {"freiburg": "freiburg-101-corrected", "intel": "intel-corrected", "aces": "aces-corrected",
                "csail": "csail-corrected"}
 HOLD_OUT = 10  # Radish logs: every 10th scan is held out of the map and predicted from it
-DATASETS = ("cave", "hospital", "cave-noise5", "cave-posenoise", "paper-cave", "paper-hospital", "intel", "aces",
-            "csail", "freiburg")
+DATASETS = ("cave", "hospital", "cave-noise5", "cave-noise2cm", "cave-posenoise", "paper-cave", "paper-hospital",
+            "intel", "aces", "csail", "freiburg")
 QUICK_DATASETS = ("cave", "hospital", "freiburg")
 
 SIM_SECONDS = 120.0
@@ -95,8 +97,8 @@ def simulated_dataset(name: str, *, seconds: float, resolution: float, seed: int
     notes = []
     bitmap, errors, kw = NOISY.get(name, (SIMULATED.get(name), None, {}))
     kw = dict(kw)
-    if "laser_noise_frac" in kw:
-        kw["laser"] = LaserConfig(noise_frac=kw.pop("laser_noise_frac"))
+    if "laser_noise_frac" in kw or "laser_noise_sigma" in kw:
+        kw["laser"] = LaserConfig(noise_frac=kw.pop("laser_noise_frac", 0.0), noise_sigma=kw.pop("laser_noise_sigma", 0.0))
     stage = stage_world_path(bitmap)
     if stage is not None:
         world = load_world(stage)

@@ -18,11 +18,12 @@ from tqdm import tqdm
 from ...core.errors import UserError
 from ...io.atomic import atomic_output, ensure_dir
 from ...io.jsonfile import write_json
-from ...mapping.config import DEFAULT_RESOLUTION, MappingConfig
+from ...mapping.config import DEFAULT_MODEL, DEFAULT_RESOLUTION, MappingConfig
 from ...mapping.pipeline import build_graph, calibrate_model
 from ...mapping.record import write_config_json
 from ...solvers import METHODS, available_methods
 from ...viz.plots import MapPanel
+from ..maprun import describe_calibration
 from .datasets import (
     DATASETS,
     HOLD_OUT,
@@ -266,15 +267,17 @@ class _Runs:
 
 
 def _calibrated(ds, model, seed: int):
-    """The beam model fitted to the dataset's log; its graph re-traced when the fitted model wants it traced
+    """The model fitted to the dataset's log (chosen among the candidates by held-out prediction, as `map`
+    chooses it, unless --hit-shape forced one); its graph re-traced when the fitted model wants it traced
     otherwise (SensorModel.overshoot)."""
-    ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed, model=model)
-    ds_model = calibrate_model(ds.scans, ds_config, ds.graph.grid).model
+    ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed, model=model,
+                              choose_model=model == DEFAULT_MODEL)
+    calibration = calibrate_model(ds.scans, ds_config, ds.graph.grid)
+    ds_model = calibration.model
     ds_config.model = ds_model
     if ds_model.overshoot() != ds.graph.overshoot:
         ds.graph = build_graph(ds.scans, ds_config, ds.graph.grid)
-    ds.notes.append(f"beam model ({ds_model.hit_shape} hit shape) calibrated on this dataset: " + ", ".join(
-        f"{k} {v:.4g}" for k, v in ds_model.beam_params().items()))
+    ds.notes.append(describe_calibration(calibration, "this dataset").replace("\n", "; "))
     return ds_model
 
 

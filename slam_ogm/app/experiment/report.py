@@ -30,6 +30,7 @@ TABLE = (
     ("within1", "held-out within 1 cell", ".4f"),
     ("within2", "within 2 cells", ".4f"),
     ("median_err", "median error (m)", ".3g"),
+    ("auc", "held-out AUC", ".4f"),
 )
 
 

@@ -147,7 +147,7 @@ def run_dataset(ds, methods: list[str], *, budget: float, seed: int, out: Path, 
             msg = f"{ds.name:14s} {method:8s} E {r.energy:.8g}"
             if math.isfinite(r.bound):
                 msg += f"  bound {r.bound:.8g}  gap {r.gap:.3g}"
-            for key in ("f1", "f1_tol1", "within1"):
+            for key in ("f1", "f1_tol1", "within1", "auc"):
                 if key in run.quality:
                     msg += f"  {key} {run.quality[key]:.3f}"
             tqdm.write(msg + f"  ({int(r.trace[-1, 2]) if len(r.trace) else 0} it, {run.call_seconds:.1f} s)")

@@ -13,7 +13,7 @@ from .runs import MethodRun
 
 WITHIN = (0.01, 0.001)  # "seconds to reach within 1 % / 0.1 % of the best energy"
 QUALITY_KEYS = ("accuracy", "precision", "recall", "f1", "f1_tol1", "f1_tol2", "within1", "within2", "median_err",
-                "n_beams")
+                "n_beams", "auc", "probability_source")
 F1_SLACK = 0.01  # "a lower energy never comes with an F1 lower by more than 0.01"
 
 
