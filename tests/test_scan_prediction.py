@@ -68,20 +68,22 @@ def test_every_kth_scan_is_held_out():
         held_out_index(5, 6)
 
 
-def test_blocks_of_b_the_last_b_of_every_10b_scans():
+def test_blocks_of_b_the_last_b_of_each_tenth_of_the_log():
     held = held_out_block_index(1200, 40)
     assert held.tolist() == list(range(360, 400)) + list(range(760, 800)) + list(range(1160, 1200))
-    # a trailing part holds out only what reaches past 9B: 1000 scans -> the third block does not start
-    assert held_out_block_index(1000, 40).tolist() == list(range(360, 400)) + list(range(760, 800))
+    # 1000 scans: round(1000 / 400) = 2 parts of 500, the last 40 of each
+    assert held_out_block_index(1000, 40).tolist() == list(range(460, 500)) + list(range(960, 1000))
+    # a log shorter than 15 blocks' worth: one block, its last B scans (the Radish freiburg log has 292)
+    assert held_out_block_index(292, 40).tolist() == list(range(252, 292))
     assert held_out_block_index(1161, 40)[-1] == 1160
     assert held_out_block_index(100, 1).tolist() == held_out_index(100, 10).tolist()  # B = 1: every 10th
     assert held_out_block_index(4000, 40).size == 400  # 10 % of whole periods
     s = _scans([[1.0]] * 25, [0.0])
     s.poses[:, 0] = np.arange(25)
     train, held = split_hold_out(s, blocks=2)
-    assert held.poses[:, 0].tolist() == [18, 19] and train.n_scans == 23
-    with pytest.raises(UserError, match="holds out no scan"):
-        held_out_block_index(360, 40)  # the first block would start at scan 360
+    assert held.poses[:, 0].tolist() == [23, 24] and train.n_scans == 23
+    with pytest.raises(UserError, match="too little"):
+        held_out_block_index(80, 40)  # half the log held out
     for bad in (0, -1, 2.5):
         with pytest.raises(UserError, match="hold-out-blocks"):
             held_out_block_index(1000, bad)

@@ -134,7 +134,7 @@ def _add_evaluate(sub):
     p = sub.add_parser("evaluate", help="score a map: energy, held-out scan prediction, F1 against a floor plan",
                        description="Recompute a map's energy for LOG under the model recorded with the map; with "
                        "--hold-out K or --hold-out-blocks B (default: what the map recorded), march every returning "
-                       "beam of the held-out scans (every K-th, or the last B of every 10 B) through the map "
+                       "beam of the held-out scans (every K-th, or blocks of B, about 10 % of the log) through the map "
                        "(unknown = free) and report the share predicted within 1 and 2 cells and the median error "
                        "(m); with --auc, also the ROC AUC of the map's occupancy probabilities on those scans; with "
                        "--truth, the occupied F1 with 0, 1 and 2 cells of tolerance. Prints key=value "

@@ -5,7 +5,7 @@ energy     the map's forward-model energy for the log's (training) scans, under 
            it records none: maps made before the record existed);
 within1, within2, median_err
            held-out scan prediction (`scan_prediction`) on the scans `map --hold-out K` (every K-th) or
-           `map --hold-out-blocks B` (the last B of every 10 B) left out;
+           `map --hold-out-blocks B` (blocks of B consecutive scans, about 10 % of the log) left out;
 auc, n_auc_occupied, n_auc_free, probability_source
            with --auc: the ROC AUC of the map's P(occupied) on those scans (`eval.auc`, the Hilbert-maps
            protocol), from the .npz's probabilities (npz), else a scale-mode image's (image), else the

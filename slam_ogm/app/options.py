@@ -73,7 +73,7 @@ BEAMS = bounded(limits.BEAMS, int)
 ROUNDS = bounded(limits.ROUNDS, int)
 HOLD_OUT = number_type(int, lambda v: None if v >= 2 else f"must be >= 2 (every K-th scan is held out), got {v}")
 HOLD_OUT_BLOCKS = number_type(int, lambda v: None if 1 <= v <= 10**9 else
-                              f"must be a whole number of scans from 1 to 1e9 (the last B of every 10 B are held out), "
+                              f"must be a whole number of scans from 1 to 1e9 (blocks of B scans are held out), "
                               f"got {v}")
 VALUE_CHOICES = ("trinary", "probability")
 
@@ -120,8 +120,8 @@ def add_hold_out_args(p, *, hold_out_help: str, evaluating: bool = False):
     group.add_argument("--hold-out-blocks", type=HOLD_OUT_BLOCKS, metavar="B",
                        help="score the scans 'map --hold-out-blocks B' left out (default: what the map recorded)"
                        if evaluating else
-                       "leave blocks of B consecutive scans out of the map, the last B of every 10 B (scans "
-                       "9B..10B-1, 19B..20B-1, ... 0-based; 10 %% of the log), for 'slam-ogm evaluate' (--auc: the "
+                       "leave blocks of B consecutive scans out of the map, about 10 %% of the log: the log cut "
+                       "into max(1, round(T / 10B)) equal parts, the last B scans of each, for 'slam-ogm evaluate' (--auc: the "
                        "Hilbert-maps protocol holds out blocks of 40); not with --hold-out")
     if evaluating:
         add_auc_arg(p)

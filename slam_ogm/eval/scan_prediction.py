@@ -45,20 +45,22 @@ def held_out_index(n_scans: int, every: int) -> np.ndarray:
 
 
 def held_out_block_index(n_scans: int, block: int) -> np.ndarray:
-    """Indices of the scans `--hold-out-blocks B` holds out: i with i mod 10B >= 9B (the last B of every 10B)."""
+    """Indices of the scans `--hold-out-blocks B` holds out: the log cut into n = max(1, round(T / 10B)) equal
+    parts (T scans), the last B scans of each part: blocks of B consecutive scans, about 10 % of the log
+    (exactly the last B of every 10B when T is a multiple of 10B; one block, the last B scans, in a log of
+    fewer than 15B)."""
     check_hold_out_blocks(block, n_scans)
-    period = BLOCKS_PER_PERIOD * block
-    i = np.arange(n_scans)
-    return i[i % period >= period - block]
+    n_parts = max(1, round(n_scans / (BLOCKS_PER_PERIOD * block)))
+    ends = np.linspace(0, n_scans, n_parts + 1).round().astype(np.int64)[1:]
+    return np.concatenate([np.arange(end - block, end) for end in ends])
 
 
 def check_hold_out_blocks(block, n_scans: int | None = None) -> None:
     if isinstance(block, bool) or not isinstance(block, (int, np.integer)) or block < 1:
         raise UserError(f"--hold-out-blocks must be a whole number >= 1 (scans a block), got {block}")
-    need = (BLOCKS_PER_PERIOD - 1) * block + 1
-    if n_scans is not None and n_scans < need:
-        raise UserError(f"--hold-out-blocks {block} holds out no scan of a log with {n_scans} scans "
-                        f"(the first block starts at scan {need - 1}, 0-based)")
+    if n_scans is not None and n_scans <= 2 * block:
+        raise UserError(f"--hold-out-blocks {block} would leave too little of a log with {n_scans} scans to map "
+                        f"(it needs more than {2 * block} scans)")
 
 
 def check_hold_out(every, n_scans: int | None = None) -> None:
@@ -70,8 +72,8 @@ def check_hold_out(every, n_scans: int | None = None) -> None:
 
 def split_hold_out(scans: LaserScans, every: int | None = None, *, blocks: int | None = None
                    ) -> tuple[LaserScans, LaserScans]:
-    """(training scans, held-out scans) of `scans` with every `every`-th scan held out, or (blocks=B)
-    the last B of every 10 B."""
+    """(training scans, held-out scans) of `scans` with every `every`-th scan held out, or (blocks=B) blocks
+    of B consecutive scans (`held_out_block_index`)."""
     if (every is None) == (blocks is None):
         raise ValueError("split_hold_out takes one of every and blocks")
     held = held_out_index(scans.n_scans, every) if blocks is None else held_out_block_index(scans.n_scans, blocks)

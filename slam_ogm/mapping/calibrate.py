@@ -193,12 +193,15 @@ class Calibration:
     rounds: list[dict] = field(default_factory=list)  # per round: the fitted parameters and log-likelihood
     noise: dict = field(default_factory=dict)  # noise.range_noise's fit of the sensor (RangeNoise.to_json)
     choice: dict = field(default_factory=dict)  # selection.choose_model's: the candidates' scores, the winner
+    belief_scale_per_ray: float | None = None  # probability.py: BP's beliefs to probabilities (choose_model's)
 
     def summary(self) -> dict:
         """What the fit found, for the map's record (MappingConfig.calibration)."""
         out = {"noise": self.noise, "rounds": self.rounds}
         if self.choice:
             out["choice"] = self.choice
+        if self.belief_scale_per_ray is not None:
+            out["belief_scale_per_ray"] = self.belief_scale_per_ray
         return out
 
     def to_json(self, **extra) -> dict:

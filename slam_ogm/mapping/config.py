@@ -47,8 +47,9 @@ class MappingConfig:
     converge_window: int | None = None
     fill_shadows: bool = True           # ties of cells no ray can see go to occupied (solvers.shadows.fill_shadows)
     options: dict = field(default_factory=dict)  # the method's options that differ from its defaults
-    # what the run's calibration found (each candidate's held-out scores, the one chosen): a record of
-    # the fit, never read to make a map
+    # what the run's calibration found (each candidate's held-out scores, the one chosen, the scale of
+    # BP's beliefs as probabilities): a record of the fit; only its belief_scale_per_ray is read, for the
+    # map's probabilities (mapping/probability.py), never for its labels
     calibration: dict = field(default_factory=dict)
 
     def calibrates(self) -> bool:

@@ -39,6 +39,7 @@ from .calibrate import (
 )
 from .config import MappingConfig
 from .noise import range_noise
+from .probability import fit_belief_scale
 from .solve import check_crosses, run_solver
 
 # name -> the candidate's starting model ("normal", "chord": beam model hit shapes, calibrated; "pcsm": the
@@ -108,11 +109,11 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
         occupied = (result.labels.reshape(-1) == 1) & graph.observed
         measured, predicted = predicted_ranges(held, grid, occupied)
         rows.append({"name": name, **prediction_scores(measured, predicted, grid.resolution)})
-        fits.append((fit, measured, predicted, result.labels))
+        fits.append((fit, measured, predicted, result, graph))
         tick(f"{name}: map")
     yardstick = fits[0][0].model
     z_max = float(yardstick.z_max) if yardstick.kind == "beam" else float(scans.max_range)
-    for row, (_, measured, predicted, _) in zip(rows, fits):
+    for row, (_, measured, predicted, _, _) in zip(rows, fits):
         d = np.where(np.isfinite(predicted), predicted, np.nan)
         row["log_likelihood"] = (log_likelihood(yardstick, measured, d, np.ones(measured.size, bool), z_max,
                                                 grid.resolution) / max(measured.size, 1))
@@ -121,12 +122,14 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
     best = max(r["within1"] for r in rows)
     tied = [i for i, r in enumerate(rows) if r["within1"] >= best - tie]
     winner = max(tied, key=lambda i: rows[i]["log_likelihood"])
-    out, _, _, labels = fits[winner]
+    out, _, _, result, graph = fits[winner]
     if out.model.kind == "beam":  # the winner's mixture fitted again: the held-out scans' rays against its map
         judged = trace_rays(held, grid, usable_range=usable_range, min_chord=config.min_chord,
                             overshoot=out.model.overshoot())
-        out.model = refit_mixture(out.model, judged, labels, noise)
+        out.model = refit_mixture(out.model, judged, result.labels, noise)
         out.rounds.append({**out.model.beam_params(), "against": "the candidate's map, on the held-out scans"})
+    # the scale of the probabilities BP's beliefs give (probability.py), per ray of the map's graph
+    out.belief_scale_per_ray = graph.n_rays * fit_belief_scale(result.state.beliefs, graph.observed, held, grid)
     out.choice = {"candidates": rows, "winner": rows[winner]["name"], "tie_within": tie,
                   "held_out_scans": int(held.n_scans), "fitting_scans": int(fitting.n_scans),
                   "method": CALIBRATION_SOLVER, "iterations": SELECTION_ITERS}

@@ -13,6 +13,7 @@ from ..solvers import get_method
 from ..solvers.base import Result, SolverState
 from ..solvers.warmup import compile_kernels
 from .config import MappingConfig
+from .probability import belief_probabilities
 
 log = logging.getLogger(__name__)
 
@@ -41,4 +42,9 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None,
     result = method.solve(graph, config.model, options, config.stop(), callback=callback, init_state=init_state)
     if config.fill_shadows and method.forward_model:
         result.labels = fill_shadows(graph, result.labels)  # energy-neutral: Result.energy still holds
+    scale = config.calibration.get("belief_scale_per_ray")
+    beliefs = getattr(result.state, "beliefs", None)
+    if scale and beliefs is not None and graph.n_rays:  # BP's beliefs as probabilities, their scale fitted
+        result.marginals = belief_probabilities(beliefs, scale / graph.n_rays)
+        result.info["probabilities"] = "beliefs at the scale fitted on held-out scans (mapping/probability.py)"
     return result

@@ -43,8 +43,8 @@ def values_of(poses, keys) -> gtsam.Values:
 
 def mapper_for(scans, order=None, *, method="ism", resolution=0.2, model=None, **kwargs) -> OnlineMapper:
     config = MappingConfig(method=method, resolution=resolution, model=PCSM, max_iters=kwargs.pop("max_iters", 20))
-    if model is not None:
-        config.model = model
+    if model is not None:  # this model: not chosen among others (MappingConfig.choose_model)
+        config.model, config.choose_model = model, False
     m = OnlineMapper(config, **kwargs)
     for i in (range(scans.n_scans) if order is None else order):
         m.add_scan(X(i), np.where(scans.valid[i], scans.ranges[i], np.nan), scans.angles, max_range=scans.max_range)
@@ -505,3 +505,6 @@ def test_a_mapper_with_no_config_maps_as_run_online_does(cave, monkeypatch, tmp_
                          max_range=cave.max_range)
     default.update(values_of(cave.poses[:n], keys))
     assert default.calibration is not None and default.history[-1].refit  # fitted at its first update
+    # and its model chosen among the candidates by held-out prediction, as 'slam-ogm map' chooses it
+    assert default.config.choose_model and default.calibration.choice["winner"] in ("normal", "chord", "pcsm")
+    assert default.config.model.kind == ("pcsm" if default.calibration.choice["winner"] == "pcsm" else "beam")

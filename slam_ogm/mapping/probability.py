@@ -1,0 +1,67 @@
+"""Per-cell occupancy probabilities from BP's final beliefs, their scale fitted on held-out scans.
+
+BP's belief b of a cell (the least energy with it occupied less the least with it free, max-product; the
+log-odds of its marginal, sum-product) ranks cells well, but read as log-odds it is far too sure of
+itself: every ray counts as independent evidence, while the rays of one scan share its pose's error and
+neighbouring rays one wall. On intel most cells come out below 1e-8 or above 1 - 1e-8, so that float32
+probabilities tie at 1 over most of the walls, and a held-out AUC drops from 0.950 to 0.915.
+
+So the probability is P = 1 / (1 + exp(t b)) with one scale t (Platt scaling with one parameter), fitted
+by maximum likelihood to the points of the Hilbert-maps protocol on the scans the model choice held out
+(`eval.auc.beam_points`: each returning beam's end point occupied, points along it free). Evidence adds up
+over the rays through a cell, so the scale is kept per ray, t = rate / rays of the map's graph: a map of
+the whole log (more rays than the calibration sample) gets a proportionally smaller t.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..eval.auc import beam_points
+
+_LOG_T = (-12.0, 2.0)  # the scale's search interval, as log10 t
+_SEARCH_STEPS = 60
+
+
+def belief_probabilities(beliefs: np.ndarray, scale: float) -> np.ndarray:
+    """P(occupied) = 1 / (1 + exp(scale b)) per cell, float32."""
+    return (1.0 / (1.0 + np.exp(np.clip(scale * np.asarray(beliefs, np.float64), -80.0, 80.0)))).astype(np.float32)
+
+
+def fit_belief_scale(beliefs: np.ndarray, observed: np.ndarray, held, grid) -> float:
+    """The scale t of `belief_probabilities` that makes the held-out scans' points likeliest (`fit_scale` of
+    the beliefs of the observed cells the points lie in)."""
+    cell, occupied, _, _ = beam_points(held, grid)
+    seen = cell >= 0
+    seen[seen] = np.asarray(observed, bool).reshape(-1)[cell[seen]]
+    return fit_scale(np.asarray(beliefs, np.float64).reshape(-1)[cell[seen]], occupied[seen])
+
+
+def fit_scale(b: np.ndarray, occupied: np.ndarray) -> float:
+    """Maximum-likelihood t of P(occupied) = 1 / (1 + exp(t b)) for points with beliefs b and labels
+    `occupied` (golden-section search on log t: the log-likelihood is concave in t); 1 without both labels."""
+    b = np.asarray(b, np.float64)
+    y = np.asarray(occupied, bool)
+    if b.size == 0 or y.all() or not y.any():
+        return 1.0
+    sign = np.where(y, 1.0, -1.0)  # -log P(y) = log(1 + exp(sign t b))
+
+    def neg_log_likelihood(log_t: float) -> float:
+        return float(np.logaddexp(0.0, sign * (10.0 ** log_t) * b).sum())
+
+    lo, hi = _LOG_T
+    golden = (math.sqrt(5.0) - 1.0) / 2.0
+    a, c = hi - golden * (hi - lo), lo + golden * (hi - lo)
+    fa, fc = neg_log_likelihood(a), neg_log_likelihood(c)
+    for _ in range(_SEARCH_STEPS):
+        if fa < fc:
+            hi, c, fc = c, a, fa
+            a = hi - golden * (hi - lo)
+            fa = neg_log_likelihood(a)
+        else:
+            lo, a, fa = a, c, fc
+            c = lo + golden * (hi - lo)
+            fc = neg_log_likelihood(c)
+    return float(10.0 ** (0.5 * (lo + hi)))
