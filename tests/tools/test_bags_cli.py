@@ -57,7 +57,8 @@ def test_map_out_bag_holds_grid_path_and_scans(sim_runs, tmp_path, capsys):
 
     out_bag = tmp_path / "map.mcap"
     code, out, err = run(["map", str(sim_runs / "run.mcap"), "--method", "ism", "--resolution", "0.1",
-                          "--out", str(tmp_path / "m"), "--out-bag", str(out_bag)], capsys)
+                          "--out", str(tmp_path / "m"), "--out-bag", str(out_bag), "--values", "probability"],
+                         capsys)
     assert code == 0, err
     npz = np.load(tmp_path / "m.npz")
     with AnyReader([out_bag]) as reader:
@@ -71,7 +72,7 @@ def test_map_out_bag_holds_grid_path_and_scans(sim_runs, tmp_path, capsys):
     data = grid.data.reshape(ny, nx)
     observed = npz["observed"]
     assert np.all((data == -1) == ~observed)
-    # the ISM has probabilities: percent, rounded
+    # the ISM has probabilities (--values probability): percent, rounded
     np.testing.assert_array_equal(data[observed], np.rint(100 * npz["probabilities"][observed].astype(np.float64)))
 
 
