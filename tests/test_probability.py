@@ -48,3 +48,49 @@ def test_a_chosen_models_map_carries_probabilities_at_the_fitted_scale():
     raw = belief_probabilities(result.state.beliefs, 1.0)
     fitted_auc = held_out_auc(held, grid, result.marginals, graph.observed)["auc"]
     assert fitted_auc >= held_out_auc(held, grid, raw, graph.observed)["auc"] - 1e-9
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("model_name", ["pcsm", "beam", "chord"])
+def test_conditional_beliefs_are_one_flips_energy_by_enumeration(seed, model_name):
+    """b_i = E(x, x_i = 1) - E(x, x_i = 0), every other cell as the labels have it: read from the table of
+    every labelling's energy (tests/oracle.py, the paper's equations written apart)."""
+    from slam_ogm.graph.tinygraph import graph_from_rays
+    from slam_ogm.mapping.probability import conditional_beliefs
+    from slam_ogm.model.sensor import SensorModel
+    from tests.oracle import all_energies, tiny_beam_model, tiny_chord_model
+
+    model = {"pcsm": SensorModel(), "beam": tiny_beam_model(), "chord": tiny_chord_model()}[model_name]
+    rng = np.random.default_rng(seed)
+    n_cells = 11
+    rays = [list(rng.permutation(n_cells - 1)[: rng.integers(2, 7)]) for _ in range(6)]  # the last cell unseen
+    graph = graph_from_rays(rays, n_cells, hit=[bool(h) for h in rng.random(6) < 0.7])
+    xs, es = all_energies(graph, model)
+    code = (xs.astype(np.int64) << np.arange(n_cells)).sum(axis=1)
+    energy_of = dict(zip(code.tolist(), es.tolist()))
+    labels = (rng.random(n_cells) < 0.4).astype(np.uint8)
+    labels[-1] = 0
+    b = conditional_beliefs(graph, model, labels)
+    for i in range(n_cells):
+        on, off = labels.copy(), labels.copy()
+        on[i], off[i] = 1, 0
+        want = energy_of[int((on.astype(np.int64) << np.arange(n_cells)).sum())] - \
+            energy_of[int((off.astype(np.int64) << np.arange(n_cells)).sum())]
+        assert b[i] == pytest.approx(want, abs=1e-6 * max(1.0, abs(want))), i
+
+
+def test_a_dd_map_carries_the_conditional_probabilities_at_its_scale():
+    scans = simulate("cave", seconds=8.0, seed=2, laser=LaserConfig(noise_sigma=0.02), progress=False)
+    config = MappingConfig(resolution=0.1, method="dd", max_iters=5)
+    grid = grid_for(scans, config)
+    cal = calibrate_model(scans, config, grid)
+    assert cal.conditional_scale_per_ray > 0
+    config = config.with_fitted_model(cal.model, cal.summary())
+    graph = build_graph(scans, config, grid)
+    result = run_solver(graph, config)
+    from slam_ogm.mapping.probability import conditional_beliefs
+
+    want = belief_probabilities(conditional_beliefs(graph, config.model, result.labels),
+                                cal.conditional_scale_per_ray / graph.n_rays)
+    np.testing.assert_array_equal(result.marginals, want)
+    assert result.info["probabilities"].startswith("conditional beliefs")

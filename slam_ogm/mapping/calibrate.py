@@ -194,14 +194,16 @@ class Calibration:
     noise: dict = field(default_factory=dict)  # noise.range_noise's fit of the sensor (RangeNoise.to_json)
     choice: dict = field(default_factory=dict)  # selection.choose_model's: the candidates' scores, the winner
     belief_scale_per_ray: float | None = None  # probability.py: BP's beliefs to probabilities (choose_model's)
+    conditional_scale_per_ray: float | None = None  # and the conditional beliefs of DD's and SRMP's labels
 
     def summary(self) -> dict:
         """What the fit found, for the map's record (MappingConfig.calibration)."""
         out = {"noise": self.noise, "rounds": self.rounds}
         if self.choice:
             out["choice"] = self.choice
-        if self.belief_scale_per_ray is not None:
-            out["belief_scale_per_ray"] = self.belief_scale_per_ray
+        for key in ("belief_scale_per_ray", "conditional_scale_per_ray"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
         return out
 
     def to_json(self, **extra) -> dict:

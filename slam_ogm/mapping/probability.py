@@ -1,4 +1,9 @@
-"""Per-cell occupancy probabilities from BP's final beliefs, their scale fitted on held-out scans.
+"""Per-cell occupancy probabilities from a solver's final beliefs, their scale fitted on held-out scans.
+
+BP-max and BP-sum end with a belief per cell. Methods that end with labels alone (DD, SRMP) get the
+conditional one instead (`conditional_beliefs`): the energy of the cell occupied less free with every
+other cell as the map has it, one flip's energy (what an MH proposal computes). SRMP's own beliefs (its
+factors' min-marginals summed) ranked intel's held-out points worse than its labels did (AUC 0.758).
 
 BP's belief b of a cell (the least energy with it occupied less the least with it free, max-product; the
 log-odds of its marginal, sum-product) ranks cells well, but read as log-odds it is far too sure of
@@ -8,6 +13,7 @@ probabilities tie at 1 over most of the walls, and a held-out AUC drops from 0.9
 
 So the probability is P = 1 / (1 + exp(t b)) with one scale t (Platt scaling with one parameter), fitted
 by maximum likelihood to the points of the Hilbert-maps protocol on the scans the model choice held out
+(on its BP-max map: one scale for BP's beliefs, one for the conditional ones)
 (`eval.auc.beam_points`: each returning beam's end point occupied, points along it free). Evidence adds up
 over the rays through a cell, so the scale is kept per ray, t = rate / rays of the map's graph: a map of
 the whole log (more rays than the calibration sample) gets a proportionally smaller t.
@@ -20,6 +26,7 @@ import math
 import numpy as np
 
 from ..eval.auc import beam_points
+from ..solvers.mh import flip_energies
 
 _LOG_T = (-12.0, 2.0)  # the scale's search interval, as log10 t
 _SEARCH_STEPS = 60
@@ -28,6 +35,12 @@ _SEARCH_STEPS = 60
 def belief_probabilities(beliefs: np.ndarray, scale: float) -> np.ndarray:
     """P(occupied) = 1 / (1 + exp(scale b)) per cell, float32."""
     return (1.0 / (1.0 + np.exp(np.clip(scale * np.asarray(beliefs, np.float64), -80.0, 80.0)))).astype(np.float32)
+
+
+def conditional_beliefs(graph, model, labels: np.ndarray) -> np.ndarray:
+    """(N,) energy of each cell occupied less free, every other cell as `labels` has it (0 where no ray is)."""
+    flip = flip_energies(graph, model, labels)
+    return np.where(np.asarray(labels).reshape(-1) == 1, -flip, flip)
 
 
 def fit_belief_scale(beliefs: np.ndarray, observed: np.ndarray, held, grid) -> float:

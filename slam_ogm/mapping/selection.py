@@ -39,7 +39,7 @@ from .calibrate import (
 )
 from .config import MappingConfig
 from .noise import range_noise
-from .probability import fit_belief_scale
+from .probability import conditional_beliefs, fit_belief_scale
 from .solve import check_crosses, run_solver
 
 # name -> the candidate's starting model ("normal", "chord": beam model hit shapes, calibrated; "pcsm": the
@@ -128,8 +128,11 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
                             overshoot=out.model.overshoot())
         out.model = refit_mixture(out.model, judged, result.labels, noise)
         out.rounds.append({**out.model.beam_params(), "against": "the candidate's map, on the held-out scans"})
-    # the scale of the probabilities BP's beliefs give (probability.py), per ray of the map's graph
+    # the scales of the probabilities beliefs give (probability.py), per ray of the map's graph: BP's own
+    # beliefs, and the conditional ones of the methods that end with labels alone
     out.belief_scale_per_ray = graph.n_rays * fit_belief_scale(result.state.beliefs, graph.observed, held, grid)
+    conditional = conditional_beliefs(graph, fits[winner][0].model, result.labels)
+    out.conditional_scale_per_ray = graph.n_rays * fit_belief_scale(conditional, graph.observed, held, grid)
     out.choice = {"candidates": rows, "winner": rows[winner]["name"], "tie_within": tie,
                   "held_out_scans": int(held.n_scans), "fitting_scans": int(fitting.n_scans),
                   "method": CALIBRATION_SOLVER, "iterations": SELECTION_ITERS}

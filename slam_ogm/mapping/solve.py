@@ -13,7 +13,7 @@ from ..solvers import get_method
 from ..solvers.base import Result, SolverState
 from ..solvers.warmup import compile_kernels
 from .config import MappingConfig
-from .probability import belief_probabilities
+from .probability import belief_probabilities, conditional_beliefs
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +42,22 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None,
     result = method.solve(graph, config.model, options, config.stop(), callback=callback, init_state=init_state)
     if config.fill_shadows and method.forward_model:
         result.labels = fill_shadows(graph, result.labels)  # energy-neutral: Result.energy still holds
-    scale = config.calibration.get("belief_scale_per_ray")
-    beliefs = getattr(result.state, "beliefs", None)
-    if scale and beliefs is not None and graph.n_rays:  # BP's beliefs as probabilities, their scale fitted
-        result.marginals = belief_probabilities(beliefs, scale / graph.n_rays)
-        result.info["probabilities"] = "beliefs at the scale fitted on held-out scans (mapping/probability.py)"
+    _probabilities(graph, config, method, result)
     return result
+
+
+def _probabilities(graph: RayGraph, config: MappingConfig, method, result: Result) -> None:
+    """result.marginals from the solver's beliefs (BP) or the labels' conditional ones (DD, SRMP), at the
+    scales the model's calibration fitted (mapping/probability.py); as the solver left them without one."""
+    if not graph.n_rays or not method.forward_model or method.sampler:
+        return
+    beliefs = getattr(result.state, "beliefs", None)
+    if beliefs is not None:
+        scale, what = config.calibration.get("belief_scale_per_ray"), "beliefs"
+    else:
+        scale, what = config.calibration.get("conditional_scale_per_ray"), "conditional beliefs of the labels"
+        if scale:
+            beliefs = conditional_beliefs(graph, config.model, result.labels)
+    if scale:
+        result.marginals = belief_probabilities(beliefs, scale / graph.n_rays)
+        result.info["probabilities"] = f"{what} at the scale fitted on held-out scans (mapping/probability.py)"
