@@ -7,11 +7,18 @@ import pytest
 
 from slam_ogm.core.errors import UserError
 from slam_ogm.graph.tinygraph import graph_from_rays
-from slam_ogm.model.factors import edge_signature, first_hit_energy, labels_energy, max_ray_length, ray_energies, warm_edge_values
-from slam_ogm.model.tables import energy, graph_args
+from slam_ogm.model.factors import (
+    edge_signature,
+    first_hit_energy,
+    labels_energy,
+    max_ray_length,
+    ray_energies,
+    warm_edge_values,
+)
 from slam_ogm.model.messages import ray_min_marginals, ray_slave_min, ray_slave_min_marginals, ray_sum_messages
-from slam_ogm.solvers.shadows import fill_shadows
 from slam_ogm.model.sensor import SensorModel
+from slam_ogm.model.tables import energy, graph_args
+from slam_ogm.solvers.shadows import fill_shadows
 from tests.energy_oracle import oracle_energy
 from tests.oracle import all_labellings, tiny_beam_model, tiny_chord_model
 

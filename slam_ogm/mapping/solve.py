@@ -8,9 +8,9 @@ import logging
 from ..core.errors import UserError
 from ..core.scans import LaserScans
 from ..graph.raygraph import RayGraph
-from ..solvers.shadows import fill_shadows
 from ..solvers import get_method
 from ..solvers.base import Result, SolverState
+from ..solvers.shadows import fill_shadows
 from ..solvers.warmup import compile_kernels
 from .config import MappingConfig
 from .probability import belief_probabilities, conditional_beliefs

@@ -51,8 +51,8 @@ from numba import njit
 
 from ..core.errors import UserError
 from ..model.factors import first_hit_energy, theta_first_hit
-from ..model.tables import energy, graph_args
 from ..model.sensor import P_KIND, PCSM
+from ..model.tables import energy, graph_args
 from .base import Callback, Options, Result, SolverState, Stop, Tracer, carried, expect_state, option
 
 LABEL_SOURCES = ("marginals", "sample", "best")
