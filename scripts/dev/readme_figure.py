@@ -35,7 +35,7 @@ from slam_ogm.viz.plots import map_image, plt, save_figure
 
 HERE = Path(__file__).resolve().parent
 MAPS = (("ism", "ISM (--method ism)", ["--method", "ism"]),
-        ("default", "default (BP-max, calibrated beam model)", []))
+        ("default", "default (BP-max, the model chosen for the log)", []))
 MAX_BYTES = 200_000
 
 
