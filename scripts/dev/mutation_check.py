@@ -67,6 +67,9 @@ MODEL_TESTS = ("tests/test_energy_oracle.py", "tests/test_factors.py", "tests/te
 READER_TESTS = ("tests/datasets/test_carmen.py", "tests/datasets/test_no_return.py")
 RECORD_TESTS = ("tests/test_maprecord.py",)
 CALIBRATION_TESTS = ("tests/test_calibrate.py",)
+NOISE_TESTS = ("tests/test_noise.py",)
+CHOICE_TESTS = ("tests/test_selection.py",)
+PROBABILITY_TESTS = ("tests/test_probability.py", "tests/test_auc.py")
 
 MUTATIONS = (
     # --- the paper's models: each term of PCSM (eq. 26) and GSM (eq. 25) ---------------------------------
@@ -206,6 +209,21 @@ MUTATIONS = (
     m("calibration-short-side", "calibration: a reading counted short of a cell that lies before it", MAPPING,
       ("c[1, a] = np.where(z[a] < dd[a], short[a], 0.0)", "c[1, a] = np.where(z[a] > dd[a], short[a], 0.0)"),
       CALIBRATION_TESTS),
+    m("noise-no-outliers", "the sensor's noise: every triple counted as one surface (no outlier part)", MAPPING,
+      ("        outliers = float(np.clip(1.0 - w.mean(), 1e-4, 0.99))\n",
+       "        outliers = 1e-4\n        w = np.ones_like(w)\n"), NOISE_TESTS),
+    m("noise-gradient", "the sensor's noise: the residual's gradient in z1 taken with the wrong reading", MAPPING,
+      ("    g1 = z3 * z3 * s31 * s32", "    g1 = z3 * z1 * s31 * s32"), NOISE_TESTS),
+    m("choice-worst", "model choice: the candidate that predicts the held-out scans worst wins", MAPPING,
+      ('    best = max(r["within1"] for r in rows)', '    best = min(r["within1"] for r in rows)'), CHOICE_TESTS),
+    m("choice-judged-on-own-scans", "model choice: candidates scored on the scans they were fitted on", MAPPING,
+      ("        measured, predicted = predicted_ranges(held, grid, occupied)",
+       "        measured, predicted = predicted_ranges(fitting, grid, occupied)"), CHOICE_TESTS),
+    m("probability-scale-sign", "probabilities: the belief scale fitted with the labels swapped", MAPPING,
+      ("    sign = np.where(y, 1.0, -1.0)", "    sign = np.where(y, -1.0, 1.0)"), PROBABILITY_TESTS),
+    m("auc-labels-swapped", "AUC: end points scored as free and free points as occupied", "slam_ogm/eval",
+      ('    return {"auc": roc_auc(scores, occupied),', '    return {"auc": roc_auc(scores, ~occupied),'),
+      PROBABILITY_TESTS),
     # --- the stop rule, the benches, the experiment's data --------------------------------------------
     m("gap-ignored", "stop rule: the gap tolerance is never tested", "slam_ogm/solvers",
       ("gap_tol = self.stop.gap_tol\n", "gap_tol = 0.0  # mutated: ignored\n"),

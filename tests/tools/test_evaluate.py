@@ -168,7 +168,7 @@ def test_auc_of_a_map_without_probabilities_uses_its_labels(files, capsys):
      "--hold-out-blocks and --hold-out are one or the other"),
     (["evaluate", "{wall}", "--log", "{log}", "--hold-out-blocks", "1", "--hold-out", "5"],
      "--hold-out and --hold-out-blocks are one or the other"),
-    (["map", "{log}", "--hold-out-blocks", "2", "--out", "{out}"], "--hold-out-blocks 2 holds out no scan"),
+    (["map", "{log}", "--hold-out-blocks", "1000", "--out", "{out}"], "--hold-out-blocks 1000 would leave too little"),
     (["map", "{log}", "--hold-out-blocks", "0", "--out", "{out}"], "--hold-out-blocks must be a whole number"),
     (["map", "{log}", "--values", "scale", "--out", "{out}"], "--values must be one of trinary, probability"),
     (["evaluate", "{bare}", "--log", "{log}", "--auc"], "--auc scores held-out scans"),
