@@ -121,8 +121,8 @@ def add_hold_out_args(p, *, hold_out_help: str, evaluating: bool = False):
                        help="score the scans 'map --hold-out-blocks B' left out (default: what the map recorded)"
                        if evaluating else
                        "leave blocks of B consecutive scans out of the map, about 10 %% of the log: the log cut "
-                       "into max(1, round(T / 10B)) equal parts, the last B scans of each, for 'slam-ogm evaluate' (--auc: the "
-                       "Hilbert-maps protocol holds out blocks of 40); not with --hold-out")
+                       "into max(1, round(T / 10B)) equal parts, the last B scans of each, for 'slam-ogm evaluate' "
+                       "(--auc: the Hilbert-maps protocol holds out blocks of 40); not with --hold-out")
     if evaluating:
         add_auc_arg(p)
 

@@ -281,8 +281,8 @@ def refit_mixture(model: SensorModel, graph, labels: np.ndarray, noise: RangeNoi
     """`model`'s mixture fitted again against the map `labels` of `graph`'s rays (the sensor's sigma kept)."""
     z = graph.ray_range.astype(np.float64)
     hit = np.asarray(graph.hit, dtype=bool)
-    return fit_mixture(model, z, first_hit_distances(graph, labels), hit, float(model.z_max), float(graph.grid.resolution),
-                       sensor=(noise.sigma0, noise.sigma1))
+    return fit_mixture(model, z, first_hit_distances(graph, labels), hit, float(model.z_max),
+                       float(graph.grid.resolution), sensor=(noise.sigma0, noise.sigma1))
 
 
 def read_model_params(path: str | Path) -> SensorModel:

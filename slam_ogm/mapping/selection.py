@@ -71,8 +71,8 @@ def calibration_steps(config: MappingConfig, rounds: int | None = None) -> int:
     return beams * (SELECTION_ROUNDS if rounds is None else rounds) + len(CANDIDATES)
 
 
-def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rounds: int = SELECTION_ROUNDS, progress=None,
-                 max_rays: int = CALIBRATION_RAYS) -> Calibration:
+def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rounds: int = SELECTION_ROUNDS,
+                 progress=None, max_rays: int = CALIBRATION_RAYS) -> Calibration:
     """The Calibration of the candidate whose map of part of the sample predicts the rest best (module doc);
     its `choice` holds every candidate's scores and the winner, for the map's record."""
     picked = every_kth_scan(scans, max_rays)
@@ -80,7 +80,7 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
     noise = range_noise(sample)  # the sensor's, whatever the candidate
     judge = np.zeros(sample.n_scans, bool)
     judge[HOLD_OUT - 1::HOLD_OUT] = True
-    if not judge.any() or judge.all():  # too few scans to hold any out: judge on the fitting scans
+    if not judge.any() or judge.all():  # fewer than HOLD_OUT scans: judged on the scans they fit (a tiny log)
         judge[:] = True
         fitting, held = sample, sample
     else:
@@ -131,7 +131,7 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
     # the scales of the probabilities beliefs give (probability.py), per ray of the map's graph: BP's own
     # beliefs, and the conditional ones of the methods that end with labels alone
     out.belief_scale_per_ray = graph.n_rays * fit_belief_scale(result.state.beliefs, graph.observed, held, grid)
-    conditional = conditional_beliefs(graph, fits[winner][0].model, result.labels)
+    conditional = conditional_beliefs(graph, out.model, result.labels)
     out.conditional_scale_per_ray = graph.n_rays * fit_belief_scale(conditional, graph.observed, held, grid)
     out.choice = {"candidates": rows, "winner": rows[winner]["name"], "tie_within": tie,
                   "held_out_scans": int(held.n_scans), "fitting_scans": int(fitting.n_scans),
