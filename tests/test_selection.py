@@ -10,7 +10,7 @@ from slam_ogm.graph.tracing import trace_rays
 from slam_ogm.mapping.calibrate import calibrate
 from slam_ogm.mapping.config import MappingConfig
 from slam_ogm.mapping.pipeline import calibrate_model, grid_for
-from slam_ogm.mapping.selection import CANDIDATES, HOLD_OUT, candidate_model
+from slam_ogm.mapping.selection import CANDIDATES, HOLD_OUT, candidate_model, winner_of
 from slam_ogm.mapping.solve import run_solver
 from slam_ogm.sim.simulator import LaserConfig, simulate
 
@@ -63,6 +63,14 @@ def test_a_candidates_score_is_its_maps_prediction_of_scans_it_was_not_built_fro
     row = next(r for r in chosen.choice["candidates"] if r["name"] == name)
     assert row["within1"] == pytest.approx(score["within1"], abs=1e-12)
     assert row["n_beams"] == score["n_beams"] == int(judged.hit.sum())
+
+
+def test_the_best_predictor_wins_and_a_tie_goes_to_the_likelier():
+    rows = [{"within1": 0.70, "log_likelihood": -1.0}, {"within1": 0.75, "log_likelihood": -2.0},
+            {"within1": 0.748, "log_likelihood": -1.5}]
+    assert winner_of(rows, 0.001) == 1  # no tie: the most beams within one cell
+    assert winner_of(rows, 0.005) == 2  # 0.748 ties 0.75: the better likelihood
+    assert winner_of(rows, 0.1) == 0    # all tie
 
 
 def test_a_forced_model_is_not_chosen(scans):

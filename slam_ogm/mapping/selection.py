@@ -117,11 +117,8 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
         d = np.where(np.isfinite(predicted), predicted, np.nan)
         row["log_likelihood"] = (log_likelihood(yardstick, measured, d, np.ones(measured.size, bool), z_max,
                                                 grid.resolution) / max(measured.size, 1))
-    n_beams = max(int(rows[0]["n_beams"]), 1)
-    tie = 0.5 / math.sqrt(n_beams)
-    best = max(r["within1"] for r in rows)
-    tied = [i for i, r in enumerate(rows) if r["within1"] >= best - tie]
-    winner = max(tied, key=lambda i: rows[i]["log_likelihood"])
+    tie = 0.5 / math.sqrt(max(int(rows[0]["n_beams"]), 1))
+    winner = winner_of(rows, tie)
     out, _, _, result, graph = fits[winner]
     if out.model.kind == "beam":  # the winner's mixture fitted again: the held-out scans' rays against its map
         judged = trace_rays(held, grid, usable_range=usable_range, min_chord=config.min_chord,
@@ -137,6 +134,14 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
                   "held_out_scans": int(held.n_scans), "fitting_scans": int(fitting.n_scans),
                   "method": CALIBRATION_SOLVER, "iterations": SELECTION_ITERS}
     return out
+
+
+def winner_of(rows: list[dict], tie: float) -> int:
+    """The index of the row with the largest within1; rows within `tie` of it are a tie, which goes to the
+    largest log_likelihood."""
+    best = max(r["within1"] for r in rows)
+    tied = [i for i, r in enumerate(rows) if r["within1"] >= best - tie]
+    return max(tied, key=lambda i: rows[i]["log_likelihood"])
 
 
 def describe_choice(choice: dict) -> str:
