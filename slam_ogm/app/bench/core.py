@@ -6,9 +6,12 @@ Solvers run in forked child processes so each one's peak memory is its own.
 
 from __future__ import annotations
 
+import numba
+
 from ...core.grid import GridSpec
 from ...mapping.config import DEFAULT_RESOLUTION
 from ...sim.simulator import simulate
+from .bandwidth import PROBE_BYTES, QUICK_PROBE_BYTES, read_bandwidth, share_of_bandwidth
 from .common import cave_world
 from .online import bench_online, format_online
 from .poses import bench_pose_graph_scale, bench_poses
@@ -34,6 +37,7 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
     print(f"cave world ({world.name}), {seconds:g} s simulated: {scans.n_scans} scans, {scans.n_rays} rays, "
           f"grid {grid.nx} x {grid.ny} at {DEFAULT_RESOLUTION:g} m; medians of {repeats} runs")
     figures = {"world": world.name, "sim_seconds": seconds, "repeats": repeats}
+    figures["bandwidth"] = read_bandwidth(QUICK_PROBE_BYTES if quick else PROBE_BYTES)
     figures["tracing"], graph = bench_tracing(scans, grid, repeats)
     figures["threads"] = bench_threads(scans, graph, repeats)
     figures["octomap"] = bench_octomap(scans, DEFAULT_RESOLUTION, 1 if quick else min(3, repeats))
@@ -50,13 +54,43 @@ def run_bench(*, repeats: int = 5, quick: bool = False, solvers: bool = True, bu
         figures["bag_reading"] = bench_bag_reading(20_000 if quick else 100_000, repeats)
     if online:
         figures["online"] = bench_online(quick=quick, method=online_method, budget=budget)
+    add_bandwidth_shares(figures)
     print(format_bench(figures))
     return figures
 
 
+def add_bandwidth_shares(figures: dict) -> None:
+    """Each kernel's edges per second per core as a share of the probe's one-word-per-edge rate
+    (`share_of_bandwidth`), beside the absolute figure: the ISM pass (its wall rate over the threads), DD's
+    and BP-max's iterations on each thread count (wall, over that count), and every solver's iteration (its
+    rate per CPU second)."""
+    bw = figures.get("bandwidth", {}).get("bytes_per_second")
+    if not bw:
+        return
+    t = figures.get("tracing", {})
+    if "ray_cells_per_second_ism" in t:  # a wall-clock rate on every thread: per core, shared out
+        t["ism_share_of_bandwidth"] = share_of_bandwidth(t["ray_cells_per_second_ism"] / numba.get_num_threads(), bw)
+    for key, row in figures.get("threads", {}).items():
+        if isinstance(row, dict) and key.endswith(("thread", "threads")):
+            n = int(key.split("_")[0])
+            for method in ("dd", "bp-max"):
+                if f"{method}_edges_per_second" in row:
+                    row[f"{method}_share_of_bandwidth"] = share_of_bandwidth(row[f"{method}_edges_per_second"] / n, bw)
+    for r in figures.get("solvers", {}).values():
+        if "edges_per_second_per_iteration" in r:
+            r["share_of_bandwidth"] = share_of_bandwidth(r["edges_per_second_per_iteration"], bw)
+
+
 def format_bench(f: dict) -> str:
     t = f["tracing"]
-    lines = ["| figure | value | target |", "|---|---|---|",
+    lines = ["| figure | value | target |", "|---|---|---|"]
+    bw = f.get("bandwidth")
+    if bw:
+        lines.append(f"| streaming read bandwidth, one core ({bw['probe_bytes'] / 2**30:.2g} GiB numba sum) | "
+                     f"{bw['bytes_per_second'] / 1e9:.1f} GB/s = {bw['bytes_per_second'] / 8e6:.0f} M words/s | |")
+    if "ism_share_of_bandwidth" in t:
+        lines.append(f"| ISM pass: share of one word an edge at that rate | {t['ism_share_of_bandwidth']:.2f} | >= 0.5 |")
+    lines += [
              f"| rays traced / s | {t['rays_per_second_trace'] / 1e6:.2f} M | |",
              f"| ray-cells / s, tracing | {t['ray_cells_per_second_trace'] / 1e6:.0f} M | |",
              f"| ray-cells / s, ISM update | {t['ray_cells_per_second_ism'] / 1e6:.0f} M | |",
@@ -68,6 +102,9 @@ def format_bench(f: dict) -> str:
             lines.append(f"| {key.replace('_', ' ')}: tracing / DD / BP-max M edges per s (wall) | "
                          f"{row['ray_cells_per_second_trace'] / 1e6:.0f} / {row['dd_edges_per_second'] / 1e6:.0f} / "
                          f"{row['bp-max_edges_per_second'] / 1e6:.0f} | >= 300 / 150 / 150 (both cores) |")
+            if "dd_share_of_bandwidth" in row:
+                lines.append(f"| {key.replace('_', ' ')}: DD / BP-max per core, share of one word an edge | "
+                             f"{row['dd_share_of_bandwidth']:.2f} / {row['bp-max_share_of_bandwidth']:.2f} | >= 0.25 |")
     o = f.get("octomap", {})
     if "rays_per_second" in o:
         lines.append(f"| OctoMap rays / s (insertPointCloud) | {o['rays_per_second'] / 1e6:.3f} M | |")
@@ -78,7 +115,8 @@ def format_bench(f: dict) -> str:
         if "error" in r:
             lines.append(f"| {m} | {r['error']} | |")
             continue
-        lines.append(f"| {m}: edges / s per iteration | {r['edges_per_second_per_iteration'] / 1e6:.0f} M | "
+        share = f" ({r['share_of_bandwidth']:.2f} of one word an edge)" if "share_of_bandwidth" in r else ""
+        lines.append(f"| {m}: edges / s per iteration | {r['edges_per_second_per_iteration'] / 1e6:.0f} M{share} | "
                      f"{'>= 100 M' if m in ('bp-sum', 'bp-max', 'dd', 'srmp') else ''} |")
         s01 = r.get("seconds_to_0.1pct")
         lines.append(f"| {m}: CPU s to within 0.1 % of best energy | {'never' if s01 is None else f'{s01:.1f}'} | "

@@ -53,6 +53,7 @@ from ...solvers import DEFAULT_METHOD, get_method
 from ...solvers.base import Stop
 from ...solvers.ism import ism_logodds
 from ..evaluate import evaluate_map
+from .bandwidth import read_bandwidth, share_of_bandwidth
 from .cold_start import bench_cold_start
 from .common import cave_world, load_average
 from .srmp import bench_srmp
@@ -175,7 +176,9 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
     all_threads = numba.config.NUMBA_NUM_THREADS
     edges = graph.n_edges
     out: dict = {"edges": edges, "rays": graph.n_rays, "threads": all_threads,
-                 "measure": "edges / (CPU seconds / threads): edges per second with every thread on a core of its own"}
+                 "measure": "edges / (CPU seconds / threads): edges per second with every thread on a core of its own",
+                 "bandwidth": read_bandwidth()}
+    bw = out["bandwidth"]["bytes_per_second"]
     reach = float(graph.ray_range.max())
     for n in sorted({1, all_threads}):
         numba.set_num_threads(n)
@@ -208,6 +211,9 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
                            "edges_per_second": edges / (cpu / n), "iterations": iters, "energy": r.energy,
                            "bound": r.bound}
         row["load_after"] = load_average()
+        for v in row.values():  # each kernel against the probe's one word an edge, per core
+            if isinstance(v, dict):
+                v["share_of_bandwidth"] = share_of_bandwidth(v.get("edges_per_second", v.get("cells_per_second")), bw)
         out[f"{n}_thread" + ("s" if n > 1 else "")] = row
         print(f"kernels on {n} thread(s): " + ", ".join(
             f"{k} {v.get('edges_per_second', v.get('cells_per_second', 0)) / 1e6:.0f} M/s"
@@ -283,6 +289,12 @@ def format_large(f: dict) -> list[str]:
         parts += [f"{m} {row[m]['edges_per_second'] / 1e6:.0f}" for m in KERNEL_ITERS]
         lines.append(f"| {key.replace('_', ' ')}: M edges / s per CPU s a thread (load {row['load_after']}) | "
                      f"{', '.join(parts)} | >= 150 (solvers), 300 (trace), both cores |")
+        if "share_of_bandwidth" in row["ism"]:
+            shares = [f"ism {row['ism']['share_of_bandwidth']:.2f}"] + [
+                f"{m} {row[m]['share_of_bandwidth']:.2f}" for m in KERNEL_ITERS]
+            lines.append(f"| {key.replace('_', ' ')}: share of one word an edge at "
+                         f"{k['bandwidth']['bytes_per_second'] / 1e9:.1f} GB/s a core | {', '.join(shares)} | "
+                         f">= 0.5 (ism), 0.25 (bp-max, dd) |")
     if "same_numbers_on_any_thread_count" in k:
         lines.append(f"| same energies on 1 and all threads | {k['same_numbers_on_any_thread_count']} | True |")
     q = f.get("quality")
