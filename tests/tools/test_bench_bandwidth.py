@@ -22,7 +22,8 @@ def test_shares_are_edges_times_a_word_over_the_bandwidth():
                "tracing": {"ray_cells_per_second_ism": 500e6 * threads, "rays_per_second_trace": 1e6,
                            "ray_cells_per_second_trace": 1e8, "ray_cells_per_second_trace_plus_ism": 1e8,
                            "bytes_per_edge": 10.0},
-               "threads": {"1_thread": {"dd_edges_per_second": 100e6, "bp-max_edges_per_second": 200e6,
+               "threads": {"threads": 2, "load_before": "0",  # bench_threads' own keys beside its rows
+                           "1_thread": {"dd_edges_per_second": 100e6, "bp-max_edges_per_second": 200e6,
                                         "ray_cells_per_second_trace": 1e8},
                            "2_threads": {"dd_edges_per_second": 100e6, "bp-max_edges_per_second": 200e6,
                                          "ray_cells_per_second_trace": 1e8}},

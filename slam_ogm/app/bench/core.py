@@ -71,7 +71,7 @@ def add_bandwidth_shares(figures: dict) -> None:
     if "ray_cells_per_second_ism" in t:  # a wall-clock rate on every thread: per core, shared out
         t["ism_share_of_bandwidth"] = share_of_bandwidth(t["ray_cells_per_second_ism"] / numba.get_num_threads(), bw)
     for key, row in figures.get("threads", {}).items():
-        if isinstance(row, dict) and key.endswith(("thread", "threads")):
+        if isinstance(row, dict) and key.endswith(("_thread", "_threads")):
             n = int(key.split("_")[0])
             for method in ("dd", "bp-max"):
                 if f"{method}_edges_per_second" in row:
@@ -98,7 +98,7 @@ def format_bench(f: dict) -> str:
              f"| CSR bytes / edge (all arrays, transpose included) | {t['bytes_per_edge']:.2f} | <= 12 |"]
     th = f.get("threads", {})
     for key, row in th.items():
-        if key.endswith("thread") or key.endswith("threads"):
+        if isinstance(row, dict) and key.endswith(("_thread", "_threads")):
             lines.append(f"| {key.replace('_', ' ')}: tracing / DD / BP-max M edges per s (wall) | "
                          f"{row['ray_cells_per_second_trace'] / 1e6:.0f} / {row['dd_edges_per_second'] / 1e6:.0f} / "
                          f"{row['bp-max_edges_per_second'] / 1e6:.0f} | >= 300 / 150 / 150 (both cores) |")
