@@ -125,7 +125,7 @@ def test_hold_out_blocks_auc_and_probability_values_end_to_end(files, tmp_path, 
                           "--values", "probability", "--out", str(tmp_path / "m"), "--out-bag",
                           str(tmp_path / "m.mcap")], capsys)
     assert code == 0, err
-    assert "the last 1 of every 10 scans: mapping 9, 1 held out" in out
+    assert "blocks of 1 scans (about 1 in 10): mapping 9, 1 held out" in out
     # the map_server files and the bag carry the ISM's probabilities, within 1/100
     data = load_map_npz(tmp_path / "m.npz")
     p = data["probabilities"].reshape(-1)

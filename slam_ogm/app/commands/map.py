@@ -26,7 +26,7 @@ def execute(args) -> int:
         if args.hold_out or args.hold_out_blocks:
             scans, held = split_hold_out(scans, args.hold_out, blocks=args.hold_out_blocks)
             what = (f"every {args.hold_out}th scan" if args.hold_out else
-                    f"the last {args.hold_out_blocks} of every {BLOCKS_PER_PERIOD * args.hold_out_blocks} scans")
+                    f"blocks of {args.hold_out_blocks} scans (about 1 in {BLOCKS_PER_PERIOD})")
             print(f"holding out {what}: mapping {scans.n_scans}, {held.n_scans} held out "
                   f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
         grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
@@ -41,8 +41,9 @@ def execute(args) -> int:
         metrics = quality_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed,
                                   shape=graph.grid.shape)
     if args.values == "probability" and result.marginals is None:
-        print(f"note: {result.method} computes no occupancy probabilities: --values probability writes its labels "
-              "as P = 1 (occupied) and 0 (free); methods that compute them: ism, bp-sum, mh", file=sys.stderr)
+        print(f"note: {result.method} gave no occupancy probabilities: --values probability writes its labels as "
+              "P = 1 (occupied) and 0 (free) (ism, bp-sum, bp-max and mh always give them; dd and srmp with a model "
+              "calibrated on the log)", file=sys.stderr)
     paths = publish_map(args.out, graph.grid, result.labels, graph.observed, probabilities=result.marginals,
                         result=result, extra={"poses": scans.poses}, values=args.values,
                         record=map_record(config, graph.grid, log=args.log, poses=args.poses, grid_from=args.grid,
