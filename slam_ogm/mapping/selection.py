@@ -3,7 +3,7 @@ predicts held-out scans best kept.
 
 How well a map predicts scans it was not built from is the measure that exists on every log, and what
 localising against the map needs; which model predicts best depends on the log (on real logs the chord
-hit shape, on floor plans recorded with 5 % range noise not always). So the choice is made on the log:
+hit shape, on noise-free simulations PCSM). So the choice is made on the log:
 
 1. The calibration sample (every k-th scan, `calibrate.CALIBRATION_RAYS` rays) is split: every
    HOLD_OUT-th of its scans is held out, the others fit and map.
@@ -11,8 +11,10 @@ hit shape, on floor plans recorded with 5 % range noise not always). So the choi
    the paper's PCSM) maps the fitting scans (BP-max, SELECTION_ITERS sweeps, as calibration maps).
 3. Each map predicts the held-out scans (`scan_prediction.held_out_prediction`): the candidate with the
    largest share of beams within one cell wins. Shares closer than one standard error of a share
-   (1 / sqrt(beams) / 2, the largest p(1 - p) / n) are a tie, broken by the held-out readings'
-   log-likelihood under one yardstick: the beam mixture fitted to the first candidate's map.
+   (1 / sqrt(beams) / 2, sqrt of the largest p(1 - p) / n) are a tie, broken by the held-out readings'
+   log-likelihood under one yardstick: the beam mixture fitted to the first candidate's map (`winner_of`).
+4. The winner's mixture is fitted again, the held-out scans' rays against its map, and the scales at
+   which beliefs read as probabilities are fitted on the same scans (`probability.py`).
 
 The map of the whole log is then made with the winner's model, fitted on the sample: nothing is fitted
 twice. `--model` / `--hit-shape` (MappingConfig.choose_model False) skip the choice.
