@@ -7,11 +7,23 @@ import pytest
 
 from slam_ogm.eval.auc import held_out_auc
 from slam_ogm.eval.scan_prediction import split_hold_out
+from slam_ogm.graph.tinygraph import graph_from_rays
 from slam_ogm.mapping.config import MappingConfig
 from slam_ogm.mapping.pipeline import build_graph, calibrate_model, grid_for
-from slam_ogm.mapping.probability import belief_probabilities, fit_scale
+from slam_ogm.mapping.probability import belief_probabilities, conditional_beliefs, fit_scale
 from slam_ogm.mapping.solve import run_solver
+from slam_ogm.model.sensor import SensorModel
 from slam_ogm.sim.simulator import LaserConfig, simulate
+from tests.oracle import all_energies, tiny_beam_model, tiny_chord_model
+
+
+def _calibrated_map(scans, config):
+    """(calibration, the config with its fitted model, grid, graph, result): `slam-ogm map`'s steps."""
+    grid = grid_for(scans, config)
+    cal = calibrate_model(scans, config, grid)
+    config = config.with_fitted_model(cal.model, cal.summary())
+    graph = build_graph(scans, config, grid)
+    return cal, config, grid, graph, run_solver(graph, config)
 
 
 @pytest.mark.parametrize("t", [0.003, 0.05, 1.0])
@@ -36,13 +48,8 @@ def test_a_chosen_models_map_carries_probabilities_at_the_fitted_scale():
     probabilities rank the held-out points at least as well as the beliefs at scale 1 (which tie at 1)."""
     scans = simulate("cave", seconds=20.0, seed=2, laser=LaserConfig(noise_sigma=0.02), progress=False)
     train, held = split_hold_out(scans, blocks=10)
-    config = MappingConfig(resolution=0.1, max_iters=20)
-    grid = grid_for(train, config)
-    cal = calibrate_model(train, config, grid)
+    cal, config, grid, graph, result = _calibrated_map(train, MappingConfig(resolution=0.1, max_iters=20))
     assert cal.belief_scale_per_ray > 0
-    config = config.with_fitted_model(cal.model, cal.summary())
-    graph = build_graph(train, config, grid)
-    result = run_solver(graph, config)
     t = cal.belief_scale_per_ray / graph.n_rays
     np.testing.assert_array_equal(result.marginals, belief_probabilities(result.state.beliefs, t))
     raw = belief_probabilities(result.state.beliefs, 1.0)
@@ -55,11 +62,6 @@ def test_a_chosen_models_map_carries_probabilities_at_the_fitted_scale():
 def test_conditional_beliefs_are_one_flips_energy_by_enumeration(seed, model_name):
     """b_i = E(x, x_i = 1) - E(x, x_i = 0), every other cell as the labels have it: read from the table of
     every labelling's energy (tests/oracle.py, the paper's equations written apart)."""
-    from slam_ogm.graph.tinygraph import graph_from_rays
-    from slam_ogm.mapping.probability import conditional_beliefs
-    from slam_ogm.model.sensor import SensorModel
-    from tests.oracle import all_energies, tiny_beam_model, tiny_chord_model
-
     model = {"pcsm": SensorModel(), "beam": tiny_beam_model(), "chord": tiny_chord_model()}[model_name]
     rng = np.random.default_rng(seed)
     n_cells = 11
@@ -81,15 +83,8 @@ def test_conditional_beliefs_are_one_flips_energy_by_enumeration(seed, model_nam
 
 def test_a_dd_map_carries_the_conditional_probabilities_at_its_scale():
     scans = simulate("cave", seconds=8.0, seed=2, laser=LaserConfig(noise_sigma=0.02), progress=False)
-    config = MappingConfig(resolution=0.1, method="dd", max_iters=5)
-    grid = grid_for(scans, config)
-    cal = calibrate_model(scans, config, grid)
+    cal, config, _, graph, result = _calibrated_map(scans, MappingConfig(resolution=0.1, method="dd", max_iters=5))
     assert cal.conditional_scale_per_ray > 0
-    config = config.with_fitted_model(cal.model, cal.summary())
-    graph = build_graph(scans, config, grid)
-    result = run_solver(graph, config)
-    from slam_ogm.mapping.probability import conditional_beliefs
-
     want = belief_probabilities(conditional_beliefs(graph, config.model, result.labels),
                                 cal.conditional_scale_per_ray / graph.n_rays)
     np.testing.assert_array_equal(result.marginals, want)

@@ -7,10 +7,18 @@ import pytest
 
 from slam_ogm.eval.scan_prediction import held_out_prediction
 from slam_ogm.graph.tracing import trace_rays
-from slam_ogm.mapping.calibrate import calibrate
+from slam_ogm.mapping.calibrate import CALIBRATION_SOLVER, calibrate
 from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.noise import range_noise
 from slam_ogm.mapping.pipeline import calibrate_model, grid_for
-from slam_ogm.mapping.selection import CANDIDATES, HOLD_OUT, candidate_model, winner_of
+from slam_ogm.mapping.selection import (
+    CANDIDATES,
+    HOLD_OUT,
+    SELECTION_ITERS,
+    SELECTION_ROUNDS,
+    candidate_model,
+    winner_of,
+)
 from slam_ogm.mapping.solve import run_solver
 from slam_ogm.sim.simulator import LaserConfig, simulate
 
@@ -46,7 +54,8 @@ def test_every_candidate_is_scored_and_the_best_predictor_wins(chosen):
 @pytest.mark.parametrize("name", ["chord", "pcsm"])
 def test_a_candidates_score_is_its_maps_prediction_of_scans_it_was_not_built_from(scans, chosen, name):
     """Recomputed apart: the documented split (every HOLD_OUT-th scan of the sample held out), the
-    candidate fitted and mapped on the others, its map scored on the held-out scans alone."""
+    candidate fitted (SELECTION_ROUNDS rounds, the sample's noise) and mapped (BP-max, SELECTION_ITERS
+    sweeps) on the others, its map scored on the held-out scans alone."""
     n = scans.n_scans  # the sample is every scan: the log is far below CALIBRATION_RAYS
     held = np.zeros(n, bool)
     held[HOLD_OUT - 1::HOLD_OUT] = True
@@ -56,9 +65,10 @@ def test_a_candidates_score_is_its_maps_prediction_of_scans_it_was_not_built_fro
     model = candidate_model(name)
     if model.kind == "beam":
         model = calibrate(fitting, grid, usable_range=reach, min_chord=CONFIG.min_chord, model=model,
-                          max_rays=fitting.n_rays + 1).model
+                          rounds=SELECTION_ROUNDS, max_rays=fitting.n_rays + 1, noise=range_noise(scans)).model
     graph = trace_rays(fitting, grid, usable_range=reach, min_chord=CONFIG.min_chord, overshoot=model.overshoot())
-    result = run_solver(graph, CONFIG.with_fitted_model(model))
+    result = run_solver(graph, MappingConfig(method=CALIBRATION_SOLVER, model=model, calibrate=False,
+                                             max_iters=SELECTION_ITERS))
     score = held_out_prediction(judged, grid, result.labels, graph.observed)
     row = next(r for r in chosen.choice["candidates"] if r["name"] == name)
     assert row["within1"] == pytest.approx(score["within1"], abs=1e-12)

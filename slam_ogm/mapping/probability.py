@@ -43,13 +43,13 @@ def conditional_beliefs(graph, model, labels: np.ndarray) -> np.ndarray:
     return np.where(np.asarray(labels).reshape(-1) == 1, -flip, flip)
 
 
-def fit_belief_scale(beliefs: np.ndarray, observed: np.ndarray, held, grid) -> float:
-    """The scale t of `belief_probabilities` that makes the held-out scans' points likeliest (`fit_scale` of
-    the beliefs of the observed cells the points lie in)."""
+def held_out_points(held, grid, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(cell, occupied) of the held-out scans' points (`eval.auc.beam_points`) that lie in observed cells:
+    what `fit_scale` fits a map's beliefs to (b = beliefs[cell])."""
     cell, occupied, _, _ = beam_points(held, grid)
     seen = cell >= 0
     seen[seen] = np.asarray(observed, bool).reshape(-1)[cell[seen]]
-    return fit_scale(np.asarray(beliefs, np.float64).reshape(-1)[cell[seen]], occupied[seen])
+    return cell[seen], occupied[seen]
 
 
 def fit_scale(b: np.ndarray, occupied: np.ndarray) -> float:

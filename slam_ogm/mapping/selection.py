@@ -41,7 +41,7 @@ from .calibrate import (
 )
 from .config import MappingConfig
 from .noise import range_noise
-from .probability import conditional_beliefs, fit_belief_scale
+from .probability import conditional_beliefs, fit_scale, held_out_points
 from .solve import check_crosses, run_solver
 
 # name -> the candidate's starting model ("normal", "chord": beam model hit shapes, calibrated; "pcsm": the
@@ -129,9 +129,10 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
         out.rounds.append({**out.model.beam_params(), "against": "the candidate's map, on the held-out scans"})
     # the scales of the probabilities beliefs give (probability.py), per ray of the map's graph: BP's own
     # beliefs, and the conditional ones of the methods that end with labels alone
-    out.belief_scale_per_ray = graph.n_rays * fit_belief_scale(result.state.beliefs, graph.observed, held, grid)
+    cell, occupied = held_out_points(held, grid, graph.observed)
+    out.belief_scale_per_ray = graph.n_rays * fit_scale(result.state.beliefs[cell], occupied)
     conditional = conditional_beliefs(graph, out.model, result.labels)
-    out.conditional_scale_per_ray = graph.n_rays * fit_belief_scale(conditional, graph.observed, held, grid)
+    out.conditional_scale_per_ray = graph.n_rays * fit_scale(conditional[cell], occupied)
     out.choice = {"candidates": rows, "winner": rows[winner]["name"], "tie_within": tie,
                   "held_out_scans": int(held.n_scans), "fitting_scans": int(fitting.n_scans),
                   "method": CALIBRATION_SOLVER, "iterations": SELECTION_ITERS}
