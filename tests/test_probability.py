@@ -32,7 +32,17 @@ def test_the_scale_of_a_logistic_model_is_recovered(t):
     rng = np.random.default_rng(1)
     b = rng.normal(0.0, 3.0 / t, 200_000)
     occupied = rng.random(b.size) < 1.0 / (1.0 + np.exp(t * b))
-    assert fit_scale(b, occupied) == pytest.approx(t, rel=0.03)
+    assert fit_scale(b, occupied, ~occupied) == pytest.approx(t, rel=0.03)
+    # the same points counted per belief (as held_out_points counts them per cell) give the same fit
+    cells = rng.integers(0, 5_000, b.size)
+    n_occupied = np.bincount(cells, weights=occupied, minlength=5_000)
+    n_free = np.bincount(cells, minlength=5_000) - n_occupied
+    per_cell = b[:5_000]
+    pooled = np.repeat(per_cell, np.bincount(cells, minlength=5_000).astype(int))
+    pooled_occupied = np.concatenate([np.arange(k) < n for k, n in
+                                      zip(np.bincount(cells, minlength=5_000).astype(int), n_occupied.astype(int))])
+    assert fit_scale(per_cell, n_occupied, n_free) == pytest.approx(fit_scale(pooled, pooled_occupied,
+                                                                              ~pooled_occupied), rel=1e-6)
 
 
 def test_probabilities_follow_the_beliefs_and_do_not_saturate():

@@ -614,7 +614,7 @@ class OnlineMapper:
         self._cell_state = {k: shift_cell_values(v, old.grid, grid) for k, v in self._cell_state.items()}
         self._observations = shift_cell_values(self._observations, old.grid, grid)
         if self._shadows is not None:
-            for name in ("seen_free", "shadowed"):
+            for name in ShadowTally.CELL_COUNTS:
                 setattr(self._shadows, name, shift_cell_values(getattr(self._shadows, name), old.grid, grid))
             self._counted_labels = shift_cell_values(self._counted_labels, old.grid, grid)
         return RayTable(g, table.slot, table.beam, buffers=table.buffers), dict(self._edge_state)

@@ -29,7 +29,7 @@ from ..eval.auc import beam_points
 from ..solvers.mh import flip_energies
 
 _LOG_T = (-12.0, 2.0)  # the scale's search interval, as log10 t
-_SEARCH_STEPS = 60
+_SEARCH_STEPS = 50  # the interval shrinks to 14 * 0.618^50 ~ 5e-10 decades
 
 
 def belief_probabilities(beliefs: np.ndarray, scale: float) -> np.ndarray:
@@ -43,26 +43,31 @@ def conditional_beliefs(graph, model, labels: np.ndarray) -> np.ndarray:
     return np.where(np.asarray(labels).reshape(-1) == 1, -flip, flip)
 
 
-def held_out_points(held, grid, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(cell, occupied) of the held-out scans' points (`eval.auc.beam_points`) that lie in observed cells:
-    what `fit_scale` fits a map's beliefs to (b = beliefs[cell])."""
+def held_out_points(held, grid, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cells, occupied points, free points): the held-out scans' points (`eval.auc.beam_points`) that lie in
+    observed cells, counted per cell: what `fit_scale` fits a map's beliefs to (b = beliefs[cells]). A cell's
+    points share its belief, so the likelihood is a sum over cells (intel's sample: ~10 points a cell)."""
     cell, occupied, _, _ = beam_points(held, grid)
     seen = cell >= 0
     seen[seen] = np.asarray(observed, bool).reshape(-1)[cell[seen]]
-    return cell[seen], occupied[seen]
+    cell, occupied = cell[seen], occupied[seen]
+    cells, index = np.unique(cell, return_inverse=True)
+    n_occupied = np.bincount(index, weights=occupied, minlength=cells.size)
+    return cells, n_occupied, np.bincount(index, minlength=cells.size) - n_occupied
 
 
-def fit_scale(b: np.ndarray, occupied: np.ndarray) -> float:
-    """Maximum-likelihood t of P(occupied) = 1 / (1 + exp(t b)) for points with beliefs b and labels
-    `occupied` (golden-section search on log t: the log-likelihood is concave in t); 1 without both labels."""
+def fit_scale(b: np.ndarray, n_occupied: np.ndarray, n_free: np.ndarray) -> float:
+    """Maximum-likelihood t of P(occupied) = 1 / (1 + exp(t b)) for points with beliefs b, n_occupied of them
+    occupied and n_free free at each b (golden-section search on log t: the log-likelihood is concave in
+    t); 1 without points of both labels."""
     b = np.asarray(b, np.float64)
-    y = np.asarray(occupied, bool)
-    if b.size == 0 or y.all() or not y.any():
+    n_occupied, n_free = np.asarray(n_occupied, np.float64), np.asarray(n_free, np.float64)
+    if b.size == 0 or not n_occupied.any() or not n_free.any():
         return 1.0
-    sign = np.where(y, 1.0, -1.0)  # -log P(y) = log(1 + exp(sign t b))
 
-    def neg_log_likelihood(log_t: float) -> float:
-        return float(np.logaddexp(0.0, sign * (10.0 ** log_t) * b).sum())
+    def neg_log_likelihood(log_t: float) -> float:  # -log P(y) = log(1 + exp(t b)) if occupied, else of -t b
+        tb = (10.0 ** log_t) * b
+        return float(n_occupied @ np.logaddexp(0.0, tb) + n_free @ np.logaddexp(0.0, -tb))
 
     lo, hi = _LOG_T
     golden = (math.sqrt(5.0) - 1.0) / 2.0

@@ -129,10 +129,10 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
         out.rounds.append({**out.model.beam_params(), "against": "the candidate's map, on the held-out scans"})
     # the scales of the probabilities beliefs give (probability.py), per ray of the map's graph: BP's own
     # beliefs, and the conditional ones of the methods that end with labels alone
-    cell, occupied = held_out_points(held, grid, graph.observed)
-    out.belief_scale_per_ray = graph.n_rays * fit_scale(result.state.beliefs[cell], occupied)
+    cells, n_occupied, n_free = held_out_points(held, grid, graph.observed)
+    out.belief_scale_per_ray = graph.n_rays * fit_scale(result.state.beliefs[cells], n_occupied, n_free)
     conditional = conditional_beliefs(graph, out.model, result.labels)
-    out.conditional_scale_per_ray = graph.n_rays * fit_scale(conditional[cell], occupied)
+    out.conditional_scale_per_ray = graph.n_rays * fit_scale(conditional[cells], n_occupied, n_free)
     out.choice = {"candidates": rows, "winner": rows[winner]["name"], "tie_within": tie,
                   "held_out_scans": int(held.n_scans), "fitting_scans": int(fitting.n_scans),
                   "method": CALIBRATION_SOLVER, "iterations": SELECTION_ITERS}
