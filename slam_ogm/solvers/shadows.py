@@ -13,11 +13,10 @@ SHADOW_REACH_CELLS = 2.0
 
 @njit(cache=True)
 def _shadow_tally(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_past, reach, labels, rays, first,
-                  sign, seen_free, shadowed, first_hit):
-    """For each ray f listed: the cells before its first occupied one (seen free), that cell (first hit) and,
-    for a return, the cells after it up to the reading's and within `reach` of it (shadowed), counted with
-    `sign` into seen_free, first_hit and shadowed. sign 1 finds the first occupied cell under labels (into
-    first[f]); sign -1 uses first[f]."""
+                  sign, seen_free, shadowed):
+    """For each ray f listed: the cells before its first occupied one (seen free) and, for a return, the cells
+    after it up to the reading's and within `reach` of it (shadowed), counted with `sign` into seen_free and
+    shadowed. sign 1 finds the first occupied cell under labels (into first[f]); sign -1 uses first[f]."""
     for i in range(rays.shape[0]):
         f = rays[i]
         start = ray_ptr[f]
@@ -27,8 +26,6 @@ def _shadow_tally(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_
         m = first[f]
         for k in range(m):
             seen_free[ray_cells[start + k]] += sign
-        if m < n:
-            first_hit[ray_cells[start + m]] += sign
         if hit[f]:
             near = ray_range[f] - reach
             for k in range(m + 1, n - ray_past[f]):
@@ -37,17 +34,15 @@ def _shadow_tally(ray_ptr, ray_cells, hit, ray_range, ray_dist, dist_scale, ray_
 
 
 class ShadowTally:
-    """`fill_shadows` kept up to date while rays come and go and labels change (`OnlineMapper`): per cell
-    (CELL_COUNTS), how many rays see it free, how many have it as their first occupied cell and how many
-    returns shadow it; per ray (`first`, (F,) int32, the caller's to keep
+    """`fill_shadows` kept up to date while rays come and go and labels change (`OnlineMapper`): per cell, how
+    many rays see it free and how many returns shadow it; per ray (`first`, (F,) int32, the caller's to keep
     in step with the graph), the first occupied cell it was counted at. A ray is taken out with the labels it
     was counted under, and counted again when cells on it changed label."""
 
-    CELL_COUNTS = ("seen_free", "first_hit", "shadowed")
+    CELL_COUNTS = ("seen_free", "shadowed")  # its per-cell arrays (what an OnlineMapper shifts and saves)
 
     def __init__(self, n_cells: int, *, reach_cells: float = SHADOW_REACH_CELLS):
         self.seen_free = np.zeros(n_cells, dtype=np.int32)
-        self.first_hit = np.zeros(n_cells, dtype=np.int32)
         self.shadowed = np.zeros(n_cells, dtype=np.int32)
         self.reach_cells = float(reach_cells)
 
@@ -56,34 +51,33 @@ class ShadowTally:
         _shadow_tally(graph.ray_ptr, graph.ray_cells, graph.hit, graph.ray_range, graph.ray_dist,
                       float(graph.dist_scale), graph.ray_past, self.reach_cells * graph.grid.resolution,
                       np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1),
-                      np.ascontiguousarray(rays, dtype=np.int64), first, int(sign), self.seen_free, self.shadowed,
-                      self.first_hit)
+                      np.ascontiguousarray(rays, dtype=np.int64), first, int(sign), self.seen_free, self.shadowed)
 
     def filled(self, labels: np.ndarray) -> np.ndarray:
         """`fill_shadows` of the labels every counted ray was counted under."""
         out = np.array(labels, dtype=np.uint8).reshape(-1)
-        unseen = self.seen_free == 0
-        out[unseen & (self.first_hit == 0)] = 0  # behind every ray's first occupied cell: a tie, and no wall seen
-        out[unseen & (self.shadowed > 0)] = 1
+        out[(self.shadowed > 0) & (self.seen_free == 0)] = 1
         return out
 
 
 def fill_shadows(graph, labels: np.ndarray, *, reach_cells: float = SHADOW_REACH_CELLS) -> np.ndarray:
-    """`labels` with every tie of a cell no ray sees settled: shadowed cells occupied, the others free; the
-    energy is exactly the same.
+    """`labels` with every shadowed cell occupied; the energy is exactly the same.
 
-    A cell no ray sees free and no ray has as its first occupied cell lies behind an occupied cell on
-    every ray that reaches it: a first-hit energy leaves it at a tie, which each solver breaks its own
-    way (BP-max mostly occupied, DD and SRMP free). It is shadowed when at least one of those rays is a
-    return that ends within `reach_cells` cells beyond it: the return says the short stretch between the
-    first occupied cell and the measured range is the obstacle's, so the tie goes to occupied (thick
-    walls, as a bitmap floor plan has them). Every other tie goes free: a beam that crossed an occupied
-    cell long before its end, e.g. through a thin wall, says nothing about the room behind, and the
-    inside of an obstacle that noisy long readings reach is not wall the map has seen (at 5 % range
-    noise BP-max's occupied ties filled the insides of the Stage cave's obstacles: tolerance-1 boundary
-    F1 0.7826 left as it broke them, 0.7893 settled so; scripts/studies/model_choice/README.md).
-    Freed cells are no ray's first occupied cell, and filled ones lie behind one: no ray's first
-    occupied cell moves.
+    A cell is shadowed when each ray that reaches it crosses an occupied cell first, and
+    at least one of them is a return that ends within `reach_cells` cells beyond it: no
+    ray can tell whether it is free, so a first-hit energy leaves it at a tie (and each
+    solver breaks the tie its own way: BP-max mostly occupied, DD and SRMP free). The
+    return says the short stretch between the first occupied cell and the measured range
+    is the obstacle's, so the tie goes to occupied: thick walls, as a bitmap floor plan has
+    them. Farther from a return the tie stays as the solver left it (a beam that crossed
+    an occupied cell long before its end, e.g. through a thin wall, says nothing about the
+    room behind).
+
+    Setting those other ties free (as DD and SRMP leave them) was tried: floor plans with 5 % range
+    noise gained (their obstacles are hollow outlines in the raster, and BP-max fills their insides), but
+    held-out prediction lost on aces (0.5594 to 0.5560), through the calibration: its maps judge held-out
+    rays that run into those cells, and the refitted mixture's hit weight fell from 0.851 to 0.842
+    (scripts/studies/model_choice/README.md).
     """
     tally = ShadowTally(graph.n_cells, reach_cells=reach_cells)
     tally.count(graph, np.arange(graph.n_rays), labels, np.empty(graph.n_rays, dtype=np.int32), 1)
