@@ -45,6 +45,23 @@ def test_the_scale_of_a_logistic_model_is_recovered(t):
                                                                               ~pooled_occupied), rel=1e-6)
 
 
+def test_held_out_points_are_counted_per_observed_cell():
+    """held_out_points' per-cell counts against a plain walk over beam_points' points (the observed ones)."""
+    from slam_ogm.eval.auc import beam_points
+    from slam_ogm.mapping.probability import held_out_points
+
+    scans = simulate("cave", seconds=5.0, seed=1, progress=False)
+    grid = grid_for(scans, MappingConfig(resolution=0.1))
+    observed = np.random.default_rng(0).random(grid.n_cells) < 0.7
+    cells, n_occupied, n_free = held_out_points(scans, grid, observed)
+    counts: dict[int, list[int]] = {}
+    for cell, occupied in zip(*beam_points(scans, grid)[:2]):
+        if cell >= 0 and observed[cell]:
+            counts.setdefault(int(cell), [0, 0])[0 if occupied else 1] += 1
+    assert cells.tolist() == sorted(counts)
+    assert [[int(a), int(b)] for a, b in zip(n_occupied, n_free)] == [counts[c] for c in cells.tolist()]
+
+
 def test_probabilities_follow_the_beliefs_and_do_not_saturate():
     b = np.array([-3000.0, -300.0, -30.0, 0.0, 30.0])
     p = belief_probabilities(b, 0.01)
