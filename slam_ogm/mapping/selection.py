@@ -95,6 +95,7 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
             progress(step[0], what)
 
     rows, fits = [], []
+    graphs = {}  # by overshoot: the candidates whose rays end at their readings (normal, PCSM) share one graph
     for name in CANDIDATES:
         start = candidate_model(name)
         if start.kind == "beam":
@@ -103,8 +104,11 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
                             progress=lambda k, row, name=name: tick(f"{name}: round {k}"))
         else:
             fit = Calibration(start)
-        graph = trace_rays(fitting, grid, usable_range=usable_range, min_chord=config.min_chord,
-                           overshoot=fit.model.overshoot())
+        overshoot = fit.model.overshoot()
+        if overshoot not in graphs:
+            graphs[overshoot] = trace_rays(fitting, grid, usable_range=usable_range, min_chord=config.min_chord,
+                                           overshoot=overshoot)
+        graph = graphs[overshoot]
         check_crosses(graph, scans)
         result = run_solver(graph, MappingConfig(method=CALIBRATION_SOLVER, model=fit.model, calibrate=False,
                                                  max_iters=SELECTION_ITERS, seed=config.seed))
