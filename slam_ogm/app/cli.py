@@ -217,12 +217,14 @@ def _add_experiment(sub):
                    "(default 60; the paper gave 400)")
     p.add_argument("--quick", action="store_true", help="a short run on coarse grids (for CI)")
     p.add_argument("--datasets", help="comma-separated subset of: cave, hospital (simulated), cave-noise5 (5 %% "
-                   "multiplicative range noise), cave-posenoise (pose noise 0.02 m, 0.5 deg), paper-cave, "
+                   "multiplicative range noise), cave-noise2cm (0.02 m additive range noise), cave-posenoise (pose "
+                   "noise 0.02 m, 0.5 deg), paper-cave, "
                    "paper-hospital (the paper's recordings), intel, aces, csail, freiburg (Radish)")
     p.add_argument("--methods", help="comma-separated subset of the methods (default all)")
     p.add_argument("--resolution", type=RESOLUTION, help=f"cell size (default {DEFAULT_RESOLUTION:g}, quick 0.1)")
     p.add_argument("--model", default="paper", help="sensor model of every run: 'paper' (PCSM 1/900/1000, the "
-                   "paper's settings; default) or a model name as for 'map --model', with its defaults")
+                   "paper's settings; default) or a model name as for 'map --model', with its defaults; 'beam' is fitted to "
+                   "each dataset's log, the model chosen per log as 'map' chooses it unless --hit-shape forces one")
     add_hit_shape_arg(p)
     p.add_argument("--seed", type=SEED, default=0, help="random seed (default 0)")
 
