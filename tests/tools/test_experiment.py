@@ -131,3 +131,21 @@ def test_target_checks_compare_each_solver_with_the_ism():
     assert scoring.target_checks(log) == [("bp-sum", "within1", 0.64, 0.60, True),
                                           ("dd", "within1", 0.62, 0.60, False)]
     assert scoring.target_checks({"dd": {**ok, "f1": 1.0}}) == []
+
+
+def test_a_fitted_beam_models_runs_take_its_probability_scales(tmp_path):
+    """--model beam: each dataset's calibration (the chosen model and the scales of its probabilities) reaches
+    every run, so the experiment's held-out AUC scores the probabilities `slam-ogm map --values probability`
+    writes, not the raw beliefs."""
+    from tqdm import tqdm
+
+    from slam_ogm.app.experiment import main, runs
+    from slam_ogm.model.sensor import SensorModel
+
+    ds = datasets.simulated_dataset("cave", seconds=10.0, resolution=0.2, seed=0)
+    model, calibration = main._calibrated(ds, SensorModel("beam"), 0)
+    assert model.kind in ("beam", "pcsm") and calibration["belief_scale_per_ray"] > 0
+    done, _ = runs.run_dataset(ds, ["bp-max"], budget=5.0, seed=0, out=tmp_path, bar=tqdm(disable=True),
+                               model=model, calibration=calibration)
+    assert done[0].config.calibration["belief_scale_per_ray"] == calibration["belief_scale_per_ray"]
+    assert "scale fitted on held-out scans" in done[0].result.info["probabilities"]

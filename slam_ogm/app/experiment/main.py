@@ -223,14 +223,15 @@ class _Runs:
                 self.iteration_dataset = next((d for d in ITERATION_DATASETS[ITERATION_DATASETS.index(name) + 1:]
                                                if d in self.names), None)
             return
-        ds_model = self.model
+        ds_model, calibration = self.model, None
         if self.model is not None and self.model.kind == "beam":  # the beam model is fitted to each dataset's log
             bar.set_postfix_str(f"{name}: calibrating the beam model")
-            ds_model = _calibrated(ds, self.model, seed)
+            ds_model, calibration = _calibrated(ds, self.model, seed)
         description = _describe(ds, ds.resolution or resolution)
         tqdm.write(f"{name}: {description['rays']} rays, {description['edges']} edges, grid "
                    f"{description['grid']} at {description['resolution']:.4g} m ({ds.source})")
-        runs, traces = run_dataset(ds, self.methods, budget=budget, seed=seed, out=out, bar=bar, model=ds_model)
+        runs, traces = run_dataset(ds, self.methods, budget=budget, seed=seed, out=out, bar=bar, model=ds_model,
+                                   calibration=calibration)
         if self.do_steps and name == STEP_STUDY_DATASET:
             self._step_study(ds, runs, budget=budget, seed=seed, out=out, bar=bar, model=ds_model)
         if name == self.iteration_dataset and ds.truth is not None:
@@ -266,10 +267,11 @@ class _Runs:
         return findings
 
 
-def _calibrated(ds, model, seed: int):
-    """The model fitted to the dataset's log (chosen among the candidates by held-out prediction, as `map`
-    chooses it, unless --hit-shape forced one); its graph re-traced when the fitted model wants it traced
-    otherwise (SensorModel.overshoot)."""
+def _calibrated(ds, model, seed: int) -> tuple:
+    """(the model fitted to the dataset's log, what the fit found: `Calibration.summary()`, with the scales of
+    the maps' probabilities). Chosen among the candidates by held-out prediction, as `map` chooses it, unless
+    --hit-shape forced one; the graph re-traced when the fitted model wants it traced otherwise
+    (SensorModel.overshoot)."""
     ds_config = MappingConfig(resolution=ds.graph.grid.resolution, seed=seed, model=model,
                               choose_model=model == DEFAULT_MODEL)
     calibration = calibrate_model(ds.scans, ds_config, ds.graph.grid)
@@ -278,7 +280,7 @@ def _calibrated(ds, model, seed: int):
     if ds_model.overshoot() != ds.graph.overshoot:
         ds.graph = build_graph(ds.scans, ds_config, ds.graph.grid)
     ds.notes.append(describe_calibration(calibration, "this dataset").replace("\n", "; "))
-    return ds_model
+    return ds_model, calibration.summary()
 
 
 def _agreement(outcomes: list[DatasetOutcome], iteration_dataset: str | None,

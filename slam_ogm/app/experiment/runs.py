@@ -63,15 +63,18 @@ class MethodRun:
 
 
 def method_config(method: str, *, budget: float, seed: int, options: dict | None = None,
-                  model: SensorModel | None = None) -> MappingConfig:
+                  model: SensorModel | None = None, calibration: dict | None = None) -> MappingConfig:
     """The paper's settings for `method` (its PCSM unless `model` is given), ended by `budget` seconds of wall-clock time.
     The paper's solver options (DD's step 50) go with its PCSM; another model gets the options it calls
-    for (`config.model_defaults`: the beam model's Polyak step)."""
+    for (`config.model_defaults`: the beam model's Polyak step). `calibration`: what fitting `model` to the
+    dataset found (`Calibration.summary()`), whose probability scales the maps' probabilities take, as
+    `slam-ogm map`'s do."""
     paper = model is None or model.kind == "pcsm"
     opts = dict(METHOD_OPTIONS.get(method, {})) if paper else {}
     opts.update(options or {})
     return MappingConfig(method=method, model=model or PAPER_MODEL, max_seconds=budget, seed=seed,
-                         max_iters=None if get_method(method).one_pass else UNLIMITED_ITERS, converge_tol=0.0, options=opts)
+                         max_iters=None if get_method(method).one_pass else UNLIMITED_ITERS, converge_tol=0.0, options=opts,
+                         calibration=dict(calibration or {}))
 
 
 def method_options(method: str, model: SensorModel | None = None) -> dict:
@@ -128,14 +131,14 @@ def write_trace_csv(path: Path, trace: np.ndarray) -> Path:
 
 
 def run_dataset(ds, methods: list[str], *, budget: float, seed: int, out: Path, bar,
-                model: SensorModel | None = None) -> tuple[
+                model: SensorModel | None = None, calibration: dict | None = None) -> tuple[
         list[MethodRun], dict[str, np.ndarray]]:
-    """Every method on `ds`: maps under out/maps, traces under out/traces."""
+    """Every method on `ds`: maps under out/maps, traces under out/traces (`calibration`: `method_config`'s)."""
     runs = []
     traces = {}
     for method in methods:
         bar.set_postfix_str(f"{ds.name}/{method}")
-        run = run_method(ds.graph, method_config(method, budget=budget, seed=seed, model=model),
+        run = run_method(ds.graph, method_config(method, budget=budget, seed=seed, model=model, calibration=calibration),
                          prefix=out / "maps" / f"{ds.name}_{method}", truth=ds.truth, held=ds.held,
                          hold_out=HOLD_OUT if ds.held is not None else None,
                          inputs={"dataset": ds.name, "source": ds.source})
