@@ -16,7 +16,8 @@ from pathlib import Path
 
 import slam_ogm
 
-LAYERS = ("core", "io", "sim", "poses", "graph", "model", "solvers", "eval", "maps", "mapping", "viz", "app")
+LAYERS = ("core", "io", "sim", "poses", "graph", "model", "solvers", "eval", "maps", "mapping", "distributed", "viz",
+          "app")
 PACKAGE = Path(slam_ogm.__file__).parent
 MODULES = sorted(m.name for m in pkgutil.walk_packages(slam_ogm.__path__, "slam_ogm.")
                  if m.name != "slam_ogm.__main__")

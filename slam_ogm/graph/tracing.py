@@ -278,6 +278,13 @@ def dist_scale_for(reach: float) -> float:
     return max(float(reach), 1e-6) / DIST_UNITS
 
 
+def longest_traced(ray_range: np.ndarray, overshoot=(0.0, 0.0)) -> float:
+    """Metres of the longest ray traced (the kept rays' `ray_range`, past the reading by `overshoot`): what
+    trace_rays' default dist_scale holds, and what tiles traced apart must agree on."""
+    longest = float(ray_range.max()) if ray_range.size else 1.0
+    return longest + overshoot[0] + overshoot[1] * longest
+
+
 def plan_segments(scans: LaserScans, grid: GridSpec, reach: float, *, ranges: np.ndarray | None = None,
                   valid: np.ndarray | None = None, overshoot=(0.0, 0.0),
                   workspace: Workspace | None = None) -> tuple[np.ndarray, ...]:
@@ -356,8 +363,7 @@ def trace_rays(scans: LaserScans, grid: GridSpec, *, usable_range: float | None 
                         "or fewer scans")
     scan_ptr = np.zeros(scans.n_scans + 1, dtype=np.int64)
     np.cumsum(np.bincount(ray_scan, minlength=scans.n_scans), out=scan_ptr[1:])
-    longest = float(ray_range.max()) if ray_range.size else 1.0
-    longest += overshoot[0] + overshoot[1] * longest
+    longest = longest_traced(ray_range, overshoot)
     if dist_scale is None:
         dist_scale = dist_scale_for(longest)
     elif not longest <= dist_scale * DIST_UNITS * (1 + 1e-6):

@@ -66,8 +66,13 @@ def reserve_tables(workspace, n_rays: int, n_edges: int) -> None:
 def tables_pay(graph, model) -> bool:
     """Whether `graph_args` stores the ray energies of `graph` under `model` by default: GSM and BEAM (PCSM's
     are three constants) on graphs of TABLE_MIN_EDGES edges or more, within TABLE_MAX_BYTES."""
-    return (model.kind != "pcsm" and graph.n_edges >= TABLE_MIN_EDGES
-            and 4 * (graph.n_edges + graph.n_rays) <= TABLE_MAX_BYTES)
+    return tables_pay_for(graph.n_rays, graph.n_edges, model)
+
+
+def tables_pay_for(n_rays: int, n_edges: int, model) -> bool:
+    """`tables_pay` of a graph of n_rays rays and n_edges edges: what the tiles of a graph split across
+    workers decide by, so that each ray reads its energies as it would in the whole graph."""
+    return model.kind != "pcsm" and n_edges >= TABLE_MIN_EDGES and 4 * (n_edges + n_rays) <= TABLE_MAX_BYTES
 
 
 def has_tables(graph, model) -> bool:

@@ -166,7 +166,7 @@ def _refresh_energies(ga, blocks, active, labels, ray_energy):
                                                                       labels))
 
 
-class _Flood:
+class Flood:
     """Flooding sweeps: all factors from the same beliefs, then each cell sums its messages.
     No buffer is edge-sized; the per-block ones are sized per sweep (blocks follow the active rays).
 
@@ -343,7 +343,7 @@ class _Run:
         if options.schedule == "flood":
             active = given if given is not None else np.ones(graph.n_rays, dtype=np.uint8)
             undamped = None if init_state is None else _ray_flags(graph, init_state.undamped_rays, "undamped_rays")
-            self.flood = _Flood(graph, self.args, self.max_len, self.soft, options.damping, options.tol, active,
+            self.flood = Flood(graph, self.args, self.max_len, self.soft, options.damping, options.tol, active,
                                 incremental=sparse, undamped=undamped)
         self.spreads = self.flood is not None and given is not None
         # with the energies of an earlier solve, the first sweep need not walk every ray: the rays through a cell
@@ -432,7 +432,7 @@ class _Run:
     def result(self) -> Result:
         o, flood = self.options, self.flood
         if self.soft:
-            marginals = (1.0 / (1.0 + np.exp(np.clip(self.beliefs, -80.0, 80.0)))).astype(np.float32)
+            marginals = belief_marginals(self.beliefs)
             final_labels = (marginals > 0.5).astype(np.uint8)  # b = -1e-9 rounds to 0.5: the marginal decides
             final_energy = (float(self.energy) if np.array_equal(final_labels, self.labels)
                             else labels_energy(self.args, final_labels))
@@ -441,7 +441,7 @@ class _Run:
             # max-marginal probabilities: the final beliefs (min-energy of occupied less free, per cell) read
             # as log-odds, the max-product counterpart of BP-sum's marginals (what --values probability and
             # evaluate --auc read; ranked like the beliefs)
-            marginals = (1.0 / (1.0 + np.exp(np.clip(self.beliefs, -80.0, 80.0)))).astype(np.float32)
+            marginals = belief_marginals(self.beliefs)
         state = BPState(messages=self.msg, beliefs=self.beliefs, labels=final_labels.copy(),
                         signature=edge_signature(self.graph))
         if flood is not None:  # the ray energies and the labels they are of
@@ -456,6 +456,11 @@ class _Run:
                             "stopped_by": self.tracer.stopped_by or "max_iters",
                             "max_change": np.array(self.changes), "unsettled": np.array(self.unsettled_counts)},
                       state=state)
+
+
+def belief_marginals(beliefs: np.ndarray) -> np.ndarray:
+    """(N,) float32 P(x_i = 1) = 1 / (1 + e^{b_i}) of beliefs b (eq. 19): BP-sum's marginals, BP-max's max-marginals."""
+    return (1.0 / (1.0 + np.exp(np.clip(beliefs, -80.0, 80.0)))).astype(np.float32)
 
 
 def _start_messages(graph, init_state: BPState | None) -> tuple[np.ndarray, np.ndarray]:

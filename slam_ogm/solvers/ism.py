@@ -77,6 +77,11 @@ def ism_logodds(graph, options: ISMOptions = ISMOptions()) -> np.ndarray:
     return logodds
 
 
+def occupancy_of(logodds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ISM's (labels (N,) uint8, P(occupied) (N,) float32) of its log-odds."""
+    return (logodds > 0).astype(np.uint8), (1.0 / (1.0 + np.exp(-logodds))).astype(np.float32)
+
+
 def solve(graph, model, options: ISMOptions | None = None, stop: Stop | None = None, *, callback: Callback = None,
           init_state: SolverState | None = None) -> Result:
     """Occupancy from the ISM in one pass; the energy reported is the forward-model energy of its
@@ -87,8 +92,7 @@ def solve(graph, model, options: ISMOptions | None = None, stop: Stop | None = N
         raise UserError("ism takes no initial state: it is a single pass over the rays")
     tracer = Tracer(stop, options, callback=callback)
     logodds = ism_logodds(graph, options)
-    prob = (1.0 / (1.0 + np.exp(-logodds))).astype(np.float32)
-    labels = (logodds > 0).astype(np.uint8)
+    labels, prob = occupancy_of(logodds)
     e = energy(graph, model, labels)
     tracer.record(1, e)
     return Result(method="ism", labels=labels, energy=e, marginals=prob, trace=tracer.array(),

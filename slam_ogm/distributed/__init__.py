@@ -1,0 +1,1 @@
+"""The forward-model map solved across dask.distributed workers (README.md)."""

@@ -1,0 +1,237 @@
+"""The distributed solve: scans in, the map out, its graph only ever in pieces on the workers.
+
+    map_on_cluster(client, scans, config, *, grid=None, callback=None) -> DistributedMap
+
+`client` is a `dask.distributed.Client`; `config` a `MappingConfig` whose model is the one to map with
+(calibrate first, as `slam-ogm map` does: `map_on_cluster` fits nothing). One tile a worker:
+
+1. the scans are scattered to every worker; each plans a share of them and counts the planned edges by the
+   row their rays end in; the client cuts the rows into strips of equal edges (`partition`);
+2. each worker traces its strip's rays into its own graph (`tile.Tile`, a dask actor);
+3. the client finds the shared cells from the cells each tile touches (`exchange.Exchange`);
+4. the method runs: each iteration every tile updates its factors from the cell totals and sums its
+   messages per cell; the shared cells' partial sums are added in tile order and sent back.
+
+The client holds the scans, a few arrays of the shared cells and, at the end, the map. The energy and the
+stop rule are those of one process: every tile sums its rays' energies, the client adds the tiles' sums and
+feeds one `solvers.base.Tracer`. The flooding driver below follows `solvers.bp.solve` step for step (the
+warm max-product sweeps of BP-sum, the energy of the labels each sweep read, stamped one sweep late, the
+best labels of BP-max, the final labels of BP-sum's marginals); a change there must be made here too, and
+tests/test_distributed.py compares the two.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..core.errors import UserError
+from ..core.grid import GridSpec
+from ..core.scans import LaserScans
+from ..mapping.config import MappingConfig
+from ..mapping.pipeline import grid_for
+from ..mapping.probability import belief_probabilities
+from ..model.tables import tables_pay_for
+from ..solvers import get_method
+from ..solvers.base import Callback, Result, Tracer
+from ..solvers.bp import BPOptions, belief_marginals
+from ..solvers.ism import ISMOptions, occupancy_of
+from ..solvers.shadows import ShadowTally
+from .exchange import Exchange
+from .methods import check_distributable
+from .partition import TraceSettings, Tiling, cut_strips, planned_edges_by_row, scan_share
+from .tile import Tile
+
+# Seconds a worker may take to answer one call (a tile's tracing, one sweep) before the solve fails with
+# one line naming it, rather than waiting on a lost worker forever.
+CALL_TIMEOUT = 600.0
+
+@dataclass
+class DistributedMap:
+    """What `map_on_cluster` gives: the map and what made it, without the graph (no process holds it)."""
+
+    grid: GridSpec
+    result: Result
+    observed: np.ndarray            # (N,) bool, as RayGraph.observed of the whole graph
+    tiling: Tiling
+    workers: list[str]              # the worker of each tile
+    tile_sizes: list[tuple[int, int, int]] = field(default_factory=list)  # (rays, edges, cells) per tile
+    shared_cells: int = 0
+
+    @property
+    def n_rays(self) -> int:
+        return sum(s[0] for s in self.tile_sizes)
+
+    @property
+    def n_edges(self) -> int:
+        return sum(s[1] for s in self.tile_sizes)
+
+    def record(self) -> dict:
+        """What a map's record says of how it was solved."""
+        return {"tiling": self.tiling.to_dict(), "workers": list(self.workers), "shared_cells": self.shared_cells,
+                "tiles": [dict(zip(("rays", "edges", "cells"), s)) for s in self.tile_sizes]}
+
+
+class _Tiles:
+    """The tiles' actors, called together: each call returns every tile's answer, in tile order."""
+
+    def __init__(self, actors: list, workers: list[str], timeout: float):
+        self.actors, self.workers, self.timeout = actors, workers, timeout
+
+    def call(self, method: str, *per_tile_args, **same_kwargs) -> list:
+        """actor.method(*args of tile t, **same_kwargs) on every tile t; per_tile_args: one list per argument."""
+        futures = [getattr(actor, method)(*(a[t] for a in per_tile_args), **same_kwargs)
+                   for t, actor in enumerate(self.actors)]
+        return [self._answer(t, f, method) for t, f in enumerate(futures)]
+
+    def _answer(self, tile: int, future, method: str):
+        try:
+            return future.result(timeout=self.timeout)
+        except TimeoutError:
+            raise UserError(f"worker {self.workers[tile]} did not answer tile {tile}'s {method} within "
+                            f"{self.timeout:g} s") from None
+
+
+def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: GridSpec | None = None,
+                   callback: Callback = None, timeout: float = CALL_TIMEOUT) -> DistributedMap:
+    """`config.method` on `scans` across the workers of `client`, one tile a worker (see the module)."""
+    method = get_method(config.method)
+    options = config.solver_options()
+    check_distributable(config.method, options)
+    grid = grid_for(scans, config) if grid is None else grid
+    workers = sorted(client.scheduler_info()["workers"])
+    if not workers:
+        raise UserError("--workers: the Dask cluster has no worker")
+    settings = TraceSettings.of(scans, config)
+    scattered = client.scatter(scans, broadcast=True)
+    counts = client.gather([client.submit(planned_edges_by_row, scattered, grid, settings,
+                                          scan_share(scans.n_scans, i, len(workers)), workers=[w], pure=False)
+                            for i, w in enumerate(workers)])
+    per_row = np.sum([c[0] for c in counts], axis=0)  # integers: any order gives the same counts
+    tiling = cut_strips(per_row, len(workers), max(c[1] for c in counts))
+    workers = workers[:tiling.n_tiles]
+    actors = client.gather([client.submit(Tile, scattered, grid, settings, tiling.rows(t), tiling.dist_scale,
+                                          workers=[w], actor=True, pure=False) for t, w in enumerate(workers)])
+    tiles = _Tiles(actors, workers, timeout)
+    sizes = tiles.call("sizes")
+    if sum(s[0] for s in sizes) == 0:
+        raise UserError(f"no beam of {scans.name or 'the scans'} crosses the grid (origin {grid.origin}, "
+                        f"{grid.nx} x {grid.ny} cells of {grid.resolution} m): is it the right grid?")
+    cells = tiles.call("cells")
+    exchange = Exchange(cells, grid.n_cells)
+    tiles.call("share", exchange.local)
+    if config.method == "ism":
+        result = _ism(tiles, exchange, cells, grid, config.model, options, config, callback)
+    else:
+        tables = tables_pay_for(sum(s[0] for s in sizes), sum(s[1] for s in sizes), config.model)
+        result = _bp_flood(tiles, exchange, cells, grid, config.model, options, config, callback, tables)
+        beliefs = result.info.pop("beliefs")
+        scale = config.calibration.get("belief_scale_per_ray")
+        if scale:  # as mapping.solve does for BP's map
+            result.marginals = belief_probabilities(beliefs, scale / sum(s[0] for s in sizes))
+            result.info["probabilities"] = "beliefs at the scale fitted on held-out scans (mapping/probability.py)"
+    if config.fill_shadows and method.forward_model:
+        result.labels = _filled_shadows(tiles, cells, result.labels)
+    observed = np.zeros(grid.n_cells, dtype=np.bool_)
+    for c, seen in zip(cells, tiles.call("observed")):
+        observed[c] |= seen
+    result.info.update({"workers": len(workers), "shared_cells": exchange.n_shared})
+    return DistributedMap(grid=grid, result=result, observed=observed, tiling=tiling, workers=workers,
+                          tile_sizes=[tuple(s) for s in sizes], shared_cells=exchange.n_shared)
+
+
+def _assembled(cells: list[np.ndarray], values: list[np.ndarray], n_cells: int, fill, dtype) -> np.ndarray:
+    """(N,) map of the tiles' values of their cells (a shared cell's are the same on every tile)."""
+    out = np.full(n_cells, fill, dtype=dtype)
+    for c, v in zip(cells, values):
+        out[c] = v
+    return out
+
+
+def _energy(tiles: _Tiles, cells: list[np.ndarray], model, labels: np.ndarray) -> float:
+    """The forward-model energy of a map's labels: every tile's rays' sum, added in tile order."""
+    return sum(tiles.call("energy", [labels[c] for c in cells], model=model))
+
+
+def _filled_shadows(tiles: _Tiles, cells: list[np.ndarray], labels: np.ndarray) -> np.ndarray:
+    """`solvers.shadows.fill_shadows` of the whole graph: its per-cell counts are sums of the tiles' counts."""
+    tally = ShadowTally(labels.size)
+    for c, counts in zip(cells, tiles.call("shadow_counts", [labels[c] for c in cells])):
+        for name, count in zip(ShadowTally.CELL_COUNTS, counts):
+            getattr(tally, name)[c] += count
+    return tally.filled(labels)
+
+
+def _ism(tiles, exchange, cells, grid, model, options: ISMOptions, config, callback) -> Result:
+    """The ISM across tiles: each tile's own cells from its pass, the shared ones replayed in ray order."""
+    tracer = Tracer(config.stop(), options, callback=callback)
+    answers = tiles.call("ism", options=options)
+    logodds = _assembled(cells, [a[0] for a in answers], grid.n_cells, options.logodds()[4], np.float32)
+    logodds[exchange.cells] = exchange.replay_ism([a[1:] for a in answers], options)
+    labels, prob = occupancy_of(logodds)
+    e = _energy(tiles, cells, model, labels)
+    tracer.record(1, e)
+    return Result(method="ism", labels=labels, energy=e, marginals=prob, trace=tracer.array(),
+                  info={"options": options.to_dict(), "stopped_by": "one pass",
+                        "exchanged_bytes": [exchange.bytes_last]})
+
+
+def _bp_flood(tiles, exchange, cells, grid, model, options: BPOptions, config, callback, tables: bool) -> Result:
+    """BP's flooding schedule across tiles, as `solvers.bp.solve` runs it in one process (see the module)."""
+    tracer = Tracer(config.stop(), options, callback=callback)
+    tiles.call("start_bp", model=model, options=options, tables=tables)
+    soft = options.semiring == "sum"
+    warm = options.warm_sweeps if soft else 0
+    totals = exchange.zeros()
+    best_energy, keep, go_on = math.inf, False, True
+    changes, unsettled_counts, exchanged = [], [], []
+    iteration = 0
+
+    def trace(at: int, e: float) -> bool:
+        """A trace row; True when its labels are the lowest-energy yet (the tiles are told to keep them)."""
+        nonlocal best_energy, go_on
+        better = e < best_energy
+        best_energy = min(best_energy, e)
+        go_on = tracer.record(at, e) and go_on
+        return better
+
+    while True:
+        iteration += 1
+        sweep_soft = soft and iteration > warm
+        answers = tiles.call("sweep", totals, soft=sweep_soft, keep_read_labels=keep)
+        keep = False
+        totals = exchange.reduce([a[0] for a in answers])
+        exchanged.append(exchange.bytes_last)
+        change, unsettled = max(a[1] for a in answers), sum(a[2] for a in answers)
+        changes.append(change)
+        unsettled_counts.append(unsettled)
+        if iteration > 1 and (iteration - 1) % options.energy_every == 0:
+            keep = trace(iteration - 1, sum(a[3] for a in answers))
+        converged = unsettled == 0 and sweep_soft == soft
+        if unsettled == 0 and not converged:
+            warm = iteration  # max-product settled: on to sum-product
+        if converged:
+            tracer.stopped_by = tracer.stopped_by or "messages settled"
+        if converged or not go_on or tracer.out_of_budget(iteration):
+            break
+    final_energy = sum(tiles.call("finish", totals, keep_read_labels=keep))
+    final_is_best = trace(iteration, final_energy)
+    outcome = tiles.call("bp_outcome", best=not (soft or final_is_best))
+    labels = _assembled(cells, [o[0] for o in outcome], grid.n_cells, 0, np.uint8)
+    beliefs = _assembled(cells, [o[1] for o in outcome], grid.n_cells, 0.0, np.float64)
+    marginals = belief_marginals(beliefs)
+    energy = best_energy
+    if soft:
+        final_labels = (marginals > 0.5).astype(np.uint8)  # b = -1e-9 rounds to 0.5: the marginal decides
+        energy = final_energy if np.array_equal(final_labels, labels) else _energy(tiles, cells, model, final_labels)
+        labels = final_labels
+    return Result(method=f"bp-{options.semiring}", labels=labels, energy=float(energy), marginals=marginals,
+                  trace=tracer.array(),
+                  info={"semiring": options.semiring, "schedule": options.schedule, "damping": options.damping,
+                        "probabilities": "marginals" if soft else "max-marginals of the final beliefs",
+                        "iterations": iteration, "converged": converged,
+                        "stopped_by": tracer.stopped_by or "max_iters", "max_change": np.array(changes),
+                        "unsettled": np.array(unsettled_counts), "exchanged_bytes": exchanged,
+                        "beliefs": beliefs})

@@ -1,0 +1,129 @@
+"""The forward-model map across dask.distributed workers equals the one-process map (issue 27's first cut).
+
+The partition is checked in one process (the tiles' rays together are the whole graph, edge for edge); the
+reduction on order-sensitive numbers; the solves on a LocalCluster of 2 worker processes against
+`mapping.solve.run_solver` on the whole graph. Every test is bounded: a call a worker does not answer fails
+after CALL_SECONDS, and a test that hangs anywhere else fails after TEST_SECONDS.
+"""
+
+from __future__ import annotations
+
+import signal
+
+import numpy as np
+import pytest
+
+from slam_ogm.core.errors import UserError
+from slam_ogm.distributed.exchange import Exchange
+from slam_ogm.distributed.partition import TraceSettings, cut_strips, planned_edges_by_row
+from slam_ogm.distributed.solve import map_on_cluster
+from slam_ogm.distributed.tile import Tile
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.mapping.pipeline import build_graph
+from slam_ogm.mapping.solve import run_solver
+from slam_ogm.sim.simulator import simulate
+
+CALL_SECONDS = 120.0  # one worker call (tracing a tile, one sweep): seconds on this cave
+TEST_SECONDS = 300    # a whole test, the kernels' first compilation on a clean machine included
+
+
+@pytest.fixture(autouse=True)
+def bounded_in_time():
+    """A test that hangs fails (SIGALRM) instead of blocking CI."""
+    def hang(signum, frame):
+        raise TimeoutError(f"test did not finish within {TEST_SECONDS} s")
+
+    previous = signal.signal(signal.SIGALRM, hang)
+    signal.alarm(TEST_SECONDS)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, previous)
+
+
+@pytest.fixture(scope="module")
+def cave():
+    return simulate("cave", seconds=20, seed=0, progress=False)
+
+
+def config_for(method: str) -> MappingConfig:
+    # the beam model uncalibrated: what `map` solves with, minus the calibration (not distributed here)
+    return MappingConfig(method=method, resolution=0.1, calibrate=False, choose_model=False, max_iters=30,
+                         max_seconds=120.0)
+
+
+@pytest.fixture(scope="module")
+def client():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  timeout=60) as cluster, distributed.Client(cluster, timeout=60) as client:
+        yield client
+
+
+def test_the_tiles_rays_are_the_whole_graph_edge_for_edge(cave):
+    """Three strips balanced by planned edges; each ray traced by exactly one tile, with the whole graph's
+    cells, distances and chords, so the tiles' factors are the one-process factors."""
+    config = config_for("bp-max")
+    whole = build_graph(cave, config)
+    grid, settings = whole.grid, TraceSettings.of(cave, config)
+    per_row, longest = planned_edges_by_row(cave, grid, settings, (0, cave.n_scans))
+    tiling = cut_strips(per_row, 3, longest)
+    assert tiling.n_tiles == 3
+    assert max(tiling.planned_edges) <= 1.1 * sum(tiling.planned_edges) / 3  # balanced by edges, not by rows
+    tiles = [Tile(cave, grid, settings, tiling.rows(t), tiling.dist_scale) for t in range(3)]
+    edge_keys = np.concatenate([np.repeat(t.ray_keys, np.diff(t.graph.ray_ptr)) for t in tiles])
+    order = np.argsort(edge_keys, kind="stable")  # the rays in the whole graph's order, their edges in theirs
+    cells = np.concatenate([t.global_cells[t.graph.ray_cells] for t in tiles])[order]
+    np.testing.assert_array_equal(cells, whole.ray_cells)
+    for name in ("ray_dist", "ray_chord"):
+        np.testing.assert_array_equal(np.concatenate([getattr(t.graph, name) for t in tiles])[order],
+                                      getattr(whole, name))
+    ray_order = np.argsort(np.concatenate([t.ray_keys for t in tiles]), kind="stable")
+    for name in ("hit", "ray_range", "ray_past"):
+        np.testing.assert_array_equal(np.concatenate([getattr(t.graph, name) for t in tiles])[ray_order],
+                                      getattr(whole, name))
+
+
+def test_shared_partial_sums_add_in_tile_order():
+    """1 + 1e16 - 1e16 is 0 in tile order and 1 in any other: the totals are the tile-ordered sums, sent to
+    every tile touching the cell; a cell one tile touches is not exchanged."""
+    tile_cells = [np.array([0, 2, 5]), np.array([2, 3]), np.array([2, 4, 5])]
+    exchange = Exchange(tile_cells, 6)
+    np.testing.assert_array_equal(exchange.cells, [2, 5])
+    partial = {0: 1.0, 1: 1e16, 2: -1e16}
+    partials = [np.array([partial[t]] + ([7.0] if 5 in c else [])) for t, c in enumerate(tile_cells)]
+    totals = exchange.reduce(partials)
+    in_tile_order = ((0.0 + 1.0) + 1e16) + -1e16
+    assert in_tile_order != 1.0 + (1e16 + -1e16)  # the numbers are order-sensitive
+    assert [t.tolist() for t in totals] == [[in_tile_order, 14.0], [in_tile_order], [in_tile_order, 14.0]]
+
+
+@pytest.mark.parametrize("method", ["ism", "bp-max", "bp-sum"])
+def test_two_workers_map_as_one_process(client, cave, method):
+    config = config_for(method)
+    whole = build_graph(cave, config)
+    alone = run_solver(whole, config)
+    split = map_on_cluster(client, cave, config, grid=whole.grid, timeout=CALL_SECONDS)
+    assert len(split.workers) == 2 and split.shared_cells > 0 and min(s[0] for s in split.tile_sizes) > 0
+    assert (split.n_rays, split.n_edges) == (whole.n_rays, whole.n_edges)
+    np.testing.assert_array_equal(split.observed, whole.observed)
+    result = split.result
+    assert np.mean(result.labels == alone.labels) >= 0.9999
+    assert abs(result.energy - alone.energy) <= 1e-9 * abs(alone.energy)
+    assert result.info["stopped_by"] == alone.info["stopped_by"]
+    if method == "ism":  # the shared cells' clamped updates are replayed in ray order: the same floats
+        np.testing.assert_array_equal(result.marginals, alone.marginals)
+    else:  # the shared cells' sums differ from one process's by rounding alone
+        assert result.info["iterations"] == alone.info["iterations"]
+        np.testing.assert_allclose(result.marginals, alone.marginals, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("method, options, reason", [
+    ("srmp", {}, "sequential by design"), ("dd", {}, "not distributed yet"), ("mh", {}, "Markov chain"),
+    ("bp-max", {"schedule": "random"}, "BP floods")])
+def test_methods_that_do_not_distribute_refuse_in_one_line(cave, method, options, reason):
+    config = config_for(method)
+    config.options = options
+    with pytest.raises(UserError, match=reason):
+        map_on_cluster(None, cave, config)  # refused before any worker is asked
+
+
