@@ -127,3 +127,39 @@ def test_methods_that_do_not_distribute_refuse_in_one_line(cave, method, options
         map_on_cluster(None, cave, config)  # refused before any worker is asked
 
 
+# ---------------------------------------------------------------------------------------------- the command line
+
+def test_map_help_says_which_methods_take_workers_and_why_the_others_refuse(capsys):
+    from slam_ogm.app.cli import main
+    from slam_ogm.distributed.methods import DISTRIBUTED_METHODS, NOT_DISTRIBUTED
+
+    with pytest.raises(SystemExit):
+        main(["map", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--workers N" in text and ", ".join(DISTRIBUTED_METHODS) in text
+    for method, reason in NOT_DISTRIBUTED.items():
+        assert f"{method}: {reason}" in text
+
+
+def test_map_workers_with_srmp_is_one_line_and_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "slam_ogm", "map", str(tmp_path / "any.log"), "--method", "srmp",
+                          "--workers", "2", "--out", str(tmp_path / "x")], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 2
+    assert run.stderr.strip().count("\n") == 0 and "sequential by design" in run.stderr
+    assert "Traceback" not in run.stderr and not list(tmp_path.iterdir())
+
+
+def test_map_workers_2_writes_the_one_process_map(tmp_path):
+    from slam_ogm.app.cli import main
+
+    log = tmp_path / "cave.log"
+    assert main(["simulate", "--world", "cave", "--seconds", "20", "--out", str(log)]) == 0
+    common = ["map", str(log), "--model", "pcsm", "--resolution", "0.1", "--iters", "8", "--seconds", "120"]
+    assert main(common + ["--out", str(tmp_path / "alone")]) == 0
+    assert main(common + ["--workers", "2", "--out", str(tmp_path / "split")]) == 0
+    alone, split = np.load(tmp_path / "alone.npz"), np.load(tmp_path / "split.npz")
+    assert np.mean(alone["labels"] == split["labels"]) >= 0.9999

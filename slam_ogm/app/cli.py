@@ -17,6 +17,7 @@ from pathlib import Path
 from ..core.errors import UserError
 from ..mapping.config import DEFAULT_RESOLUTION
 from ..solvers import available_methods
+from .distributed_map import add_workers_arg
 from .options import (
     BEAMS,
     CPU_SECONDS,
@@ -102,6 +103,7 @@ def _add_map(sub):
                        "write PREFIX.pgm/.yaml (ROS map_server), PREFIX.png and PREFIX.npz.")
     p.add_argument("log", type=Path, help="CARMEN log (plain or gzip), e.g. from 'slam-ogm simulate', or a ROS bag")
     add_mapping_args(p)
+    add_workers_arg(p)
     p.add_argument("--out", required=True, help="output prefix")
     _add_log_reading_args(p)
     p.add_argument("--grid", type=Path, help="reuse the grid (origin, resolution, size) of another map's .yaml")

@@ -89,6 +89,7 @@ BEAM_STEP = Bounds(-2 * math.pi, 2 * math.pi, "rad")        # angular resolution
 CPU_SECONDS = Bounds(0.0, 1e7, "s", lo_open=True)           # solver budgets
 SIM_SECONDS = Bounds(0.0, 1e5, "s", lo_open=True)           # simulated time
 ITERATIONS = Bounds(1, 10 ** 9, integer=True)
+WORKERS = Bounds(1, 1024, integer=True)         # worker processes of map --workers
 GAP = Bounds(0.0, 1.0)                          # relative duality gap
 MAX_CELLS = Bounds(1, 2 ** 31 - 1, "cells", integer=True)   # cell indices are int32
 SEED = Bounds(0, 2 ** 32 - 1, integer=True)     # numba's np.random.seed takes 32 bits

@@ -12,12 +12,15 @@ from ...mapping.record import map_record
 from ...maps.files import grid_from_yaml
 from ...solvers.warmup import compiling_ahead
 from ..configure import mapping_config
+from ..distributed_map import check_distributable, solve_on_workers
 from ..maprun import describe_calibration, run_calibration, solve, solver_jobs
 from .common import load_scans, load_world_arg, publish_map, read_recording_arg, summarise, write_map_bag_arg
 
 
 def execute(args) -> int:
     config = mapping_config(args)
+    if args.workers:  # refused before the log is read and the model calibrated
+        check_distributable(config.method, config.solver_options())
     # on a first run after an install, a child compiles the solver while the log is read and the sample traced
     with compiling_ahead(solver_jobs(config)):
         truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
@@ -34,8 +37,11 @@ def execute(args) -> int:
             calibration = run_calibration(scans, config, grid)
             config = config.with_fitted_model(calibration.model, calibration.summary())
             print(describe_calibration(calibration))
-        graph = build_graph(scans, config, grid)
-        result = solve(graph, config)
+        if args.workers:  # the graph is only ever in pieces, one a worker: `graph` is the map's DistributedMap
+            graph, result = solve_on_workers(scans, config, grid, args.workers)
+        else:
+            graph = build_graph(scans, config, grid)
+            result = solve(graph, config)
     metrics = None
     if truth_world is not None:
         metrics = quality_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed,
