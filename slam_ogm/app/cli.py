@@ -43,6 +43,7 @@ from .options import (
     add_mapping_args,
     add_out_bag_arg,
     add_resolution_arg,
+    add_resume_arg,
     add_seed_arg,
     add_values_arg,
     add_world_args,
@@ -114,6 +115,7 @@ def _add_map(sub):
     add_values_arg(p)
     add_hold_out_args(p, hold_out_help="leave every K-th scan (the K-th, 2K-th, ...) out of the map, for "
                       "'slam-ogm evaluate'; not with --hold-out-blocks")
+    add_resume_arg(p, "map")
 
 
 def _add_calibrate(sub):
@@ -179,6 +181,7 @@ def _add_run(sub):
     p.add_argument("--hold-out", type=HOLD_OUT, metavar="K",
                    help="with --online: keep every K-th scan out of the map and score every update on them "
                    "(held-out scan prediction, 'held_out' in online.json)")
+    add_resume_arg(p, "run")
     add_bag_args(p)
     add_out_bag_arg(p)
 

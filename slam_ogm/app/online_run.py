@@ -8,7 +8,8 @@ map `run` would make from these poses). The output folder receives, as each upda
 "bound", "closures", "refit"}, ...]}), `online/update_NNNN.png` (a snapshot of the map) and the map itself
 (`METHOD_estimated.*`, the four files of `maps.files.save_map`, as the offline `run` names them); at
 the end `online.gif` (every snapshot on the final grid), `trajectory_estimated.txt`,
-`ism_estimated.*` and `report.json`. Every file is written atomically, so a Ctrl-C
+`ism_estimated.*` and `report.json`; with the last map, the mapper's session `METHOD_estimated.session/`
+(`OnlineMapper.save`: `OnlineMapper.load` goes on from it). Every file is written atomically, so a Ctrl-C
 leaves the last complete snapshot, map and `online.json`.
 
 Front end: slam_ogm.poses.online_frontend (KISS-ICP frame by frame, key scans into iSAM2, loop
@@ -244,7 +245,8 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | 
         if hold_out:
             row["held_out"] = held.score(m.grid, m.labels, m.observed)
         snapshots.add(m.grid, m.labels, m.observed)
-        mapper.save(out / f"{method}_estimated")
+        # the last map with the mapper's session beside it (OnlineMapper.load goes on from it)
+        (mapper.save if full else mapper.save_map)(out / f"{method}_estimated")
         updates.append(row)
         write_json(out / "online.json", {"method": method, "update_every": update_every, "updates": updates})
         bar.set_postfix_str(f"closures {step.closures} updates {len(updates)} E {report.energy:.4g}", refresh=False)
@@ -307,4 +309,4 @@ def _report(out: Path, updates: list[dict], update_every: int, cpu: float, m, po
           f"p95 {report['online']['update_cpu_p95']:.2f} s CPU; whole run {cpu:.1f} s CPU; final energy "
           f"{m.energy:.6g}" + ("" if math.isnan(m.bound) else f", bound {m.bound:.6g}"))
     print(f"wrote {out}/: online.json, online/*.png, online.gif, trajectory_estimated.txt, "
-          f"{method}_estimated.*, ism_estimated.*, report.json")
+          f"{method}_estimated.* (and its mapper's {method}_estimated.session/), ism_estimated.*, report.json")

@@ -150,6 +150,23 @@ def add_values_arg(p):
                    "(default trinary)")
 
 
+def add_resume_arg(p, command: str):
+    """--resume of 'map' (PREFIX, a map) and 'run' (DIR, a run's folder): go on from its saved session (resume.py)."""
+    if command == "map":
+        p.add_argument("--resume", type=Path, metavar="PREFIX",
+                       help="go on from the map PREFIX: map its saved scans (PREFIX.session/, which every map leaves "
+                       "beside its files) followed by LOG's, as one log, with the config PREFIX was given (options "
+                       "given here override it; its hold-out and max range too); --out must be another prefix. A "
+                       "session cut at any file, or of another save than PREFIX's map, is refused")
+    else:
+        p.add_argument("--resume", type=Path, metavar="DIR",
+                       help="go on from the run that wrote DIR: its saved scans (DIR/session/, which every run "
+                       "leaves) followed by LOG's are run as one log, poses estimated over both, with the config "
+                       "DIR's run was given (options given here override it; its hold-out and odometry too), "
+                       "offline or --online as DIR's run was; --out must be another folder. A session cut at any "
+                       "file is refused")
+
+
 def add_world_args(p):
     p.add_argument("--world", default="cave",
                    help="a black/white bitmap (black = obstacle) or a built-in world: cave, office (default cave)")

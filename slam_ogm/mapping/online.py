@@ -39,6 +39,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -59,6 +60,16 @@ from ..solvers.base import Result, SolverState
 from ..solvers.shadows import ShadowTally
 from .config import MappingConfig
 from .pipeline import calibrate_model, grid_for
+from .session import (
+    MANIFEST,
+    config_from_meta,
+    config_meta,
+    map_generation,
+    map_of_session,
+    read_session,
+    session_path,
+    write_session,
+)
 from .solve import run_solver
 
 DEFAULT_UPDATE_ITERS = 10
@@ -76,6 +87,8 @@ RESERVE_WHOLE_EDGES = 20_000_000  # up to this many edges (~0.5 GB of room), roo
 PLANNED_OVER_KEPT = 1.35
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
 
+
+SESSION_KIND = "online mapper"  # what OnlineMapper.save writes (session.py)
 
 ONLINE_BUDGET = 30.0  # seconds of the first solve (each later one: a tenth), `slam-ogm run --online`'s default --budget
 
@@ -700,12 +713,190 @@ class OnlineMapper:
         return OnlineMap(grid=g.grid, labels=r.labels, marginals=r.marginals, observed=g.observed, energy=r.energy,
                          bound=r.bound, result=r)
 
-    def save(self, prefix) -> dict:
-        """Write PREFIX.pgm/.yaml/.png/.npz (maps.files.save_map, all four or none); returns their paths."""
+    def save_map(self, prefix) -> dict:
+        """Write the current map as PREFIX.pgm/.yaml/.png/.npz (maps.files.save_map, all four or none; the NPZ
+        holds the traced poses and their keys); returns their paths."""
         m = self.map()
         keys, poses = self.traced_poses()
         return save_map(prefix, m.grid, m.labels, m.observed, probabilities=m.marginals, result=m.result,
                         extra={"poses": poses, "keys": keys})
+
+    def save(self, prefix) -> dict:
+        """Save the map and everything needed to go on: PREFIX.pgm/.yaml/.png/.npz (`save_map`) and the session
+        folder PREFIX.session/ (`session.py`): the scans and their keys, relative and traced poses, the grid, the
+        config with its fitted model, the solver's warm state, the shadows' tally, the update history, so that
+        `load(PREFIX)` goes on as if the mapper had never stopped. Each is written atomically (whole or not at
+        all, an older one staying until the new one replaces it), the map first; the session records the map's
+        generation, so a session beside a map of another save is refused. Before the first update there is no
+        map: the session alone is written. Returns the map's {"pgm", "yaml", "png", "npz"} paths ({} without)."""
+        parts = {"scans": self._scan_arrays()}
+        meta = self._settings()
+        paths = {}
+        if self._result is not None:
+            parts["state"] = self._state_arrays()
+            paths = self.save_map(prefix)
+            meta["map_generation"] = map_generation(paths["npz"])
+        write_session(session_path(prefix), SESSION_KIND, meta, parts)
+        return paths
+
+    @classmethod
+    def load(cls, prefix) -> OnlineMapper:
+        """The mapper `save(PREFIX)` saved (PREFIX, or its PREFIX.session folder), ready for more scans and
+        updates: its next update is the one it would have made had it not stopped (the same labels and
+        energies). The ray graph is traced again from the saved scans at the poses they were traced at, and
+        checked against the saved graph's signature. A session cut at any file (its own or the map's NPZ beside
+        it), of another kind or of a newer format is a one-line UserError naming the file."""
+        directory = session_path(prefix)
+        session = read_session(directory, SESSION_KIND)
+        if "map_generation" in session.meta:
+            npz = map_of_session(directory).with_suffix(".npz")
+            if map_generation(npz) != session.meta["map_generation"]:
+                raise UserError(f"{npz}: from another save than the session {directory} beside it (an interrupted "
+                                "save?)")
+        return cls._from_session(session)
+
+    # the session's contents ------------------------------------------------------------------
+
+    def _settings(self) -> dict:
+        meta = {"config": config_meta(self.config), "update_iters": self.update_iters,
+                "update_seconds": self.update_seconds, "tolerance": self.tolerance,
+                "sensor_pose": self.sensor_pose.tolist(), "grow": self.grow, "transfer": self.transfer,
+                "calibrate": self.calibrate, "local": self.local, "settle": self.settle, "reserve": self.reserve,
+                "calibrated_scans": self._calibrated_scans, "usable_range": self._usable,
+                "max_range": self._max_range, "min_range": self._min_range, "n_scans": self.n_scans,
+                "history": [dataclasses.asdict(h) for h in self.history]}
+        if self._result is not None:
+            r, g = self._result, self._table.graph
+            sig = edge_signature(g)
+            meta.update(result={"method": r.method, "energy": repr(float(r.energy)), "bound": repr(float(r.bound)),
+                                "info": r.info},
+                        graph={"origin": list(g.grid.origin), "resolution": g.grid.resolution,
+                               "shape": list(g.grid.shape), "dist_scale": repr(float(g.dist_scale)),
+                               "n_rays": sig.n_rays, "n_edges": sig.n_edges, "edge_crc": sig.edge_crc},
+                        state_class=None if self._state_class is None else self._state_class.__name__,
+                        state_fields={kind: sorted(arrays) for kind, arrays in
+                                      (("edge", self._edge_state), ("cell", self._cell_state),
+                                       ("ray", self._ray_state))},
+                        shadows=None if self._shadows is None else self._shadows.reach_cells)
+        return meta
+
+    def _scan_arrays(self) -> dict[str, np.ndarray]:
+        n = self.n_scans
+        arrays = {"keys": np.asarray(self._keys, dtype=np.uint64), "relative": self._relative,
+                  "traced": self._traced_pose, "reach": self._reach, "clipped": self._clipped,
+                  "ranges": self._ranges[:n]}
+        if self._angles is not None:
+            arrays["angles"] = self._angles
+        return arrays
+
+    def _state_arrays(self) -> dict[str, np.ndarray]:
+        r = self._result
+        arrays = {"labels": r.labels, "trace": np.asarray(r.trace), "observations": self._observations}
+        if r.marginals is not None:
+            arrays["marginals"] = r.marginals
+        for kind, state in (("edge", self._edge_state), ("cell", self._cell_state), ("ray", self._ray_state)):
+            arrays.update({f"{kind}_{name}": v for name, v in state.items()})
+        if self._shadows is not None:
+            arrays.update({f"shadows_{name}": getattr(self._shadows, name) for name in ShadowTally.CELL_COUNTS})
+            arrays.update(counted_labels=self._counted_labels, shadow_first=self._shadow_first)
+        return arrays
+
+    @classmethod
+    def _from_session(cls, session) -> OnlineMapper:
+        meta, where = session.meta, session.path / MANIFEST
+        config = config_from_meta(meta.get("config"), where)
+        try:
+            mapper = cls(config, update_iters=meta["update_iters"], update_seconds=meta["update_seconds"],
+                         tolerance=meta["tolerance"], sensor_pose=meta["sensor_pose"], grow=meta["grow"],
+                         transfer=meta["transfer"], calibrate=False, local=meta["local"], settle=meta["settle"],
+                         reserve=meta["reserve"])
+            mapper.calibrate = bool(meta["calibrate"])  # (the fit may have chosen another kind than the beam model)
+            mapper._calibrated_scans = int(meta["calibrated_scans"])
+            mapper.history = [UpdateReport(**{k: math.nan if v is None else v for k, v in h.items()})
+                              for h in meta["history"]]
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"{where}: the saved mapper's settings are damaged ({type(e).__name__}: {e})") from None
+        scans = session.part("scans")
+        mapper._restore_scans(scans, session.path / "scans.npz", meta)
+        if "state" in session.parts:
+            mapper._restore_state(session.part("state"), session.path / "state.npz", meta, where)
+        return mapper
+
+    def _restore_scans(self, a: dict, where: Path, meta: dict) -> None:
+        n = int(meta["n_scans"])
+        names = ("keys", "relative", "traced", "reach", "clipped", "ranges")
+        if any(k not in a for k in names) or any(a[k].shape[:1] != (n,) for k in names):
+            raise UserError(f"{where}: its arrays do not hold the {n} scans the session's manifest says")
+        if n == 0:
+            return
+        self._keys = [int(k) for k in a["keys"]]
+        for key in self._keys:
+            self._variable_of.append(self._variables.setdefault(key, len(self._variables)))
+        self._ranges = a["ranges"].astype(np.float32)
+        self._relative_buf, self._traced_buf = a["relative"].astype(np.float64), a["traced"].astype(np.float64)
+        self._reach_buf, self._clipped_buf = a["reach"].astype(np.float64), a["clipped"].astype(bool)
+        self._angles = a["angles"].astype(np.float64)
+        self._max_range, self._min_range = float(meta["max_range"]), float(meta["min_range"])
+        self._usable = float(meta["usable_range"]) if meta["usable_range"] is not None else math.nan
+
+    def _restore_state(self, a: dict, where: Path, meta: dict, manifest: Path) -> None:
+        g = meta["graph"]
+        grid = GridSpec(origin=tuple(g["origin"]), resolution=float(g["resolution"]), shape=tuple(g["shape"]))
+        if float(g["dist_scale"]) != self._dist_scale:
+            raise UserError(f"{manifest}: the saved graph's distance scale is not its model's")
+        order = np.argsort(np.asarray(self._keys, dtype=np.uint64), kind="stable")
+        graph = trace_rays(self._scans_at(self._traced_pose, order), grid, usable_range=self._usable,
+                           dist_scale=self._dist_scale, min_chord=self.config.min_chord,
+                           overshoot=self.config.model.overshoot())
+        sig = edge_signature(graph)
+        if (sig.n_rays, sig.n_edges, sig.edge_crc) != (g["n_rays"], g["n_edges"], g["edge_crc"]):
+            raise UserError(f"{manifest}: the scans of scans.npz trace another graph than the one saved "
+                            f"({sig.n_rays} rays, {sig.n_edges} edges against {g['n_rays']}, {g['n_edges']})")
+        t_idx, beam = np.nonzero(self._scans_at(self._traced_pose, order).valid)
+        table = RayTable(graph, order[t_idx].astype(np.int32), beam.astype(np.int32))
+        graph._workspace = self._workspace
+
+        def take(name, size, dtype=None):
+            if name not in a or a[name].shape[:1] != (size,):
+                raise UserError(f"{where}: lacks {name} for the saved graph's {size} "
+                                f"{'cells' if size == grid.n_cells else 'rays' if size == graph.n_rays else 'edges'}")
+            return a[name] if dtype is None else a[name].astype(dtype)
+
+        self._observations = take("observations", grid.n_cells, np.int32)
+        graph._observed = self._observations > 0
+        name = meta["state_class"]
+        self._state_class = None if name is None else _state_class(name, manifest)
+        sizes = {"edge": graph.n_edges, "cell": grid.n_cells, "ray": graph.n_rays}
+        states = {kind: {f: take(f"{kind}_{f}", sizes[kind]) for f in meta["state_fields"][kind]} for kind in sizes}
+        self._edge_state = {k: v.astype(np.float32) for k, v in states["edge"].items()}
+        self._cell_state, self._ray_state = states["cell"], states["ray"]
+        if meta["shadows"] is not None:
+            self._shadows = ShadowTally(grid.n_cells, reach_cells=float(meta["shadows"]))
+            for count in ShadowTally.CELL_COUNTS:
+                setattr(self._shadows, count, take(f"shadows_{count}", grid.n_cells, np.int32))
+            self._counted_labels = take("counted_labels", grid.n_cells, np.uint8)
+            self._shadow_first = take("shadow_first", graph.n_rays, np.int32)
+        r = meta["result"]
+        marginals = take("marginals", grid.n_cells) if "marginals" in a else None
+        self._result = Result(method=r["method"], labels=take("labels", grid.n_cells, np.uint8),
+                              energy=float(r["energy"]), bound=float(r["bound"]), marginals=marginals,
+                              trace=a.get("trace", np.zeros((0, 5))), info=dict(r["info"] or {}))
+        self._table = table
+        if tables_pay(graph, self.config.model) and not has_tables(graph, self.config.model):
+            graph_args(graph, self.config.model)
+        self._reserve()
+
+
+def _state_class(name: str, where) -> type[SolverState]:
+    """The SolverState subclass a session names."""
+    found, todo = {}, [SolverState]
+    while todo:
+        c = todo.pop()
+        found[c.__name__] = c
+        todo.extend(c.__subclasses__())
+    if name not in found:
+        raise UserError(f"{where}: names a solver state {name!r} this slam_ogm does not have")
+    return found[name]
 
 
 def _with_room(a: np.ndarray, fill) -> np.ndarray:

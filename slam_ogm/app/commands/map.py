@@ -1,31 +1,41 @@
-"""`slam-ogm map`: a log's scans traced into the ray graph and solved; the map's four files (and a bag)."""
+"""`slam-ogm map`: a log's scans traced into the ray graph and solved; the map's four files, its session (and a bag)."""
 
 from __future__ import annotations
 
 import sys
 
+from ...core.errors import UserError
 from ...eval.map_metrics import quality_metrics
 from ...eval.scan_prediction import BLOCKS_PER_PERIOD, split_hold_out
 from ...io.signals import deferred_signals
 from ...mapping.pipeline import build_graph, grid_for
 from ...mapping.record import map_record
+from ...mapping.session import join_scans
 from ...maps.files import grid_from_yaml
 from ...solvers.warmup import compiling_ahead
 from ..configure import mapping_config
 from ..distributed_map import check_distributable, solve_on_workers
 from ..maprun import describe_calibration, run_calibration, solve, solver_jobs
+from ..options import MAP_DEFAULTS
+from ..resume import resume_map, save_map_session
 from .common import load_scans, load_world_arg, publish_map, read_recording_arg, summarise, write_map_bag_arg
 
 
 def execute(args) -> int:
-    config = mapping_config(args)
+    resumed = _resumed(args)
+    config = mapping_config(args, resumed.config if resumed else MAP_DEFAULTS)
     if args.workers:  # refused before the log is read and the model calibrated
         check_distributable(config.method, config.solver_options())
+    given = config  # what the session keeps: a resume fits the model to every scan again, as one log would
     # on a first run after an install, a child compiles the solver while the log is read and the sample traced
     with compiling_ahead(solver_jobs(config)):
         truth_world = load_world_arg(args.truth, args.world_size) if args.truth else None
         rec = read_recording_arg(args, args.log)
         scans = load_scans(args, rec)
+        if resumed:
+            scans = join_scans(resumed.scans, scans, what=str(args.log))
+            print(f"resuming {resumed.path}: {resumed.scans.n_scans} scans saved, {scans.n_scans} in all")
+        every_scan = scans
         if args.hold_out or args.hold_out_blocks:
             scans, held = split_hold_out(scans, args.hold_out, blocks=args.hold_out_blocks)
             what = (f"every {args.hold_out}th scan" if args.hold_out else
@@ -56,7 +66,9 @@ def execute(args) -> int:
                                           max_range=args.max_range, laser_offset=args.laser_offset,
                                           hold_out=args.hold_out, hold_out_blocks=args.hold_out_blocks,
                                           scan_topic=args.scan_topic, odom_topic=args.odom_topic,
-                                          pose_topic=args.pose_topic))
+                                          pose_topic=args.pose_topic,
+                                          resumed_from=None if resumed is None else str(resumed.path)))
+    session = save_map_session(args.out, every_scan, given, _settings(args, resumed), paths["npz"])
     if args.out_bag is not None:
         write_map_bag_arg(args.out_bag, (graph.grid, result.labels, result.marginals, graph.observed), scans,
                           rec.mount, values=args.values)
@@ -65,5 +77,30 @@ def execute(args) -> int:
         if metrics is not None:
             print(f"against {truth_world.name}: accuracy {metrics['accuracy']:.4f}, occupied F1 {metrics['f1']:.4f} "
                   f"(within 1 cell {metrics['f1_tol1']:.4f}, 2 cells {metrics['f1_tol2']:.4f})")
-        print("wrote " + ", ".join(str(p) for p in paths.values()))
+        print("wrote " + ", ".join(str(p) for p in paths.values()) + f" and {session}/ (for --resume)")
     return 0
+
+
+def _resumed(args):
+    """The session `--resume PREFIX` names (None without), its reading options and hold-out taken where the
+    command line gives none."""
+    if args.resume is None:
+        return None
+    if args.config is not None:
+        raise UserError("--resume maps with the saved session's config (give options beside it to override it); "
+                        "not with --config")
+    if args.poses == "estimate":
+        raise UserError("--resume with --poses estimate would estimate the new log's poses alone, in a frame of "
+                        "their own: give --poses log or a trajectory, or resume a 'slam-ogm run' (run --resume)")
+    resumed = resume_map(args.resume, args.out)
+    saved = resumed.settings
+    if args.max_range is None:
+        args.max_range = resumed.scans.max_range  # the saved laser's, not one guessed from the new log alone
+    if args.hold_out is None and args.hold_out_blocks is None:
+        args.hold_out, args.hold_out_blocks = saved.get("hold_out"), saved.get("hold_out_blocks")
+    return resumed
+
+
+def _settings(args, resumed) -> dict:
+    logs = ([] if resumed is None else list(resumed.settings.get("logs", []))) + [str(args.log)]
+    return {"logs": logs, "poses": str(args.poses), "hold_out": args.hold_out, "hold_out_blocks": args.hold_out_blocks}

@@ -1,8 +1,9 @@
-"""`slam-ogm run`: poses estimated from the scans (kiss-icp + gtsam), then mapped, offline or online."""
+"""`slam-ogm run`: poses estimated from the scans (kiss-icp + gtsam), then mapped, offline or online; its session."""
 
 from __future__ import annotations
 
 from ...core.errors import UserError
+from ...mapping.session import join_scans
 from ...maps.bag import snapshot
 from ...sim.simulator import simulate
 from ...solvers.warmup import compiling_ahead
@@ -10,6 +11,7 @@ from ..configure import mapping_config
 from ..maprun import solver_jobs
 from ..online_run import online_scan_to_map
 from ..options import RUN_DEFAULTS
+from ..resume import resume_run, save_run_session
 from ..scan_to_map import scan_to_map
 from .common import load_world_arg, read_recording_arg, write_map_bag_arg
 
@@ -17,17 +19,47 @@ from .common import load_world_arg, read_recording_arg, write_map_bag_arg
 def execute(args) -> int:
     if args.hold_out and not args.online:
         raise UserError("--hold-out applies to 'run --online' (use 'slam-ogm map --hold-out K' for one map)")
-    config = mapping_config(args, RUN_DEFAULTS)  # bad mapping options fail here, before the log is read
+    resumed = _resumed(args)
+    # bad mapping options fail here, before the log is read
+    config = mapping_config(args, resumed.config if resumed else RUN_DEFAULTS)
     with compiling_ahead(solver_jobs(config)):  # on a first run after an install: while the poses are estimated
         scans, truth_world, odometry, mount = _scans(args, config.seed)
+        if resumed:
+            scans = join_scans(resumed.scans, scans, what=str(args.log))
+            print(f"resuming {resumed.path}: {resumed.scans.n_scans} scans saved, {scans.n_scans} in all")
+            odometry = resumed.settings.get("odometry", odometry) if args.odometry == "auto" else odometry
         if args.online:
             _run_online(args, config, scans, odometry, mount)
-            return 0
-        result = scan_to_map(scans, out=args.out, config=config, odometry=odometry, truth_world=truth_world)
-        if args.out_bag is not None:
-            write_map_bag_arg(args.out_bag, result.map_arrays[f"{config.method}_estimated"], scans, mount,
-                              trajectory=result.poses)
+        else:
+            result = scan_to_map(scans, out=args.out, config=config, odometry=odometry, truth_world=truth_world)
+            if args.out_bag is not None:
+                write_map_bag_arg(args.out_bag, result.map_arrays[f"{config.method}_estimated"], scans, mount,
+                                  trajectory=result.poses)
+    logs = ([] if resumed is None else list(resumed.settings.get("logs", []))) + \
+        [str(args.log) if args.log is not None else f"simulated {args.world}"]
+    path = save_run_session(args.out, scans, config, {"logs": logs, "odometry": odometry, "online": args.online,
+                                                      "update_every": args.update_every, "hold_out": args.hold_out})
+    print(f"wrote {path}/ (for --resume)")
     return 0
+
+
+def _resumed(args):
+    """The session `--resume DIR` names (None without)."""
+    if args.resume is None:
+        return None
+    if args.log is None:
+        raise UserError("--resume goes on with a log: give LOG (a simulated run has nothing to go on with)")
+    if args.config is not None:
+        raise UserError("--resume maps with the saved session's config (give options beside it to override it); "
+                        "not with --config")
+    resumed = resume_run(args.resume, args.out)
+    if bool(resumed.settings.get("online")) != bool(args.online):
+        raise UserError(f"{resumed.path}: saved by an {'online' if resumed.settings.get('online') else 'offline'} "
+                        f"run: resume it {'with' if resumed.settings.get('online') else 'without'} --online")
+    args.max_range = resumed.scans.max_range  # the saved laser's (run has no --max-range), not one guessed anew
+    if args.hold_out is None:
+        args.hold_out = resumed.settings.get("hold_out")
+    return resumed
 
 
 def _scans(args, seed: int):
