@@ -46,8 +46,16 @@ def main() -> None:
         r = out.result
         print(f"{workers} workers: strips {out.tiling.row_bounds}, edges {[s[1] for s in out.tile_sizes]}, "
               f"{out.shared_cells} shared cells, {np.mean(r.info['exchanged_bytes']) / 1e3:.1f} kB exchanged a sweep; "
-              f"solve {r.trace[-1, 1]:.2f} s; labels equal on {np.mean(r.labels == alone.labels):.6f} of the cells, "
+              f"solve {r.trace[-1, 1]:.2f} s{_exchange_share(r.info)}; labels equal on {np.mean(r.labels == alone.labels):.6f} of the cells, "
               f"energy {abs(r.energy - alone.energy) / abs(alone.energy):.1e} relative from one process", flush=True)
+
+
+def _exchange_share(info: dict) -> str:
+    """BP's share of each sweep's wall time not spent in the slowest tile's work (the exchange and the calls)."""
+    if "sweep_seconds" not in info:
+        return ""
+    share = 1.0 - np.asarray(info["slowest_tile_seconds"]) / np.asarray(info["sweep_seconds"])
+    return f" (exchange and calls: {100 * np.median(share):.1f} % of a sweep, median; worst {100 * share.max():.1f} %)"
 
 
 if __name__ == "__main__":

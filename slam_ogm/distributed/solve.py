@@ -23,6 +23,7 @@ tests/test_distributed.py compares the two.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -122,6 +123,7 @@ def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: Gr
     cells = tiles.call("cells")
     exchange = Exchange(cells, grid.n_cells)
     tiles.call("share", exchange.local)
+    tiles.call("compile", solver=config.method, model=config.model, options=options)  # outside the budget
     if config.method == "ism":
         result = _ism(tiles, exchange, cells, grid, config.model, options, config, callback)
     else:
@@ -180,13 +182,13 @@ def _ism(tiles, exchange, cells, grid, model, options: ISMOptions, config, callb
 
 def _bp_flood(tiles, exchange, cells, grid, model, options: BPOptions, config, callback, tables: bool) -> Result:
     """BP's flooding schedule across tiles, as `solvers.bp.solve` runs it in one process (see the module)."""
-    tracer = Tracer(config.stop(), options, callback=callback)
     tiles.call("start_bp", model=model, options=options, tables=tables)
+    tracer = Tracer(config.stop(), options, callback=callback)  # as in one process: after the energies' tables
     soft = options.semiring == "sum"
     warm = options.warm_sweeps if soft else 0
     totals = exchange.zeros()
     best_energy, keep, go_on = math.inf, False, True
-    changes, unsettled_counts, exchanged = [], [], []
+    changes, unsettled_counts, exchanged, sweep_seconds, work_seconds = [], [], [], [], []
     iteration = 0
 
     def trace(at: int, e: float) -> bool:
@@ -200,10 +202,14 @@ def _bp_flood(tiles, exchange, cells, grid, model, options: BPOptions, config, c
     while True:
         iteration += 1
         sweep_soft = soft and iteration > warm
+        started = time.perf_counter()
         answers = tiles.call("sweep", totals, soft=sweep_soft, keep_read_labels=keep)
         keep = False
         totals = exchange.reduce([a[0] for a in answers])
         exchanged.append(exchange.bytes_last)
+        # the slowest tile's work against the sweep's wall time: the rest is the exchange and the calls' overhead
+        sweep_seconds.append(time.perf_counter() - started)
+        work_seconds.append(max(a[4] for a in answers))
         change, unsettled = max(a[1] for a in answers), sum(a[2] for a in answers)
         changes.append(change)
         unsettled_counts.append(unsettled)
@@ -234,4 +240,4 @@ def _bp_flood(tiles, exchange, cells, grid, model, options: BPOptions, config, c
                         "iterations": iteration, "converged": converged,
                         "stopped_by": tracer.stopped_by or "max_iters", "max_change": np.array(changes),
                         "unsettled": np.array(unsettled_counts), "exchanged_bytes": exchanged,
-                        "beliefs": beliefs})
+                        "sweep_seconds": sweep_seconds, "slowest_tile_seconds": work_seconds, "beliefs": beliefs})

@@ -16,6 +16,7 @@ the order of the exchange's slots; the tile sends its partial sums there and tak
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numba
 import numpy as np
@@ -29,6 +30,7 @@ from ..model.tables import energy, graph_args
 from ..solvers.bp import BPOptions, Flood
 from ..solvers.ism import ISMOptions, ism_update
 from ..solvers.shadows import ShadowTally
+from ..solvers.warmup import compile_kernels
 from .partition import TraceSettings, end_rows
 
 
@@ -79,6 +81,11 @@ class Tile:
     def sizes(self) -> tuple[int, int, int]:
         """(rays, edges, cells touched)."""
         return self.graph.n_rays, self.graph.n_edges, int(self.global_cells.size)
+
+    def compile(self, solver: str, model, options) -> float:
+        """`solvers.warmup.compile_kernels` in this worker's process, before the solve's budget starts, as one
+        process compiles (or loads from numba's cache) its kernels before its own; CPU seconds it took."""
+        return compile_kernels(solver, model, options)
 
     def share(self, shared_local: np.ndarray) -> None:
         """The local indices of the tile's shared cells, in the order of the exchange's slots."""
@@ -147,13 +154,15 @@ class Tile:
     def sweep(self, shared_totals: np.ndarray, soft: bool, keep_read_labels: bool):
         """One flooding sweep of the tile's factors from the beliefs (completed by `shared_totals`): (the
         partial sums of its new messages on the shared cells, largest change, unsettled messages, energy of
-        the labels the sweep read, over the tile's rays)."""
+        the labels the sweep read, over the tile's rays; wall seconds the tile worked, for the exchange's share
+        of a sweep)."""
+        started = time.perf_counter()
         self._complete(shared_totals, keep_read_labels)
         np.less(self.beliefs, 0.0, out=self.labels_in.view(np.bool_))
         self.flood.soft = soft
         change, unsettled, energy_read = self.flood.sweep(self.msg, self.beliefs, self.labels_in, self.spare)
         self.beliefs, self.spare = self.spare, self.beliefs
-        return self.beliefs[self.shared], change, unsettled, energy_read
+        return self.beliefs[self.shared], change, unsettled, energy_read, time.perf_counter() - started
 
     def finish(self, shared_totals: np.ndarray, keep_read_labels: bool) -> float:
         """The last sweep's beliefs completed; the energy over the tile's rays of their labels [beliefs < 0]."""
