@@ -31,6 +31,7 @@ from ..core.errors import UserError
 from ..core.scans import LaserScans
 from ..io.atomic import publish_staged, staging_folder
 from ..io.jsonfile import jsonable
+from ..io.signals import deferred_signals
 from .config import MappingConfig
 
 SESSION_FORMAT = 1
@@ -85,7 +86,8 @@ def write_session(directory: str | os.PathLike, kind: str, meta: dict, parts: di
         for p in built.iterdir():
             if p.is_file():
                 _fsync(p)
-        publish_staged(built, directory)
+        with deferred_signals():  # a Ctrl-C between moving the old session aside and renaming the new one in waits
+            publish_staged(built, directory)
     except BaseException:
         shutil.rmtree(built, ignore_errors=True)
         raise
