@@ -46,7 +46,8 @@ def conditional_beliefs(graph, model, labels: np.ndarray) -> np.ndarray:
 def held_out_points(held, grid, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cells, occupied points, free points): the held-out scans' points (`eval.auc.beam_points`) that lie in
     observed cells, counted per cell: what `fit_scale` fits a map's beliefs to (b = beliefs[cells]). A cell's
-    points share its belief, so the likelihood is a sum over cells (intel's sample: ~10 points a cell)."""
+    points share its belief, so the likelihood is a sum over cells (the bench log's sample: 2.15 M points in
+    53 k cells)."""
     cell, occupied, _, _ = beam_points(held, grid)
     seen = cell >= 0
     seen[seen] = np.asarray(observed, bool).reshape(-1)[cell[seen]]
