@@ -33,7 +33,7 @@ from ..core.grid import GridSpec
 from ..core.scans import LaserScans
 from ..mapping.config import MappingConfig
 from ..mapping.pipeline import grid_for
-from ..mapping.probability import belief_probabilities
+from ..mapping.solve import scale_probabilities
 from ..model.tables import tables_pay_for
 from ..solvers import get_method
 from ..solvers.base import Callback, Result, Tracer
@@ -42,7 +42,7 @@ from ..solvers.ism import ISMOptions, occupancy_of
 from ..solvers.shadows import ShadowTally
 from .exchange import Exchange
 from .methods import check_distributable
-from .partition import TraceSettings, Tiling, cut_strips, planned_edges_by_row, scan_share
+from .partition import Tiling, TraceSettings, cut_strips, planned_edges_by_row, scan_share
 from .tile import Tile
 
 # Seconds a worker may take to answer one call (a tile's tracing, one sweep) before the solve fails with
@@ -131,9 +131,8 @@ def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: Gr
         result = _bp_flood(tiles, exchange, cells, grid, config.model, options, config, callback, tables)
         beliefs = result.info.pop("beliefs")
         scale = config.calibration.get("belief_scale_per_ray")
-        if scale:  # as mapping.solve does for BP's map
-            result.marginals = belief_probabilities(beliefs, scale / sum(s[0] for s in sizes))
-            result.info["probabilities"] = "beliefs at the scale fitted on held-out scans (mapping/probability.py)"
+        if scale:
+            scale_probabilities(result, beliefs, scale, sum(s[0] for s in sizes))
     if config.fill_shadows and method.forward_model:
         result.labels = _filled_shadows(tiles, cells, result.labels)
     observed = np.zeros(grid.n_cells, dtype=np.bool_)

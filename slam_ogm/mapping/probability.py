@@ -26,6 +26,7 @@ import math
 import numpy as np
 
 from ..eval.auc import beam_points
+from ..solvers.bp import belief_marginals
 from ..solvers.mh import flip_energies
 
 _LOG_T = (-12.0, 2.0)  # the scale's search interval, as log10 t
@@ -33,8 +34,8 @@ _SEARCH_STEPS = 50  # the interval shrinks to 14 * 0.618^50 ~ 5e-10 decades
 
 
 def belief_probabilities(beliefs: np.ndarray, scale: float) -> np.ndarray:
-    """P(occupied) = 1 / (1 + exp(scale b)) per cell, float32."""
-    return (1.0 / (1.0 + np.exp(np.clip(scale * np.asarray(beliefs, np.float64), -80.0, 80.0)))).astype(np.float32)
+    """P(occupied) = 1 / (1 + exp(scale b)) per cell, float32: BP's reading of beliefs, at `scale`."""
+    return belief_marginals(scale * np.asarray(beliefs, np.float64))
 
 
 def conditional_beliefs(graph, model, labels: np.ndarray) -> np.ndarray:

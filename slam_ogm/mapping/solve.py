@@ -59,5 +59,11 @@ def _probabilities(graph: RayGraph, config: MappingConfig, method, result: Resul
         if scale:
             beliefs = conditional_beliefs(graph, config.model, result.labels)
     if scale:
-        result.marginals = belief_probabilities(beliefs, scale / graph.n_rays)
-        result.info["probabilities"] = f"{what} at the scale fitted on held-out scans (mapping/probability.py)"
+        scale_probabilities(result, beliefs, scale, graph.n_rays, what)
+
+
+def scale_probabilities(result: Result, beliefs, scale_per_ray: float, n_rays: int, what: str = "beliefs") -> None:
+    """result.marginals from `beliefs` at the calibration's scale per ray over a graph of n_rays rays, and the
+    record's word for it (one process's map and the distributed one's alike)."""
+    result.marginals = belief_probabilities(beliefs, scale_per_ray / n_rays)
+    result.info["probabilities"] = f"{what} at the scale fitted on held-out scans (mapping/probability.py)"
