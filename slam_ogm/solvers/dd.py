@@ -104,7 +104,7 @@ def _dd_slaves(ga, max_len, blocks, alpha, shift, labels_in, lam, x, mm, want_mm
                 x[start + k] = xs[k]
 
 
-def _dd_iteration(ga, ray_cells, blocks, max_len, alpha, shift, labels, lam, x, mm, want_mm, ray_dual, ray_energy,
+def dd_iteration(ga, ray_cells, blocks, max_len, alpha, shift, labels, lam, x, mm, want_mm, ray_dual, ray_energy,
                   tally):
     """One iteration: multipliers stepped and slaves solved (ray blocks), then the per-cell tallies
     (cell parts); returns (dual, energy of the previous primal labels). The same numbers on any
@@ -115,7 +115,7 @@ def _dd_iteration(ga, ray_cells, blocks, max_len, alpha, shift, labels, lam, x, 
 
 
 @njit(cache=True)
-def _dd_primal(tally, degree, use_mm, labels):
+def dd_primal(tally, degree, use_mm, labels):
     """Labels from the slaves, into labels.
 
     Returns (disagreeing cells, ||projected subgradient||^2, sum_i max(r_i, 0)).
@@ -145,7 +145,7 @@ def _dd_primal(tally, degree, use_mm, labels):
 
 
 @njit(cache=True)
-def _next_shift(tally, inv_deg, alpha, shift):
+def next_shift(tally, inv_deg, alpha, shift):
     """shift_i = alpha * mean vote + residual / degree: the step's projection and the drift correction."""
     for i in range(shift.shape[0]):
         shift[i] = (alpha * tally[i, 0] + tally[i, 1]) * inv_deg[i]
@@ -229,35 +229,14 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
     return run.result()
 
 
-class _Run:
-    """One DD solve: multipliers, slaves' labels and per-cell tallies, and the best primal and bound so far."""
+class _Dual:
+    """DD's loop and bookkeeping whatever holds the graph: the best primal and bound, the Polyak scale, the stop
+    rule. A subclass runs the passes over the rays (`_pass`, `_primal`, `_primal_energy`, `_keep_labels`): one
+    process's `_Run` below, or tiles of the graph across workers (slam_ogm/distributed/solve.py)."""
 
-    def __init__(self, graph, model, options: DDOptions, tracer: Tracer, init_state: DDState | None):
-        self.graph, self.options, self.tracer = graph, options, tracer
-        self.use_mm = options.primal == "minmarginal"
-        self.args = graph_args(graph, model)
-        self.max_len = int(max_ray_length(graph.ray_ptr))
-        n_cells = graph.n_cells
-        self.blocks = ray_blocks(graph.ray_ptr)
-        self.degree = graph.degree()
-        self.inv_deg = np.zeros(n_cells, dtype=np.float64)
-        np.divide(1.0, self.degree, out=self.inv_deg, where=self.degree > 0)
-        if init_state is None:
-            self.lam = np.zeros(graph.n_edges, dtype=np.float32)
-        else:
-            self.lam = warm_edge_values(graph, init_state.multipliers, init_state.signature, name="multipliers",
-                                        in_place=init_state.in_place)
-        self.x = np.zeros(graph.n_edges, dtype=np.uint8)
-        self.mm = np.zeros(graph.n_edges if self.use_mm else 1, dtype=np.float32)  # once, not per iteration
-        self.ray_dual = np.zeros(graph.n_rays)
-        self.ray_energy = np.zeros(graph.n_rays)
-        self.tally = np.zeros((n_cells, 3))
-        cell_tally(graph.ray_cells, self.x, self.lam, self.mm, False, self.tally)
-        self.shift = np.zeros(n_cells)
-        _next_shift(self.tally, self.inv_deg, 0.0, self.shift)  # a warm start's float32 residue goes in the first pass
-        self.labels = np.zeros(n_cells, dtype=np.uint8)
-        self.best_labels = np.zeros(n_cells, dtype=np.uint8)
-        self.best_energy = self._first_primal(model, init_state)
+    def __init__(self, options: DDOptions, tracer: Tracer, best_energy: float):
+        self.options, self.tracer = options, tracer
+        self.best_energy = best_energy
         self.best_bound = -math.inf
         self.scale = options.polyak_scale
         self.bound_rose_at = 0
@@ -266,21 +245,27 @@ class _Run:
         self.agreed = False
         self.iteration = 0
 
-    def _first_primal(self, model, init_state: DDState | None) -> float:
-        """The first primal candidate into best_labels (a warm start's labels, or BP-max's with that warm_start);
-        returns its energy (inf without one)."""
-        if init_state is not None and np.shape(init_state.labels) == (self.graph.n_cells,):
-            self.best_labels[:] = init_state.labels
-            return labels_energy(self.args, self.best_labels)
-        if self.options.warm_start != "none":  # BP-max's labels, the one warm start there is
-            return _bp_warm_start(self.graph, model, self.options.warm_iters, self.tracer, self.best_labels)
-        return math.inf
+    def _pass(self, alpha_t: float) -> tuple[float, float]:
+        """Multipliers stepped by alpha_t, slaves solved, per-cell tallies; (dual, energy of the labels read)."""
+        raise NotImplementedError
+
+    def _primal(self) -> tuple[int, float, float]:
+        """The primal labels from the tallies: (disagreeing cells, ||subgradient||^2, sum_i max(r_i, 0))."""
+        raise NotImplementedError
+
+    def _primal_energy(self) -> float:
+        """The energy of the primal labels `_primal` made."""
+        raise NotImplementedError
+
+    def _keep_labels(self) -> None:
+        """The primal labels last traced are the best yet: keep them."""
+        raise NotImplementedError
 
     def _trace(self, iteration: int, e: float, bound: float) -> None:
         """Record a primal (still in `labels`) once its energy is known."""
         if e < self.best_energy:
             self.best_energy = e
-            self.best_labels[:] = self.labels
+            self._keep_labels()
         # The convergence window counts DD's own passes (rows 1, 2, ...): a warm start's row 0 has no bound,
         # which the rule reads as "the bound has not moved", and its energy is usually the best for a while
         # (BP-max's beats DD's first primals), so a window reaching back to it would stop DD as "converged"
@@ -307,32 +292,85 @@ class _Run:
         return agreed or proven or not self.go_on or self.tracer.out_of_budget(iteration)
 
     def iterate(self) -> None:
-        o, graph = self.options, self.graph
+        o = self.options
         alpha_t = 0.0  # the first pass only solves the slaves at the initial multipliers
         pending = None  # (iteration, bound) of the primal whose energy the next pass returns
         while True:
             self.iteration += 1
             iteration = self.iteration
-            dual, e_before = _dd_iteration(self.args, graph.ray_cells, self.blocks, self.max_len, alpha_t, self.shift,
-                                           self.labels, self.lam, self.x, self.mm, self.use_mm, self.ray_dual,
-                                           self.ray_energy, self.tally)
+            dual, e_before = self._pass(alpha_t)
             if pending is not None:
                 self._trace(pending[0], e_before, pending[1])
-            disagreeing, sq_norm, excess = _dd_primal(self.tally, self.degree, self.use_mm, self.labels)
+            disagreeing, sq_norm, excess = self._primal()
             bound = dual - excess
             self._follow_bound(iteration, bound)
             self.history["dual"].append(dual)
             self.history["disagreeing"].append(disagreeing)
             self.history["step"].append(alpha_t)
             if self._last(iteration, disagreeing):
-                self._trace(iteration, labels_energy(self.args, self.labels), bound)
+                self._trace(iteration, self._primal_energy(), bound)
                 return
             if iteration == 1:  # measured at once, so that the first step (Polyak's) knows an energy
-                self._trace(iteration, labels_energy(self.args, self.labels), bound)
+                self._trace(iteration, self._primal_energy(), bound)
             else:
                 pending = (iteration, bound)
             alpha_t = _step_size(o.step, iteration, o.alpha, self.scale, self.best_energy, bound, sq_norm)
-            _next_shift(self.tally, self.inv_deg, alpha_t, self.shift)
+
+
+class _Run(_Dual):
+    """One DD solve in one process: multipliers, slaves' labels and per-cell tallies of the whole graph."""
+
+    def __init__(self, graph, model, options: DDOptions, tracer: Tracer, init_state: DDState | None):
+        self.graph, self.options, self.tracer = graph, options, tracer
+        self.use_mm = options.primal == "minmarginal"
+        self.args = graph_args(graph, model)
+        self.max_len = int(max_ray_length(graph.ray_ptr))
+        n_cells = graph.n_cells
+        self.blocks = ray_blocks(graph.ray_ptr)
+        self.degree = graph.degree()
+        self.inv_deg = np.zeros(n_cells, dtype=np.float64)
+        np.divide(1.0, self.degree, out=self.inv_deg, where=self.degree > 0)
+        if init_state is None:
+            self.lam = np.zeros(graph.n_edges, dtype=np.float32)
+        else:
+            self.lam = warm_edge_values(graph, init_state.multipliers, init_state.signature, name="multipliers",
+                                        in_place=init_state.in_place)
+        self.x = np.zeros(graph.n_edges, dtype=np.uint8)
+        self.mm = np.zeros(graph.n_edges if self.use_mm else 1, dtype=np.float32)  # once, not per iteration
+        self.ray_dual = np.zeros(graph.n_rays)
+        self.ray_energy = np.zeros(graph.n_rays)
+        self.tally = np.zeros((n_cells, 3))
+        cell_tally(graph.ray_cells, self.x, self.lam, self.mm, False, self.tally)  # a warm start's float32 residue
+        self.shift = np.zeros(n_cells)  # goes in the first pass, whose step is 0
+        self.labels = np.zeros(n_cells, dtype=np.uint8)
+        self.best_labels = np.zeros(n_cells, dtype=np.uint8)
+        super().__init__(options, tracer, self._first_primal(model, init_state))
+
+
+    def _first_primal(self, model, init_state: DDState | None) -> float:
+        """The first primal candidate into best_labels (a warm start's labels, or BP-max's with that warm_start);
+        returns its energy (inf without one)."""
+        if init_state is not None and np.shape(init_state.labels) == (self.graph.n_cells,):
+            self.best_labels[:] = init_state.labels
+            return labels_energy(self.args, self.best_labels)
+        if self.options.warm_start != "none":  # BP-max's labels, the one warm start there is
+            return _bp_warm_start(self.graph, model, self.options.warm_iters, self.tracer, self.best_labels)
+        return math.inf
+
+    def _pass(self, alpha_t: float) -> tuple[float, float]:
+        next_shift(self.tally, self.inv_deg, alpha_t, self.shift)
+        return dd_iteration(self.args, self.graph.ray_cells, self.blocks, self.max_len, alpha_t, self.shift,
+                            self.labels, self.lam, self.x, self.mm, self.use_mm, self.ray_dual, self.ray_energy,
+                            self.tally)
+
+    def _primal(self) -> tuple[int, float, float]:
+        return dd_primal(self.tally, self.degree, self.use_mm, self.labels)
+
+    def _primal_energy(self) -> float:
+        return labels_energy(self.args, self.labels)
+
+    def _keep_labels(self) -> None:
+        self.best_labels[:] = self.labels
 
     def result(self) -> Result:
         o, history = self.options, self.history
