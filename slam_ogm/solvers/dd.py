@@ -316,6 +316,16 @@ class _Dual:
                 pending = (iteration, bound)
             alpha_t = _step_size(o.step, iteration, o.alpha, self.scale, self.best_energy, bound, sq_norm)
 
+    def _result(self, best_labels: np.ndarray, state: DDState | None) -> Result:
+        o, history = self.options, self.history
+        return Result(method="dd", labels=best_labels, energy=float(self.best_energy), bound=self.tracer.bound,
+                      trace=self.tracer.array(),
+                      info={"step": o.step, "alpha": o.alpha, "primal": o.primal, "iterations": self.iteration,
+                            "agreed": self.agreed, "stopped_by": self.tracer.stopped_by or "max_iters",
+                            "dual": np.array(history["dual"]), "disagreeing": np.array(history["disagreeing"]),
+                            "step_sizes": np.array(history["step"])},
+                      state=state)
+
 
 class _Run(_Dual):
     """One DD solve in one process: multipliers, slaves' labels and per-cell tallies of the whole graph."""
@@ -373,12 +383,5 @@ class _Run(_Dual):
         self.best_labels[:] = self.labels
 
     def result(self) -> Result:
-        o, history = self.options, self.history
-        return Result(method="dd", labels=self.best_labels, energy=float(self.best_energy), bound=self.tracer.bound,
-                      trace=self.tracer.array(),
-                      info={"step": o.step, "alpha": o.alpha, "primal": o.primal, "iterations": self.iteration,
-                            "agreed": self.agreed, "stopped_by": self.tracer.stopped_by or "max_iters",
-                            "dual": np.array(history["dual"]), "disagreeing": np.array(history["disagreeing"]),
-                            "step_sizes": np.array(history["step"])},
-                      state=DDState(multipliers=self.lam, labels=self.best_labels.copy(),
-                                    signature=edge_signature(self.graph)))
+        return self._result(self.best_labels, DDState(multipliers=self.lam, labels=self.best_labels.copy(),
+                                                      signature=edge_signature(self.graph)))
