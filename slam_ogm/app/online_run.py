@@ -41,6 +41,7 @@ from ..mapping.config import MappingConfig
 from ..mapping.online import OnlineMapper, online_config
 from ..mapping.pipeline import build_graph
 from ..mapping.solve import run_solver
+from ..maps.bag import snapshot
 from ..maps.files import grey_image, save_map
 from ..model.sensor import SensorModel
 from ..poses.estimate import blind_log
@@ -200,7 +201,8 @@ class OnlineRunResult:
 def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | None = None, odometry: str = "auto",
                        update_every: int = 10, update_iters: int | None | str = "auto", progress: bool = True,
                        front_end: FrontEnd | None = None, hold_out: int = 0,
-                       on_update: Callable[[dict, OnlineMapper, HeldOut], None] | None = None) -> OnlineRunResult:
+                       on_update: Callable[[dict, OnlineMapper, HeldOut], None] | None = None,
+                       map_updates: list | None = None) -> OnlineRunResult:
     """Run the front end over `scans`, update an OnlineMapper every `update_every` key scans, write `out`.
 
     config: the mapping settings (default `online_config()`, `slam-ogm run --online`'s); config.max_seconds
@@ -213,6 +215,9 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | 
     update's row scores the map on them ("held_out": held-out scan prediction).
     on_update(row, mapper, held_out) is called after each update's files are written (row: its
     online.json entry).
+    map_updates: each update's map is appended to it as a `maps.bag.MapUpdate` (`--out-bag`'s), whose Path is
+    the poses that update mapped, as the estimate it followed placed them (before a loop closure, not the
+    final ones), stamped as the log's scans they are of.
     """
     cpu0 = time.process_time()
     out = ensure_dir(Path(out))
@@ -228,6 +233,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | 
     bar = tqdm(total=scans.n_scans, desc="online", unit="scan", disable=not progress, leave=False)
     last_update_at = 0
     step = None
+    mapped: list[int] = []  # the log's index of each scan the mapper holds, in its registration order
 
     def do_update(step: FrontEndStep, full: bool = False) -> None:
         values = step.estimate  # a read costs O(key scans): once per update
@@ -245,6 +251,9 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | 
         if hold_out:
             row["held_out"] = held.score(m.grid, m.labels, m.observed)
         snapshots.add(m.grid, m.labels, m.observed)
+        if map_updates is not None:
+            map_updates.append(snapshot(m.grid, m.labels, m.marginals, m.observed, n_scans=report.scans,
+                                        poses=mapper.sensor_poses(values), scan_index=mapped))
         # the last map with the mapper's session beside it (OnlineMapper.load goes on from it)
         (mapper.save if full else mapper.save_map)(out / f"{method}_estimated")
         updates.append(row)
@@ -259,6 +268,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | 
             if held.is_held[step.scan]:
                 held.add(step)
             else:
+                mapped.append(step.scan)
                 mapper.add_scan(step.key, np.where(scans.valid[step.scan], scans.ranges[step.scan], np.nan),
                                 scans.angles, max_range=scans.max_range, min_range=scans.min_range,
                                 relative=None if step.is_key else step.relative)

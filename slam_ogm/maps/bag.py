@@ -8,7 +8,9 @@ Topics:
                   `map --values trinary` (its default) hands over no probabilities, so its bag holds the
                   labels; `--values probability` the marginals; `run` passes the marginals where the
                   method has them.
-    /trajectory   nav_msgs/Path in `map`: the poses up to each update.
+    /trajectory   nav_msgs/Path in `map`: per update, the poses it mapped (an online run's update carries the
+                  estimate it followed, so a Path before a loop closure is not the final one), else the
+                  trajectory's poses up to its stamp.
     /scan, /tf, /tf_static   the scans placed by the mapping poses (map -> base_link -> laser), when given.
 
 Row-major from the grid's lower-left cell, rows growing with y: the same layout as GridSpec's flat index.
@@ -43,6 +45,9 @@ class MapUpdate:
     n_scans:       the map holds the first n_scans scans: its Path has their poses, and without a
                    `stamp` it is stamped at the last one's (without either: at the trajectory's end).
     occupancy:     the OccupancyGrid values already worked out (see `snapshot`); labels are then unused.
+    poses:         (n, 3) laser poses of the scans this map holds, as the update placed them: its Path (in
+                   place of the trajectory's), stamped as the trajectory's scans `scan_index` (n,), and the
+                   update at the last of them without a `stamp`.
     """
 
     stamp: float | None
@@ -52,15 +57,24 @@ class MapUpdate:
     observed: np.ndarray | None = None
     n_scans: int | None = None
     occupancy: np.ndarray | None = None
+    poses: np.ndarray | None = None
+    scan_index: np.ndarray | None = None
 
 
 def snapshot(grid: GridSpec, labels: np.ndarray, probabilities: np.ndarray | None, observed: np.ndarray | None, *,
-             stamp: float | None = None, n_scans: int | None = None) -> MapUpdate:
-    """A MapUpdate that keeps one byte per cell (the OccupancyGrid values), for runs that publish many maps."""
+             stamp: float | None = None, n_scans: int | None = None, poses: np.ndarray | None = None,
+             scan_index: np.ndarray | None = None) -> MapUpdate:
+    """A MapUpdate that keeps one byte per cell (the OccupancyGrid values), for runs that publish many maps;
+    `poses` and `scan_index`: the update's own Path (see MapUpdate)."""
     labels = np.asarray(labels).reshape(-1)
     if labels.size != grid.n_cells:
         raise UserError(f"map update: {labels.size} labels for a grid of {grid.n_cells} cells")
-    return MapUpdate(stamp, grid, None, n_scans=n_scans, occupancy=occupancy_values(labels, observed, probabilities))
+    if (poses is None) != (scan_index is None) or (poses is not None and (
+            np.shape(poses) != (len(scan_index), 3))):
+        raise UserError("map update: its poses need their scans' indices, one (x, y, theta) a scan")
+    return MapUpdate(stamp, grid, None, n_scans=n_scans, occupancy=occupancy_values(labels, observed, probabilities),
+                     poses=None if poses is None else np.array(poses, dtype=np.float64),
+                     scan_index=None if scan_index is None else np.array(scan_index, dtype=np.int64))
 
 
 def occupancy_values(labels: np.ndarray, observed: np.ndarray | None = None,
@@ -87,7 +101,7 @@ def write_map_bag(path: str | os.PathLike, updates: Sequence[MapUpdate | tuple],
     For `run --online`: one update per map (`snapshot` keeps each small), in any order.
 
     trajectory: (T, 3) laser poses in the map frame with their stamps (s); each update gets the
-                Path of the poses up to its stamp (all of them without stamps).
+                Path of the poses up to its stamp (all of them without stamps), or its own (MapUpdate.poses).
     scans:      the scans mapped, placed by `trajectory` (default their own poses).
     mount:      the laser's (x, y, yaw) on the robot: Path and /tf hold robot poses.
     Returns {topic: message count}.
@@ -110,22 +124,33 @@ def write_map_bag(path: str | os.PathLike, updates: Sequence[MapUpdate | tuple],
             return int(stamps_to_ns(u.stamp))
         if traj_ns is None:
             return 0
+        if u.scan_index is not None and len(u.scan_index):
+            return int(traj_ns[u.scan_index[-1]])
         return int(traj_ns[-1 if u.n_scans is None else min(max(u.n_scans, 1), len(traj_ns)) - 1])
+
+    for u in updates:  # an update's own poses are stamped as the trajectory's scans they are of
+        index = None if u.scan_index is None else np.asarray(u.scan_index)
+        if traj_ns is not None and index is not None and index.size and not (
+                0 <= index.min() and index.max() < len(traj_ns)):
+            raise UserError(f"{path}: a map update's poses are of scans beyond the trajectory's {len(traj_ns)}")
 
     stamped = sorted((stamp_ns(u), i) for i, u in enumerate(updates))
     with BagOutput(path) as bag:
-        streams = [_map_messages(bag, [(ns, updates[i]) for ns, i in stamped], robot, traj_ns)]
+        streams = [_map_messages(bag, [(ns, updates[i]) for ns, i in stamped], robot, traj_ns, mount)]
         if scans is not None:
             streams += [mount_messages(bag, scan_ns[0], mount), scan_messages(bag, scans, scan_ns),
                         tf_messages(bag, scan_ns, robot, MAP_FRAME)]
         return bag.write_in_time_order(*streams)
 
 
-def _map_messages(bag: BagOutput, updates, robot: np.ndarray | None, traj_ns: np.ndarray | None):
-    """Per update: the OccupancyGrid, then the Path of the poses up to its stamp."""
+def _map_messages(bag: BagOutput, updates, robot: np.ndarray | None, traj_ns: np.ndarray | None, mount):
+    """Per update: the OccupancyGrid, then its Path: its own poses, else the trajectory's up to its stamp."""
     for ns, u in updates:
         yield ns, MAP_TOPIC, OCCUPANCY_GRID, _grid_message(bag, u, ns)
-        if robot is not None:
+        if u.poses is not None:
+            stamps = None if traj_ns is None else traj_ns[u.scan_index]
+            yield ns, TRAJECTORY_TOPIC, PATH, _path_message(bag, robot_poses(u.poses, mount), stamps, ns)
+        elif robot is not None:
             if u.n_scans is not None:
                 upto = min(u.n_scans, len(robot))
             else:

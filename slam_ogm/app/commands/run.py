@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from ...core.errors import UserError
 from ...mapping.session import join_scans
-from ...maps.bag import snapshot
 from ...sim.simulator import simulate
 from ...solvers.warmup import compiling_ahead
 from ..configure import mapping_config
@@ -78,14 +77,8 @@ def _scans(args, seed: int):
 
 
 def _run_online(args, config, scans, odometry, mount) -> None:
-    updates = []  # one OccupancyGrid per map update, one byte per cell each
-
-    def keep(row, mapper, _held_out):
-        m = mapper.map()
-        updates.append(snapshot(m.grid, m.labels, m.marginals, m.observed, n_scans=row["scans"]))
-
+    updates = [] if args.out_bag is not None else None  # one OccupancyGrid (one byte a cell) and Path an update
     online = online_scan_to_map(scans, out=args.out, config=config, odometry=odometry,
-                                update_every=args.update_every, hold_out=args.hold_out or 0,
-                                on_update=keep if args.out_bag else None)
+                                update_every=args.update_every, hold_out=args.hold_out or 0, map_updates=updates)
     if args.out_bag is not None:
         write_map_bag_arg(args.out_bag, updates, scans, mount, trajectory=online.poses)
