@@ -229,7 +229,7 @@ def solve(graph, model, options: DDOptions | None = None, stop: Stop | None = No
     return run.result()
 
 
-class _Dual:
+class DDLoop:
     """DD's loop and bookkeeping whatever holds the graph: the best primal and bound, the Polyak scale, the stop
     rule. A subclass runs the passes over the rays (`_pass`, `_primal`, `_primal_energy`, `_keep_labels`): one
     process's `_Run` below, or tiles of the graph across workers (slam_ogm/distributed/solve.py)."""
@@ -316,7 +316,7 @@ class _Dual:
                 pending = (iteration, bound)
             alpha_t = _step_size(o.step, iteration, o.alpha, self.scale, self.best_energy, bound, sq_norm)
 
-    def _result(self, best_labels: np.ndarray, state: DDState | None) -> Result:
+    def result_of(self, best_labels: np.ndarray, state: DDState | None) -> Result:
         o, history = self.options, self.history
         return Result(method="dd", labels=best_labels, energy=float(self.best_energy), bound=self.tracer.bound,
                       trace=self.tracer.array(),
@@ -327,7 +327,7 @@ class _Dual:
                       state=state)
 
 
-class _Run(_Dual):
+class _Run(DDLoop):
     """One DD solve in one process: multipliers, slaves' labels and per-cell tallies of the whole graph."""
 
     def __init__(self, graph, model, options: DDOptions, tracer: Tracer, init_state: DDState | None):
@@ -383,5 +383,5 @@ class _Run(_Dual):
         self.best_labels[:] = self.labels
 
     def result(self) -> Result:
-        return self._result(self.best_labels, DDState(multipliers=self.lam, labels=self.best_labels.copy(),
+        return self.result_of(self.best_labels, DDState(multipliers=self.lam, labels=self.best_labels.copy(),
                                                       signature=edge_signature(self.graph)))
