@@ -68,7 +68,9 @@ class RayGraph:
     # (cell_ptr, cell_edges, edge map, its source's edges): the transpose of a graph this one was spliced from,
     # with where its edges are now (edgemap.EdgeMap), so that `rays_through` need only sort the other edges
     _transpose_carried: tuple | None = field(default=None, repr=False)
-    _transpose_rest: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    # this graph's transpose of the edges the carried one does not cover: (cell_ptr, cell_edges, the rays whose
+    # edges it leaves out: see _rest_transpose)
+    _transpose_rest: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     # where the transposes are made (workspace.Workspace; None: new arrays): a graph made again and again
     # (an online mapper's) builds them in memory it holds
     _workspace: object | None = field(default=None, repr=False)
@@ -112,32 +114,58 @@ class RayGraph:
         """marks[f] = 1 for every ray f through one of `cells` (marks: (F,) uint8, others left alone).
 
         From a carried transpose (see `transpose_carried_through`) while the edges it does not cover are at
-        most TAIL_SHARE of those it does: only those are sorted (once per graph), so that a graph spliced from
-        one whose transpose was built costs the edges put in since, not all of them. Else from the whole
-        transpose, built once."""
+        most TAIL_SHARE of those it does, or those of them on rays `marks` does not hold yet are: only those
+        are sorted (once per graph, `_rest_transpose`), so that a graph spliced from one whose transpose was
+        built costs the edges put in since, not all of them. Else from the whole transpose, built once."""
         cells = np.ascontiguousarray(cells, dtype=np.int64)
         carried = self._transpose_carried
         if self._transpose is None and carried is not None:
             cell_ptr, cell_edges, moved, n_source = carried
             lo, hi = moved.live_ranges(n_source)
-            covered = int((hi - lo).sum())
-            if self.n_edges - covered <= TAIL_SHARE * covered:
+            rest = self._rest_transpose(lo, hi, int((hi - lo).sum()), marks)
+            if rest is not None:
                 mark_rays_through(cell_ptr, cell_edges, moved.starts, moved.shifts, self.ray_ptr, cells, marks)
-                if self._transpose_rest is None:  # the edges between the covered ranges
-                    starts, ends = np.append(0, hi), np.append(lo, self.n_edges)
-                    gap = ends > starts
-                    rest_ptr = empty(self._workspace, "transpose_rest:cell_ptr", self.grid.n_cells + 1, np.int64)
-                    rest_edges = empty(self._workspace, "transpose_rest:cell_edges", int((ends - starts)[gap].sum()),
-                                       np.int32)
-                    transpose_ranges(self.ray_cells, starts[gap], ends[gap], rest_ptr, rest_edges, self._workspace)
-                    self._transpose_rest = (rest_ptr, rest_edges)
                 whole = EdgeMap.identity()
-                mark_rays_through(self._transpose_rest[0], self._transpose_rest[1], whole.starts, whole.shifts,
-                                  self.ray_ptr, cells, marks)
+                mark_rays_through(rest[0], rest[1], whole.starts, whole.shifts, self.ray_ptr, cells, marks)
                 return
         whole = EdgeMap.identity()
         cell_ptr, cell_edges = self.transpose()
         mark_rays_through(cell_ptr, cell_edges, whole.starts, whole.shifts, self.ray_ptr, cells, marks)
+
+    def _rest_transpose(self, lo: np.ndarray, hi: np.ndarray, covered: int, marks: np.ndarray):
+        """The transpose of the edges between the carried transpose's ranges [lo, hi) (`rays_through`), or None
+        when they are too many (more than TAIL_SHARE of the `covered` ones): the whole transpose is then built.
+
+        The rays `marks` holds already need no finding: when the edges between are too many, those of the
+        unmarked rays alone are sorted if they are few enough (a loop closure's update re-traces half the
+        rays, and BP and the shadows ask with those rays marked), and the transpose is kept for the calls
+        whose marks hold every ray it left out."""
+        if self._transpose_rest is not None:
+            rest_ptr, rest_edges, left_out = self._transpose_rest
+            if left_out.size == 0 or marks[left_out].all():
+                return rest_ptr, rest_edges
+        starts, ends = np.append(0, hi), np.append(lo, self.n_edges)
+        gap = ends > starts
+        starts, ends = starts[gap], ends[gap]
+        left_out = np.zeros(0, dtype=np.int64)
+        if int((ends - starts).sum()) > TAIL_SHARE * covered:
+            first = np.searchsorted(self.ray_ptr, starts, side="right") - 1  # the rays the ranges hold
+            after = np.searchsorted(self.ray_ptr, ends, side="left")
+            count = after - first
+            rays = np.repeat(first - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+            unmarked = marks[rays] == 0
+            left_out = rays[~unmarked]
+            rays = rays[unmarked]
+            if int((self.ray_ptr[rays + 1] - self.ray_ptr[rays]).sum()) > TAIL_SHARE * covered:
+                return None
+            run = np.flatnonzero(np.diff(rays, prepend=-2) != 1)  # runs of consecutive rays: edge ranges
+            starts = self.ray_ptr[rays[run]]
+            ends = self.ray_ptr[np.append(rays[run[1:] - 1], rays[-1:]) + 1] if rays.size else starts
+        rest_ptr = empty(self._workspace, "transpose_rest:cell_ptr", self.grid.n_cells + 1, np.int64)
+        rest_edges = empty(self._workspace, "transpose_rest:cell_edges", int((ends - starts).sum()), np.int32)
+        transpose_ranges(self.ray_cells, starts, ends, rest_ptr, rest_edges, self._workspace)
+        self._transpose_rest = (rest_ptr, rest_edges, left_out)
+        return rest_ptr, rest_edges
 
     def transpose_carried_through(self, moved: EdgeMap) -> tuple | None:
         """What a graph spliced from this one, whose edges are this one's taken through `moved`, can carry of

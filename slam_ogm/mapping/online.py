@@ -60,6 +60,7 @@ from ..solvers.base import Result, SolverState
 from ..solvers.shadows import ShadowTally
 from .config import MappingConfig
 from .pipeline import calibrate_model, grid_for
+from .selection import HOLD_OUT
 from .session import (
     MANIFEST,
     config_from_meta,
@@ -86,6 +87,11 @@ RESERVE = 0.6
 RESERVE_WHOLE_EDGES = 20_000_000  # up to this many edges (~0.5 GB of room), room for re-tracing every scan
 PLANNED_OVER_KEPT = 1.35
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
+# with calibrate and config.choose_model: the model is chosen among selection's candidates by the fits of at least
+# this many scans, a choice judged on at least ten held-out scans (every HOLD_OUT-th of the sample); the fits of fewer
+# fit config's beam model alone (a choice on one or two held-out scans, as intel's first update of 9 scans made, is a
+# toss)
+CHOOSE_MIN_SCANS = 10 * HOLD_OUT
 
 
 SESSION_KIND = "online mapper"  # what OnlineMapper.save writes (session.py)
@@ -175,10 +181,13 @@ class OnlineMapper:
         rebuild's energy (occupied F1 0.991 and 0.9997 against it), against 3.3 % and 3.2 % (0.985 and
         0.991) without transfer; two of intel's (69 % and 95 % re-traced): 0.01 % and 0.35 % against 0.21 % and
         6.9 %.
-    calibrate: fit config's beam model to the scans at their current poses (`calibrate.calibrate`,
-        as `slam-ogm map` fits it to its log): at the first update, and again whenever the scans have
-        grown CALIBRATE_GROWTH-fold since the last fit (10, 100, 1000 scans...), so that a model fitted
-        to a run's first few scans does not stay. `calibration` holds the last fit. A new fit changes
+    calibrate: fit the model to the scans at their current poses as `slam-ogm map` fits it to its log
+        (`pipeline.calibrate_model`: chosen among the candidates of selection.py when config.choose_model, then
+        fitted; the map's probabilities at the scales the fit found): at the first update, and again whenever the
+        scans have grown CALIBRATE_GROWTH-fold since the last fit (10, 100, 1000 scans...), so that a model fitted
+        to a run's first few scans does not stay. The model is chosen by the fits of at least CHOOSE_MIN_SCANS
+        scans (those of fewer fit config's beam model alone: intel's first update has 9 scans, and chooses at
+        its 91st). `calibration` holds the last fit. A new fit changes
         the energies, not the graph (warm starts carry over), unless it moves how far hit rays are
         traced past their readings (the chord shape): then every scan is re-traced. "auto" (default): on
         when no config is given (the default beam model is a starting point, not a fit), else off: a
@@ -471,10 +480,12 @@ class OnlineMapper:
         """Calibrate the model on every scan at `poses`; True when hit rays must now be traced to another
         length past their readings (then every scan is re-traced, on the distance scale that follows)."""
         scans = self._scans_at(poses, np.arange(self.n_scans))
-        config = dataclasses.replace(self.config, usable_range=self._usable)
+        config = dataclasses.replace(self.config, usable_range=self._usable,
+                                     choose_model=self.config.choose_model and self.n_scans >= CHOOSE_MIN_SCANS)
         before = self.config.model.overshoot() if self._calibrated_scans else None
         self.calibration = calibrate_model(scans, config, grid_for(scans, config))
-        self.config = dataclasses.replace(self.config, model=self.calibration.model)
+        # as `slam-ogm map` maps after its fit: the fitted model, and the fit's record (its probability scales)
+        self.config = self.config.with_fitted_model(self.calibration.model, self.calibration.summary())
         self._calibrated_scans = self.n_scans
         return before is not None and self.config.model.overshoot() != before
 
@@ -640,6 +651,7 @@ class OnlineMapper:
             recount = np.ones(graph.n_rays, dtype=np.uint8)
         else:
             recount = np.zeros(graph.n_rays, dtype=np.uint8)
+            recount[fresh] = 1  # recounted whatever their cells: the transpose need not find them (a closure's half)
             graph.rays_through(np.flatnonzero(labels != self._counted_labels), recount)
             recount[fresh] = 0  # not counted yet
             self._shadows.count(graph, np.flatnonzero(recount), self._counted_labels, self._shadow_first, -1)

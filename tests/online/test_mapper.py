@@ -12,8 +12,8 @@ from gtsam.symbol_shorthand import L, X
 from slam_ogm.core.errors import UserError
 from slam_ogm.core.se2 import se2_between, se2_compose
 from slam_ogm.graph.raygraph import RayGraph
-from slam_ogm.graph.tracing import dist_scale_for, trace_rays
 from slam_ogm.graph.tinygraph import graph_from_rays
+from slam_ogm.graph.tracing import dist_scale_for, trace_rays
 from slam_ogm.mapping.config import MappingConfig
 from slam_ogm.mapping.online import OnlineMapper
 from slam_ogm.mapping.solve import run_solver
@@ -21,10 +21,9 @@ from slam_ogm.maps.files import load_map_npz
 from slam_ogm.model.factors import edge_signature
 from slam_ogm.model.sensor import SensorModel
 from slam_ogm.model.tables import energy
-from slam_ogm.solvers.shadows import fill_shadows
 from slam_ogm.sim.simulator import simulate
+from slam_ogm.solvers.shadows import fill_shadows
 from tests.oracle import exact_minimum
-
 
 PCSM = SensorModel(kind="pcsm")  # the paper's model, which these tests were written for (MappingConfig's is the beam)
 
@@ -473,9 +472,11 @@ def test_the_workspace_changes_no_map_and_a_closure_within_its_reserve_asks_for_
 
 def test_a_mapper_with_no_config_maps_as_run_online_does(cave, monkeypatch, tmp_path):
     """OnlineMapper() is `slam-ogm run --online`'s mapper: its config (the default method with the beam model,
-    5 cm, 30 s), fitted to the scans; a given config's model is used as given unless calibrate is asked for."""
+    5 cm, 30 s), its model chosen and fitted to the scans as `slam-ogm map` chooses and fits it, once they are
+    enough for a choice; a given config's model is used as given unless calibrate is asked for."""
     from slam_ogm.app import online_run
-    from slam_ogm.mapping.online import online_config
+    from slam_ogm.mapping.online import CALIBRATE_GROWTH, CHOOSE_MIN_SCANS, online_config
+    from slam_ogm.mapping.pipeline import calibrate_model, grid_for
     from slam_ogm.model.sensor import SensorModel
     from slam_ogm.solvers import DEFAULT_METHOD
 
@@ -498,13 +499,24 @@ def test_a_mapper_with_no_config_maps_as_run_online_does(cave, monkeypatch, tmp_
     for wrong in ("false", None, 1.5):
         with pytest.raises(UserError, match="calibrate must be True, False or 'auto'"):
             OnlineMapper(calibrate=wrong)
-    n = 40
-    keys = [X(i) for i in range(n)]
-    for i in range(n):
+    # its first fit, of fewer scans than a choice wants: the default beam model fitted alone
+    few = 8
+    keys = [X(i) for i in range(cave.n_scans)]
+    for i in range(cave.n_scans):
         default.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles,
                          max_range=cave.max_range)
-    default.update(values_of(cave.poses[:n], keys))
-    assert default.calibration is not None and default.history[-1].refit  # fitted at its first update
-    # and its model chosen among the candidates by held-out prediction, as 'slam-ogm map' chooses it
-    assert default.config.choose_model and default.calibration.choice["winner"] in ("normal", "chord", "pcsm")
-    assert default.config.model.kind == ("pcsm" if default.calibration.choice["winner"] == "pcsm" else "beam")
+        if i + 1 == few:
+            default.update(values_of(cave.poses[:few], keys[:few]))
+            assert default.history[-1].refit and not default.calibration.choice
+            assert default.config.model.kind == "beam"
+    assert cave.n_scans >= max(CHOOSE_MIN_SCANS, CALIBRATE_GROWTH * few)
+    default.update(values_of(cave.poses, keys))
+    assert default.history[-1].refit  # the scans grew tenfold: fitted again, and the model chosen
+    # what `slam-ogm map` would map these scans with: pipeline.calibrate_model's choice and fit, its record
+    config = dataclasses.replace(online_config(), usable_range=default.usable_range)
+    fit = calibrate_model(cave, config, grid_for(cave, config))
+    assert fit.choice["winner"] in ("normal", "chord", "pcsm") and default.calibration.choice == fit.choice
+    assert default.config.model == fit.model and default.config.calibration == fit.summary()
+    m = default.map()  # mapped with it: its energy is that model's, its probabilities at the fit's scales
+    assert m.energy == pytest.approx(energy(default.graph, fit.model, m.labels), rel=1e-9)
+    assert "scale fitted on held-out scans" in m.result.info["probabilities"]

@@ -125,3 +125,42 @@ def test_runs_moved_within_one_buffer_land_as_copied_from_the_original():
         _move_runs(buf, buf, src, dst, lengths)
         for s, d, k in zip(src, dst, lengths):
             assert np.array_equal(buf[d:d + k], original[s:s + k])
+
+
+def test_rays_through_a_closures_graph_sorts_only_the_new_edges_of_rays_not_yet_marked():
+    """A loop closure re-traces half the rays: more new edges than the carried transpose lets be sorted beside it.
+    Asked with those rays marked (as BP and the shadows ask), the rays through the cells are found from the
+    carried transpose and a sort of the new edges of the rays not marked, without the whole transpose; asked with
+    other marks, the same rays are found."""
+    rng = np.random.default_rng(3)
+    n_scans, n_beams = 40, 4
+    kept = random_table(rng, [(s, b) for s in range(n_scans) for b in range(n_beams)])
+    kept.graph.transpose()
+    moved = np.zeros(n_scans, dtype=bool)
+    moved[rng.permutation(n_scans)[:n_scans // 2]] = True
+    fresh = random_table(rng, [(s, b) for s in np.flatnonzero(moved) for b in range(n_beams)])
+    table, _, _ = splice(kept, ~moved[kept.slot], fresh, np.arange(n_scans), n_beams, {}, {})
+    g = table.graph
+    retraced = moved[table.slot]
+    assert g._transpose_carried is not None and retraced.mean() > 0.4
+
+    def through(cells, marks):
+        out = marks.copy()
+        for f in range(g.n_rays):
+            out[f] |= np.isin(g.ray_cells[g.ray_ptr[f]:g.ray_ptr[f + 1]], cells).any()
+        return out
+
+    for share_marked in (1.0, 0.9):  # every re-traced ray marked, or all but a few
+        g._transpose_rest = None
+        start = (retraced & (rng.random(g.n_rays) < share_marked)).astype(np.uint8)
+        for _ in range(3):  # later calls reuse what the first one sorted, marks growing as BP's do
+            cells = rng.integers(0, GRID.n_cells, 3)
+            marks = start.copy()
+            g.rays_through(cells, marks)
+            assert np.array_equal(marks, through(cells, start))
+            start = marks
+        assert g._transpose is None  # the whole transpose was not built
+    cells = rng.integers(0, GRID.n_cells, 3)
+    marks = np.zeros(g.n_rays, dtype=np.uint8)  # marks that leave out rays the sort left out
+    g.rays_through(cells, marks)
+    assert np.array_equal(marks, through(cells, np.zeros_like(marks)))
