@@ -1,14 +1,19 @@
 #!/usr/bin/env python3
 """Where the online mapper's loop-closure updates spend their time, profiled inside a real online run.
 
-    PYTHONPATH=. python scripts/dev/profile_closures.py cave_20min [--share 0.4] [--after 4000] [--top 30]
+    PYTHONPATH=. python scripts/dev/profile_closures.py cave_20min [--share 0.4] [--after 4000] [--top 30] [--budget 120]
 
 Runs the online benchmark of one log (`slam-ogm bench --online-only --online-logs LOG`: the offline
 run, then the online run with cold rebuilds at up to three closures) and wraps every update that
 re-traces at least --share of the scans, once more than --after scans are in, in cProfile: it prints
 the update's CPU seconds and its functions by their own time (wall seconds; the parallel kernels use
-up to every core). The bench's own figures go to --json (default: a temporary file, so that
-no recorded bench.json is overwritten).
+up to every core) and how many sweeps its solve made. The bench's own figures go to --json (default: a
+temporary file, so that no recorded bench.json is overwritten).
+
+--budget: the bench's (`bench --budget`, default 30 s), of which each update's solve gets a tenth of wall-clock
+time: on a machine shared with other jobs 3 s can stop a closure's update after one of its three sweeps (the
+20-minute run's 54 % closure, load 8 on 2 cores: 15 % above the cold rebuild's energy against 0.01 % unloaded),
+so pass 120 there; the solves that converge stop before it.
 
 Why inside the run: an update's cost on this project's machine depends on the memory it finds (first
 touches of memory the host took back cost ~4 ms a MB), and a mapper pickled at a closure and replayed
@@ -54,8 +59,9 @@ def profile_updates(share: float, after: int, top: int) -> None:
             profile.disable()
             text = io.StringIO()
             pstats.Stats(profile, stream=text).sort_stats("tottime").print_stats(top)
+            sweeps = self._result.info.get("iterations") if self._result is not None else None
             print(f"=== update at {self.n_scans} scans, {moved.mean():.0%} of them moved: "
-                  f"{time.process_time() - cpu:.2f} CPU s\n{text.getvalue()}", flush=True)
+                  f"{time.process_time() - cpu:.2f} CPU s, {sweeps} sweeps\n{text.getvalue()}", flush=True)
 
     online_mapper.OnlineMapper.update = profiled
 
@@ -67,6 +73,8 @@ def main(argv=None) -> int:
                         help="profile updates that re-trace at least this share of the scans (default 0.4)")
     parser.add_argument("--after", type=int, default=0, help="only once more than this many scans are in (default 0)")
     parser.add_argument("--top", type=int, default=30, help="functions listed per update (default 30)")
+    parser.add_argument("--budget", type=float, default=30.0,
+                        help="the bench's budget (s): each update's solve gets a tenth of it (default 30)")
     parser.add_argument("--json", type=Path, default=None,
                         help="where the bench writes its figures (default: a temporary file)")
     args = parser.parse_args(argv)
@@ -77,7 +85,8 @@ def main(argv=None) -> int:
     profile_updates(args.share, args.after, args.top)
     with tempfile.TemporaryDirectory() as tmp:
         out = args.json if args.json is not None else Path(tmp) / "bench.json"
-        return cli.main(["bench", "--online-only", "--online-logs", args.log, "--json", str(out)])
+        return cli.main(["bench", "--online-only", "--online-logs", args.log, "--budget", str(args.budget),
+                         "--json", str(out)])
 
 
 if __name__ == "__main__":
