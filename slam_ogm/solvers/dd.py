@@ -178,7 +178,10 @@ def _step_size(rule: str, t: int, alpha: float, polyak_scale: float, best_energy
         return alpha / math.sqrt(t)
     if sq_norm <= 0.0 or not math.isfinite(best_energy):
         return alpha
-    return polyak_scale * max(best_energy - bound, 0.0) / sq_norm
+    # rounded to float32, the multipliers' precision: the step then does not move with the last bits of the sums
+    # it is made of, which depend on how they are grouped (across workers), while a step one bit apart flips the
+    # slaves' ties (cells behind a return are indifferent) and the run goes another way
+    return float(np.float32(polyak_scale * max(best_energy - bound, 0.0) / sq_norm))
 
 
 def _bp_warm_start(graph, model, sweeps: int, tracer: Tracer, labels: np.ndarray) -> float:
