@@ -10,11 +10,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import math
 import signal
 import sys
 from pathlib import Path
 
 from ..core.errors import UserError
+from ..core.limits import COORDINATE, Bounds
 from ..mapping.config import DEFAULT_RESOLUTION
 from ..solvers import available_methods
 from .distributed_map import add_workers_arg
@@ -48,6 +50,8 @@ from .options import (
     add_values_arg,
     add_world_args,
 )
+
+HEADING_DEGREES = Bounds(-360.0, 360.0, "deg")  # an initial guess's heading
 
 
 def _online_logs(text: str) -> tuple[str, ...]:
@@ -156,6 +160,24 @@ def _add_evaluate(sub):
                    help="print the figures as JSON instead (or, with FILE, also write them there)")
 
 
+def _initial_guess(text: str) -> tuple[float, float, float]:
+    """'x,y,deg' as (x m, y m, heading rad), each number within its bounds."""
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"must be X,Y,DEG (three numbers: metres, metres, degrees), got {text!r}")
+    values = []
+    for part, bounds in zip(parts, (COORDINATE, COORDINATE, HEADING_DEGREES)):
+        try:
+            value = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be X,Y,DEG (three numbers), got {text!r}") from None
+        why = bounds.problem(value)
+        if why is not None:
+            raise argparse.ArgumentTypeError(f"{why} in {text!r}")
+        values.append(value)
+    return values[0], values[1], math.radians(values[2])
+
+
 def _add_run(sub):
     p = sub.add_parser("run", help="end to end: estimate poses (kiss-icp + gtsam), then map",
                        description="Estimate the trajectory from the scans (kiss-icp odometry with the wheel "
@@ -164,9 +186,15 @@ def _add_run(sub):
                        "The beam model is calibrated on the scans at their estimated poses first (online: on the "
                        "scans of the first map update, and again as they grow tenfold), as 'map' calibrates on "
                        "its log. The mapping options are 'map's; --budget is --seconds, per map.")
-    p.add_argument("log", nargs="?", type=Path, help="CARMEN log or ROS bag; omit to simulate --world instead")
+    p.add_argument("logs", nargs="*", type=Path, metavar="LOG",
+                   help="CARMEN log or ROS bag; several: sessions of one place, joined in one pose graph and one map "
+                   "(each later one placed against the map so far, see --initial); omit to simulate --world instead")
     add_world_args(p)
     p.add_argument("--sim-seconds", type=SIM_SECONDS, default=120.0, help="simulated time (default 120)")
+    p.add_argument("--initial", type=_initial_guess, action="append", metavar="X,Y,DEG",
+                   help="with several logs, once for each log after the first, in order: where that log's frame lies "
+                   "in the first log's (x and y in metres, heading in degrees; write --initial=-1,0,5 when it starts "
+                   "with a minus), the guess it is placed from by scan matching (default 0,0,0: the same frame)")
     add_mapping_args(p, RUN_DEFAULTS, seconds_flags=("--seconds", "--budget"))
     p.add_argument("--odometry", choices=("auto", "log", "synthetic"), default="auto",
                    help="motion prior: the log's odometry, or the reference motions with seeded noise "

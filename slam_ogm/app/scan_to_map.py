@@ -11,9 +11,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
+from ..core.errors import UserError
 from ..core.scans import LaserScans
 from ..eval.map_metrics import format_metrics_table
 from ..io.atomic import atomic_output, ensure_dir
@@ -22,7 +24,9 @@ from ..io.trajectory import write_trajectory
 from ..mapping.config import MappingConfig
 from ..mapping.pipeline import build_graph, grid_for
 from ..mapping.record import write_config_json
+from ..mapping.session import join_scans
 from ..poses.estimate import evaluate_on_log
+from ..poses.sessions import JointPoses, join_sessions
 from ..viz.plots import map_image, plot_map_rows, save_figure
 from .maprun import describe_calibration, for_method, map_once, run_calibration
 
@@ -76,29 +80,143 @@ def scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig, odometry
     if truth is not None:
         panels.append(("ground truth", map_image(truth, np.ones(grid.n_cells, bool), grid.shape)))
     for poses_name, poses in (("estimated", est), ("reference", reference)):
-        graph = build_graph(scans.with_poses(poses), config, grid)
-        for m in methods:
-            name = f"{m}_{poses_name}"
-            run = map_once(graph, for_method(config, m), out / name, label=f"{m} ({poses_name} poses)", truth=truth,
-                           extra={"poses": poses}, progress=None if progress else False)
-            maps[name] = run.row
-            map_arrays[name] = (grid, run.result.labels, run.result.marginals, graph.observed)
-            panels.append((name, run.image))
+        _map_methods(scans.with_poses(poses), poses_name, config, methods, grid, out, truth, maps, map_arrays, panels,
+                     progress)
     plot_map_rows([("maps", panels)], [grid.extent], out / "maps.png")
     _plot_trajectories(out / "trajectory.png", grid, maps, panels, reference, est, ev.estimate.odometry.poses)
     report = {"poses": pose_report, "maps": maps}
     write_json(out / "report.json", report)
-    table = format_metrics_table(maps)
-    with atomic_output(out / "report.md", "w") as fh:
-        fh.write(f"# {scans.name}: scan to map\n\n")
-        fh.write("\n".join(f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
-                           for k, v in pose_report.items() if v is not None))
-        fh.write("\n\n" + table + "\n\n![maps](maps.png)\n\n![trajectory](trajectory.png)\n")
-    print(table)
+    _write_report(out, f"{scans.name}: scan to map", pose_report, maps)
     print(f"wrote {out}/: trajectory_estimated.txt, maps (*.pgm, *.yaml, *.png, *.npz), maps.png, trajectory.png, "
           "report.md, report.json")
     return ScanToMapResult(poses=est, reference=reference, pose_report=pose_report, maps=maps, out=out,
                            map_arrays=map_arrays)
+
+
+@dataclass
+class SessionsToMapResult:
+    """joint: the joint pose graph's answer (`poses.sessions.JointPoses`); scans: the placed sessions' scans, one
+    after the other, at their joint poses (what was mapped); the rest as ScanToMapResult's."""
+
+    joint: JointPoses
+    scans: LaserScans
+    pose_report: dict
+    maps: dict
+    out: Path
+    map_arrays: dict = field(default_factory=dict)
+
+
+def sessions_to_map(sessions: Sequence[LaserScans], initial: Sequence | None = None, *, out: Path,
+                    config: MappingConfig, odometry: str | Sequence[str] = "auto",
+                    progress: bool = True) -> SessionsToMapResult:
+    """Several logs of one place into one map: each session's poses estimated as `scan_to_map` estimates them (its
+    own frame, seeded noisy odometry config.seed + its number where it has none of its own), the sessions joined in
+    one gtsam graph (`poses.sessions.join_sessions`: each later one placed against the map so far from its
+    `initial` guess, then inter-session loop closures), and every placed session mapped on the joint poses with
+    `config` (its method) and the ISM. A session that cannot be placed is reported in one line and left out.
+    `odometry` is scan_to_map's rule, one for every session or one each. Writes what `scan_to_map` writes but
+    the reference maps (each log's reference is in its own frame)."""
+    out = Path(out)
+    sessions = list(sessions)
+    first = sessions[0]
+    for s in sessions[1:]:
+        if s.angles.shape != first.angles.shape or not np.allclose(s.angles, first.angles) \
+                or s.max_range != first.max_range or s.min_range != first.min_range:
+            raise UserError(f"{s.name}: its laser ({s.n_beams} beams, max range {s.max_range:g}) is not "
+                            f"{first.name}'s ({first.n_beams} beams, max range {first.max_range:g}): one map is "
+                            "made from one laser")
+    rules = [odometry] * len(sessions) if isinstance(odometry, str) else list(odometry)
+    ensure_dir(out)
+    evaluations = []
+    for k, scans in enumerate(sessions):
+        print(f"{scans.name}: {scans.n_scans} scans; estimating poses with kiss-icp + gtsam")
+        ev = evaluate_on_log(scans, config.seed + k, odometry=rules[k], progress=progress)
+        print(ev.describe())
+        evaluations.append(ev)
+    print(f"joining {len(sessions)} sessions in one pose graph")
+    joint = join_sessions(sessions, initial, estimates=[ev.estimate for ev in evaluations],
+                          names=[s.name for s in sessions])
+    for p in joint.placements[1:]:
+        print(p.describe())
+    placed = joint.placed
+    mapped = sessions[placed[0]].with_poses(joint.poses[placed[0]])
+    for s in placed[1:]:
+        mapped = join_scans(mapped, sessions[s].with_poses(joint.poses[s]), what=sessions[s].name)
+    write_trajectory(out / "trajectory_estimated.txt", mapped.poses, mapped.timestamps)
+    pose_report = {"sessions": len(sessions), "placed": len(placed), "scans_mapped": mapped.n_scans}
+    session_rows = [_session_row(sessions[k], p, evaluations[k]) for k, p in enumerate(joint.placements)]
+
+    grid = grid_for(mapped, config)
+    if config.calibrates():
+        calibration = run_calibration(mapped, config, grid, progress=progress)
+        config = config.with_fitted_model(calibration.model, calibration.summary())
+        print(describe_calibration(calibration, "the sessions' scans at their joint poses"))
+    methods = tuple(dict.fromkeys(("ism", config.method)))
+    write_config_json(out, {"command": "run", "scans": [s.name for s in sessions], "n_scans": mapped.n_scans,
+                            "method": config.method, "resolution_m": config.resolution,
+                            "budget_seconds": config.max_seconds, "seed": config.seed, "odometry": rules,
+                            "initial": [p.initial.tolist() for p in joint.placements[1:]]},
+                      {m: for_method(config, m) for m in methods})
+    maps: dict[str, dict] = {}
+    map_arrays: dict[str, tuple] = {}
+    panels: list = []
+    _map_methods(mapped, "estimated", config, methods, grid, out, None, maps, map_arrays, panels, progress)
+    plot_map_rows([("maps", panels)], [grid.extent], out / "maps.png")
+    _plot_sessions(out / "trajectory.png", grid, panels[-1][1], [(sessions[s].name, joint.poses[s]) for s in placed])
+    write_json(out / "report.json", {"poses": pose_report, "sessions": session_rows, "maps": maps})
+    lines = "".join(f"\n- {p.describe()}" for p in joint.placements[1:])
+    _write_report(out, f"{' + '.join(s.name for s in sessions)}: sessions to one map", pose_report, maps,
+                  "\n\n## Sessions\n" + lines)
+    print(f"wrote {out}/: trajectory_estimated.txt (the placed sessions one after the other), maps (*.pgm, *.yaml, "
+          "*.png, *.npz), maps.png, trajectory.png, report.md, report.json")
+    return SessionsToMapResult(joint=joint, scans=mapped, pose_report=pose_report, maps=maps, out=out,
+                               map_arrays=map_arrays)
+
+
+def _session_row(scans: LaserScans, placement, ev) -> dict:
+    return {"name": placement.name, "scans": scans.n_scans, "placed": placement.placed, "reason": placement.reason,
+            "initial": placement.initial.tolist(),
+            "transform": None if placement.transform is None else placement.transform.tolist(),
+            "fitness": placement.fitness, "local_checks": placement.checks, "local_fits": placement.fits,
+            "local_agree": placement.agree, "inter_session_closures": placement.closures,
+            "ate_rmse_estimate_m": ev.ate_estimate, "loop_closures": ev.n_loop_closures}
+
+
+def _plot_sessions(path, grid, image, trajectories) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.imshow(image, cmap="gray", vmin=0, vmax=1, origin="lower", extent=grid.extent, interpolation="nearest")
+    for name, poses in trajectories:
+        ax.plot(poses[:, 0], poses[:, 1], "-", lw=0.8, label=name)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    save_figure(fig, path)
+
+
+def _map_methods(scans: LaserScans, poses_name: str, config: MappingConfig, methods, grid, out: Path, truth,
+                 maps: dict, map_arrays: dict, panels: list, progress: bool) -> None:
+    """`METHOD_{poses_name}` maps of the scans at their poses by each method, their rows, arrays and panels."""
+    graph = build_graph(scans, config, grid)
+    for m in methods:
+        name = f"{m}_{poses_name}"
+        run = map_once(graph, for_method(config, m), out / name, label=f"{m} ({poses_name} poses)", truth=truth,
+                       extra={"poses": scans.poses}, progress=None if progress else False)
+        maps[name] = run.row
+        map_arrays[name] = (grid, run.result.labels, run.result.marginals, graph.observed)
+        panels.append((name, run.image))
+
+
+def _write_report(out: Path, title: str, pose_report: dict, maps: dict, sections: str = "") -> None:
+    """report.md: the pose figures, `sections` (markdown), the maps' table and the figures; the table printed."""
+    table = format_metrics_table(maps)
+    with atomic_output(out / "report.md", "w") as fh:
+        fh.write(f"# {title}\n\n")
+        fh.write("\n".join(f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
+                           for k, v in pose_report.items() if v is not None))
+        fh.write(sections + "\n\n" + table + "\n\n![maps](maps.png)\n\n![trajectory](trajectory.png)\n")
+    print(table)
 
 
 def _plot_trajectories(path, grid, maps, panels, reference, estimate, laser_odometry):

@@ -34,6 +34,7 @@ class PoseEstimate:
     keyframes:  the scans that were pose-graph nodes (the others follow them rigidly).
     closures:   every loop-closure registration tried, accepted or not (scan indices).
     timings:    seconds spent in "odometry", "pose_graph" and "total".
+    chain:      the pose graph's factors but the closures, over the key scans X(k) (`PoseGraphResult.chain`).
     """
 
     poses: np.ndarray
@@ -44,6 +45,7 @@ class PoseEstimate:
     keyframes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     closures: list[LoopClosure] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    chain: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
 
 
 def estimate_poses(scans: LaserScans, *, config: PoseEstimationConfig = PoseEstimationConfig(),
@@ -62,7 +64,7 @@ def estimate_poses(scans: LaserScans, *, config: PoseEstimationConfig = PoseEsti
     poses = poses_from_values(graph.values, scans.n_scans)
     return PoseEstimate(poses=poses, values=graph.values, odometry=odo, n_loop_closures=graph.n_accepted,
                         n_loop_rejected=graph.n_rejected, keyframes=graph.keyframes, closures=graph.closures,
-                        timings={"odometry": t1 - t0, "pose_graph": t2 - t1, "total": t2 - t0})
+                        timings={"odometry": t1 - t0, "pose_graph": t2 - t1, "total": t2 - t0}, chain=graph.chain)
 
 
 def poses_from_values(values: gtsam.Values, n_scans: int) -> np.ndarray:

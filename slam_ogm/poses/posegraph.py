@@ -42,11 +42,13 @@ from .odometry import OdometryResult
 
 @dataclass
 class PoseGraphResult:
-    """values: Pose2 X(i) for every scan; keyframes: the scans that were graph nodes."""
+    """values: Pose2 X(i) for every scan; keyframes: the scans that were graph nodes; chain: every factor but the
+    closures, over key scans X(k) (what a joint graph of several sessions is built from)."""
 
     values: gtsam.Values
     keyframes: np.ndarray
     closures: list[LoopClosure] = field(default_factory=list)
+    chain: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
 
     @property
     def n_accepted(self) -> int:
@@ -316,7 +318,7 @@ class KeyScanGraph:
         """Levenberg-Marquardt over every factor from the current estimate, dropping the closures
         the solution disagrees with; closures still pending are not used."""
         self.finder.finish()
-        return _solve_and_prune(self.chain, self.closures, array_to_values(self.estimate), self.config)
+        return solve_and_prune(self.chain, self.closures, array_to_values(self.estimate), self.config)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -348,11 +350,11 @@ def optimize_pose_graph(scans: LaserScans, odometry: OdometryResult, config: Pos
     for lc in closures:  # report scan indices, not key-scan numbers
         lc.j, lc.i = int(keys[lc.j]), int(keys[lc.i])
     return PoseGraphResult(values=array_to_values(all_scan_poses(key_poses, keys, odometry.poses)),
-                           keyframes=keys, closures=closures)
+                           keyframes=keys, closures=closures, chain=graph.chain)
 
 
-def _solve_and_prune(chain: gtsam.NonlinearFactorGraph, closures: list[LoopClosure], initial: gtsam.Values,
-                     config: PoseGraphConfig) -> gtsam.Values:
+def solve_and_prune(chain: gtsam.NonlinearFactorGraph, closures: list[LoopClosure], initial: gtsam.Values,
+                    config: PoseGraphConfig) -> gtsam.Values:
     """Levenberg-Marquardt over chain + accepted closures, dropping the inconsistent ones."""
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max(int(config.final_iterations), 1))

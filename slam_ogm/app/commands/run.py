@@ -11,11 +11,16 @@ from ..maprun import solver_jobs
 from ..online_run import online_scan_to_map
 from ..options import RUN_DEFAULTS
 from ..resume import resume_run, save_run_session
-from ..scan_to_map import scan_to_map
+from ..scan_to_map import scan_to_map, sessions_to_map
 from .common import load_world_arg, read_recording_arg, write_map_bag_arg
 
 
 def execute(args) -> int:
+    if len(args.logs) > 1:
+        return _run_sessions(args)
+    if args.initial:
+        raise UserError("--initial places the logs after the first in the first one's frame: give two logs or more")
+    args.log = args.logs[0] if args.logs else None
     if args.hold_out and not args.online:
         raise UserError("--hold-out applies to 'run --online' (use 'slam-ogm map --hold-out K' for one map)")
     resumed = _resumed(args)
@@ -42,6 +47,35 @@ def execute(args) -> int:
     return 0
 
 
+def _run_sessions(args) -> int:
+    """`run A B ...`: the logs joined in one pose graph and mapped as one (`scan_to_map.sessions_to_map`)."""
+    for flag, given in (("--online", args.online), ("--resume", args.resume is not None),
+                        ("--hold-out", args.hold_out is not None)):
+        if given:
+            raise UserError(f"{flag} runs one log: several logs are joined offline, in one pose graph")
+    if args.initial and len(args.initial) != len(args.logs) - 1:
+        raise UserError(f"--initial is given {len(args.initial)} times for {len(args.logs)} logs: give it once for "
+                        f"each log after the first ({len(args.logs) - 1}), in order, or not at all")
+    config = mapping_config(args, RUN_DEFAULTS)  # bad mapping options fail here, before any log is read
+    with compiling_ahead(solver_jobs(config)):
+        read = [_scans(args, config.seed, log) for log in args.logs]
+        sessions = [scans for scans, _, _, _ in read]
+        _name_sessions(sessions, args.logs)
+        result = sessions_to_map(sessions, args.initial or None, out=args.out, config=config,
+                                 odometry=[odometry for _, _, odometry, _ in read])
+        if args.out_bag is not None:
+            write_map_bag_arg(args.out_bag, result.map_arrays[f"{config.method}_estimated"], result.scans,
+                              read[0][3], trajectory=result.scans.poses)
+    return 0
+
+
+def _name_sessions(sessions, logs) -> None:
+    """Each session by its log's name, or by its path where two logs have one name."""
+    names = [s.name or str(log) for s, log in zip(sessions, logs)]
+    for s, log, name in zip(sessions, logs, names):
+        s.name = str(log) if names.count(name) > 1 else name
+
+
 def _resumed(args):
     """The session `--resume DIR` names (None without)."""
     if args.resume is None:
@@ -61,14 +95,16 @@ def _resumed(args):
     return resumed
 
 
-def _scans(args, seed: int):
-    """(scans, the world they were simulated in or None, the odometry rule, the laser's mount) of the run."""
-    if args.log is None:
+def _scans(args, seed: int, log=None):
+    """(scans, the world they were simulated in or None, the odometry rule, the laser's mount) of the run (of `log`
+    rather than args.log, when given)."""
+    log = args.log if log is None else log
+    if log is None:
         world = load_world_arg(args.world, args.world_size)
         return simulate(world, seconds=args.sim_seconds, seed=seed), world, args.odometry, (0.0, 0.0, 0.0)
-    rec = read_recording_arg(args, args.log)
+    rec = read_recording_arg(args, log)
     if rec.is_bag and not rec.summary.pose_source:
-        raise UserError(f"{args.log}: the bag has no odometry or pose topic to start the estimate from or "
+        raise UserError(f"{log}: the bag has no odometry or pose topic to start the estimate from or "
                         "score it against (--pose-topic, --odom-topic)")
     odometry = args.odometry
     if rec.poses_are_odometry and args.odometry == "auto":
