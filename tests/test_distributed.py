@@ -46,9 +46,9 @@ def cave():
 
 
 def config_for(method: str) -> MappingConfig:
-    # the beam model uncalibrated: what `map` solves with, minus the calibration (not distributed here)
+    # the beam model uncalibrated: what `map` solves with, minus the calibration (not distributed here); BP floods
     return MappingConfig(method=method, resolution=0.1, calibrate=False, choose_model=False, max_iters=30,
-                         max_seconds=120.0)
+                         max_seconds=120.0, options={"schedule": "flood"} if method.startswith("bp") else {})
 
 
 @pytest.fixture(scope="module")
@@ -97,9 +97,14 @@ def test_shared_partial_sums_add_in_tile_order():
     assert [t.tolist() for t in totals] == [[in_tile_order, 14.0], [in_tile_order], [in_tile_order, 14.0]]
 
 
-@pytest.mark.parametrize("method", ["ism", "bp-max", "bp-sum"])
-def test_two_workers_map_as_one_process(client, cave, method):
+@pytest.mark.parametrize("method, options", [
+    ("ism", {}), ("bp-max", {}), ("bp-sum", {}),
+    ("dd", {}),  # the beam model's: Polyak's step from BP-max's labels (the distributed BP-max's)
+    ("dd", {"warm_start": "none", "primal": "majority"})])  # Polyak's step from DD's own primals alone
+def test_two_workers_map_as_one_process(client, cave, method, options):
     config = config_for(method)
+    config.options.update(options)
+    config.max_iters = 12 if method == "dd" else config.max_iters  # a Polyak step a bit off parts ways by pass 3
     whole = build_graph(cave, config)
     alone = run_solver(whole, config)
     split = map_on_cluster(client, cave, config, grid=whole.grid, timeout=CALL_SECONDS)
@@ -112,17 +117,21 @@ def test_two_workers_map_as_one_process(client, cave, method):
     assert result.info["stopped_by"] == alone.info["stopped_by"]
     if method == "ism":  # the shared cells' clamped updates are replayed in ray order: the same floats
         np.testing.assert_array_equal(result.marginals, alone.marginals)
+    elif method == "dd":  # the same passes: the slaves' ties broke alike, so the bound is the same too
+        assert result.info["iterations"] == alone.info["iterations"]
+        np.testing.assert_array_equal(result.info["disagreeing"], alone.info["disagreeing"])
+        assert abs(result.bound - alone.bound) <= 1e-9 * abs(alone.bound)
     else:  # the shared cells' sums differ from one process's by rounding alone
         assert result.info["iterations"] == alone.info["iterations"]
         np.testing.assert_allclose(result.marginals, alone.marginals, rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("method, options, reason", [
-    ("srmp", {}, "sequential by design"), ("dd", {}, "not distributed yet"), ("mh", {}, "Markov chain"),
+    ("srmp", {}, "sequential by design"), ("mh", {}, "Markov chain"),
     ("bp-max", {"schedule": "random"}, "BP floods")])
 def test_methods_that_do_not_distribute_refuse_in_one_line(cave, method, options, reason):
     config = config_for(method)
-    config.options = options
+    config.options.update(options)
     with pytest.raises(UserError, match=reason):
         map_on_cluster(None, cave, config)  # refused before any worker is asked
 
@@ -158,7 +167,8 @@ def test_map_workers_2_writes_the_one_process_map(tmp_path):
 
     log = tmp_path / "cave.log"
     assert main(["simulate", "--world", "cave", "--seconds", "20", "--out", str(log)]) == 0
-    common = ["map", str(log), "--model", "pcsm", "--resolution", "0.1", "--iters", "8", "--seconds", "120"]
+    common = ["map", str(log), "--model", "pcsm", "--resolution", "0.1", "--iters", "8", "--seconds", "120",
+              "--schedule", "flood"]
     assert main(common + ["--out", str(tmp_path / "alone")]) == 0
     assert main(common + ["--workers", "2", "--out", str(tmp_path / "split")]) == 0
     alone, split = np.load(tmp_path / "alone.npz"), np.load(tmp_path / "split.npz")

@@ -22,7 +22,7 @@ def add_workers_arg(p) -> None:
     p.add_argument("--workers", type=WORKERS, metavar="N",
                    help=f"solve across N worker processes of a dask LocalCluster on this machine, "
                    f"{THREADS_PER_WORKER} thread each; no process holds the whole ray graph. Methods "
-                   f"{', '.join(DISTRIBUTED_METHODS)} (BP flooding); the others refuse it ({refused}). "
+                   f"{', '.join(DISTRIBUTED_METHODS)} (BP flooding: --schedule flood); the others refuse it ({refused}). "
                    "The model is calibrated on this process first, as without --workers")
 
 

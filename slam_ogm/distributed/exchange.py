@@ -37,6 +37,7 @@ class Exchange:
             self.local.append(np.flatnonzero(tile_slots >= 0))
             self.slots.append(tile_slots[tile_slots >= 0])
         self.bytes_last = 0  # bytes sent and received by the last reduction
+        self.total = np.zeros(self.cells.size)  # the last reduction's totals, one row a slot
 
     @property
     def n_shared(self) -> int:
@@ -47,11 +48,13 @@ class Exchange:
         return [np.zeros(s.size) for s in self.slots]
 
     def reduce(self, partials: list[np.ndarray]) -> list[np.ndarray]:
-        """Each tile's totals on its shared cells from every tile's partial sums there, added in tile order."""
-        total = np.zeros(self.n_shared)
+        """Each tile's totals on its shared cells from every tile's partial sums there (one row a slot: a value,
+        or several, as DD's tallies), added in tile order; `total` keeps every slot's."""
+        total = np.zeros((self.n_shared,) + partials[0].shape[1:], dtype=np.result_type(*partials))
         for slots, partial in zip(self.slots, partials):
             total[slots] += partial  # a tile's slots are distinct: no two of its partials meet here
         out = [total[slots] for slots in self.slots]
+        self.total = total
         self.bytes_last = sum(p.nbytes for p in partials) + sum(o.nbytes for o in out)
         return out
 

@@ -36,8 +36,9 @@ from ..mapping.pipeline import grid_for
 from ..mapping.solve import scale_probabilities
 from ..model.tables import tables_pay_for
 from ..solvers import get_method
-from ..solvers.base import Callback, Result, Tracer
+from ..solvers.base import Callback, Result, Stop, Tracer
 from ..solvers.bp import BPOptions, belief_marginals
+from ..solvers.dd import DDLoop, DDOptions, dd_primal
 from ..solvers.ism import ISMOptions, occupancy_of
 from ..solvers.shadows import ShadowTally
 from .exchange import Exchange
@@ -124,17 +125,24 @@ def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: Gr
     exchange = Exchange(cells, grid.n_cells)
     tiles.call("share", exchange.local)
     tiles.call("compile", solver=config.method, model=config.model, options=options)  # outside the budget
+    tables = tables_pay_for(sum(s[0] for s in sizes), sum(s[1] for s in sizes), config.model)
     if config.method == "ism":
         result = _ism(tiles, exchange, cells, grid, config.model, options, config, callback)
+    elif config.method == "dd":
+        result = _dd(tiles, exchange, cells, grid, config.model, options, config.stop(), callback, tables)
     else:
-        tables = tables_pay_for(sum(s[0] for s in sizes), sum(s[1] for s in sizes), config.model)
-        result = _bp_flood(tiles, exchange, cells, grid, config.model, options, config, callback, tables)
+        result = _bp_flood(tiles, exchange, cells, grid, config.model, options, config.stop(), callback, tables)
         beliefs = result.info.pop("beliefs")
         scale = config.calibration.get("belief_scale_per_ray")
         if scale:
             scale_probabilities(result, beliefs, scale, sum(s[0] for s in sizes))
     if config.fill_shadows and method.forward_model:
         result.labels = _filled_shadows(tiles, cells, result.labels)
+    scale = config.calibration.get("conditional_scale_per_ray")
+    if config.method == "dd" and scale:  # as mapping.solve gives a map without beliefs its probabilities
+        beliefs = _cell_sums(cells, tiles.call("conditional_beliefs", [result.labels[c] for c in cells],
+                                               model=config.model), grid.n_cells)
+        scale_probabilities(result, beliefs, scale, sum(s[0] for s in sizes), "conditional beliefs of the labels")
     observed = np.zeros(grid.n_cells, dtype=np.bool_)
     for c, seen in zip(cells, tiles.call("observed")):
         observed[c] |= seen
@@ -148,6 +156,14 @@ def _assembled(cells: list[np.ndarray], values: list[np.ndarray], n_cells: int, 
     out = np.full(n_cells, fill, dtype=dtype)
     for c, v in zip(cells, values):
         out[c] = v
+    return out
+
+
+def _cell_sums(cells: list[np.ndarray], values: list[np.ndarray], n_cells: int) -> np.ndarray:
+    """(N,) float64 the tiles' per-cell sums added, tile 0 first (a shared cell's terms grouped by tile)."""
+    out = np.zeros(n_cells)
+    for c, v in zip(cells, values):
+        out[c] += v  # a tile's cells are distinct
     return out
 
 
@@ -179,10 +195,10 @@ def _ism(tiles, exchange, cells, grid, model, options: ISMOptions, config, callb
                         "exchanged_bytes": [exchange.bytes_last]})
 
 
-def _bp_flood(tiles, exchange, cells, grid, model, options: BPOptions, config, callback, tables: bool) -> Result:
+def _bp_flood(tiles, exchange, cells, grid, model, options: BPOptions, stop: Stop, callback, tables: bool) -> Result:
     """BP's flooding schedule across tiles, as `solvers.bp.solve` runs it in one process (see the module)."""
     tiles.call("start_bp", model=model, options=options, tables=tables)
-    tracer = Tracer(config.stop(), options, callback=callback)  # as in one process: after the energies' tables
+    tracer = Tracer(stop, options, callback=callback)  # as in one process: after the energies' tables
     soft = options.semiring == "sum"
     warm = options.warm_sweeps if soft else 0
     totals = exchange.zeros()
@@ -240,3 +256,72 @@ def _bp_flood(tiles, exchange, cells, grid, model, options: BPOptions, config, c
                         "stopped_by": tracer.stopped_by or "max_iters", "max_change": np.array(changes),
                         "unsettled": np.array(unsettled_counts), "exchanged_bytes": exchanged,
                         "sweep_seconds": sweep_seconds, "slowest_tile_seconds": work_seconds, "beliefs": beliefs})
+
+
+class _TiledDD(DDLoop):
+    """`solvers.dd`'s loop over tiles: each pass every tile steps its multipliers, solves its slaves and tallies
+    them per cell; the shared cells' tallies (votes, multipliers, min-marginals) are added in tile order, their
+    primal counted here, the other cells' by the one tile touching them."""
+
+    def __init__(self, tiles: _Tiles, exchange: Exchange, options: DDOptions, tracer: Tracer,
+                 shared_degree: np.ndarray, best_energy: float):
+        self.tiles, self.exchange, self.shared_degree = tiles, exchange, shared_degree
+        self.use_mm = options.primal == "minmarginal"
+        self.totals = [np.zeros((s.size, 3)) for s in exchange.slots]
+        self.shared_labels = np.zeros(exchange.n_shared, dtype=np.uint8)
+        self.keep = False  # the labels the tiles hold are the best yet: they keep them on their next call
+        self.exchanged, self.sweep_seconds, self.work_seconds = [], [], []
+        super().__init__(options, tracer, best_energy)
+
+    def _kept(self) -> bool:
+        keep, self.keep = self.keep, False
+        return keep
+
+    def _pass(self, alpha_t: float) -> tuple[float, float]:
+        started = time.perf_counter()
+        answers = self.tiles.call("dd_pass", self.totals, alpha=alpha_t, keep=self._kept())
+        self.totals = self.exchange.reduce([a[0] for a in answers])
+        self.exchanged.append(self.exchange.bytes_last)
+        self.sweep_seconds.append(time.perf_counter() - started)
+        self.work_seconds.append(max(a[4] for a in answers))
+        self.own = [a[3] for a in answers]
+        return sum(a[1] for a in answers), sum(a[2] for a in answers)
+
+    def _primal(self) -> tuple[int, float, float]:
+        shared = dd_primal(np.ascontiguousarray(self.exchange.total), self.shared_degree, self.use_mm,
+                           self.shared_labels)
+        parts = [shared] + self.own
+        return sum(p[0] for p in parts), sum(p[1] for p in parts), sum(p[2] for p in parts)
+
+    def _primal_energy(self) -> float:
+        return sum(self.tiles.call("dd_energy", self.totals, keep=self._kept()))
+
+    def _keep_labels(self) -> None:
+        self.keep = True
+
+
+def _dd(tiles, exchange, cells, grid, model, options: DDOptions, stop: Stop, callback, tables: bool) -> Result:
+    """Subgradient DD across tiles, `solvers.dd`'s loop (`DDLoop`) with each pass split by tile; a BP-max warm
+    start is the distributed BP-max's, its time on DD's clock as in one process."""
+    tile_degree = exchange.reduce(tiles.call("degrees"))  # integers: exact in any order
+    shared_degree = exchange.total
+    tracer = Tracer(stop, options, callback=callback)
+    best_energy = math.inf
+    if options.warm_start == "bp-max":  # as solvers.dd._bp_warm_start, across the tiles
+        left = tracer.max_seconds - tracer.elapsed()
+        warm = _bp_flood(tiles, exchange, cells, grid, model, BPOptions(semiring="max"),
+                         Stop(max_iters=options.warm_iters, max_seconds=left if left > 0 else 1e-9, converge_tol=0.0),
+                         None, tables)
+        tiles.call("start_dd", tile_degree, model=model, options=options, tables=tables)
+        tiles.call("first_primal", [warm.labels[c] for c in cells])
+        tracer.record(0, warm.energy)
+        best_energy = float(warm.energy)
+    else:
+        tiles.call("start_dd", tile_degree, model=model, options=options, tables=tables)
+    run = _TiledDD(tiles, exchange, options, tracer, shared_degree, best_energy)
+    run.iterate()
+    labels = _assembled(cells, tiles.call("dd_outcome", keep=run._kept()), grid.n_cells, 0, np.uint8)
+    result = run.result_of(labels, None)
+    result.info.update({"exchanged_bytes": run.exchanged, "sweep_seconds": run.sweep_seconds,
+                        "slowest_tile_seconds": run.work_seconds})
+    return result

@@ -23,11 +23,14 @@ import numpy as np
 
 from ..core.grid import GridSpec
 from ..core.scans import LaserScans
+from ..graph.parallel import ray_blocks
 from ..graph.raygraph import RayGraph
 from ..graph.tracing import plan_segments, trace_rays
+from ..mapping.probability import conditional_beliefs
 from ..model.factors import labels_energy, max_ray_length
 from ..model.tables import energy, graph_args
 from ..solvers.bp import BPOptions, Flood
+from ..solvers.dd import DDOptions, dd_iteration, dd_primal, next_shift
 from ..solvers.ism import ISMOptions, ism_update
 from ..solvers.shadows import ShadowTally
 from ..solvers.warmup import compile_kernels
@@ -99,6 +102,11 @@ class Tile:
         """sum of the tile's rays' energies under `labels` (its cells' labels, local order)."""
         return energy(self.graph, model, labels)
 
+    def conditional_beliefs(self, labels: np.ndarray, model) -> np.ndarray:
+        """`mapping.probability.conditional_beliefs` of the tile's rays under `labels` (local order): per cell
+        a sum over its rays, which the client adds up over the tiles."""
+        return conditional_beliefs(self.graph, model, labels)
+
     def shadow_counts(self, labels: np.ndarray) -> tuple[np.ndarray, ...]:
         """`solvers.shadows.ShadowTally`'s per-cell counts of the tile's rays under `labels` (local order)."""
         tally = ShadowTally(self.graph.n_cells)
@@ -136,7 +144,8 @@ class Tile:
         graph = self.graph
         self.args = graph_args(graph, model, tables=tables)
         self.flood = Flood(graph, self.args, int(max_ray_length(graph.ray_ptr)), options.semiring == "sum",
-                           options.damping, options.tol, np.ones(graph.n_rays, dtype=np.uint8))
+                           options.damping, options.tol, np.ones(graph.n_rays, dtype=np.uint8),
+                           residual=options.schedule == "residual")
         self.msg = np.zeros(graph.n_edges, dtype=np.float32)
         self.beliefs = np.zeros(graph.n_cells, dtype=np.float64)  # the cell sums of cold messages
         self.spare = np.empty_like(self.beliefs)
@@ -174,3 +183,73 @@ class Tile:
         """(labels of the tile's cells: the best traced if `best`, else those of the final beliefs; the final
         beliefs)."""
         return (self.best_labels if best else self.final_labels), self.beliefs
+
+    # ------------------------------------------------------------------ DD
+
+    def degrees(self) -> np.ndarray:
+        """(shared,) int32 the tile's edges on each of its shared cells (their degrees are the tiles' sums)."""
+        return self.graph.degree()[self.shared]
+
+    def start_dd(self, shared_degree: np.ndarray, model, options: DDOptions, tables: bool) -> None:
+        """Multipliers at 0, as one process starts (`solvers.dd._Run`); `shared_degree`: the whole graph's degree
+        of the tile's shared cells, which the step's projection and the primal divide by; `tables` as start_bp."""
+        graph = self.graph
+        self.flood = self.msg = self.beliefs = self.spare = None  # a BP warm start's, done with
+        self.args = graph_args(graph, model, tables=tables)
+        self.use_mm = options.primal == "minmarginal"
+        self.max_len = int(max_ray_length(graph.ray_ptr))
+        self.blocks = ray_blocks(graph.ray_ptr)
+        self.degree = graph.degree()
+        self.degree[self.shared] = shared_degree
+        self.inv_deg = np.zeros(graph.n_cells, dtype=np.float64)
+        np.divide(1.0, self.degree, out=self.inv_deg, where=self.degree > 0)
+        self.own = np.ones(graph.n_cells, dtype=np.bool_)
+        self.own[self.shared] = False
+        self.own = np.flatnonzero(self.own)
+        self.lam = np.zeros(graph.n_edges, dtype=np.float32)
+        self.x = np.zeros(graph.n_edges, dtype=np.uint8)
+        self.mm = np.zeros(graph.n_edges if self.use_mm else 1, dtype=np.float32)
+        self.ray_dual = np.zeros(graph.n_rays)
+        self.ray_energy = np.zeros(graph.n_rays)
+        self.tally = np.zeros((graph.n_cells, 3))
+        self.shift = np.zeros(graph.n_cells)
+        self.labels = np.zeros(graph.n_cells, dtype=np.uint8)
+        self.scratch = np.zeros(graph.n_cells, dtype=np.uint8)
+        self.best_labels = np.zeros(graph.n_cells, dtype=np.uint8)
+
+    def first_primal(self, labels: np.ndarray) -> None:
+        """A warm start's labels of the tile's cells (BP-max's): DD's first primal candidate."""
+        self.best_labels[:] = labels
+
+    def _complete_tally(self, shared_totals: np.ndarray, keep: bool) -> None:
+        """The shared cells' totals into the tallies and the primal labels of every cell from them; `keep`: the
+        labels held until now are the best yet (the client traced them)."""
+        if keep:
+            self.best_labels[:] = self.labels
+        self.tally[self.shared] = shared_totals
+        dd_primal(self.tally, self.degree, self.use_mm, self.labels)
+
+    def dd_pass(self, shared_totals: np.ndarray, alpha: float, keep: bool):
+        """The last pass's tallies completed, the multipliers stepped by `alpha`, one pass of the tile's slaves
+        (`solvers.dd.dd_iteration`): (the tallies of the shared cells, the slaves' dual and the energy of the
+        labels read, over the tile's rays; dd_primal's (disagreeing, ||subgradient||^2, excess) over the cells
+        only this tile touches; wall seconds the tile worked)."""
+        started = time.perf_counter()
+        self._complete_tally(shared_totals, keep)
+        next_shift(self.tally, self.inv_deg, alpha, self.shift)
+        dual, energy_read = dd_iteration(self.args, self.graph.ray_cells, self.blocks, self.max_len, alpha,
+                                         self.shift, self.labels, self.lam, self.x, self.mm, self.use_mm,
+                                         self.ray_dual, self.ray_energy, self.tally)
+        own = dd_primal(self.tally[self.own], self.degree[self.own], self.use_mm, self.scratch)
+        return self.tally[self.shared], dual, energy_read, own, time.perf_counter() - started
+
+    def dd_energy(self, shared_totals: np.ndarray, keep: bool) -> float:
+        """The primal labels of the last pass's completed tallies; their energy over the tile's rays."""
+        self._complete_tally(shared_totals, keep)
+        return float(labels_energy(self.args, self.labels))
+
+    def dd_outcome(self, keep: bool) -> np.ndarray:
+        """The best primal labels of the tile's cells."""
+        if keep:
+            self.best_labels[:] = self.labels
+        return self.best_labels
