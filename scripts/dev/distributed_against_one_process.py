@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""A log mapped in one process and across 1 and 2 dask workers (LocalCluster, one thread each): the figures of
+"""A log mapped in one process and across 1 and 2 dask workers (--workers: other sizes; LocalCluster, one thread each): the figures of
 slam_ogm/distributed/README.md's "Measured".
 
     python scripts/dev/distributed_against_one_process.py ../shared/data/radish/intel-corrected.log.gz bp-max
@@ -28,18 +28,19 @@ from slam_ogm.model.sensor import SensorModel  # noqa: E402
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("log")
-    parser.add_argument("method", choices=("ism", "bp-max", "bp-sum"))
+    parser.add_argument("method", choices=("ism", "bp-max", "bp-sum", "dd"))
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="the clusters' sizes (default 1 2)")
     parser.add_argument("--sweeps", type=int, default=10)
     parser.add_argument("--resolution", type=float, default=0.05)
     args = parser.parse_args()
     scans = read_recording(args.log, progress=False).scans
     config = MappingConfig(method=args.method, resolution=args.resolution, model=SensorModel(kind="pcsm"),
                            calibrate=False, choose_model=False, max_iters=args.sweeps, converge_tol=0.0,
-                           max_seconds=3600.0)
+                           max_seconds=3600.0, options={"schedule": "flood"} if args.method.startswith("bp") else {})
     graph = build_graph(scans, config)
     alone = run_solver(graph, config)
     print(f"one process: {graph.n_rays} rays, {graph.n_edges} edges; solve {alone.trace[-1, 1]:.2f} s", flush=True)
-    for workers in (1, 2):
+    for workers in args.workers:
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                           env={"NUMBA_NUM_THREADS": "1"}) as cluster, Client(cluster) as client:
             out = map_on_cluster(client, scans, config, grid=graph.grid)
