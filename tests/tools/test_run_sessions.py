@@ -25,20 +25,23 @@ def two_logs(tmp_path_factory):
     h = sim.n_scans // 2
     write_carmen(folder / "first.log", sim.subset(np.arange(h)))
     write_carmen(folder / "second.log", in_frame(sim.subset(np.arange(h, sim.n_scans)), MOVE))
+    write_carmen(folder / "office.log", simulate("office", seconds=10.0, seed=1, progress=False))
     return folder / "first.log", folder / "second.log", sim
 
 
-def test_two_logs_make_one_map(two_logs, tmp_path, capsys):
+def test_two_logs_make_one_map_and_a_log_of_elsewhere_is_named_and_left_out(two_logs, tmp_path, capsys):
     first, second, sim = two_logs
     x, y, th = se2_inverse(MOVE) + np.array([0.2, -0.2, math.radians(4.0)])  # the guess, 0.28 m and 4 deg off
     out = tmp_path / "joint"
-    code, stdout, err = run(["run", str(first), str(second), f"--initial={x},{y},{math.degrees(th)}",
-                             "--method", "ism", "--resolution", "0.2", "--out", str(out)], capsys)
+    code, stdout, err = run(["run", str(first), str(first.parent / "office.log"), str(second), "--initial", "0,0,0",
+                             f"--initial={x},{y},{math.degrees(th)}", "--method", "ism", "--resolution", "0.2",
+                             "--out", str(out)], capsys)
     assert code == 0, err
     assert "second: placed at" in stdout
+    assert [line for line in stdout.splitlines() if line.startswith("office: not placed: ")]
     assert sorted(p.name for p in out.glob("*.yaml")) == ["ism_estimated.yaml"]  # one map, of both logs
     report = json.loads((out / "report.json").read_text())
-    assert [s["placed"] for s in report["sessions"]] == [True, True]
+    assert [s["placed"] for s in report["sessions"]] == [True, False, True]
     assert report["poses"]["scans_mapped"] == sim.n_scans
     poses = np.loadtxt(out / "trajectory_estimated.txt", ndmin=2)
     assert len(poses) == sim.n_scans
