@@ -5,7 +5,8 @@
 LOG is a Radish name (`intel` reads ../shared/data/radish/intel-corrected.log.gz) or a log's path. The log is cut
 at its middle scan; the second half's poses (its reference, hence the seeded noisy odometry the estimator sees)
 are moved by --move (x m, y m, degrees), a transform the mapper is not told. Each half's poses are estimated in its
-own frame (`estimate_poses` on `blind_log`, as `slam-ogm run` does), then `join_sessions` places the second half
+own frame (`estimate_poses` on `blind_log`, as `slam-ogm run` does; the halves get the very odometry noise the
+whole log's estimate gets, so the two compare), then `join_sessions` places the second half
 from a guess: the truth, --move's inverse, off by --error (m, degrees) in --cases directions (0, 90, 180, 270
 degrees of the translation error, the heading error's sign alternating). For each guess it prints:
 
@@ -41,6 +42,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
+from slam_ogm.core.scans import LaserScans
 from slam_ogm.core.se2 import se2_between, se2_compose, se2_inverse
 from slam_ogm.eval.scan_prediction import held_out_prediction, split_hold_out
 from slam_ogm.io.carmen.reader import read_carmen
@@ -80,9 +82,13 @@ def main() -> None:
           f"{args.move[1]:g} m, {math.degrees(args.move[2]):g} deg)")
 
     t0 = time.process_time()
-    blind = [blind_log(first, args.seed)[0], blind_log(moved, args.seed + 1)[0]]
+    # One odometry for all three estimates (the whole log's blind_log), so the halves see the very noise the single
+    # log does; each half's estimate starts from its own first reference pose (the second's moved).
+    whole = blind_log(scans, args.seed)[0]
+    blind = [blind_log(with_odometry(part, whole.odometry[idx]), odometry="log")[0]
+             for part, idx in ((first, slice(0, h)), (moved, slice(h, None)))]
     estimates = [estimate_poses(b, progress=False) for b in blind]
-    single = estimate_poses(blind_log(scans, args.seed)[0], progress=False)
+    single = estimate_poses(whole, progress=False)
     print(f"estimates (both halves and the whole log): {time.process_time() - t0:.1f} CPU s")
 
     ideal = [reference_graph(e, p) for e, p in zip(estimates, (first.poses, moved.poses))]
@@ -134,6 +140,13 @@ def main() -> None:
     if "joint" in scores:
         d = scores["joint"]["within1"] - scores["single log"]["within1"]
         print(f"joint - single log: within1 {d:+.4f}")
+
+
+def with_odometry(scans, odometry: np.ndarray):
+    """`scans` with another wheel odometry (its frame does not matter: only its motions are used)."""
+    return LaserScans(poses=scans.poses, ranges=np.where(scans.valid, scans.ranges, np.nan), angles=scans.angles,
+                      max_range=scans.max_range, min_range=scans.min_range, timestamps=scans.timestamps,
+                      odometry=odometry, truth=scans.truth, name=scans.name, _derived=True)
 
 
 def reference_graph(est, poses: np.ndarray):

@@ -187,6 +187,12 @@ def join_sessions(sessions: Sequence[LaserScans], initial: Sequence | None = Non
     guesses = _guesses(initial, n)
     if estimates is None:
         estimates = [estimate_poses(s, config=pose_config, progress=progress) for s in sessions]
+    if len(estimates) != n:
+        raise UserError(f"{len(estimates)} estimates for {n} sessions: give one for each")
+    for name, est in zip(names, estimates):
+        if len(est.keyframes) > 1 and est.chain.size() == 0:
+            raise UserError(f"{name}: its estimate holds no pose graph (PoseEstimate.chain) to join: make it with "
+                            "estimate_poses")
     graph_cfg = pose_config.graph
     parts = [_session_of(s, e, pose_config) for s, e in zip(sessions, estimates)]
     offset = 0
