@@ -36,6 +36,7 @@ from numba import njit, prange
 from ..core.grid import GridSpec
 from ..core.workspace import Workspace, empty
 from .edgemap import EdgeMap, mark_rays_through
+from .parallel import ray_blocks
 
 DIST_UNITS = 65534  # one below the uint16 maximum, so rounding never wraps
 CHORD_UNITS = 255.0
@@ -110,8 +111,12 @@ class RayGraph:
             self._transpose = (cell_ptr, cell_edges)
         return self._transpose
 
-    def rays_through(self, cells: np.ndarray, marks: np.ndarray) -> None:
+    def rays_through(self, cells: np.ndarray, marks: np.ndarray, *, build_transpose: bool = True) -> None:
         """marks[f] = 1 for every ray f through one of `cells` (marks: (F,) uint8, others left alone).
+
+        build_transpose False: with no transpose at hand, one pass over the edges on every core instead of
+        building it (4 bytes an edge kept): for a caller that asks a few times per solve, of a graph it
+        will not ask again (a cold solve's residual sweeps).
 
         From a carried transpose (see `transpose_carried_through`) while the edges it does not cover are at
         most TAIL_SHARE of those it does, or those of them on rays `marks` does not hold yet are: only those
@@ -119,6 +124,12 @@ class RayGraph:
         built costs the edges put in since, not all of them. Else from the whole transpose, built once."""
         cells = np.ascontiguousarray(cells, dtype=np.int64)
         carried = self._transpose_carried
+        if not build_transpose and self._transpose is None and carried is None:
+            if cells.size:
+                flagged = np.zeros(self.grid.n_cells, dtype=np.uint8)
+                flagged[cells] = 1
+                _mark_rays_with_flagged(self.ray_ptr, self.ray_cells, flagged, ray_blocks(self.ray_ptr), marks)
+            return
         if self._transpose is None and carried is not None:
             cell_ptr, cell_edges, moved, n_source = carried
             lo, hi = moved.live_ranges(n_source)
@@ -346,6 +357,19 @@ def transpose_ranges(ray_cells, starts, ends, cell_ptr, cell_edges, workspace: W
     _transpose_ranges(ray_cells, np.ascontiguousarray(starts, dtype=np.int64),
                       np.ascontiguousarray(ends, dtype=np.int64), cell_ptr, cell_edges,
                       empty(workspace, "transpose:at", (n_parts, n_cells), np.int32))
+
+
+@njit(cache=True, parallel=True)
+def _mark_rays_with_flagged(ray_ptr, ray_cells, flagged, blocks, marks):
+    """marks[f] = 1 for every ray f with a cell that `flagged` marks, in ray blocks on every core."""
+    for b in prange(blocks.shape[0] - 1):
+        for f in range(blocks[b], blocks[b + 1]):
+            if marks[f]:
+                continue
+            for e in range(ray_ptr[f], ray_ptr[f + 1]):
+                if flagged[ray_cells[e]]:
+                    marks[f] = 1
+                    break
 
 
 def reserve_transpose(workspace: Workspace, n_edges: int, n_cells: int) -> None:

@@ -10,6 +10,13 @@ stored. Each factor update is the O(n) first-hit scan of `factors.ray_sum_messag
 Schedules, one sweep over all factors per iteration:
   flood   every factor reads the beliefs of the previous sweep (Jacobi); the new beliefs are
           summed while the messages are written, so a sweep is one pass over the edges.
+  residual  flooding whose max-product sweeps update only the factors that still move: after each
+          sweep, those whose messages moved by more than SETTLING_TOL of their size and those through
+          a cell whose label flipped. The settled factors' messages are kept, so the sweeps are the
+          flooding ones with the settled factors' last small moves left out: on the bench's 1.7 M-ray
+          log the same energies sweep for sweep to the 17th, at 8.3 sweeps' worth of edges instead of 17
+          (intel, 9.2 M edges: 0.3 sweeps more energy for 10 % less work, as its swing keeps 8 % active).
+          Sum-product sweeps flood (its messages must settle to tol everywhere).
   random  the paper's random order, done per factor: factors in a fresh random permutation,
           each updating all its outgoing messages from the current beliefs, which are kept up
           to date incrementally (Gauss-Seidel).
@@ -172,13 +179,25 @@ class Flood:
 
     incremental: few factors are active, so a sweep's beliefs are its input's with the active factors'
     old messages taken out and their new ones added (at the cost of their edges), not every cell's
-    messages summed anew."""
+    messages summed anew; None: so in each sweep whose active factors hold less than SPARSE_ACTIVE of
+    the edges (a residual schedule's active set shrinks as it settles).
+
+    residual: each max-product sweep after the first updates only the factors still settling (SETTLING_TOL)
+    and those through a cell whose label changed since the last sweep read them (the module's "residual");
+    the others keep their messages and energies. A sweep of some factors cannot tell that every message
+    settled: it counts the messages it left out as unsettled, and after one that found its own settled,
+    the next updates all."""
 
     def __init__(self, graph, args, max_len: int, soft: bool, damping: float, tol: float, active: np.ndarray,
-                 incremental: bool = False, undamped: np.ndarray | None = None):
+                 incremental: bool | None = False, undamped: np.ndarray | None = None, residual: bool = False):
         self.args, self.max_len, self.soft, self.damping, self.tol = args, max_len, soft, damping, tol
         self.active = active
         self.incremental = incremental
+        self.graph, self.residual = graph, residual
+        self.swept_all = True
+        self.swept_edges = 0  # the edges of the factors the last sweep updated
+        self.last_labels = None  # residual: the labels the last sweep read
+        self.check_all = False  # residual: the next sweep updates every factor
         self.ray_ptr = graph.ray_ptr
         self.ray_cells = graph.ray_cells
         self.ray_energy = np.zeros(graph.n_rays)
@@ -191,7 +210,13 @@ class Flood:
         """(largest change, unsettled messages, energy of labels_in, the labels [beliefs_in < 0]).
         every_energy False: the inactive rays' energies are the last sweep's (valid when no cell of theirs
         changed label since, as the spreading of active rays through flipped cells ensures)."""
-        if self.incremental:
+        if self.residual:
+            every_energy = self._choose_active(labels_in) and every_energy
+        self.swept_edges = _active_edges(self.ray_ptr, self.active)
+        incremental = self.incremental
+        if incremental is None:
+            incremental = self.swept_edges < SPARSE_ACTIVE * self.ray_cells.shape[0]
+        if incremental:
             beliefs_out[:] = beliefs_in
             add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, -1.0, beliefs_out)
         blocks = self.blocks if every_energy else self._active_blocks()
@@ -200,12 +225,33 @@ class Flood:
         _bp_flood_factors(self.args, self.max_len, blocks, self.active, every_energy, self.soft, self.damping,
                           self.tol, msg, beliefs_in, labels_in, self.ray_energy, self.ray_unsettled,
                           block_worst, block_unsettled, self.undamped)
-        if self.incremental:
+        if incremental:
             add_ray_sums(self.ray_ptr, self.ray_cells, msg, self.active, 1.0, beliefs_out)
         else:
             cell_sums(self.ray_cells, msg, beliefs_out)
-        return (float(block_worst.max()), int(block_unsettled.sum()),
-                float(ordered_sum(self.ray_energy)))
+        unsettled = int(block_unsettled.sum())
+        if self.residual:
+            self.check_all = unsettled == 0 and not self.swept_all
+            unsettled += self.ray_cells.shape[0] - self.swept_edges  # the messages left out are not known to settle
+        return float(block_worst.max()), unsettled, float(ordered_sum(self.ray_energy))
+
+    def _choose_active(self, labels_in: np.ndarray) -> bool:
+        """A residual sweep's active factors; True when every factor's energy must be walked (the first)."""
+        first = self.last_labels is None
+        if first:
+            self.last_labels = labels_in.copy()
+        else:
+            if self.soft or self.check_all:
+                self.active[:] = 1
+            else:
+                self.active[:] = self.ray_unsettled
+                self.graph.rays_through(np.flatnonzero(labels_in != self.last_labels), self.active,
+                                        build_transpose=False)
+                if not self.active.any():  # all settled, as far as a sweep of some can tell: check every one
+                    self.active[:] = 1
+            np.copyto(self.last_labels, labels_in)
+        self.swept_all = first or bool(self.active.all())
+        return first
 
     def energy(self, labels: np.ndarray) -> float:
         """theta(labels) from the last sweep's ray energies, the active factors' computed anew: valid when
@@ -216,6 +262,16 @@ class Flood:
     def _active_blocks(self) -> np.ndarray:
         """Blocks of equal active edges, for the passes that skip the other rays."""
         return ray_blocks(self.ray_ptr, rays=self.active)
+
+
+@njit(cache=True)
+def _active_edges(ray_ptr, active):
+    """The number of edges of the rays with active[f]."""
+    total = 0
+    for f in range(ray_ptr.shape[0] - 1):
+        if active[f]:
+            total += ray_ptr[f + 1] - ray_ptr[f]
+    return total
 
 
 @dataclass(frozen=True)
@@ -231,8 +287,10 @@ class BPOptions(Options):
     default_converge = (1e-3, 5)
 
     semiring: str = option("sum", "sum-product (marginals) or max-product (MAP)", choices=("sum", "max"))
-    schedule: str = option("flood", "flood: every factor reads the previous sweep's beliefs; random: factors in a "
-                           "fresh random order, beliefs updated as they go", choices=("flood", "random"))
+    schedule: str = option("residual", "flood: every factor reads the previous sweep's beliefs; residual: flooding "
+                           "whose max-product sweeps update only the factors still moving (messages moving by "
+                           "over a hundredth of their size, or through a cell whose label flipped); random: factors in a "
+                           "fresh random order, beliefs updated as they go", choices=("residual", "flood", "random"))
     damping: float = option(0.5, "new message = (1 - damping) update + damping old", low=0.0, high=1.0,
                             high_open=True)
     tol: float = option(1e-4, "converged when no message moves by more than tol * max(1, |message|) in a sweep",
@@ -340,11 +398,13 @@ class _Run:
         self.msg, self.beliefs = _start_messages(graph, init_state)
         self.spare = np.empty_like(self.beliefs)
         self.flood = None
-        if options.schedule == "flood":
+        if options.schedule in ("flood", "residual"):
             active = given if given is not None else np.ones(graph.n_rays, dtype=np.uint8)
             undamped = None if init_state is None else _ray_flags(graph, init_state.undamped_rays, "undamped_rays")
+            # a solve given its active factors (an online update's) spreads from them, as flooding does
+            residual = options.schedule == "residual" and given is None
             self.flood = Flood(graph, self.args, self.max_len, self.soft, options.damping, options.tol, active,
-                                incremental=sparse, undamped=undamped)
+                                incremental=None if residual else sparse, undamped=undamped, residual=residual)
         self.spreads = self.flood is not None and given is not None
         # with the energies of an earlier solve, the first sweep need not walk every ray: the rays through a cell
         # whose label changed since those energies were summed take part, the others' energies stand
@@ -357,6 +417,7 @@ class _Run:
         self.energy = math.nan  # of the last traced labels
         self.changes: list[float] = []
         self.unsettled_counts: list[int] = []
+        self.swept_edges: list[int] = []
         self.go_on = True
         self.converged = False
         self.iteration = 0
@@ -391,6 +452,7 @@ class _Run:
             change, unsettled = self._sweep(iteration, sweep_soft)
             self.changes.append(change)
             self.unsettled_counts.append(unsettled)
+            self.swept_edges.append(self.graph.n_edges if self.flood is None else self.flood.swept_edges)
             converged = unsettled == 0 and sweep_soft == self.soft
             if unsettled == 0 and not converged:
                 self.warm = iteration  # max-product settled: on to sum-product
@@ -454,7 +516,8 @@ class _Run:
                             "probabilities": "marginals" if self.soft else "max-marginals of the final beliefs",
                             "iterations": self.iteration, "converged": self.converged,
                             "stopped_by": self.tracer.stopped_by or "max_iters",
-                            "max_change": np.array(self.changes), "unsettled": np.array(self.unsettled_counts)},
+                            "max_change": np.array(self.changes), "unsettled": np.array(self.unsettled_counts),
+                            "swept_edges": np.array(self.swept_edges)},
                       state=state)
 
 

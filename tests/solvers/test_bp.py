@@ -251,7 +251,9 @@ def test_undamped_rays_take_their_first_update_whole_and_are_damped_after(small_
     fresh = last_two[ray]
     msg[fresh] = 0.0  # the last two scans' rays just traced: their messages know nothing
     state = BPState(messages=msg, signature=edge_signature(graph))
-    run = lambda damping, iters, **extra: solve(graph, model, BPOptions(semiring="max", damping=damping),
+    # flooding: a residual solve's second sweep would leave the settled factors out, a fresh solve's would not
+    run = lambda damping, iters, **extra: solve(graph, model, BPOptions(semiring="max", damping=damping,
+                                                                        schedule="flood"),
                                                 Stop(max_iters=iters, converge_tol=0.0),
                                                 init_state=replace(state, messages=msg.copy(), **extra))
     damped, whole = run(0.5, 1), run(0.0, 1)
@@ -262,7 +264,8 @@ def test_undamped_rays_take_their_first_update_whole_and_are_damped_after(small_
     np.testing.assert_array_equal(mixed.state.messages[~fresh], damped.state.messages[~fresh])
     # from the second sweep on they are damped like the others: the second sweep starts from the first's state
     two = run(0.5, 2, undamped_rays=last_two)
-    again = solve(graph, model, BPOptions(semiring="max", damping=0.5), Stop(max_iters=1, converge_tol=0.0),
+    again = solve(graph, model, BPOptions(semiring="max", damping=0.5, schedule="flood"),
+                  Stop(max_iters=1, converge_tol=0.0),
                   init_state=replace(mixed.state, messages=mixed.state.messages.copy()))
     np.testing.assert_array_equal(two.state.messages, again.state.messages)
     assert last_two.sum() == undamped_given  # the caller's flags are left as they were
@@ -339,3 +342,43 @@ def test_an_incremental_solve_marks_the_rays_still_settling_and_keeps_the_others
     flags = res.state.unsettled_rays
     assert flags[active].mean() < 0.2  # updated 20 times from settled messages: settled
     assert flags[~active].mean() > 0.8  # most were never updated: their flags are the ones given
+
+
+def test_a_residual_solve_traces_each_sweeps_labels_energy(small_cave):
+    # after its first sweep a residual solve updates, and re-sums the energies of, only the factors still settling
+    # and those through a flipped cell: each trace row must still be the exact energy of that sweep's labels
+    graph, _ = small_cave
+    model = tiny_beam_model()
+    options = BPOptions(semiring="max", schedule="residual", tol=0.0)
+    for sweeps in range(2, 9, 3):
+        ends = solve(graph, model, options, Stop(max_iters=sweeps, converge_tol=0.0))
+        last_labels = (ends.state.beliefs < 0).astype(np.uint8)
+        assert ends.trace[-1, 3] == pytest.approx(energy(graph, model, last_labels), rel=1e-12)
+        assert ends.energy == pytest.approx(energy(graph, model, ends.labels), rel=1e-12)
+
+
+def test_a_residual_solve_leaves_the_settled_factors_out_and_reaches_floodings_energy(small_cave):
+    graph, _ = small_cave
+    model = SensorModel("pcsm")
+    stop = Stop(max_iters=25, converge_tol=0.0)
+    flood = solve(graph, model, BPOptions(semiring="max", schedule="flood", tol=0.0), stop)
+    residual = solve(graph, model, BPOptions(semiring="max", schedule="residual", tol=0.0), stop)
+    swept = residual.info["swept_edges"]
+    assert swept[0] == graph.n_edges and (flood.info["swept_edges"] == graph.n_edges).all()
+    assert swept.sum() < 0.6 * flood.info["swept_edges"].sum()  # the settled factors are left out
+    assert residual.energy <= flood.energy * (1 + 1e-3)
+    assert np.mean(residual.labels != flood.labels) < 0.01
+
+
+@pytest.mark.parametrize("make", TREES.values(), ids=TREES.keys())
+def test_a_residual_solve_says_its_messages_settled_only_after_a_sweep_of_every_factor(make):
+    # a sweep of some factors cannot vouch for the others': convergence is claimed by a sweep of all, at the
+    # flooding fixed point (these trees' exact minimum)
+    graph, model = make(), tiny_beam_model()
+    stop = Stop(max_iters=200, converge_tol=0.0)
+    res = solve(graph, model, BPOptions(semiring="max", schedule="residual", tol=1e-6), stop)
+    flood = solve(graph, model, BPOptions(semiring="max", schedule="flood", tol=1e-6), stop)
+    assert res.info["stopped_by"] == flood.info["stopped_by"] == "messages settled"
+    assert res.info["swept_edges"][-1] == graph.n_edges
+    np.testing.assert_array_equal(res.labels, flood.labels)
+    assert res.energy == pytest.approx(all_energies(graph, model)[1].min(), abs=1e-9)
