@@ -8,7 +8,13 @@ after CALL_SECONDS, and a test that hangs anywhere else fails after TEST_SECONDS
 
 from __future__ import annotations
 
+import json
+import os
 import signal
+import socket
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -151,9 +157,6 @@ def test_map_help_says_which_methods_take_workers_and_why_the_others_refuse(caps
 
 
 def test_map_workers_with_srmp_is_one_line_and_exit_2(tmp_path):
-    import subprocess
-    import sys
-
     run = subprocess.run([sys.executable, "-m", "slam_ogm", "map", str(tmp_path / "any.log"), "--method", "srmp",
                           "--workers", "2", "--out", str(tmp_path / "x")], capture_output=True, text=True,
                          timeout=120)
@@ -162,14 +165,97 @@ def test_map_workers_with_srmp_is_one_line_and_exit_2(tmp_path):
     assert "Traceback" not in run.stderr and not list(tmp_path.iterdir())
 
 
-def test_map_workers_2_writes_the_one_process_map(tmp_path):
+MAP_ARGS = ["--model", "pcsm", "--resolution", "0.1", "--iters", "8", "--seconds", "120", "--schedule", "flood"]
+
+
+@pytest.fixture(scope="module")
+def cave_maps(tmp_path_factory):
+    """(folder, the cave's log there; alone.npz and split.npz: its map in one process and with --workers 2)."""
     from slam_ogm.app.cli import main
 
-    log = tmp_path / "cave.log"
+    folder = tmp_path_factory.mktemp("cave_maps")
+    log = folder / "cave.log"
     assert main(["simulate", "--world", "cave", "--seconds", "20", "--out", str(log)]) == 0
-    common = ["map", str(log), "--model", "pcsm", "--resolution", "0.1", "--iters", "8", "--seconds", "120",
-              "--schedule", "flood"]
-    assert main(common + ["--out", str(tmp_path / "alone")]) == 0
-    assert main(common + ["--workers", "2", "--out", str(tmp_path / "split")]) == 0
-    alone, split = np.load(tmp_path / "alone.npz"), np.load(tmp_path / "split.npz")
+    assert main(["map", str(log), *MAP_ARGS, "--out", str(folder / "alone")]) == 0
+    assert main(["map", str(log), *MAP_ARGS, "--workers", "2", "--out", str(folder / "split")]) == 0
+    return folder, log
+
+
+def test_map_workers_2_writes_the_one_process_map(cave_maps):
+    folder, _ = cave_maps
+    alone, split = np.load(folder / "alone.npz"), np.load(folder / "split.npz")
     assert np.mean(alone["labels"] == split["labels"]) >= 0.9999
+
+
+def _stop(process) -> None:
+    """End a process this test started and its children (its own session's group), at once if need be."""
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGTERM)
+        try:
+            process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=5)
+
+
+@pytest.fixture
+def dask_cluster(tmp_path):
+    """The address of a `dask scheduler` and two `dask worker` processes on 127.0.0.1, started as subprocesses
+    (the dask command line dask.distributed installs) in a folder of their own, killed whatever the test does."""
+    file, workdir = tmp_path / "scheduler.json", tmp_path / "workers"
+    workdir.mkdir()
+    env = {**os.environ, "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    dask = [sys.executable, "-m", "dask"]
+    processes = []
+    try:
+        processes.append(subprocess.Popen(dask + ["scheduler", "--host", "127.0.0.1", "--port", "0",
+                                                  "--no-dashboard", "--scheduler-file", str(file)],
+                                          env=env, cwd=workdir, start_new_session=True,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        for _ in range(2):
+            processes.append(subprocess.Popen(dask + ["worker", "--scheduler-file", str(file), "--nthreads", "1",
+                                                      "--host", "127.0.0.1", "--no-dashboard", "--memory-limit", "0"],
+                                              env=env, cwd=workdir, start_new_session=True,
+                                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        distributed = pytest.importorskip("distributed")
+        waited = time.monotonic()
+        while not file.exists() and time.monotonic() - waited < 30:
+            time.sleep(0.1)
+        with distributed.Client(scheduler_file=str(file), timeout=30) as client:
+            client.wait_for_workers(2, timeout=30)
+            yield client.scheduler.address
+    finally:
+        for process in processes:
+            _stop(process)
+
+
+def test_map_through_a_scheduler_is_the_workers_2_map(cave_maps, dask_cluster, tmp_path):
+    """Two `dask worker` processes, started elsewhere than the log, map it through --scheduler: the scans go from
+    the client, and the map is the --workers 2 map, which records the tiling and the cluster."""
+    from slam_ogm.app.cli import main
+
+    folder, log = cave_maps
+    started = time.monotonic()
+    assert main(["map", str(log), *MAP_ARGS, "--scheduler", dask_cluster, "--out", str(tmp_path / "remote")]) == 0
+    assert time.monotonic() - started < 60
+    remote, split = np.load(tmp_path / "remote.npz"), np.load(folder / "split.npz")
+    np.testing.assert_array_equal(remote["labels"], split["labels"])
+    record = json.loads(str(remote["result_json"]))["info"]["distributed"]
+    assert record["cluster"] == dask_cluster and len(record["workers"]) == 2
+    assert record["tiling"] == json.loads(str(split["result_json"]))["info"]["distributed"]["tiling"]
+
+
+def test_a_scheduler_that_does_not_answer_is_one_line_in_bounded_time(cave_maps, tmp_path):
+    from slam_ogm.app.distributed_map import CONNECT_SECONDS
+
+    _, log = cave_maps
+    with socket.socket() as s:  # a port nobody listens on: bound, never listening
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+        started = time.monotonic()
+        run = subprocess.run([sys.executable, "-m", "slam_ogm", "map", str(log), *MAP_ARGS, "--scheduler", address,
+                              "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+    assert time.monotonic() - started < CONNECT_SECONDS + 30
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert run.stderr.strip().count("\n") == 0 and f"--scheduler {address}: no Dask scheduler answered" in run.stderr
+    assert not list(tmp_path.iterdir())

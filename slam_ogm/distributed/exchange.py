@@ -23,7 +23,7 @@ from ..solvers.ism import ism_update
 class Exchange:
     """The shared cells of tiles touching `tile_cells[t]` (ascending global indices) on a grid of n_cells."""
 
-    def __init__(self, tile_cells: list[np.ndarray], n_cells: int):
+    def __init__(self, tile_cells: list[np.ndarray], n_cells: int, on_exchange=None):
         touching = np.zeros(n_cells, dtype=np.int32)
         for cells in tile_cells:  # one pass a tile
             touching[cells] += 1
@@ -37,6 +37,7 @@ class Exchange:
             self.local.append(np.flatnonzero(tile_slots >= 0))
             self.slots.append(tile_slots[tile_slots >= 0])
         self.bytes_last = 0  # bytes sent and received by the last reduction
+        self.on_exchange = on_exchange  # called with each reduction's bytes (a progress bar's)
         self.total = np.zeros(self.cells.size)  # the last reduction's totals, one row a slot
 
     @property
@@ -55,8 +56,13 @@ class Exchange:
             total[slots] += partial  # a tile's slots are distinct: no two of its partials meet here
         out = [total[slots] for slots in self.slots]
         self.total = total
-        self.bytes_last = sum(p.nbytes for p in partials) + sum(o.nbytes for o in out)
+        self._count(sum(p.nbytes for p in partials) + sum(o.nbytes for o in out))
         return out
+
+    def _count(self, n_bytes: int) -> None:
+        self.bytes_last = n_bytes
+        if self.on_exchange is not None:
+            self.on_exchange(n_bytes)
 
     def replay_ism(self, updates: list[tuple[np.ndarray, np.ndarray, np.ndarray]], options) -> np.ndarray:
         """(n_shared,) float32 the ISM's log-odds of the shared cells: every tile's updates there (`Tile.ism`:
@@ -73,5 +79,5 @@ class Exchange:
         logodds = np.full(self.n_shared, prior, dtype=np.float32)
         ism_update(ptr, slot, occupied, free_end, np.float32(l_occ), np.float32(l_free), np.float32(l_min),
                    np.float32(l_max), logodds, numba.get_num_threads())
-        self.bytes_last = sum(s.nbytes + k.nbytes + o.nbytes for s, k, o in updates)
+        self._count(sum(s.nbytes + k.nbytes + o.nbytes for s, k, o in updates))
         return logodds

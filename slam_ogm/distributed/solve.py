@@ -97,15 +97,16 @@ class _Tiles:
 
 
 def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: GridSpec | None = None,
-                   callback: Callback = None, timeout: float = CALL_TIMEOUT) -> DistributedMap:
-    """`config.method` on `scans` across the workers of `client`, one tile a worker (see the module)."""
+                   callback: Callback = None, timeout: float = CALL_TIMEOUT, on_exchange=None) -> DistributedMap:
+    """`config.method` on `scans` across the workers of `client`, one tile a worker (see the module);
+    `on_exchange(bytes)` after each reduction of the shared cells (a progress bar's)."""
     method = get_method(config.method)
     options = config.solver_options()
     check_distributable(config.method, options)
     grid = grid_for(scans, config) if grid is None else grid
     workers = sorted(client.scheduler_info()["workers"])
     if not workers:
-        raise UserError("--workers: the Dask cluster has no worker")
+        raise UserError("the Dask cluster has no worker (started a scheduler without 'dask worker ADDRESS'?)")
     settings = TraceSettings.of(scans, config)
     scattered = client.scatter(scans, broadcast=True)
     counts = client.gather([client.submit(planned_edges_by_row, scattered, grid, settings,
@@ -122,7 +123,7 @@ def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: Gr
         raise UserError(f"no beam of {scans.name or 'the scans'} crosses the grid (origin {grid.origin}, "
                         f"{grid.nx} x {grid.ny} cells of {grid.resolution} m): is it the right grid?")
     cells = tiles.call("cells")
-    exchange = Exchange(cells, grid.n_cells)
+    exchange = Exchange(cells, grid.n_cells, on_exchange)
     tiles.call("share", exchange.local)
     tiles.call("compile", solver=config.method, model=config.model, options=options)  # outside the budget
     tables = tables_pay_for(sum(s[0] for s in sizes), sum(s[1] for s in sizes), config.model)

@@ -14,7 +14,7 @@ from ...mapping.session import join_scans
 from ...maps.files import grid_from_yaml
 from ...solvers.warmup import compiling_ahead
 from ..configure import mapping_config
-from ..distributed_map import check_distributable, solve_on_workers
+from ..distributed_map import check_distributable, distributed_arg, solve_on_workers
 from ..maprun import describe_calibration, run_calibration, solve, solver_jobs
 from ..options import MAP_DEFAULTS
 from ..resume import resume_map, save_map_session
@@ -24,7 +24,7 @@ from .common import load_scans, load_world_arg, publish_map, read_recording_arg,
 def execute(args) -> int:
     resumed = _resumed(args)
     config = mapping_config(args, resumed.config if resumed else MAP_DEFAULTS)
-    if args.workers:  # refused before the log is read and the model calibrated
+    if distributed_arg(args):  # refused before the log is read and the model calibrated
         check_distributable(config.method, config.solver_options())
     given = config  # what the session keeps: a resume fits the model to every scan again, as one log would
     # on a first run after an install, a child compiles the solver while the log is read and the sample traced
@@ -47,8 +47,8 @@ def execute(args) -> int:
             calibration = run_calibration(scans, config, grid)
             config = config.with_fitted_model(calibration.model, calibration.summary())
             print(describe_calibration(calibration))
-        if args.workers:  # the graph is only ever in pieces, one a worker: `graph` is the map's DistributedMap
-            graph, result = solve_on_workers(scans, config, grid, args.workers)
+        if args.workers or args.scheduler:  # the graph only ever in pieces, one a worker: `graph` is a DistributedMap
+            graph, result = solve_on_workers(scans, config, grid, args.workers, args.scheduler)
         else:
             graph = build_graph(scans, config, grid)
             result = solve(graph, config)
