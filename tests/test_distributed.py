@@ -132,6 +132,28 @@ def test_two_workers_map_as_one_process(client, cave, method, options):
         np.testing.assert_allclose(result.marginals, alone.marginals, rtol=0, atol=1e-5)
 
 
+def test_a_worker_killed_mid_solve_stops_it_in_one_line_naming_the_worker(client, cave):
+    """SIGKILL to one worker process after the second sweep: the solve stops at once with one line naming the
+    lost worker (its tile's messages went with it), and gives no map."""
+    pids = client.run(os.getpid)
+    victim = sorted(pids)[1]
+    killed_at = []
+
+    def kill_after_the_second_sweep(iteration, energy, bound):
+        if iteration == 2 and not killed_at:
+            os.kill(pids[victim], signal.SIGKILL)
+            killed_at.append(time.monotonic())
+
+    try:
+        with pytest.raises(UserError, match=f"worker {victim} was lost during tile 1's sweep") as lost:
+            map_on_cluster(client, cave, config_for("bp-max"), callback=kill_after_the_second_sweep,
+                           timeout=CALL_SECONDS)
+        assert killed_at and time.monotonic() - killed_at[0] < 30  # not after CALL_SECONDS
+        assert "\n" not in str(lost.value)
+    finally:
+        client.wait_for_workers(2, timeout=60)  # the nanny starts another: the next tests have their two
+
+
 @pytest.mark.parametrize("method, options, reason", [
     ("srmp", {}, "sequential by design"), ("mh", {}, "Markov chain"),
     ("bp-max", {"schedule": "random"}, "BP floods")])

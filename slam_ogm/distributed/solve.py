@@ -77,10 +77,14 @@ class DistributedMap:
 
 
 class _Tiles:
-    """The tiles' actors, called together: each call returns every tile's answer, in tile order."""
+    """The tiles' actors, called together: each call returns every tile's answer, in tile order.
 
-    def __init__(self, actors: list, workers: list[str], timeout: float):
-        self.actors, self.workers, self.timeout = actors, workers, timeout
+    A tile's state (its graph, messages or multipliers) lives in its worker's memory alone: a worker lost
+    mid-solve ends the solve with one line naming it, and no map is written (a tile restarted elsewhere from
+    the other tiles' totals would give another map than one process's, so none is made up)."""
+
+    def __init__(self, actors: list, workers: list[str], timeout: float, client=None):
+        self.actors, self.workers, self.timeout, self.client = actors, workers, timeout, client
 
     def call(self, method: str, *per_tile_args, **same_kwargs) -> list:
         """actor.method(*args of tile t, **same_kwargs) on every tile t; per_tile_args: one list per argument."""
@@ -94,6 +98,22 @@ class _Tiles:
         except TimeoutError:
             raise UserError(f"worker {self.workers[tile]} did not answer tile {tile}'s {method} within "
                             f"{self.timeout:g} s") from None
+        except Exception as e:
+            if not self._lost(tile, e):
+                raise  # the tile's own error, on a live worker: not the cluster's
+            raise UserError(f"worker {self.workers[tile]} was lost during tile {tile}'s {method} "
+                            f"({type(e).__name__}: {str(e)[:120]}); its tile's state went with it, "
+                            "no map written: run again") from None
+
+    def _lost(self, tile: int, error: Exception) -> bool:
+        """Whether `error` of a call to tile's actor is its worker's loss: the connection failed, or the
+        scheduler no longer knows the worker."""
+        if isinstance(error, OSError):  # dask's "Unable to contact Actor's worker", CommClosedError
+            return True
+        try:
+            return self.client is not None and self.workers[tile] not in self.client.scheduler_info()["workers"]
+        except Exception:  # the scheduler is gone too
+            return True
 
 
 def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: GridSpec | None = None,
@@ -117,7 +137,7 @@ def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: Gr
     workers = workers[:tiling.n_tiles]
     actors = client.gather([client.submit(Tile, scattered, grid, settings, tiling.rows(t), tiling.dist_scale,
                                           workers=[w], actor=True, pure=False) for t, w in enumerate(workers)])
-    tiles = _Tiles(actors, workers, timeout)
+    tiles = _Tiles(actors, workers, timeout, client)
     sizes = tiles.call("sizes")
     if sum(s[0] for s in sizes) == 0:
         raise UserError(f"no beam of {scans.name or 'the scans'} crosses the grid (origin {grid.origin}, "
