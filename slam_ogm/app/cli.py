@@ -286,6 +286,10 @@ def _add_bench(sub):
                    "held-out quality, cold start; per-iteration kernels on 1 thread and on all) and write it under "
                    "'large_log' of --json, keeping the file's other keys. The log is simulated once into "
                    "~/.cache/slam_ogm/bench (a few minutes)")
+    p.add_argument("--distributed", action="store_true",
+                   help="run the distributed section alone (the large log's map across 1, 2 and 4 Dask workers "
+                   "against one process, one thread each: wall and CPU an iteration, bytes exchanged, the exchange's "
+                   "share, each worker's peak RSS; --quick: the Stage cave) and write it under 'distributed' of --json")
     p.add_argument("--model-cost", action="store_true",
                    help="run the sensor-model section alone (every solver's CPU per iteration under the beam model's "
                    "two hit shapes against PCSM's, one thread, the Stage cave) and write it under 'model_cost' of --json")

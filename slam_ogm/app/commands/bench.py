@@ -25,6 +25,14 @@ def execute(args) -> int:
         merge_into(args.json, section)
         print(f"wrote 'large_log' into {args.json}")
         return 0
+    if args.distributed:
+        from ..bench.distributed import bench_distributed, format_distributed  # loads dask: only when asked
+
+        section = bench_distributed(quick=args.quick)
+        print("\n".join(TABLE_HEAD + format_distributed(section)))
+        merge_into(args.json, section, key="distributed")
+        print(f"wrote 'distributed' into {args.json}")
+        return 0
     if args.model_cost:
         section = bench_model_cost(repeats=min(args.repeats, 3) if args.quick else args.repeats)
         print("\n".join(TABLE_HEAD + format_model_cost(section)))
