@@ -23,11 +23,14 @@ degrees of the translation error, the heading error's sign alternating). For eac
 - pairs: the relative pose of every pair of scans of the two halves less than 2.5 m apart (every 3rd scan)
   against the reference's, median translation (m) and rotation (deg), joint and single-log.
 
-Then the held-out prediction (every --hold-out-th scan left out of the map; `map --hold-out 10` and
+Then the held-out prediction, twice (every --hold-out-th scan left out of the map; `map --hold-out 10` and
 scripts/studies/model_choice/heldout.py score it so): the default method (the model chosen per log and
 calibrated) maps the rest at the log's reference poses, at the single-log estimate (the whole log through
 `estimate_poses`) and at the joint estimate of the first guess, and each map is scored on the held-out scans at
 that estimate's own poses of them: within1 and within2 of each, and the joint's difference from the single log's.
+A held-out scan in an estimate has its pose fitted to its own readings (which flatters an estimate's map), so the
+second time the held-out scans are left out of the estimates too (the single log's and both halves', the halves
+joined from the first guess's direction) and placed from the scan before each by the odometry between them.
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ from gtsam.symbol_shorthand import X
 
 from slam_ogm.core.scans import LaserScans
 from slam_ogm.core.se2 import se2_between, se2_compose, se2_inverse
-from slam_ogm.eval.scan_prediction import held_out_prediction, split_hold_out
+from slam_ogm.eval.scan_prediction import held_out_index, held_out_prediction, split_hold_out
 from slam_ogm.io.carmen.reader import read_carmen
 from slam_ogm.io.locate import find_data
 from slam_ogm.mapping.config import MappingConfig
@@ -104,9 +107,6 @@ def main() -> None:
         p = joint.placements[1]
         head = (f"guess {k + 1} (truth off by {err_m * math.cos(a):+.2f} m, {err_m * math.sin(a):+.2f} m, "
                 f"{math.degrees(off[2]):+.1f} deg): ")
-        if not p.placed:
-            print(head + p.describe() + f" [{cpu:.1f} CPU s]")
-            continue
         exact = join_sessions([blind[0], blind[1]], [guess], estimates=ideal, names=["first half", "second half"])
         if exact.placements[1].placed:
             shift = apply_se2(exact.placements[1].transform, moved.poses)[:, :2] - apply_se2(truth, moved.poses)[:, :2]
@@ -114,6 +114,9 @@ def main() -> None:
                      f"{math.degrees(se2_between(truth, exact.placements[1].transform)[2]):+.2f} deg; ")
         else:
             head += f"exact: {exact.placements[1].describe()}; "
+        if not p.placed:
+            print(head + p.describe() + f" [{cpu:.1f} CPU s]")
+            continue
         joints.append(joint)
         # the true placement of the second half's own estimate in the joint frame
         own = estimates[1].poses
@@ -140,6 +143,35 @@ def main() -> None:
     if "joint" in scores:
         d = scores["joint"]["within1"] - scores["single log"]["within1"]
         print(f"joint - single log: within1 {d:+.4f}")
+    # A held-out scan in the estimate has its pose fitted to its own readings, which flatters every estimate's map.
+    # Left out of the estimates too, it is placed from the scan before it by the odometry between them.
+    held = held_out_index(scans.n_scans, args.hold_out)
+    keep = np.ones(scans.n_scans, bool)
+    keep[held] = False
+    kept = np.flatnonzero(keep)
+    t0 = time.process_time()
+    single_kept = estimate_poses(whole.subset(keep), progress=False).poses
+    halves = [np.flatnonzero(keep[:h]), h + np.flatnonzero(keep[h:])]
+    blind_kept = [blind_log(with_odometry(part.subset(idx - off), whole.odometry[idx]), odometry="log")[0]
+                  for part, idx, off in ((first, halves[0], 0), (moved, halves[1], h))]
+    guess = se2_compose(np.array([err_m, 0.0, math.radians(err_deg)]), truth)
+    joint_kept = join_sessions(blind_kept, [guess], names=["first half", "second half"])
+    print(f"left out of the estimates too: {joint_kept.placements[1].describe()} "
+          f"[{time.process_time() - t0:.1f} CPU s]")
+    rows = {"single log": single_kept}
+    if joint_kept.placements[1].placed:
+        rows["joint"] = np.concatenate(joint_kept.poses)
+    for name, poses in rows.items():
+        full = np.empty((scans.n_scans, 3))
+        full[kept] = poses
+        full[held] = se2_compose(full[held - 1], se2_between(whole.odometry[held - 1], whole.odometry[held]))
+        t0 = time.process_time()
+        scores[name + " (out)"] = held_out(scans.with_poses(full), args.hold_out)
+        print(f"held-out scans out of the estimate, at {name} poses: within1 {scores[name + ' (out)']['within1']:.4f} "
+              f"within2 {scores[name + ' (out)']['within2']:.4f} [{time.process_time() - t0:.1f} CPU s]", flush=True)
+    if "joint (out)" in scores:
+        d = scores["joint (out)"]["within1"] - scores["single log (out)"]["within1"]
+        print(f"joint - single log, held-out scans out of the estimates: within1 {d:+.4f}")
 
 
 def with_odometry(scans, odometry: np.ndarray):
