@@ -6,13 +6,20 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from ..io.atomic import atomic_output
 
-from ..io.atomic import atomic_output  # noqa: E402
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no screen), imported on first use: a second or more of every
+    command's start that writes no figure (`slam-ogm map` draws its PNG without it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 UNKNOWN_GREY = 205 / 255
 
@@ -28,7 +35,7 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_output(path, "wb") as fh:
         fig.savefig(fh, format="png", dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -41,7 +48,7 @@ def plot_map_rows(rows: list[tuple[str, list[tuple[str, np.ndarray]]]], extents:
     """
     n_rows = len(rows)
     n_cols = max(len(cols) for _, cols in rows)
-    fig, axes = plt.subplots(n_rows, n_cols, figsize=(panel_size * n_cols, panel_size * n_rows), squeeze=False)
+    fig, axes = pyplot().subplots(n_rows, n_cols, figsize=(panel_size * n_cols, panel_size * n_rows), squeeze=False)
     for r, (row_name, cols) in enumerate(rows):
         for c in range(n_cols):
             ax = axes[r][c]
@@ -69,7 +76,7 @@ def plot_energy_traces(panels: list[tuple[str, dict]], path, *, relative: bool =
     With `relative`, energies are drawn as (E - E_best) / |E_best| on a log axis so that methods
     differing in the fourth digit stay apart.
     """
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.0), squeeze=False)
+    fig, axes = pyplot().subplots(1, len(panels), figsize=(5.2 * len(panels), 4.0), squeeze=False)
     for ax, (name, traces) in zip(axes[0], panels):
         finite = [t[:, 3].min() for t in traces.values() if len(t)]
         best = min(finite) if finite else 0.0
@@ -131,7 +138,7 @@ def plot_map_panels(rows: list[tuple[str, list[MapPanel]]], path, *, panel_width
     for _, cols in rows:
         ratios = [_panel_aspect(p) for p in cols]
         aspects.append(float(np.clip(max(ratios), 0.25, 1.6)))
-    fig = plt.figure(figsize=(panel_width * n_cols, panel_width * sum(aspects) + 0.35 * n_rows))
+    fig = pyplot().figure(figsize=(panel_width * n_cols, panel_width * sum(aspects) + 0.35 * n_rows))
     spec = fig.add_gridspec(n_rows, n_cols, height_ratios=aspects)
     for r, (row_name, cols) in enumerate(rows):
         for c in range(n_cols):
@@ -185,7 +192,7 @@ def plot_primal_dual(traces: dict[str, np.ndarray], path, *, title: str) -> Path
     scale = abs(best) if best else 1.0
     excess = {k: (t[:, 3] - best) / scale for k, t in traces.items()}
     deficit = {k: (best - t[:, 4]) / scale for k, t in traces.items()}
-    fig, (left, right) = plt.subplots(1, 2, figsize=(10.4, 4.0))
+    fig, (left, right) = pyplot().subplots(1, 2, figsize=(10.4, 4.0))
     for ax, series, floor_of, ylabel in (
             (left, excess, excess, "(E - E_best) / |E_best|"),
             (right, deficit, deficit, "(E_best - bound) / |E_best|")):

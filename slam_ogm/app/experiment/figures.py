@@ -16,6 +16,7 @@ from ...viz.plots import (
     plot_energy_traces,
     plot_map_panels,
     plot_primal_dual,
+    pyplot,
     save_figure,
 )
 from .runs import DD_STEPS, STEP_STUDY_DATASET
@@ -107,9 +108,7 @@ def plot_energy_vs_f1(across: dict[str, dict[str, dict]], along: dict[str, list[
                       path: Path) -> Path:
     """Left: one panel point per method and dataset (energy above the dataset's best, in %, against F1).
     Right: each solver's F1 against its energy along its iterations on `along_dataset`."""
-    import matplotlib.pyplot as plt
-
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (left, right) = pyplot().subplots(1, 2, figsize=(11, 4.2))
     markers = "osD^v<>ph*"
     for i, (name, rows) in enumerate(across.items()):
         ok = {m: v for m, v in rows.items() if v.get("status") == "ok" and "f1" in v}
