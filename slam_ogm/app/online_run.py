@@ -20,6 +20,7 @@ the final map is traced from exactly the poses written to `trajectory_estimated.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, replace
@@ -35,7 +36,7 @@ from ..core.se2 import se2_between
 from ..eval.scan_prediction import held_out_index, held_out_prediction
 from ..graph.splice import grid_offset
 from ..io.atomic import atomic_output, ensure_dir
-from ..io.jsonfile import write_json
+from ..io.jsonfile import jsonable, write_json
 from ..io.trajectory import write_trajectory
 from ..mapping.config import MappingConfig
 from ..mapping.online import OnlineMapper, online_config
@@ -234,6 +235,7 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | 
     last_update_at = 0
     step = None
     mapped: list[int] = []  # the log's index of each scan the mapper holds, in its registration order
+    encoded: list[str] = []  # each update's online.json row, encoded once (not all of them again at every update)
 
     def do_update(step: FrontEndStep, full: bool = False) -> None:
         values = step.estimate  # a read costs O(key scans): once per update
@@ -257,7 +259,8 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | 
         # the last map with the mapper's session beside it (OnlineMapper.load goes on from it)
         (mapper.save if full else mapper.save_map)(out / f"{method}_estimated")
         updates.append(row)
-        write_json(out / "online.json", {"method": method, "update_every": update_every, "updates": updates})
+        encoded.append(json.dumps(jsonable(row), allow_nan=False))
+        _write_online_json(out / "online.json", method, update_every, encoded)
         bar.set_postfix_str(f"closures {step.closures} updates {len(updates)} E {report.energy:.4g}", refresh=False)
         if on_update is not None:
             on_update(row, mapper, held)
@@ -287,6 +290,15 @@ def online_scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig | 
     cpu = time.process_time() - cpu0
     _report(out, updates, update_every, cpu, mapper.map(), front_end.report(poses), method)
     return OnlineRunResult(poses=poses, updates=updates, mapper=mapper, out=out, cpu_seconds=cpu, held_out=held)
+
+
+def _write_online_json(path: Path, method: str, update_every: int, rows: list[str]) -> None:
+    """OUT/online.json, {"method", "update_every", "updates": [row, ...]}, from rows already encoded, atomically: a
+    pretty-printed rewrite of every row at every update cost 1.4 CPU s over 158 updates (rows like the 20-minute
+    cave run's), against 0.07."""
+    head = json.dumps({"method": method, "update_every": update_every})[:-1]
+    with atomic_output(path, "w") as f:
+        f.write(head + ', "updates": [\n' + ",\n".join(rows) + "\n]}\n")
 
 
 def _save_ism_map(prefix: Path, scans: LaserScans, poses: np.ndarray, mapper: OnlineMapper, held: HeldOut,
