@@ -28,6 +28,7 @@ from slam_ogm.mapping.config import MappingConfig
 from slam_ogm.mapping.pipeline import build_graph
 from slam_ogm.mapping.solve import run_solver
 from slam_ogm.sim.simulator import simulate
+from slam_ogm.solvers.ism import ISMOptions, ism_logodds
 
 CALL_SECONDS = 120.0  # one worker call (tracing a tile, one sweep): seconds on this cave
 TEST_SECONDS = 300    # a whole test, the kernels' first compilation on a clean machine included
@@ -67,7 +68,8 @@ def client():
 
 def test_the_tiles_rays_are_the_whole_graph_edge_for_edge(cave):
     """Three strips balanced by planned edges; each ray traced by exactly one tile, with the whole graph's
-    cells, distances and chords, so the tiles' factors are the one-process factors."""
+    cells, distances and chords, so the tiles' factors are the one-process factors; the ISM's log-odds of
+    three tiles are one process's."""
     config = config_for("bp-max")
     whole = build_graph(cave, config)
     grid, settings = whole.grid, TraceSettings.of(cave, config)
@@ -87,6 +89,20 @@ def test_the_tiles_rays_are_the_whole_graph_edge_for_edge(cave):
     for name in ("hit", "ray_range", "ray_past"):
         np.testing.assert_array_equal(np.concatenate([getattr(t.graph, name) for t in tiles])[ray_order],
                                       getattr(whole, name))
+    # the ISM's shared cells replayed in ray order: with three tiles, a cell two of them share has another place
+    # among a tile's shared cells than its slot, which the replay must map
+    cells = [t.cells() for t in tiles]
+    exchange = Exchange(cells, grid.n_cells)
+    assert any(not np.array_equal(s, np.arange(s.size)) for s in exchange.slots)
+    for t, local in zip(tiles, exchange.local):
+        t.share(local)
+    options = ISMOptions()
+    answers = [t.ism(options) for t in tiles]
+    logodds = np.full(grid.n_cells, options.logodds()[4], dtype=np.float32)
+    for c, a in zip(cells, answers):
+        logodds[c] = a[0]
+    logodds[exchange.cells] = exchange.replay_ism([a[1:] for a in answers], options)
+    np.testing.assert_array_equal(logodds, ism_logodds(whole, options))
 
 
 def test_shared_partial_sums_add_in_tile_order():

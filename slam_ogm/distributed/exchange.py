@@ -67,8 +67,9 @@ class Exchange:
     def replay_ism(self, updates: list[tuple[np.ndarray, np.ndarray, np.ndarray]], options) -> np.ndarray:
         """(n_shared,) float32 the ISM's log-odds of the shared cells: every tile's updates there (`Tile.ism`:
         slot, ray key, return or not) applied in the whole graph's ray order by the ISM's own kernel, each
-        update as a ray of one edge, so every shared cell is clamped as in one process, bit for bit."""
-        slot = np.concatenate([u[0] for u in updates])
+        update as a ray of one edge, so every shared cell is clamped as in one process, bit for bit. A tile names
+        a cell by its place among the tile's own shared cells (`Tile.share`'s order), which is `slots[t]`'s."""
+        slot = np.concatenate([slots[u[0]] for slots, u in zip(self.slots, updates)])  # a tile's own order: its slots
         key = np.concatenate([u[1] for u in updates])
         occupied = np.concatenate([u[2] for u in updates])
         order = np.argsort(key, kind="stable")  # a ray updates a cell at most once: the ray order is enough

@@ -117,8 +117,9 @@ class Tile:
 
     def ism(self, options: ISMOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(the ISM's log-odds of the tile's cells, which are final on the cells no other tile touches; and the
-        updates of its shared cells, for the exchange to apply in the order of the rays: each one's slot
-        index among the shared cells, its ray's global key and whether it is a return's (else a free pass)).
+        updates of its shared cells, for the exchange to apply in the order of the rays: each one's cell as
+        its place among the tile's shared cells (`share`'s order), its ray's global key and whether it is a
+        return's (else a free pass)).
 
         The clamp makes a cell's value depend on the order of its updates, so partial sums cannot be added:
         the shared cells' updates are replayed by the exchange in the whole graph's ray order."""
