@@ -499,23 +499,37 @@ def test_a_mapper_with_no_config_maps_as_run_online_does(cave, monkeypatch, tmp_
     for wrong in ("false", None, 1.5):
         with pytest.raises(UserError, match="calibrate must be True, False or 'auto'"):
             OnlineMapper(calibrate=wrong)
+    import slam_ogm.mapping.online as mapper_module
+
+    fits = []
+
+    def spy(scans, config, grid, **kwargs):  # pipeline.calibrate_model, as `slam-ogm map` calls it
+        fits.append((scans, config, grid, calibrate_model(scans, config, grid, **kwargs)))
+        return fits[-1][3]
+
+    monkeypatch.setattr(mapper_module, "calibrate_model", spy)
     # its first fit, of fewer scans than a choice wants: the default beam model fitted alone
-    few = 8
-    keys = [X(i) for i in range(cave.n_scans)]
-    for i in range(cave.n_scans):
+    few, n = 5, CHOOSE_MIN_SCANS
+    assert n >= CALIBRATE_GROWTH * few and cave.n_scans >= n
+    keys = [X(i) for i in range(n)]
+    for i in range(n):
         default.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles,
                          max_range=cave.max_range)
         if i + 1 == few:
             default.update(values_of(cave.poses[:few], keys[:few]))
             assert default.history[-1].refit and not default.calibration.choice
-            assert default.config.model.kind == "beam"
-    assert cave.n_scans >= max(CHOOSE_MIN_SCANS, CALIBRATE_GROWTH * few)
-    default.update(values_of(cave.poses, keys))
+            assert default.config.model.kind == "beam" and not fits[-1][1].choose_model
+    default.update(values_of(cave.poses[:n], keys))
     assert default.history[-1].refit  # the scans grew tenfold: fitted again, and the model chosen
-    # what `slam-ogm map` would map these scans with: pipeline.calibrate_model's choice and fit, its record
-    config = dataclasses.replace(online_config(), usable_range=default.usable_range)
-    fit = calibrate_model(cave, config, grid_for(cave, config))
-    assert fit.choice["winner"] in ("normal", "chord", "pcsm") and default.calibration.choice == fit.choice
+    # as `slam-ogm map` would choose and fit it for these scans: its config (the usable range the mapper keeps), the
+    # grid map would size, the scans at their poses
+    scans, config, grid, fit = fits[-1]
+    assert np.allclose(scans.poses, cave.poses[:n], atol=1e-12) and config.choose_model  # (through gtsam's Pose2)
+    assert np.array_equal(scans.ranges[scans.valid], cave.ranges[:n][cave.valid[:n]])
+    config = dataclasses.replace(online_config(), usable_range=default.usable_range)  # map's, but for that range
+    ours = calibrate_model(scans, config, grid_for(scans, config))
+    assert fit.model == ours.model and fit.choice == ours.choice and fit.summary() == ours.summary()
+    assert fit.choice["winner"] in ("normal", "chord", "pcsm") and default.calibration is fit
     assert default.config.model == fit.model and default.config.calibration == fit.summary()
     m = default.map()  # mapped with it: its energy is that model's, its probabilities at the fit's scales
     assert m.energy == pytest.approx(energy(default.graph, fit.model, m.labels), rel=1e-9)
