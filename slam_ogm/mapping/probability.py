@@ -26,8 +26,10 @@ import math
 import numpy as np
 
 from ..eval.auc import beam_points
+from ..graph.parallel import cell_sums, ray_blocks
+from ..model.factors import flip_energy_edges, max_ray_length
+from ..model.tables import graph_args
 from ..solvers.bp import belief_marginals
-from ..solvers.mh import flip_energies
 
 _LOG_T = (-12.0, 2.0)  # the scale's search interval, as log10 t
 _SEARCH_STEPS = 50  # the interval shrinks to 14 * 0.618^50 ~ 5e-10 decades
@@ -39,9 +41,17 @@ def belief_probabilities(beliefs: np.ndarray, scale: float) -> np.ndarray:
 
 
 def conditional_beliefs(graph, model, labels: np.ndarray) -> np.ndarray:
-    """(N,) energy of each cell occupied less free, every other cell as `labels` has it (0 where no ray is)."""
-    flip = flip_energies(graph, model, labels)
-    return np.where(np.asarray(labels).reshape(-1) == 1, -flip, flip)
+    """(N,) energy of each cell occupied less free, every other cell as `labels` has it (0 where no ray is):
+    each edge's share (`model.factors.flip_energy_edges`) summed per cell, two passes over the edges and an
+    edge-sized float32 buffer (MH's cell-by-cell flips cost a transpose and its slot tables, most of the
+    model choice's probability fit)."""
+    labels = np.ascontiguousarray(labels, dtype=np.uint8).reshape(-1)
+    edges = np.empty(graph.n_edges, dtype=np.float32)
+    flip_energy_edges(graph_args(graph, model), int(max_ray_length(graph.ray_ptr)), ray_blocks(graph.ray_ptr),
+                      labels, edges)
+    out = np.zeros(graph.n_cells, dtype=np.float64)
+    cell_sums(graph.ray_cells, edges, out)
+    return out
 
 
 def held_out_points(held, grid, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

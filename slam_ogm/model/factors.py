@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..core.errors import UserError
 from .sensor import (
@@ -305,6 +305,30 @@ def first_occupied(ray_cells, start, n, labels):
         if labels[ray_cells[start + k]] != 0:
             return k
     return n
+
+
+@njit(cache=True, parallel=True)
+def flip_energy_edges(ga, max_len, blocks, labels, out):
+    """out[e] = theta_f with edge e's cell occupied less theta_f with it free, every other cell as `labels`
+    has it (out: (E,), ray blocks on every core): a cell's conditional energy difference is the sum over its
+    edges (what one MH proposal computes, cell by cell). Only cells up to the first occupied one matter: before
+    it, occupied would make that cell the first hit; at it, free hands the hit to the next occupied cell."""
+    ray_ptr, ray_cells = ga.ray_ptr, ga.ray_cells
+    for b in prange(blocks.shape[0] - 1):
+        g = np.empty(max_len)
+        for f in range(blocks[b], blocks[b + 1]):
+            start = ray_ptr[f]
+            n = ray_ptr[f + 1] - start
+            a = ray_energies(ga, f, g)
+            m = first_occupied(ray_cells, start, n, labels)
+            now = g[m] if m < n else a
+            for k in range(m):
+                out[start + k] = g[k] - now
+            if m < n:
+                after = m + 1 + first_occupied(ray_cells, start + m + 1, n - m - 1, labels)
+                out[start + m] = now - (g[after] if after < n else a)
+                for k in range(m + 1, n):
+                    out[start + k] = 0.0
 
 
 @njit(cache=True)

@@ -445,22 +445,3 @@ def solve(graph, model, options: MHOptions | None = None, stop: Stop | None = No
     return Result(method="mh-heat" if heat_map else "mh", labels=labels, energy=energy(graph, model, labels),
                   marginals=marginals, trace=tracer.array(), info=info,
                   state=MHState(sample=chain.x.copy(), best_sample=best))
-
-
-@njit(cache=True)
-def _flip_deltas(ga, cg, x, rays, cells, new_first, new_theta, counters, out):
-    """out[i] = dE of flipping cell i alone (the others as they are), for every cell listed."""
-    for j in range(cells.shape[0]):
-        i = cells[j]
-        out[i] = _flip_delta(ga, cg, x, rays, i, new_first, new_theta, counters)
-
-
-def flip_energies(graph, model, labels: np.ndarray) -> np.ndarray:
-    """(N,) float64: the energy change of flipping each cell alone from `labels` (0 where no ray reaches it),
-    one first-hit evaluation per ray through the cell (what a chain's proposal computes)."""
-    chain = Chain(graph, model, labels)
-    out = np.zeros(graph.n_cells, dtype=np.float64)
-    cells = np.flatnonzero(chain.observed).astype(np.int32)
-    _flip_deltas(chain.ga, chain.cg, chain.x, chain.rays, cells, chain.new_first, chain.new_theta, chain.counters,
-                 out)
-    return out
