@@ -52,13 +52,22 @@ def owned_scans(scans: LaserScans, grid: GridSpec, settings: TraceSettings, rows
     return mine, np.flatnonzero(owned).astype(np.int64)
 
 
+# Edges renumbered at a time: the renumbering's temporaries stay this small, not edge-sized.
+RENUMBER_CHUNK = 1 << 22
+
+
 def compacted(graph: RayGraph) -> tuple[RayGraph, np.ndarray]:
-    """(graph over only the cells it touches, renumbered in global order; (n,) int64 their global indices)."""
+    """(graph over only the cells it touches, renumbered in global order; (n,) int64 their global indices).
+    `graph`'s ray_cells are renumbered in place (the tile's freshly traced graph, used by nothing else): a copy
+    and its int64 temporary cost 12 bytes an edge at the tile's peak."""
     touched = np.zeros(graph.n_cells, dtype=np.bool_)
     touched[graph.ray_cells] = True
     cells = np.flatnonzero(touched)
-    local = np.cumsum(touched, dtype=np.int64) - 1
-    ray_cells = local[graph.ray_cells].astype(np.int32)
+    local = (np.cumsum(touched, dtype=np.int64) - 1).astype(np.int32)
+    ray_cells = graph.ray_cells
+    for lo in range(0, ray_cells.size, RENUMBER_CHUNK):
+        part = ray_cells[lo:lo + RENUMBER_CHUNK]
+        part[:] = local[part]
     grid = GridSpec(origin=graph.grid.origin, resolution=graph.grid.resolution, shape=(1, max(1, cells.size)))
     return dataclasses.replace(graph, grid=grid, ray_cells=ray_cells), cells
 
