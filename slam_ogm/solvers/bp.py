@@ -521,6 +521,17 @@ class _Run:
                       state=state)
 
 
+def compile_residual_sweeps(graph) -> None:
+    """Compile (or load) what the residual schedule's sweeps of some factors run besides a cold solve's first
+    sweeps, on a tiny graph with no transpose: the rays through flipped cells found by a pass over the edges, the
+    beliefs kept by the active rays' edges (`solvers.warmup`; a small solve need not flip a label)."""
+    marks = np.zeros(graph.n_rays, dtype=np.uint8)
+    graph.rays_through(np.zeros(1, dtype=np.int64), marks, build_transpose=False)
+    add_ray_sums(graph.ray_ptr, graph.ray_cells, np.zeros(graph.n_edges, dtype=np.float32), marks, 1.0,
+                 np.zeros(graph.n_cells))
+    _active_edges(graph.ray_ptr, marks)
+
+
 def belief_marginals(beliefs: np.ndarray) -> np.ndarray:
     """(N,) float32 P(x_i = 1) = 1 / (1 + e^{b_i}) of beliefs b (eq. 19): BP-sum's marginals, BP-max's max-marginals."""
     return (1.0 / (1.0 + np.exp(np.clip(beliefs, -80.0, 80.0)))).astype(np.float32)

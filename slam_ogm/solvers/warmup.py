@@ -31,6 +31,7 @@ from ..graph.tinygraph import graph_from_rays
 from ..graph.tracing import trace_rays
 from ..model.tables import graph_args
 from .base import Stop
+from .bp import compile_residual_sweeps
 from .registry import get_method
 from .shadows import fill_shadows
 
@@ -66,6 +67,8 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
     # state reaches what a warm start runs (SRMP's exact bound), and one of some rays only, in place, what
     # an online update's runs (BP's local sweeps; the other methods take the whole graph)
     cold = solver.solve(tiny, model, options, Stop(max_iters=3))
+    if getattr(solver.options(options), "schedule", None) == "residual":
+        compile_residual_sweeps(_tiny_graph())
     if solver.warm_startable:
         warm = solver.solve(tiny, model, options, Stop(max_iters=1), init_state=cold.state)
         if local and solver.local_updates:
