@@ -27,7 +27,7 @@ from ..mapping.record import write_config_json
 from ..mapping.session import join_scans
 from ..poses.estimate import evaluate_on_log
 from ..poses.sessions import JointPoses, join_sessions
-from ..viz.plots import map_image, plot_map_rows, save_figure
+from ..viz.plots import map_image, plot_map_rows, pyplot, save_figure
 from .maprun import describe_calibration, for_method, map_once, run_calibration
 
 
@@ -183,8 +183,7 @@ def _session_row(scans: LaserScans, placement, ev) -> dict:
 
 
 def _plot_sessions(path, grid, image, trajectories) -> None:
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 7))
     ax.imshow(image, cmap="gray", vmin=0, vmax=1, origin="lower", extent=grid.extent, interpolation="nearest")
     for name, poses in trajectories:
@@ -220,8 +219,7 @@ def _write_report(out: Path, title: str, pose_report: dict, maps: dict, sections
 
 
 def _plot_trajectories(path, grid, maps, panels, reference, estimate, laser_odometry):
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     img = dict(panels).get(next((k for k in maps if k.endswith("_estimated") and not k.startswith("ism")),
                                 next(iter(maps))))
     fig, ax = plt.subplots(figsize=(7, 7))
