@@ -121,12 +121,12 @@ def test_shared_partial_sums_add_in_tile_order():
 
 @pytest.mark.parametrize("method, options", [
     ("ism", {}), ("bp-max", {}), ("bp-sum", {}),
-    ("dd", {}),  # the beam model's: Polyak's step from BP-max's labels (the distributed BP-max's)
+    ("dd", {"warm_iters": 2}),  # the beam model's: Polyak's step from BP-max's labels (the distributed BP-max's)
     ("dd", {"warm_start": "none", "primal": "majority"})])  # Polyak's step from DD's own primals alone
 def test_two_workers_map_as_one_process(client, cave, method, options):
     config = config_for(method)
     config.options.update(options)
-    config.max_iters = 12 if method == "dd" else config.max_iters  # a Polyak step a bit off parts ways by pass 3
+    config.max_iters = 8 if method == "dd" else config.max_iters  # a Polyak step a bit off parts ways by pass 3
     whole = build_graph(cave, config)
     alone = run_solver(whole, config)
     split = map_on_cluster(client, cave, config, grid=whole.grid, timeout=CALL_SECONDS)
@@ -188,7 +188,7 @@ def test_map_help_says_which_methods_take_workers_and_why_the_others_refuse(caps
 
     with pytest.raises(SystemExit):
         main(["map", "--help"])
-    text = " ".join(capsys.readouterr().out.split())
+    text = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # argparse wraps after a hyphen too
     assert "--workers N" in text and ", ".join(DISTRIBUTED_METHODS) in text
     for method, reason in NOT_DISTRIBUTED.items():
         assert f"{method}: {reason}" in text

@@ -29,7 +29,7 @@ def add_workers_arg(p) -> None:
     p.add_argument("--workers", type=WORKERS, metavar="N",
                    help=f"solve across N worker processes of a dask LocalCluster on this machine, "
                    f"{THREADS_PER_WORKER} thread each; no process holds the whole ray graph. Methods "
-                   f"{', '.join(DISTRIBUTED_METHODS)} (BP flooding: --schedule flood); the others refuse it ({refused}). "
+                   f"{', '.join(DISTRIBUTED_METHODS)} (BP: --schedule flood or residual); the others refuse it ({refused}). "
                    "The model is calibrated on this process first, as without --workers")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="solve across the workers of an existing Dask cluster (e.g. tcp://10.0.0.5:8786, what "
