@@ -129,14 +129,15 @@ def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: Gr
         raise UserError("the Dask cluster has no worker (started a scheduler without 'dask worker ADDRESS'?)")
     settings = TraceSettings.of(scans, config)
     scattered = client.scatter(scans, broadcast=True)
-    counts = client.gather([client.submit(planned_edges_by_row, scattered, grid, settings,
-                                          scan_share(scans.n_scans, i, len(workers)), workers=[w], pure=False)
-                            for i, w in enumerate(workers)])
+    counts = _gathered(client, [client.submit(planned_edges_by_row, scattered, grid, settings,
+                                              scan_share(scans.n_scans, i, len(workers)), workers=[w], pure=False)
+                                for i, w in enumerate(workers)], workers, "planning of the partition", timeout)
     per_row = np.sum([c[0] for c in counts], axis=0)  # integers: any order gives the same counts
     tiling = cut_strips(per_row, len(workers), max(c[1] for c in counts))
     workers = workers[:tiling.n_tiles]
-    actors = client.gather([client.submit(Tile, scattered, grid, settings, tiling.rows(t), tiling.dist_scale,
-                                          workers=[w], actor=True, pure=False) for t, w in enumerate(workers)])
+    actors = _gathered(client, [client.submit(Tile, scattered, grid, settings, tiling.rows(t), tiling.dist_scale,
+                                              workers=[w], actor=True, pure=False) for t, w in enumerate(workers)],
+                       workers, "tracing of its tile", timeout)
     tiles = _Tiles(actors, workers, timeout, client)
     sizes = tiles.call("sizes")
     if sum(s[0] for s in sizes) == 0:
@@ -170,6 +171,19 @@ def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: Gr
     result.info.update({"workers": len(workers), "shared_cells": exchange.n_shared})
     return DistributedMap(grid=grid, result=result, observed=observed, tiling=tiling, workers=workers,
                           tile_sizes=[tuple(s) for s in sizes], shared_cells=exchange.n_shared)
+
+
+def _gathered(client, futures: list, workers: list[str], what: str, timeout: float) -> list:
+    """The futures' results; a task pinned to a worker that is lost waits for it forever, so one not done within
+    `timeout` is one line naming its worker."""
+    from dask.distributed import wait  # the module needs no dask until a client is given
+
+    try:
+        wait(futures, timeout=timeout)
+    except TimeoutError:
+        worker = next(w for f, w in zip(futures, workers) if not f.done())
+        raise UserError(f"worker {worker} did not finish its {what} within {timeout:g} s (lost?)") from None
+    return client.gather(futures)
 
 
 def _assembled(cells: list[np.ndarray], values: list[np.ndarray], n_cells: int, fill, dtype) -> np.ndarray:
