@@ -121,6 +121,7 @@ def test_shared_partial_sums_add_in_tile_order():
 
 @pytest.mark.parametrize("method, options", [
     ("ism", {}), ("bp-max", {}), ("bp-sum", {}),
+    ("bp-max", {"schedule": "residual"}),  # the default: each tile leaves out its own settled rays
     ("dd", {"warm_iters": 2}),  # the beam model's: Polyak's step from BP-max's labels (the distributed BP-max's)
     ("dd", {"warm_start": "none", "primal": "majority"})])  # Polyak's step from DD's own primals alone
 def test_two_workers_map_as_one_process(client, cave, method, options):

@@ -38,7 +38,7 @@ from ..model.tables import tables_pay_for
 from ..solvers import get_method
 from ..solvers.base import Callback, Result, Stop, Tracer
 from ..solvers.bp import BPOptions, belief_marginals
-from ..solvers.dd import DDLoop, DDOptions, dd_primal
+from ..solvers.dd import WARM_START_OPTIONS, DDLoop, DDOptions, dd_primal, warm_start_stop
 from ..solvers.ism import ISMOptions, occupancy_of
 from ..solvers.shadows import ShadowTally
 from .exchange import Exchange
@@ -181,7 +181,9 @@ def _gathered(client, futures: list, workers: list[str], what: str, timeout: flo
     try:
         wait(futures, timeout=timeout)
     except TimeoutError:
-        worker = next(w for f, w in zip(futures, workers) if not f.done())
+        worker = next((w for f, w in zip(futures, workers) if not f.done()), None)
+        if worker is None:  # every one finished just after the wait gave up
+            return client.gather(futures)
         raise UserError(f"worker {worker} did not finish its {what} within {timeout:g} s (lost?)") from None
     return client.gather(futures)
 
@@ -343,10 +345,8 @@ def _dd(tiles, exchange, cells, grid, model, options: DDOptions, stop: Stop, cal
     tracer = Tracer(stop, options, callback=callback)
     best_energy = math.inf
     if options.warm_start == "bp-max":  # as solvers.dd._bp_warm_start, across the tiles
-        left = tracer.max_seconds - tracer.elapsed()
-        warm = _bp_flood(tiles, exchange, cells, grid, model, BPOptions(semiring="max"),
-                         Stop(max_iters=options.warm_iters, max_seconds=left if left > 0 else 1e-9, converge_tol=0.0),
-                         None, tables)
+        warm = _bp_flood(tiles, exchange, cells, grid, model, WARM_START_OPTIONS,
+                         warm_start_stop(tracer, options.warm_iters), None, tables)
         tiles.call("start_dd", tile_degree, model=model, options=options, tables=tables)
         tiles.call("first_primal", [warm.labels[c] for c in cells])
         tracer.record(0, warm.energy)

@@ -124,33 +124,34 @@ class RayGraph:
         built costs the edges put in since, not all of them. Else from the whole transpose, built once."""
         cells = np.ascontiguousarray(cells, dtype=np.int64)
         carried = self._transpose_carried
-        if not build_transpose and self._transpose is None and carried is None:
-            if cells.size:
-                flagged = np.zeros(self.grid.n_cells, dtype=np.uint8)
-                flagged[cells] = 1
-                _mark_rays_with_flagged(self.ray_ptr, self.ray_cells, flagged, ray_blocks(self.ray_ptr), marks)
-            return
         if self._transpose is None and carried is not None:
             cell_ptr, cell_edges, moved, n_source = carried
             lo, hi = moved.live_ranges(n_source)
-            rest = self._rest_transpose(lo, hi, int((hi - lo).sum()), marks)
+            rest = self._rest_transpose(lo, hi, int((hi - lo).sum()), marks, by_marks=build_transpose)
             if rest is not None:
                 mark_rays_through(cell_ptr, cell_edges, moved.starts, moved.shifts, self.ray_ptr, cells, marks)
                 whole = EdgeMap.identity()
                 mark_rays_through(rest[0], rest[1], whole.starts, whole.shifts, self.ray_ptr, cells, marks)
                 return
+        if not build_transpose and self._transpose is None:
+            if cells.size:
+                flagged = np.zeros(self.grid.n_cells, dtype=np.uint8)
+                flagged[cells] = 1
+                _mark_rays_with_flagged(self.ray_ptr, self.ray_cells, flagged, ray_blocks(self.ray_ptr), marks)
+            return
         whole = EdgeMap.identity()
         cell_ptr, cell_edges = self.transpose()
         mark_rays_through(cell_ptr, cell_edges, whole.starts, whole.shifts, self.ray_ptr, cells, marks)
 
-    def _rest_transpose(self, lo: np.ndarray, hi: np.ndarray, covered: int, marks: np.ndarray):
+    def _rest_transpose(self, lo: np.ndarray, hi: np.ndarray, covered: int, marks: np.ndarray, by_marks: bool = True):
         """The transpose of the edges between the carried transpose's ranges [lo, hi) (`rays_through`), or None
         when they are too many (more than TAIL_SHARE of the `covered` ones): the whole transpose is then built.
 
         The rays `marks` holds already need no finding: when the edges between are too many, those of the
         unmarked rays alone are sorted if they are few enough (a loop closure's update re-traces half the
         rays, and BP and the shadows ask with those rays marked), and the transpose is kept for the calls
-        whose marks hold every ray it left out."""
+        whose marks hold every ray it left out. by_marks False: not that (a caller whose marks change every call,
+        a residual solve's, would sort them again each time)."""
         if self._transpose_rest is not None:
             rest_ptr, rest_edges, left_out = self._transpose_rest
             if left_out.size == 0 or marks[left_out].all():
@@ -160,6 +161,8 @@ class RayGraph:
         starts, ends = starts[gap], ends[gap]
         left_out = np.zeros(0, dtype=np.int64)
         if int((ends - starts).sum()) > TAIL_SHARE * covered:
+            if not by_marks:
+                return None
             first = np.searchsorted(self.ray_ptr, starts, side="right") - 1  # the rays the ranges hold
             after = np.searchsorted(self.ray_ptr, ends, side="left")
             count = after - first

@@ -7,7 +7,7 @@ belief minus the factor's own message (eq. 18), so only factor-to-cell messages 
 stored. Each factor update is the O(n) first-hit scan of `factors.ray_sum_messages`
 (eq. 17, 32-33) or `factors.ray_min_marginals` (eq. 20).
 
-Schedules, one sweep over all factors per iteration:
+Schedules, one sweep per iteration:
   flood   every factor reads the beliefs of the previous sweep (Jacobi); the new beliefs are
           summed while the messages are written, so a sweep is one pass over the edges.
   residual  flooding whose max-product sweeps update only the factors that still move: after each
@@ -289,8 +289,9 @@ class BPOptions(Options):
     semiring: str = option("sum", "sum-product (marginals) or max-product (MAP)", choices=("sum", "max"))
     schedule: str = option("residual", "flood: every factor reads the previous sweep's beliefs; residual: flooding "
                            "whose max-product sweeps update only the factors still moving (messages moving by "
-                           "over a hundredth of their size, or through a cell whose label flipped); random: factors in a "
-                           "fresh random order, beliefs updated as they go", choices=("residual", "flood", "random"))
+                           f"over {SETTLING_TOL:g} of their size, or through a cell whose label flipped); random: "
+                           "factors in a fresh random order, beliefs updated as they go",
+                           choices=("residual", "flood", "random"))
     damping: float = option(0.5, "new message = (1 - damping) update + damping old", low=0.0, high=1.0,
                             high_open=True)
     tol: float = option(1e-4, "converged when no message moves by more than tol * max(1, |message|) in a sweep",
@@ -302,7 +303,9 @@ class BPOptions(Options):
                               "refines; not with init_state", low=0, high=10**6)
 
 
-SPARSE_ACTIVE = 0.5  # below this share of active factors, energies are computed rather than stored
+# below this share of active factors (an online update's), energies are computed rather than stored; below this
+# share of the edges on active factors (a residual sweep's), the beliefs follow those factors' edges alone
+SPARSE_ACTIVE = 0.5
 
 
 @dataclass(kw_only=True, slots=True)

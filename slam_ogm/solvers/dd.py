@@ -184,6 +184,17 @@ def _step_size(rule: str, t: int, alpha: float, polyak_scale: float, best_energy
     return float(np.float32(polyak_scale * max(best_energy - bound, 0.0) / sq_norm))
 
 
+# A handful of sweeps, each of every factor: the residual schedule would leave out settled ones only later, and
+# across workers each tile chooses its own (the distributed DD's warm start is this one, tile by tile)
+WARM_START_OPTIONS = BPOptions(semiring="max", schedule="flood")
+
+
+def warm_start_stop(tracer: Tracer, sweeps: int) -> Stop:
+    """The BP-max warm start's stop: `sweeps` sweeps within what is left of DD's budget, no convergence rule."""
+    left = tracer.max_seconds - tracer.elapsed()
+    return Stop(max_iters=sweeps, max_seconds=left if left > 0 else 1e-9, converge_tol=0.0)
+
+
 def _bp_warm_start(graph, model, sweeps: int, tracer: Tracer, labels: np.ndarray) -> float:
     """BP-max's labels after `sweeps` sweeps (or the budget) into `labels`; returns their energy, traced
     as iteration 0 on DD's clock.
@@ -194,9 +205,7 @@ def _bp_warm_start(graph, model, sweeps: int, tracer: Tracer, labels: np.ndarray
     aimed at a far-off first primal overshoots. (BP-max's messages as DD multipliers, lambda_fi =
     mean_g m_gi - m_fi, were tried: first-hit slaves exploit them, the bound fell to -5e6.)
     """
-    left = tracer.max_seconds - tracer.elapsed()
-    warm = bp_solve(graph, model, BPOptions(semiring="max"),
-                    Stop(max_iters=sweeps, max_seconds=left if left > 0 else 1e-9, converge_tol=0.0))
+    warm = bp_solve(graph, model, WARM_START_OPTIONS, warm_start_stop(tracer, sweeps))
     labels[:] = warm.labels
     tracer.record(0, warm.energy)
     return float(warm.energy)

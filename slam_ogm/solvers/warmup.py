@@ -27,8 +27,11 @@ import numpy as np
 
 from ..core.grid import GridSpec
 from ..core.scans import LaserScans
+from ..graph.parallel import ray_blocks
 from ..graph.tinygraph import graph_from_rays
 from ..graph.tracing import trace_rays
+from ..model.factors import flip_energy_edges
+from ..model.sensor import SensorModel
 from ..model.tables import graph_args
 from .base import Stop
 from .bp import compile_residual_sweeps
@@ -95,6 +98,9 @@ def _compile_map_tail() -> None:
     calibration's solve), and the parallel walk of the whole log (a calibration's sample is small: it takes
     the serial one)."""
     fill_shadows(_tiny_graph(), np.zeros(8, dtype=np.uint8))  # after the calibration's first solve
+    tiny = _tiny_graph()  # the choice's conditional beliefs (every model's arguments have one type)
+    flip_energy_edges(graph_args(tiny, SensorModel()), 4, ray_blocks(tiny.ray_ptr), np.zeros(8, dtype=np.uint8),
+                      np.zeros(tiny.n_edges, dtype=np.float32))
     scans = LaserScans(poses=np.array([[1.0, 1.0, 0.0]]), ranges=np.array([[0.5, 3.0]], dtype=np.float32),
                        angles=np.array([0.0, 1.0]), max_range=2.0)
     # the whole log's rays; its plan and block walk the run compiled first (the calibration's sample), loaded

@@ -32,7 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ...distributed.solve import map_on_cluster
+from ...io.recorded import read_recording
 from ...mapping.config import DEFAULT_RESOLUTION, MappingConfig
+from ...mapping.pipeline import build_graph
+from ...mapping.solve import run_solver
+from ...sim.simulator import simulate
 from .common import cave_world, load_average
 from .large import _commit, _per_iteration, large_log
 
@@ -51,11 +56,7 @@ def _config(method: str, sweeps: int) -> MappingConfig:
 def _scans(log: str | None):
     """The log's scans, or (log None) the Stage cave's 120 s."""
     if log is None:
-        from ...sim.simulator import simulate
-
         return simulate(cave_world(), seconds=120.0, seed=0, progress=False)
-    from ...io.recorded import read_recording
-
     return read_recording(log, progress=False).scans
 
 
@@ -70,9 +71,6 @@ def _rss_mb() -> float:
 
 def _one_process(log: str | None, method: str, sweeps: int) -> dict:
     """In a child process of its own (its peak RSS is its own): the whole graph traced and solved."""
-    from ...mapping.pipeline import build_graph
-    from ...mapping.solve import run_solver
-
     config = _config(method, sweeps)
     scans = _scans(log)
     graph = build_graph(scans, config)
@@ -101,8 +99,6 @@ def _in_child(fn, *args):
 
 def _on_cluster(scans, method: str, sweeps: int, n_workers: int, alone: dict) -> dict:
     from dask.distributed import Client, LocalCluster
-
-    from ...distributed.solve import map_on_cluster
 
     config = _config(method, sweeps)
     with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
