@@ -133,7 +133,27 @@ def test_a_map_compiles_ahead_what_it_needs_first():
     assert [(m, model.kind) for m, model, _ in jobs] == [("dd", "pcsm")]
 
 
-_SOLVE_AFTER_WARMUP = _LISTEN + """
+# Lists every kernel signature this process takes on from where it calls `listen()`, compiled or loaded from
+# numba's cache alike: a solve after `compile_kernels` must take on none, which this process can check with the
+# test run's own cache (warm or not) instead of an empty one.
+_LISTEN_ANY = """
+from numba.core.dispatcher import Dispatcher
+
+compiled = []
+
+
+def listen():
+    taken_on = Dispatcher.add_overload
+
+    def add_overload(self, cres):
+        compiled.append(self.py_func.__qualname__)
+        return taken_on(self, cres)
+
+    Dispatcher.add_overload = add_overload
+"""
+
+_SOLVE_AFTER_WARMUP = _LISTEN_ANY + """
+import json
 import numpy as np
 from dataclasses import replace
 from slam_ogm.model.tables import tables_pay
@@ -171,10 +191,9 @@ print(json.dumps({"stores_tables": bool(tables_pay(graph, model)), "compiled": c
 def test_a_solve_after_compile_kernels_compiles_nothing(tmp_path):
     """A large graph's stored energies (their fill), every sweep of SRMP (its outward sweeps open the third),
     a warm start's exact bound and BP's local sweeps of an online update are compiled by `compile_kernels`,
-    not inside a solve's budget (a fresh process, an empty cache)."""
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
-    out = subprocess.run([sys.executable, "-c", _SOLVE_AFTER_WARMUP], env=env, check=True, capture_output=True,
-                         text=True)
+    not inside a solve's budget (a fresh process; this test run's numba cache: what the solves take on, loaded or
+    compiled, is listed)."""
+    out = subprocess.run([sys.executable, "-c", _SOLVE_AFTER_WARMUP], check=True, capture_output=True, text=True)
     run = json.loads(out.stdout.strip().splitlines()[-1])
     assert run["stores_tables"]
     assert run["compiled"] == []
