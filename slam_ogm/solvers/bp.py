@@ -15,7 +15,7 @@ Schedules, one sweep per iteration:
           a cell whose label flipped. The settled factors' messages are kept, so the sweeps are the
           flooding ones with the settled factors' last small moves left out: on the bench's 1.7 M-ray
           log the same energies sweep for sweep to the 17th, at 8.3 sweeps' worth of edges instead of 17
-          (intel, 9.2 M edges: 0.3 sweeps more energy for 10 % less work, as its swing keeps 8 % active).
+          (intel, 9.2 M edges, whose swing keeps 8 % active: flooding's 12-sweep energy at 9.8 sweeps' worth).
           Sum-product sweeps flood (its messages must settle to tol everywhere).
   random  the paper's random order, done per factor: factors in a fresh random permutation,
           each updating all its outgoing messages from the current beliefs, which are kept up
@@ -194,7 +194,6 @@ class Flood:
         self.active = active
         self.incremental = incremental
         self.graph, self.residual = graph, residual
-        self.swept_all = True
         self.swept_edges = 0  # the edges of the factors the last sweep updated
         self.last_labels = None  # residual: the labels the last sweep read
         self.check_all = False  # residual: the next sweep updates every factor
@@ -231,8 +230,9 @@ class Flood:
             cell_sums(self.ray_cells, msg, beliefs_out)
         unsettled = int(block_unsettled.sum())
         if self.residual:
-            self.check_all = unsettled == 0 and not self.swept_all
-            unsettled += self.ray_cells.shape[0] - self.swept_edges  # the messages left out are not known to settle
+            left_out = self.ray_cells.shape[0] - self.swept_edges
+            self.check_all = unsettled == 0 and left_out > 0
+            unsettled += left_out  # the messages left out are not known to settle
         return float(block_worst.max()), unsettled, float(ordered_sum(self.ray_energy))
 
     def _choose_active(self, labels_in: np.ndarray) -> bool:
@@ -250,7 +250,6 @@ class Flood:
                 if not self.active.any():  # all settled, as far as a sweep of some can tell: check every one
                     self.active[:] = 1
             np.copyto(self.last_labels, labels_in)
-        self.swept_all = first or bool(self.active.all())
         return first
 
     def energy(self, labels: np.ndarray) -> float:
