@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from slam_ogm.app import cli  # noqa: E402
 from slam_ogm.mapping import online as online_mapper  # noqa: E402
 
-LOGS = ("cave", "intel", "cave_20min")
+LOGS = ("cave", "intel", "cave_20min", "cave_5min")
 
 
 def profile_updates(share: float, after: int, top: int) -> None:

@@ -213,15 +213,19 @@ class _ClosureProbe:
 
 
 LONG_RUN_SECONDS = 1200.0  # a 20-minute simulated run with loop closures
+# its first five minutes (the same seed): loop closures whose cold rebuilds cost a few CPU seconds, for a closure
+# figure in a tenth of the long run's time
+SHORT_RUN_SECONDS = 300.0
 
 
-ONLINE_LOGS = ("cave", "intel", "cave_20min")
+ONLINE_LOGS = ("cave", "intel", "cave_20min", "cave_5min")
 
 
 def bench_online(*, quick: bool = False, method: str | None = None, budget: float = 30.0,
                  logs: tuple[str, ...] = ONLINE_LOGS) -> dict:
     """The online figures of `logs`: the cave (120 s simulated), intel-corrected with seeded synthetic
-    odometry noise, and a 20-minute simulated cave run (many loop closures); --quick: a 30 s cave alone.
+    odometry noise, a 20-minute simulated cave run (many loop closures) and its first 5 minutes; --quick: a
+    30 s cave alone.
     method: default the default method, what `run --online` maps with."""
 
     method = DEFAULT_METHOD if method is None else method
@@ -242,13 +246,15 @@ def bench_online(*, quick: bool = False, method: str | None = None, budget: floa
             out["intel"]["odometry"] = "synthetic, seeded (poses.estimate.blind_log, seed 0)"
         else:
             out["intel"] = {"skipped": f"{intel} not found"}
-    if "cave_20min" in logs:
+    for name, seconds in (("cave_20min", LONG_RUN_SECONDS), ("cave_5min", SHORT_RUN_SECONDS)):
+        if name not in logs:
+            continue
         if quick:
-            out["cave_20min"] = {"skipped": "--quick"}
+            out[name] = {"skipped": "--quick"}
         else:
-            long_run = simulate(world, seconds=LONG_RUN_SECONDS, seed=1, progress=False)
-            out["cave_20min"] = bench_online_log(long_run, method=method, budget=budget, resolution=DEFAULT_RESOLUTION,
-                                                 truth_world=world)
+            run = simulate(world, seconds=seconds, seed=1, progress=False)
+            out[name] = bench_online_log(run, method=method, budget=budget, resolution=DEFAULT_RESOLUTION,
+                                         truth_world=world)
     for r in out.values():
         if "skipped" not in r:
             r["load_average"] = load_average()
