@@ -19,7 +19,7 @@ from ..core.errors import UserError
 from ..core.limits import COORDINATE, Bounds
 from ..mapping.config import DEFAULT_RESOLUTION
 from ..solvers import available_methods
-from .distributed_map import add_workers_arg
+from .distributed_map import WORKERS, add_workers_arg
 from .options import (
     BEAMS,
     CPU_SECONDS,
@@ -62,6 +62,16 @@ def _online_logs(text: str) -> tuple[str, ...]:
     if bad or not names:
         raise argparse.ArgumentTypeError(f"must be a comma-separated list of {', '.join(ONLINE_LOGS)}, got {text!r}")
     return names
+
+
+def _worker_counts(text: str) -> tuple[int, ...]:
+    try:
+        counts = tuple(dict.fromkeys(WORKERS(n.strip()) for n in text.split(",") if n.strip()))
+    except argparse.ArgumentTypeError as e:
+        raise argparse.ArgumentTypeError(f"must be a comma-separated list of worker counts ({e}), got {text!r}") from None
+    if not counts:
+        raise argparse.ArgumentTypeError(f"must be a comma-separated list of worker counts, got {text!r}")
+    return counts
 
 
 def _add_log_reading_args(p, *, strict=True):
@@ -290,6 +300,19 @@ def _add_bench(sub):
                    help="run the distributed section alone (the large log's map across 1, 2 and 4 Dask workers "
                    "against one process, one thread each: wall and CPU an iteration, bytes exchanged, the exchange's "
                    "share, each worker's peak RSS; --quick: the Stage cave) and write it under 'distributed' of --json")
+    p.add_argument("--distributed-log", type=Path, metavar="LOG",
+                   help="with --distributed: map this log instead (e.g. a simulated log of 600 M edges), its poses "
+                   "as logged")
+    p.add_argument("--distributed-resolution", type=RESOLUTION, metavar="M",
+                   help=f"with --distributed: cell size in metres (default {DEFAULT_RESOLUTION:g})")
+    p.add_argument("--distributed-workers", type=_worker_counts, metavar="LIST",
+                   help="with --distributed: the worker counts to run, comma-separated (default 1,2,4)")
+    p.add_argument("--distributed-sweeps", type=ITERATIONS, metavar="N",
+                   help="with --distributed: BP sweeps of every run, convergence off (default 6)")
+    p.add_argument("--distributed-one-process", choices=("run", "fit"),
+                   help="with --distributed: 'run' (the default) measures the one process's peak RSS on the whole "
+                   "graph; 'fit' estimates it where the whole graph would not fit in memory, from one process's peaks on the "
+                   "first 1/8, 1/4 and 1/2 of the scans (a line in the edges), and compares no labels")
     p.add_argument("--model-cost", action="store_true",
                    help="run the sensor-model section alone (every solver's CPU per iteration under the beam model's "
                    "two hit shapes against PCSM's, one thread, the Stage cave) and write it under 'model_cost' of --json")

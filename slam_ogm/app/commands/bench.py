@@ -13,12 +13,14 @@ from ..bench.models import bench_model_cost, format_model_cost
 from ..bench.online import ONLINE_LOGS, bench_online, format_online
 
 TABLE_HEAD = ["| figure | value | target |", "|---|---|---|"]
+DISTRIBUTED_OPTIONS = ("log", "resolution", "workers", "sweeps", "one_process")  # bench --distributed-NAME
 
 
 def execute(args) -> int:
     ensure_dir(args.json.parent)  # fail before the benchmark, not after it
     if args.online_logs is not None and not args.online_only:
         raise UserError("--online-logs applies to --online-only (the full bench runs every online log)")
+    distributed = _distributed_options(args)  # checked before any section runs
     if args.large:
         section = bench_large(repeats=args.repeats, cold_start=args.cold_start)
         print("\n".join(TABLE_HEAD + format_large(section)))
@@ -28,7 +30,7 @@ def execute(args) -> int:
     if args.distributed:
         from ..bench.distributed import bench_distributed, format_distributed  # loads dask: only when asked
 
-        section = bench_distributed(quick=args.quick)
+        section = bench_distributed(**distributed)
         print("\n".join(TABLE_HEAD + format_distributed(section)))
         merge_into(args.json, section, key="distributed")
         print(f"wrote 'distributed' into {args.json}")
@@ -46,6 +48,17 @@ def execute(args) -> int:
     write_json(args.json, figures)
     print(f"wrote {args.json}")
     return 0
+
+
+def _distributed_options(args) -> dict:
+    """bench_distributed's keywords: --quick and the --distributed-* options given (the others keep its defaults)."""
+    given = {name: getattr(args, f"distributed_{name}") for name in DISTRIBUTED_OPTIONS
+             if getattr(args, f"distributed_{name}") is not None}
+    if given and not args.distributed:
+        raise UserError(f"--distributed-{next(iter(given)).replace('_', '-')} applies to --distributed")
+    if "log" in given and not given["log"].is_file():
+        raise UserError(f"--distributed-log {given['log']}: no such file")
+    return {"quick": args.quick, **given}
 
 
 def _online_only(args) -> int:
