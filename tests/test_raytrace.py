@@ -355,3 +355,18 @@ def test_hit_rays_traced_past_their_readings(grid):
             assert g.ray_cells[ends[f]] == grid.flat_index(iy, ix)[0]
     np.testing.assert_array_equal(g.observed, plain.observed)
     assert g.n_edges > plain.n_edges
+
+
+@pytest.mark.parametrize("overshoot", [(0.0, 0.0), (0.05, 0.02)])
+def test_a_graph_of_some_scans_is_those_scans_traced_alone(overshoot):
+    from slam_ogm.sim.simulator import simulate
+
+    scans = simulate("cave", seconds=4, seed=2, progress=False)
+    grid = GridSpec.from_scans(scans, 0.2)
+    graph = trace_rays(scans, grid, overshoot=overshoot)
+    picked = np.arange(1, scans.n_scans, 3)
+    part, alone = graph.of_scans(picked), trace_rays(scans.subset(picked), grid, overshoot=overshoot)
+    for name in ("ray_ptr", "ray_cells", "ray_chord", "hit", "ray_range", "ray_past", "scan_ptr"):
+        np.testing.assert_array_equal(getattr(part, name), getattr(alone, name), err_msg=name)
+    np.testing.assert_allclose(part.edge_distance(), alone.edge_distance(), atol=2 * graph.dist_scale)
+    assert part.overshoot == alone.overshoot and part.grid == alone.grid and part.n_rays < graph.n_rays / 2

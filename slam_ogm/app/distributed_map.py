@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+from dataclasses import replace
 
 from ..core import limits
 from ..core.errors import UserError
 from ..core.progress import SolverProgress
 from ..distributed.methods import DISTRIBUTED_METHODS, NOT_DISTRIBUTED, check_distributable
 from ..mapping.config import MappingConfig
+from ..solvers import get_method
 from .options import bounded
 
 WORKERS = bounded(limits.WORKERS, int)
@@ -78,6 +80,14 @@ class _ClusterProgress(SolverProgress):
     def update(self, iteration: int, energy: float, bound: float):
         super().update(iteration, energy, bound)
         self._bar.set_postfix_str(f"{self._bar.postfix} exchanged {self.exchanged / 1e6:.1f} MB", refresh=True)
+
+
+def as_run_on_workers(config: MappingConfig) -> MappingConfig:
+    """`config` as the tiles run it, for the map's record: BP from zero messages (a tile holds its own rays,
+    not a sample of every scan's)."""
+    if any(f.name == "start" for f in get_method(config.method).free_fields()):
+        return replace(config, options={**config.options, "start": "cold"})
+    return config
 
 
 def solve_on_workers(scans, config: MappingConfig, grid, workers: int | None = None, scheduler: str | None = None):

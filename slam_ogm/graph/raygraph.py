@@ -165,8 +165,7 @@ class RayGraph:
                 return None
             first = np.searchsorted(self.ray_ptr, starts, side="right") - 1  # the rays the ranges hold
             after = np.searchsorted(self.ray_ptr, ends, side="left")
-            count = after - first
-            rays = np.repeat(first - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+            rays = _concatenated_ranges(first, after)
             unmarked = marks[rays] == 0
             left_out = rays[~unmarked]
             rays = rays[unmarked]
@@ -261,6 +260,22 @@ class RayGraph:
         """(F,) scan index of every ray."""
         return np.repeat(np.arange(self.n_scans, dtype=np.int32), np.diff(self.scan_ptr))
 
+    def of_scans(self, scans: np.ndarray) -> RayGraph:
+        """The graph of the rays of `scans` (ascending scan indices) alone, on the same grid: those rays edge for
+        edge, in the same order, as tracing those scans alone would give them."""
+        scans = np.asarray(scans, dtype=np.int64)
+        first, after = self.scan_ptr[scans], self.scan_ptr[scans + 1]
+        rays = _concatenated_ranges(first, after)
+        edges = _concatenated_ranges(self.ray_ptr[first], self.ray_ptr[after])
+        ray_ptr = np.zeros(rays.size + 1, dtype=np.int64)
+        np.cumsum(self.ray_ptr[rays + 1] - self.ray_ptr[rays], out=ray_ptr[1:])
+        scan_ptr = np.zeros(scans.size + 1, dtype=np.int64)
+        np.cumsum(after - first, out=scan_ptr[1:])
+        return RayGraph(grid=self.grid, ray_ptr=ray_ptr, ray_cells=self.ray_cells[edges],
+                        ray_dist=self.ray_dist[edges], dist_scale=self.dist_scale, hit=self.hit[rays],
+                        ray_range=self.ray_range[rays], scan_ptr=scan_ptr, max_range=self.max_range,
+                        ray_chord=self.ray_chord[edges], ray_past=self.ray_past[rays], overshoot=self.overshoot)
+
     @property
     def last_cells(self) -> np.ndarray:
         """(F,) flat index of the last cell of every ray."""
@@ -274,6 +289,13 @@ class RayGraph:
 
     def bytes_per_edge(self) -> float:
         return self.nbytes() / max(1, self.n_edges)
+
+
+def _concatenated_ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """(sum of ends - starts,) int64: the indices start..end-1 of each range, one range after another."""
+    counts = ends - starts
+    offsets = np.cumsum(counts) - counts
+    return np.repeat(starts - offsets, counts) + np.arange(int(counts.sum()), dtype=np.int64)
 
 
 @njit(cache=True)

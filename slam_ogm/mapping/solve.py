@@ -35,8 +35,9 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None,
     """
     method = get_method(config.method)
     options = config.solver_options()
-    # outside the solver's CPU budget; a warm start may be an online update's, of some rays only
-    compiled = compile_kernels(config.method, config.model, options, local=init_state is not None)
+    # outside the solver's CPU budget; a warm start of some rays only is an online update's
+    compiled = compile_kernels(config.method, config.model, options,
+                               local=getattr(init_state, "active_rays", None) is not None)
     if compiled > 0.05:
         log.info("%s: %.2f CPU s compiling or loading its kernels", config.method, compiled)
     result = method.solve(graph, config.model, options, config.stop(), callback=callback, init_state=init_state)

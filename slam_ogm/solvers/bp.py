@@ -33,6 +33,7 @@ the random schedule's, are evaluated by `factors.labels_energy`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -273,6 +274,15 @@ def _active_edges(ray_ptr, active):
     return total
 
 
+# A cold BP-max solve spends its first half-dozen sweeps forming the map: every message starts at zero, and damping
+# halves each one's distance to its update a sweep. A map of every k-th scan forms the same walls at a fraction of
+# the edges, and its beliefs, spread over the rays through each cell, are a guess at every message that the first
+# sweep takes whole (`undamped_rays`). On the bench's 1.7 M-ray log (PCSM): the cold solve's final energy by the
+# 3rd sweep, and a lower one (-0.18 %) after 8 sweeps against 16 cold, at 0.37 of its CPU.
+START_RAYS = 250_000  # the sample's rays (as many as the calibration's, mapping.calibrate.CALIBRATION_RAYS)
+START_SWEEPS = 10  # the sample's sweeps (as many as the calibration's maps)
+
+
 @dataclass(frozen=True)
 class BPOptions(Options):
     solver = "bp"
@@ -300,6 +310,9 @@ class BPOptions(Options):
     seed: int = option(0, "seed of the random schedule's orders", low=0, high=2**32 - 1)
     warm_sweeps: int = option(0, "sum-product only: max-product sweeps first (0: none), whose messages it then "
                               "refines; not with init_state", low=0, high=10**6)
+    start: str = option("sample", f"sample: a map of every k-th scan (about {START_RAYS:,} rays, {START_SWEEPS} "
+                        "sweeps) is every message's first guess, on graphs of over twice that; cold: zero messages "
+                        "(so too across --workers, and for a warm start)", choices=("sample", "cold"))
 
 
 # below this share of active factors (an online update's), energies are computed rather than stored; below this
@@ -397,12 +410,17 @@ class _Run:
         self.max_len = int(max_ray_length(graph.ray_ptr))
         self.rng = np.random.default_rng(options.seed)
         self.order = np.arange(graph.n_rays, dtype=np.int32)
-        self.msg, self.beliefs = _start_messages(graph, init_state)
+        self.start = None  # the sample start's messages and what it was of, when it ran
+        if init_state is None and options.start == "sample" and not self.soft:
+            self.start = sample_start(graph, model, options, tracer.max_seconds)
+        self.msg, self.beliefs = _start_messages(graph, init_state, None if self.start is None else self.start[0])
         self.spare = np.empty_like(self.beliefs)
         self.flood = None
         if options.schedule in ("flood", "residual"):
             active = given if given is not None else np.ones(graph.n_rays, dtype=np.uint8)
             undamped = None if init_state is None else _ray_flags(graph, init_state.undamped_rays, "undamped_rays")
+            if self.start is not None:  # the sample's guesses are taken whole at their first update
+                undamped = np.ones(graph.n_rays, dtype=np.uint8)
             # a solve given its active factors (an online update's) spreads from them, as flooding does
             residual = options.schedule == "residual" and given is None
             self.flood = Flood(graph, self.args, self.max_len, self.soft, options.damping, options.tol, active,
@@ -519,7 +537,8 @@ class _Run:
                             "iterations": self.iteration, "converged": self.converged,
                             "stopped_by": self.tracer.stopped_by or "max_iters",
                             "max_change": np.array(self.changes), "unsettled": np.array(self.unsettled_counts),
-                            "swept_edges": np.array(self.swept_edges)},
+                            "swept_edges": np.array(self.swept_edges),
+                            "start": "cold" if self.start is None else {"from": "sample", **self.start[1]}},
                       state=state)
 
 
@@ -539,9 +558,30 @@ def belief_marginals(beliefs: np.ndarray) -> np.ndarray:
     return (1.0 / (1.0 + np.exp(np.clip(beliefs, -80.0, 80.0)))).astype(np.float32)
 
 
-def _start_messages(graph, init_state: BPState | None) -> tuple[np.ndarray, np.ndarray]:
-    """The first sweep's messages (init_state's, zero on new edges; all zero cold) and their cell sums."""
-    if init_state is None:
+def sample_start(graph, model, options: BPOptions, max_seconds: float = math.inf) -> tuple[np.ndarray, dict] | None:
+    """A max-product solve's first messages from the map of a sample of its scans (`START_RAYS`): every k-th
+    scan's rays solved alone for START_SWEEPS sweeps, and each cell's belief there spread evenly over the
+    sample's rays through it, as the message of every ray of the whole graph through that cell (0 where the
+    sample saw nothing), within max_seconds. None when the sample would be the whole graph. Returns (messages,
+    what the sample was)."""
+    k = -(-graph.n_rays // START_RAYS)
+    if k < 2 or graph.n_scans < 2:
+        return None
+    sample = graph.of_scans(np.arange(0, graph.n_scans, k))
+    result = solve(sample, model, dataclasses.replace(options, start="cold"), Stop(max_iters=START_SWEEPS, max_seconds=max_seconds))
+    per_ray = (result.state.beliefs / np.maximum(sample.degree(), 1)).astype(np.float32)
+    what = {"every_kth_scan": int(k), "rays": int(sample.n_rays), "sweeps": int(result.info["iterations"]),
+            "energy": float(result.energy)}
+    del sample, result  # before the whole graph's messages are made: no higher peak than a cold solve's
+    return per_ray[graph.ray_cells], what
+
+
+def _start_messages(graph, init_state: BPState | None, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The first sweep's messages (init_state's, zero on new edges; `start`'s, a sample start's; all zero cold)
+    and their cell sums."""
+    if start is not None:
+        msg = start
+    elif init_state is None:
         msg = np.zeros(graph.n_edges, dtype=np.float32)
     else:
         msg = warm_edge_values(graph, init_state.messages, init_state.signature, name="messages",

@@ -185,8 +185,9 @@ def _step_size(rule: str, t: int, alpha: float, polyak_scale: float, best_energy
 
 
 # A handful of sweeps, each of every factor: the residual schedule would leave out settled ones only later, and
-# across workers each tile chooses its own (the distributed DD's warm start is this one, tile by tile)
-WARM_START_OPTIONS = BPOptions(semiring="max", schedule="flood")
+# across workers each tile chooses its own (the distributed DD's warm start is this one, tile by tile); from zero
+# messages, as the tiles start
+WARM_START_OPTIONS = BPOptions(semiring="max", schedule="flood", start="cold")
 
 
 def warm_start_stop(tracer: Tracer, sweeps: int) -> Stop:

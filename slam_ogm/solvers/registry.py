@@ -99,7 +99,7 @@ _ALL = (
     Method("mh-heat", mh.solve, mh.MHOptions, "Metropolis-Hastings with the heat map (Sec. IV-A)",
            MappingProxyType({"heat_map": True}), sampler=True),
     Method("bp-sum", bp.solve, bp.BPOptions, "sum-product belief propagation (Sec. V-A)",
-           MappingProxyType({"semiring": "sum"}), local_updates=True, beam_defaults=_bp_sum_beam_defaults),
+           MappingProxyType({"semiring": "sum", "start": "cold"}), local_updates=True, beam_defaults=_bp_sum_beam_defaults),
     Method("bp-max", bp.solve, bp.BPOptions, "max-product belief propagation (Sec. V-A)",
            MappingProxyType({"semiring": "max"}), local_updates=True),
     Method("dd", dd.solve, dd.DDOptions, "subgradient dual decomposition (Sec. V-B)", beam_defaults=_dd_beam_defaults),

@@ -10,9 +10,9 @@ import pytest
 from slam_ogm.core.errors import UserError
 from slam_ogm.graph.tinygraph import graph_from_rays
 from slam_ogm.model.factors import edge_signature
-from slam_ogm.model.tables import energy
 from slam_ogm.model.sensor import SensorModel
-from slam_ogm.solvers import Stop, get_method
+from slam_ogm.model.tables import energy
+from slam_ogm.solvers import Stop, bp, get_method
 from slam_ogm.solvers.bp import BPOptions, BPState, solve
 from tests.oracle import all_energies, exact_marginals, exact_minimum, tiny_beam_model, tiny_chord_model
 
@@ -382,3 +382,30 @@ def test_a_residual_solve_says_its_messages_settled_only_after_a_sweep_of_every_
     assert res.info["swept_edges"][-1] == graph.n_edges
     np.testing.assert_array_equal(res.labels, flood.labels)
     assert res.energy == pytest.approx(all_energies(graph, model)[1].min(), abs=1e-9)
+
+
+def test_a_sample_start_spreads_the_sample_maps_beliefs_over_the_rays_and_takes_them_whole(small_cave, monkeypatch):
+    graph, _ = small_cave
+    model = SensorModel("pcsm")
+    monkeypatch.setattr(bp, "START_RAYS", graph.n_rays // 3)  # the small cave's sample: every 4th scan
+    k = -(-graph.n_rays // bp.START_RAYS)
+    sample = graph.of_scans(np.arange(0, graph.n_scans, k))
+    alone = solve(sample, model, BPOptions(semiring="max", start="cold"), Stop(max_iters=bp.START_SWEEPS))
+    # the guess written out apart: each cell's sample belief over the sample's edges through it
+    through = np.bincount(sample.ray_cells, minlength=graph.n_cells)
+    guess = np.where(through > 0, alone.state.beliefs / np.maximum(through, 1), 0.0).astype(np.float32)
+    one_sweep = Stop(max_iters=1, converge_tol=0.0)
+    started = solve(graph, model, BPOptions(semiring="max", schedule="flood"), one_sweep)
+    assert started.info["start"] == {"from": "sample", "every_kth_scan": k, "rays": sample.n_rays,
+                                     "sweeps": alone.info["iterations"], "energy": alone.energy}
+    whole = solve(graph, model, BPOptions(semiring="max", schedule="flood", damping=0.0, start="cold"), one_sweep,
+                  init_state=BPState(messages=guess[graph.ray_cells], signature=edge_signature(graph)))
+    np.testing.assert_array_equal(started.state.messages, whole.state.messages)  # its first update taken whole
+    cold = solve(graph, model, BPOptions(semiring="max", schedule="flood", start="cold"), one_sweep)
+    assert cold.info["start"] == "cold" and started.energy < cold.energy  # a map from the first sweep on
+
+
+def test_a_sample_start_is_max_products_alone():
+    with pytest.raises(UserError, match="fixes option start"):
+        get_method("bp-sum").options({"start": "sample"})
+    assert solve(loopy_graph(), SOFT_PCSM, BPOptions(semiring="max")).info["start"] == "cold"  # too few rays

@@ -14,7 +14,7 @@ from ...mapping.session import join_scans
 from ...maps.files import grid_from_yaml
 from ...solvers.warmup import compiling_ahead
 from ..configure import mapping_config
-from ..distributed_map import check_distributable, distributed_arg, solve_on_workers
+from ..distributed_map import as_run_on_workers, check_distributable, distributed_arg, solve_on_workers
 from ..maprun import describe_calibration, run_calibration, solve, solver_jobs
 from ..options import MAP_DEFAULTS
 from ..resume import resume_map, save_map_session
@@ -48,6 +48,7 @@ def execute(args) -> int:
             config = config.with_fitted_model(calibration.model, calibration.summary())
             print(describe_calibration(calibration))
         if args.workers or args.scheduler:  # the graph only ever in pieces, one a worker: `graph` is a DistributedMap
+            config = as_run_on_workers(config)
             graph, result = solve_on_workers(scans, config, grid, args.workers, args.scheduler)
         else:
             graph = build_graph(scans, config, grid)
