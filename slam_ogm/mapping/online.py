@@ -41,6 +41,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from ..core.errors import UserError
@@ -58,6 +59,7 @@ from ..model.tables import graph_args, has_tables, reserve_tables, tables_pay
 from ..solvers import get_method
 from ..solvers.base import Result, SolverState
 from ..solvers.shadows import ShadowTally
+from ..solvers.warmup import compile_kernels
 from .config import MappingConfig
 from .pipeline import calibrate_model, grid_for
 from .selection import HOLD_OUT
@@ -163,7 +165,12 @@ class OnlineMapper:
         calibrate) and an ONLINE_BUDGET first solve.
     update_iters / update_seconds: budget of every later, warm-started solve (default
         `default_update_iters(method)`: 3 sweeps for BP, 10 iterations for the others; and config.max_seconds / 10
-        of wall-clock time). Fixed rather than by convergence: at loop
+        seconds). update_seconds is CPU time, update_seconds on each core the kernels run on (numba's threads),
+        not wall-clock time as the first solve's budget: on an idle machine about the same, but on a loaded one
+        a wall-clock budget stopped loop closures' updates one or two sweeps short (on 2 cores at load 8, 3 s of
+        wall time stopped the 20-minute cave run's 54 % closure after one of its three sweeps, 15 % above
+        the cold rebuild's energy against 0.01 %), so that an update's map depended on the machine's load
+        rather than on what changed. Fixed rather than by convergence: at loop
         closures of the cave that re-trace 40-80 % of the scans, SRMP's energy falls in steps 5-17
         sweeps apart, warm or cold, and its bound after the first warm sweep is the cold one's, so
         no stall rule tried stopped at a better energy per CPU second than 10 sweeps.
@@ -419,9 +426,9 @@ class OnlineMapper:
         trace_cpu = time.process_time() - cpu0
         method = self._method
         warm = self._result is not None and method.warm_startable and not full
-        config = self.config
+        config, budget = self.config, None
         if self._result is not None and not full:
-            config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=self.update_seconds)
+            config = dataclasses.replace(self.config, max_iters=self.update_iters, max_seconds=math.inf)
         init_state = self._init_state(table.graph) if warm else None
         retraced_rays = np.isin(table.slot, retraced_scans)
         if init_state is not None and method.local_updates:
@@ -433,9 +440,14 @@ class OnlineMapper:
                 unsettled = init_state.unsettled_rays
                 init_state.active_rays = retraced_rays | (False if unsettled is None else unsettled)
         shadows = config.fill_shadows and method.forward_model
+        if config is not self.config:  # counted from the solve's start, as a wall-clock budget is: after its kernels
+            compile_kernels(config.method, config.model, config.solver_options(), local=init_state is not None)
+            budget = _CPUBudget(self.update_seconds * numba.get_num_threads())
         t_solve = time.process_time()
         result = run_solver(table.graph, dataclasses.replace(config, fill_shadows=False) if shadows else config,
-                            **({"init_state": init_state} if init_state is not None else {}))
+                            callback=budget, **({"init_state": init_state} if init_state is not None else {}))
+        if budget is not None and budget.spent:
+            result.info["stopped_by"] = "update_seconds (CPU)"
         solve_cpu = time.process_time() - t_solve
         if shadows:
             result.labels = self._fill_shadows(table.graph, result.labels, retraced_rays)
@@ -857,6 +869,7 @@ class OnlineMapper:
         if float(g["dist_scale"]) != self._dist_scale:
             raise UserError(f"{manifest}: the saved graph's distance scale is not its model's")
         order = np.argsort(np.asarray(self._keys, dtype=np.uint64), kind="stable")
+        order = order[np.isfinite(self._traced_pose[order, 0])]  # (scans added since the last update are untraced)
         graph = trace_rays(self._scans_at(self._traced_pose, order), grid, usable_range=self._usable,
                            dist_scale=self._dist_scale, min_chord=self.config.min_chord,
                            overshoot=self.config.model.overshoot())
@@ -897,6 +910,19 @@ class OnlineMapper:
         if tables_pay(graph, self.config.model) and not has_tables(graph, self.config.model):
             graph_args(graph, self.config.model)
         self._reserve()
+
+
+class _CPUBudget:
+    """A solve's callback that stops it once `seconds` of process CPU time have gone since it was made (the
+    solvers' own budget is wall-clock time); `spent` tells whether it did."""
+
+    def __init__(self, seconds: float) -> None:
+        self.end = time.process_time() + seconds
+        self.spent = False
+
+    def __call__(self, iteration, energy, bound) -> bool:
+        self.spent = self.spent or time.process_time() >= self.end
+        return not self.spent
 
 
 def _state_class(name: str, where) -> type[SolverState]:

@@ -534,3 +534,44 @@ def test_a_mapper_with_no_config_maps_as_run_online_does(cave, monkeypatch, tmp_
     m = default.map()  # mapped with it: its energy is that model's, its probabilities at the fit's scales
     assert m.energy == pytest.approx(energy(default.graph, fit.model, m.labels), rel=1e-9)
     assert "scale fitted on held-out scans" in m.result.info["probabilities"]
+
+
+def test_an_updates_budget_is_cpu_time_not_wall_clock_time(cave, monkeypatch):
+    # on a loaded machine a wall-clock budget stopped a loop closure's update sweeps short of its update_iters
+    from slam_ogm.solvers import base
+
+    keys = [X(i) for i in range(cave.n_scans)]
+    moved = cave.poses.copy()
+    moved[::2] += (0.15, -0.1, 0.02)  # half the scans, as a loop closure moves them
+
+    def closure_update(**kwargs):
+        m = mapper_for(cave, method="bp-max", max_iters=10, **kwargs)
+        m.update(values_of(cave.poses, keys))
+        with monkeypatch.context() as patch:
+            patch.setattr(base.Tracer, "elapsed", lambda self: 1e9)  # hours of wall-clock time gone: a loaded machine
+            m.update(values_of(moved, keys))
+        return m.map().result.info
+
+    info = closure_update(update_iters=3, update_seconds=3.0)
+    assert (info["iterations"], info["stopped_by"]) == (3, "max_iters")
+    info = closure_update(update_iters=50, update_seconds=1e-9)  # its CPU seconds gone: stopped at its first look
+    assert (info["iterations"], info["stopped_by"]) == (2, "update_seconds (CPU)")
+
+
+def test_a_mapper_saved_with_scans_added_since_its_last_update_resumes_as_if_it_never_stopped(cave, tmp_path):
+    keys = [X(i) for i in range(cave.n_scans)]
+    half = cave.n_scans // 2
+
+    def mapper(resume: bool):
+        m = mapper_for(cave, range(half), method="bp-max", max_iters=10)
+        m.update(values_of(cave.poses[:half], keys[:half]))
+        for i in range(half, cave.n_scans):  # registered, not traced yet
+            m.add_scan(keys[i], np.where(cave.valid[i], cave.ranges[i], np.nan), cave.angles, max_range=cave.max_range)
+        if resume:
+            m.save(tmp_path / "between")
+            m = OnlineMapper.load(tmp_path / "between")
+        m.update(values_of(cave.poses, keys))
+        return m.map()
+
+    never, resumed = mapper(False), mapper(True)
+    assert np.array_equal(never.labels, resumed.labels) and never.energy == resumed.energy
