@@ -298,3 +298,39 @@ def test_a_scheduler_that_does_not_answer_is_one_line_in_bounded_time(cave_maps,
     assert run.returncode == 2 and "Traceback" not in run.stderr
     assert run.stderr.strip().count("\n") == 0 and f"--scheduler {address}: no Dask scheduler answered" in run.stderr
     assert not list(tmp_path.iterdir())
+
+
+WORKER_THREADS_SCRIPT = '''
+import numba  # at the top, before the cluster, as the slam-ogm command imports it (slam_ogm.app.cli)
+import json
+
+from slam_ogm.app.distributed_map import cluster_client
+from slam_ogm.distributed.solve import map_on_cluster
+from slam_ogm.mapping.config import MappingConfig
+from slam_ogm.sim.simulator import simulate
+
+
+def threads():
+    return numba.config.NUMBA_NUM_THREADS, numba.get_num_threads()
+
+
+if __name__ == "__main__":
+    scans = simulate("cave", seconds=2, seed=0, progress=False)
+    config = MappingConfig(method="bp-max", resolution=0.2, calibrate=False, choose_model=False, max_iters=2,
+                           max_seconds=60.0, options={"schedule": "flood"})
+    with cluster_client(1) as client:
+        map_on_cluster(client, scans, config, timeout=CALL_SECONDS)
+        print(json.dumps(list(client.run(threads).values())))
+'''
+
+
+def test_local_workers_of_a_script_that_imports_numba_run_its_kernels_on_one_thread(tmp_path):
+    """multiprocessing's spawn imports the script first, numba with it, before the nanny sets the worker's
+    NUMBA_NUM_THREADS=1: without `distributed.worker` its kernels ran on the parent's 3 threads, and the first
+    kernel it compiled after them failed ("Cannot set NUMBA_NUM_THREADS ... once the threads have been launched")."""
+    script = tmp_path / "map_on_one_worker.py"
+    script.write_text(WORKER_THREADS_SCRIPT.replace("CALL_SECONDS", repr(CALL_SECONDS)))
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path,
+                         env={**os.environ, "NUMBA_NUM_THREADS": "3"}, timeout=TEST_SECONDS - 30)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert json.loads(run.stdout.strip().splitlines()[-1]) == [[1, 1]]

@@ -45,6 +45,7 @@ from .exchange import Exchange
 from .methods import check_distributable
 from .partition import Tiling, TraceSettings, cut_strips, planned_edges_by_row, scan_share
 from .tile import Tile
+from .worker import numba_as_environment_says
 
 # Seconds a worker may take to answer one call (a tile's tracing, one sweep) before the solve fails with
 # one line naming it, rather than waiting on a lost worker forever.
@@ -129,7 +130,7 @@ def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: Gr
         raise UserError("the Dask cluster has no worker (started a scheduler without 'dask worker ADDRESS'?)")
     settings = TraceSettings.of(scans, config)
     scattered = client.scatter(scans, broadcast=True)
-    counts = _gathered(client, [client.submit(planned_edges_by_row, scattered, grid, settings,
+    counts = _gathered(client, [client.submit(_planned_edges_on_worker, scattered, grid, settings,
                                               scan_share(scans.n_scans, i, len(workers)), workers=[w], pure=False)
                                 for i, w in enumerate(workers)], workers, "planning of the partition", timeout)
     per_row = np.sum([c[0] for c in counts], axis=0)  # integers: any order gives the same counts
@@ -171,6 +172,12 @@ def map_on_cluster(client, scans: LaserScans, config: MappingConfig, *, grid: Gr
     result.info.update({"workers": len(workers), "shared_cells": exchange.n_shared})
     return DistributedMap(grid=grid, result=result, observed=observed, tiling=tiling, workers=workers,
                           tile_sizes=[tuple(s) for s in sizes], shared_cells=exchange.n_shared)
+
+
+def _planned_edges_on_worker(*args):
+    """`partition.planned_edges_by_row` as a worker's first task: its numba set by its environment first."""
+    numba_as_environment_says()
+    return planned_edges_by_row(*args)
 
 
 def _gathered(client, futures: list, workers: list[str], what: str, timeout: float) -> list:

@@ -35,6 +35,7 @@ from ..solvers.ism import ISMOptions, ism_update
 from ..solvers.shadows import ShadowTally
 from ..solvers.warmup import compile_kernels
 from .partition import TraceSettings, end_rows
+from .worker import numba_as_environment_says
 
 
 def owned_scans(scans: LaserScans, grid: GridSpec, settings: TraceSettings, rows: tuple[int, int]):
@@ -77,6 +78,7 @@ class Tile:
 
     def __init__(self, scans: LaserScans, grid: GridSpec, settings: TraceSettings, rows: tuple[int, int],
                  dist_scale: float):
+        numba_as_environment_says()
         mine, self.ray_keys = owned_scans(scans, grid, settings, rows)
         whole = trace_rays(mine, grid, usable_range=settings.usable_range, dist_scale=dist_scale,
                            min_chord=settings.min_chord, overshoot=settings.overshoot)
