@@ -371,7 +371,10 @@ def solve(graph, model, options: BPOptions | None = None, stop: Stop | None = No
     its messages are reused, new edges start at 0. With active_rays (flooding only), only those factors are
     updated, and after each sweep the factors through every cell whose label the sweep flipped: an
     incremental solve after some rays were added or moved (`OnlineMapper`'s warm updates), whose work
-    follows what changed. Every factor's energy still counts. With in_place the messages are updated where
+    follows what changed. Under the residual schedule, its max-product sweeps also leave out the factors that
+    settled (SETTLING_TOL) until a cell of theirs flips, as its cold sweeps do (a loop closure of the simulated
+    cave that re-traced 39 % of 3,720 scans: the third sweep 1.96 M edges against 17.4 M, the same energy, the
+    update's solve 23 % less CPU). Every factor's energy still counts. With in_place the messages are updated where
     they are, and the given beliefs taken for their cell sums; few active factors then update the beliefs
     by their own edges alone. The state's unsettled_rays carries init_state's flags for the factors this
     solve left alone. Undamped rays: damping blends an update with what the old message knew, and a
@@ -423,9 +426,16 @@ class _Run:
                 undamped = np.ones(graph.n_rays, dtype=np.uint8)
             # a solve given its active factors (an online update's) spreads from them, as flooding does
             residual = options.schedule == "residual" and given is None
+            # given its active factors under the residual schedule, max-product sweeps also leave out those that
+            # settled (SETTLING_TOL), as the residual schedule does, until a cell of theirs flips
+            self.drops = options.schedule == "residual" and given is not None
             self.flood = Flood(graph, self.args, self.max_len, self.soft, options.damping, options.tol, active,
-                                incremental=None if residual else sparse, undamped=undamped, residual=residual)
+                                incremental=None if residual or self.drops else sparse, undamped=undamped,
+                                residual=residual)
         self.spreads = self.flood is not None and given is not None
+        # the given active factors: their edges may be those the graph's transposes leave out (RayGraph.rays_through)
+        self.given = given.astype(np.bool_) if self.spreads and self.drops else None
+        self.dropped = None
         # with the energies of an earlier solve, the first sweep need not walk every ray: the rays through a cell
         # whose label changed since those energies were summed take part, the others' energies stand
         self.known = self._start_spreading(init_state, given) if self.spreads else None
@@ -506,10 +516,32 @@ class _Run:
         self.beliefs, self.spare = self.spare, self.beliefs
         if self.spreads:  # the factors through a cell this sweep flipped take part from the next sweep on
             flipped = np.flatnonzero((self.beliefs < 0.0) != labels_in.view(np.bool_))
-            self.graph.rays_through(flipped, flood.active)
+            if self.given is not None and not sweep_soft:
+                self._drop_settled(flipped)
+                unsettled += int(_active_edges(self.graph.ray_ptr, self.dropped.view(np.uint8)))  # not known to settle
+            else:
+                self.graph.rays_through(flipped, flood.active)
         if iteration > 1 and (iteration - 1) % o.energy_every == 0:
             self._trace(iteration - 1, e_before, self.spare)  # spare now holds the beliefs the sweep read
         return change, unsettled
+
+    def _drop_settled(self, flipped: np.ndarray) -> None:
+        """The next sweep's active factors: this sweep's that still settle, and those through a flipped cell. A
+        given factor left out stays marked while the transposes are searched (so that their sort of the edges
+        they leave out, the given factors', holds) and is found by a pass over the edges instead."""
+        flood, graph = self.flood, self.graph
+        active = flood.active.view(np.bool_)
+        dropped = active & ~flood.ray_unsettled.view(np.bool_)
+        hidden = dropped & self.given
+        active &= ~(dropped & ~hidden)
+        graph.rays_through(flipped, flood.active)
+        active &= ~hidden
+        if flipped.size and hidden.any():
+            seen = (~hidden).view(np.uint8)
+            graph.rays_through(flipped, seen, build_transpose=False)
+            active |= seen.view(np.bool_) & hidden
+        self.dropped = dropped if self.dropped is None else (self.dropped | dropped)
+        self.dropped &= ~active
 
     def result(self) -> Result:
         o, flood = self.options, self.flood

@@ -575,3 +575,24 @@ def test_a_mapper_saved_with_scans_added_since_its_last_update_resumes_as_if_it_
 
     never, resumed = mapper(False), mapper(True)
     assert np.array_equal(never.labels, resumed.labels) and never.energy == resumed.energy
+
+
+def test_a_local_bp_updates_later_sweeps_leave_out_the_rays_that_settled(cave):
+    # under the residual schedule (the default), as a cold solve's sweeps do; flooding sweeps every ray it spread to.
+    # The energy an update reports stays its labels' energy: a ray left out is taken up again when a cell of its
+    # flips, the re-traced ones (whose new edges no transpose lists) among them
+    keys = [X(i) for i in range(cave.n_scans)]
+    moved = cave.poses.copy()
+    moved[::2] += (0.15, -0.1, 0.02)
+    updates = {}
+    for schedule in ("residual", "flood"):
+        m = mapper_for(cave, method="bp-max", max_iters=10, update_iters=6)
+        m.update(values_of(cave.poses, keys))
+        m.config = dataclasses.replace(m.config, options={"schedule": schedule})
+        m.update(values_of(moved, keys))
+        swept = m.map().result.info["swept_edges"]
+        assert m.map().energy == pytest.approx(energy(m.graph, m.config.model, m.map().labels), rel=1e-9)
+        updates[schedule] = (swept, m.map().energy)
+    (residual, e_residual), (flood, e_flood) = updates["residual"], updates["flood"]
+    assert residual[-1] < 0.5 * residual[0] and np.all(np.diff(flood) >= 0)
+    assert abs(e_residual - e_flood) <= 1e-3 * abs(e_flood)
