@@ -277,8 +277,9 @@ def _active_edges(ray_ptr, active):
 # A cold BP-max solve spends its first half-dozen sweeps forming the map: every message starts at zero, and damping
 # halves each one's distance to its update a sweep. A map of every k-th scan forms the same walls at a fraction of
 # the edges, and its beliefs, spread over the rays through each cell, are a guess at every message that the first
-# sweep takes whole (`undamped_rays`). On the bench's 1.7 M-ray log (PCSM): the cold solve's final energy by the
-# 3rd sweep, and a lower one (-0.18 %) after 8 sweeps against 16 cold, at 0.37 of its CPU.
+# sweep takes whole (`undamped_rays`). On the bench's 1.7 M-ray log, every 10th scan held out (PCSM): 8 sweeps
+# against 17 cold, to an energy 0.21 % lower, at 0.40 of the CPU, the sample's included; held-out beams within
+# one cell 0.9330 against 0.9324 (scripts/studies/bp_convergence/sample_start.py).
 START_RAYS = 250_000  # the sample's rays (as many as the calibration's, mapping.calibrate.CALIBRATION_RAYS)
 START_SWEEPS = 10  # the sample's sweeps (as many as the calibration's maps)
 
