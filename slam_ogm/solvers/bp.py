@@ -312,7 +312,7 @@ class BPOptions(Options):
     warm_sweeps: int = option(0, "sum-product only: max-product sweeps first (0: none), whose messages it then "
                               "refines; not with init_state", low=0, high=10**6)
     start: str = option("sample", f"sample: a map of every k-th scan (about {START_RAYS:,} rays, {START_SWEEPS} "
-                        "sweeps) is every message's first guess, on graphs of over twice that; cold: zero messages "
+                        "sweeps) is every message's first guess, on graphs of more rays than that; cold: zero messages "
                         "(so too across --workers, and for a warm start)", choices=("sample", "cold"))
 
 
