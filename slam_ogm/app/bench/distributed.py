@@ -3,8 +3,8 @@
 The log is the large section's (`large.large_log`: 1.7 M rays, ~87 M edges at 0.05 m); `--quick` maps the
 Stage cave (120 s simulated) instead, `--distributed-log` a log of the user's (at `--distributed-resolution`,
 on `--distributed-workers`, for `--distributed-sweeps`: issue 27's scale run). The same fixed number of sweeps
-everywhere (convergence off), BP flooding, the default model uncalibrated, one thread in every process
-(NUMBA_NUM_THREADS=1), so every run does the same work. Figures of each run:
+everywhere (convergence off), BP flooding from cold messages, the default model uncalibrated, one thread in
+every process (NUMBA_NUM_THREADS=1), so every run does the same work. Figures of each run:
 
 - wall and CPU seconds an iteration: the median of the trace's steps after the first; CPU is every
   worker's process time (sampled at each trace row) plus the client's;
@@ -54,7 +54,8 @@ FIT_SHARES = (1 / 8, 1 / 4, 1 / 2)  # of the scans (the first ones), for one_pro
 
 
 def _config(method: str, sweeps: int, resolution: float) -> MappingConfig:
-    options = {"schedule": "flood"} if method.startswith("bp") else {}
+    # cold messages in one process too (BP-max's default there is a sample map's first guess): the same work
+    options = {"schedule": "flood", "start": "cold"} if method.startswith("bp") else {}
     return MappingConfig(method=method, resolution=resolution, calibrate=False, choose_model=False,
                          max_iters=sweeps, converge_tol=0.0, max_seconds=3600.0, fill_shadows=False, options=options)
 
