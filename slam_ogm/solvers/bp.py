@@ -527,14 +527,16 @@ class _Run:
         return change, unsettled
 
     def _drop_settled(self, flipped: np.ndarray) -> None:
-        """The next sweep's active factors: this sweep's that still settle, and those through a flipped cell. A
-        given factor left out stays marked while the transposes are searched (so that their sort of the edges
-        they leave out, the given factors', holds) and is found by a pass over the edges instead."""
+        """The next sweep's active factors: this sweep's that still settle, and those through a flipped cell. The
+        given factors left out stay marked while the transposes are searched (so that their sort of the edges
+        they leave out, the given factors', holds: unmarked, the whole sort was made again at every sweep) and
+        are found by a pass over their edges instead."""
         flood, graph = self.flood, self.graph
         active = flood.active.view(np.bool_)
         dropped = active & ~flood.ray_unsettled.view(np.bool_)
-        hidden = dropped & self.given
-        active &= ~(dropped & ~hidden)
+        active &= ~dropped
+        hidden = self.given & ~active  # left out now or before
+        active |= hidden
         graph.rays_through(flipped, flood.active)
         active &= ~hidden
         if flipped.size and hidden.any():

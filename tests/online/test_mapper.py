@@ -577,19 +577,33 @@ def test_a_mapper_saved_with_scans_added_since_its_last_update_resumes_as_if_it_
     assert np.array_equal(never.labels, resumed.labels) and never.energy == resumed.energy
 
 
-def test_a_local_bp_updates_later_sweeps_leave_out_the_rays_that_settled(cave):
+def test_a_local_bp_updates_later_sweeps_leave_out_the_rays_that_settled(cave, monkeypatch):
     # under the residual schedule (the default), as a cold solve's sweeps do; flooding sweeps every ray it spread to.
     # The energy an update reports stays its labels' energy: a ray left out is taken up again when a cell of its
-    # flips, the re-traced ones (whose new edges no transpose lists) among them
+    # flips, the re-traced ones (whose new edges no transpose lists) among them; and the closure's new edges are
+    # sorted once, not at every sweep that leaves some of their rays out
+    from slam_ogm.graph import raygraph
+
     keys = [X(i) for i in range(cave.n_scans)]
-    moved = cave.poses.copy()
+    nudged, moved = cave.poses.copy(), cave.poses.copy()
+    nudged[3] += (0.15, -0.1, 0.02)
     moved[::2] += (0.15, -0.1, 0.02)
+    sorts, sort = [], raygraph.transpose_ranges
+
+    def counted(*args, **kwargs):
+        sorts.append(1)
+        return sort(*args, **kwargs)
+
+    monkeypatch.setattr(raygraph, "transpose_ranges", counted)
     updates = {}
     for schedule in ("residual", "flood"):
         m = mapper_for(cave, method="bp-max", max_iters=10, update_iters=6)
         m.update(values_of(cave.poses, keys))
         m.config = dataclasses.replace(m.config, options={"schedule": schedule})
+        m.update(values_of(nudged, keys))  # (builds the transpose that the closure's graph carries)
+        sorts.clear()
         m.update(values_of(moved, keys))
+        assert len(sorts) == 1 and m.graph._transpose is None
         swept = m.map().result.info["swept_edges"]
         assert m.map().energy == pytest.approx(energy(m.graph, m.config.model, m.map().labels), rel=1e-9)
         updates[schedule] = (swept, m.map().energy)
