@@ -67,6 +67,16 @@ def cell_tally(ray_cells, x, lam, mm, want_mm, tally):
 # The number of cell parts is an argument, not numba.get_num_threads() read inside: a kernel
 # that reads it cannot be cached. Any number of parts gives the same sums.
 
+# Cells as unsigned offsets from their part's first: one compare tells a part's own cells (lo <= c < hi), and an
+# unsigned index has no negative value for numba to wrap: 1.3-1.5x the signed pass (the bench log's 84 M edges).
+
+@njit(cache=True, inline="always")
+def _in_part(cell, lo, size):
+    """(whether `cell` is one of the part's cells [lo, lo + size), the cell as an unsigned index)."""
+    c = np.uint32(cell)
+    return c - lo < size, c
+
+
 @njit(cache=True, parallel=True)
 def _cell_sums(ray_cells, values, out, n_parts):
     n_cells = out.shape[0]
@@ -74,9 +84,10 @@ def _cell_sums(ray_cells, values, out, n_parts):
         lo, hi = cell_part(n_cells, p, n_parts)
         for i in range(lo, hi):
             out[i] = 0.0
+        base, size = np.uint32(lo), np.uint32(hi - lo)
         for e in range(ray_cells.shape[0]):
-            c = ray_cells[e]
-            if c >= lo and c < hi:
+            own, c = _in_part(ray_cells[e], base, size)
+            if own:
                 out[c] += np.float64(values[e])
 
 
@@ -89,9 +100,10 @@ def _cell_tally(ray_cells, x, lam, mm, want_mm, tally, n_parts):
             tally[i, 0] = 0.0
             tally[i, 1] = 0.0
             tally[i, 2] = 0.0
+        base, size = np.uint32(lo), np.uint32(hi - lo)
         for e in range(ray_cells.shape[0]):
-            c = ray_cells[e]
-            if c >= lo and c < hi:
+            own, c = _in_part(ray_cells[e], base, size)
+            if own:
                 tally[c, 0] += x[e]
                 tally[c, 1] += np.float64(lam[e])
                 if want_mm:
@@ -106,7 +118,7 @@ def add_ray_sums(ray_ptr, ray_cells, values, rays, sign, out):
     for f in range(ray_ptr.shape[0] - 1):
         if rays[f]:
             for e in range(ray_ptr[f], ray_ptr[f + 1]):
-                out[ray_cells[e]] += sign * np.float64(values[e])
+                out[np.uint32(ray_cells[e])] += sign * np.float64(values[e])
 
 
 @njit(cache=True)
