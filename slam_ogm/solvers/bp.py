@@ -415,6 +415,7 @@ class _Run:
         self.rng = np.random.default_rng(options.seed)
         self.order = np.arange(graph.n_rays, dtype=np.int32)
         self.start = None  # the sample start's messages and what it was of, when it ran
+        self.warm_started = init_state is not None
         if init_state is None and options.start == "sample" and not self.soft:
             self.start = sample_start(graph, model, options, tracer.max_seconds)
         self.msg, self.beliefs = _start_messages(graph, init_state, None if self.start is None else self.start[0])
@@ -546,6 +547,12 @@ class _Run:
         self.dropped = dropped if self.dropped is None else (self.dropped | dropped)
         self.dropped &= ~active
 
+    def _start_info(self):
+        """What the first sweep's messages were: the sample's (what it was), init_state's ("warm") or zero ("cold")."""
+        if self.start is not None:
+            return {"from": "sample", **self.start[1]}
+        return "warm" if self.warm_started else "cold"
+
     def result(self) -> Result:
         o, flood = self.options, self.flood
         if self.soft:
@@ -573,7 +580,7 @@ class _Run:
                             "stopped_by": self.tracer.stopped_by or "max_iters",
                             "max_change": np.array(self.changes), "unsettled": np.array(self.unsettled_counts),
                             "swept_edges": np.array(self.swept_edges),
-                            "start": "cold" if self.start is None else {"from": "sample", **self.start[1]}},
+                            "start": self._start_info()},
                       state=state)
 
 
@@ -603,7 +610,8 @@ def sample_start(graph, model, options: BPOptions, max_seconds: float = math.inf
     if k < 2 or graph.n_scans < 2:
         return None
     sample = graph.of_scans(np.arange(0, graph.n_scans, k))
-    result = solve(sample, model, dataclasses.replace(options, start="cold"), Stop(max_iters=START_SWEEPS, max_seconds=max_seconds))
+    result = solve(sample, model, dataclasses.replace(options, start="cold"),
+                   Stop(max_iters=START_SWEEPS, max_seconds=max_seconds))
     per_ray = (result.state.beliefs / np.maximum(sample.degree(), 1)).astype(np.float32)
     what = {"every_kth_scan": int(k), "rays": int(sample.n_rays), "sweeps": int(result.info["iterations"]),
             "energy": float(result.energy)}
@@ -611,7 +619,8 @@ def sample_start(graph, model, options: BPOptions, max_seconds: float = math.inf
     return per_ray[graph.ray_cells], what
 
 
-def _start_messages(graph, init_state: BPState | None, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _start_messages(graph, init_state: BPState | None,
+                    start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The first sweep's messages (init_state's, zero on new edges; `start`'s, a sample start's; all zero cold)
     and their cell sums."""
     if start is not None:

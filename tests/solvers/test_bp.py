@@ -105,6 +105,7 @@ def test_warm_start_continues_where_the_run_stopped():
     rest = solve(graph, SOFT_PCSM, BPOptions(tol=0.0), Stop(max_iters=7, converge_tol=0.0), init_state=first.state)
     np.testing.assert_allclose(rest.state.messages, whole.state.messages, atol=1e-5)
     np.testing.assert_allclose(rest.marginals, whole.marginals, atol=1e-6)
+    assert (first.info["start"], rest.info["start"]) == ("cold", "warm")
 
 
 def test_warm_start_from_a_prefix_graph_and_a_foreign_one():

@@ -44,7 +44,8 @@ def main(names: list[str]) -> None:
             score = held_out_prediction(held, grid, result.labels, graph.observed)
             swept = result.info["swept_edges"].sum() / graph.n_edges
             begun = result.info["start"]
-            what = "cold" if begun == "cold" else f"sample of every {begun['every_kth_scan']}th scan ({begun['rays']} rays)"
+            what = (begun if isinstance(begun, str) else
+                    f"sample of every {begun['every_kth_scan']}th scan ({begun['rays']} rays)")
             print(f"{Path(name).name} {cal.choice['winner']} {graph.n_rays} rays, {start:6s}: {what}; "
                   f"{result.info['iterations']} sweeps, {swept:.2f} sweeps' worth of edges, {cpu:.1f} CPU s, "
                   f"energy {result.energy:.7g}, held-out within1 {score['within1']:.4f} within2 {score['within2']:.4f}",
