@@ -23,10 +23,11 @@ def test_seen_cells_stop_at_each_rays_first_occupied_cell():
 def test_bench_online_only_replaces_only_the_online_figures(tmp_path, monkeypatch, capsys):
     import json
 
-    from slam_ogm.app.bench import online as bench_online
     from slam_ogm.app.cli import main
+    from slam_ogm.app.commands import bench as bench_command
 
-    monkeypatch.setattr(bench_online, "bench_online", lambda **kwargs: {"cave": {"skipped": "test"}})
+    # the command's own name for it: patching slam_ogm.app.bench.online's would miss it once the command is imported
+    monkeypatch.setattr(bench_command, "bench_online", lambda **kwargs: {"cave": {"skipped": "test"}})
     path = tmp_path / "bench.json"
     path.write_text(json.dumps({"tracing": {"rays_per_second_trace": 1.0}, "online": {"old": {"skipped": "old"}}}))
     assert main(["bench", "--online-only", "--json", str(path)]) == 0
