@@ -295,6 +295,32 @@ def test_stray_long_hits_do_not_stretch_the_grid():
     assert GridSpec.from_scans(s, 0.1, usable_range=80.0).nx < 120  # trimmed even when usable
 
 
+def test_noise_scattered_no_returns_are_not_trusted_as_walls():
+    """Stage's lasernoise reads a no-return as max_range x N(1, 0.05): the simulator's spread is the oracle."""
+    from slam_ogm.sim.simulator import LaserConfig, simulate
+
+    # a 4 m laser, so that the built-in cave gives it no-returns
+    scans = simulate("cave", seconds=20, seed=2, laser=LaserConfig(noise_frac=0.05, max_range=4.0), progress=False)
+    assert scans.no_return_spread() == pytest.approx(0.05 * scans.max_range, rel=0.1)
+    assert scans.default_usable_range() == pytest.approx(scans.max_range * (1 - 2 * 0.05), rel=0.02)
+    exact = simulate("cave", seconds=20, seed=2, laser=LaserConfig(noise_sigma=0.02, max_range=4.0), progress=False)
+    assert (exact.ranges >= exact.max_range).sum() > 1000  # no-returns, read exactly at max_range
+    assert exact.no_return_spread() == 0.0 and exact.default_usable_range() == exact.max_range
+
+
+def test_a_no_return_code_beyond_max_range_is_no_noise():
+    """A SICK logged with max_range 50 reads its no-returns at 81.91, and a few at 81.83 (as csail and
+    freiburg-101 do): codes, not a spread."""
+    rng = np.random.default_rng(0)
+    ranges = rng.uniform(0.5, 20.0, (400, 180))
+    ranges[rng.random(ranges.shape) < 0.05] = 81.91
+    ranges[0, :5] = 81.83
+    s = LaserScans(poses=np.zeros((400, 3)), ranges=ranges, angles=np.linspace(-np.pi / 2, np.pi / 2, 180),
+                   max_range=50.0)
+    assert s.no_return_spread() == 0.0
+    assert s.default_usable_range() == pytest.approx(25.0, abs=0.1)
+
+
 def test_tracing_is_the_same_on_one_thread_and_on_all(monkeypatch):
     import numba
 

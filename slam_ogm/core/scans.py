@@ -14,6 +14,11 @@ log = logging.getLogger(__name__)
 
 USABLE_QUANTILE = 0.999  # see LaserScans.default_usable_range
 USABLE_FACTOR = 1.25
+# Noisy no-returns (see LaserScans.no_return_spread): hits within this many of their spreads below max_range
+# count as no-returns, so that 2.3 % of the no-returns that noise reads short are left as hits
+NO_RETURN_MARGIN = 2.0
+NOISY_NO_RETURN_SHARE = 0.005  # of the valid readings: fewer beyond max_range are no sign of noisy no-returns
+NO_RETURN_CODE_SHARE = 0.01  # a value this share of the readings beyond max_range hold is a code, not noise
 
 
 @dataclass
@@ -125,12 +130,37 @@ class LaserScans:
         an 80 m SICK indoors, whose hits mostly end within 20 m, does not sweep free space 80 m out
         along every no-return beam, and its few stray long hits count as no-returns. With no hits
         at all: max_range.
+
+        Where noise scatters the no-returns about max_range (`no_return_spread`), a reading just below it
+        is as likely a no-return as a wall: never beyond max_range - NO_RETURN_MARGIN spreads. Otherwise,
+        at the edge of what a log covers, the short half of the no-returns draws walls in open space.
         """
         hits = self.ranges[self.hit]
         if hits.size == 0:
             return float(self.max_range)
         reach = math.ceil(USABLE_FACTOR * float(np.quantile(hits, USABLE_QUANTILE)) * 10.0) / 10.0
-        return float(min(self.max_range, reach))
+        trusted = float(self.max_range) - NO_RETURN_MARGIN * self.no_return_spread()
+        # (half of max_range at the least: a spread that large is no sensor's noise, and not trusted)
+        return float(min(self.max_range, reach, max(trusted, 0.5 * float(self.max_range))))
+
+    def no_return_spread(self) -> float:
+        """How far noise scatters the no-returns about max_range (metres; 0 when they read it exactly).
+
+        Stage's `lasernoise` multiplies every reading, no-returns included, by N(1, s): half of them read
+        beyond max_range, a continuum, and half below it, as false hits. The continuum beyond max_range
+        is the upper half of a normal about it, so its median excess is 0.6745 of the spread. A real
+        sensor reads its no-returns at max_range or at a code beyond it (81.91 m on a SICK): values held by
+        NO_RETURN_CODE_SHARE of the readings beyond max_range are codes and are left out, and fewer than
+        NOISY_NO_RETURN_SHARE of the readings beyond max_range mean no noisy no-returns.
+        """
+        beyond = self.ranges[self.valid & (self.ranges > self.max_range)]
+        if beyond.size < NOISY_NO_RETURN_SHARE * max(self.n_rays, 1):
+            return 0.0
+        values, counts = np.unique(beyond, return_counts=True)
+        noise = np.repeat(values, np.where(counts >= NO_RETURN_CODE_SHARE * beyond.size, 0, counts))
+        if noise.size < NOISY_NO_RETURN_SHARE * self.n_rays:
+            return 0.0
+        return float(np.median(noise.astype(np.float64) - float(self.max_range))) / 0.6745
 
     def endpoints(self, usable_range: float | None = None, *, hits_only: bool = False,
                   overshoot: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
