@@ -303,9 +303,15 @@ def test_noise_scattered_no_returns_are_not_trusted_as_walls():
     scans = simulate("cave", seconds=20, seed=2, laser=LaserConfig(noise_frac=0.05, max_range=4.0), progress=False)
     assert scans.no_return_spread() == pytest.approx(0.05 * scans.max_range, rel=0.1)
     assert scans.default_usable_range() == pytest.approx(scans.max_range * (1 - 2 * 0.05), rel=0.02)
+    from slam_ogm.mapping.config import MappingConfig
+    from slam_ogm.mapping.pipeline import noisy_no_returns_note
+
+    assert f"hits beyond {scans.default_usable_range():.2f} m" in noisy_no_returns_note(scans, MappingConfig())
+    assert noisy_no_returns_note(scans, MappingConfig(usable_range=3.9)) is None  # the user's choice stands
     exact = simulate("cave", seconds=20, seed=2, laser=LaserConfig(noise_sigma=0.02, max_range=4.0), progress=False)
     assert (exact.ranges >= exact.max_range).sum() > 1000  # no-returns, read exactly at max_range
     assert exact.no_return_spread() == 0.0 and exact.default_usable_range() == exact.max_range
+    assert noisy_no_returns_note(exact, MappingConfig()) is None
 
 
 def test_a_no_return_code_beyond_max_range_is_no_noise():

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from ..core.errors import UserError
 from ..core.grid import GridSpec, check_cell_budget
-from ..core.scans import LaserScans
+from ..core.scans import NO_RETURN_MARGIN, LaserScans
 from ..graph.raygraph import RayGraph
 from ..graph.tracing import trace_rays
 from ..solvers.base import Result
@@ -39,8 +39,7 @@ def build_graph(scans: LaserScans, config: MappingConfig, grid: GridSpec | None 
     wants them traced (SensorModel.overshoot: the beam model's hit rays go a little past their readings)."""
     _check_mappable(scans, config)
     reach = config.usable_range_for(scans)
-    log.info("usable range %.4g m (%s)", reach, "option" if config.usable_range is not None else
-             "1.25 x the range of 99.9 %% of the hits, at most max range")
+    log.info("usable range %.4g m (%s)", reach, _usable_range_reason(scans, config))
     if grid is None:
         grid = grid_for(scans, config)
     else:
@@ -49,6 +48,23 @@ def build_graph(scans: LaserScans, config: MappingConfig, grid: GridSpec | None 
                        overshoot=config.model.overshoot())
     check_crosses(graph, scans)
     return graph
+
+
+def _usable_range_reason(scans: LaserScans, config: MappingConfig) -> str:
+    if config.usable_range is not None:
+        return "option"
+    note = noisy_no_returns_note(scans, config)
+    return "1.25 x the range of 99.9 % of the hits, at most max range" + (f"; {note}" if note else "")
+
+
+def noisy_no_returns_note(scans: LaserScans, config: MappingConfig) -> str | None:
+    """What the default usable range does about no-returns that noise scatters about max range (None: nothing)."""
+    spread = scans.no_return_spread()
+    if config.usable_range is not None or spread == 0:
+        return None
+    return (f"the no-returns scatter {spread:.2f} m about max range {scans.max_range:g} m (range noise): hits "
+            f"beyond {config.usable_range_for(scans):.2f} m ({NO_RETURN_MARGIN:g} x that below it) count as "
+            f"no-returns (--usable-range chooses)")
 
 
 def calibrate_model(scans: LaserScans, config: MappingConfig, grid: GridSpec, **kwargs):

@@ -8,7 +8,7 @@ from ...core.errors import UserError
 from ...eval.map_metrics import quality_metrics
 from ...eval.scan_prediction import BLOCKS_PER_PERIOD, split_hold_out
 from ...io.signals import deferred_signals
-from ...mapping.pipeline import build_graph, grid_for
+from ...mapping.pipeline import build_graph, grid_for, noisy_no_returns_note
 from ...mapping.record import map_record
 from ...mapping.session import join_scans
 from ...maps.files import grid_from_yaml
@@ -42,6 +42,8 @@ def execute(args) -> int:
                     f"blocks of {args.hold_out_blocks} scans (about 1 in {BLOCKS_PER_PERIOD})")
             print(f"holding out {what}: mapping {scans.n_scans}, {held.n_scans} held out "
                   f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
+        if noisy_no_returns_note(scans, config):
+            print(noisy_no_returns_note(scans, config))
         grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
         if config.calibrates():
             calibration = run_calibration(scans, config, grid)
