@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from slam_ogm.graph.parallel import _cell_sums, _cell_tally, cell_sums, ordered_sum, ray_blocks
+from slam_ogm.graph.parallel import (
+    _cell_sums,
+    _cell_tally,
+    _edge_values,
+    cell_sums,
+    edge_values,
+    ordered_sum,
+    ray_blocks,
+)
 from slam_ogm.solvers.ism import ism_update
 
 
@@ -102,3 +110,14 @@ def test_ism_update_is_the_same_for_any_number_of_cell_parts():
 
 def test_a_graph_with_no_rays_gets_one_empty_block():
     assert ray_blocks(np.zeros(1, dtype=np.int64)).tolist() == [0, 0]
+
+
+@pytest.mark.parametrize("n_chunks", [1, 3, 64, 5000])
+def test_edge_values_are_each_edges_cell_value(n_chunks):
+    rng = np.random.default_rng(4)
+    cells = rng.integers(0, 700, 4321).astype(np.int32)
+    per_cell = rng.normal(size=700).astype(np.float32)
+    out = np.full(cells.size, np.nan, dtype=np.float32)
+    _edge_values(cells, per_cell, out, n_chunks)  # more chunks than edges too: every edge written once
+    np.testing.assert_array_equal(out, per_cell[cells])
+    np.testing.assert_array_equal(edge_values(cells, per_cell), per_cell[cells])

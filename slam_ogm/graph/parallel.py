@@ -110,6 +110,22 @@ def _cell_tally(ray_cells, x, lam, mm, want_mm, tally, n_parts):
                     tally[c, 2] += np.float64(mm[e])
 
 
+def edge_values(ray_cells, per_cell):
+    """(E,) per_cell[ray_cells[e]] for every edge e, in the dtype of per_cell: numpy's take on all cores (84 M
+    edges of the bench log: a gather of 0.5-0.7 s on one thread)."""
+    out = np.empty(ray_cells.shape[0], dtype=per_cell.dtype)
+    _edge_values(ray_cells, per_cell, out, RAY_BLOCKS)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _edge_values(ray_cells, per_cell, out, n_chunks):
+    n = ray_cells.shape[0]
+    for b in prange(n_chunks):
+        for e in range(n * b // n_chunks, n * (b + 1) // n_chunks):
+            out[e] = per_cell[ray_cells[e]]
+
+
 @njit(cache=True)
 def add_ray_sums(ray_ptr, ray_cells, values, rays, sign, out):
     """out[c] += sign * float64(values[e]) over the edges e of the rays f with rays[f] (in ray order, one

@@ -41,7 +41,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..core.errors import UserError
-from ..graph.parallel import add_ray_sums, cell_sums, ordered_sum, ray_blocks
+from ..graph.parallel import add_ray_sums, cell_sums, edge_values, ordered_sum, ray_blocks
 from ..model.factors import (
     edge_signature,
     first_occupied,
@@ -595,6 +595,12 @@ def compile_residual_sweeps(graph) -> None:
     _active_edges(graph.ray_ptr, marks)
 
 
+def compile_sample_start(graph) -> None:
+    """Compile (or load) what a sample start runs besides a cold solve (`solvers.warmup`; a tiny graph has no
+    sample): the spread of the sample's beliefs over the whole graph's edges."""
+    edge_values(graph.ray_cells, np.zeros(graph.n_cells, dtype=np.float32))
+
+
 def belief_marginals(beliefs: np.ndarray) -> np.ndarray:
     """(N,) float32 P(x_i = 1) = 1 / (1 + e^{b_i}) of beliefs b (eq. 19): BP-sum's marginals, BP-max's max-marginals."""
     return (1.0 / (1.0 + np.exp(np.clip(beliefs, -80.0, 80.0)))).astype(np.float32)
@@ -616,7 +622,7 @@ def sample_start(graph, model, options: BPOptions, max_seconds: float = math.inf
     what = {"every_kth_scan": int(k), "rays": int(sample.n_rays), "sweeps": int(result.info["iterations"]),
             "energy": float(result.energy)}
     del sample, result  # before the whole graph's messages are made: no higher peak than a cold solve's
-    return per_ray[graph.ray_cells], what
+    return edge_values(graph.ray_cells, per_ray), what
 
 
 def _start_messages(graph, init_state: BPState | None,

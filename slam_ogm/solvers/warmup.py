@@ -34,7 +34,7 @@ from ..model.factors import flip_energy_edges
 from ..model.sensor import SensorModel
 from ..model.tables import graph_args
 from .base import Stop
-from .bp import compile_residual_sweeps
+from .bp import compile_residual_sweeps, compile_sample_start
 from .registry import get_method
 from .shadows import fill_shadows
 
@@ -72,6 +72,8 @@ def compile_kernels(method: str, model, options=None, *, tables: bool = True, lo
     cold = solver.solve(tiny, model, options, Stop(max_iters=3))
     if getattr(solver.options(options), "schedule", None) == "residual":
         compile_residual_sweeps(_tiny_graph())
+    if getattr(solver.options(options), "start", None) == "sample":
+        compile_sample_start(_tiny_graph())
     if solver.warm_startable:
         warm = solver.solve(tiny, model, options, Stop(max_iters=1), init_state=cold.state)
         if local and solver.local_updates:
