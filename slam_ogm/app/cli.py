@@ -18,7 +18,7 @@ from pathlib import Path
 from ..core.errors import UserError
 from ..core.limits import COORDINATE, Bounds
 from ..mapping.config import DEFAULT_RESOLUTION
-from ..solvers import available_methods
+from ..solvers import DEFAULT_METHOD, METHODS, available_methods
 from .distributed_map import WORKERS, add_workers_arg
 from .options import (
     BEAMS,
@@ -322,8 +322,25 @@ def _add_bench(sub):
                    help=f"method of the online section (default {RUN_DEFAULTS.method}, what `run --online` maps with)")
 
 
+def _methods(text: str) -> tuple[str, ...]:
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    bad = [n for n in names if n not in METHODS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"must be a comma-separated list of {', '.join(METHODS)}, got {text!r}")
+    return names
+
+
+def _add_warmup(sub):
+    p = sub.add_parser("warmup", help="compile a first map's kernels ahead, once after an install",
+                       description="Map a small simulated log with each method in a child process, so that numba's "
+                       "cache holds every kernel a map runs: the first real map after an install (or an upgrade) "
+                       "then runs at a warm map's speed instead of compiling for about 25 CPU s.")
+    p.add_argument("--methods", type=_methods, default=(DEFAULT_METHOD,), metavar="LIST",
+                   help=f"comma-separated methods to compile (default {DEFAULT_METHOD}, the default map's)")
+
+
 COMMANDS = (_add_simulate, _add_map, _add_calibrate, _add_evaluate, _add_run, _add_convert, _add_demo,
-            _add_experiment, _add_bench)
+            _add_experiment, _add_bench, _add_warmup)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -95,7 +95,7 @@ def _tiny_graph():
                            max_range=8.0)  # a sensor reaching past every ray, for models that need one
 
 
-def _compile_map_tail() -> None:
+def compile_map_tail() -> None:
     """The kernels a first map needs besides its solvers', compiled after them: the shadows' fill (after a
     calibration's solve), and the parallel walk of the whole log (a calibration's sample is small: it takes
     the serial one)."""
@@ -292,7 +292,7 @@ def _child() -> None:
     for method, model, options in jobs:
         compile_kernels(method, model, options, tables=False)
         print(method, model.kind, flush=True)
-    _compile_map_tail()
+    compile_map_tail()
 
 
 if __name__ == "__main__":

@@ -330,6 +330,10 @@ def format_large(f: dict) -> list[str]:
     if c:
         lines.append(f"| default map cold / warm numba cache (wall) | {c['cold_wall_seconds']:.1f} / "
                      f"{c['warm_wall_seconds']:.1f} s = {c['cold_over_warm_wall']:.2f} x | <= 2 x |")
+        if "after_warmup_wall_seconds" in c:
+            lines.append(f"| default map after `slam-ogm warmup` / warm (wall; the warm-up's own) | "
+                         f"{c['after_warmup_over_warm_wall']:.2f} x ({c['warmup_wall_seconds']:.1f} s, "
+                         f"{c['warmup_cpu_seconds']:.1f} CPU s) | <= 1.5 x |")
     return lines
 
 
