@@ -22,7 +22,7 @@ from ..io.atomic import atomic_output, ensure_dir
 from ..io.jsonfile import write_json
 from ..io.trajectory import write_trajectory
 from ..mapping.config import MappingConfig
-from ..mapping.pipeline import build_graph, grid_for
+from ..mapping.pipeline import build_graph, grid_for, noisy_no_returns_note
 from ..mapping.record import write_config_json
 from ..mapping.session import join_scans
 from ..poses.estimate import evaluate_on_log
@@ -63,6 +63,7 @@ def scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig, odometry
                    "loop_closures_rejected": ev.n_loop_rejected, "seconds": ev.timings.get("total")}
 
     reference_scans = scans.with_poses(reference)
+    _say_noisy_no_returns(scans, config)
     grid = grid_for(reference_scans, config)  # one grid for every map, so they compare cell by cell
     if config.calibrates():
         calibration = run_calibration(scans.with_poses(est), config, grid, progress=progress)
@@ -146,6 +147,7 @@ def sessions_to_map(sessions: Sequence[LaserScans], initial: Sequence | None = N
     pose_report = {"sessions": len(sessions), "placed": len(placed), "scans_mapped": mapped.n_scans}
     session_rows = [_session_row(sessions[k], p, evaluations[k]) for k, p in enumerate(joint.placements)]
 
+    _say_noisy_no_returns(mapped, config)
     grid = grid_for(mapped, config)
     if config.calibrates():
         calibration = run_calibration(mapped, config, grid, progress=progress)
@@ -231,3 +233,8 @@ def _plot_trajectories(path, grid, maps, panels, reference, estimate, laser_odom
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     save_figure(fig, path)
+
+
+def _say_noisy_no_returns(scans, config: MappingConfig) -> None:
+    if note := noisy_no_returns_note(scans, config):
+        print(note)

@@ -42,8 +42,8 @@ def execute(args) -> int:
                     f"blocks of {args.hold_out_blocks} scans (about 1 in {BLOCKS_PER_PERIOD})")
             print(f"holding out {what}: mapping {scans.n_scans}, {held.n_scans} held out "
                   f"(score them with 'slam-ogm evaluate {args.out}.yaml --log {args.log}')")
-        if noisy_no_returns_note(scans, config):
-            print(noisy_no_returns_note(scans, config))
+        if note := noisy_no_returns_note(scans, config):
+            print(note)
         grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
         if config.calibrates():
             calibration = run_calibration(scans, config, grid)
