@@ -63,8 +63,8 @@ def noisy_no_returns_note(scans: LaserScans, config: MappingConfig) -> str | Non
     if config.usable_range is not None or spread == 0:
         return None
     return (f"the no-returns scatter {spread:.2f} m about max range {scans.max_range:g} m (range noise): hits "
-            f"beyond {config.usable_range_for(scans):.2f} m ({NO_RETURN_MARGIN:g} x that below it) count as "
-            f"no-returns (--usable-range chooses)")
+            f"beyond {config.usable_range_for(scans):.2f} m count as no-returns (the usable range is at most "
+            f"{NO_RETURN_MARGIN:g} x that below max range; --usable-range chooses)")
 
 
 def calibrate_model(scans: LaserScans, config: MappingConfig, grid: GridSpec, **kwargs):
