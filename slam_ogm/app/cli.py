@@ -54,14 +54,19 @@ from .options import (
 HEADING_DEGREES = Bounds(-360.0, 360.0, "deg")  # an initial guess's heading
 
 
+def _names_of(text: str, known) -> tuple[str, ...]:
+    """A comma-separated list of names of `known`, each once, in the order given."""
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"must be a comma-separated list of {', '.join(known)}, got {text!r}")
+    return names
+
+
 def _online_logs(text: str) -> tuple[str, ...]:
     from .bench.online import ONLINE_LOGS  # the bench's modules load only when one of its options is read
 
-    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
-    bad = [n for n in names if n not in ONLINE_LOGS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"must be a comma-separated list of {', '.join(ONLINE_LOGS)}, got {text!r}")
-    return names
+    return _names_of(text, ONLINE_LOGS)
 
 
 def _worker_counts(text: str) -> tuple[int, ...]:
@@ -322,12 +327,8 @@ def _add_bench(sub):
                    help=f"method of the online section (default {RUN_DEFAULTS.method}, what `run --online` maps with)")
 
 
-def _methods(text: str) -> tuple[str, ...]:
-    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
-    bad = [n for n in names if n not in METHODS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"must be a comma-separated list of {', '.join(METHODS)}, got {text!r}")
-    return names
+def _method_names(text: str) -> tuple[str, ...]:
+    return _names_of(text, METHODS)
 
 
 def _add_warmup(sub):
@@ -335,7 +336,7 @@ def _add_warmup(sub):
                        description="Map a small simulated log with each method in a child process, so that numba's "
                        "cache holds every kernel a map runs: the first real map after an install (or an upgrade) "
                        "then runs at a warm map's speed instead of compiling for about 25 CPU s.")
-    p.add_argument("--methods", type=_methods, default=(DEFAULT_METHOD,), metavar="LIST",
+    p.add_argument("--methods", type=_method_names, default=(DEFAULT_METHOD,), metavar="LIST",
                    help=f"comma-separated methods to compile (default {DEFAULT_METHOD}, the default map's)")
 
 
