@@ -121,3 +121,30 @@ def test_edge_values_are_each_edges_cell_value(n_chunks):
     _edge_values(cells, per_cell, out, n_chunks)  # more chunks than edges too: every edge written once
     np.testing.assert_array_equal(out, per_cell[cells])
     np.testing.assert_array_equal(edge_values(cells, per_cell), per_cell[cells])
+
+
+def test_idle_kernel_threads_sleep_rather_than_spin():
+    """After a parallel kernel, its idle thread burns no CPU while the main thread waits (slam_ogm's
+    OMP_WAIT_POLICY): spinning, it burnt 1-5 ms of CPU after each one."""
+    import os
+    import subprocess
+    import sys
+
+    code = """
+import time
+import numpy as np
+import slam_ogm.graph.parallel as parallel
+cells, values, out = np.zeros(10_000, np.int32), np.ones(10_000, np.float32), np.zeros(4)
+parallel.cell_sums(cells, values, out)
+spent = 0.0
+for _ in range(10):
+    parallel.cell_sums(cells, values, out)
+    cpu = time.process_time()
+    time.sleep(0.02)
+    spent += time.process_time() - cpu
+print(spent)
+"""
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    env["NUMBA_NUM_THREADS"] = "2"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert float(run.stdout) < 0.005  # spinning: 10-50 ms over the ten waits
