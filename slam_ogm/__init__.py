@@ -50,13 +50,15 @@ def _use_numba_cache_dir() -> None:
 def _idle_threads_sleep() -> None:
     """Numba's OpenMP threads sleep when they run out of work instead of spinning.
 
-    GNU OpenMP's default keeps an idle thread spinning for ~300,000 turns after every parallel region
-    (1-5 ms of CPU each on the project's 2-core machine), and the kernels here are many short regions
-    with serial numpy between them: at the 5-minute cave's loop closure (36 % of the scans re-traced) the
-    update cost 0.92-1.07 CPU s spinning against 0.54 with the threads asleep, its solve 0.51-0.58 against
-    0.25, the map bit for bit the same; the cold rebuild 3.2-3.5 against 2.6. CPU the spinning burnt was
-    taken from whatever else the machine runs. A waking thread costs tens of microseconds a region. Set
-    before numba loads libgomp (its first parallel kernel); an OMP_WAIT_POLICY of the user's stands."""
+    GNU OpenMP's default keeps an idle thread spinning after every parallel region (up to ~9 ms of CPU on
+    the project's 2-core machine), and the kernels here are many short regions with serial numpy between
+    them. What the spinning burns grows with the machine's load, as the serial steps stretch while the
+    spinner waits: at the 5-minute cave's loop closure (36 % of the scans re-traced), at load 2-3 from
+    another user's jobs, the update cost 0.92-1.07 CPU s spinning, its solve 0.47-0.58, against 0.54-0.84
+    and 0.25-0.40 asleep; on an idle machine 0.68-0.74 against 0.61-0.71, within the runs' noise. The map is
+    the same bit for bit. A waking thread costs tens of microseconds a region (a cold BP solve of 40 M edges
+    took no longer). Set before numba loads libgomp (its first parallel kernel); an OMP_WAIT_POLICY of the
+    user's stands."""
     import os
 
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -125,7 +125,7 @@ def test_edge_values_are_each_edges_cell_value(n_chunks):
 
 def test_idle_kernel_threads_sleep_rather_than_spin():
     """After a parallel kernel, its idle thread burns no CPU while the main thread waits (slam_ogm's
-    OMP_WAIT_POLICY): spinning, it burnt 1-5 ms of CPU after each one."""
+    OMP_WAIT_POLICY): spinning, it burnt 1-9 ms of CPU after each one."""
     import os
     import subprocess
     import sys
@@ -142,9 +142,13 @@ for _ in range(10):
     cpu = time.process_time()
     time.sleep(0.02)
     spent += time.process_time() - cpu
-print(spent)
+import numba
+print(numba.threading_layer(), spent)
 """
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
     env["NUMBA_NUM_THREADS"] = "2"
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
-    assert float(run.stdout) < 0.005  # spinning: 10-50 ms over the ten waits
+    layer, spent = run.stdout.split()
+    if layer != "omp":
+        pytest.skip(f"numba runs its threads on {layer}, not OpenMP")
+    assert float(spent) < 0.005  # spinning: 10-90 ms over the ten waits
