@@ -164,3 +164,41 @@ def test_rays_through_a_closures_graph_sorts_only_the_new_edges_of_rays_not_yet_
     marks = np.zeros(g.n_rays, dtype=np.uint8)  # marks that leave out rays the sort left out
     g.rays_through(cells, marks)
     assert np.array_equal(marks, through(cells, np.zeros_like(marks)))
+
+
+def test_transfer_takes_each_new_edge_the_value_of_the_old_edge_a_walk_along_the_old_ray_stops_at():
+    """The rule, edge by edge in Python: from the last old edge taken, step on while the next one's distance
+    is as near the new edge's (so of equally near edges the farther one); distances with many ties, rays
+    without a namesake (zeros) and namesakes longer and shorter than the new rays."""
+    from slam_ogm.graph.splice import transfer_edge_values
+    from slam_ogm.graph.tinygraph import graph_from_rays
+
+    rng = np.random.default_rng(5)
+
+    def rays(n):
+        lengths = rng.integers(1, 9, n)
+        cells = [list(rng.integers(0, 30, k)) for k in lengths]
+        dists = [sorted(rng.integers(1, 12, k) / 4.0) for k in lengths]  # quarter steps: ties between the graphs
+        return cells, [d + [12.0] if i == 0 else d for i, d in enumerate(dists)]  # one scale for both graphs
+
+    (old_cells, old_dists), (new_cells, new_dists) = rays(60), rays(50)
+    old_cells[0].append(0)
+    new_cells[0].append(0)
+    old = graph_from_rays(old_cells, 30, dists=old_dists)
+    new = graph_from_rays(new_cells, 30, dists=new_dists)
+    match = rng.integers(-1, 60, 50).astype(np.int64)
+    values = rng.standard_normal(old.n_edges).astype(np.float32)
+    out = transfer_edge_values(RayTable(old, np.zeros(60, np.int32), np.arange(60, dtype=np.int32)), values,
+                               RayTable(new, np.zeros(50, np.int32), np.arange(50, dtype=np.int32)), match)
+    want = np.zeros(new.n_edges, np.float32)
+    for f, j in enumerate(match):
+        if j < 0:
+            continue
+        p, last = int(old.ray_ptr[j]), int(old.ray_ptr[j + 1]) - 1
+        for e in range(new.ray_ptr[f], new.ray_ptr[f + 1]):
+            d = int(new.ray_dist[e])
+            while p < last and abs(int(old.ray_dist[p + 1]) - d) <= abs(int(old.ray_dist[p]) - d):
+                p += 1
+            want[e] = values[p]
+    assert old.dist_scale == new.dist_scale
+    assert np.array_equal(out, want)
