@@ -23,6 +23,7 @@ Every figure carries the load average beside it; the section carries the commit 
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import math
@@ -203,6 +204,10 @@ def bench_kernels(scans, graph, model, repeats: int = 3) -> dict:
         for method, iters in KERNEL_ITERS.items():
             config = MappingConfig(method=method, model=model, resolution=graph.grid.resolution)
             options = config.solver_options()
+            if hasattr(options, "schedule"):  # a kernel's rate: every edge each sweep, from cold messages (BP-max's
+                # default residual sweeps after a sample start update a fraction of them: its iterations looked
+                # three times faster than its kernel is)
+                options = dataclasses.replace(options, schedule="flood", start="cold")
             solver = get_method(method)
             solver.solve(graph, model, options, Stop(max_iters=1, converge_tol=0.0))  # compiled
             r = solver.solve(graph, model, options, Stop(max_iters=iters, converge_tol=0.0))
