@@ -53,15 +53,19 @@ def warm_up(methods: tuple[str, ...] = (DEFAULT_METHOD,), progress: bool = True)
     return out
 
 
-def _map_once(log: Path, method: str, prefix: Path) -> dict:
+def run_slam_ogm(*args: str, env: dict | None = None) -> tuple[subprocess.CompletedProcess, float, float]:
+    """`slam-ogm ARGS` in a child process (its output captured): (the finished process, its wall and CPU seconds)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "slam_ogm", "map", str(log), "--poses", "log", "--method", method,
-                           "--out", str(prefix)], capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", "slam_ogm", *args], capture_output=True, text=True, env=env)
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return done, wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def _map_once(log: Path, method: str, prefix: Path) -> dict:
+    done, wall, cpu = run_slam_ogm("map", str(log), "--poses", "log", "--method", method, "--out", str(prefix))
     if done.returncode != 0:
         last = (done.stderr.strip().splitlines() or ["(no message)"])[-1]
         raise UserError(f"warm-up map with {method} failed ({done.returncode}): {last}")
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return {"wall_seconds": wall, "cpu_seconds": cpu}

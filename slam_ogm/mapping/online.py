@@ -59,7 +59,6 @@ from ..model.tables import graph_args, has_tables, reserve_tables, tables_pay
 from ..solvers import get_method
 from ..solvers.base import Result, SolverState
 from ..solvers.shadows import ShadowTally
-from ..solvers.warmup import compile_kernels
 from .config import MappingConfig
 from .pipeline import calibrate_model, grid_for
 from .selection import HOLD_OUT
@@ -73,7 +72,7 @@ from .session import (
     session_path,
     write_session,
 )
-from .solve import run_solver
+from .solve import compile_solver, run_solver
 
 DEFAULT_UPDATE_ITERS = 10
 # BP's warm-started messages settle in a few sweeps: re-traced rays keep theirs by distance (transfer) and
@@ -441,7 +440,7 @@ class OnlineMapper:
                 init_state.active_rays = retraced_rays | (False if unsettled is None else unsettled)
         shadows = config.fill_shadows and method.forward_model
         if config is not self.config:  # counted from the solve's start, as a wall-clock budget is: after its kernels
-            compile_kernels(config.method, config.model, config.solver_options(), local=init_state is not None)
+            compile_solver(config, init_state)
             budget = _CPUBudget(self.update_seconds * numba.get_num_threads())
         t_solve = time.process_time()
         result = run_solver(table.graph, dataclasses.replace(config, fill_shadows=False) if shadows else config,

@@ -26,6 +26,13 @@ def check_crosses(graph: RayGraph, scans: LaserScans) -> None:
                         f"{grid.nx} x {grid.ny} cells of {grid.resolution} m): is it the right grid?")
 
 
+def compile_solver(config: MappingConfig, init_state: SolverState | None = None) -> float:
+    """`compile_kernels` of what `run_solver(graph, config, init_state=init_state)` runs (a warm start of some rays
+    only, an online update's, also the local sweeps); CPU seconds, 0 once done in this process."""
+    return compile_kernels(config.method, config.model, config.solver_options(),
+                           local=getattr(init_state, "active_rays", None) is not None)
+
+
 def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None,
                init_state: SolverState | None = None) -> Result:
     """Run `config.method` on `graph` with its options and stop rule; an option the method lacks is a UserError.
@@ -35,9 +42,7 @@ def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None,
     """
     method = get_method(config.method)
     options = config.solver_options()
-    # outside the solver's CPU budget; a warm start of some rays only is an online update's
-    compiled = compile_kernels(config.method, config.model, options,
-                               local=getattr(init_state, "active_rays", None) is not None)
+    compiled = compile_solver(config, init_state)  # outside the solver's CPU budget
     if compiled > 0.05:
         log.info("%s: %.2f CPU s compiling or loading its kernels", config.method, compiled)
     result = method.solve(graph, config.model, options, config.stop(), callback=callback, init_state=init_state)

@@ -4,13 +4,10 @@ against a warm one, and after `slam-ogm warmup` (the install's one-off compile) 
 from __future__ import annotations
 
 import os
-import resource
 import statistics
-import subprocess
-import sys
 import tempfile
-import time
 
+from ..warmup import run_slam_ogm
 from .common import load_average
 
 
@@ -21,15 +18,11 @@ def bench_cold_start(log_path, method: str = "ism", repeats: int = 3, extra: tup
 
     def run(cache_dir: str, *command: str) -> tuple[float, float]:
         with tempfile.TemporaryDirectory() as out:
-            env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
-            before = resource.getrusage(resource.RUSAGE_CHILDREN)
-            t = time.perf_counter()
             command = command or ("map", str(log_path), "--poses", "log", "--method", method, *extra,
                                   "--out", os.path.join(out, "m"))
-            subprocess.run([sys.executable, "-m", "slam_ogm", *command], env=env, check=True, capture_output=True)
-            wall = time.perf_counter() - t
-            after = resource.getrusage(resource.RUSAGE_CHILDREN)
-            return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+            done, wall, cpu = run_slam_ogm(*command, env=dict(os.environ, NUMBA_CACHE_DIR=cache_dir))
+            done.check_returncode()
+            return wall, cpu
 
     cold, warm, warmup, after_warmup = [], [], [], []
     for _ in range(repeats):
