@@ -255,6 +255,9 @@ def bench_online(*, quick: bool = False, method: str | None = None, budget: floa
             run = simulate(world, seconds=seconds, seed=1, progress=False)
             out[name] = bench_online_log(run, method=method, budget=budget, resolution=DEFAULT_RESOLUTION,
                                          truth_world=world)
+    for name in ("cave", "cave_20min", "cave_5min"):
+        if "skipped" not in out.get(name, {"skipped": ""}):
+            out[name]["world"] = world.name  # the Stage cave, or the built-in one without the data (bench.common)
     for r in out.values():
         if "skipped" not in r:
             r["load_average"] = load_average()
