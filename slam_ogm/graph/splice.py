@@ -126,9 +126,14 @@ def match_rays(old_ids: np.ndarray, new_ids: np.ndarray) -> np.ndarray:
 def transfer_edge_values(old: RayTable, old_values: np.ndarray, new: RayTable, match: np.ndarray,
                          out: np.ndarray | None = None) -> np.ndarray:
     """(E_new,) float32 edge values for `new`'s rays from their namesakes in `old` (0 where none), into
-    `out` if given."""
+    `out` if given. Graphs on two distance scales (a usable range or an overshoot decided anew) are matched
+    in `new`'s units."""
     out = np.empty(new.graph.n_edges, dtype=np.float32) if out is None else out
-    _transfer_along_rays(old.graph.ray_ptr, old.graph.ray_dist, np.asarray(old_values, dtype=np.float32),
+    old_dist = old.graph.ray_dist
+    if old.graph.dist_scale != new.graph.dist_scale:
+        ratio = old.graph.dist_scale / new.graph.dist_scale
+        old_dist = np.minimum(np.rint(old_dist * ratio), np.iinfo(old_dist.dtype).max).astype(old_dist.dtype)
+    _transfer_along_rays(old.graph.ray_ptr, old_dist, np.asarray(old_values, dtype=np.float32),
                          new.graph.ray_ptr, new.graph.ray_dist, match, ray_blocks(new.graph.ray_ptr, rays=match >= 0),
                          out)
     return out

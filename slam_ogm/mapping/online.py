@@ -88,6 +88,10 @@ RESERVE = 0.6
 RESERVE_WHOLE_EDGES = 20_000_000  # up to this many edges (~0.5 GB of room), room for re-tracing every scan
 PLANNED_OVER_KEPT = 1.35
 CALIBRATE_GROWTH = 10  # with calibrate: the model is fitted again once the scans have grown this many times
+# the usable range (config.usable_range None) is decided again on every scan once they have grown this many times:
+# the no-returns' noise, or the sensor's reach, may show only in later scans, and the offline map decides it on the
+# whole log
+USABLE_RANGE_GROWTH = CALIBRATE_GROWTH
 # with calibrate and config.choose_model: the model is chosen among selection's candidates by the fits of at least
 # this many scans, a choice judged on at least ten held-out scans (every HOLD_OUT-th of the sample); the fits of fewer
 # fit config's beam model alone (a choice on one or two held-out scans, as intel's first update of 9 scans made, is a
@@ -284,7 +288,8 @@ class OnlineMapper:
         self._result: Result | None = None
         # what an update traces, and the transposes, are made in memory kept from one update to the next
         self._workspace = Workspace()
-        self._usable = math.nan  # usable range: fixed at the first update (config, or the first scans' own)
+        self._usable = math.nan  # usable range: config's, else decided on the scans (_decide_usable_range)
+        self._ranged_scans = 0  # the scans it was last decided on
         self.history: list[UpdateReport] = []
 
     # ------------------------------------------------------------------------------------------
@@ -404,9 +409,10 @@ class OnlineMapper:
         """
         cpu0 = time.process_time()
         poses = self.sensor_poses(values)
-        self._fix_usable_range(poses)
+        retrace_all = self._decide_usable_range(poses)
         refit = self.calibrate and self.n_scans >= CALIBRATE_GROWTH * self._calibrated_scans
-        retrace_all = refit and self._fit_model(poses)
+        if refit and self._fit_model(poses):
+            retrace_all = True
         moved = self.moved(poses, 0.0 if full else None)
         if retrace_all:
             moved[:] = True
@@ -477,15 +483,23 @@ class OnlineMapper:
 
     @property
     def usable_range(self) -> float:
-        """How far free space is traced (metres): config.usable_range, else what the scans of the
-        first update show (LaserScans.default_usable_range, as the offline mapping stage chooses it),
-        kept from then on so that every ray of the graph is traced alike. NaN before the first update."""
+        """How far free space is traced (metres): config.usable_range, else what the scans show
+        (LaserScans.default_usable_range, as the offline mapping stage chooses it on the whole log), decided
+        at the first update and again once the scans have grown USABLE_RANGE_GROWTH times. Every ray of the
+        graph is traced to it. NaN before the first update."""
         return self._usable
 
-    def _fix_usable_range(self, poses: np.ndarray) -> None:
-        if math.isnan(self._usable):
-            scans = self._scans_at(poses, np.arange(self.n_scans))
-            self._usable = self.config.usable_range_for(scans)
+    def _decide_usable_range(self, poses: np.ndarray) -> bool:
+        """The usable range decided on every scan at `poses`, at the first update and after USABLE_RANGE_GROWTH
+        times the scans it was last decided on; True when it moved (every scan is then re-traced, on the
+        distance scale that follows). A first update that sees no open space cannot tell noisy no-returns
+        (LaserScans.no_return_spread) from walls, and would keep tracing them as walls."""
+        if not math.isnan(self._usable) and self.n_scans < USABLE_RANGE_GROWTH * self._ranged_scans:
+            return False
+        usable = self.config.usable_range_for(self._scans_at(poses, np.arange(self.n_scans)))
+        moved = not math.isnan(self._usable) and usable != self._usable
+        self._usable, self._ranged_scans = usable, self.n_scans
+        return moved
 
     def _fit_model(self, poses: np.ndarray) -> bool:
         """Calibrate the model on every scan at `poses`; True when hit rays must now be traced to another
@@ -786,6 +800,7 @@ class OnlineMapper:
                 "sensor_pose": self.sensor_pose.tolist(), "grow": self.grow, "transfer": self.transfer,
                 "calibrate": self.calibrate, "local": self.local, "settle": self.settle, "reserve": self.reserve,
                 "calibrated_scans": self._calibrated_scans, "usable_range": self._usable,
+                "ranged_scans": self._ranged_scans,
                 "max_range": self._max_range, "min_range": self._min_range, "n_scans": self.n_scans,
                 "history": [dataclasses.asdict(h) for h in self.history]}
         if self._result is not None:
@@ -835,6 +850,8 @@ class OnlineMapper:
                          reserve=meta["reserve"])
             mapper.calibrate = bool(meta["calibrate"])  # (the fit may have chosen another kind than the beam model)
             mapper._calibrated_scans = int(meta["calibrated_scans"])
+            # (a session saved before the range was decided again: at the next update)
+            mapper._ranged_scans = int(meta.get("ranged_scans", 0))
             mapper.history = [UpdateReport(**{k: math.nan if v is None else v for k, v in h.items()})
                               for h in meta["history"]]
         except (KeyError, TypeError, ValueError) as e:

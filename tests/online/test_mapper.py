@@ -308,13 +308,16 @@ def test_calibrate_fits_the_model_at_the_first_update_and_again_as_the_scans_gro
         return run_solver(graph, config, **kwargs)
 
     monkeypatch.setattr(mapper_module, "run_solver", spy)
+    usable_before = mapper.usable_range
     report = mapper.update(values_of(moved, keys))
     assert states[0].active_rays is None  # new energies on every ray: a local update would keep stale messages
     assert mapper.config.model == fit_of(scans.with_poses(moved), first) != first
     if shape == "chord":  # the new fit moved how far hit rays go past their readings
         assert mapper.config.model.overshoot() != first.overshoot()
-    # the chord shape re-traced every scan with the new fit; the normal shape's old rays stand
-    assert report.scans_retraced == (scans.n_scans if shape == "chord" else scans.n_scans - few)
+    # the chord shape re-traced every scan with the new fit; the normal shape's old rays stand, unless the usable
+    # range, decided again on every scan, moved
+    anew = shape == "chord" or mapper.usable_range != usable_before
+    assert report.scans_retraced == (scans.n_scans if anew else scans.n_scans - few)
     a, b = mapper.config.model.overshoot()
     assert mapper.graph.dist_scale == dist_scale_for(mapper.usable_range + a + b * mapper.usable_range)
     assert [r.refit for r in mapper.history] == [True, False, True]  # what online.json and the bench read
@@ -610,3 +613,41 @@ def test_a_local_bp_updates_later_sweeps_leave_out_the_rays_that_settled(cave, m
     (residual, e_residual), (flood, e_flood) = updates["residual"], updates["flood"]
     assert residual[-1] < 0.5 * residual[0] and np.all(np.diff(flood) >= 0)
     assert abs(e_residual - e_flood) <= 1e-3 * abs(e_flood)
+
+
+def test_the_usable_range_is_decided_again_as_the_scans_grow():
+    """A first update that sees no open space cannot tell noisy no-returns' false hits from walls (no spread to
+    see) and keeps max_range; once the scans have grown USABLE_RANGE_GROWTH times the range is decided again on
+    all of them, as the offline map decides it on its log, and every ray is traced to it."""
+    from slam_ogm.core.scans import LaserScans
+    from slam_ogm.mapping.online import USABLE_RANGE_GROWTH
+    from slam_ogm.sim.simulator import LaserConfig
+
+    sim = simulate("cave", seconds=4, seed=2, laser=LaserConfig(noise_frac=0.05, max_range=4.0), progress=False)
+    ranges = np.where(sim.valid, sim.ranges, np.nan)
+    first = 4
+    opening = ranges[:first]
+    opening[opening > 0.9 * sim.max_range] = np.nan  # the first scans see walls alone
+    keys = [X(i) for i in range(sim.n_scans)]
+    m = OnlineMapper(MappingConfig(method="ism", resolution=0.2, model=PCSM, choose_model=False))
+
+    def add(lo, hi):
+        for i in range(lo, hi):
+            m.add_scan(keys[i], ranges[i], sim.angles, max_range=sim.max_range)
+        m.update(values_of(sim.poses[:hi], keys[:hi]))
+
+    def offline(n):
+        return LaserScans(poses=sim.poses[:n], ranges=ranges[:n], angles=sim.angles,
+                          max_range=sim.max_range).default_usable_range()
+
+    add(0, first)
+    assert m.usable_range == offline(first) == sim.max_range
+    scale = m.graph.dist_scale
+    later = USABLE_RANGE_GROWTH * first
+    add(first, later - 1)
+    assert m.usable_range == sim.max_range  # not yet grown enough
+    add(later - 1, later)
+    assert m.usable_range == offline(later) < 0.95 * sim.max_range
+    assert m.graph.dist_scale < scale
+    as_mapped = LaserScans(poses=sim.poses[:later], ranges=ranges[:later], angles=sim.angles, max_range=sim.max_range)
+    assert_same_graph(m.graph, scratch(as_mapped, sim.poses[:later], m))

@@ -202,3 +202,22 @@ def test_transfer_takes_each_new_edge_the_value_of_the_old_edge_a_walk_along_the
             want[e] = values[p]
     assert old.dist_scale == new.dist_scale
     assert np.array_equal(out, want)
+
+
+def test_transfer_between_two_distance_scales_matches_distances_in_metres():
+    """An online mapper that decides its usable range (or overshoot) anew traces on another distance scale: the
+    same rays, their distances in other units, must carry every edge's value to itself."""
+    from slam_ogm.graph.splice import transfer_edge_values
+    from slam_ogm.graph.tinygraph import graph_from_rays
+
+    rng = np.random.default_rng(8)
+    cells = [list(rng.integers(0, 30, 6)) for _ in range(40)]
+    dists = [list(np.arange(1, 7) * 0.5) for _ in range(40)]
+    old = graph_from_rays(cells, 30, dists=dists)
+    new = graph_from_rays(cells + [[0]], 30, dists=dists + [[10.0]])  # a longer ray: another scale
+    assert new.dist_scale > 2 * old.dist_scale
+    values = rng.standard_normal(old.n_edges).astype(np.float32)
+    match = np.append(np.arange(40), -1).astype(np.int64)
+    out = transfer_edge_values(RayTable(old, np.zeros(40, np.int32), np.arange(40, dtype=np.int32)), values,
+                               RayTable(new, np.zeros(41, np.int32), np.arange(41, dtype=np.int32)), match)
+    assert np.array_equal(out[:-1], values) and out[-1] == 0.0
