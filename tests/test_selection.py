@@ -51,11 +51,10 @@ def test_every_candidate_is_scored_and_the_best_predictor_wins(chosen):
         assert chosen.model.hit_shape == choice["winner"] and chosen.rounds
 
 
-@pytest.mark.parametrize("name", ["chord", "pcsm"])
-def test_a_candidates_score_is_its_maps_prediction_of_scans_it_was_not_built_from(scans, chosen, name):
-    """Recomputed apart: the documented split (every HOLD_OUT-th scan of the sample held out), the
-    candidate fitted (SELECTION_ROUNDS rounds, the sample's noise) and mapped (BP-max, SELECTION_ITERS
-    sweeps) on the others, its map scored on the held-out scans alone."""
+def candidate_map(scans, name):
+    """A candidate's map recomputed apart: the documented split (every HOLD_OUT-th scan of the sample held out),
+    the candidate fitted (SELECTION_ROUNDS rounds, the sample's noise) and mapped (BP-max, SELECTION_ITERS
+    sweeps) on the others. Returns (the fitting scans' graph, the map's result, the held-out scans)."""
     n = scans.n_scans  # the sample is every scan: the log is far below CALIBRATION_RAYS
     held = np.zeros(n, bool)
     held[HOLD_OUT - 1::HOLD_OUT] = True
@@ -69,10 +68,29 @@ def test_a_candidates_score_is_its_maps_prediction_of_scans_it_was_not_built_fro
     graph = trace_rays(fitting, grid, usable_range=reach, min_chord=CONFIG.min_chord, overshoot=model.overshoot())
     result = run_solver(graph, MappingConfig(method=CALIBRATION_SOLVER, model=model, calibrate=False,
                                              max_iters=SELECTION_ITERS))
-    score = held_out_prediction(judged, grid, result.labels, graph.observed)
+    return graph, result, judged
+
+
+@pytest.mark.parametrize("name", ["chord", "pcsm"])
+def test_a_candidates_score_is_its_maps_prediction_of_scans_it_was_not_built_from(scans, chosen, name):
+    """Recomputed apart (`candidate_map`), its map scored on the held-out scans alone."""
+    graph, result, judged = candidate_map(scans, name)
+    score = held_out_prediction(judged, graph.grid, result.labels, graph.observed)
     row = next(r for r in chosen.choice["candidates"] if r["name"] == name)
     assert row["within1"] == pytest.approx(score["within1"], abs=1e-12)
     assert row["n_beams"] == score["n_beams"] == int(judged.hit.sum())
+
+
+def test_the_winners_map_is_what_the_whole_log_starts_from(scans, chosen):
+    """Calibration.start_map: each cell's belief in the winner's map (recomputed apart) over the fitting scans'
+    edges through it, 0 where they saw nothing (what bp.sample_start makes of a sample of its own)."""
+    graph, result, _ = candidate_map(scans, chosen.choice["winner"])
+    through = np.bincount(graph.ray_cells, minlength=graph.n_cells)
+    want = np.where(through > 0, result.state.beliefs / np.maximum(through, 1), 0.0).astype(np.float32)
+    per_cell, what = chosen.start_map
+    np.testing.assert_array_equal(per_cell, want)
+    assert what["rays"] == graph.n_rays and what["energy"] == result.energy
+    assert chosen.choice["winner"] in what["made_by"] and "start_map" not in chosen.summary()
 
 
 def test_the_best_predictor_wins_and_a_tie_goes_to_the_likelier():

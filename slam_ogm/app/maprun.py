@@ -39,11 +39,13 @@ class MapRun:
     paths: dict | None = None
 
 
-def solve(graph: RayGraph, config: MappingConfig, label: str | None = None, *, progress: bool | None = None) -> Result:
-    """`run_solver` under a progress bar over the time budget (None: only on a terminal)."""
+def solve(graph: RayGraph, config: MappingConfig, label: str | None = None, *, progress: bool | None = None,
+          start_map: tuple | None = None) -> Result:
+    """`run_solver` under a progress bar over the time budget (None: only on a terminal); start_map: the
+    calibration's (`Calibration.start_map`), for a solver that would map a sample first."""
     with SolverProgress(label or config.method, config.max_seconds,
                         disable=None if progress is None else not progress) as bar:
-        return run_solver(graph, config, callback=bar.update)
+        return run_solver(graph, config, callback=bar.update, start_map=start_map)
 
 
 def score(result: Result, graph: RayGraph, *, truth: np.ndarray | None = None, held=None) -> dict:
@@ -64,11 +66,12 @@ def score(result: Result, graph: RayGraph, *, truth: np.ndarray | None = None, h
 
 def map_once(graph: RayGraph, config: MappingConfig, prefix: Path | str | None, *, label: str | None = None,
              truth: np.ndarray | None = None, held=None, extra: dict | None = None,
-             progress: bool | None = None, hold_out: int | None = None, inputs: dict | None = None) -> MapRun:
+             progress: bool | None = None, hold_out: int | None = None, inputs: dict | None = None,
+             start_map: tuple | None = None) -> MapRun:
     """Solve, save the map under `prefix` (None: do not save), score it, and draw its panel.
-    `inputs` go to the map's record beside `hold_out` (where the scans came from)."""
+    `inputs` go to the map's record beside `hold_out` (where the scans came from); start_map: `solve`'s."""
     label = label or config.method
-    result = solve(graph, config, label, progress=progress)
+    result = solve(graph, config, label, progress=progress, start_map=start_map)
     paths = None
     if prefix is not None:
         paths = save_map(prefix, graph.grid, result.labels, graph.observed, probabilities=result.marginals,

@@ -65,10 +65,12 @@ def scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig, odometry
     reference_scans = scans.with_poses(reference)
     _say_noisy_no_returns(scans, config)
     grid = grid_for(reference_scans, config)  # one grid for every map, so they compare cell by cell
+    start_map = None  # the calibration's map of its sample, at the estimated poses: for the map at them
     if config.calibrates():
         calibration = run_calibration(scans.with_poses(est), config, grid, progress=progress)
         config = config.with_fitted_model(calibration.model, calibration.summary())
         print(describe_calibration(calibration, "the scans at their estimated poses"))
+        start_map = calibration.start_map
     methods = tuple(dict.fromkeys(("ism", config.method)))
     write_config_json(out, {"command": "run", "scans": scans.name, "n_scans": scans.n_scans, "method": config.method,
                             "resolution_m": config.resolution, "budget_seconds": config.max_seconds,
@@ -82,7 +84,7 @@ def scan_to_map(scans: LaserScans, *, out: Path, config: MappingConfig, odometry
         panels.append(("ground truth", map_image(truth, np.ones(grid.n_cells, bool), grid.shape)))
     for poses_name, poses in (("estimated", est), ("reference", reference)):
         _map_methods(scans.with_poses(poses), poses_name, config, methods, grid, out, truth, maps, map_arrays, panels,
-                     progress)
+                     progress, start_map if poses_name == "estimated" else None)
     plot_map_rows([("maps", panels)], [grid.extent], out / "maps.png")
     _plot_trajectories(out / "trajectory.png", grid, maps, panels, reference, est, ev.estimate.odometry.poses)
     report = {"poses": pose_report, "maps": maps}
@@ -149,10 +151,12 @@ def sessions_to_map(sessions: Sequence[LaserScans], initial: Sequence | None = N
 
     _say_noisy_no_returns(mapped, config)
     grid = grid_for(mapped, config)
+    start_map = None
     if config.calibrates():
         calibration = run_calibration(mapped, config, grid, progress=progress)
         config = config.with_fitted_model(calibration.model, calibration.summary())
         print(describe_calibration(calibration, "the sessions' scans at their joint poses"))
+        start_map = calibration.start_map
     methods = tuple(dict.fromkeys(("ism", config.method)))
     write_config_json(out, {"command": "run", "scans": [s.name for s in sessions], "n_scans": mapped.n_scans,
                             "method": config.method, "resolution_m": config.resolution,
@@ -162,7 +166,7 @@ def sessions_to_map(sessions: Sequence[LaserScans], initial: Sequence | None = N
     maps: dict[str, dict] = {}
     map_arrays: dict[str, tuple] = {}
     panels: list = []
-    _map_methods(mapped, "estimated", config, methods, grid, out, None, maps, map_arrays, panels, progress)
+    _map_methods(mapped, "estimated", config, methods, grid, out, None, maps, map_arrays, panels, progress, start_map)
     plot_map_rows([("maps", panels)], [grid.extent], out / "maps.png")
     _plot_sessions(out / "trajectory.png", grid, panels[-1][1], [(sessions[s].name, joint.poses[s]) for s in placed])
     write_json(out / "report.json", {"poses": pose_report, "sessions": session_rows, "maps": maps})
@@ -197,13 +201,14 @@ def _plot_sessions(path, grid, image, trajectories) -> None:
 
 
 def _map_methods(scans: LaserScans, poses_name: str, config: MappingConfig, methods, grid, out: Path, truth,
-                 maps: dict, map_arrays: dict, panels: list, progress: bool) -> None:
-    """`METHOD_{poses_name}` maps of the scans at their poses by each method, their rows, arrays and panels."""
+                 maps: dict, map_arrays: dict, panels: list, progress: bool, start_map: tuple | None = None) -> None:
+    """`METHOD_{poses_name}` maps of the scans at their poses by each method, their rows, arrays and panels
+    (start_map: the calibration's map of these scans' sample, `run_solver`'s)."""
     graph = build_graph(scans, config, grid)
     for m in methods:
         name = f"{m}_{poses_name}"
         run = map_once(graph, for_method(config, m), out / name, label=f"{m} ({poses_name} poses)", truth=truth,
-                       extra={"poses": scans.poses}, progress=None if progress else False)
+                       extra={"poses": scans.poses}, progress=None if progress else False, start_map=start_map)
         maps[name] = run.row
         map_arrays[name] = (grid, run.result.labels, run.result.marginals, graph.observed)
         panels.append((name, run.image))

@@ -195,6 +195,10 @@ class Calibration:
     choice: dict = field(default_factory=dict)  # selection.choose_model's: the candidates' scores, the winner
     belief_scale_per_ray: float | None = None  # probability.py: BP's beliefs to probabilities (choose_model's)
     conditional_scale_per_ray: float | None = None  # and the conditional beliefs of DD's and SRMP's labels
+    # selection.choose_model's: (per-cell beliefs, what) of the winner's BP-max map of the fitting scans, for the map
+    # of the whole log to start from (mapping.solve.run_solver's start_map) rather than map a sample of its own;
+    # not part of the record
+    start_map: tuple | None = field(default=None, repr=False, compare=False)
 
     def summary(self) -> dict:
         """What the fit found, for the map's record (MappingConfig.calibration)."""

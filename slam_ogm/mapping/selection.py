@@ -29,6 +29,7 @@ import numpy as np
 from ..eval.scan_prediction import predicted_ranges, prediction_scores
 from ..graph.tracing import trace_rays
 from ..model.sensor import SensorModel, hit_shape_fields
+from ..solvers.bp import sample_beliefs
 from .calibrate import (
     CALIBRATION_RAYS,
     CALIBRATION_ROUNDS,
@@ -140,6 +141,15 @@ def choose_model(scans, grid, config: MappingConfig, *, usable_range: float, rou
     out.choice = {"candidates": rows, "winner": rows[winner]["name"], "tie_within": tie,
                   "held_out_scans": int(held.n_scans), "fitting_scans": int(fitting.n_scans),
                   "method": CALIBRATION_SOLVER, "iterations": SELECTION_ITERS}
+    # the winner's map of the fitting scans is what a sample start of the whole log's BP-max would make (a map of
+    # every k-th scan, as many sweeps): the whole log starts from it instead of mapping a sample again (the bench's
+    # 1.7 M-ray log: 2.1 CPU s less, the same held-out beams within one cell to 0.0002)
+    beliefs = getattr(result.state, "beliefs", None)
+    if beliefs is not None:
+        out.start_map = (sample_beliefs(graph, beliefs),
+                         {"rays": int(graph.n_rays), "sweeps": int(result.info.get("iterations", 0)),
+                          "energy": float(result.energy),
+                          "made_by": f"the model choice ({rows[winner]['name']}'s map of its fitting scans)"})
     return out
 
 

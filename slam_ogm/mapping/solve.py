@@ -34,14 +34,18 @@ def compile_solver(config: MappingConfig, init_state: SolverState | None = None)
 
 
 def run_solver(graph: RayGraph, config: MappingConfig, *, callback=None,
-               init_state: SolverState | None = None) -> Result:
+               init_state: SolverState | None = None, start_map: tuple | None = None) -> Result:
     """Run `config.method` on `graph` with its options and stop rule; an option the method lacks is a UserError.
 
     The labels of a forward-model method get their ties of unseen cells settled (`fill_shadows`,
-    energy-neutral) unless config.fill_shadows is False.
+    energy-neutral) unless config.fill_shadows is False. start_map: (per-cell beliefs, what) of a map of a
+    sample of the scans (`Calibration.start_map`, the model choice's), which a method that would map a sample
+    of its own first starts from instead (`Method.start_from_map`); without init_state only.
     """
     method = get_method(config.method)
     options = config.solver_options()
+    if init_state is None and start_map is not None and method.start_from_map is not None:
+        init_state = method.start_from_map(graph, options, *start_map)
     compiled = compile_solver(config, init_state)  # outside the solver's CPU budget
     if compiled > 0.05:
         log.info("%s: %.2f CPU s compiling or loading its kernels", config.method, compiled)

@@ -340,6 +340,8 @@ class BPState(SolverState):
                     whose label it flipped; the others keep their messages as given
     undamped_rays   (F,) bool factors whose messages are a guess among settled ones (rays just re-traced):
                     their first update is taken whole, not damped
+    sample          what `messages` are a sample start of, made from a map of some of the scans found elsewhere
+                    (`start_from_map`): the solve is then the cold one that starts from them (no signature)
     """
 
     messages: np.ndarray = field(metadata=carried("edge"))
@@ -351,6 +353,7 @@ class BPState(SolverState):
     unsettled_rays: np.ndarray | None = field(default=None, metadata=carried("ray", fresh=True))
     active_rays: np.ndarray | None = None
     undamped_rays: np.ndarray | None = None
+    sample: dict | None = None
 
 
 def _ray_flags(graph, flags, name: str) -> np.ndarray | None:
@@ -415,8 +418,10 @@ class _Run:
         self.rng = np.random.default_rng(options.seed)
         self.order = np.arange(graph.n_rays, dtype=np.int32)
         self.start = None  # the sample start's messages and what it was of, when it ran
+        if init_state is not None and init_state.sample is not None:  # one made elsewhere (start_from_map)
+            self.start, init_state = _given_sample(graph, options, init_state), None
         self.warm_started = init_state is not None
-        if init_state is None and options.start == "sample" and not self.soft:
+        if init_state is None and self.start is None and options.start == "sample" and not self.soft:
             self.start = sample_start(graph, model, options, tracer.max_seconds)
         self.msg, self.beliefs = _start_messages(graph, init_state, None if self.start is None else self.start[0])
         self.spare = np.empty_like(self.beliefs)
@@ -606,23 +611,55 @@ def belief_marginals(beliefs: np.ndarray) -> np.ndarray:
     return (1.0 / (1.0 + np.exp(np.clip(beliefs, -80.0, 80.0)))).astype(np.float32)
 
 
+def _sample_step(graph) -> int:
+    """k of a sample start's every k-th scan (`START_RAYS` rays); below 2 the sample would be the whole graph."""
+    return -(-graph.n_rays // START_RAYS) if graph.n_scans >= 2 else 0
+
+
+def sample_beliefs(sample, beliefs: np.ndarray) -> np.ndarray:
+    """(N,) float32: each cell's belief in a max-product map of a sample of the scans, spread evenly over the
+    sample's rays through it (0 where the sample saw nothing): every ray's first message through that cell."""
+    return (beliefs / np.maximum(sample.degree(), 1)).astype(np.float32)
+
+
 def sample_start(graph, model, options: BPOptions, max_seconds: float = math.inf) -> tuple[np.ndarray, dict] | None:
     """A max-product solve's first messages from the map of a sample of its scans (`START_RAYS`): every k-th
     scan's rays solved alone for START_SWEEPS sweeps, and each cell's belief there spread evenly over the
     sample's rays through it, as the message of every ray of the whole graph through that cell (0 where the
     sample saw nothing), within max_seconds. None when the sample would be the whole graph. Returns (messages,
     what the sample was)."""
-    k = -(-graph.n_rays // START_RAYS)
-    if k < 2 or graph.n_scans < 2:
+    k = _sample_step(graph)
+    if k < 2:
         return None
     sample = graph.of_scans(np.arange(0, graph.n_scans, k))
     result = solve(sample, model, dataclasses.replace(options, start="cold"),
                    Stop(max_iters=START_SWEEPS, max_seconds=max_seconds))
-    per_ray = (result.state.beliefs / np.maximum(sample.degree(), 1)).astype(np.float32)
+    per_ray = sample_beliefs(sample, result.state.beliefs)
     what = {"every_kth_scan": int(k), "rays": int(sample.n_rays), "sweeps": int(result.info["iterations"]),
             "energy": float(result.energy)}
     del sample, result  # before the whole graph's messages are made: no higher peak than a cold solve's
     return edge_values(graph.ray_cells, per_ray), what
+
+
+def start_from_map(graph, options: BPOptions, per_ray: np.ndarray, what: dict) -> BPState | None:
+    """init_state of a solve that starts as a sample start would, from a map of a sample of its scans made
+    elsewhere (`sample_beliefs` of it: mapping.selection's, whose winning candidate mapped the calibration
+    sample with this solver and START_SWEEPS sweeps), instead of solving a sample of its own. None where the
+    solve would not start from a sample (sum-product, start cold, a graph no larger than the sample) or the
+    map is of another grid; `what` (the map's rays, sweeps, energy, maker) goes to the solve's record."""
+    if (options.semiring != "max" or options.start != "sample" or _sample_step(graph) < 2
+            or per_ray.shape != (graph.n_cells,)):
+        return None
+    return BPState(messages=edge_values(graph.ray_cells, np.asarray(per_ray, dtype=np.float32)), sample=dict(what))
+
+
+def _given_sample(graph, options: BPOptions, init_state: BPState) -> tuple[np.ndarray, dict]:
+    """(messages, what) of a sample start made elsewhere (`start_from_map`)."""
+    msg = init_state.messages
+    if options.semiring != "max" or msg.shape != (graph.n_edges,) or msg.dtype != np.float32:
+        raise UserError(f"init_state's sample start must be ({graph.n_edges},) float32 messages of a max-product "
+                        f"solve, got {msg.shape} {msg.dtype}")
+    return msg, init_state.sample
 
 
 def _start_messages(graph, init_state: BPState | None,

@@ -40,6 +40,10 @@ class Method:
     # the options it defaults to under the beam model, given the options the user set: the beam model's
     # energies are log-likelihoods a few units apart, not PCSM's 1 / 900 / 1000
     beam_defaults: Callable[[Mapping], dict] = field(default=lambda options: {})
+    # (graph, options, per-cell beliefs of a map of a sample of the scans, what it is) -> an init_state that starts
+    # the solve from that map, where the solver would map a sample of its own first (None: it would not); the
+    # model choice's winning map is one (mapping.selection)
+    start_from_map: Callable[..., SolverState | None] | None = None
 
     @property
     def bounded(self) -> bool:
@@ -102,7 +106,7 @@ _ALL = (
            MappingProxyType({"semiring": "sum", "start": "cold"}), local_updates=True,
            beam_defaults=_bp_sum_beam_defaults),
     Method("bp-max", bp.solve, bp.BPOptions, "max-product belief propagation (Sec. V-A)",
-           MappingProxyType({"semiring": "max"}), local_updates=True),
+           MappingProxyType({"semiring": "max"}), local_updates=True, start_from_map=bp.start_from_map),
     Method("dd", dd.solve, dd.DDOptions, "subgradient dual decomposition (Sec. V-B)", beam_defaults=_dd_beam_defaults),
     Method("srmp", srmp.solve, srmp.SRMPOptions, "monotone block-coordinate ascent on the same dual"),
 )

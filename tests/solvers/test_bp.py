@@ -406,6 +406,30 @@ def test_a_sample_start_spreads_the_sample_maps_beliefs_over_the_rays_and_takes_
     assert cold.info["start"] == "cold" and started.energy < cold.energy  # a map from the first sweep on
 
 
+def test_a_sample_start_from_a_map_made_elsewhere_is_the_solve_that_maps_the_sample_itself(small_cave, monkeypatch):
+    """start_from_map (the model choice's map of its fitting scans, mapping.selection) given the sample's own map:
+    the same solve, sweep for sweep, as the one that maps its sample; refused where no sample start would run."""
+    graph, _ = small_cave
+    model = SensorModel("pcsm")
+    monkeypatch.setattr(bp, "START_RAYS", graph.n_rays // 3)
+    k = -(-graph.n_rays // bp.START_RAYS)
+    sample = graph.of_scans(np.arange(0, graph.n_scans, k))
+    options = BPOptions(semiring="max")
+    alone = solve(sample, model, replace(options, start="cold"), Stop(max_iters=bp.START_SWEEPS))
+    per_cell = bp.sample_beliefs(sample, alone.state.beliefs)
+    stop = Stop(max_iters=6, converge_tol=0.0)
+    own = solve(graph, model, options, stop)
+    given = solve(graph, model, options, stop,
+                  init_state=bp.start_from_map(graph, options, per_cell, {"made_by": "a test", "rays": sample.n_rays}))
+    np.testing.assert_array_equal(given.state.messages, own.state.messages)
+    np.testing.assert_array_equal(given.trace[:, 3], own.trace[:, 3])
+    np.testing.assert_array_equal(given.labels, own.labels)
+    assert given.info["start"] == {"from": "sample", "made_by": "a test", "rays": sample.n_rays}
+    assert bp.start_from_map(graph, replace(options, start="cold"), per_cell, {}) is None
+    assert bp.start_from_map(graph, options, per_cell[:-1], {}) is None  # another grid's map
+    assert bp.start_from_map(sample.of_scans(np.arange(2)), options, per_cell, {}) is None  # no larger than a sample
+
+
 def test_a_sample_start_is_max_products_alone():
     with pytest.raises(UserError, match="fixes option start"):
         get_method("bp-sum").options({"start": "sample"})

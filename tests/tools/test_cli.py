@@ -348,3 +348,19 @@ def test_a_json_config_and_the_mistakes_in_one(sim_log, tmp_path, capsys):
                        capsys)
     assert code == 2 and "no map record" in err
     assert not list(tmp_path.glob("x.*"))
+
+
+def test_the_default_map_starts_from_the_model_choices_map(sim_log, tmp_path, capsys, monkeypatch):
+    """A log larger than a sample start's sample: BP-max starts from the winning candidate's map of the calibration
+    sample (mapping.selection) instead of mapping a sample of its own; the record says so."""
+    import json
+
+    from slam_ogm.solvers import bp
+
+    monkeypatch.setattr(bp, "START_RAYS", 2000)
+    prefix = tmp_path / "default"
+    code, _, err = run(["map", str(sim_log), "--resolution", "0.1", "--seconds", "30", "--out", str(prefix)], capsys)
+    assert code == 0, err
+    info = json.loads(str(np.load(f"{prefix}.npz")["result_json"]))["info"]
+    assert info["start"]["from"] == "sample" and "the model choice" in info["start"]["made_by"]
+    assert info["start"]["rays"] > 2000  # the choice's fitting scans, every scan but every HOLD_OUT-th

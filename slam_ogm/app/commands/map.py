@@ -45,16 +45,19 @@ def execute(args) -> int:
         if note := noisy_no_returns_note(scans, config):
             print(note)
         grid = grid_from_yaml(args.grid) if args.grid else grid_for(scans, config)
+        start_map = None
         if config.calibrates():
             calibration = run_calibration(scans, config, grid)
             config = config.with_fitted_model(calibration.model, calibration.summary())
             print(describe_calibration(calibration))
+            start_map, calibration.start_map = calibration.start_map, None
         if args.workers or args.scheduler:  # the graph only ever in pieces, one a worker: `graph` is a DistributedMap
             config = as_run_on_workers(config)
             graph, result = solve_on_workers(scans, config, grid, args.workers, args.scheduler)
         else:
             graph = build_graph(scans, config, grid)
-            result = solve(graph, config)
+            result = solve(graph, config, start_map=start_map)
+            del start_map
     metrics = None
     if truth_world is not None:
         metrics = quality_metrics(result.labels, truth_world.rasterise(graph.grid), graph.observed,
