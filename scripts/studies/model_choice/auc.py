@@ -32,7 +32,7 @@ def main(logs: list[str], methods: list[str]) -> None:
             cal = calibrate_model(train, config, grid)
             config = config.with_fitted_model(cal.model, cal.summary())
             graph = build_graph(train, config, grid)
-            result = run_solver(graph, config)
+            result = run_solver(graph, config, start_map=cal.start_map)  # as `slam-ogm map` starts the solve
             auc = held_out_auc(held, grid, result.marginals, graph.observed)["auc"]
             within1 = held_out_prediction(held, grid, result.labels, graph.observed)["within1"]
             print(f"{name} {method}: auc {auc:.4f} within1 {within1:.4f} ({result.info.get('probabilities')})",

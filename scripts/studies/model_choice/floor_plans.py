@@ -30,13 +30,15 @@ def main(names: list[str]) -> None:
         for method in ("ism", "bp-max"):
             config = MappingConfig(method=method, resolution=grid.resolution)
             chosen = ""
+            start_map = None
             if config.calibrates():
                 cal = calibrate_model(ds.scans, config, grid)
+                start_map = cal.start_map  # as `slam-ogm map` starts the solve
                 config = config.with_fitted_model(cal.model, cal.summary())
                 chosen = " [" + " ".join(f"{r['name']}={r['within1']:.3f}" for r in cal.choice["candidates"])
                 chosen += f" -> {cal.choice['winner']}]"
             graph = build_graph(ds.scans, config, grid)
-            labels = run_solver(graph, config).labels
+            labels = run_solver(graph, config, start_map=start_map).labels
             parts = []
             for tol in (0, 1):
                 b = boundary_f1(labels, ds.truth, graph.observed, tolerance=tol, shape=grid.shape)

@@ -26,13 +26,15 @@ def main(logs: list[str], methods: list[str]) -> None:
             grid = grid_for(train, config)
             t0 = time.process_time()
             info = ""
+            start_map = None
             if config.calibrates():
                 cal = calibrate_model(train, config, grid)
+                start_map = cal.start_map  # as `slam-ogm map` starts the solve
                 config = config.with_fitted_model(cal.model, cal.summary())
                 info = " ".join(f"{r['name']}={r['within1']:.3f}" for r in cal.choice["candidates"])
                 info += f" -> {cal.choice['winner']}, sigma0 {cal.model.sigma0:.4f} sigma1 {cal.model.sigma1:.4f}"
             graph = build_graph(train, config, grid)
-            result = run_solver(graph, config)
+            result = run_solver(graph, config, start_map=start_map)
             score = held_out_prediction(held, grid, result.labels, graph.observed)
             print(f"{name} {method}: within1 {score['within1']:.4f} within2 {score['within2']:.4f} "
                   f"({time.process_time() - t0:.1f} CPU s) {info}", flush=True)

@@ -75,14 +75,16 @@ def main(names: list[str]) -> None:
         for method in ("ism", "bp-max"):
             config = MappingConfig(method=method, resolution=grid.resolution)
             chosen = "ism"
+            start_map = None
             if config.calibrates():
                 cal = calibrate_model(ds.scans, config, grid)
+                start_map = cal.start_map  # as `slam-ogm map` starts the solve
                 config = config.with_fitted_model(cal.model, cal.summary())
                 chosen = cal.choice["winner"]
             graph = build_graph(ds.scans, config, grid)
             if visible is None:
                 visible = visible_cells(WORLDS[name], ds.scans, grid)
-            labels = run_solver(graph, config).labels
+            labels = run_solver(graph, config, start_map=start_map).labels
             print(f"{name} {method} ({chosen}): observed {scores(labels, ds.truth, graph.observed, grid.shape)}",
                   flush=True)
             print(f"{name} {method} ({chosen}): visible  {scores(labels, ds.truth, visible & graph.observed, grid.shape)}", flush=True)
