@@ -71,7 +71,7 @@ def cell_tally(ray_cells, x, lam, mm, want_mm, tally):
 # unsigned index has no negative value for numba to wrap: 1.3-1.5x the signed pass (the bench log's 84 M edges).
 
 @njit(cache=True, inline="always")
-def in_part(cell, lo, size):
+def _in_part(cell, lo, size):
     """(whether `cell` is one of the part's cells [lo, lo + size), the cell as an unsigned index)."""
     c = np.uint32(cell)
     return c - lo < size, c
@@ -86,7 +86,7 @@ def _cell_sums(ray_cells, values, out, n_parts):
             out[i] = 0.0
         base, size = np.uint32(lo), np.uint32(hi - lo)
         for e in range(ray_cells.shape[0]):
-            own, c = in_part(ray_cells[e], base, size)
+            own, c = _in_part(ray_cells[e], base, size)
             if own:
                 out[c] += np.float64(values[e])
 
@@ -102,7 +102,7 @@ def _cell_tally(ray_cells, x, lam, mm, want_mm, tally, n_parts):
             tally[i, 2] = 0.0
         base, size = np.uint32(lo), np.uint32(hi - lo)
         for e in range(ray_cells.shape[0]):
-            own, c = in_part(ray_cells[e], base, size)
+            own, c = _in_part(ray_cells[e], base, size)
             if own:
                 tally[c, 0] += x[e]
                 tally[c, 1] += np.float64(lam[e])

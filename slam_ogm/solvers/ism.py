@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..core.errors import UserError
-from ..graph.parallel import cell_part, in_part
+from ..graph.parallel import cell_part
 from ..model.tables import energy
 from .base import Callback, Options, Result, SolverState, Stop, Tracer, option
 
@@ -51,27 +51,22 @@ def ism_update(ray_ptr, ray_cells, hit, free_end, l_occ, l_free, l_min, l_max, l
 
     The clamp makes the result depend on the order of a cell's updates, so the cells are split
     into n_parts parts (`parallel.cell_part`), each streaming all rays and updating only its own
-    cells: the same numbers for any n_parts (and so on any thread count). One part owns every cell:
-    its free-space loop tests none (1.3-1.6x the tested loop on one thread, the bench log's 84 M edges)."""
+    cells: the same numbers for any n_parts (and so on any thread count)."""
     n_cells = logodds.shape[0]
     for p in prange(n_parts):
         lo, hi = cell_part(n_cells, p, n_parts)
-        base, size = np.uint32(lo), np.uint32(hi - lo)
         for f in range(ray_ptr.shape[0] - 1):
             last = free_end[f]
-            if n_parts == 1:
-                for e in range(ray_ptr[f], last):
-                    c = np.uint32(ray_cells[e])
-                    logodds[c] = max(logodds[c] + l_free, l_min)
-            else:
-                for e in range(ray_ptr[f], last):
-                    own, c = in_part(ray_cells[e], base, size)
-                    if own:
-                        logodds[c] = max(logodds[c] + l_free, l_min)
+            for e in range(ray_ptr[f], last):
+                c = ray_cells[e]
+                if c >= lo and c < hi:
+                    v = logodds[c] + l_free
+                    logodds[c] = l_min if v < l_min else v
             if hit[f]:
-                own, c = in_part(ray_cells[last], base, size)
-                if own:
-                    logodds[c] = min(logodds[c] + l_occ, l_max)
+                c = ray_cells[last]
+                if c >= lo and c < hi:
+                    v = logodds[c] + l_occ
+                    logodds[c] = l_max if v > l_max else v
 
 
 def ism_logodds(graph, options: ISMOptions = ISMOptions()) -> np.ndarray:
