@@ -40,6 +40,9 @@ from .common import cave_world, load_average, shared_data
 
 CLOSURE_SHARE = 0.30     # an update re-tracing at least this share of the scans counts as a loop closure
 MAX_COLD_REBUILDS = 3    # cold rebuilds measured per log (each costs a full budget)
+# runs of each cold rebuild, the median's CPU taken: one run's CPU moved by 1.4x between two benches of the same
+# closure (2.9 and 4.1 CPU s, the 5-minute cave), more than the update's share of it can be judged by
+COLD_REPEATS = 3
 
 
 def occupied_f1(a: np.ndarray, b: np.ndarray, observed: np.ndarray) -> float:
@@ -174,21 +177,31 @@ class _ClosureProbe:
             return False
         return not row["refit"]  # a new model re-solves every ray: not a loop closure's cost (its own figure)
 
-    def _measure(self, row: dict, mapper, held) -> dict:
-        m = mapper.map()
+    def _cold_rebuild(self, mapper, grid, energy: float):
+        """One cold rebuild of the mapper's scans at their poses: (trace CPU s, trace + solve CPU s, CPU s to reach
+        `energy` or None, graph, result)."""
         t0 = time.process_time()
-        graph = trace_rays(mapper.traced_scans(), m.grid, usable_range=mapper.usable_range,
+        graph = trace_rays(mapper.traced_scans(), grid, usable_range=mapper.usable_range,
                            dist_scale=mapper.graph.dist_scale, min_chord=self.config.min_chord,
                            overshoot=mapper.config.model.overshoot())
         trace_cpu = time.process_time() - t0
         cold = run_solver(graph, mapper.config)  # the mapper's config: the model it maps with now
         cold_cpu = time.process_time() - t0
-        reached = np.flatnonzero(cold.trace[:, 3] <= row["energy"])
-        cold_to_energy = (trace_cpu + float(cold.trace[reached[0], 0])) if reached.size else None
+        reached = np.flatnonzero(cold.trace[:, 3] <= energy)
+        return trace_cpu, cold_cpu, (trace_cpu + float(cold.trace[reached[0], 0])) if reached.size else None, graph, cold
+
+    def _measure(self, row: dict, mapper, held) -> dict:
+        m = mapper.map()
+        runs = []
+        for _ in range(COLD_REPEATS):  # the same rebuild each time (deterministic); its CPU is the median run's
+            graph = cold = None  # the last run's go before the next is made: one rebuild at a time in memory
+            *times, graph, cold = self._cold_rebuild(mapper, m.grid, row["energy"])
+            runs.append(times)
+        trace_cpu, cold_cpu, cold_to_energy = sorted(runs, key=lambda r: r[1])[len(runs) // 2]
         event = {"scans": row["scans"], "scans_retraced": row["scans_retraced"],
                  "share_retraced": row["scans_retraced"] / row["scans"], "update_cpu_seconds": row["cpu_seconds"],
                  "update_trace_cpu_seconds": row["trace_cpu_seconds"], "update_solve_cpu_seconds": row["solve_cpu_seconds"],
-                 "cold_trace_cpu_seconds": trace_cpu,
+                 "cold_trace_cpu_seconds": trace_cpu, "cold_rebuild_cpu_seconds_runs": [r[1] for r in runs],
                  "cold_rebuild_cpu_seconds": cold_cpu, "update_over_cold": row["cpu_seconds"] / cold_cpu,
                  "cold_cpu_seconds_to_update_energy": cold_to_energy,
                  "update_over_cold_to_same_energy": (row["cpu_seconds"] / cold_to_energy
