@@ -509,6 +509,7 @@ class OnlineMapper:
                                      choose_model=self.config.choose_model and self.n_scans >= CHOOSE_MIN_SCANS)
         before = self.config.model.overshoot() if self._calibrated_scans else None
         self.calibration = calibrate_model(scans, config, grid_for(scans, config))
+        self.calibration.start_map = None  # a map on the calibration's own grid: the updates start from their state
         # as `slam-ogm map` maps after its fit: the fitted model, and the fit's record (its probability scales)
         self.config = self.config.with_fitted_model(self.calibration.model, self.calibration.summary())
         self._calibrated_scans = self.n_scans
